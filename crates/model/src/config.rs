@@ -1,0 +1,169 @@
+//! Robot configuration files (`config/robots/*.toml`): which URDF, the end-effector
+//! frame, the locked joints, limit overrides and default gains.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::error::{ModelError, Result};
+use crate::model::{BuildOptions, Model};
+
+const PANDA_TOML: &str = include_str!("../../../config/robots/panda.toml");
+const PANDA_URDF: &str = include_str!("../../../config/robots/panda.urdf");
+
+/// Names accepted by [`RobotConfig::builtin`].
+pub const BUILTIN_ROBOTS: &[&str] = &["panda"];
+
+/// Optional per-joint limit overrides (rad, rad/s, N·m).
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitOverrides {
+    pub position_lower: Option<Vec<f64>>,
+    pub position_upper: Option<Vec<f64>>,
+    pub velocity: Option<Vec<f64>>,
+    pub torque: Option<Vec<f64>>,
+}
+
+/// Default controller gains (1/s²).
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DefaultGains {
+    #[serde(default = "default_cartesian_kp")]
+    pub cartesian_kp: f64,
+    #[serde(default = "default_joint_kp")]
+    pub joint_kp: f64,
+}
+
+fn default_cartesian_kp() -> f64 {
+    500.0
+}
+fn default_joint_kp() -> f64 {
+    100.0
+}
+
+impl Default for DefaultGains {
+    fn default() -> Self {
+        Self {
+            cartesian_kp: default_cartesian_kp(),
+            joint_kp: default_joint_kp(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RobotFile {
+    name: String,
+    urdf: PathBuf,
+    end_effector: String,
+    #[serde(default)]
+    locked_joints: HashMap<String, f64>,
+    #[serde(default)]
+    limits: LimitOverrides,
+    #[serde(default)]
+    gains: DefaultGains,
+}
+
+/// A robot configuration with its URDF text loaded.
+#[derive(Clone, Debug)]
+pub struct RobotConfig {
+    pub name: String,
+    /// Where the configuration came from (a path, or `builtin:NAME`).
+    pub source: String,
+    pub urdf: String,
+    pub end_effector: String,
+    pub locked_joints: HashMap<String, f64>,
+    pub limits: LimitOverrides,
+    pub gains: DefaultGains,
+}
+
+impl RobotConfig {
+    /// A robot built into the binary, so that defaults work from any directory.
+    pub fn builtin(name: &str) -> Result<RobotConfig> {
+        match name {
+            "panda" => Self::parse(PANDA_TOML, "builtin:panda", |_| Ok(PANDA_URDF.to_string())),
+            _ => Err(ModelError::UnknownRobot {
+                name: name.to_string(),
+                known: BUILTIN_ROBOTS.iter().map(|s| s.to_string()).collect(),
+            }),
+        }
+    }
+
+    /// Reads a robot TOML file; its `urdf` path is relative to the file.
+    pub fn load(path: &Path) -> Result<RobotConfig> {
+        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+        Self::parse(&text, &path.display().to_string(), |urdf| {
+            let urdf_path = dir.join(urdf);
+            std::fs::read_to_string(&urdf_path).map_err(|source| ModelError::Io {
+                path: urdf_path,
+                source,
+            })
+        })
+    }
+
+    /// A built-in name (`panda`) or a path to a TOML file.
+    pub fn resolve(name_or_path: &str) -> Result<RobotConfig> {
+        if BUILTIN_ROBOTS.contains(&name_or_path) {
+            Self::builtin(name_or_path)
+        } else {
+            Self::load(Path::new(name_or_path))
+        }
+    }
+
+    fn parse(
+        text: &str,
+        source: &str,
+        read_urdf: impl FnOnce(&Path) -> Result<String>,
+    ) -> Result<RobotConfig> {
+        let file: RobotFile = toml::from_str(text).map_err(|e| ModelError::Config {
+            path: PathBuf::from(source),
+            message: e.to_string(),
+        })?;
+        let urdf = read_urdf(&file.urdf)?;
+        Ok(RobotConfig {
+            name: file.name,
+            source: source.to_string(),
+            urdf,
+            end_effector: file.end_effector,
+            locked_joints: file.locked_joints,
+            limits: file.limits,
+            gains: file.gains,
+        })
+    }
+
+    /// Builds the model, with the limit overrides applied.
+    pub fn model(&self) -> Result<Model> {
+        let mut model = Model::from_urdf_str(
+            &self.urdf,
+            &BuildOptions {
+                end_effector: self.end_effector.clone(),
+                locked_joints: self.locked_joints.clone(),
+            },
+        )?;
+        let n = model.nq();
+        let overrides: [(&str, &Option<Vec<f64>>, fn(&mut crate::JointLimits, f64)); 4] = [
+            ("limits.position_lower", &self.limits.position_lower, |l, x| l.lower = x),
+            ("limits.position_upper", &self.limits.position_upper, |l, x| l.upper = x),
+            ("limits.velocity", &self.limits.velocity, |l, x| l.velocity = x),
+            ("limits.torque", &self.limits.torque, |l, x| l.effort = x),
+        ];
+        for (what, values, set) in overrides {
+            let Some(values) = values else { continue };
+            if values.len() != n {
+                return Err(ModelError::Config {
+                    path: PathBuf::from(&self.source),
+                    message: format!("{what} has {} values, the arm has {n} joints", values.len()),
+                });
+            }
+            for (joint, &x) in model.joints.iter_mut().zip(values) {
+                set(&mut joint.limits, x);
+            }
+        }
+        Ok(model)
+    }
+}
