@@ -107,6 +107,41 @@ impl Se3 {
     }
 }
 
+/// The SO(3) logarithm: the rotation vector θ·a (rad) with exp([θa]×) = R.
+///
+/// nalgebra's `Rotation3::scaled_axis` takes the angle from `acos((tr R − 1)/2)`, which
+/// loses half the digits near zero (1e-8 rad of noise): useless for µm deviations. Like
+/// Pinocchio's `log3`, take θ from atan2 of the skew and symmetric parts, and the axis
+/// from the symmetric part near π.
+pub fn log3(r: &Matrix3<f64>) -> Vector3<f64> {
+    // sin θ · a and cos θ.
+    let s = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    ) * 0.5;
+    let c = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
+    let sin = s.norm();
+    let theta = sin.atan2(c);
+    if c > -0.9 {
+        if sin == 0.0 {
+            return Vector3::zeros();
+        }
+        // θ / sin θ is well conditioned for small θ.
+        return s * (theta / sin);
+    }
+    // Near π: (R + Rᵀ)/2 − cos θ·I = (1 − cos θ) a aᵀ; take the best-conditioned column.
+    let b = (r + r.transpose()) * 0.5 - Matrix3::identity() * c;
+    let k = (0..3)
+        .max_by(|&i, &j| b[(i, i)].total_cmp(&b[(j, j)]))
+        .unwrap_or(0);
+    let mut axis = b.column(k) / (b[(k, k)] * (1.0 - c)).max(f64::MIN_POSITIVE).sqrt();
+    if axis.dot(&s) < 0.0 {
+        axis = -axis;
+    }
+    axis.normalize() * theta
+}
+
 /// A spatial motion (twist or spatial acceleration) `[v; ω]`: `v` is the velocity of the
 /// point at the frame origin.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -273,6 +308,17 @@ mod tests {
 
     fn sample_se3() -> Se3 {
         Se3::from_xyz_rpy([0.1, -0.2, 0.3], [0.4, -0.5, 0.6])
+    }
+
+    #[test]
+    fn log3_inverts_the_exponential_at_every_angle() {
+        for &theta in &[0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.5, 2.0, 3.0, 3.1, 3.14159, std::f64::consts::PI - 1e-9] {
+            let axis = Unit::new_normalize(Vector3::new(0.3, -0.8, 0.52));
+            let r = Rotation3::from_axis_angle(&axis, theta).into_inner();
+            let w = log3(&r);
+            let err = (w - axis.into_inner() * theta).norm();
+            assert!(err <= 1e-15 + 1e-12 * theta, "theta {theta}: error {err:e}");
+        }
     }
 
     #[test]

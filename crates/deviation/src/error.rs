@@ -1,0 +1,134 @@
+//! Typed errors of the deviation model: every failure names what was wrong.
+
+/// Result type of this crate.
+pub type Result<T> = std::result::Result<T, DeviationError>;
+
+/// Why a deviation computation was refused.
+///
+/// Nothing in this crate returns NaN or panics on bad input; it returns one of these.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DeviationError {
+    /// A matrix that must be inverted is (numerically) singular: its reciprocal
+    /// condition number σ_min/σ_max (λ_min/λ_max for a symmetric positive definite
+    /// one) is below [`crate::SINGULAR_RCOND`]. For J M⁻¹ Jᵀ this means the arm is at
+    /// or near a kinematic singularity (the apparent mass blows up).
+    #[error(
+        "{what} is singular or nearly so: reciprocal condition number {reciprocal_condition:e} < {threshold:e}",
+        threshold = crate::SINGULAR_RCOND
+    )]
+    Singular {
+        /// Which matrix.
+        what: &'static str,
+        /// σ_min/σ_max (0 when the matrix is exactly singular).
+        reciprocal_condition: f64,
+    },
+    /// An input holds NaN or an infinity.
+    #[error("{what} contains a non-finite value")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+    },
+    /// An input has the wrong shape.
+    #[error("{what} has the wrong dimensions: expected {expected}, got {got}")]
+    Dimension {
+        /// Which input.
+        what: &'static str,
+        /// The shape required, e.g. "6×6" or "6×n or 3×n".
+        expected: String,
+        /// The shape received.
+        got: String,
+    },
+    /// A scalar that must be strictly positive is not (a joint gain, a radius...).
+    #[error("{what} must be positive, got {value}")]
+    NotPositive {
+        /// Which input (with its index where there are several).
+        what: String,
+        /// The offending value.
+        value: f64,
+    },
+    /// A scalar that must be non-negative is negative (a weight, a limit).
+    #[error("{what} must be non-negative, got {value}")]
+    Negative {
+        /// Which input.
+        what: String,
+        /// The offending value.
+        value: f64,
+    },
+    /// A matrix whose symmetric part must be positive definite is not (a gain matrix,
+    /// a mass matrix, an apparent mass).
+    #[error("{what} is not positive definite")]
+    NotPositiveDefinite {
+        /// Which matrix.
+        what: &'static str,
+    },
+    /// A matrix whose symmetric part must be positive semidefinite is not (a human
+    /// stiffness estimate, which may fall to zero but not below).
+    #[error("{what} is not positive semidefinite")]
+    NotPositiveSemidefinite {
+        /// Which matrix.
+        what: &'static str,
+    },
+    /// A matrix that must be symmetric is not (beyond rounding).
+    #[error("{what} is not symmetric (max |A − Aᵀ| = {asymmetry:e})")]
+    NotSymmetric {
+        /// Which matrix.
+        what: &'static str,
+        /// Largest entry of |A − Aᵀ|.
+        asymmetry: f64,
+    },
+    /// A 3×3 matrix meant as a rotation is not orthonormal with determinant +1.
+    #[error("{what} is not a rotation matrix (‖RᵀR − I‖ = {orthogonality_error:e}, det = {determinant})")]
+    NotRotation {
+        /// Which matrix.
+        what: &'static str,
+        /// Largest entry of |RᵀR − I|.
+        orthogonality_error: f64,
+        /// det R.
+        determinant: f64,
+    },
+    /// Something that needs at least one element has none (a 0-dimensional box, a
+    /// team without partners, a plan without compensators).
+    #[error("{what} is empty")]
+    Empty {
+        /// What is empty.
+        what: &'static str,
+    },
+    /// A box whose lower bound exceeds its upper bound on some axis.
+    #[error("invalid box on axis {axis}: lo = {lo} > hi = {hi}")]
+    InvalidBox {
+        /// Axis index.
+        axis: usize,
+        /// Lower bound.
+        lo: f64,
+        /// Upper bound.
+        hi: f64,
+    },
+    /// Gain bounds whose minimum exceeds their maximum for some entry.
+    #[error("invalid gain bounds at ({row}, {col}): min = {min} > max = {max}")]
+    InvalidGainBounds {
+        /// Row of the entry.
+        row: usize,
+        /// Column of the entry.
+        col: usize,
+        /// Lower bound.
+        min: f64,
+        /// Upper bound.
+        max: f64,
+    },
+    /// An index range outside the vector it refers to.
+    #[error("range {start}..{end} is outside a vector of dimension {dim}")]
+    Range {
+        /// Start of the range.
+        start: usize,
+        /// End of the range (exclusive).
+        end: usize,
+        /// Dimension of the vector.
+        dim: usize,
+    },
+    /// The convex solver (clarabel) did not return a solution.
+    #[error("the gain-compensation QP was not solved: clarabel status {status}")]
+    Solver {
+        /// clarabel's status or setup error, as text.
+        status: String,
+    },
+}

@@ -1,0 +1,219 @@
+//! Checked linear-algebra helpers shared by the modules: every inverse goes through
+//! a conditioning test so that nothing downstream sees NaN or garbage.
+
+use nalgebra::{DMatrix, Matrix3, Matrix6, SVD, SymmetricEigen};
+
+use crate::error::{DeviationError, Result};
+
+/// Reciprocal condition number below which a matrix is treated as singular.
+///
+/// 1e-10 leaves ~6 significant digits in an inverse computed in f64 and is far below
+/// anything a controller at a usable configuration produces (the Panda's
+/// J M⁻¹ Jᵀ has λ_min/λ_max ≈ 1e-4 away from singularities, its units mixing m and rad).
+pub const SINGULAR_RCOND: f64 = 1e-10;
+
+/// Relative tolerance (to the largest entry) for symmetry checks.
+pub(crate) const SYMMETRY_TOL: f64 = 1e-9;
+
+const MAX_ITERATIONS: usize = 10_000;
+
+pub(crate) fn shape(m: &DMatrix<f64>) -> String {
+    format!("{}×{}", m.nrows(), m.ncols())
+}
+
+pub(crate) fn check_finite(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
+    if m.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(DeviationError::NonFinite { what })
+    }
+}
+
+pub(crate) fn check_finite_slice(m: &[f64], what: &'static str) -> Result<()> {
+    if m.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(DeviationError::NonFinite { what })
+    }
+}
+
+pub(crate) fn check_square(m: &DMatrix<f64>, n: usize, what: &'static str) -> Result<()> {
+    if m.nrows() == n && m.ncols() == n {
+        Ok(())
+    } else {
+        Err(DeviationError::Dimension {
+            what,
+            expected: format!("{n}×{n}"),
+            got: shape(m),
+        })
+    }
+}
+
+pub(crate) fn check_symmetric(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
+    let scale = m.amax();
+    let asymmetry = (m - m.transpose()).amax();
+    if asymmetry <= SYMMETRY_TOL * scale.max(f64::MIN_POSITIVE) {
+        Ok(())
+    } else {
+        Err(DeviationError::NotSymmetric { what, asymmetry })
+    }
+}
+
+pub(crate) fn symmetric_part(m: &DMatrix<f64>) -> DMatrix<f64> {
+    (m + m.transpose()) * 0.5
+}
+
+/// Eigenvalues of the symmetric part, or a singular-style error if the iteration fails.
+pub(crate) fn symmetric_eigenvalues(m: &DMatrix<f64>, what: &'static str) -> Result<Vec<f64>> {
+    let sym = symmetric_part(m);
+    let eig = SymmetricEigen::try_new(sym, f64::EPSILON, MAX_ITERATIONS).ok_or(
+        DeviationError::Singular {
+            what,
+            reciprocal_condition: 0.0,
+        },
+    )?;
+    Ok(eig.eigenvalues.iter().copied().collect())
+}
+
+/// λ_min/λ_max of a symmetric matrix that should be positive definite (0 when λ_min ≤ 0).
+pub(crate) fn spd_rcond(m: &DMatrix<f64>, what: &'static str) -> Result<f64> {
+    let ev = symmetric_eigenvalues(m, what)?;
+    let max = ev.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let min = ev.iter().copied().fold(f64::INFINITY, f64::min);
+    if max > 0.0 && min > 0.0 {
+        Ok(min / max)
+    } else {
+        Ok(0.0)
+    }
+}
+
+/// σ_min/σ_max of a square matrix (0 when it is zero or the SVD fails).
+pub(crate) fn rcond(m: &DMatrix<f64>) -> f64 {
+    match SVD::try_new(m.clone(), false, false, f64::EPSILON, MAX_ITERATIONS) {
+        Some(svd) => {
+            let max = svd.singular_values.max();
+            let min = svd.singular_values.min();
+            if max > 0.0 && max.is_finite() {
+                min / max
+            } else {
+                0.0
+            }
+        }
+        None => 0.0,
+    }
+}
+
+/// Inverse of a square matrix, refused when its reciprocal condition is below
+/// [`SINGULAR_RCOND`].
+pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DMatrix<f64>> {
+    check_finite(m, what)?;
+    check_square(m, m.nrows(), what)?;
+    if m.nrows() == 0 {
+        return Err(DeviationError::Empty { what });
+    }
+    let rc = rcond(m);
+    if rc < SINGULAR_RCOND {
+        return Err(DeviationError::Singular {
+            what,
+            reciprocal_condition: rc,
+        });
+    }
+    let inv = m
+        .clone()
+        .lu()
+        .try_inverse()
+        .ok_or(DeviationError::Singular {
+            what,
+            reciprocal_condition: rc,
+        })?;
+    if inv.iter().all(|x| x.is_finite()) {
+        Ok(inv)
+    } else {
+        Err(DeviationError::Singular {
+            what,
+            reciprocal_condition: rc,
+        })
+    }
+}
+
+/// Checks that the symmetric part of a square gain-like matrix is positive definite
+/// and that the matrix itself is well conditioned.
+pub(crate) fn check_positive_definite(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
+    check_finite(m, what)?;
+    let ev = symmetric_eigenvalues(m, what)?;
+    if ev.iter().any(|&l| l <= 0.0) {
+        return Err(DeviationError::NotPositiveDefinite { what });
+    }
+    let rc = rcond(m);
+    if rc < SINGULAR_RCOND {
+        return Err(DeviationError::Singular {
+            what,
+            reciprocal_condition: rc,
+        });
+    }
+    Ok(())
+}
+
+pub(crate) fn dyn6(m: &Matrix6<f64>) -> DMatrix<f64> {
+    DMatrix::from_column_slice(6, 6, m.as_slice())
+}
+
+pub(crate) fn dyn3(m: &Matrix3<f64>) -> DMatrix<f64> {
+    DMatrix::from_column_slice(3, 3, m.as_slice())
+}
+
+/// Converts a dynamically sized matrix into a [`Matrix6`], checking its shape.
+pub fn to_matrix6(m: &DMatrix<f64>, what: &'static str) -> Result<Matrix6<f64>> {
+    check_square(m, 6, what)?;
+    Ok(Matrix6::from_column_slice(m.as_slice()))
+}
+
+/// Converts a dynamically sized matrix into a [`Matrix3`], checking its shape.
+pub fn to_matrix3(m: &DMatrix<f64>, what: &'static str) -> Result<Matrix3<f64>> {
+    check_square(m, 3, what)?;
+    Ok(Matrix3::from_column_slice(m.as_slice()))
+}
+
+pub(crate) fn inverse6(m: &Matrix6<f64>, what: &'static str) -> Result<Matrix6<f64>> {
+    let inv = checked_inverse(&dyn6(m), what)?;
+    Ok(Matrix6::from_column_slice(inv.as_slice()))
+}
+
+pub(crate) fn inverse3(m: &Matrix3<f64>, what: &'static str) -> Result<Matrix3<f64>> {
+    let inv = checked_inverse(&dyn3(m), what)?;
+    Ok(Matrix3::from_column_slice(inv.as_slice()))
+}
+
+/// blkdiag(R, R): rotates a 6-vector `[linear; angular]` (and, by congruence, a 6×6
+/// stiffness) from one set of axes to another.
+pub fn block_rotation(rotation: &Matrix3<f64>) -> Matrix6<f64> {
+    let mut b = Matrix6::zeros();
+    b.fixed_view_mut::<3, 3>(0, 0).copy_from(rotation);
+    b.fixed_view_mut::<3, 3>(3, 3).copy_from(rotation);
+    b
+}
+
+/// blkdiag(K, 0): a translational 3×3 stiffness as a 6×6 one (no rotational stiffness).
+pub fn embed_translational(k: &Matrix3<f64>) -> Matrix6<f64> {
+    let mut b = Matrix6::zeros();
+    b.fixed_view_mut::<3, 3>(0, 0).copy_from(k);
+    b
+}
+
+/// Checks that `r` is a rotation matrix (RᵀR = I to 1e-9, det = +1).
+pub(crate) fn check_rotation(r: &Matrix3<f64>, what: &'static str) -> Result<()> {
+    if !r.iter().all(|x| x.is_finite()) {
+        return Err(DeviationError::NonFinite { what });
+    }
+    let orthogonality_error = (r.transpose() * r - Matrix3::identity()).amax();
+    let determinant = r.determinant();
+    if orthogonality_error <= 1e-9 && (determinant - 1.0).abs() <= 1e-9 {
+        Ok(())
+    } else {
+        Err(DeviationError::NotRotation {
+            what,
+            orthogonality_error,
+            determinant,
+        })
+    }
+}
