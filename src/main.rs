@@ -1,1 +1,50 @@
-fn main() {}
+//! `dyad`: one binary, a subcommand per role (DESIGN §8).
+
+mod commands;
+mod error;
+mod format;
+mod input;
+
+use clap::{Parser, Subcommand};
+
+use crate::error::CliError;
+
+/// dyad keeps a shared load steady when robots and people carry it together.
+///
+/// It predicts how far an impedance-controlled arm (or a team of partners holding one
+/// object) deviates under a bounded disturbance — the model of "Prediction of pose errors
+/// implied by external forces applied on robots" — and compensates a weakening partner
+/// by stiffening the others. Units are SI (m, rad, N, N·m, kg, s); printed deviations are
+/// in mm. Negative numbers work both as `--q=-1.2,…` and `--q -1.2,…`.
+#[derive(Parser, Debug)]
+#[command(name = "dyad", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Robot model at a configuration: pose, frame Jacobian, M, g, Λ (and h, J̇q̇, q̈).
+    Model(commands::model::Args),
+    /// Static deviation of one arm under a wrench box: compliance, stiffness, polytope.
+    Predict(commands::predict::Args),
+    /// Draw the paper's Fig. 1: deviation polytopes of the three controllers.
+    Polytope(commands::polytope::Args),
+}
+
+fn run(cli: Cli) -> Result<(), CliError> {
+    match cli.command {
+        Command::Model(args) => commands::model::run(args),
+        Command::Predict(args) => commands::predict::run(args),
+        Command::Polytope(args) => commands::polytope::run(args),
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("dyad: error: {e}");
+        std::process::exit(2);
+    }
+}

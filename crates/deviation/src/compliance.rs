@@ -12,13 +12,13 @@ use serde::{Deserialize, Serialize};
 use crate::error::{DeviationError, Result};
 use crate::linalg::{
     SINGULAR_RCOND, check_finite, check_positive_definite, check_square, check_symmetric,
-    checked_inverse, rcond, shape, spd_rcond,
+    checked_inverse, norm1, rcond, shape,
 };
 
 /// Which part of the end-effector motion the model covers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum Space {
-    /// All rows of J (6×n: `[v; ω]`), 6×6 task gains.
+    /// All rows of J: 6×n `[v; ω]` with 6×6 task gains (or 3×n J_v with 3×3 gains).
     #[default]
     Full,
     /// Translation only: J_v = the first three rows of J, 3×3 task gains. The paper's
@@ -31,7 +31,7 @@ pub enum Space {
 /// enter the static deviation (final value theorem, eq. (6)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Controller {
-    /// Joint computed torque, eqs. (2)–(3): K_Pq = diag(kp_joint), one gain per joint
+    /// Joint computed torque, eq. (2) and eq. (3): K_Pq = diag(kp_joint), one gain per joint
     /// (1/s², all > 0).
     JointComputedTorque {
         /// Diagonal of K_Pq, length n.
@@ -43,7 +43,7 @@ pub enum Controller {
         /// K_Px.
         kp: DMatrix<f64>,
     },
-    /// Quasi-static Jacobian-transpose control, eqs. (14)–(15): task gain K_Px (N/m,
+    /// Quasi-static Jacobian-transpose control, eq. (14) and eq. (15): task gain K_Px (N/m,
     /// N·m/rad), m×m, symmetric part positive definite.
     QuasiStatic {
         /// K_Px.
@@ -68,9 +68,18 @@ fn task_jacobian(jacobian: &DMatrix<f64>, space: Space) -> Result<DMatrix<f64>> 
     })
 }
 
-/// J M⁻¹ Jᵀ (symmetrised) and M⁻¹ Jᵀ, after checking M and the conditioning of
-/// J M⁻¹ Jᵀ (λ_min/λ_max ≥ [`SINGULAR_RCOND`]: otherwise the arm is at a singularity).
-fn mobility(j: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+/// What the singularity test calls J M⁻¹ Jᵀ in its errors.
+const MOBILITY: &str = "J M⁻¹ Jᵀ (arm at or near a kinematic singularity)";
+
+/// J M⁻¹ Jᵀ (symmetrised), its inverse Λ and M⁻¹ Jᵀ, after checking M and the
+/// conditioning of J M⁻¹ Jᵀ: 1/(‖A‖₁ ‖A⁻¹‖₁) ≥ [`SINGULAR_RCOND`], otherwise the arm is at
+/// a singularity. For a symmetric A that estimate never exceeds λ_min/λ_max, so the test
+/// is conservative; it costs no eigen-decomposition, which keeps Λ inside an agent's
+/// 1 kHz budget (it runs every control cycle).
+fn mobility(
+    j: &DMatrix<f64>,
+    mass_matrix: &DMatrix<f64>,
+) -> Result<(DMatrix<f64>, DMatrix<f64>, DMatrix<f64>)> {
     let n = j.ncols();
     check_square(mass_matrix, n, "mass matrix")?;
     check_finite(mass_matrix, "mass matrix")?;
@@ -84,14 +93,17 @@ fn mobility(j: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Result<(DMatrix<f64
     let minv_jt = chol.solve(&j.transpose());
     let jmj = j * &minv_jt;
     let jmj = (&jmj + jmj.transpose()) * 0.5;
-    let rc = spd_rcond(&jmj, "J M⁻¹ Jᵀ (arm at or near a kinematic singularity)")?;
-    if rc < SINGULAR_RCOND {
-        return Err(DeviationError::Singular {
-            what: "J M⁻¹ Jᵀ (arm at or near a kinematic singularity)",
-            reciprocal_condition: rc,
-        });
+    let singular = |reciprocal_condition| DeviationError::Singular {
+        what: MOBILITY,
+        reciprocal_condition,
+    };
+    let lambda = jmj.clone().cholesky().ok_or(singular(0.0))?.inverse();
+    let rc = 1.0 / (norm1(&jmj) * norm1(&lambda));
+    if !(rc >= SINGULAR_RCOND) {
+        return Err(singular(if rc.is_finite() { rc } else { 0.0 }));
     }
-    Ok((jmj, minv_jt))
+    let lambda = (&lambda + lambda.transpose()) * 0.5;
+    Ok((jmj, lambda, minv_jt))
 }
 
 /// Apparent (operational-space) mass Λ = (J M⁻¹ Jᵀ)⁻¹ at the end effector, in the
@@ -101,16 +113,8 @@ fn mobility(j: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Result<(DMatrix<f64
 /// top-left block of Λ. Singular error near a kinematic singularity, where Λ blows up.
 pub fn apparent_mass(jacobian: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Result<DMatrix<f64>> {
     let j = task_jacobian(jacobian, Space::Full)?;
-    let (jmj, _) = mobility(&j, mass_matrix)?;
-    let rc = spd_rcond(&jmj, "J M⁻¹ Jᵀ")?;
-    let lambda = jmj
-        .cholesky()
-        .ok_or(DeviationError::Singular {
-            what: "J M⁻¹ Jᵀ (arm at or near a kinematic singularity)",
-            reciprocal_condition: rc,
-        })?
-        .inverse();
-    Ok((&lambda + lambda.transpose()) * 0.5)
+    let (_, lambda, _) = mobility(&j, mass_matrix)?;
+    Ok(lambda)
 }
 
 fn check_task_gain(kp: &DMatrix<f64>, m: usize) -> Result<()> {
@@ -139,7 +143,7 @@ pub fn compliance(
 ) -> Result<DMatrix<f64>> {
     let j = task_jacobian(jacobian, space)?;
     let m = j.nrows();
-    let (jmj, minv_jt) = mobility(&j, mass_matrix)?;
+    let (jmj, _, minv_jt) = mobility(&j, mass_matrix)?;
     let h = match controller {
         Controller::JointComputedTorque { kp_joint } => {
             let n = j.ncols();
@@ -173,10 +177,13 @@ pub fn compliance(
         Controller::CartesianComputedTorque { kp } => {
             check_task_gain(kp, m)?;
             let rc = rcond(kp);
-            kp.clone().lu().solve(&jmj).ok_or(DeviationError::Singular {
-                what: "task gain K_Px",
-                reciprocal_condition: rc,
-            })?
+            kp.clone()
+                .lu()
+                .solve(&jmj)
+                .ok_or(DeviationError::Singular {
+                    what: "task gain K_Px",
+                    reciprocal_condition: rc,
+                })?
         }
         Controller::QuasiStatic { kp } => {
             check_task_gain(kp, m)?;
@@ -206,7 +213,10 @@ pub fn stiffness(compliance: &DMatrix<f64>) -> Result<DMatrix<f64>> {
 
 /// Stiffness of a Cartesian computed-torque arm, K = Λ K_Px (inverse of eq. (13)),
 /// without inverting H: linear in the gain, which is what compensation exploits.
-pub fn cartesian_stiffness(apparent_mass: &DMatrix<f64>, kp: &DMatrix<f64>) -> Result<DMatrix<f64>> {
+pub fn cartesian_stiffness(
+    apparent_mass: &DMatrix<f64>,
+    kp: &DMatrix<f64>,
+) -> Result<DMatrix<f64>> {
     let m = apparent_mass.nrows();
     check_square(apparent_mass, m, "apparent mass")?;
     check_finite(apparent_mass, "apparent mass")?;

@@ -9,9 +9,9 @@ pub type Result<T> = std::result::Result<T, DeviationError>;
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DeviationError {
     /// A matrix that must be inverted is (numerically) singular: its reciprocal
-    /// condition number σ_min/σ_max (λ_min/λ_max for a symmetric positive definite
-    /// one) is below [`crate::SINGULAR_RCOND`]. For J M⁻¹ Jᵀ this means the arm is at
-    /// or near a kinematic singularity (the apparent mass blows up).
+    /// condition number is below [`crate::SINGULAR_RCOND`] — λ_min/λ_max for
+    /// J M⁻¹ Jᵀ (the arm is at or near a kinematic singularity, the apparent mass
+    /// blows up), 1/(‖A‖₁ ‖A⁻¹‖₁) for any other matrix.
     #[error(
         "{what} is singular or nearly so: reciprocal condition number {reciprocal_condition:e} < {threshold:e}",
         threshold = crate::SINGULAR_RCOND
@@ -19,7 +19,7 @@ pub enum DeviationError {
     Singular {
         /// Which matrix.
         what: &'static str,
-        /// σ_min/σ_max (0 when the matrix is exactly singular).
+        /// The reciprocal condition number (0 when the matrix is exactly singular).
         reciprocal_condition: f64,
     },
     /// An input holds NaN or an infinity.
@@ -77,7 +77,9 @@ pub enum DeviationError {
         asymmetry: f64,
     },
     /// A 3×3 matrix meant as a rotation is not orthonormal with determinant +1.
-    #[error("{what} is not a rotation matrix (‖RᵀR − I‖ = {orthogonality_error:e}, det = {determinant})")]
+    #[error(
+        "{what} is not a rotation matrix (‖RᵀR − I‖ = {orthogonality_error:e}, det = {determinant})"
+    )]
     NotRotation {
         /// Which matrix.
         what: &'static str,

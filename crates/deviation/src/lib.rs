@@ -1,1 +1,41 @@
+//! Static deviation model of `dyad`: how far an end effector — or a load held by a
+//! team — moves under a bounded external wrench, and how partners must re-tune their
+//! gains to keep that deviation when one of them weakens.
+//!
+//! Pure maths on nalgebra matrices; callers pass the Jacobian J (6×n or 3×n) and the
+//! mass matrix M (n×n) from their robot model. Convention (DESIGN §1): a wrench is
+//! `[f; m]`, a small displacement `[v; ω]`, linear part first; f is the wrench applied
+//! **to** the end effector and δ = H f its displacement, H the compliance. Team
+//! quantities are in world axes (SI: m, rad, N, N·m); a robot's stiffness computed in
+//! its base axes is rotated with [`rotate_stiffness`].
+//!
+//! - [`compliance`](mod@compliance): Λ and H of each controller, eq. (8), eq. (13), eq. (17), eq. (18);
+//! - [`polytope`]: deviation and acceptable-wrench polytopes, eq. (19) and eq. (20);
+//! - [`team`]: K_team = Σ X_iᵀ K_i X_i, eq. (21) and eq. (22) in full 6D form;
+//! - [`compensation`]: gain changes that keep K_team, eq. (23) and eq. (24) and a QP.
 
+pub mod compensation;
+pub mod compliance;
+pub mod error;
+mod linalg;
+pub mod polytope;
+pub mod team;
+
+pub use compensation::{
+    BindingBound, BoundSide, CompensationPlan, Compensator, GainBounds, GainChange, PlanMethod,
+    StiffnessDrop, compensate, compensate_closed_form, deviation_growth, robot_world_stiffness,
+    stiffness_deficit, stiffness_drop_of_robot,
+};
+pub use compliance::{
+    Controller, Prediction, Space, apparent_mass, cartesian_stiffness, compliance, stiffness,
+};
+pub use error::{DeviationError, Result};
+pub use linalg::{SINGULAR_RCOND, block_rotation, embed_translational, to_matrix3, to_matrix6};
+pub use polytope::{
+    BoxBounds, HalfSpaces, MAX_DIMENSION, Parallelotope, PolytopeSummary,
+    acceptable_wrench_polytope, deviation_polytope,
+};
+pub use team::{
+    Partner, PartnerKind, Team, TeamModel, centroid, rotate_stiffness, twist_transform,
+    twist_transform_inverse, wrench_at_reference,
+};

@@ -1,7 +1,7 @@
 //! Checked linear-algebra helpers shared by the modules: every inverse goes through
 //! a conditioning test so that nothing downstream sees NaN or garbage.
 
-use nalgebra::{DMatrix, Matrix3, Matrix6, SVD, SymmetricEigen};
+use nalgebra::{DMatrix, Matrix3, Matrix6, SymmetricEigen};
 
 use crate::error::{DeviationError, Result};
 
@@ -9,7 +9,8 @@ use crate::error::{DeviationError, Result};
 ///
 /// 1e-10 leaves ~6 significant digits in an inverse computed in f64 and is far below
 /// anything a controller at a usable configuration produces (the Panda's
-/// J M⁻¹ Jᵀ has λ_min/λ_max ≈ 1e-4 away from singularities, its units mixing m and rad).
+/// J M⁻¹ Jᵀ has λ_min/λ_max between 5e-6 and 6e-4 at the eight reference
+/// configurations, its units mixing m and rad).
 pub const SINGULAR_RCOND: f64 = 1e-10;
 
 /// Relative tolerance (to the largest entry) for symmetry checks.
@@ -75,35 +76,38 @@ pub(crate) fn symmetric_eigenvalues(m: &DMatrix<f64>, what: &'static str) -> Res
     Ok(eig.eigenvalues.iter().copied().collect())
 }
 
-/// λ_min/λ_max of a symmetric matrix that should be positive definite (0 when λ_min ≤ 0).
-pub(crate) fn spd_rcond(m: &DMatrix<f64>, what: &'static str) -> Result<f64> {
-    let ev = symmetric_eigenvalues(m, what)?;
-    let max = ev.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let min = ev.iter().copied().fold(f64::INFINITY, f64::min);
-    if max > 0.0 && min > 0.0 {
-        Ok(min / max)
-    } else {
-        Ok(0.0)
-    }
+/// The matrix 1-norm (largest column sum of absolute values).
+pub(crate) fn norm1(m: &DMatrix<f64>) -> f64 {
+    m.column_iter()
+        .map(|c| c.iter().map(|x| x.abs()).sum::<f64>())
+        .fold(0.0, f64::max)
 }
 
-/// σ_min/σ_max of a square matrix (0 when it is zero or the SVD fails).
-pub(crate) fn rcond(m: &DMatrix<f64>) -> f64 {
-    match SVD::try_new(m.clone(), false, false, f64::EPSILON, MAX_ITERATIONS) {
-        Some(svd) => {
-            let max = svd.singular_values.max();
-            let min = svd.singular_values.min();
-            if max > 0.0 && max.is_finite() {
-                min / max
+/// Inverse (by LU) and reciprocal condition number 1/(‖A‖₁ ‖A⁻¹‖₁) of a square
+/// matrix; rcond 0 and no inverse when LU finds it exactly singular. (The 1-norm
+/// estimate is used rather than nalgebra's SVD, which loses accuracy on some
+/// matrices: dimforge/nalgebra#1172.)
+fn inverse_and_rcond(m: &DMatrix<f64>) -> (Option<DMatrix<f64>>, f64) {
+    match m.clone().lu().try_inverse() {
+        Some(inv) if inv.iter().all(|x| x.is_finite()) => {
+            let (a, b) = (norm1(m), norm1(&inv));
+            let rc = if a > 0.0 && b > 0.0 {
+                1.0 / (a * b)
             } else {
                 0.0
-            }
+            };
+            (Some(inv), rc)
         }
-        None => 0.0,
+        _ => (None, 0.0),
     }
 }
 
-/// Inverse of a square matrix, refused when its reciprocal condition is below
+/// 1/(‖A‖₁ ‖A⁻¹‖₁) of a square matrix (0 when singular).
+pub(crate) fn rcond(m: &DMatrix<f64>) -> f64 {
+    inverse_and_rcond(m).1
+}
+
+/// Inverse of a square matrix, refused when its reciprocal condition number is below
 /// [`SINGULAR_RCOND`].
 pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DMatrix<f64>> {
     check_finite(m, what)?;
@@ -111,28 +115,12 @@ pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DM
     if m.nrows() == 0 {
         return Err(DeviationError::Empty { what });
     }
-    let rc = rcond(m);
-    if rc < SINGULAR_RCOND {
-        return Err(DeviationError::Singular {
+    match inverse_and_rcond(m) {
+        (Some(inv), rc) if rc >= SINGULAR_RCOND => Ok(inv),
+        (_, rc) => Err(DeviationError::Singular {
             what,
             reciprocal_condition: rc,
-        });
-    }
-    let inv = m
-        .clone()
-        .lu()
-        .try_inverse()
-        .ok_or(DeviationError::Singular {
-            what,
-            reciprocal_condition: rc,
-        })?;
-    if inv.iter().all(|x| x.is_finite()) {
-        Ok(inv)
-    } else {
-        Err(DeviationError::Singular {
-            what,
-            reciprocal_condition: rc,
-        })
+        }),
     }
 }
 

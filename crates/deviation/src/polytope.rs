@@ -256,10 +256,7 @@ impl Parallelotope {
     /// Worst-case Euclidean norm over the polytope. A convex function is maximal at a
     /// vertex, so the maximum over the 2^m vertices is exact.
     pub fn max_norm(&self) -> f64 {
-        self.vertices()
-            .iter()
-            .map(|v| v.norm())
-            .fold(0.0, f64::max)
+        self.vertices().iter().map(|v| v.norm()).fold(0.0, f64::max)
     }
 
     /// Worst-case Euclidean norm of the coordinates `range` only, e.g. `0..3` for the
@@ -297,7 +294,10 @@ impl Parallelotope {
 
 /// Deviation polytope of eq. (19): {H f | f ∈ wrench box}, H the compliance (one arm,
 /// or a team's K_team⁻¹), the box in the wrench's axes (N, N·m).
-pub fn deviation_polytope(compliance: &DMatrix<f64>, wrench_box: &BoxBounds) -> Result<Parallelotope> {
+pub fn deviation_polytope(
+    compliance: &DMatrix<f64>,
+    wrench_box: &BoxBounds,
+) -> Result<Parallelotope> {
     Parallelotope::new(compliance.clone(), wrench_box.clone())
 }
 

@@ -27,7 +27,10 @@ pub fn twist_transform(point: &Vector3<f64>, reference_point: &Vector3<f64>) -> 
 }
 
 /// X(p, o)⁻¹ = X(o, p) = [[I, [p − o]×], [0, I]] (no matrix inversion needed).
-pub fn twist_transform_inverse(point: &Vector3<f64>, reference_point: &Vector3<f64>) -> Matrix6<f64> {
+pub fn twist_transform_inverse(
+    point: &Vector3<f64>,
+    reference_point: &Vector3<f64>,
+) -> Matrix6<f64> {
     twist_transform(reference_point, point)
 }
 
@@ -93,7 +96,11 @@ impl Partner {
     /// computed torque K = R̄ Λ K_Px R̄ᵀ, see [`rotate_stiffness`]).
     /// `stiffness_position` = ((K⁻¹)_pp)⁻¹, which for a block-diagonal K_Px is
     /// Λ_p K_Px,p, the paper's position-only stiffness. K must be invertible.
-    pub fn robot(name: impl Into<String>, grasp_point: Vector3<f64>, stiffness: Matrix6<f64>) -> Result<Self> {
+    pub fn robot(
+        name: impl Into<String>,
+        grasp_point: Vector3<f64>,
+        stiffness: Matrix6<f64>,
+    ) -> Result<Self> {
         check_finite_slice(grasp_point.as_slice(), "grasp point")?;
         check_finite_slice(stiffness.as_slice(), "robot stiffness")?;
         let stiffness_position = position_stiffness(&stiffness, "robot stiffness")?;
@@ -109,7 +116,11 @@ impl Partner {
     /// A person with a translational stiffness estimate K_h (3×3, world axes, N/m,
     /// symmetric part positive semidefinite: it may fall to zero), embedded as
     /// blkdiag(K_h, 0) — a hand resists translation, not rotation.
-    pub fn human(name: impl Into<String>, grasp_point: Vector3<f64>, k_h: Matrix3<f64>) -> Result<Self> {
+    pub fn human(
+        name: impl Into<String>,
+        grasp_point: Vector3<f64>,
+        k_h: Matrix3<f64>,
+    ) -> Result<Self> {
         check_finite_slice(grasp_point.as_slice(), "grasp point")?;
         check_finite_slice(k_h.as_slice(), "human stiffness")?;
         let ev = symmetric_eigenvalues(&dyn3(&k_h), "human stiffness")?;
@@ -130,7 +141,11 @@ impl Partner {
 
     /// A person with a full 6×6 stiffness estimate (world axes, at the grasp point;
     /// symmetric part positive definite).
-    pub fn human6(name: impl Into<String>, grasp_point: Vector3<f64>, k: Matrix6<f64>) -> Result<Self> {
+    pub fn human6(
+        name: impl Into<String>,
+        grasp_point: Vector3<f64>,
+        k: Matrix6<f64>,
+    ) -> Result<Self> {
         check_finite_slice(grasp_point.as_slice(), "grasp point")?;
         check_finite_slice(k.as_slice(), "human stiffness")?;
         let ev = symmetric_eigenvalues(&dyn6(&k), "human stiffness")?;
@@ -196,8 +211,11 @@ pub struct Team {
 impl Team {
     /// A team referred to the centroid of its grasp points.
     pub fn new(partners: Vec<Partner>) -> Result<Self> {
+        if partners.is_empty() {
+            return Err(DeviationError::Empty { what: "team" });
+        }
         let points: Vec<Vector3<f64>> = partners.iter().map(|p| p.grasp_point).collect();
-        let reference_point = centroid(&points).map_err(|_| DeviationError::Empty { what: "team" })?;
+        let reference_point = centroid(&points)?;
         Ok(Self {
             partners,
             reference_point,
@@ -205,7 +223,10 @@ impl Team {
     }
 
     /// A team referred to an explicit point o (world, m).
-    pub fn with_reference_point(partners: Vec<Partner>, reference_point: Vector3<f64>) -> Result<Self> {
+    pub fn with_reference_point(
+        partners: Vec<Partner>,
+        reference_point: Vector3<f64>,
+    ) -> Result<Self> {
         if partners.is_empty() {
             return Err(DeviationError::Empty { what: "team" });
         }
@@ -234,7 +255,7 @@ impl Team {
             .collect()
     }
 
-    /// K_team = Σ X_iᵀ K_i X_i (6×6, world axes, at o): eqs. (21)–(22) in full form.
+    /// K_team = Σ X_iᵀ K_i X_i (6×6, world axes, at o): eq. (21) and eq. (22) in full form.
     pub fn team_stiffness(&self) -> Matrix6<f64> {
         self.partners
             .iter()
@@ -271,7 +292,11 @@ impl Team {
     }
 
     /// Translational displacement at o under a pure force at o, in either model.
-    pub fn translational_deviation(&self, model: TeamModel, force: &Vector3<f64>) -> Result<Vector3<f64>> {
+    pub fn translational_deviation(
+        &self,
+        model: TeamModel,
+        force: &Vector3<f64>,
+    ) -> Result<Vector3<f64>> {
         match model {
             TeamModel::Full => {
                 let d = self.deviation(&Vector6::new(force.x, force.y, force.z, 0.0, 0.0, 0.0))?;
@@ -282,7 +307,11 @@ impl Team {
     }
 
     /// Displacement of a body point: X(point, o) δ_o.
-    pub fn displacement_of_point(&self, deviation_at_reference: &Vector6<f64>, point: &Vector3<f64>) -> Vector6<f64> {
+    pub fn displacement_of_point(
+        &self,
+        deviation_at_reference: &Vector6<f64>,
+        point: &Vector3<f64>,
+    ) -> Vector6<f64> {
         twist_transform(point, &self.reference_point) * deviation_at_reference
     }
 
@@ -295,6 +324,9 @@ impl Team {
     /// The paper's team deviation polytope: {(Σ K_i,p)⁻¹ f | f ∈ 3D force box}.
     pub fn deviation_polytope_paper(&self, force_box: &BoxBounds) -> Result<Parallelotope> {
         let h = inverse3(&self.team_stiffness_paper(), "paper team stiffness")?;
-        Parallelotope::new(DMatrix::from_column_slice(3, 3, h.as_slice()), force_box.clone())
+        Parallelotope::new(
+            DMatrix::from_column_slice(3, 3, h.as_slice()),
+            force_box.clone(),
+        )
     }
 }

@@ -147,9 +147,19 @@ impl RobotConfig {
         )?;
         let n = model.nq();
         let overrides: [(&str, &Option<Vec<f64>>, fn(&mut crate::JointLimits, f64)); 4] = [
-            ("limits.position_lower", &self.limits.position_lower, |l, x| l.lower = x),
-            ("limits.position_upper", &self.limits.position_upper, |l, x| l.upper = x),
-            ("limits.velocity", &self.limits.velocity, |l, x| l.velocity = x),
+            (
+                "limits.position_lower",
+                &self.limits.position_lower,
+                |l, x| l.lower = x,
+            ),
+            (
+                "limits.position_upper",
+                &self.limits.position_upper,
+                |l, x| l.upper = x,
+            ),
+            ("limits.velocity", &self.limits.velocity, |l, x| {
+                l.velocity = x
+            }),
             ("limits.torque", &self.limits.torque, |l, x| l.effort = x),
         ];
         for (what, values, set) in overrides {

@@ -178,7 +178,8 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
     while let Some(parent) = queue.pop_front() {
         let (body, parent_placement) = link_frame[parent];
         for j in robot.joints.iter().filter(|j| j.parent.link == parent) {
-            let origin = parent_placement.compose(&Se3::from_xyz_rpy(j.origin.xyz.0, j.origin.rpy.0));
+            let origin =
+                parent_placement.compose(&Se3::from_xyz_rpy(j.origin.xyz.0, j.origin.rpy.0));
             let child = j.child.link.as_str();
             let entry = if moves(j) {
                 if !on_chain.contains(&j.name.as_str()) {
@@ -196,8 +197,16 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
                     axis,
                     placement: origin,
                     limits: JointLimits {
-                        lower: if continuous { f64::NEG_INFINITY } else { j.limit.lower },
-                        upper: if continuous { f64::INFINITY } else { j.limit.upper },
+                        lower: if continuous {
+                            f64::NEG_INFINITY
+                        } else {
+                            j.limit.lower
+                        },
+                        upper: if continuous {
+                            f64::INFINITY
+                        } else {
+                            j.limit.upper
+                        },
                         velocity: positive_or_infinite(j.limit.velocity),
                         effort: positive_or_infinite(j.limit.effort),
                     },
@@ -295,7 +304,8 @@ fn joint_kind(j: &urdf_rs::Joint) -> Result<JointKind> {
 
 fn unit_axis(j: &urdf_rs::Joint) -> Result<Unit<Vector3<f64>>> {
     let a = Vector3::from(j.axis.xyz.0);
-    Unit::try_new(a, 1e-12).ok_or_else(|| ModelError::Urdf(format!("joint {} has a zero axis", j.name)))
+    Unit::try_new(a, 1e-12)
+        .ok_or_else(|| ModelError::Urdf(format!("joint {} has a zero axis", j.name)))
 }
 
 fn positive_or_infinite(x: f64) -> f64 {

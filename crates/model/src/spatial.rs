@@ -312,7 +312,19 @@ mod tests {
 
     #[test]
     fn log3_inverts_the_exponential_at_every_angle() {
-        for &theta in &[0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.5, 2.0, 3.0, 3.1, 3.14159, std::f64::consts::PI - 1e-9] {
+        for &theta in &[
+            0.0,
+            1e-12,
+            1e-9,
+            1e-6,
+            1e-3,
+            0.5,
+            2.0,
+            3.0,
+            3.1,
+            3.14159,
+            std::f64::consts::PI - 1e-9,
+        ] {
             let axis = Unit::new_normalize(Vector3::new(0.3, -0.8, 0.52));
             let r = Rotation3::from_axis_angle(&axis, theta).into_inner();
             let w = log3(&r);

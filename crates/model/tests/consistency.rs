@@ -85,7 +85,11 @@ fn bad_input_is_a_typed_error() {
     let short = DVector::from_vec(vec![0.0; 6]);
     assert!(matches!(
         model.crba(&mut data, &short),
-        Err(dyad_model::ModelError::Dimension { expected: 7, got: 6, .. })
+        Err(dyad_model::ModelError::Dimension {
+            expected: 7,
+            got: 6,
+            ..
+        })
     ));
     let nan = DVector::from_vec(vec![0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0]);
     assert!(matches!(

@@ -47,7 +47,9 @@ fn every_quantity_matches_pinocchio() {
     let reference = reference();
     let model = RobotConfig::builtin("panda").unwrap().model().unwrap();
     assert_eq!(model.nq(), 7);
-    let ee = model.frame_index(reference["frame"].as_str().unwrap()).unwrap();
+    let ee = model
+        .frame_index(reference["frame"].as_str().unwrap())
+        .unwrap();
     assert_eq!(ee, model.end_effector);
     let mut data = Data::new(&model);
     let mut worst: f64 = 0.0;
@@ -82,15 +84,24 @@ fn every_quantity_matches_pinocchio() {
         let m = model.crba(&mut data, &q).unwrap();
         worst = worst.max(check(k, "mass_matrix", &m, &matrix(&c["mass_matrix"])));
         let g = model.gravity_torque(&mut data, &q).unwrap();
-        worst = worst.max(check(k, "gravity", &col(g), &col(vector(&c["gravity_torque"]))));
-        let h = model.coriolis_centrifugal_torque(&mut data, &q, &v).unwrap();
+        worst = worst.max(check(
+            k,
+            "gravity",
+            &col(g),
+            &col(vector(&c["gravity_torque"])),
+        ));
+        let h = model
+            .coriolis_centrifugal_torque(&mut data, &q, &v)
+            .unwrap();
         worst = worst.max(check(
             k,
             "coriolis_centrifugal_torque",
             &col(h),
             &col(vector(&c["coriolis_centrifugal_torque"])),
         ));
-        let jdot_qdot = model.frame_bias_acceleration(&mut data, &q, &v, ee).unwrap();
+        let jdot_qdot = model
+            .frame_bias_acceleration(&mut data, &q, &v, ee)
+            .unwrap();
         worst = worst.max(check(
             k,
             "bias_acceleration",
@@ -101,7 +112,12 @@ fn every_quantity_matches_pinocchio() {
         // q̈ reaches 10² rad/s²: compare relative to its size.
         let want = vector(&c["forward_dynamics_qdd"]);
         let scale = want.amax().max(1.0);
-        worst = worst.max(check(k, "forward_dynamics_qdd", &col(qdd / scale), &col(want / scale)));
+        worst = worst.max(check(
+            k,
+            "forward_dynamics_qdd",
+            &col(qdd / scale),
+            &col(want / scale),
+        ));
 
         // compute_all_terms gives the same numbers in one pass.
         let all = model.compute_all_terms(&mut data, &q, &v).unwrap();
@@ -112,7 +128,12 @@ fn every_quantity_matches_pinocchio() {
             &col(&all.nonlinear_effects - &all.gravity_torque),
             &col(vector(&c["coriolis_centrifugal_torque"])),
         );
-        check(k, "all.gravity", &col(all.gravity_torque), &col(vector(&c["gravity_torque"])));
+        check(
+            k,
+            "all.gravity",
+            &col(all.gravity_torque),
+            &col(vector(&c["gravity_torque"])),
+        );
         check(
             k,
             "all.jacobian",

@@ -1,0 +1,64 @@
+//! Per-cycle model work of an agent at 1 kHz (issue: ≤ 5 µs for M, h + g, J, J̇q̇, Λ),
+//! and its parts. Run: `cargo bench --bench model`.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use dyad_deviation::{BoxBounds, Controller, Prediction, Space, apparent_mass, deviation_polytope};
+use dyad_model::{Data, RobotConfig};
+use nalgebra::{DMatrix, DVector};
+
+fn bench(c: &mut Criterion) {
+    let model = RobotConfig::builtin("panda")
+        .and_then(|r| r.model())
+        .expect("the built-in Panda loads");
+    let mut data = Data::new(&model);
+    let q = DVector::from_vec(vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]);
+    let v = DVector::from_vec(vec![0.1, -0.2, 0.3, 0.1, -0.1, 0.2, 0.3]);
+    let a = DVector::from_vec(vec![1.0, 0.5, -0.5, 0.2, 0.0, 0.3, -0.1]);
+    let ee = model.end_effector;
+
+    c.bench_function("fk + frame jacobian", |b| {
+        b.iter(|| {
+            model.forward_kinematics(&mut data, black_box(&q)).ok();
+            black_box(model.frame_jacobian(&data, ee))
+        })
+    });
+    c.bench_function("crba", |b| {
+        b.iter(|| black_box(model.crba(&mut data, black_box(&q)).ok()))
+    });
+    c.bench_function("rnea", |b| {
+        b.iter(|| black_box(model.rnea(&mut data, black_box(&q), &v, &a).ok()))
+    });
+    let terms = model.compute_all_terms(&mut data, &q, &v).expect("terms");
+    let jacobian = DMatrix::from_column_slice(6, 7, terms.jacobian.as_slice());
+    c.bench_function("apparent mass Λ", |b| {
+        b.iter(|| black_box(apparent_mass(black_box(&jacobian), &terms.mass_matrix).ok()))
+    });
+    c.bench_function("per-cycle: compute_all_terms + Λ", |b| {
+        b.iter(|| {
+            let t = model
+                .compute_all_terms(&mut data, black_box(&q), black_box(&v))
+                .ok()?;
+            let j = DMatrix::from_column_slice(6, 7, t.jacobian.as_slice());
+            black_box(apparent_mass(&j, &t.mass_matrix).ok())
+        })
+    });
+    let controller = Controller::CartesianComputedTorque {
+        kp: DMatrix::identity(6, 6) * 500.0,
+    };
+    let wrench_box = BoxBounds::cube(6, 20.0).expect("box");
+    c.bench_function("full prediction: model + H + K + 6D polytope", |b| {
+        b.iter(|| {
+            model.forward_kinematics(&mut data, black_box(&q)).ok()?;
+            let j = DMatrix::from_column_slice(6, 7, model.frame_jacobian(&data, ee).as_slice());
+            let m = model.crba(&mut data, &q).ok()?;
+            let p = Prediction::new(&controller, &j, &m, Space::Full).ok()?;
+            let poly = deviation_polytope(&p.compliance, &wrench_box).ok()?;
+            black_box(Some(poly.max_norm()))
+        })
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,746 @@
+//! Keeping the team stiffness when a partner weakens (DESIGN §4, eq. (23) and eq. (24)).
+//!
+//! Gain changes follow the paper's sign: a drop ΔK_Px means the gains become
+//! K_Px − ΔK_Px. A Cartesian computed-torque robot c with apparent mass Λ_c (its base
+//! axes) and base rotation R_c (base → world) has world stiffness
+//! S_c = R̄_c Λ_c K_Px,c R̄_cᵀ at its grasp point, R̄ = blkdiag(R, R): linear in
+//! K_Px,c, so restoring K_team = Σ X_iᵀ S_i X_i is linear too.
+//!
+//! One compensator, no bounds: the closed form [`compensate_closed_form`]. Several
+//! compensators, weights, gain bounds: the convex program solved by [`compensate`].
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{DeviationError, Result};
+use crate::linalg::{
+    block_rotation, check_finite_slice, check_rotation, check_symmetric, dyn6, embed_translational,
+    inverse6,
+};
+use crate::team::{Partner, twist_transform, twist_transform_inverse};
+
+/// Elementwise bounds min ≤ K_Px ≤ max on a compensator's resulting gain matrix
+/// (1/s²). Infinite entries mean "unbounded"; min = max fixes an entry.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GainBounds {
+    min: Matrix6<f64>,
+    max: Matrix6<f64>,
+}
+
+impl GainBounds {
+    /// Validates: no NaN, min ≤ max entry by entry.
+    pub fn new(min: Matrix6<f64>, max: Matrix6<f64>) -> Result<Self> {
+        if min.iter().chain(max.iter()).any(|x| x.is_nan()) {
+            return Err(DeviationError::NonFinite {
+                what: "gain bounds",
+            });
+        }
+        for col in 0..6 {
+            for row in 0..6 {
+                let (lo, hi) = (min[(row, col)], max[(row, col)]);
+                if lo > hi || lo == f64::INFINITY || hi == f64::NEG_INFINITY {
+                    return Err(DeviationError::InvalidGainBounds {
+                        row,
+                        col,
+                        min: lo,
+                        max: hi,
+                    });
+                }
+            }
+        }
+        Ok(Self { min, max })
+    }
+
+    /// Diagonal entries in [k_min, k_max], off-diagonal ones in [−limit, limit]
+    /// (limit = 0: the controller accepts diagonal gains only).
+    pub fn diagonal(k_min: f64, k_max: f64, off_diagonal_limit: f64) -> Result<Self> {
+        if off_diagonal_limit.is_nan() || off_diagonal_limit < 0.0 {
+            return Err(DeviationError::Negative {
+                what: "off-diagonal gain limit".into(),
+                value: off_diagonal_limit,
+            });
+        }
+        let min = Matrix6::from_fn(|r, c| if r == c { k_min } else { -off_diagonal_limit });
+        let max = Matrix6::from_fn(|r, c| if r == c { k_max } else { off_diagonal_limit });
+        Self::new(min, max)
+    }
+
+    /// No bounds at all.
+    pub fn unbounded() -> Self {
+        Self {
+            min: Matrix6::from_element(f64::NEG_INFINITY),
+            max: Matrix6::from_element(f64::INFINITY),
+        }
+    }
+
+    /// Lower bounds.
+    pub fn min(&self) -> &Matrix6<f64> {
+        &self.min
+    }
+
+    /// Upper bounds.
+    pub fn max(&self) -> &Matrix6<f64> {
+        &self.max
+    }
+
+    /// Whether min − tol ≤ k ≤ max + tol entry by entry.
+    pub fn contains(&self, k: &Matrix6<f64>, tol: f64) -> bool {
+        k.iter()
+            .zip(self.min.iter().zip(self.max.iter()))
+            .all(|(&v, (&lo, &hi))| v >= lo - tol && v <= hi + tol)
+    }
+}
+
+/// World stiffness of a Cartesian computed-torque robot at its end effector,
+/// R̄ Λ K_Px R̄ᵀ (inverse of eq. (13), rotated from base to world axes).
+pub fn robot_world_stiffness(
+    apparent_mass: &Matrix6<f64>,
+    base_rotation: &Matrix3<f64>,
+    kp: &Matrix6<f64>,
+) -> Matrix6<f64> {
+    let b = block_rotation(base_rotation);
+    b * apparent_mass * kp * b.transpose()
+}
+
+/// World stiffness lost when a robot's gains drop by ΔK_Px,w (gains K_Px,w − ΔK_Px,w):
+/// R̄_w Λ_w ΔK_Px,w R̄_wᵀ, Λ_w in the robot's base axes, R_w base → world.
+pub fn stiffness_drop_of_robot(
+    apparent_mass: &Matrix6<f64>,
+    base_rotation: &Matrix3<f64>,
+    delta_kp: &Matrix6<f64>,
+) -> Matrix6<f64> {
+    robot_world_stiffness(apparent_mass, base_rotation, delta_kp)
+}
+
+/// A partner's stiffness loss ΔS (6×6, world axes, at its grasp point, N/m and
+/// N·m/rad): its stiffness becomes S − ΔS.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StiffnessDrop {
+    grasp_point: Vector3<f64>,
+    drop: Matrix6<f64>,
+}
+
+impl StiffnessDrop {
+    /// A drop ΔS given directly (world axes, at `grasp_point`).
+    pub fn new(grasp_point: Vector3<f64>, drop: Matrix6<f64>) -> Result<Self> {
+        check_finite_slice(grasp_point.as_slice(), "grasp point")?;
+        check_finite_slice(drop.as_slice(), "stiffness drop")?;
+        Ok(Self { grasp_point, drop })
+    }
+
+    /// A robot's gain drop ΔK_Px,w, see [`stiffness_drop_of_robot`].
+    pub fn robot(
+        apparent_mass: &Matrix6<f64>,
+        base_rotation: &Matrix3<f64>,
+        grasp_point: Vector3<f64>,
+        delta_kp: &Matrix6<f64>,
+    ) -> Result<Self> {
+        check_finite_slice(apparent_mass.as_slice(), "apparent mass")?;
+        check_rotation(base_rotation, "base rotation")?;
+        check_finite_slice(delta_kp.as_slice(), "gain drop")?;
+        Self::new(
+            grasp_point,
+            stiffness_drop_of_robot(apparent_mass, base_rotation, delta_kp),
+        )
+    }
+
+    /// A human's translational stiffness drop ΔK_h (3×3, world axes), embedded as
+    /// blkdiag(ΔK_h, 0).
+    pub fn human(grasp_point: Vector3<f64>, delta_k_h: &Matrix3<f64>) -> Result<Self> {
+        Self::new(grasp_point, embed_translational(delta_k_h))
+    }
+
+    /// Grasp point (world, m).
+    pub fn grasp_point(&self) -> &Vector3<f64> {
+        &self.grasp_point
+    }
+
+    /// ΔS.
+    pub fn drop(&self) -> &Matrix6<f64> {
+        &self.drop
+    }
+}
+
+/// A Cartesian computed-torque robot that may change its gains to compensate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Compensator {
+    name: String,
+    apparent_mass: Matrix6<f64>,
+    base_rotation: Matrix3<f64>,
+    grasp_point: Vector3<f64>,
+    kp: Matrix6<f64>,
+    bounds: GainBounds,
+    weight: f64,
+}
+
+impl Compensator {
+    /// `apparent_mass` Λ_c (6×6, base axes, SPD), `base_rotation` R_c (base → world),
+    /// `grasp_point` (world, m), `kp` the nominal K_Px,c (1/s²) — the gains it runs
+    /// with no compensation, so that a recovered partner relaxes it back. Unbounded,
+    /// weight 0 until [`Compensator::with_bounds`] / [`Compensator::with_weight`].
+    pub fn new(
+        name: impl Into<String>,
+        apparent_mass: Matrix6<f64>,
+        base_rotation: Matrix3<f64>,
+        grasp_point: Vector3<f64>,
+        kp: Matrix6<f64>,
+    ) -> Result<Self> {
+        let lambda = dyn6(&apparent_mass);
+        crate::linalg::check_finite(&lambda, "apparent mass")?;
+        check_symmetric(&lambda, "apparent mass")?;
+        if lambda.cholesky().is_none() {
+            return Err(DeviationError::NotPositiveDefinite {
+                what: "apparent mass",
+            });
+        }
+        inverse6(&apparent_mass, "apparent mass")?;
+        check_rotation(&base_rotation, "base rotation")?;
+        check_finite_slice(grasp_point.as_slice(), "grasp point")?;
+        check_finite_slice(kp.as_slice(), "gain K_Px")?;
+        Ok(Self {
+            name: name.into(),
+            apparent_mass,
+            base_rotation,
+            grasp_point,
+            kp,
+            bounds: GainBounds::unbounded(),
+            weight: 0.0,
+        })
+    }
+
+    /// Sets the envelope the resulting K_Px must stay in.
+    pub fn with_bounds(mut self, bounds: GainBounds) -> Self {
+        self.bounds = bounds;
+        self
+    }
+
+    /// Sets the weight w ≥ 0 of ‖ΔK_Px‖_F² in the objective (units of Λ², kg² for the
+    /// translational block): larger w, smaller share of the load.
+    pub fn with_weight(mut self, weight: f64) -> Result<Self> {
+        if !weight.is_finite() || weight < 0.0 {
+            return Err(DeviationError::Negative {
+                what: format!("weight of compensator {}", self.name),
+                value: weight,
+            });
+        }
+        self.weight = weight;
+        Ok(self)
+    }
+
+    /// Name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Λ_c (base axes).
+    pub fn apparent_mass(&self) -> &Matrix6<f64> {
+        &self.apparent_mass
+    }
+
+    /// R_c (base → world).
+    pub fn base_rotation(&self) -> &Matrix3<f64> {
+        &self.base_rotation
+    }
+
+    /// Grasp point (world, m).
+    pub fn grasp_point(&self) -> &Vector3<f64> {
+        &self.grasp_point
+    }
+
+    /// Nominal K_Px,c.
+    pub fn kp(&self) -> &Matrix6<f64> {
+        &self.kp
+    }
+
+    /// Gain envelope.
+    pub fn bounds(&self) -> &GainBounds {
+        &self.bounds
+    }
+
+    /// Weight w_c.
+    pub fn weight(&self) -> f64 {
+        self.weight
+    }
+
+    /// World stiffness at the grasp point with gains `kp`: R̄ Λ K_Px R̄ᵀ.
+    pub fn world_stiffness_with(&self, kp: &Matrix6<f64>) -> Matrix6<f64> {
+        robot_world_stiffness(&self.apparent_mass, &self.base_rotation, kp)
+    }
+
+    /// World stiffness at the grasp point with the nominal gains.
+    pub fn world_stiffness(&self) -> Matrix6<f64> {
+        self.world_stiffness_with(&self.kp)
+    }
+
+    /// This robot as a team [`Partner`] running gains `kp`.
+    pub fn partner_with(&self, kp: &Matrix6<f64>) -> Result<Partner> {
+        Partner::robot(
+            self.name.clone(),
+            self.grasp_point,
+            self.world_stiffness_with(kp),
+        )
+    }
+
+    /// The factors of A_c(G) = L G Rr = X_cᵀ R̄_c Λ_c G R̄_cᵀ X_c: how a gain increase
+    /// G of this robot changes K_team at `reference_point`.
+    fn team_map(&self, reference_point: &Vector3<f64>) -> (Matrix6<f64>, Matrix6<f64>) {
+        let x = twist_transform(&self.grasp_point, reference_point);
+        let b = block_rotation(&self.base_rotation);
+        (x.transpose() * b * self.apparent_mass, b.transpose() * x)
+    }
+}
+
+/// Team-stiffness deficit D = Σ_w X_wᵀ ΔS_w X_w at `reference_point` (6×6, world).
+pub fn stiffness_deficit(reference_point: &Vector3<f64>, drops: &[StiffnessDrop]) -> Matrix6<f64> {
+    drops
+        .iter()
+        .map(|d| {
+            let x = twist_transform(&d.grasp_point, reference_point);
+            x.transpose() * d.drop * x
+        })
+        .sum()
+}
+
+/// Gain change of a single unbounded compensator that keeps K_team exactly:
+///
+/// ΔK_c = −Λ_c⁻¹ R̄_cᵀ X_c⁻ᵀ X_wᵀ ΔS_w X_w X_c⁻¹ R̄_c
+///
+/// (new gains K_Px,c − ΔK_c; ΔK_c is negative-ish: the compensator stiffens). With all
+/// X = I and R = I and ΔS_w = Λ_w ΔK_w this is eq. (24), ΔK_c = −Λ_c⁻¹ Λ_w ΔK_w.
+/// `weak_stiffness_drop` is ΔS_w (world axes, at `weak_grasp_point`): use
+/// [`stiffness_drop_of_robot`] for a robot, blkdiag(ΔK_h, 0) for a human. The result
+/// does not depend on `reference_point` (X_w X_c⁻¹ = X(p_w, p_c)); it is taken for
+/// symmetry with [`compensate`].
+pub fn compensate_closed_form(
+    compensator: &Compensator,
+    reference_point: &Vector3<f64>,
+    weak_grasp_point: &Vector3<f64>,
+    weak_stiffness_drop: &Matrix6<f64>,
+) -> Result<Matrix6<f64>> {
+    check_finite_slice(reference_point.as_slice(), "reference point")?;
+    check_finite_slice(weak_grasp_point.as_slice(), "weak grasp point")?;
+    check_finite_slice(weak_stiffness_drop.as_slice(), "stiffness drop")?;
+    let lambda_inv = inverse6(&compensator.apparent_mass, "apparent mass")?;
+    let b = block_rotation(&compensator.base_rotation);
+    let xc_inv = twist_transform_inverse(&compensator.grasp_point, reference_point);
+    let xw = twist_transform(weak_grasp_point, reference_point);
+    Ok(-(lambda_inv
+        * b.transpose()
+        * xc_inv.transpose()
+        * xw.transpose()
+        * weak_stiffness_drop
+        * xw
+        * xc_inv
+        * b))
+}
+
+/// Which side of a gain bound is holding the compensation back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum BoundSide {
+    /// At its minimum, the objective wants it lower.
+    Lower,
+    /// At its maximum, the objective wants it higher.
+    Upper,
+    /// Fixed (min = max), the objective wants it changed.
+    Fixed,
+}
+
+/// A gain entry held at a bound with a non-zero multiplier.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BindingBound {
+    /// Compensator name.
+    pub name: String,
+    /// Row of K_Px.
+    pub row: usize,
+    /// Column of K_Px.
+    pub col: usize,
+    /// Which bound.
+    pub side: BoundSide,
+}
+
+/// New gains for one compensator.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GainChange {
+    /// Compensator name.
+    pub name: String,
+    /// K_Px,c − ΔK_c, inside the compensator's bounds.
+    pub new_kp: Matrix6<f64>,
+    /// ΔK_c (paper's sign: a drop; negative entries stiffen).
+    pub delta_kp: Matrix6<f64>,
+}
+
+/// How the plan was computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PlanMethod {
+    /// The unconstrained optimum (least squares) already satisfied every bound.
+    LeastSquares,
+    /// A bound was violated by the unconstrained optimum: the QP was solved by clarabel.
+    Clarabel,
+}
+
+/// Result of [`compensate`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CompensationPlan {
+    /// One entry per compensator, in input order.
+    pub gain_changes: Vec<GainChange>,
+    /// D − Σ_c A_c(G_c): what K_team still lacks at the reference point
+    /// (K_team,after = K_team,before − remaining_deficit).
+    pub remaining_deficit: Matrix6<f64>,
+    /// ‖remaining_deficit‖_F.
+    pub remaining_deficit_norm: f64,
+    /// Whether some bound binds (the alarm of DESIGN §4).
+    pub bound_binds: bool,
+    /// The binding entries.
+    pub binding: Vec<BindingBound>,
+    /// Least squares or clarabel.
+    pub method: PlanMethod,
+}
+
+/// clarabel's gap and feasibility tolerances on the normalised problem.
+const QP_TOL: f64 = 1e-10;
+
+/// Plans the gain changes of `compensators` that best restore K_team at
+/// `reference_point` after `drops` (eq. (23) and eq. (24) generalised):
+///
+/// minimise ‖D − Σ_c A_c(G_c)‖_F² + Σ_c w_c ‖G_c‖_F²
+/// subject to min_c ≤ K_Px,c + G_c ≤ max_c (entrywise),
+///
+/// with D = Σ_w X_wᵀ ΔS_w X_w, A_c(G) = X_cᵀ R̄_c Λ_c G R̄_cᵀ X_c and G_c = −ΔK_c. The
+/// unconstrained optimum is computed first by least squares (Householder QR, exact to
+/// rounding); clarabel is called only if it violates a bound, so an unbounded single
+/// compensator with w = 0 reproduces [`compensate_closed_form`] to rounding. With
+/// zero weight on several compensators the optimum is not unique: the minimum-norm
+/// one is taken (identical compensators share equally). The problem is normalised by
+/// ‖D‖_F so clarabel's tolerances are relative.
+pub fn compensate(
+    compensators: &[Compensator],
+    reference_point: &Vector3<f64>,
+    drops: &[StiffnessDrop],
+) -> Result<CompensationPlan> {
+    if compensators.is_empty() {
+        return Err(DeviationError::Empty {
+            what: "compensator list",
+        });
+    }
+    check_finite_slice(reference_point.as_slice(), "reference point")?;
+    let n = 36 * compensators.len();
+    let deficit = stiffness_deficit(reference_point, drops);
+    let d_norm = deficit.norm();
+    let scale = if d_norm > 0.0 { d_norm } else { 1.0 };
+    let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
+
+    // vec(L G Rr) = (Rrᵀ ⊗ L) vec(G), column-major vec.
+    let maps: Vec<(Matrix6<f64>, Matrix6<f64>)> = compensators
+        .iter()
+        .map(|c| c.team_map(reference_point))
+        .collect();
+    let mut stacked = DMatrix::zeros(36 + n, n);
+    for (i, ((l, rr), c)) in maps.iter().zip(compensators).enumerate() {
+        let block = dyn6(&rr.transpose()).kronecker(&dyn6(l));
+        stacked.view_mut((0, 36 * i), (36, 36)).copy_from(&block);
+        let sw = c.weight.sqrt();
+        for k in 0..36 {
+            stacked[(36 + 36 * i + k, 36 * i + k)] = sw;
+        }
+    }
+    let mut rhs = DVector::zeros(36 + n);
+    rhs.rows_mut(0, 36).copy_from(&d_hat);
+
+    // Bounds on the scaled increase x = G / ‖D‖.
+    let mut lo = DVector::zeros(n);
+    let mut hi = DVector::zeros(n);
+    for (i, c) in compensators.iter().enumerate() {
+        for k in 0..36 {
+            lo[36 * i + k] = (c.bounds.min.as_slice()[k] - c.kp.as_slice()[k]) / scale;
+            hi[36 * i + k] = (c.bounds.max.as_slice()[k] - c.kp.as_slice()[k]) / scale;
+        }
+    }
+
+    let blocks: Vec<DMatrix<f64>> = (0..compensators.len())
+        .map(|i| stacked.view((0, 36 * i), (36, 36)).into_owned())
+        .collect();
+    let unconstrained = unconstrained_optimum(&stacked, &rhs, &blocks, compensators, &d_hat)?;
+    let feasible = unconstrained.iter().enumerate().all(|(i, &x)| {
+        x >= lo[i] - 1e-12 * lo[i].abs().max(1.0) && x <= hi[i] + 1e-12 * hi[i].abs().max(1.0)
+    });
+
+    let p = 2.0 * stacked.transpose() * &stacked;
+    let q = -2.0 * stacked.rows(0, 36).transpose() * &d_hat;
+    let (mut x, method) = if feasible {
+        (unconstrained, PlanMethod::LeastSquares)
+    } else {
+        (solve_qp(&p, &q, &lo, &hi)?, PlanMethod::Clarabel)
+    };
+    for i in 0..n {
+        x[i] = x[i].clamp(lo[i], hi[i]);
+    }
+
+    // Binding: at a bound (within 1e-7, scaled) with the objective's gradient pushing
+    // outwards (more than 1e-6 of its size at G = 0).
+    let grad = &p * &x + &q;
+    let grad_tol = 1e-6 * q.amax().max(f64::MIN_POSITIVE);
+    let mut binding = Vec::new();
+    for (i, c) in compensators.iter().enumerate() {
+        for k in 0..36 {
+            let j = 36 * i + k;
+            let act = |b: f64| 1e-7 * b.abs().max(1.0);
+            let side = if lo[j] == hi[j] {
+                (grad[j].abs() > grad_tol).then_some(BoundSide::Fixed)
+            } else if hi[j].is_finite() && hi[j] - x[j] <= act(hi[j]) && grad[j] < -grad_tol {
+                Some(BoundSide::Upper)
+            } else if lo[j].is_finite() && x[j] - lo[j] <= act(lo[j]) && grad[j] > grad_tol {
+                Some(BoundSide::Lower)
+            } else {
+                None
+            };
+            if let Some(side) = side {
+                // Snap to the bound: the interior-point solution sits a tolerance inside.
+                x[j] = if side == BoundSide::Lower {
+                    lo[j]
+                } else {
+                    hi[j]
+                };
+                binding.push(BindingBound {
+                    name: c.name.clone(),
+                    row: k % 6,
+                    col: k / 6,
+                    side,
+                });
+            }
+        }
+    }
+
+    let mut gain_changes = Vec::with_capacity(compensators.len());
+    let mut remaining = deficit;
+    for (i, (c, (l, rr))) in compensators.iter().zip(&maps).enumerate() {
+        let g = Matrix6::from_column_slice(x.rows(36 * i, 36).as_slice()) * scale;
+        let new_kp = Matrix6::from_fn(|r, col| {
+            (c.kp[(r, col)] + g[(r, col)]).clamp(c.bounds.min[(r, col)], c.bounds.max[(r, col)])
+        });
+        let g = new_kp - c.kp;
+        remaining -= l * g * rr;
+        gain_changes.push(GainChange {
+            name: c.name.clone(),
+            new_kp,
+            delta_kp: -g,
+        });
+    }
+    check_finite_slice(remaining.as_slice(), "remaining deficit")?;
+    Ok(CompensationPlan {
+        gain_changes,
+        remaining_deficit_norm: remaining.norm(),
+        remaining_deficit: remaining,
+        bound_binds: !binding.is_empty(),
+        binding,
+        method,
+    })
+}
+
+/// Minimiser of ‖B x − rhs‖² with B = [M; W½] (the stacked matrix, M = [M_1 … M_n]).
+///
+/// Each M_c is invertible, so with at most one zero weight B has full column rank and
+/// Householder QR solves it. With two or more zero weights the residual can be made
+/// zero by those compensators alone, so the weighted ones take nothing (any share
+/// would add penalty) and the zero-weight ones take the minimum-norm solution of
+/// M_Z x_Z = d (QR of M_Zᵀ).
+fn unconstrained_optimum(
+    stacked: &DMatrix<f64>,
+    rhs: &DVector<f64>,
+    blocks: &[DMatrix<f64>],
+    compensators: &[Compensator],
+    d_hat: &DVector<f64>,
+) -> Result<DVector<f64>> {
+    let singular = || DeviationError::Solver {
+        status: "rank-deficient least-squares system".into(),
+    };
+    let zero: Vec<usize> = (0..compensators.len())
+        .filter(|&i| compensators[i].weight == 0.0)
+        .collect();
+    let mut x = DVector::zeros(stacked.ncols());
+    if zero.len() >= 2 {
+        let mut mz = DMatrix::zeros(36, 36 * zero.len());
+        for (k, &i) in zero.iter().enumerate() {
+            mz.view_mut((0, 36 * k), (36, 36)).copy_from(&blocks[i]);
+        }
+        let qr = mz.transpose().qr();
+        let y = qr
+            .r()
+            .transpose()
+            .solve_lower_triangular(d_hat)
+            .ok_or_else(singular)?;
+        let xz = qr.q() * y;
+        for (k, &i) in zero.iter().enumerate() {
+            x.rows_mut(36 * i, 36).copy_from(&xz.rows(36 * k, 36));
+        }
+    } else {
+        let qr = stacked.clone().qr();
+        let qtb = qr.q().transpose() * rhs;
+        x = qr.r().solve_upper_triangular(&qtb).ok_or_else(singular)?;
+    }
+    check_finite_slice(x.as_slice(), "least-squares solution")?;
+    Ok(x)
+}
+
+/// clarabel on ½xᵀPx + qᵀx subject to lo ≤ x ≤ hi (infinite sides dropped,
+/// lo = hi as an equality).
+fn solve_qp(
+    p: &DMatrix<f64>,
+    q: &DVector<f64>,
+    lo: &DVector<f64>,
+    hi: &DVector<f64>,
+) -> Result<DVector<f64>> {
+    let n = q.len();
+    // Upper triangle of P in CSC.
+    let mut colptr = Vec::with_capacity(n + 1);
+    let mut rowval = Vec::new();
+    let mut nzval = Vec::new();
+    colptr.push(0);
+    for j in 0..n {
+        for i in 0..=j {
+            let v = p[(i, j)];
+            if v != 0.0 {
+                rowval.push(i);
+                nzval.push(v);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    let p_csc = CscMatrix::new(n, n, colptr, rowval, nzval);
+
+    // Equalities first (zero cone), then inequalities a x ≤ b (nonnegative cone).
+    let (mut rows, mut cols, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for j in 0..n {
+        if lo[j] == hi[j] {
+            rows.push(b.len());
+            cols.push(j);
+            vals.push(1.0);
+            b.push(lo[j]);
+        }
+    }
+    let n_eq = b.len();
+    for j in 0..n {
+        if lo[j] == hi[j] {
+            continue;
+        }
+        if hi[j].is_finite() {
+            rows.push(b.len());
+            cols.push(j);
+            vals.push(1.0);
+            b.push(hi[j]);
+        }
+        if lo[j].is_finite() {
+            rows.push(b.len());
+            cols.push(j);
+            vals.push(-1.0);
+            b.push(-lo[j]);
+        }
+    }
+    let m = b.len();
+    let a_csc = CscMatrix::new_from_triplets(m, n, rows, cols, vals);
+    let mut cones = Vec::new();
+    if n_eq > 0 {
+        cones.push(SupportedConeT::ZeroConeT(n_eq));
+    }
+    if m > n_eq {
+        cones.push(SupportedConeT::NonnegativeConeT(m - n_eq));
+    }
+    // Tight tolerances first; if clarabel cannot reach them, its defaults (1e-8).
+    let tight = DefaultSettings::<f64> {
+        verbose: false,
+        tol_gap_abs: QP_TOL,
+        tol_gap_rel: QP_TOL,
+        tol_feas: QP_TOL,
+        max_iter: 500,
+        ..DefaultSettings::default()
+    };
+    let default = DefaultSettings::<f64> {
+        verbose: false,
+        ..DefaultSettings::default()
+    };
+    let mut status = SolverStatus::Unsolved;
+    for settings in [tight, default] {
+        let mut solver = DefaultSolver::new(&p_csc, q.as_slice(), &a_csc, &b, &cones, settings)
+            .map_err(|e| DeviationError::Solver {
+                status: e.to_string(),
+            })?;
+        solver.solve();
+        status = solver.solution.status;
+        if status == SolverStatus::Solved {
+            let x = DVector::from_column_slice(&solver.solution.x);
+            check_finite_slice(x.as_slice(), "QP solution")?;
+            return Ok(x);
+        }
+    }
+    Err(DeviationError::Solver {
+        status: format!("{status:?}"),
+    })
+}
+
+/// Extra deviation caused by a remaining deficit: δ with K_team − deficit minus δ with
+/// K_team, for the wrench W referred to the team's reference point (m, rad).
+pub fn deviation_growth(
+    team_stiffness_before: &Matrix6<f64>,
+    remaining_deficit: &Matrix6<f64>,
+    wrench: &Vector6<f64>,
+) -> Result<Vector6<f64>> {
+    check_finite_slice(wrench.as_slice(), "wrench")?;
+    let before = inverse6(team_stiffness_before, "team stiffness")? * wrench;
+    let after = inverse6(
+        &(team_stiffness_before - remaining_deficit),
+        "team stiffness after the drop",
+    )? * wrench;
+    Ok(after - before)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The clarabel path, forced with wide bounds, agrees with the closed form: the QP
+    /// formulation (P, q, vec/Kronecker) is right, not just the least-squares shortcut.
+    #[test]
+    fn clarabel_path_matches_closed_form_when_bounds_are_loose() -> Result<()> {
+        let lambda = Matrix6::from_fn(|r, c| {
+            if r == c {
+                3.0 + r as f64
+            } else {
+                0.2 / (1.0 + (r + c) as f64)
+            }
+        });
+        let rot = *nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).matrix();
+        let comp = Compensator::new(
+            "c",
+            lambda,
+            rot,
+            Vector3::new(0.4, 0.1, 0.3),
+            Matrix6::identity() * 300.0,
+        )?;
+        let o = Vector3::new(0.2, 0.0, 0.3);
+        let pw = Vector3::new(0.0, -0.1, 0.3);
+        let lambda_w = Matrix6::from_fn(|r, c| if r == c { 2.0 + 0.5 * r as f64 } else { 0.1 });
+        let drop = stiffness_drop_of_robot(
+            &lambda_w,
+            &Matrix3::identity(),
+            &(Matrix6::identity() * 100.0),
+        );
+        let closed = compensate_closed_form(&comp, &o, &pw, &drop)?;
+        let g = -closed;
+        // Build the scaled problem exactly as `compensate` does and call the QP.
+        let deficit = stiffness_deficit(&o, &[StiffnessDrop::new(pw, drop)?]);
+        let scale = deficit.norm();
+        let (l, rr) = comp.team_map(&o);
+        let m = dyn6(&rr.transpose()).kronecker(&dyn6(&l));
+        let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
+        let p = 2.0 * m.transpose() * &m;
+        let q = -2.0 * m.transpose() * &d_hat;
+        let lo = DVector::from_element(36, -1e3);
+        let hi = DVector::from_element(36, 1e3);
+        let x = solve_qp(&p, &q, &lo, &hi)?;
+        let g_qp = Matrix6::from_column_slice(x.as_slice()) * scale;
+        let rel = (g_qp - g).amax() / g.amax();
+        assert!(rel < 1e-8, "relative difference {rel:e}");
+        Ok(())
+    }
+}

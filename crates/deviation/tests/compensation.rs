@@ -1,0 +1,421 @@
+//! Compensation (eq. (23) and eq. (24) generalised): the closed form keeps K_team exactly
+//! for any geometry, the QP reduces to it, and bounds, sharing and human drops behave.
+
+mod common;
+
+use common::{Rng, rel6, rotation, spd6_from};
+use dyad_deviation::{
+    BoundSide, Compensator, DeviationError, GainBounds, Partner, PlanMethod, StiffnessDrop, Team,
+    compensate, compensate_closed_form, deviation_growth, embed_translational,
+    robot_world_stiffness, stiffness_deficit, stiffness_drop_of_robot, twist_transform,
+};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use proptest::prelude::*;
+
+type R = dyad_deviation::Result<()>;
+
+fn fail(e: DeviationError) -> TestCaseError {
+    TestCaseError::fail(e.to_string())
+}
+
+/// Two robots in a "two Pandas"-like layout: the weak one (w) and the compensator (c).
+struct Pair {
+    lambda_w: Matrix6<f64>,
+    rot_w: Matrix3<f64>,
+    p_w: Vector3<f64>,
+    kp_w: Matrix6<f64>,
+    comp: Compensator,
+    o: Vector3<f64>,
+}
+
+fn pair(seed: u64) -> dyad_deviation::Result<Pair> {
+    let mut rng = Rng::new(seed);
+    let lambda_w = rng.spd6(2.0, 0.3);
+    let rot_w = rng.rotation();
+    let p_w = Vector3::new(0.45, 0.17, 0.5);
+    let p_c = Vector3::new(0.85, -0.17, 0.5);
+    let comp = Compensator::new(
+        "c",
+        rng.spd6(2.0, 0.3),
+        rng.rotation(),
+        p_c,
+        Matrix6::identity() * 500.0,
+    )?;
+    Ok(Pair {
+        lambda_w,
+        rot_w,
+        p_w,
+        kp_w: Matrix6::identity() * 500.0,
+        comp,
+        o: (p_w + p_c) / 2.0 + Vector3::new(0.0, 0.0, -0.05),
+    })
+}
+
+fn team_stiffness(
+    pair: &Pair,
+    kp_w: &Matrix6<f64>,
+    kp_c: &Matrix6<f64>,
+) -> dyad_deviation::Result<Matrix6<f64>> {
+    let w = Partner::robot(
+        "w",
+        pair.p_w,
+        robot_world_stiffness(&pair.lambda_w, &pair.rot_w, kp_w),
+    )?;
+    Ok(
+        Team::with_reference_point(vec![w, pair.comp.partner_with(kp_c)?], pair.o)?
+            .team_stiffness(),
+    )
+}
+
+/// With X = I and R = I the closed form is eq. (24): ΔK_c = −Λ_c⁻¹ Λ_w ΔK_w.
+#[test]
+fn closed_form_reduces_to_eq_24() -> R {
+    let mut rng = Rng::new(1);
+    let (lambda_c, lambda_w) = (rng.spd6(2.0, 0.3), rng.spd6(2.0, 0.3));
+    let p = Vector3::new(0.3, 0.2, 0.1);
+    let comp = Compensator::new(
+        "c",
+        lambda_c,
+        Matrix3::identity(),
+        p,
+        Matrix6::identity() * 500.0,
+    )?;
+    let dk_w = Matrix6::identity() * 250.0;
+    let drop = stiffness_drop_of_robot(&lambda_w, &Matrix3::identity(), &dk_w);
+    let dk_c = compensate_closed_form(&comp, &p, &p, &drop)?;
+    let eq24 = -(lambda_c
+        .try_inverse()
+        .ok_or(DeviationError::Empty { what: "inv" })?
+        * lambda_w
+        * dk_w);
+    assert!(rel6(&dk_c, &eq24) < 1e-12);
+    // It does not depend on the reference point.
+    assert!(
+        rel6(
+            &compensate_closed_form(&comp, &Vector3::new(5.0, -2.0, 1.0), &p, &drop)?,
+            &eq24
+        ) < 1e-10
+    );
+    Ok(())
+}
+
+/// The single-compensator QP with no bounds and weight 0 returns the closed form (via
+/// least squares, no solver), and restores K_team.
+#[test]
+fn unbounded_qp_equals_closed_form() -> R {
+    let pr = pair(2)?;
+    let dk_w = Matrix6::identity() * 250.0;
+    let drop = StiffnessDrop::robot(&pr.lambda_w, &pr.rot_w, pr.p_w, &dk_w)?;
+    let closed = compensate_closed_form(&pr.comp, &pr.o, &pr.p_w, drop.drop())?;
+    let deficit = stiffness_deficit(&pr.o, std::slice::from_ref(&drop)).norm();
+    let plan = compensate(std::slice::from_ref(&pr.comp), &pr.o, &[drop])?;
+    assert_eq!(plan.method, PlanMethod::LeastSquares);
+    assert!(!plan.bound_binds && plan.binding.is_empty());
+    let change = &plan.gain_changes[0];
+    assert!(
+        rel6(&change.delta_kp, &closed) < 1e-9,
+        "{:e}",
+        rel6(&change.delta_kp, &closed)
+    );
+    assert!(rel6(&change.new_kp, &(pr.comp.kp() - closed)) < 1e-12);
+    assert!(plan.remaining_deficit_norm < 1e-9 * deficit);
+    let before = team_stiffness(&pr, &pr.kp_w, pr.comp.kp())?;
+    let after = team_stiffness(&pr, &(pr.kp_w - dk_w), &change.new_kp)?;
+    assert!(rel6(&after, &before) < 1e-9);
+    Ok(())
+}
+
+/// A tight bound holds exactly, the plan says it binds, and the reported deficit is
+/// positive and equals D − Σ A_c(G_c) recomputed from the team stiffnesses; the
+/// solution is no worse than the closed form clipped into the bounds.
+#[test]
+fn tight_bound_holds_and_deficit_is_reported() -> R {
+    let pr = pair(3)?;
+    let dk_w = Matrix6::identity() * 250.0;
+    let k_max = 560.0;
+    let comp = pr
+        .comp
+        .clone()
+        .with_bounds(GainBounds::diagonal(100.0, k_max, 80.0)?);
+    let drop = StiffnessDrop::robot(&pr.lambda_w, &pr.rot_w, pr.p_w, &dk_w)?;
+    let plan = compensate(
+        std::slice::from_ref(&comp),
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert!(plan.bound_binds);
+    assert!(
+        plan.binding
+            .iter()
+            .any(|b| b.row == b.col && b.side == BoundSide::Upper)
+    );
+    let new_kp = plan.gain_changes[0].new_kp;
+    for r in 0..6 {
+        for c in 0..6 {
+            let (lo, hi) = if r == c {
+                (100.0, k_max)
+            } else {
+                (-80.0, 80.0)
+            };
+            assert!(
+                new_kp[(r, c)] >= lo - 1e-9 && new_kp[(r, c)] <= hi + 1e-9,
+                "({r},{c}) = {}",
+                new_kp[(r, c)]
+            );
+        }
+    }
+    assert!((0..6).any(|i| (new_kp[(i, i)] - k_max).abs() < 1e-9));
+    // Independent recomputation: deficit = K_team,before − K_team,after.
+    let before = team_stiffness(&pr, &pr.kp_w, comp.kp())?;
+    let after = team_stiffness(&pr, &(pr.kp_w - dk_w), &new_kp)?;
+    assert!(rel6(&plan.remaining_deficit, &(before - after)) < 1e-9);
+    assert!(plan.remaining_deficit_norm > 1.0);
+    assert!(
+        (plan.remaining_deficit_norm - (before - after).norm()).abs()
+            < 1e-9 * plan.remaining_deficit_norm
+    );
+    // Optimality against a feasible competitor: the closed form clipped into bounds.
+    let closed = compensate_closed_form(&comp, &pr.o, &pr.p_w, drop.drop())?;
+    let clipped = Matrix6::from_fn(|r, c| {
+        let (lo, hi) = if r == c {
+            (100.0, k_max)
+        } else {
+            (-80.0, 80.0)
+        };
+        (comp.kp()[(r, c)] - closed[(r, c)]).clamp(lo, hi)
+    });
+    let after_clipped = team_stiffness(&pr, &(pr.kp_w - dk_w), &clipped)?;
+    assert!(plan.remaining_deficit_norm <= (before - after_clipped).norm() + 1e-9);
+    // Local optimality: no feasible perturbation of the new gains lowers the deficit.
+    let mut rng = Rng::new(33);
+    for _ in 0..200 {
+        let trial = Matrix6::from_fn(|r, c| {
+            let (lo, hi) = if r == c {
+                (100.0, k_max)
+            } else {
+                (-80.0, 80.0)
+            };
+            (new_kp[(r, c)] + 0.5 * rng.uniform()).clamp(lo, hi)
+        });
+        let deficit = (before - team_stiffness(&pr, &(pr.kp_w - dk_w), &trial)?).norm();
+        assert!(
+            deficit >= plan.remaining_deficit_norm * (1.0 - 1e-12),
+            "{deficit} < {}",
+            plan.remaining_deficit_norm
+        );
+    }
+    // The deviation grows, and deviation_growth says by how much.
+    let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
+    let growth = deviation_growth(&before, &plan.remaining_deficit, &w)?;
+    let direct = after
+        .try_inverse()
+        .ok_or(DeviationError::Empty { what: "inv" })?
+        * w
+        - before
+            .try_inverse()
+            .ok_or(DeviationError::Empty { what: "inv" })?
+            * w;
+    assert!((growth - direct).amax() < 1e-9 * direct.amax());
+    assert!(growth.norm() > 0.0);
+    assert_eq!(
+        deviation_growth(&before, &Matrix6::zeros(), &w)?,
+        Vector6::zeros()
+    );
+    Ok(())
+}
+
+/// Diagonal-only controllers (off-diagonal entries fixed at 0) are handled as
+/// equalities, which stay exactly 0.
+#[test]
+fn diagonal_only_gains_stay_diagonal() -> R {
+    let pr = pair(4)?;
+    let comp = pr
+        .comp
+        .clone()
+        .with_bounds(GainBounds::diagonal(0.0, 5000.0, 0.0)?);
+    let drop = StiffnessDrop::robot(
+        &pr.lambda_w,
+        &pr.rot_w,
+        pr.p_w,
+        &(Matrix6::identity() * 250.0),
+    )?;
+    let plan = compensate(&[comp], &pr.o, &[drop])?;
+    let k = plan.gain_changes[0].new_kp;
+    for r in 0..6 {
+        for c in 0..6 {
+            if r != c {
+                assert_eq!(k[(r, c)], 0.0);
+            }
+        }
+    }
+    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert!(plan.bound_binds && !plan.binding.is_empty());
+    assert!(
+        plan.binding
+            .iter()
+            .all(|b| b.side == BoundSide::Fixed && b.row != b.col)
+    );
+    assert!(plan.remaining_deficit_norm > 0.0);
+    Ok(())
+}
+
+/// Two identical compensators at the same place share the load equally: with weight
+/// 0 each takes exactly half of the single-compensator change; with equal positive
+/// weights they take equal changes; with unequal weights the cheaper one takes more.
+#[test]
+fn equal_compensators_share_the_load() -> R {
+    let pr = pair(5)?;
+    let dk_w = Matrix6::identity() * 250.0;
+    let drop = StiffnessDrop::robot(&pr.lambda_w, &pr.rot_w, pr.p_w, &dk_w)?;
+    let closed = compensate_closed_form(&pr.comp, &pr.o, &pr.p_w, drop.drop())?;
+    let mut c2 = pr.comp.clone();
+    c2 = Compensator::new(
+        "c2",
+        *c2.apparent_mass(),
+        *c2.base_rotation(),
+        *c2.grasp_point(),
+        *c2.kp(),
+    )?;
+    let plan = compensate(
+        &[pr.comp.clone(), c2.clone()],
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    for g in &plan.gain_changes {
+        assert!(
+            rel6(&g.delta_kp, &(closed * 0.5)) < 1e-9,
+            "{:e}",
+            rel6(&g.delta_kp, &(closed * 0.5))
+        );
+    }
+    assert!(
+        plan.remaining_deficit_norm
+            < 1e-9 * stiffness_deficit(&pr.o, std::slice::from_ref(&drop)).norm()
+    );
+
+    let w = 0.5;
+    let plan = compensate(
+        &[pr.comp.clone().with_weight(w)?, c2.clone().with_weight(w)?],
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    let (a, b) = (
+        &plan.gain_changes[0].delta_kp,
+        &plan.gain_changes[1].delta_kp,
+    );
+    assert!(rel6(a, b) < 1e-9);
+    assert!(plan.remaining_deficit_norm > 0.0);
+
+    let plan = compensate(
+        &[pr.comp.clone().with_weight(0.1)?, c2.with_weight(1.0)?],
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    assert!(plan.gain_changes[0].delta_kp.norm() > 2.0 * plan.gain_changes[1].delta_kp.norm());
+    Ok(())
+}
+
+/// A human's translational stiffness drop ΔK_h is compensated by a robot: K_team
+/// (human + robot) is restored, closed form and QP agree.
+#[test]
+fn human_drop_is_compensated() -> R {
+    let pr = pair(6)?;
+    let p_h = Vector3::new(0.5, 0.3, 0.45);
+    let kh = Matrix3::from_diagonal(&Vector3::new(400.0, 300.0, 350.0));
+    let dkh = Matrix3::from_diagonal(&Vector3::new(150.0, 100.0, 120.0));
+    let drop = StiffnessDrop::human(p_h, &dkh)?;
+    let closed = compensate_closed_form(&pr.comp, &pr.o, &p_h, &embed_translational(&dkh))?;
+    let plan = compensate(std::slice::from_ref(&pr.comp), &pr.o, &[drop])?;
+    assert!(rel6(&plan.gain_changes[0].delta_kp, &closed) < 1e-9);
+    let team = |kh: Matrix3<f64>, kp: &Matrix6<f64>| -> dyad_deviation::Result<Matrix6<f64>> {
+        Ok(Team::with_reference_point(
+            vec![Partner::human("h", p_h, kh)?, pr.comp.partner_with(kp)?],
+            pr.o,
+        )?
+        .team_stiffness())
+    };
+    let before = team(kh, pr.comp.kp())?;
+    let after = team(kh - dkh, &plan.gain_changes[0].new_kp)?;
+    assert!(rel6(&after, &before) < 1e-9);
+    // No drop, no change: a recovered partner relaxes the compensator back.
+    let plan = compensate(std::slice::from_ref(&pr.comp), &pr.o, &[])?;
+    assert_eq!(plan.gain_changes[0].new_kp, *pr.comp.kp());
+    Ok(())
+}
+
+/// Invalid compensators and bounds are refused.
+#[test]
+fn bad_compensators_are_refused() {
+    let lambda = Matrix6::identity() * 2.0;
+    let p = Vector3::zeros();
+    let kp = Matrix6::identity() * 500.0;
+    assert!(matches!(
+        Compensator::new("c", -lambda, Matrix3::identity(), p, kp),
+        Err(DeviationError::NotPositiveDefinite { .. })
+    ));
+    assert!(matches!(
+        Compensator::new("c", lambda, Matrix3::identity() * 2.0, p, kp),
+        Err(DeviationError::NotRotation { .. })
+    ));
+    assert!(matches!(
+        GainBounds::diagonal(600.0, 500.0, 0.0),
+        Err(DeviationError::InvalidGainBounds { row: 0, col: 0, .. })
+    ));
+    assert!(matches!(
+        GainBounds::diagonal(0.0, 500.0, -1.0),
+        Err(DeviationError::Negative { .. })
+    ));
+    let c = Compensator::new("c", lambda, Matrix3::identity(), p, kp);
+    assert!(c.is_ok_and(|c| matches!(c.with_weight(-1.0), Err(DeviationError::Negative { .. }))));
+    assert!(matches!(
+        compensate(&[], &p, &[]),
+        Err(DeviationError::Empty { .. })
+    ));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// For random SPD apparent masses, base rotations, grasp points, reference points,
+    /// nominal gains and full gain drops, the closed-form compensation leaves K_team
+    /// unchanged (eq. (23) in full 6D form) — both via Team and via the QP.
+    #[test]
+    fn closed_form_keeps_team_stiffness(
+        lw in proptest::collection::vec(-1.0f64..1.0, 36),
+        lc in proptest::collection::vec(-1.0f64..1.0, 36),
+        dk in proptest::collection::vec(-1.0f64..1.0, 36),
+        rots in proptest::collection::vec(-3.0f64..3.0, 6),
+        pts in proptest::collection::vec(-1.0f64..1.0, 9),
+        kw in 100.0f64..1000.0,
+        kc in 100.0f64..1000.0,
+    ) {
+        let p = |i: usize| Vector3::new(pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+        let (lambda_w, lambda_c) = (spd6_from(&lw, 0.2), spd6_from(&lc, 0.2));
+        let rot_w = rotation(&Vector3::new(rots[0], rots[1], rots[2]));
+        let rot_c = rotation(&Vector3::new(rots[3], rots[4], rots[5]));
+        let (p_w, p_c, o) = (p(0), p(1), p(2));
+        let kp_w = Matrix6::identity() * kw;
+        let dk_w = Matrix6::from_column_slice(&dk) * (0.3 * kw);
+        let comp = Compensator::new("c", lambda_c, rot_c, p_c, Matrix6::identity() * kc).map_err(fail)?;
+        let drop = stiffness_drop_of_robot(&lambda_w, &rot_w, &dk_w);
+        let dk_c = compensate_closed_form(&comp, &o, &p_w, &drop).map_err(fail)?;
+
+        let s_w = |kp: &Matrix6<f64>| robot_world_stiffness(&lambda_w, &rot_w, kp);
+        let x_w = twist_transform(&p_w, &o);
+        let x_c = twist_transform(&p_c, &o);
+        let k_team = |kp_w: &Matrix6<f64>, kp_c: &Matrix6<f64>| {
+            x_w.transpose() * s_w(kp_w) * x_w + x_c.transpose() * comp.world_stiffness_with(kp_c) * x_c
+        };
+        let before = k_team(&kp_w, comp.kp());
+        let after = k_team(&(kp_w - dk_w), &(comp.kp() - dk_c));
+        prop_assert!(rel6(&after, &before) < 1e-9, "{:e}", rel6(&after, &before));
+
+        let plan = compensate(
+            std::slice::from_ref(&comp),
+            &o,
+            &[StiffnessDrop::new(p_w, drop).map_err(fail)?],
+        ).map_err(fail)?;
+        prop_assert!(rel6(&plan.gain_changes[0].delta_kp, &dk_c) < 1e-9);
+    }
+}

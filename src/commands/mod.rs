@@ -1,0 +1,14 @@
+pub mod model;
+pub mod polytope;
+pub mod predict;
+
+use dyad_model::{Model, RobotConfig};
+
+use crate::error::CliError;
+
+/// The robot named by `--robot`: a built-in name or a TOML file.
+pub fn load_robot(robot: &str) -> Result<(RobotConfig, Model), CliError> {
+    let config = RobotConfig::resolve(robot)?;
+    let model = config.model()?;
+    Ok((config, model))
+}

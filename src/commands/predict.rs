@@ -1,0 +1,214 @@
+//! `dyad predict`: the static deviation of one arm (DESIGN §2–3, paper eqs. (8), (13),
+//! (17)–(20)).
+
+use dyad_deviation::{BoxBounds, Controller, Prediction, Space, deviation_polytope};
+use dyad_model::{Data, Model};
+use nalgebra::{DMatrix, DVector};
+use serde_json::json;
+
+use crate::commands::load_robot;
+use crate::error::CliError;
+use crate::format::{emit, rows, table};
+use crate::input::{List, list_arg, vector_of};
+
+/// The controller whose static law sets the deviation.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ControllerName {
+    /// Joint computed torque, eqs. (2)–(3): H = J K_Pq⁻¹ M⁻¹ Jᵀ (eq. 8).
+    Joint,
+    /// Cartesian computed torque, eqs. (9)–(11): H = K_Px⁻¹ Λ⁻¹ (eq. 13).
+    Cartesian,
+    /// Quasi-static Jacobian transpose, eqs. (14)–(15): H = K_Px⁻¹ (eqs. 17–18).
+    QuasiStatic,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Controller.
+    #[arg(long, value_enum)]
+    controller: ControllerName,
+    /// Joint positions (rad), comma-separated.
+    #[arg(long, allow_hyphen_values = true, value_parser = list_arg)]
+    q: List,
+    /// Proportional gain (1/s²; N/m for quasi-static): one number k (k·I), or the diagonal —
+    /// n values for the joint controller, 3 (position only) or 6 for the Cartesian ones.
+    #[arg(long, allow_hyphen_values = true, value_parser = list_arg)]
+    kp: List,
+    /// Translation only: 3×3 compliance from J_v, forces only (the paper's §IV space).
+    #[arg(long)]
+    position_only: bool,
+    /// Lower corner of the wrench box (N, N·m): one number for every axis, or 3/6 values.
+    #[arg(long, allow_hyphen_values = true, value_parser = list_arg, default_value = "-1")]
+    force_min: List,
+    /// Upper corner of the wrench box (N, N·m): one number for every axis, or 3/6 values.
+    #[arg(long, allow_hyphen_values = true, value_parser = list_arg, default_value = "1")]
+    force_max: List,
+    /// Robot: a built-in name (panda) or a robot TOML file.
+    #[arg(long, default_value = "panda")]
+    robot: String,
+    /// Print JSON: compliance, stiffness, polytope {vertices, volume, extents, max_norm}.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A gain list as a matrix: k → k·I, a diagonal of the right length, else an error.
+pub fn gain_matrix(
+    values: &[f64],
+    allowed: &[usize],
+    what: &str,
+) -> Result<DMatrix<f64>, CliError> {
+    if let Some(&bad) = values.iter().find(|&&k| k <= 0.0) {
+        return Err(CliError::input(format!(
+            "{what}: gain {bad} is not positive"
+        )));
+    }
+    match values.len() {
+        1 => Ok(DMatrix::identity(allowed[0], allowed[0]) * values[0]),
+        n if allowed.contains(&n) => {
+            Ok(DMatrix::from_diagonal(&DVector::from_column_slice(values)))
+        }
+        n => Err(CliError::input(format!(
+            "{what} has {n} values, expected 1 or {}",
+            allowed
+                .iter()
+                .map(|a| a.to_string())
+                .collect::<Vec<_>>()
+                .join(" or ")
+        ))),
+    }
+}
+
+/// A box corner: one number broadcast to `m` axes, or exactly `m` values.
+fn corner(values: &[f64], m: usize, what: &str) -> Result<DVector<f64>, CliError> {
+    match values.len() {
+        1 => Ok(DVector::from_element(m, values[0])),
+        _ => vector_of(values, m, what).map_err(CliError::input),
+    }
+}
+
+/// The controller and the space implied by the flags.
+pub fn controller_of(
+    name: ControllerName,
+    kp: &[f64],
+    position_only: bool,
+    n: usize,
+) -> Result<(Controller, Space), CliError> {
+    let space = if position_only || (name != ControllerName::Joint && kp.len() == 3) {
+        Space::PositionOnly
+    } else {
+        Space::Full
+    };
+    let m = if space == Space::PositionOnly { 3 } else { 6 };
+    let controller = match name {
+        ControllerName::Joint => Controller::JointComputedTorque {
+            kp_joint: gain_matrix(kp, &[n], "--kp (joint)")?.diagonal(),
+        },
+        ControllerName::Cartesian => Controller::CartesianComputedTorque {
+            kp: gain_matrix(kp, &[m], "--kp (Cartesian)")?,
+        },
+        ControllerName::QuasiStatic => Controller::QuasiStatic {
+            kp: gain_matrix(kp, &[m], "--kp (quasi-static)")?,
+        },
+    };
+    Ok((controller, space))
+}
+
+/// H and K of the end effector at `q`, in base axes.
+pub fn predict_at(
+    model: &Model,
+    q: &DVector<f64>,
+    controller: &Controller,
+    space: Space,
+) -> Result<Prediction, CliError> {
+    let mut data = Data::new(model);
+    model.forward_kinematics(&mut data, q)?;
+    let j = model.frame_jacobian(&data, model.end_effector);
+    let jacobian = DMatrix::from_column_slice(6, model.nq(), j.as_slice());
+    let mass_matrix = model.crba(&mut data, q)?;
+    Ok(Prediction::new(controller, &jacobian, &mass_matrix, space)?)
+}
+
+pub fn run(args: Args) -> Result<(), CliError> {
+    let (_, model) = load_robot(&args.robot)?;
+    let n = model.nq();
+    let q = vector_of(&args.q.0, n, "--q").map_err(CliError::input)?;
+    let (controller, space) = controller_of(args.controller, &args.kp.0, args.position_only, n)?;
+    let m = if space == Space::PositionOnly { 3 } else { 6 };
+    let wrench_box = BoxBounds::new(
+        corner(&args.force_min.0, m, "--force-min")?,
+        corner(&args.force_max.0, m, "--force-max")?,
+    )?;
+    let prediction = predict_at(&model, &q, &controller, space)?;
+    let polytope = deviation_polytope(&prediction.compliance, &wrench_box)?;
+    let summary = polytope.summary();
+    if args.json {
+        let out = json!({
+            "controller": format!("{:?}", args.controller).to_lowercase(),
+            "space": if m == 3 { "position" } else { "full" },
+            "compliance": rows(&prediction.compliance),
+            "stiffness": rows(&prediction.stiffness),
+            "polytope": summary,
+        });
+        emit(&out.to_string());
+        return Ok(());
+    }
+    let axes = ["x", "y", "z", "rx", "ry", "rz"];
+    let mut text = vec![
+        format!(
+            "{:?} controller, {} space, end effector {} (base axes)",
+            args.controller,
+            if m == 3 { "position" } else { "full 6D" },
+            model.frames[model.end_effector].name
+        ),
+        table(
+            if m == 3 {
+                "compliance H (mm/N)"
+            } else {
+                "compliance H (mm/N, mm/(N·m), mrad/N, mrad/(N·m))"
+            },
+            &prediction.compliance,
+            1e3,
+            4,
+        ),
+        table(
+            if m == 3 {
+                "stiffness K = H⁻¹ (N/mm)"
+            } else {
+                "stiffness K = H⁻¹ (N/mm, N/mrad, N·m/mm, N·m/mrad)"
+            },
+            &prediction.stiffness,
+            1e-3,
+            4,
+        ),
+        format!(
+            "deviation polytope for the wrench box [{}] .. [{}] (N, N·m):",
+            wrench_box
+                .lo()
+                .iter()
+                .map(|x| format!("{x}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            wrench_box
+                .hi()
+                .iter()
+                .map(|x| format!("{x}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    ];
+    for (axis, [lo, hi]) in axes.iter().zip(&summary.extents) {
+        text.push(format!(
+            "  {axis:>2}: {:>10.4} .. {:>10.4} mm",
+            lo * 1e3,
+            hi * 1e3
+        ));
+    }
+    text.push(format!(
+        "  {} vertices, volume {:.6e} (m^{m}), worst-case deviation norm {:.4} mm",
+        summary.vertices.len(),
+        summary.volume,
+        summary.max_norm * 1e3
+    ));
+    emit(&text.join("\n"));
+    Ok(())
+}

@@ -1,0 +1,47 @@
+//! Output helpers: matrices as JSON lists of rows, and readable tables.
+
+use nalgebra::{Dim, Matrix, RawStorage};
+
+/// A matrix as a list of rows (the layout of the reference file).
+pub fn rows<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) -> Vec<Vec<f64>> {
+    (0..m.nrows())
+        .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
+        .collect()
+}
+
+/// The entries of a vector or matrix as one flat list (column vectors).
+pub fn list<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) -> Vec<f64> {
+    m.iter().copied().collect()
+}
+
+/// A titled table, each entry scaled by `scale` and printed with `decimals` decimals.
+pub fn table<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(
+    title: &str,
+    m: &Matrix<f64, R, C, S>,
+    scale: f64,
+    decimals: usize,
+) -> String {
+    let cells: Vec<Vec<String>> = (0..m.nrows())
+        .map(|i| {
+            (0..m.ncols())
+                .map(|j| format!("{:.*}", decimals, m[(i, j)] * scale))
+                .collect()
+        })
+        .collect();
+    let width = cells.iter().flatten().map(|c| c.len()).max().unwrap_or(1);
+    let mut out = format!("{title}\n");
+    for row in cells {
+        let line: Vec<String> = row.iter().map(|c| format!("{c:>width$}")).collect();
+        out.push_str("  ");
+        out.push_str(&line.join("  "));
+        out.push('\n');
+    }
+    out
+}
+
+/// Prints `text` and a newline on stdout; a closed pipe (`dyad … | head`) is not an error.
+pub fn emit(text: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+}

@@ -1,0 +1,238 @@
+//! The `dyad` binary as a user runs it: JSON layouts, the physics it prints, and one-line
+//! errors with exit code 2 for bad input.
+
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+const REFERENCE: &str = include_str!("../crates/model/tests/data/panda_pinocchio.json");
+const Q_REF: &str = "0,-0.3,0,-2.2,0,2.0,0.785";
+
+fn dyad(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dyad"))
+        .args(args)
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("the dyad binary runs")
+}
+
+fn json_of(out: &Output) -> Value {
+    assert!(
+        out.status.success(),
+        "dyad failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("stdout is JSON")
+}
+
+fn join(v: &Value) -> String {
+    v.as_array()
+        .expect("a list")
+        .iter()
+        .map(|x| format!("{}", x.as_f64().expect("a number")))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+fn max_diff(a: &Value, b: &Value) -> f64 {
+    match (a, b) {
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len());
+            x.iter()
+                .zip(y)
+                .map(|(p, q)| max_diff(p, q))
+                .fold(0.0, f64::max)
+        }
+        _ => (a.as_f64().expect("number") - b.as_f64().expect("number")).abs(),
+    }
+}
+
+#[test]
+fn model_json_reproduces_pinocchio_with_its_key_names() {
+    let reference: Value = serde_json::from_str(REFERENCE).expect("reference JSON");
+    for case in reference["cases"].as_array().expect("cases") {
+        let q = format!("--q={}", join(&case["q"]));
+        let v = format!("--v={}", join(&case["v"]));
+        let tau = format!("--tau={}", join(&case["tau"]));
+        let out = json_of(&dyad(&["model", &q, &v, &tau, "--json"]));
+        for key in [
+            "jacobian",
+            "mass_matrix",
+            "gravity_torque",
+            "coriolis_centrifugal_torque",
+            "bias_acceleration",
+            "apparent_mass",
+            "apparent_mass_position",
+        ] {
+            let d = max_diff(&out[key], &case[key]);
+            assert!(d < 1e-9, "{key}: {d:e}");
+        }
+        let qdd = max_diff(&out["forward_dynamics_qdd"], &case["forward_dynamics_qdd"]);
+        assert!(qdd < 1e-7, "forward_dynamics_qdd: {qdd:e}");
+        assert!(max_diff(&out["pose"]["translation"], &case["pose"]["translation"]) < 1e-9);
+        assert!(max_diff(&out["pose"]["rotation"], &case["pose"]["rotation"]) < 1e-9);
+    }
+}
+
+#[test]
+fn negative_numbers_work_with_and_without_equals() {
+    let a = dyad(&["model", "--q=-1.2,-0.3,0,-2.2,0,2.0,0.785", "--json"]);
+    let b = dyad(&["model", "--q", "-1.2,-0.3,0,-2.2,0,2.0,0.785", "--json"]);
+    assert_eq!(json_of(&a), json_of(&b));
+}
+
+#[test]
+fn quasi_static_compliance_is_the_inverse_gain() {
+    // eq. (18): H = K_Px⁻¹ whatever the configuration.
+    let out = json_of(&dyad(&[
+        "predict",
+        "--controller",
+        "quasi-static",
+        "--q",
+        Q_REF,
+        "--kp",
+        "100,200,400,10,20,40",
+        "--json",
+    ]));
+    let h = &out["compliance"];
+    let gains = [100.0, 200.0, 400.0, 10.0, 20.0, 40.0];
+    for (i, k) in gains.iter().enumerate() {
+        for j in 0..6 {
+            let want = if i == j { 1.0 / k } else { 0.0 };
+            let got = h[i][j].as_f64().expect("number");
+            assert!((got - want).abs() < 1e-9, "H[{i}][{j}] = {got}");
+        }
+    }
+    // The unit wrench box's polytope: 64 vertices, extents ±1/k per axis.
+    assert_eq!(
+        out["polytope"]["vertices"].as_array().map(|v| v.len()),
+        Some(64)
+    );
+    let ext = &out["polytope"]["extents"];
+    assert!((ext[0][1].as_f64().unwrap() - 0.01).abs() < 1e-12);
+}
+
+#[test]
+fn cartesian_prediction_scales_with_the_force_box_and_the_gain() {
+    let at = |kp: &str, f: &str| {
+        let min = format!("--force-min=-{f}");
+        let max = format!("--force-max={f}");
+        json_of(&dyad(&[
+            "predict",
+            "--controller",
+            "cartesian",
+            "--q",
+            Q_REF,
+            "--kp",
+            kp,
+            "--position-only",
+            &min,
+            &max,
+            "--json",
+        ]))["polytope"]["max_norm"]
+            .as_f64()
+            .expect("max_norm")
+    };
+    let base = at("500", "1");
+    assert!(base > 1e-4 && base < 1e-2, "{base}");
+    // Linear in the force, inverse in the gain (eq. 13).
+    assert!((at("500", "20") / base - 20.0).abs() < 1e-9);
+    assert!((at("250", "1") / base - 2.0).abs() < 1e-9);
+}
+
+#[test]
+fn bad_input_is_one_line_and_exit_code_2() {
+    for args in [
+        vec!["model", "--q", "1,2"],
+        vec!["model", "--q", "0,0,0,0,0,0,nan"],
+        vec!["model", "--q", Q_REF, "--robot", "no/such/robot.toml"],
+        vec![
+            "predict",
+            "--controller",
+            "joint",
+            "--q",
+            Q_REF,
+            "--kp",
+            "-3",
+        ],
+        vec![
+            "predict",
+            "--controller",
+            "cartesian",
+            "--q",
+            Q_REF,
+            "--kp",
+            "1,2",
+        ],
+        vec![
+            "predict",
+            "--controller",
+            "cartesian",
+            "--q",
+            Q_REF,
+            "--kp",
+            "5",
+            "--force-min",
+            "2",
+            "--force-max",
+            "1",
+        ],
+        vec![
+            "predict",
+            "--controller",
+            "magic",
+            "--q",
+            Q_REF,
+            "--kp",
+            "5",
+        ],
+    ] {
+        let out = dyad(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !err.contains("panicked") && !err.contains("backtrace"),
+            "{args:?}: {err}"
+        );
+        let first = err.lines().next().unwrap_or("");
+        assert!(first.contains("error"), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn a_singular_configuration_is_an_error_not_nan() {
+    // Fully stretched arm: the Jacobian loses rank.
+    let out = dyad(&[
+        "predict",
+        "--controller",
+        "cartesian",
+        "--q",
+        "0,0,0,0,0,0,0",
+        "--kp",
+        "500",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("singular"), "{err}");
+}
+
+#[test]
+fn figure_one_is_drawn() {
+    let path = std::env::temp_dir().join(format!("dyad-fig1-{}.svg", std::process::id()));
+    let out = dyad(&["polytope", "--figure", path.to_str().expect("utf-8 path")]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let svg = std::fs::read_to_string(&path).expect("the figure exists");
+    assert!(svg.starts_with("<svg"));
+    for label in [
+        "joint computed torque",
+        "Cartesian computed torque",
+        "quasi-static",
+    ] {
+        assert!(svg.contains(label), "{label}");
+    }
+    let _ = std::fs::remove_file(path);
+}
