@@ -99,7 +99,7 @@ fn mobility(
     };
     let lambda = jmj.clone().cholesky().ok_or(singular(0.0))?.inverse();
     let rc = 1.0 / (norm1(&jmj) * norm1(&lambda));
-    if !(rc >= SINGULAR_RCOND) {
+    if rc.is_nan() || rc < SINGULAR_RCOND {
         return Err(singular(if rc.is_finite() { rc } else { 0.0 }));
     }
     let lambda = (&lambda + lambda.transpose()) * 0.5;

@@ -65,6 +65,9 @@ struct RobotFile {
     gains: DefaultGains,
 }
 
+/// Writes one overridden limit into a joint's limits.
+type SetLimit = fn(&mut crate::JointLimits, f64);
+
 /// A robot configuration with its URDF text loaded.
 #[derive(Clone, Debug)]
 pub struct RobotConfig {
@@ -146,7 +149,7 @@ impl RobotConfig {
             },
         )?;
         let n = model.nq();
-        let overrides: [(&str, &Option<Vec<f64>>, fn(&mut crate::JointLimits, f64)); 4] = [
+        let overrides: [(&str, &Option<Vec<f64>>, SetLimit); 4] = [
             (
                 "limits.position_lower",
                 &self.limits.position_lower,

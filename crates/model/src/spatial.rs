@@ -322,7 +322,7 @@ mod tests {
             2.0,
             3.0,
             3.1,
-            3.14159,
+            std::f64::consts::PI - 1e-3,
             std::f64::consts::PI - 1e-9,
         ] {
             let axis = Unit::new_normalize(Vector3::new(0.3, -0.8, 0.52));
