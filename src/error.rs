@@ -5,6 +5,8 @@ pub enum CliError {
     Model(#[from] dyad_model::ModelError),
     #[error(transparent)]
     Deviation(#[from] dyad_deviation::DeviationError),
+    #[error(transparent)]
+    Scenario(#[from] dyad_scenario::ScenarioError),
     #[error("{0}")]
     Input(String),
     #[error("cannot write {path}: {message}")]

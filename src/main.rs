@@ -31,6 +31,9 @@ enum Command {
     Predict(commands::predict::Args),
     /// Draw the paper's Fig. 1: deviation polytopes of the three controllers.
     Polytope(commands::polytope::Args),
+    /// Scenario files: run one in this process (no network).
+    #[command(subcommand)]
+    Scenario(commands::scenario::Command),
 }
 
 fn run(cli: Cli) -> Result<(), CliError> {
@@ -38,6 +41,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Model(args) => commands::model::run(args),
         Command::Predict(args) => commands::predict::run(args),
         Command::Polytope(args) => commands::polytope::run(args),
+        Command::Scenario(command) => commands::scenario::run(command),
     }
 }
 

@@ -1,6 +1,7 @@
 pub mod model;
 pub mod polytope;
 pub mod predict;
+pub mod scenario;
 
 use dyad_model::{Model, RobotConfig};
 

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{DeviationError, Result};
 use crate::linalg::{
-    SINGULAR_RCOND, check_finite, check_positive_definite, check_square, check_symmetric,
+    SINGULAR_RCOND, check_finite, check_positive_gain, check_square, check_symmetric,
     checked_inverse, norm1, rcond, shape,
 };
 
@@ -119,7 +119,7 @@ pub fn apparent_mass(jacobian: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Res
 
 fn check_task_gain(kp: &DMatrix<f64>, m: usize) -> Result<()> {
     check_square(kp, m, "task gain K_Px")?;
-    check_positive_definite(kp, "task gain K_Px")
+    check_positive_gain(kp, "task gain K_Px")
 }
 
 /// Static compliance H of the end effector under `controller`: δ = H f, f the wrench

@@ -61,6 +61,16 @@ pub enum DeviationError {
         /// Which matrix.
         what: &'static str,
     },
+    /// A gain matrix has an eigenvalue whose real part is not positive: it would not
+    /// give a stable, positive stiffness. (Compensated gains K_Px = Λ⁻¹ S are full and
+    /// not symmetric, but their eigenvalues are those of Λ^{-1/2} S Λ^{-1/2} > 0.)
+    #[error("{what} has an eigenvalue with real part {real_part} ≤ 0: not a positive gain")]
+    NotPositiveGain {
+        /// Which matrix.
+        what: &'static str,
+        /// The smallest real part among its eigenvalues.
+        real_part: f64,
+    },
     /// A matrix whose symmetric part must be positive semidefinite is not (a human
     /// stiffness estimate, which may fall to zero but not below).
     #[error("{what} is not positive semidefinite")]

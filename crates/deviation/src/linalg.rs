@@ -124,13 +124,20 @@ pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DM
     }
 }
 
-/// Checks that the symmetric part of a square gain-like matrix is positive definite
-/// and that the matrix itself is well conditioned.
-pub(crate) fn check_positive_definite(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
+/// Checks that a square gain matrix is a positive gain — every eigenvalue has a positive
+/// real part, so it gives a stable, positive stiffness — and is well conditioned. Its
+/// symmetric part need not be definite: a compensating gain K_Px = Λ⁻¹ S (S the SPD
+/// stiffness the arm must add, DESIGN §4) is not symmetric and its symmetric part can be
+/// indefinite, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2}, all positive.
+pub(crate) fn check_positive_gain(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
     check_finite(m, what)?;
-    let ev = symmetric_eigenvalues(m, what)?;
-    if ev.iter().any(|&l| l <= 0.0) {
-        return Err(DeviationError::NotPositiveDefinite { what });
+    let real_part = m
+        .complex_eigenvalues()
+        .iter()
+        .map(|l| l.re)
+        .fold(f64::INFINITY, f64::min);
+    if real_part.is_nan() || real_part <= 0.0 {
+        return Err(DeviationError::NotPositiveGain { what, real_part });
     }
     let rc = rcond(m);
     if rc < SINGULAR_RCOND {

@@ -244,19 +244,35 @@ fn bad_inputs_are_refused() {
     kp_bad[(2, 2)] = -1.0;
     assert!(matches!(
         compliance(&Controller::QuasiStatic { kp: kp_bad }, &j, &m, Space::Full),
-        Err(DeviationError::NotPositiveDefinite { .. })
+        Err(DeviationError::NotPositiveGain { .. })
     ));
-    // Symmetric part indefinite although the eigenvalues of K are positive.
+    // A shear gain: its symmetric part is indefinite but its eigenvalues are positive,
+    // like a compensating gain Λ⁻¹ S; eq. (13) holds for it.
     let mut kp_shear = kp6.clone();
-    kp_shear[(0, 1)] = 10.0;
+    kp_shear[(0, 1)] = 10.0 * kp6[(0, 0)];
+    let h = compliance(
+        &Controller::CartesianComputedTorque {
+            kp: kp_shear.clone(),
+        },
+        &j,
+        &m,
+        Space::Full,
+    )
+    .expect("a shear gain is a positive gain");
+    let lambda = dyad_deviation::apparent_mass(&j, &m).expect("Λ");
+    let want = (&lambda * &kp_shear).try_inverse().expect("invertible");
+    assert!((&h - &want).amax() < 1e-9 * want.amax());
+    // A negative eigenvalue is not a positive gain.
+    let mut kp_neg = kp6.clone();
+    kp_neg[(4, 4)] = -kp6[(4, 4)];
     assert!(matches!(
         compliance(
-            &Controller::CartesianComputedTorque { kp: kp_shear },
+            &Controller::CartesianComputedTorque { kp: kp_neg },
             &j,
             &m,
             Space::Full
         ),
-        Err(DeviationError::NotPositiveDefinite { .. })
+        Err(DeviationError::NotPositiveGain { .. })
     ));
     let mut gains = DVector::from_element(7, 10.0);
     gains[3] = 0.0;

@@ -1,0 +1,248 @@
+//! Cartesian computed torque, analytic form, eqs. (9)–(11) and DESIGN §5; and the state
+//! every task-space controller shares.
+
+use dyad_model::{AllTerms, Model};
+use nalgebra::{DVector, Matrix6, Vector6};
+
+use crate::common::{
+    NullSpace, Plant, ResolvedNullSpace, check_pose_reference, check_torque, to_matrix6,
+};
+use crate::controller::{ArmController, ControllerKind};
+use crate::error::ControlError;
+use crate::gains::GainSchedule;
+use crate::reference::{PoseReference, Reference};
+use crate::task::{TaskSpace, pose_error};
+
+/// State shared by the three task-space controllers.
+#[derive(Clone, Debug)]
+pub(crate) struct TaskCore {
+    pub plant: Plant,
+    pub schedule: GainSchedule,
+    pub reference: PoseReference,
+    pub max_condition: f64,
+    pub last_lambda: Option<Matrix6<f64>>,
+}
+
+/// What one cycle of a task-space law needs.
+pub(crate) struct Cycle {
+    pub terms: AllTerms,
+    pub task: TaskSpace,
+    pub kp: Matrix6<f64>,
+    pub kd: Matrix6<f64>,
+    /// e = x* ⊖ x, eq. (9).
+    pub error: Vector6<f64>,
+    /// ẋ = J q̇.
+    pub twist: Vector6<f64>,
+}
+
+impl TaskCore {
+    pub fn new(
+        model: Model,
+        q0: &DVector<f64>,
+        schedule: GainSchedule,
+        max_condition: f64,
+    ) -> Result<Self, ControlError> {
+        let mut plant = Plant::new(model);
+        plant.check_q("start configuration q0", q0)?;
+        if schedule.dim() != 6 {
+            return Err(ControlError::Dimension {
+                what: "task-space K_Px".into(),
+                expected: "6×6".into(),
+                got: format!("{0}×{0}", schedule.dim()),
+            });
+        }
+        if !(max_condition.is_finite() && max_condition > 1.0) {
+            return Err(ControlError::InvalidParameter {
+                what: "maximum task condition number",
+                value: max_condition,
+                reason: "must be finite and > 1",
+            });
+        }
+        let pose = plant.pose_at(q0)?;
+        Ok(Self {
+            plant,
+            schedule,
+            reference: PoseReference::at_rest(pose),
+            max_condition,
+            last_lambda: None,
+        })
+    }
+
+    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
+        check_pose_reference(&reference)?;
+        self.reference = reference;
+        Ok(())
+    }
+
+    pub fn set_reference(
+        &mut self,
+        reference: Reference,
+        kind: &'static str,
+    ) -> Result<(), ControlError> {
+        match reference {
+            Reference::Pose(r) => self.set_pose_reference(r),
+            Reference::Joint(_) => Err(ControlError::WrongReference {
+                kind,
+                expected: "pose",
+            }),
+        }
+    }
+
+    pub fn cycle(
+        &mut self,
+        time: f64,
+        q: &DVector<f64>,
+        v: &DVector<f64>,
+    ) -> Result<Cycle, ControlError> {
+        let terms = self.plant.terms(time, q, v)?;
+        let task = TaskSpace::new(&terms, q, self.max_condition)?;
+        self.schedule.advance(time);
+        let gains = self.schedule.gains_at(time);
+        let error = pose_error(&self.reference.pose, &terms.pose);
+        let twist = &terms.jacobian * v;
+        Ok(Cycle {
+            kp: to_matrix6(&gains.kp),
+            kd: to_matrix6(&gains.kd),
+            terms,
+            task,
+            error,
+            twist,
+        })
+    }
+
+    /// ẍ_d = ẍ* + K_Dx (ẋ* − ẋ) + K_Px (x* ⊖ x), eq. (9).
+    pub fn desired_acceleration(&self, c: &Cycle) -> Vector6<f64> {
+        let r = &self.reference;
+        r.acceleration + c.kd * (r.twist - c.twist) + c.kp * c.error
+    }
+
+    /// Keeps the terms and Λ of the cycle for the agent.
+    pub fn finish(&mut self, c: Cycle) {
+        self.last_lambda = Some(c.task.lambda);
+        self.plant.last_terms = Some(c.terms);
+    }
+}
+
+/// The analytic law of DESIGN §5, τ = Jᵀ Λ (ẍ_d − J̇q̇) + h + g + N τ₀ with τ₀ = M a₀, in
+/// the form τ = Jᵀ Λ (ẍ_d − J̇q̇ − J a₀) + M a₀ + h + g (N M a₀ = M a₀ − Jᵀ Λ J a₀).
+///
+/// It makes the task acceleration J q̈ + J̇q̇ equal ẍ_d exactly, eq. (11), whatever a₀.
+pub fn cartesian_torque(
+    terms: &AllTerms,
+    task: &TaskSpace,
+    desired_acceleration: &Vector6<f64>,
+    null_acceleration: &DVector<f64>,
+) -> DVector<f64> {
+    let j = &terms.jacobian;
+    let a_task = desired_acceleration - terms.bias_acceleration - j * null_acceleration;
+    j.transpose() * (task.lambda * a_task)
+        + &terms.mass_matrix * null_acceleration
+        + &terms.nonlinear_effects
+}
+
+/// Cartesian computed torque, eqs. (9)–(11): τ = Jᵀ Λ (ẍ_d − J̇q̇) + h + g + N τ₀.
+///
+/// With f applied to the end effector (τ_ext = Jᵀ f, DESIGN §1) the task error obeys
+/// ε̈ + K_Dx ε̇ + K_Px ε = −Λ⁻¹ f (the paper's eq. (12), whose f has the opposite sign),
+/// so the static deviation δ = x − x* = K_Px⁻¹ Λ⁻¹ f, eq. (13). The null-space term τ₀ =
+/// M (k_null (q_posture − q) − d_null q̇) goes through the dynamically consistent N and
+/// changes neither.
+#[derive(Clone, Debug)]
+pub struct CartesianComputedTorque {
+    core: TaskCore,
+    null_space: ResolvedNullSpace,
+}
+
+impl CartesianComputedTorque {
+    /// Holds the end-effector pose at `q0`. The schedule's gains must be 6×6 (1/s²).
+    pub fn new(
+        model: Model,
+        q0: &DVector<f64>,
+        schedule: GainSchedule,
+        null_space: NullSpace,
+        max_condition: f64,
+    ) -> Result<Self, ControlError> {
+        let core = TaskCore::new(model, q0, schedule, max_condition)?;
+        let null_space = null_space.resolve(q0)?;
+        Ok(Self { core, null_space })
+    }
+
+    pub fn pose_reference(&self) -> &PoseReference {
+        &self.core.reference
+    }
+
+    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
+        self.core.set_pose_reference(reference)
+    }
+
+    pub fn schedule(&self) -> &GainSchedule {
+        &self.core.schedule
+    }
+}
+
+/// The trait methods every task-space controller answers from its `core`.
+macro_rules! task_space_delegates {
+    ($name:literal) => {
+        fn set_gain_ramp(
+            &mut self,
+            ramp: $crate::gains::GainRamp,
+        ) -> Result<$crate::gains::ScheduledRamp, $crate::error::ControlError> {
+            self.core.schedule.set_ramp(ramp)
+        }
+
+        fn gains_at(&self, time: f64) -> $crate::gains::Gains {
+            self.core.schedule.gains_at(time)
+        }
+
+        fn gain_dim(&self) -> usize {
+            6
+        }
+
+        fn last_terms(&self) -> Option<&dyad_model::AllTerms> {
+            self.core.plant.last_terms.as_ref()
+        }
+
+        fn last_task_inertia(&self) -> Option<&nalgebra::Matrix6<f64>> {
+            self.core.last_lambda.as_ref()
+        }
+
+        fn model(&self) -> &dyad_model::Model {
+            &self.core.plant.model
+        }
+
+        fn reference(&self) -> $crate::reference::Reference {
+            $crate::reference::Reference::Pose(self.core.reference.clone())
+        }
+
+        fn set_reference(
+            &mut self,
+            reference: $crate::reference::Reference,
+        ) -> Result<(), $crate::error::ControlError> {
+            self.core.set_reference(reference, $name)
+        }
+    };
+}
+pub(crate) use task_space_delegates;
+
+impl ArmController for CartesianComputedTorque {
+    fn torque(
+        &mut self,
+        time: f64,
+        q: &DVector<f64>,
+        v: &DVector<f64>,
+    ) -> Result<DVector<f64>, ControlError> {
+        let c = self.core.cycle(time, q, v)?;
+        let xdd_d = self.core.desired_acceleration(&c);
+        let a0 = self.null_space.acceleration(q, v);
+        let tau = cartesian_torque(&c.terms, &c.task, &xdd_d, &a0);
+        check_torque(&tau)?;
+        self.core.finish(c);
+        Ok(tau)
+    }
+
+    fn kind(&self) -> ControllerKind {
+        ControllerKind::Cartesian
+    }
+
+    task_space_delegates!("cartesian");
+}

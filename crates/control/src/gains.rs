@@ -1,0 +1,343 @@
+//! Gain matrices and their ramps.
+//!
+//! Gains an agent applies change by ramps only (DESIGN §4, §8): a ramp moves K_P from its
+//! value at the ramp's start to a target along a quintic smoothstep (C², zero slope and
+//! curvature at both ends), so the arm never feels a step in stiffness. K_D follows K_P
+//! (2ζ·sqrtm of its symmetric part, critical damping of the unit-mass error dynamics of
+//! eq. (12) for ζ = 1) unless a fixed K_D was configured.
+//!
+//! Matrices are `DMatrix`: 6×6 for the task-space controllers (rows `[v; ω]`, base axes),
+//! n×n for the joint controller.
+
+use nalgebra::{DMatrix, DVector, SymmetricEigen};
+
+use crate::error::ControlError;
+
+/// Peak of the quintic smoothstep's derivative, s'(½) = 15/8: the ramp's fastest rate is
+/// this times the average rate.
+const SMOOTHSTEP_PEAK_RATE: f64 = 1.875;
+
+/// Segments kept behind the current time, so that looking slightly into the past works.
+const KEPT_PAST_SEGMENTS: usize = 1;
+
+/// A proportional gain as configured: k·I, a diagonal, or a full matrix.
+#[derive(Clone, Debug, PartialEq)]
+pub enum KpSpec {
+    /// k·I (1/s² for the computed-torque laws, N/m and N·m/rad for the quasi-static one).
+    Scalar(f64),
+    /// diag(k₁ … k_dim).
+    Diagonal(DVector<f64>),
+    /// A full matrix; only its symmetric part needs to be positive definite.
+    Full(DMatrix<f64>),
+}
+
+impl KpSpec {
+    /// The gain as a `dim`×`dim` matrix, validated (finite, positive-definite symmetric part).
+    pub fn to_matrix(&self, dim: usize, what: &str) -> Result<DMatrix<f64>, ControlError> {
+        let m = match self {
+            KpSpec::Scalar(k) => DMatrix::identity(dim, dim) * *k,
+            KpSpec::Diagonal(d) => {
+                if d.len() != dim {
+                    return Err(ControlError::Dimension {
+                        what: format!("the diagonal of {what}"),
+                        expected: format!("{dim} entries"),
+                        got: format!("{} entries", d.len()),
+                    });
+                }
+                DMatrix::from_diagonal(d)
+            }
+            KpSpec::Full(m) => m.clone(),
+        };
+        validate_gain(what, &m, dim)?;
+        Ok(m)
+    }
+}
+
+/// K_P and K_D at one instant.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gains {
+    pub kp: DMatrix<f64>,
+    pub kd: DMatrix<f64>,
+}
+
+/// How K_D is chosen.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Damping {
+    /// K_D = 2ζ·sqrtm(K_P), recomputed as K_P ramps; ζ = 1 is critical damping of the
+    /// unit-mass error dynamics of eqs. (4) and (12).
+    Ratio(f64),
+    /// A fixed K_D, kept while K_P ramps.
+    Fixed(DMatrix<f64>),
+}
+
+impl Default for Damping {
+    fn default() -> Self {
+        Damping::Ratio(1.0)
+    }
+}
+
+/// A request to move K_P to `target_kp`, starting at `start` (s, controller time) over
+/// `duration` (s).
+#[derive(Clone, Debug, PartialEq)]
+pub struct GainRamp {
+    pub target_kp: DMatrix<f64>,
+    pub start: f64,
+    pub duration: f64,
+}
+
+impl GainRamp {
+    pub fn new(target_kp: DMatrix<f64>, start: f64, duration: f64) -> Self {
+        Self {
+            target_kp,
+            start,
+            duration,
+        }
+    }
+}
+
+/// The ramp as it will run: the start may move to the present (a ramp announced too
+/// late) and the duration may stretch (the rate limit).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ScheduledRamp {
+    pub start: f64,
+    pub duration: f64,
+}
+
+impl ScheduledRamp {
+    pub fn end(&self) -> f64 {
+        self.start + self.duration
+    }
+}
+
+#[derive(Clone, Debug)]
+struct Segment {
+    t0: f64,
+    t1: f64,
+    k0: DMatrix<f64>,
+    k1: DMatrix<f64>,
+}
+
+impl Segment {
+    fn eval(&self, t: f64) -> DMatrix<f64> {
+        if t >= self.t1 {
+            return self.k1.clone();
+        }
+        let s = smoothstep((t - self.t0) / (self.t1 - self.t0));
+        &self.k0 + (&self.k1 - &self.k0) * s
+    }
+}
+
+/// The quintic smoothstep 10u³ − 15u⁴ + 6u⁵ on [0, 1]: C², monotone, zero slope and
+/// curvature at both ends.
+pub fn smoothstep(u: f64) -> f64 {
+    let u = u.clamp(0.0, 1.0);
+    u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+}
+
+/// K_P as a function of time: piecewise smoothstep ramps, continuous by construction.
+#[derive(Clone, Debug)]
+pub struct GainSchedule {
+    dim: usize,
+    /// K_P before the first kept segment.
+    base: DMatrix<f64>,
+    /// Ramps in increasing start time; each starts from the value the previous ones give.
+    segments: Vec<Segment>,
+    damping: Damping,
+    /// Largest allowed |dK_P,ij/dt| (gain units per second).
+    max_rate: Option<f64>,
+    /// Latest controller time seen; a ramp never starts before it.
+    now: f64,
+}
+
+impl GainSchedule {
+    /// A constant K_P of size `dim`×`dim` until a ramp is set.
+    pub fn new(
+        kp: DMatrix<f64>,
+        damping: Damping,
+        max_rate: Option<f64>,
+    ) -> Result<Self, ControlError> {
+        let dim = kp.nrows();
+        validate_gain("K_P", &kp, dim)?;
+        match &damping {
+            Damping::Ratio(z) => {
+                if !(z.is_finite() && *z > 0.0) {
+                    return Err(ControlError::InvalidParameter {
+                        what: "damping ratio",
+                        value: *z,
+                        reason: "must be finite and positive",
+                    });
+                }
+            }
+            Damping::Fixed(kd) => validate_gain("K_D", kd, dim)?,
+        }
+        if let Some(r) = max_rate
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(ControlError::InvalidParameter {
+                what: "maximum gain rate",
+                value: r,
+                reason: "must be finite and positive",
+            });
+        }
+        Ok(Self {
+            dim,
+            base: kp,
+            segments: Vec::new(),
+            damping,
+            max_rate,
+            now: f64::NEG_INFINITY,
+        })
+    }
+
+    /// Size of the gain matrices (6 for task space, n for joint space).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn damping(&self) -> &Damping {
+        &self.damping
+    }
+
+    pub fn max_rate(&self) -> Option<f64> {
+        self.max_rate
+    }
+
+    /// K_P at time `t` (s).
+    pub fn kp_at(&self, t: f64) -> DMatrix<f64> {
+        match self.segments.iter().rev().find(|s| t >= s.t0) {
+            Some(seg) => seg.eval(t),
+            None => self.base.clone(),
+        }
+    }
+
+    /// K_P and K_D at time `t` (s).
+    pub fn gains_at(&self, t: f64) -> Gains {
+        let kp = self.kp_at(t);
+        let kd = match &self.damping {
+            Damping::Ratio(z) => sqrtm(&kp) * (2.0 * z),
+            Damping::Fixed(kd) => kd.clone(),
+        };
+        Gains { kp, kd }
+    }
+
+    /// The end of the last ramp (−∞ when none was set): after it K_P is constant.
+    pub fn settled_after(&self) -> f64 {
+        self.segments.last().map_or(f64::NEG_INFINITY, |s| s.t1)
+    }
+
+    /// Schedules a ramp. It starts from the value K_P has at its start (so replacing an
+    /// unfinished ramp does not jump), never before the latest controller time (a ramp
+    /// announced late starts now rather than jumping to where it would be), and lasts at
+    /// least long enough to respect the rate limit.
+    pub fn set_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError> {
+        validate_gain("target K_P", &ramp.target_kp, self.dim)?;
+        if !ramp.start.is_finite() {
+            return Err(ControlError::NonFinite {
+                what: "ramp start".into(),
+            });
+        }
+        if !(ramp.duration.is_finite() && ramp.duration >= 0.0) {
+            return Err(ControlError::InvalidParameter {
+                what: "ramp duration",
+                value: ramp.duration,
+                reason: "must be finite and ≥ 0 s",
+            });
+        }
+        let start = ramp.start.max(self.now);
+        let k0 = self.kp_at(start);
+        let mut duration = ramp.duration;
+        if let Some(rate) = self.max_rate {
+            let step = (&ramp.target_kp - &k0).amax();
+            duration = duration.max(SMOOTHSTEP_PEAK_RATE * step / rate);
+        }
+        self.segments.retain(|s| s.t0 < start);
+        self.segments.push(Segment {
+            t0: start,
+            t1: start + duration,
+            k0,
+            k1: ramp.target_kp,
+        });
+        Ok(ScheduledRamp { start, duration })
+    }
+
+    /// Moves the present to `t` and forgets ramps that can no longer matter.
+    pub fn advance(&mut self, t: f64) {
+        if t > self.now {
+            self.now = t;
+        }
+        while self.segments.len() > KEPT_PAST_SEGMENTS && self.segments[1].t0 <= self.now {
+            self.segments.remove(0);
+            self.base = self.segments[0].k0.clone();
+        }
+    }
+}
+
+/// Checks that `m` is `dim`×`dim`, finite, and a positive gain: every eigenvalue has a
+/// positive real part. The symmetric part need not be definite — a compensating gain
+/// K_Px = Λ⁻¹ S (S the SPD stiffness to add, DESIGN §4) is neither symmetric nor has a
+/// definite symmetric part, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2} > 0 and
+/// the arm's physical stiffness Λ K_Px and damping Λ K_Dx stay symmetric positive definite.
+pub fn validate_gain(what: &str, m: &DMatrix<f64>, dim: usize) -> Result<(), ControlError> {
+    if m.nrows() != dim || m.ncols() != dim {
+        return Err(ControlError::Dimension {
+            what: what.to_string(),
+            expected: format!("{dim}×{dim}"),
+            got: format!("{}×{}", m.nrows(), m.ncols()),
+        });
+    }
+    if let Some(i) = m.iter().position(|x| !x.is_finite()) {
+        return Err(ControlError::NonFinite {
+            what: format!("{what}[{}, {}]", i % dim, i / dim),
+        });
+    }
+    let min_real_part = m
+        .complex_eigenvalues()
+        .iter()
+        .map(|l| l.re)
+        .fold(f64::INFINITY, f64::min);
+    if min_real_part.is_nan() || min_real_part <= 0.0 {
+        return Err(ControlError::NotPositiveGain {
+            what: what.to_string(),
+            min_real_part,
+        });
+    }
+    Ok(())
+}
+
+/// (K + Kᵀ)/2: the part of a gain that stores energy; its skew part only rotates forces.
+pub fn symmetric_part(m: &DMatrix<f64>) -> DMatrix<f64> {
+    (m + m.transpose()) * 0.5
+}
+
+/// Principal square root of a positive gain: for k·I it is √k·I, and K_D = 2·sqrtm(K_P)
+/// critically damps every mode of ε̈ + K_D ε̇ + K_P ε = 0 (the modes of K_P are those of
+/// K_D). Symmetric gains go through the symmetric eigen-decomposition; others through the
+/// Denman–Beavers iteration, which converges quadratically for matrices without
+/// eigenvalues on the closed negative real axis — every positive gain.
+pub fn sqrtm(m: &DMatrix<f64>) -> DMatrix<f64> {
+    if (m - m.transpose()).amax() <= 1e-12 * m.amax() {
+        return sqrtm_sym(m);
+    }
+    let n = m.nrows();
+    let (mut y, mut z) = (m.clone(), DMatrix::identity(n, n));
+    for _ in 0..100 {
+        let (Some(yi), Some(zi)) = (y.clone().try_inverse(), z.clone().try_inverse()) else {
+            break;
+        };
+        let y_next = (&y + zi) * 0.5;
+        z = (&z + yi) * 0.5;
+        let change = (&y_next - &y).amax();
+        y = y_next;
+        if change <= 1e-15 * y.amax() {
+            break;
+        }
+    }
+    y
+}
+
+/// Principal square root of the symmetric part of `m` (eigenvalues clipped at 0).
+pub fn sqrtm_sym(m: &DMatrix<f64>) -> DMatrix<f64> {
+    let eig = SymmetricEigen::new(symmetric_part(m));
+    let sqrt = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
+    &eig.eigenvectors * DMatrix::from_diagonal(&sqrt) * eig.eigenvectors.transpose()
+}

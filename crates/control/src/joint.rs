@@ -1,0 +1,127 @@
+//! Joint computed torque, eqs. (2)–(3).
+
+use dyad_model::{AllTerms, Model};
+use nalgebra::{DVector, Matrix6};
+
+use crate::common::{Plant, check_torque, check_vector};
+use crate::controller::{ArmController, ControllerKind};
+use crate::error::ControlError;
+use crate::gains::{GainRamp, GainSchedule, Gains, ScheduledRamp};
+use crate::reference::{JointReference, Reference};
+
+/// τ = M (q̈* + K_Dq (q̇* − q̇) + K_Pq (q* − q)) + h + g, eqs. (2)–(3).
+///
+/// Feedback linearisation makes the joint error obey eq. (4); an external wrench f on the
+/// end effector (τ_ext = Jᵀ f, DESIGN §1) gives ë_q + K_Dq ė_q + K_Pq e_q = −M⁻¹ Jᵀ f, so
+/// the static deviation is δ = J K_Pq⁻¹ M⁻¹ Jᵀ f, eqs. (7)–(8) with the joint gain.
+#[derive(Clone, Debug)]
+pub struct JointComputedTorque {
+    plant: Plant,
+    schedule: GainSchedule,
+    reference: JointReference,
+}
+
+impl JointComputedTorque {
+    /// Holds `q0`. The schedule's gains must be n×n.
+    pub fn new(
+        model: Model,
+        q0: &DVector<f64>,
+        schedule: GainSchedule,
+    ) -> Result<Self, ControlError> {
+        let plant = Plant::new(model);
+        plant.check_q("start configuration q0", q0)?;
+        let n = plant.model.nq();
+        if schedule.dim() != n {
+            return Err(ControlError::Dimension {
+                what: "joint K_Pq".into(),
+                expected: format!("{n}×{n}"),
+                got: format!("{0}×{0}", schedule.dim()),
+            });
+        }
+        Ok(Self {
+            plant,
+            schedule,
+            reference: JointReference::at_rest(q0.clone()),
+        })
+    }
+
+    pub fn joint_reference(&self) -> &JointReference {
+        &self.reference
+    }
+
+    pub fn set_joint_reference(&mut self, reference: JointReference) -> Result<(), ControlError> {
+        let n = self.plant.model.nq();
+        check_vector("reference q*", &reference.q, n)?;
+        check_vector("reference q̇*", &reference.v, n)?;
+        check_vector("reference q̈*", &reference.a, n)?;
+        self.reference = reference;
+        Ok(())
+    }
+
+    pub fn schedule(&self) -> &GainSchedule {
+        &self.schedule
+    }
+}
+
+impl ArmController for JointComputedTorque {
+    fn torque(
+        &mut self,
+        time: f64,
+        q: &DVector<f64>,
+        v: &DVector<f64>,
+    ) -> Result<DVector<f64>, ControlError> {
+        let terms = self.plant.terms(time, q, v)?;
+        self.schedule.advance(time);
+        let g = self.schedule.gains_at(time);
+        let r = &self.reference;
+        // eq. (2)
+        let qdd_d = &r.a + &g.kd * (&r.v - v) + &g.kp * (&r.q - q);
+        // eq. (3)
+        let tau = &terms.mass_matrix * qdd_d + &terms.nonlinear_effects;
+        check_torque(&tau)?;
+        self.plant.last_terms = Some(terms);
+        Ok(tau)
+    }
+
+    fn set_gain_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError> {
+        self.schedule.set_ramp(ramp)
+    }
+
+    fn gains_at(&self, time: f64) -> Gains {
+        self.schedule.gains_at(time)
+    }
+
+    fn gain_dim(&self) -> usize {
+        self.schedule.dim()
+    }
+
+    fn last_terms(&self) -> Option<&AllTerms> {
+        self.plant.last_terms.as_ref()
+    }
+
+    fn last_task_inertia(&self) -> Option<&Matrix6<f64>> {
+        None
+    }
+
+    fn kind(&self) -> ControllerKind {
+        ControllerKind::Joint
+    }
+
+    fn model(&self) -> &Model {
+        &self.plant.model
+    }
+
+    fn reference(&self) -> Reference {
+        Reference::Joint(self.reference.clone())
+    }
+
+    fn set_reference(&mut self, reference: Reference) -> Result<(), ControlError> {
+        match reference {
+            Reference::Joint(r) => self.set_joint_reference(r),
+            Reference::Pose(_) => Err(ControlError::WrongReference {
+                kind: "joint",
+                expected: "joint",
+            }),
+        }
+    }
+}

@@ -1,0 +1,570 @@
+//! Cartesian computed torque as the QP the paper ran on the real robot, eq. (25), with
+//! the joint limits as linear inequalities, solved by clarabel.
+
+use std::time::{Duration, Instant};
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT,
+};
+use dyad_model::Model;
+use nalgebra::{DMatrix, DVector};
+
+use crate::cartesian::{TaskCore, cartesian_torque, task_space_delegates};
+use crate::common::check_torque;
+use crate::controller::{ArmController, ControllerKind};
+use crate::error::ControlError;
+use crate::gains::GainSchedule;
+use crate::reference::PoseReference;
+
+/// What to do when the solver returns no solution (the limits cannot all hold, or
+/// numerical trouble).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum QpFailurePolicy {
+    /// Return [`ControlError::QpFailed`]; the agent decides.
+    Error,
+    /// Apply the analytic law (the QP's ω_reg → 0 limit without limits, with the QP's
+    /// regulariser as null-space torque) clamped to the torque limits, and count it in
+    /// [`QpStats::fallbacks`]. A motor always gets a bounded torque.
+    ClampedAnalytic,
+}
+
+/// Parameters of the QP of eq. (25).
+#[derive(Clone, Debug, PartialEq)]
+pub struct QpConfig {
+    /// ω_reg: weight of the regulariser ‖τ − τ_reg‖² against the task term ‖·‖² (whose
+    /// unit is (m/s²)²): small, so that the task is met to O(ω_reg) (see the tests).
+    pub omega_reg: f64,
+    /// k_d (N·m·s/rad) of τ_reg = g − k_d q̇.
+    pub k_d: f64,
+    /// Δt of the velocity limit |q̇ + q̈ Δt| ≤ q̇_max (s): one control period.
+    pub velocity_horizon: f64,
+    /// Δt of the position limit q_lo ≤ q + q̇ Δt + ½ q̈ Δt² ≤ q_hi (s): a few periods.
+    pub position_horizon: f64,
+    pub on_failure: QpFailurePolicy,
+}
+
+impl Default for QpConfig {
+    fn default() -> Self {
+        Self {
+            omega_reg: 1e-6,
+            k_d: 1.0,
+            velocity_horizon: 1e-3,
+            position_horizon: 5e-3,
+            on_failure: QpFailurePolicy::ClampedAnalytic,
+        }
+    }
+}
+
+impl QpConfig {
+    fn validate(&self) -> Result<(), ControlError> {
+        let positive = [
+            ("ω_reg", self.omega_reg),
+            ("velocity horizon", self.velocity_horizon),
+            ("position horizon", self.position_horizon),
+        ];
+        for (what, x) in positive {
+            if !(x.is_finite() && x > 0.0) {
+                return Err(ControlError::InvalidParameter {
+                    what,
+                    value: x,
+                    reason: "must be finite and > 0",
+                });
+            }
+        }
+        if !(self.k_d.is_finite() && self.k_d >= 0.0) {
+            return Err(ControlError::InvalidParameter {
+                what: "k_d of the QP regulariser",
+                value: self.k_d,
+                reason: "must be finite and ≥ 0",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Counters and timings of the solver, for logs and health reports.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct QpStats {
+    pub solves: u64,
+    /// Solves that returned no solution.
+    pub failures: u64,
+    /// Failures answered by the clamped analytic law.
+    pub fallbacks: u64,
+    /// Whether the last cycle used the fallback.
+    pub last_fallback: bool,
+    /// The solver status of the last solve (clarabel's name).
+    pub last_status: String,
+    pub last_iterations: u32,
+    /// Constraints (torque and acceleration bounds) active at the last solution.
+    pub last_active_constraints: usize,
+    /// Whether the last solution was polished on its active set (see `CartesianQp`).
+    pub last_polished: bool,
+    /// Solutions whose polishing failed its checks (the interior-point τ was used).
+    pub polish_rejections: u64,
+    /// Clarabel's setup plus solve, last, worst and summed.
+    pub last_solve_time: Duration,
+    pub max_solve_time: Duration,
+    pub total_solve_time: Duration,
+    /// The whole cycle: model terms, Λ, the QP's data, setup and solve.
+    pub last_cycle_time: Duration,
+}
+
+impl QpStats {
+    pub fn mean_solve_time(&self) -> Duration {
+        if self.solves == 0 {
+            Duration::ZERO
+        } else {
+            Duration::from_secs_f64(self.total_solve_time.as_secs_f64() / self.solves as f64)
+        }
+    }
+}
+
+/// Cartesian computed torque as the QP of eq. (25):
+///
+/// τ = argmin ‖ẍ_d − J M⁻¹ (τ − h − g) − J̇q̇‖² + ω_reg ‖τ − τ_reg‖²
+///     s.t. |τ_i| ≤ τ_max,i, |q̇_i + q̈_i Δt_v| ≤ q̇_max,i, q_lo,i ≤ q_i + q̇_i Δt_p + ½ q̈_i Δt_p² ≤ q_hi,i
+///
+/// with ẍ_d of eq. (9) and q̈ = M⁻¹ (τ − h − g), linear in τ.
+///
+/// τ_reg = g − k_d q̇. The paper prints g + k_d q̇; with k_d > 0 that pulls τ along the
+/// joint velocity, i.e. pumps energy into the self-motion, which the task term does not
+/// see (ω_reg alone decides the null-space part). With the minus sign the null-space
+/// part of τ is the Euclidean projection of g − k_d q̇ on the null space of J M⁻¹: gravity
+/// compensation plus a dissipative term (power −k_d q̇ᵀ P q̇ ≤ 0, P a projector).
+///
+/// Without an active limit the solution tends, as ω_reg → 0, to the τ that meets ẍ_d
+/// exactly and is closest to τ_reg: the task acceleration, hence eqs. (12)–(13), is that
+/// of the analytic law up to O(ω_reg); the null-space part differs (Euclidean here,
+/// dynamically consistent there).
+///
+/// The two limits on q̈ are merged into one bound per joint and side: q̈ ≤ min(the
+/// velocity bound, the position bound), likewise from below. A short position horizon
+/// cannot brake a fast joint in time; the problem then turns infeasible and
+/// [`QpConfig::on_failure`] decides.
+///
+/// Numerics. The cost is flat to O(ω_reg) along the null space of J M⁻¹ (Hessian
+/// eigenvalues from σ²(J M⁻¹) down to ω_reg: a spread of 1e10 at ω_reg = 1e-6), so handed
+/// over as is, clarabel stops on the objective value with τ off by up to ~1 N·m along the
+/// null space and misreports which limits are active. Hence, every cycle:
+/// 1. the unconstrained minimiser τ_free and the map T = R⁻¹ come from the Householder QR
+///    of the stacked least-squares matrix C = [J M⁻¹; √ω_reg I] = Q R;
+/// 2. clarabel (a fresh solver from one settings object, verbose off) solves the same QP
+///    in ξ = R (τ − τ_free): min ½‖ξ‖² s.t. A T ξ ≤ b − A τ_free — unit Hessian, an
+///    optimal objective equal to what the limits cost, identical slacks and multipliers;
+/// 3. its solution is polished on the active set it found (exact equality-constrained
+///    least squares, a few active-set corrections), kept only if feasible with
+///    non-negative multipliers — then it is the QP's exact minimiser; otherwise clarabel's
+///    τ is used ([`QpStats::polish_rejections`]);
+/// 4. τ is clamped to the torque box (a change of the order of the solver tolerance),
+///    so the torque limits are never exceeded.
+///
+/// A solver status other than solved / almost solved is a failure, handled by
+/// [`QpConfig::on_failure`]. Solve time on the Panda: ≈ 0.12 ms mean, 0.35 ms worst
+/// (release build, see the `qp` tests).
+#[derive(Clone, Debug)]
+pub struct CartesianQp {
+    core: TaskCore,
+    config: QpConfig,
+    settings: DefaultSettings<f64>,
+    stats: QpStats,
+}
+
+impl CartesianQp {
+    /// Holds the end-effector pose at `q0`. The schedule's gains must be 6×6 (1/s²).
+    pub fn new(
+        model: Model,
+        q0: &DVector<f64>,
+        schedule: GainSchedule,
+        config: QpConfig,
+        max_condition: f64,
+    ) -> Result<Self, ControlError> {
+        config.validate()?;
+        let core = TaskCore::new(model, q0, schedule, max_condition)?;
+        let settings = DefaultSettings::<f64> {
+            verbose: false,
+            ..DefaultSettings::default()
+        };
+        Ok(Self {
+            core,
+            config,
+            settings,
+            stats: QpStats::default(),
+        })
+    }
+
+    pub fn config(&self) -> &QpConfig {
+        &self.config
+    }
+
+    pub fn stats(&self) -> &QpStats {
+        &self.stats
+    }
+
+    pub fn pose_reference(&self) -> &PoseReference {
+        &self.core.reference
+    }
+
+    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
+        self.core.set_pose_reference(reference)
+    }
+
+    pub fn schedule(&self) -> &GainSchedule {
+        &self.core.schedule
+    }
+}
+
+/// The acceleration bounds of joint `i` implied by its velocity and position limits over
+/// the horizons: (q̈_lo, q̈_hi), possibly infinite.
+fn acceleration_bounds(
+    limits: &dyad_model::JointLimits,
+    q: f64,
+    v: f64,
+    config: &QpConfig,
+) -> (f64, f64) {
+    let dv = config.velocity_horizon;
+    let dp = config.position_horizon;
+    let half_dp2 = 0.5 * dp * dp;
+    let mut hi = f64::INFINITY;
+    let mut lo = f64::NEG_INFINITY;
+    if limits.velocity.is_finite() {
+        hi = hi.min((limits.velocity - v) / dv);
+        lo = lo.max((-limits.velocity - v) / dv);
+    }
+    if limits.upper.is_finite() {
+        hi = hi.min((limits.upper - q - v * dp) / half_dp2);
+    }
+    if limits.lower.is_finite() {
+        lo = lo.max((limits.lower - q - v * dp) / half_dp2);
+    }
+    (lo, hi)
+}
+
+/// A dense matrix in clarabel's compressed-column form (exact zeros dropped), all of it
+/// or only its upper triangle (clarabel reads P's upper triangle).
+fn to_csc(m: &DMatrix<f64>, upper_only: bool) -> CscMatrix<f64> {
+    let mut colptr = Vec::with_capacity(m.ncols() + 1);
+    let mut rowval = Vec::new();
+    let mut nzval = Vec::new();
+    colptr.push(0);
+    for j in 0..m.ncols() {
+        let rows = if upper_only { j + 1 } else { m.nrows() };
+        for i in 0..rows {
+            let x = m[(i, j)];
+            if x != 0.0 {
+                rowval.push(i);
+                nzval.push(x);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(m.nrows(), m.ncols(), colptr, rowval, nzval)
+}
+
+/// The data of eq. (25) in least-squares form: cost ½‖C τ − d‖² with C = [A_x; √ω I],
+/// d = [b_x; √ω τ_reg] (half the paper's cost), constraints A τ ≤ b.
+struct Problem {
+    c: DMatrix<f64>,
+    d: DVector<f64>,
+    a: DMatrix<f64>,
+    b: Vec<f64>,
+}
+
+/// Tolerances of the polishing checks (relative).
+const POLISH_FEASIBILITY_TOL: f64 = 1e-9;
+const POLISH_MULTIPLIER_TOL: f64 = 1e-8;
+/// Below this fraction of the largest, a pivot (R diagonal, eigenvalue) counts as zero.
+const RANK_TOL: f64 = 1e-12;
+/// A slack this small relative to its bound marks a constraint active.
+const ACTIVE_SLACK_TOL: f64 = 1e-6;
+
+impl Problem {
+    /// Active-set polishing (as OSQP polishes): with the constraints the interior point
+    /// found active held as equalities, the least-squares problem is solved exactly, by
+    /// QR of the well-conditioned C (cond C = √cond CᵀC) rather than normal equations.
+    /// A few primal active-set steps then correct a misidentified set (drop the most
+    /// negative multiplier, add the most violated row); the result is kept only when it
+    /// is feasible with non-negative multipliers, i.e. it is the QP's minimiser.
+    ///
+    /// Why: the cost is flat to O(ω_reg) along the null space of J M⁻¹, so the interior
+    /// point, which stops on the objective value, leaves τ off there by up to ~1 N·m at
+    /// ω_reg = 1e-6, and the torque would jitter from cycle to cycle.
+    /// Returns τ and the number of active constraints.
+    fn polish(&self, s: &[f64], z: &[f64]) -> Option<(DVector<f64>, usize)> {
+        let n = self.c.ncols();
+        let m = self.b.len();
+        let mut active: Vec<usize> = (0..m)
+            .filter(|&i| z[i] > s[i] || s[i] <= ACTIVE_SLACK_TOL * (1.0 + self.b[i].abs()))
+            .collect();
+        for _ in 0..(2 * n + 2) {
+            if active.len() > n {
+                return None;
+            }
+            let (tau, lambda) = self.solve_on(&active)?;
+            let scale = 1.0 + lambda.amax();
+            if let Some((k, l)) = lambda.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))
+                && *l < -POLISH_MULTIPLIER_TOL * scale
+            {
+                active.remove(k);
+                continue;
+            }
+            let ax = &self.a * &tau;
+            let violated = (0..m)
+                .filter(|i| !active.contains(i))
+                .map(|i| (i, (ax[i] - self.b[i]) / (1.0 + self.b[i].abs())))
+                .filter(|(_, v)| *v > POLISH_FEASIBILITY_TOL)
+                .max_by(|a, b| a.1.total_cmp(&b.1));
+            match violated {
+                Some((i, _)) => active.push(i),
+                None => return Some((tau, active.len())),
+            }
+        }
+        None
+    }
+
+    /// min ½‖C τ − d‖² s.t. A_i τ = b_i for i in `active`: τ and the multipliers λ
+    /// (Cᵀ (C τ − d) + A_actᵀ λ = 0), by the null-space method with Householder QR least
+    /// squares (backward stable; nalgebra's SVD is not accurate enough here).
+    fn solve_on(&self, active: &[usize]) -> Option<(DVector<f64>, DVector<f64>)> {
+        let n = self.c.ncols();
+        if active.is_empty() {
+            return Some((least_squares(&self.c, &self.d)?, DVector::zeros(0)));
+        }
+        let k = active.len();
+        let a_act = DMatrix::from_fn(k, n, |r, j| self.a[(active[r], j)]);
+        let b_act = DVector::from_iterator(k, active.iter().map(|&i| self.b[i]));
+        // τ = τ_p + Z y: τ_p = A_actᵀ (A_act A_actᵀ)⁻¹ b_act meets the active rows (which
+        // must be independent), Z spans their null space.
+        let gram = (&a_act * a_act.transpose()).cholesky()?;
+        let tau_p = a_act.transpose() * gram.solve(&b_act);
+        let eig = nalgebra::SymmetricEigen::new(a_act.transpose() * &a_act);
+        let largest = eig.eigenvalues.amax().max(f64::MIN_POSITIVE);
+        let free: Vec<usize> = (0..n)
+            .filter(|&j| eig.eigenvalues[j] <= 1e-9 * largest)
+            .collect();
+        if free.len() != n - k {
+            return None;
+        }
+        let tau = if free.is_empty() {
+            tau_p
+        } else {
+            let zb = DMatrix::from_fn(n, free.len(), |r, j| eig.eigenvectors[(r, free[j])]);
+            let y = least_squares(&(&self.c * &zb), &(&self.d - &self.c * &tau_p))?;
+            tau_p + zb * y
+        };
+        if tau.iter().any(|x| !x.is_finite()) {
+            return None;
+        }
+        let g = self.c.transpose() * (&self.c * &tau - &self.d);
+        let lambda = least_squares(&a_act.transpose(), &(-g))?;
+        Some((tau, lambda))
+    }
+}
+
+/// argmin ‖A x − b‖ for a tall A of full column rank, by Householder QR; `None` when A is
+/// (numerically) rank deficient.
+fn least_squares(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<DVector<f64>> {
+    let qr = a.clone().qr();
+    let r = qr.r();
+    let largest = r.diagonal().amax();
+    if largest.is_nan()
+        || largest <= 0.0
+        || r.diagonal().iter().any(|d| d.abs() <= RANK_TOL * largest)
+    {
+        return None;
+    }
+    let qtb = qr.q().transpose() * b;
+    r.solve_upper_triangular(&qtb)
+}
+
+impl ArmController for CartesianQp {
+    fn torque(
+        &mut self,
+        time: f64,
+        q: &DVector<f64>,
+        v: &DVector<f64>,
+    ) -> Result<DVector<f64>, ControlError> {
+        let started = Instant::now();
+        let c = self.core.cycle(time, q, v)?;
+        let terms = &c.terms;
+        let n = q.len();
+        let xdd_d = self.core.desired_acceleration(&c);
+        let minv = terms
+            .mass_matrix
+            .clone()
+            .cholesky()
+            .ok_or_else(|| ControlError::MassMatrix {
+                q: q.iter().copied().collect(),
+            })?
+            .inverse();
+        let nle = &terms.nonlinear_effects;
+        let minv_nle = &minv * nle;
+
+        // Task term ‖A_x τ − b_x‖² with A_x = J M⁻¹, b_x = ẍ_d − J̇q̇ + J M⁻¹ (h + g).
+        let a_x = c.task.minv_jt.transpose();
+        let b_x = xdd_d - terms.bias_acceleration + &a_x * nle;
+        let tau_reg = &terms.gravity_torque - v * self.config.k_d;
+        let sqrt_omega = self.config.omega_reg.sqrt();
+        // Half the cost of eq. (25) as ½‖C τ − d‖², C = [A_x; √ω I], d = [b_x; √ω τ_reg].
+        let mut c_ls = DMatrix::zeros(6 + n, n);
+        c_ls.rows_mut(0, 6).copy_from(&a_x);
+        c_ls.rows_mut(6, n).fill_diagonal(sqrt_omega);
+        let mut d_ls = DVector::zeros(6 + n);
+        d_ls.rows_mut(0, 6).copy_from(&b_x);
+        d_ls.rows_mut(6, n).copy_from(&(&tau_reg * sqrt_omega));
+        // The interior point is given eq. (25) in the variables ξ = R (τ − τ_free), from
+        // the QR factorisation C = Q R, τ_free = R⁻¹ Qᵀ d the unconstrained minimiser: the
+        // cost becomes ½‖ξ‖² + const (C has full column rank thanks to √ω I, so R is
+        // invertible) and the limits A T ξ ≤ b − A τ_free with T = R⁻¹. Same minimiser, same slacks and
+        // multipliers, but a unit Hessian instead of one whose eigenvalues span σ²(J M⁻¹)
+        // to ω (1e10 at ω = 1e-6), and an optimal objective that is what the limits cost
+        // rather than a large constant: the stopping rule then pins τ along the null space
+        // too, and the active set it reports is reliable.
+        let qr = c_ls.clone().qr();
+        let t_map = qr
+            .r()
+            .solve_upper_triangular(&DMatrix::identity(n, n))
+            .filter(|t| t.iter().all(|x| x.is_finite()))
+            .ok_or_else(|| ControlError::QpSetup("singular R in the QR of the cost".into()))?;
+        let tau_free = &t_map * (qr.q().transpose() * &d_ls);
+        let p = DMatrix::<f64>::identity(n, n);
+        let q_lin = DVector::<f64>::zeros(n);
+
+        // Rows of A τ ≤ b: torque box, then the merged acceleration bounds on M⁻¹ (τ − h − g).
+        let limits: Vec<_> = self
+            .core
+            .plant
+            .model
+            .joints
+            .iter()
+            .map(|j| j.limits)
+            .collect();
+        let mut rows: Vec<(DVector<f64>, f64)> = Vec::with_capacity(4 * n);
+        for (i, l) in limits.iter().enumerate() {
+            if l.effort.is_finite() {
+                let e = DVector::from_fn(n, |k, _| if k == i { 1.0 } else { 0.0 });
+                rows.push((-&e, l.effort));
+                rows.push((e, l.effort));
+            }
+            let (lo, hi) = acceleration_bounds(l, q[i], v[i], &self.config);
+            let row = minv.row(i).transpose();
+            if hi.is_finite() {
+                rows.push((row.clone(), hi + minv_nle[i]));
+            }
+            if lo.is_finite() {
+                rows.push((-row, -lo - minv_nle[i]));
+            }
+        }
+        let m = rows.len();
+        let a = DMatrix::from_fn(m, n, |r, k| rows[r].0[k]);
+        let b: Vec<f64> = rows.iter().map(|r| r.1).collect();
+        let a_free = &a * &tau_free;
+        let b_shifted: Vec<f64> = b.iter().zip(a_free.iter()).map(|(b, a)| b - a).collect();
+        if m == 0 {
+            // No finite limit at all: the QP is the least-squares problem.
+            check_torque(&tau_free)?;
+            self.stats.solves += 1;
+            self.stats.last_status = "Unconstrained".into();
+            self.core.finish(c);
+            self.stats.last_cycle_time = started.elapsed();
+            return Ok(tau_free);
+        }
+        let cones: [SupportedConeT<f64>; 1] = [NonnegativeConeT(m)];
+
+        let solve_started = Instant::now();
+        let mut solver = DefaultSolver::new(
+            &to_csc(&p, true),
+            q_lin.as_slice(),
+            &to_csc(&(&a * &t_map), false),
+            &b_shifted,
+            &cones,
+            self.settings.clone(),
+        )
+        .map_err(|e| ControlError::QpSetup(e.to_string()))?;
+        solver.solve();
+        self.record_solve_time(solve_started);
+        let solution = &solver.solution;
+        let status = solution.status;
+        self.stats.solves += 1;
+        self.stats.last_status = format!("{status:?}");
+        self.stats.last_iterations = solution.iterations;
+        let solved = matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved)
+            && solution.x.iter().all(|x| x.is_finite());
+
+        let mut tau = if solved {
+            self.stats.last_fallback = false;
+            let problem = Problem {
+                c: c_ls,
+                d: d_ls,
+                a,
+                b,
+            };
+            match problem.polish(&solution.s, &solution.z) {
+                Some((tau, active)) => {
+                    self.stats.last_polished = true;
+                    self.stats.last_active_constraints = active;
+                    tau
+                }
+                None => {
+                    self.stats.polish_rejections += 1;
+                    self.stats.last_polished = false;
+                    self.stats.last_active_constraints = solution
+                        .s
+                        .iter()
+                        .zip(&problem.b)
+                        .filter(|(s, b)| **s <= ACTIVE_SLACK_TOL * (1.0 + b.abs()))
+                        .count();
+                    tau_free + &t_map * DVector::from_column_slice(&solution.x)
+                }
+            }
+        } else {
+            self.stats.last_polished = false;
+            self.stats.failures += 1;
+            self.stats.last_active_constraints = 0;
+            if self.config.on_failure == QpFailurePolicy::Error {
+                self.stats.last_fallback = false;
+                self.stats.last_cycle_time = started.elapsed();
+                return Err(ControlError::QpFailed {
+                    time,
+                    status: self.stats.last_status.clone(),
+                    iterations: solution.iterations,
+                });
+            }
+            self.stats.fallbacks += 1;
+            self.stats.last_fallback = true;
+            // The analytic law with τ₀ = τ_reg − h − g, i.e. a₀ = M⁻¹ (τ_reg − h − g).
+            let a0 = &minv * (&tau_reg - nle);
+            cartesian_torque(terms, &c.task, &xdd_d, &a0)
+        };
+        // The interior point stops within its tolerance of the torque box: clamp, so the
+        // limit is never exceeded (a change of the order of that tolerance).
+        for (t, l) in tau.iter_mut().zip(&limits) {
+            if l.effort.is_finite() {
+                *t = t.clamp(-l.effort, l.effort);
+            }
+        }
+        check_torque(&tau)?;
+        self.core.finish(c);
+        self.stats.last_cycle_time = started.elapsed();
+        Ok(tau)
+    }
+
+    fn kind(&self) -> ControllerKind {
+        ControllerKind::CartesianQp
+    }
+
+    fn qp_stats(&self) -> Option<&QpStats> {
+        Some(&self.stats)
+    }
+
+    task_space_delegates!("cartesian-qp");
+}
+
+impl CartesianQp {
+    fn record_solve_time(&mut self, started: Instant) {
+        let dt = started.elapsed();
+        self.stats.last_solve_time = dt;
+        self.stats.max_solve_time = self.stats.max_solve_time.max(dt);
+        self.stats.total_solve_time += dt;
+    }
+}

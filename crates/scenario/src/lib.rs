@@ -1,0 +1,16 @@
+//! Scenarios: what the simulator, the offline runner and the demo play (DESIGN §6).
+//!
+//! `file` parses and validates `config/scenarios/*.toml`; `world` turns a scenario into a
+//! plant and per-arm controller settings; `runner` plays it in one process with the
+//! coordinator's compensation logic; `fatigue` is the human partner's stiffness model.
+
+pub mod error;
+pub mod fatigue;
+pub mod file;
+pub mod runner;
+pub mod world;
+
+pub use error::{Result, ScenarioError};
+pub use file::{GainSpec, Scenario, ScenarioFile};
+pub use runner::{Phase, Report, Runner};
+pub use world::{ArmSetup, World};

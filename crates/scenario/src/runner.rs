@@ -1,0 +1,583 @@
+//! `dyad scenario run`: a scenario in one process, no network. Controllers at the control
+//! rate (zero-order hold), the plant at its substep, gain events, and — where the file
+//! enables it — the coordinator's compensation from `dyad-team`, the same code the
+//! networked coordinator runs.
+
+use std::collections::BTreeMap;
+
+use dyad_control::{ArmController, ControllerKind, GainRamp};
+use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
+use dyad_plant::{Plant, StiffnessSchedule};
+use dyad_team::{HumanPartner, Plan, RobotPartner, TeamModel, TeamState};
+use nalgebra::{DMatrix, Matrix6, Vector3, Vector6};
+use serde::Serialize;
+
+use crate::error::{Result, ScenarioError};
+use crate::fatigue::Fatigue;
+use crate::file::{EventSpec, Scenario};
+use crate::world::{ArmSetup, HumanSetup, World};
+
+/// How long the end of a phase is averaged over (s).
+pub const PHASE_AVERAGE: f64 = 0.1;
+/// Ramp used when a settled compensation is re-evaluated (s).
+pub const REEVALUATION_RAMP: f64 = 0.2;
+/// Interval of the recorded trace (s).
+pub const TRACE_PERIOD: f64 = 0.005;
+
+/// One interval between the start, each load, each event and the end.
+#[derive(Clone, Debug, Serialize)]
+pub struct Phase {
+    pub from: f64,
+    pub to: f64,
+    /// Displacement of the reference point o, averaged over the last 100 ms (m, world).
+    pub deviation: [f64; 3],
+    /// The full team model at the phase's end configuration (m).
+    pub predicted: [f64; 3],
+    /// The paper's position-only sum, eqs. (21)–(22) (m).
+    pub predicted_paper: [f64; 3],
+    /// K_Px of every robot at the phase's end (1/s², base axes; n×n for joint control).
+    pub gains: BTreeMap<String, Vec<Vec<f64>>>,
+}
+
+/// A compensation the coordinator logic commanded.
+#[derive(Clone, Debug, Serialize)]
+pub struct CompensationRecord {
+    /// When it was planned (s).
+    pub at: f64,
+    /// What triggered it.
+    pub trigger: String,
+    pub weakened: Vec<String>,
+    /// New K_Px per compensating robot.
+    pub commands: BTreeMap<String, Vec<Vec<f64>>>,
+    pub ramp_start: f64,
+    pub ramp_duration: f64,
+    pub remaining_deficit_norm: f64,
+    pub bound_binds: bool,
+}
+
+/// A gain event and how far the load moved while it happened.
+#[derive(Clone, Debug, Serialize)]
+pub struct EventRecord {
+    pub at: f64,
+    pub robot: String,
+    pub duration: f64,
+    /// Largest ‖δ(t) − δ(before)‖ from the event to the end of its phase (m).
+    pub max_excursion: f64,
+}
+
+/// One sample of the trace.
+#[derive(Clone, Debug, Serialize)]
+pub struct Sample {
+    pub t: f64,
+    pub deviation: [f64; 3],
+    pub predicted: [f64; 3],
+    /// Human stiffness fraction, when there is a human.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub human_fraction: Option<f64>,
+}
+
+/// What a run reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub scenario: String,
+    pub phases: Vec<Phase>,
+    pub events: Vec<EventRecord>,
+    pub compensations: Vec<CompensationRecord>,
+    /// Largest weld error over the run (m, rad).
+    pub max_weld_drift: [f64; 2],
+    pub trace: Vec<Sample>,
+}
+
+/// Per-arm runtime state.
+struct ArmRun {
+    setup: ArmSetup,
+    controller: Box<dyn ArmController>,
+    /// The gains the robot chose itself (events), 6×6 task-space ones.
+    own_kp: Option<Matrix6<f64>>,
+}
+
+struct HumanRun {
+    setup: HumanSetup,
+    fatigue: Fatigue,
+    /// The fraction the last compensation was planned for.
+    planned_fraction: f64,
+}
+
+/// A scenario being run.
+pub struct Runner {
+    name: String,
+    plant: Plant,
+    arms: Vec<ArmRun>,
+    human: Option<HumanRun>,
+    events: Vec<EventSpec>,
+    duration: f64,
+    period: f64,
+    substeps: usize,
+    compensate: bool,
+    model: TeamModel,
+    reevaluate_after: Option<f64>,
+    dead_band: f64,
+    human_period: f64,
+    load_times: Vec<f64>,
+}
+
+/// δ_o and the paper's δ under the current loads, at the current configuration.
+struct Prediction {
+    full: Vector3<f64>,
+    paper: Vector3<f64>,
+}
+
+fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    (0..m.nrows())
+        .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
+        .collect()
+}
+
+fn rows6(m: &Matrix6<f64>) -> Vec<Vec<f64>> {
+    (0..6)
+        .map(|i| (0..6).map(|j| m[(i, j)]).collect())
+        .collect()
+}
+
+fn to6(m: &DMatrix<f64>) -> Matrix6<f64> {
+    Matrix6::from_fn(|i, j| m[(i, j)])
+}
+
+fn xyz(v: &Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+impl Runner {
+    pub fn new(scenario: &Scenario) -> Result<Runner> {
+        let World { plant, arms, human } = World::build(scenario)?;
+        let f = &scenario.file;
+        let arms = arms
+            .into_iter()
+            .map(|setup| {
+                Ok(ArmRun {
+                    controller: setup.controller()?,
+                    own_kp: setup.kp6(),
+                    setup,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (i, e) in f.events.iter().enumerate() {
+            let arm = arms.iter().find(|a| a.setup.name == e.robot);
+            if arm.is_some_and(|a| !a.setup.kind.is_task_space()) {
+                return Err(ScenarioError::field(
+                    &format!("events[{i}].robot"),
+                    "gain events need a task-space controller (K_Px)",
+                ));
+            }
+            e.kp.matrix6(&format!("events[{i}].kp"))?;
+        }
+        let period = 1.0 / f.control_rate;
+        let substeps = (period / f.substep).round().max(1.0) as usize;
+        let mut events = f.events.clone();
+        events.sort_by(|a, b| a.at.total_cmp(&b.at));
+        let model = f
+            .compensation
+            .model
+            .parse()
+            .map_err(|e: String| ScenarioError::field("compensation.model", e))?;
+        Ok(Runner {
+            name: f
+                .name
+                .clone()
+                .unwrap_or_else(|| scenario.source.display().to_string()),
+            plant,
+            human: human.map(|setup| HumanRun {
+                fatigue: Fatigue::new(setup.spec.fatigue.clone()),
+                setup,
+                planned_fraction: 1.0,
+            }),
+            arms,
+            events,
+            duration: f.duration,
+            period,
+            substeps,
+            compensate: f.compensation.enabled,
+            model,
+            reevaluate_after: f.compensation.reevaluate_after,
+            dead_band: f.compensation.dead_band,
+            human_period: f.compensation.human_period,
+            load_times: f.loads.iter().map(|l| l.at).collect(),
+        })
+    }
+
+    /// The plant, for inspection.
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// Effective Λ and gain of arm `i` such that its world stiffness is R Λ K Rᵀ:
+    /// Cartesian laws Λ(q) and K_Px (eq. (13)); quasi-static I and K_Px (eq. (18)); joint
+    /// control its eq. (8) stiffness and I.
+    fn stiffness_model(&self, i: usize) -> Result<(Matrix6<f64>, Matrix6<f64>)> {
+        let arm = &self.arms[i];
+        let state = self.plant.arm(i)?;
+        let terms = state.terms();
+        let j = DMatrix::from_column_slice(6, terms.jacobian.ncols(), terms.jacobian.as_slice());
+        let t = self.plant.time();
+        let kp = arm.controller.gains_at(t).kp;
+        Ok(match arm.setup.kind {
+            ControllerKind::Cartesian | ControllerKind::CartesianQp => {
+                (to6(&apparent_mass(&j, &terms.mass_matrix)?), to6(&kp))
+            }
+            ControllerKind::QuasiStatic => (Matrix6::identity(), to6(&kp)),
+            ControllerKind::Joint => {
+                let h = compliance(
+                    &Controller::JointComputedTorque {
+                        kp_joint: kp.diagonal(),
+                    },
+                    &j,
+                    &terms.mass_matrix,
+                    Space::Full,
+                )?;
+                let k = h.try_inverse().ok_or(DeviationError::Singular {
+                    what: "joint-control compliance",
+                    reciprocal_condition: 0.0,
+                })?;
+                (to6(&k), Matrix6::identity())
+            }
+        })
+    }
+
+    /// The team as the coordinator sees it now: current Λ, grasp points, own gains.
+    fn team_state(&self) -> Result<TeamState> {
+        let mut robots = Vec::new();
+        for (i, arm) in self.arms.iter().enumerate() {
+            let (lambda, kp_now) = self.stiffness_model(i)?;
+            let nominal = arm.setup.kp6().unwrap_or(Matrix6::identity());
+            robots.push(RobotPartner {
+                name: arm.setup.name.clone(),
+                apparent_mass: lambda,
+                base_rotation: arm.setup.base.rotation,
+                grasp_point: self.plant.arm(i)?.ee_pose().translation,
+                own_kp: arm.own_kp.unwrap_or(kp_now),
+                nominal_kp: nominal,
+                bounds: arm.setup.bounds.clone(),
+                weight: arm.setup.weight,
+                compensates: arm.setup.compensates,
+            });
+        }
+        let humans = match &self.human {
+            Some(h) => vec![HumanPartner {
+                name: h.setup.spec.name.clone(),
+                grasp_point: self.human_grasp_point(h),
+                stiffness: h.setup.stiffness * h.fatigue.fraction(),
+                nominal_stiffness: h.setup.stiffness,
+            }],
+            None => vec![],
+        };
+        Ok(TeamState {
+            robots,
+            humans,
+            reference_point: self.plant.reference_pose().translation,
+        })
+    }
+
+    fn human_grasp_point(&self, h: &HumanRun) -> Vector3<f64> {
+        let pose = self.plant.reference_pose();
+        pose.act_point(&crate::file::vec3(&h.setup.spec.grasp_offset))
+    }
+
+    /// The loads' weight and the external wrenches active at `t` (s), referred to o
+    /// (world axes). A phase that ends when a load is hung is predicted without it.
+    fn external_wrench(&self, t: f64) -> Vector6<f64> {
+        let pose = self.plant.reference_pose();
+        let o = pose.translation;
+        let g = *self.plant.gravity();
+        let mut w = Vector6::zeros();
+        let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {
+            let moment = m + (point - o).cross(&f);
+            w += Vector6::new(f.x, f.y, f.z, moment.x, moment.y, moment.z);
+        };
+        if let Some(obj) = self.plant.object() {
+            let spec = obj.spec();
+            if spec.mass > 0.0 {
+                add(pose.act_point(&spec.com), g * spec.mass, Vector3::zeros());
+            }
+        }
+        for l in self.plant.loads() {
+            if l.at < t {
+                add(pose.act_point(&l.point), g * l.mass, Vector3::zeros());
+            }
+        }
+        for s in self.plant.wrench_steps() {
+            if s.start < t && t <= s.end {
+                add(
+                    pose.act_point(&s.point),
+                    s.wrench.fixed_rows::<3>(0).into_owned(),
+                    s.wrench.fixed_rows::<3>(3).into_owned(),
+                );
+            }
+        }
+        w
+    }
+
+    /// δ_o predicted by the full team model and by the paper's sum, now, under the loads
+    /// and wrenches active just before `t` (s).
+    fn predict(&self, t: f64) -> Result<Prediction> {
+        let team = self.team_state()?;
+        let kp_of: BTreeMap<String, Matrix6<f64>> = self
+            .arms
+            .iter()
+            .enumerate()
+            .map(|(i, _)| Ok((self.arms[i].setup.name.clone(), self.stiffness_model(i)?.1)))
+            .collect::<Result<_>>()?;
+        let w = self.external_wrench(t);
+        let team = team.team(&|r| kp_of[&r.name])?;
+        let full = team.deviation(&w)?;
+        let paper = team.deviation_paper(&w.fixed_rows::<3>(0).into_owned())?;
+        Ok(Prediction {
+            full: full.fixed_rows::<3>(0).into_owned(),
+            paper,
+        })
+    }
+
+    fn apply_plan(
+        &mut self,
+        plan: &Plan,
+        trigger: String,
+        start: f64,
+        duration: f64,
+        records: &mut Vec<CompensationRecord>,
+    ) -> Result<()> {
+        let mut commands = BTreeMap::new();
+        for c in &plan.commands {
+            let Some(arm) = self.arms.iter_mut().find(|a| a.setup.name == c.robot) else {
+                continue;
+            };
+            let target = DMatrix::from_column_slice(6, 6, c.kp.as_slice());
+            arm.controller
+                .set_gain_ramp(GainRamp::new(target, start, duration))?;
+            commands.insert(c.robot.clone(), rows6(&c.kp));
+        }
+        records.push(CompensationRecord {
+            at: self.plant.time(),
+            trigger,
+            weakened: plan.weakened.clone(),
+            commands,
+            ramp_start: start,
+            ramp_duration: duration,
+            remaining_deficit_norm: plan.remaining_deficit_norm,
+            bound_binds: plan.bound_binds,
+        });
+        Ok(())
+    }
+
+    fn plan(&self) -> Result<Plan> {
+        let w = self.external_wrench(self.plant.time() + 1e-9);
+        self.team_state()?
+            .plan(self.model, Some(&w))
+            .map_err(|e| ScenarioError::field("compensation", e.to_string()))
+    }
+
+    /// Runs to the end; `progress` gets the simulated time now and then.
+    pub fn run(mut self, mut progress: impl FnMut(f64)) -> Result<Report> {
+        let steps = (self.duration / self.period).round() as usize;
+        let mut boundaries: Vec<f64> = self
+            .load_times
+            .iter()
+            .chain(self.events.iter().map(|e| &e.at))
+            .copied()
+            .filter(|&t| t > 0.0 && t < self.duration)
+            .collect();
+        boundaries.push(self.duration);
+        boundaries.sort_by(f64::total_cmp);
+        boundaries.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+
+        let mut phases = Vec::new();
+        let mut phase_start = 0.0;
+        let mut window: Vec<Vector3<f64>> = Vec::new();
+        let mut compensations = Vec::new();
+        let mut event_records: Vec<EventRecord> = Vec::new();
+        let mut next_event = 0;
+        let mut reevaluations: Vec<f64> = Vec::new();
+        let mut trace = Vec::new();
+        let mut next_trace = 0.0;
+        let mut next_human = 0.0;
+        let mut drift = [0.0_f64; 2];
+        let mut before_event: Option<(usize, Vector3<f64>)> = None;
+        let mut torques = Vec::with_capacity(self.arms.len());
+
+        for k in 0..=steps {
+            let t = k as f64 * self.period;
+            let deviation: Vector3<f64> = self.plant.deviation().fixed_rows::<3>(0).into_owned();
+
+            // Phase ends: close the phase before anything at this instant changes it.
+            while let Some(&end) = boundaries.first() {
+                if t + 1e-9 < end {
+                    break;
+                }
+                boundaries.remove(0);
+                let mean = if window.is_empty() {
+                    deviation
+                } else {
+                    window.iter().sum::<Vector3<f64>>() / window.len() as f64
+                };
+                let p = self.predict(end - 1e-9)?;
+                let gains = self
+                    .arms
+                    .iter()
+                    .map(|a| (a.setup.name.clone(), rows(&a.controller.gains_at(t).kp)))
+                    .collect();
+                phases.push(Phase {
+                    from: phase_start,
+                    to: end,
+                    deviation: xyz(&mean),
+                    predicted: xyz(&p.full),
+                    predicted_paper: xyz(&p.paper),
+                    gains,
+                });
+                phase_start = end;
+                window.clear();
+                before_event = None;
+            }
+            if k == steps {
+                break;
+            }
+
+            // Gain events (and the compensation they trigger).
+            while next_event < self.events.len() && self.events[next_event].at <= t + 1e-9 {
+                let e = self.events[next_event].clone();
+                next_event += 1;
+                let kp = e.kp.matrix6("events.kp")?;
+                let i = self
+                    .arms
+                    .iter()
+                    .position(|a| a.setup.name == e.robot)
+                    .ok_or_else(|| ScenarioError::field("events.robot", e.robot.clone()))?;
+                let mean = if window.is_empty() {
+                    deviation
+                } else {
+                    window.iter().sum::<Vector3<f64>>() / window.len() as f64
+                };
+                before_event = Some((event_records.len(), mean));
+                event_records.push(EventRecord {
+                    at: e.at,
+                    robot: e.robot.clone(),
+                    duration: e.duration,
+                    max_excursion: 0.0,
+                });
+                let arm = &mut self.arms[i];
+                arm.own_kp = Some(kp);
+                arm.controller.set_gain_ramp(GainRamp::new(
+                    DMatrix::from_column_slice(6, 6, kp.as_slice()),
+                    e.at,
+                    e.duration,
+                ))?;
+                if self.compensate {
+                    let plan = self.plan()?;
+                    // Announced: the compensating ramp has the event's start and duration,
+                    // so K_team stays constant through the transition (DESIGN §4).
+                    let (start, duration) = if e.announced {
+                        (e.at, e.duration)
+                    } else {
+                        (t, e.duration)
+                    };
+                    self.apply_plan(
+                        &plan,
+                        format!("{} gains → event", e.robot),
+                        start,
+                        duration,
+                        &mut compensations,
+                    )?;
+                    if let Some(after) = self.reevaluate_after {
+                        reevaluations.push(e.at + e.duration + after);
+                    }
+                }
+            }
+            if let Some(pos) = reevaluations.iter().position(|&r| r <= t + 1e-9) {
+                reevaluations.remove(pos);
+                let plan = self.plan()?;
+                self.apply_plan(
+                    &plan,
+                    "re-evaluation at the current configuration".into(),
+                    t,
+                    REEVALUATION_RAMP,
+                    &mut compensations,
+                )?;
+            }
+
+            // The human tires or rests; its true impedance follows, and the coordinator
+            // logic re-plans when the estimate left the dead band.
+            if let Some(h) = &self.human
+                && t + 1e-9 >= next_human
+            {
+                let index = h.setup.plant_index;
+                let force = self.plant.human_wrench(index)?.fixed_rows::<3>(0).norm();
+                let mut h = self
+                    .human
+                    .take()
+                    .ok_or_else(|| ScenarioError::field("human", "missing"))?;
+                let fraction = h.fatigue.step(t, self.human_period, force);
+                self.plant.set_human_stiffness(
+                    index,
+                    StiffnessSchedule::Constant(h.setup.stiffness * fraction),
+                )?;
+                let moved = (fraction - h.planned_fraction).abs();
+                if self.compensate && moved > self.dead_band {
+                    h.planned_fraction = fraction;
+                    self.human = Some(h);
+                    let plan = self.plan()?;
+                    self.apply_plan(
+                        &plan,
+                        "human stiffness estimate".into(),
+                        t,
+                        self.human_period,
+                        &mut compensations,
+                    )?;
+                } else {
+                    self.human = Some(h);
+                }
+                next_human += self.human_period;
+            }
+
+            // Control at the start of the period, held for its substeps.
+            torques.clear();
+            for (i, arm) in self.arms.iter_mut().enumerate() {
+                let state = self.plant.arm(i)?;
+                torques.push(arm.controller.torque(t, state.q(), state.qdot())?);
+            }
+            for _ in 0..self.substeps {
+                self.plant
+                    .step(&torques, self.period / self.substeps as f64)?;
+            }
+            let (dp, dr) = self.plant.weld_drift();
+            drift = [drift[0].max(dp), drift[1].max(dr)];
+
+            let deviation: Vector3<f64> = self.plant.deviation().fixed_rows::<3>(0).into_owned();
+            let t_next = (k + 1) as f64 * self.period;
+            if let Some(&end) = boundaries.first()
+                && t_next > end - PHASE_AVERAGE - 1e-9
+            {
+                window.push(deviation);
+            }
+            if let Some((idx, before)) = before_event {
+                let rec = &mut event_records[idx];
+                rec.max_excursion = rec.max_excursion.max((deviation - before).norm());
+            }
+            if t_next + 1e-9 >= next_trace {
+                let p = self.predict(t_next + 1e-9)?;
+                trace.push(Sample {
+                    t: t_next,
+                    deviation: xyz(&deviation),
+                    predicted: xyz(&p.full),
+                    human_fraction: self.human.as_ref().map(|h| h.fatigue.fraction()),
+                });
+                next_trace += TRACE_PERIOD;
+                progress(t_next);
+            }
+        }
+        Ok(Report {
+            scenario: self.name,
+            phases,
+            events: event_records,
+            compensations,
+            max_weld_drift: drift,
+            trace,
+        })
+    }
+}

@@ -1,0 +1,214 @@
+//! A scenario turned into the things that run it: the plant (arms welded to the object,
+//! loads, wrenches, a human hand) and, per arm, its model, base and controller settings.
+//! The offline runner and the simulator service build their worlds here.
+
+use dyad_control::{ControllerKind, ControllerOptions, KpSpec, NullSpace, build_controller};
+use dyad_deviation::GainBounds;
+use dyad_model::{Model, RobotConfig, Se3};
+use dyad_plant::{
+    ArmSpec, Attachment, HumanImpedance, ObjectSpec, Plant, PlantConfig, PointLoad,
+    StiffnessSchedule, WrenchStep,
+};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
+
+use crate::error::{Result, ScenarioError};
+use crate::file::{GainSpec, HumanSpec, RobotSpec, Scenario, diag3, vec3};
+
+/// One arm as the scenario sets it up.
+#[derive(Clone, Debug)]
+pub struct ArmSetup {
+    pub name: String,
+    /// The arm's model, gravity expressed in its base frame.
+    pub model: Model,
+    /// Base pose in the world.
+    pub base: Se3,
+    pub q0: DVector<f64>,
+    pub kind: ControllerKind,
+    /// K_P at the start: 6×6 for the task-space controllers, n×n for the joint one.
+    pub kp: DMatrix<f64>,
+    pub options: ControllerOptions,
+    /// Envelope of K_Px for compensation.
+    pub bounds: GainBounds,
+    pub weight: f64,
+    pub compensates: bool,
+}
+
+impl ArmSetup {
+    /// Its controller, at rest at q0 with the start pose as reference.
+    pub fn controller(&self) -> Result<Box<dyn dyad_control::ArmController>> {
+        Ok(build_controller(
+            self.kind,
+            self.model.clone(),
+            &self.q0,
+            KpSpec::Full(self.kp.clone()),
+            &self.options,
+        )?)
+    }
+
+    /// K_P as a 6×6 task gain (task-space controllers only).
+    pub fn kp6(&self) -> Option<Matrix6<f64>> {
+        (self.kp.nrows() == 6 && self.kind.is_task_space())
+            .then(|| Matrix6::from_fn(|i, j| self.kp[(i, j)]))
+    }
+}
+
+/// A human hand on the object.
+#[derive(Clone, Debug)]
+pub struct HumanSetup {
+    pub spec: HumanSpec,
+    /// Rested stiffness (N/m, world axes).
+    pub stiffness: Matrix3<f64>,
+    /// Its index among the plant's humans.
+    pub plant_index: usize,
+}
+
+/// Everything a scenario builds.
+pub struct World {
+    pub plant: Plant,
+    pub arms: Vec<ArmSetup>,
+    pub human: Option<HumanSetup>,
+}
+
+fn gain_of(spec: &Option<GainSpec>, default: f64, dim: usize, field: &str) -> Result<DMatrix<f64>> {
+    match spec {
+        Some(g) => g.matrix(dim, field),
+        None => GainSpec::Scalar(default).matrix(dim, field),
+    }
+}
+
+fn arm_setup(
+    scenario: &Scenario,
+    index: usize,
+    r: &RobotSpec,
+    gravity: &Vector3<f64>,
+) -> Result<ArmSetup> {
+    let at = |name: &str| format!("robots[{index}].{name}");
+    let config = RobotConfig::resolve(&scenario.resolve_robot(&r.robot))
+        .map_err(|e| ScenarioError::field(&at("robot"), e.to_string()))?;
+    let mut model = config.model()?;
+    let base = Se3::from_xyz_rpy(r.base_translation, r.base_rpy);
+    // The controller's model must see gravity in its own base frame.
+    model.gravity = base.rotation.transpose() * gravity;
+    let n = model.nq();
+    if r.q0.len() != n {
+        return Err(ScenarioError::field(
+            &at("q0"),
+            format!("{} values, the arm has {n} joints", r.q0.len()),
+        ));
+    }
+    let kind: ControllerKind = r
+        .controller
+        .parse()
+        .map_err(|e: dyad_control::ControlError| {
+            ScenarioError::field(&at("controller"), e.to_string())
+        })?;
+    let dim = if kind.is_task_space() { 6 } else { n };
+    let default_kp = if kind.is_task_space() {
+        config.gains.cartesian_kp
+    } else {
+        config.gains.joint_kp
+    };
+    let kp = gain_of(&r.kp, default_kp, dim, &at("kp"))?;
+    let mut options = ControllerOptions::default();
+    if let Some(kd) = &r.kd {
+        options.kd = Some(KpSpec::Full(kd.matrix(dim, &at("kd"))?));
+    }
+    if let Some(k) = r.null_kp {
+        options.null_space = Some(NullSpace {
+            stiffness: k,
+            damping: 2.0 * k.sqrt(),
+            posture: None,
+        });
+    }
+    let k_min = r.kp_min.unwrap_or(0.0);
+    let k_max = r.kp_max.unwrap_or(f64::INFINITY);
+    let off = r.kp_off_diagonal_max.unwrap_or(f64::INFINITY);
+    let bounds = GainBounds::diagonal(k_min, k_max, off)
+        .map_err(|e| ScenarioError::field(&at("kp_min"), e.to_string()))?;
+    Ok(ArmSetup {
+        name: r.name.clone(),
+        model,
+        base,
+        q0: DVector::from_column_slice(&r.q0),
+        kind,
+        kp,
+        options,
+        bounds,
+        weight: r.compensation_weight,
+        compensates: r.compensates && kind.is_task_space(),
+    })
+}
+
+impl World {
+    /// Builds the plant and the arms of `scenario`.
+    pub fn build(scenario: &Scenario) -> Result<World> {
+        let f = &scenario.file;
+        let gravity = vec3(&f.gravity);
+        let arms = f
+            .robots
+            .iter()
+            .enumerate()
+            .map(|(i, r)| arm_setup(scenario, i, r, &gravity))
+            .collect::<Result<Vec<_>>>()?;
+        let specs = arms
+            .iter()
+            .map(|a| ArmSpec::new(a.name.clone(), a.model.clone(), a.base, a.q0.clone()))
+            .collect();
+        let object = f.object.as_ref().map(|o| ObjectSpec {
+            mass: o.mass,
+            com: vec3(&o.com_offset),
+            inertia: diag3(&o.inertia),
+        });
+        let mut config = PlantConfig::new(specs, object);
+        config.gravity = gravity;
+        config.substep = f.substep;
+        config.loads = f
+            .loads
+            .iter()
+            .map(|l| PointLoad {
+                mass: l.mass,
+                point: vec3(&l.offset),
+                at: l.at,
+            })
+            .collect();
+        config.wrenches = f
+            .wrenches
+            .iter()
+            .map(|w| {
+                let mut wrench = Vector6::zeros();
+                wrench.fixed_rows_mut::<3>(0).copy_from(&vec3(&w.force));
+                wrench.fixed_rows_mut::<3>(3).copy_from(&vec3(&w.torque));
+                WrenchStep {
+                    body: Attachment::Object,
+                    point: vec3(&w.offset),
+                    wrench,
+                    start: w.at,
+                    end: w.until.unwrap_or(f64::INFINITY),
+                }
+            })
+            .collect();
+        let mut human = None;
+        if let Some(h) = &f.human {
+            let stiffness = to3(&h.stiffness.matrix(3, "human.stiffness")?);
+            config.humans.push(HumanImpedance {
+                body: Attachment::Object,
+                grasp: vec3(&h.grasp_offset),
+                equilibrium: None,
+                stiffness: StiffnessSchedule::Constant(stiffness),
+                damping: to3(&h.damping.matrix(3, "human.damping")?),
+                rotational: None,
+            });
+            human = Some(HumanSetup {
+                spec: h.clone(),
+                stiffness,
+                plant_index: 0,
+            });
+        }
+        let plant = Plant::new(config)?;
+        Ok(World { plant, arms, human })
+    }
+}
+
+fn to3(m: &DMatrix<f64>) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| m[(i, j)])
+}

@@ -1,0 +1,449 @@
+//! What the coordinator decides, without I/O (DESIGN §4): the partners it knows, which of
+//! them weakened, and the gains that compensate them. The offline scenario runner and the
+//! networked coordinator daemon both call this crate, so they cannot disagree.
+//!
+//! A robot reports two gains: `own_kp`, what it chose itself (its nominal gains, or
+//! lower ones when it weakens), and `nominal_kp`, its gains at full strength. The drop
+//! `nominal − own` of a weakened robot, and `nominal − estimate` of a tiring human, are
+//! compensated by the partners that did not weaken; when the weak partner recovers the
+//! drop vanishes and the plan relaxes the others back to their nominal gains.
+
+use dyad_deviation::{
+    CompensationPlan, Compensator, DeviationError, GainBounds, Partner, StiffnessDrop, Team,
+    compensate, deviation_growth, embed_translational, robot_world_stiffness,
+};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use serde::Serialize;
+
+/// Why no plan could be made.
+#[derive(Debug, thiserror::Error)]
+pub enum TeamError {
+    #[error(transparent)]
+    Deviation(#[from] DeviationError),
+    #[error("{0}")]
+    Unsupported(&'static str),
+}
+
+/// Which team model plans the compensation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum TeamModel {
+    /// K_team = Σ X_iᵀ K_i X_i in 6D, eq. (24) generalised (the default).
+    Full,
+    /// The paper's form: position blocks only, no grasp-point transforms, eq. (24) as
+    /// printed, one compensator. For comparison.
+    Paper,
+}
+
+impl std::str::FromStr for TeamModel {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "full" => Ok(TeamModel::Full),
+            "paper" => Ok(TeamModel::Paper),
+            other => Err(format!("'{other}' is not a team model (full, paper)")),
+        }
+    }
+}
+
+/// What the coordinator knows of a robot partner.
+#[derive(Clone, Debug)]
+pub struct RobotPartner {
+    pub name: String,
+    /// Λ at its current configuration, in its base axes (kg, kg·m, kg·m²).
+    pub apparent_mass: Matrix6<f64>,
+    /// Base → world rotation.
+    pub base_rotation: Matrix3<f64>,
+    /// End-effector origin in the world (m).
+    pub grasp_point: Vector3<f64>,
+    /// K_Px it chose itself (1/s², base axes).
+    pub own_kp: Matrix6<f64>,
+    /// K_Px at full strength (1/s², base axes).
+    pub nominal_kp: Matrix6<f64>,
+    /// Its declared gain envelope.
+    pub bounds: GainBounds,
+    /// Weight of its gain changes in a multi-compensator program (≥ 0).
+    pub weight: f64,
+    /// Whether it stiffens for others.
+    pub compensates: bool,
+}
+
+impl RobotPartner {
+    /// nominal − own: how much it weakened (zero when at full strength).
+    pub fn drop(&self) -> Matrix6<f64> {
+        self.nominal_kp - self.own_kp
+    }
+
+    /// Whether its drop exceeds `tolerance` (relative to its nominal gains, Frobenius).
+    pub fn is_weakened(&self, tolerance: f64) -> bool {
+        self.drop().norm() > tolerance * self.nominal_kp.norm()
+    }
+
+    /// Its stiffness at its grasp point in world axes for gains `kp`: R Λ K_Px Rᵀ.
+    pub fn world_stiffness(&self, kp: &Matrix6<f64>) -> Matrix6<f64> {
+        robot_world_stiffness(&self.apparent_mass, &self.base_rotation, kp)
+    }
+
+    /// Λ_p = ((Λ⁻¹)_pp)⁻¹, the position-only apparent mass, in world axes.
+    fn apparent_mass_position_world(&self) -> Result<Matrix3<f64>, DeviationError> {
+        let inv = self
+            .apparent_mass
+            .try_inverse()
+            .ok_or(DeviationError::Singular {
+                what: "apparent mass Λ",
+                reciprocal_condition: 0.0,
+            })?;
+        let block: Matrix3<f64> = inv.fixed_view::<3, 3>(0, 0).into_owned();
+        let lp = block.try_inverse().ok_or(DeviationError::Singular {
+            what: "position block of Λ⁻¹",
+            reciprocal_condition: 0.0,
+        })?;
+        Ok(self.base_rotation * lp * self.base_rotation.transpose())
+    }
+}
+
+/// What the coordinator knows of a human partner: a translational stiffness estimate.
+#[derive(Clone, Debug)]
+pub struct HumanPartner {
+    pub name: String,
+    /// Grasp point in the world (m).
+    pub grasp_point: Vector3<f64>,
+    /// Current estimate K_h (N/m, world axes).
+    pub stiffness: Matrix3<f64>,
+    /// Rested stiffness (N/m, world axes).
+    pub nominal_stiffness: Matrix3<f64>,
+}
+
+/// The gains a plan commands.
+#[derive(Clone, Debug, Serialize)]
+pub struct GainCommand {
+    pub robot: String,
+    /// New K_Px (1/s², base axes).
+    pub kp: Matrix6<f64>,
+}
+
+/// A compensation plan.
+#[derive(Clone, Debug, Serialize)]
+pub struct Plan {
+    /// One command per compensating robot (its nominal gains when nothing is weak).
+    pub commands: Vec<GainCommand>,
+    /// Weak partners the plan compensates.
+    pub weakened: Vec<String>,
+    /// ‖K_team,nominal − K_team,planned‖_F at o, after compensation (N/m and mixed).
+    pub remaining_deficit_norm: f64,
+    /// Whether a compensator's envelope stopped the plan (an alarm).
+    pub bound_binds: bool,
+    /// How much more the reference point deviates under the reference wrench than at
+    /// full strength, because of the remaining deficit (m, rad).
+    pub deviation_growth: Option<Vector6<f64>>,
+}
+
+/// A team at one instant, around a reference point o.
+#[derive(Clone, Debug)]
+pub struct TeamState {
+    pub robots: Vec<RobotPartner>,
+    pub humans: Vec<HumanPartner>,
+    pub reference_point: Vector3<f64>,
+}
+
+/// Relative gain change below which a robot counts as at full strength.
+pub const WEAKENING_TOLERANCE: f64 = 1e-9;
+
+impl TeamState {
+    /// The full-form team (eq. (21) with the grasp-point transforms) for given robot gains.
+    pub fn team(&self, kp: &dyn Fn(&RobotPartner) -> Matrix6<f64>) -> Result<Team, DeviationError> {
+        let mut partners = Vec::new();
+        for r in &self.robots {
+            partners.push(Partner::robot(
+                r.name.clone(),
+                r.grasp_point,
+                r.world_stiffness(&kp(r)),
+            )?);
+        }
+        for h in &self.humans {
+            partners.push(Partner::human(h.name.clone(), h.grasp_point, h.stiffness)?);
+        }
+        Team::with_reference_point(partners, self.reference_point)
+    }
+
+    /// K_team with every robot at its nominal gains and every human rested.
+    pub fn nominal_team_stiffness(&self) -> Result<Matrix6<f64>, DeviationError> {
+        let mut k = self.team(&|r| r.nominal_kp)?.team_stiffness();
+        for h in &self.humans {
+            let x = dyad_deviation::twist_transform(&h.grasp_point, &self.reference_point);
+            let dk = embed_translational(&(h.nominal_stiffness - h.stiffness));
+            k += x.transpose() * dk * x;
+        }
+        Ok(k)
+    }
+
+    /// The gains that compensate every weak partner, given `reference_wrench` at o for the
+    /// deviation-growth report.
+    pub fn plan(
+        &self,
+        model: TeamModel,
+        reference_wrench: Option<&Vector6<f64>>,
+    ) -> Result<Plan, TeamError> {
+        let mut drops = Vec::new();
+        let mut weakened = Vec::new();
+        for r in &self.robots {
+            if r.is_weakened(WEAKENING_TOLERANCE) {
+                drops.push(StiffnessDrop::robot(
+                    &r.apparent_mass,
+                    &r.base_rotation,
+                    r.grasp_point,
+                    &r.drop(),
+                )?);
+                weakened.push(r.name.clone());
+            }
+        }
+        for h in &self.humans {
+            let dk = h.nominal_stiffness - h.stiffness;
+            if dk.norm() > WEAKENING_TOLERANCE * h.nominal_stiffness.norm() {
+                drops.push(StiffnessDrop::human(h.grasp_point, &dk)?);
+                weakened.push(h.name.clone());
+            }
+        }
+        let compensators: Vec<&RobotPartner> = self
+            .robots
+            .iter()
+            .filter(|r| r.compensates && !weakened.contains(&r.name))
+            .collect();
+        if compensators.is_empty() || drops.is_empty() {
+            return Ok(Plan {
+                commands: compensators
+                    .iter()
+                    .map(|r| GainCommand {
+                        robot: r.name.clone(),
+                        kp: r.nominal_kp,
+                    })
+                    .collect(),
+                remaining_deficit_norm: 0.0,
+                bound_binds: false,
+                deviation_growth: None,
+                weakened,
+            });
+        }
+        match model {
+            TeamModel::Full => self.plan_full(&compensators, &drops, weakened, reference_wrench),
+            TeamModel::Paper => self.plan_paper(&compensators, weakened),
+        }
+    }
+
+    fn plan_full(
+        &self,
+        compensators: &[&RobotPartner],
+        drops: &[StiffnessDrop],
+        weakened: Vec<String>,
+        reference_wrench: Option<&Vector6<f64>>,
+    ) -> Result<Plan, TeamError> {
+        let comps = compensators
+            .iter()
+            .map(|r| {
+                Compensator::new(
+                    r.name.clone(),
+                    r.apparent_mass,
+                    r.base_rotation,
+                    r.grasp_point,
+                    r.nominal_kp,
+                )
+                .map(|c| c.with_bounds(r.bounds.clone()))
+                .and_then(|c| c.with_weight(r.weight))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let CompensationPlan {
+            gain_changes,
+            remaining_deficit,
+            remaining_deficit_norm,
+            bound_binds,
+            ..
+        } = compensate(&comps, &self.reference_point, drops)?;
+        let deviation_growth = match reference_wrench {
+            Some(w) if remaining_deficit_norm > 0.0 => Some(deviation_growth(
+                &self.nominal_team_stiffness()?,
+                &remaining_deficit,
+                w,
+            )?),
+            _ => None,
+        };
+        Ok(Plan {
+            commands: gain_changes
+                .into_iter()
+                .map(|g| GainCommand {
+                    robot: g.name,
+                    kp: g.new_kp,
+                })
+                .collect(),
+            weakened,
+            remaining_deficit_norm,
+            bound_binds,
+            deviation_growth,
+        })
+    }
+
+    /// The paper's eq. (24) on position blocks: ΔK_c = −Λ_p,c⁻¹ Λ_p,w ΔK_w (world axes),
+    /// written into the translational block of the compensator's gain.
+    fn plan_paper(
+        &self,
+        compensators: &[&RobotPartner],
+        weakened: Vec<String>,
+    ) -> Result<Plan, TeamError> {
+        let [c] = compensators else {
+            return Err(TeamError::Unsupported(
+                "the paper's eq. (24) takes exactly one compensator",
+            ));
+        };
+        if !self.humans.is_empty() {
+            return Err(TeamError::Unsupported(
+                "the paper's eq. (24) has no human partner",
+            ));
+        }
+        let lc = c.apparent_mass_position_world()?;
+        let lc_inv = lc.try_inverse().ok_or(DeviationError::Singular {
+            what: "position apparent mass Λ_p",
+            reciprocal_condition: 0.0,
+        })?;
+        let mut delta_world = Matrix3::zeros();
+        for w in self.robots.iter().filter(|r| weakened.contains(&r.name)) {
+            let lw = w.apparent_mass_position_world()?;
+            let dk: Matrix3<f64> = w.drop().fixed_view::<3, 3>(0, 0).into_owned();
+            let dk_world = w.base_rotation * dk * w.base_rotation.transpose();
+            delta_world += -lc_inv * lw * dk_world;
+        }
+        let delta_base = c.base_rotation.transpose() * delta_world * c.base_rotation;
+        let mut kp = c.nominal_kp;
+        let block: Matrix3<f64> = kp.fixed_view::<3, 3>(0, 0) - delta_base;
+        kp.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
+        Ok(Plan {
+            commands: vec![GainCommand {
+                robot: c.name.clone(),
+                kp,
+            }],
+            weakened,
+            remaining_deficit_norm: 0.0,
+            bound_binds: false,
+            deviation_growth: None,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spd(seed: f64) -> Matrix6<f64> {
+        let a = Matrix6::from_fn(|i, j| ((i * 7 + j * 3) as f64 * seed).sin());
+        a * a.transpose() + Matrix6::identity() * 2.0
+    }
+
+    fn robot(name: &str, seed: f64, p: Vector3<f64>, yaw: f64) -> RobotPartner {
+        RobotPartner {
+            name: name.into(),
+            apparent_mass: spd(seed),
+            base_rotation: *nalgebra::Rotation3::from_euler_angles(0.0, 0.0, yaw).matrix(),
+            grasp_point: p,
+            own_kp: Matrix6::identity() * 500.0,
+            nominal_kp: Matrix6::identity() * 500.0,
+            bounds: GainBounds::unbounded(),
+            weight: 0.0,
+            compensates: true,
+        }
+    }
+
+    fn two_robots() -> TeamState {
+        TeamState {
+            robots: vec![
+                robot("left", 0.3, Vector3::new(0.47, 0.0, 0.5), 0.0),
+                robot(
+                    "right",
+                    0.7,
+                    Vector3::new(0.83, 0.0, 0.5),
+                    std::f64::consts::PI,
+                ),
+            ],
+            humans: vec![],
+            reference_point: Vector3::new(0.65, 0.0, 0.5),
+        }
+    }
+
+    #[test]
+    fn full_plan_keeps_the_team_stiffness() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 250.0;
+        let before = team.team(&|r| r.nominal_kp).unwrap().team_stiffness();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        assert_eq!(plan.weakened, vec!["left".to_string()]);
+        assert_eq!(plan.commands.len(), 1);
+        let kp_right = plan.commands[0].kp;
+        let after = team
+            .team(&|r| {
+                if r.name == "right" {
+                    kp_right
+                } else {
+                    r.own_kp
+                }
+            })
+            .unwrap()
+            .team_stiffness();
+        assert!((after - before).norm() < 1e-9 * before.norm());
+        assert!(kp_right.trace() > 6.0 * 500.0, "the right arm stiffens");
+    }
+
+    #[test]
+    fn recovery_relaxes_to_nominal() {
+        let team = two_robots();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        assert!(plan.weakened.is_empty());
+        assert_eq!(plan.commands[0].kp, Matrix6::identity() * 500.0);
+    }
+
+    #[test]
+    fn paper_plan_is_eq_24_on_position_blocks() {
+        // With identical arms, coincident frames and Λ equal, eq. (24) gives ΔK_c = −ΔK_w.
+        let mut team = two_robots();
+        team.robots[1].apparent_mass = team.robots[0].apparent_mass;
+        team.robots[1].base_rotation = Matrix3::identity();
+        team.robots[0].own_kp = Matrix6::identity() * 250.0;
+        let plan = team.plan(TeamModel::Paper, None).unwrap();
+        let kp = plan.commands[0].kp;
+        assert!((kp.fixed_view::<3, 3>(0, 0) - Matrix3::identity() * 750.0).norm() < 1e-9);
+        assert!((kp.fixed_view::<3, 3>(3, 3) - Matrix3::identity() * 500.0).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_tiring_human_is_compensated() {
+        let mut team = two_robots();
+        team.robots.truncate(1);
+        team.humans.push(HumanPartner {
+            name: "human".into(),
+            grasp_point: Vector3::new(0.9, 0.1, 0.5),
+            stiffness: Matrix3::identity() * 150.0,
+            nominal_stiffness: Matrix3::identity() * 300.0,
+        });
+        let before = team.nominal_team_stiffness().unwrap();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        assert_eq!(plan.weakened, vec!["human".to_string()]);
+        let kp = plan.commands[0].kp;
+        let after = team.team(&|_| kp).unwrap().team_stiffness();
+        assert!((after - before).norm() < 1e-9 * before.norm());
+    }
+
+    #[test]
+    fn a_binding_envelope_reports_the_deficit() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 250.0;
+        team.robots[1].bounds = GainBounds::diagonal(100.0, 600.0, 0.0).unwrap();
+        let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
+        let plan = team.plan(TeamModel::Full, Some(&w)).unwrap();
+        assert!(plan.bound_binds);
+        assert!(plan.remaining_deficit_norm > 0.0);
+        let growth = plan.deviation_growth.unwrap();
+        assert!(growth.fixed_rows::<3>(0).norm() > 0.0);
+        assert!(
+            plan.commands[0]
+                .kp
+                .diagonal()
+                .iter()
+                .all(|&k| k <= 600.0 + 1e-9)
+        );
+    }
+}

@@ -1,0 +1,235 @@
+//! `dyad scenario run FILE`: a scenario in one process, no network (DESIGN §6).
+
+use std::path::PathBuf;
+
+use dyad_scenario::{Report, Runner, Scenario};
+use plotters::prelude::*;
+
+use crate::error::CliError;
+use crate::format::emit;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Run a scenario file to its end and report each phase: measured deviation of the
+    /// reference point, the full team model's prediction, the paper's, the gains.
+    Run(RunArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Scenario file, e.g. config/scenarios/two-pandas.toml.
+    file: PathBuf,
+    /// Print the report as JSON: {"phases": [{from, to, deviation, predicted, predicted_paper, gains}], …}.
+    #[arg(long)]
+    json: bool,
+    /// Draw the deviation over time, measured and predicted (like the paper's Fig. 5).
+    #[arg(long)]
+    figure: Option<PathBuf>,
+    /// Leave the per-sample trace out of the JSON.
+    #[arg(long)]
+    no_trace: bool,
+}
+
+pub fn run(command: Command) -> Result<(), CliError> {
+    match command {
+        Command::Run(args) => run_file(args),
+    }
+}
+
+fn run_file(args: RunArgs) -> Result<(), CliError> {
+    let scenario = Scenario::load(&args.file)?;
+    let duration = scenario.file.duration;
+    let runner = Runner::new(&scenario)?;
+    let started = std::time::Instant::now();
+    let mut shown = 0.0;
+    let mut report = runner.run(|t| {
+        if !args.json && t - shown >= 0.5 {
+            shown = t;
+            eprint!("\rsimulated {t:.1} / {duration:.1} s");
+        }
+    })?;
+    if !args.json {
+        eprintln!(
+            "\rsimulated {duration:.1} s in {:.1} s",
+            started.elapsed().as_secs_f64()
+        );
+    }
+    if let Some(path) = &args.figure {
+        draw(path, &report).map_err(|e| CliError::Write {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+    }
+    if args.json {
+        if args.no_trace {
+            report.trace.clear();
+        }
+        let text = serde_json::to_string(&report).map_err(|e| CliError::input(e.to_string()))?;
+        emit(&text);
+    } else {
+        emit(&table(&report));
+    }
+    Ok(())
+}
+
+fn mm(v: &[f64; 3]) -> String {
+    format!(
+        "{:>9.4} {:>9.4} {:>9.4}",
+        v[0] * 1e3,
+        v[1] * 1e3,
+        v[2] * 1e3
+    )
+}
+
+fn norm(v: &[f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn table(r: &Report) -> String {
+    let mut out = vec![format!("scenario {}", r.scenario)];
+    out.push(format!(
+        "{:>13}  {:^29}  {:^29}  {:^29}  {:>9} {:>9}",
+        "phase (s)",
+        "measured δ_o (mm)",
+        "predicted, full 6D (mm)",
+        "paper's form (mm)",
+        "err (µm)",
+        "paper (µm)"
+    ));
+    for p in &r.phases {
+        let err = [
+            p.predicted[0] - p.deviation[0],
+            p.predicted[1] - p.deviation[1],
+            p.predicted[2] - p.deviation[2],
+        ];
+        let errp = [
+            p.predicted_paper[0] - p.deviation[0],
+            p.predicted_paper[1] - p.deviation[1],
+            p.predicted_paper[2] - p.deviation[2],
+        ];
+        out.push(format!(
+            "{:>5.2} – {:>5.2}  {}  {}  {}  {:>9.3} {:>9.2}",
+            p.from,
+            p.to,
+            mm(&p.deviation),
+            mm(&p.predicted),
+            mm(&p.predicted_paper),
+            norm(&err) * 1e6,
+            norm(&errp) * 1e6
+        ));
+    }
+    for pair in r.phases.windows(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        let d = [
+            b.deviation[0] - a.deviation[0],
+            b.deviation[1] - a.deviation[1],
+            b.deviation[2] - a.deviation[2],
+        ];
+        if r.events.iter().any(|e| (e.at - a.to).abs() < 1e-9) {
+            out.push(format!(
+                "after the event at {:.2} s the deviation moved by {:.3} µm",
+                a.to,
+                norm(&d) * 1e6
+            ));
+        }
+    }
+    for e in &r.events {
+        out.push(format!(
+            "event {:.2} s ({}, ramp {:.2} s): largest excursion {:.3} µm",
+            e.at,
+            e.robot,
+            e.duration,
+            e.max_excursion * 1e6
+        ));
+    }
+    for c in &r.compensations {
+        let gains: Vec<String> = c
+            .commands
+            .iter()
+            .map(|(name, k)| {
+                format!(
+                    "{name} diag [{}]",
+                    (0..6)
+                        .map(|i| format!("{:.1}", k[i][i]))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })
+            .collect();
+        out.push(format!(
+            "compensation at {:.3} s ({}): {}{}",
+            c.at,
+            c.trigger,
+            gains.join("; "),
+            if c.bound_binds {
+                format!(
+                    " — a gain bound binds, deficit {:.3}",
+                    c.remaining_deficit_norm
+                )
+            } else {
+                String::new()
+            }
+        ));
+    }
+    out.push(format!(
+        "largest weld drift {:.2e} m, {:.2e} rad",
+        r.max_weld_drift[0], r.max_weld_drift[1]
+    ));
+    out.join("\n")
+}
+
+fn draw(path: &PathBuf, r: &Report) -> Result<(), Box<dyn std::error::Error>> {
+    let root = SVGBackend::new(path, (1100, 900)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let t_end = r.trace.last().map_or(1.0, |s| s.t);
+    let panels = root.split_evenly((3, 1));
+    for (axis, area) in panels.iter().enumerate() {
+        let series = |f: fn(&dyad_scenario::runner::Sample) -> [f64; 3]| -> Vec<(f64, f64)> {
+            r.trace.iter().map(|s| (s.t, f(s)[axis] * 1e3)).collect()
+        };
+        let measured = series(|s| s.deviation);
+        let predicted = series(|s| s.predicted);
+        let (lo, hi) = measured
+            .iter()
+            .chain(&predicted)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, y)| {
+                (lo.min(y), hi.max(y))
+            });
+        let pad = ((hi - lo) * 0.1).max(1e-3);
+        let mut chart = ChartBuilder::on(area)
+            .caption(
+                format!(
+                    "{} — deviation of the reference point along {}",
+                    r.scenario,
+                    ["x", "y", "z"][axis]
+                ),
+                ("sans-serif", 16),
+            )
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))?;
+        chart.configure_mesh().x_desc("t (s)").y_desc("mm").draw()?;
+        chart
+            .draw_series(LineSeries::new(measured, BLUE.stroke_width(2)))?
+            .label("simulated")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+        chart
+            .draw_series(LineSeries::new(predicted, RED.mix(0.8).stroke_width(1)))?
+            .label("predicted (full team model, current configuration)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+        for e in &r.events {
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(e.at, lo - pad), (e.at, hi + pad)],
+                MAGENTA.mix(0.6),
+            )))?;
+        }
+        chart
+            .configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.8))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
