@@ -7,6 +7,8 @@ pub enum CliError {
     Deviation(#[from] dyad_deviation::DeviationError),
     #[error(transparent)]
     Scenario(#[from] dyad_scenario::ScenarioError),
+    #[error(transparent)]
+    Control(#[from] dyad_control::ControlError),
     #[error("{0}")]
     Input(String),
     #[error("cannot write {path}: {message}")]

@@ -31,6 +31,10 @@ enum Command {
     Predict(commands::predict::Args),
     /// Draw the paper's Fig. 1: deviation polytopes of the three controllers.
     Polytope(commands::polytope::Args),
+    /// One arm under a step wrench: simulated static deviation vs the model.
+    Simulate(commands::simulate::Args),
+    /// The paper's §IV sweep: random configurations, ±20 N on x, y, z, model vs simulation.
+    Validate(commands::validate::Args),
     /// Scenario files: run one in this process (no network).
     #[command(subcommand)]
     Scenario(commands::scenario::Command),
@@ -42,6 +46,8 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Predict(args) => commands::predict::run(args),
         Command::Polytope(args) => commands::polytope::run(args),
         Command::Scenario(command) => commands::scenario::run(command),
+        Command::Simulate(args) => commands::simulate::run(args),
+        Command::Validate(args) => commands::validate::run(args),
     }
 }
 

@@ -2,6 +2,8 @@ pub mod model;
 pub mod polytope;
 pub mod predict;
 pub mod scenario;
+pub mod simulate;
+pub mod validate;
 
 use dyad_model::{Model, RobotConfig};
 

@@ -51,7 +51,10 @@ impl GainSpec {
         }
         // A positive gain: every eigenvalue with a positive real part (full compensated
         // gains Λ⁻¹ S need not have a definite symmetric part).
-        if m.complex_eigenvalues().iter().any(|l| l.re.is_nan() || l.re <= 0.0) {
+        if m.complex_eigenvalues()
+            .iter()
+            .any(|l| l.re.is_nan() || l.re <= 0.0)
+        {
             return Err(ScenarioError::field(
                 field,
                 "must be a positive gain (every eigenvalue with a positive real part)",

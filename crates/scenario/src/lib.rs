@@ -5,9 +5,12 @@
 //! coordinator's compensation logic; `fatigue` is the human partner's stiffness model.
 
 pub mod error;
+pub mod exact;
 pub mod fatigue;
 pub mod file;
 pub mod runner;
+pub mod single_arm;
+pub mod sweep;
 pub mod world;
 
 pub use error::{Result, ScenarioError};
