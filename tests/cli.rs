@@ -236,3 +236,89 @@ fn figure_one_is_drawn() {
     }
     let _ = std::fs::remove_file(path);
 }
+
+#[test]
+fn simulate_reaches_eq_13_at_the_final_configuration() {
+    let out = json_of(&dyad(&[
+        "simulate",
+        "--q",
+        Q_REF,
+        "--controller",
+        "cartesian",
+        "--kp",
+        "500",
+        "--force",
+        "20,0,-10",
+        "--duration",
+        "3",
+        "--json",
+    ]));
+    let get = |k: &str| -> Vec<f64> {
+        out[k]
+            .as_array()
+            .expect(k)
+            .iter()
+            .map(|x| x.as_f64().expect("number"))
+            .collect()
+    };
+    let sim = get("deviation_simulated");
+    let dist = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    assert!(
+        sim.iter().map(|x| x * x).sum::<f64>().sqrt() > 1e-3,
+        "it moved: {sim:?}"
+    );
+    // Λ at the final configuration makes eq. (13) exact; the exact static solve too.
+    assert!(dist(&get("deviation_predicted_actual"), &sim) < 1e-8);
+    assert!(dist(&get("deviation_predicted_exact"), &sim) < 1e-8);
+    // At the start configuration the linear model is off by a fraction of a millimetre.
+    assert!(dist(&get("deviation_predicted_nominal"), &sim) > 1e-5);
+}
+
+#[test]
+fn validate_prints_the_paper_table() {
+    let out = json_of(&dyad(&[
+        "validate",
+        "--configs",
+        "6",
+        "--seed",
+        "3",
+        "--json",
+    ]));
+    assert!(out["kept"].as_u64().expect("kept") >= 1);
+    for key in ["median", "iqr", "p5", "p95"] {
+        assert!(
+            out["nominal"][key].is_number() && out["actual"][key].is_number(),
+            "{key}"
+        );
+    }
+    // DESIGN §7: at the current configuration the median error is ≤ 0.01 µm.
+    assert!(out["actual"]["median"].as_f64().expect("median").abs() < 1e-8);
+    assert_eq!(
+        out["actual"]["per_axis"]["x"]["count"],
+        out["actual"]["per_axis"]["z"]["count"]
+    );
+}
+
+#[test]
+fn scenario_run_reports_phases() {
+    let file = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/scenarios/gain-pairs/two-pandas-500-250.toml"
+    );
+    let out = json_of(&dyad(&["scenario", "run", file, "--json", "--no-trace"]));
+    let phases = out["phases"].as_array().expect("phases");
+    assert_eq!(phases.len(), 2);
+    assert_eq!(phases[1]["from"], 0.3);
+    for key in ["deviation", "predicted", "predicted_paper", "gains"] {
+        assert!(!phases[1][key].is_null(), "{key}");
+    }
+    assert_eq!(phases[1]["gains"]["right"][0][0], 250.0);
+    let bad = dyad(&["scenario", "run", "no/such/file.toml"]);
+    assert_eq!(bad.status.code(), Some(2));
+}

@@ -1,9 +1,11 @@
 //! `dyad predict`: the static deviation of one arm (DESIGN §2–3, paper eqs. (8), (13),
 //! (17)–(20)).
 
+use dyad_control::{ControllerKind, ControllerOptions, build_controller};
 use dyad_deviation::{BoxBounds, Controller, Prediction, Space, deviation_polytope};
 use dyad_model::{Data, Model};
-use nalgebra::{DMatrix, DVector};
+use dyad_scenario::exact::arm_equilibrium;
+use nalgebra::{DMatrix, DVector, Vector6};
 use serde_json::json;
 
 use crate::commands::load_robot;
@@ -46,9 +48,66 @@ pub struct Args {
     /// Robot: a built-in name (panda) or a robot TOML file.
     #[arg(long, default_value = "panda")]
     robot: String,
-    /// Print JSON: compliance, stiffness, polytope {vertices, volume, extents, max_norm}.
+    /// A single wrench to predict (N, N·m, base axes): fx,fy,fz (position only) or six values.
+    #[arg(long, allow_hyphen_values = true, value_parser = list_arg)]
+    force: Option<List>,
+    /// Also solve the exact static equilibrium (Newton on the controller's static law and
+    /// the kinematics) for every vertex of the wrench box and for --force.
+    #[arg(long)]
+    exact: bool,
+    /// Print JSON: compliance, stiffness, polytope {vertices, volume, extents, max_norm};
+    /// with --force `deviation`; with --exact `exact` {vertices, extents, max_norm} and
+    /// `deviation_exact`.
     #[arg(long)]
     json: bool,
+}
+
+impl ControllerName {
+    fn kind(self) -> ControllerKind {
+        match self {
+            ControllerName::Joint => ControllerKind::Joint,
+            ControllerName::Cartesian => ControllerKind::Cartesian,
+            ControllerName::QuasiStatic => ControllerKind::QuasiStatic,
+        }
+    }
+}
+
+/// The exact static deviation (m-dimensional: translation, then rotation) for each wrench.
+fn exact_deviations(
+    model: &Model,
+    q: &DVector<f64>,
+    name: ControllerName,
+    kp: &[f64],
+    m: usize,
+    wrenches: &[DVector<f64>],
+) -> Result<Vec<DVector<f64>>, CliError> {
+    let kind = name.kind();
+    let dim = if kind.is_task_space() { 6 } else { model.nq() };
+    if kind.is_task_space() && kp.len() == 3 {
+        return Err(CliError::input(
+            "--exact needs the full 6D task gain: give one number or six values to --kp",
+        ));
+    }
+    let spec = crate::commands::simulate::kp_spec(kp, dim)?;
+    let mut controller =
+        build_controller(kind, model.clone(), q, spec, &ControllerOptions::default())?;
+    wrenches
+        .iter()
+        .map(|w| {
+            let mut w6 = Vector6::zeros();
+            w6.rows_mut(0, m).copy_from(w);
+            let eq = arm_equilibrium(controller.as_mut(), q, &w6, 0.0)?;
+            let d = Vector6::new(
+                eq.translation.x,
+                eq.translation.y,
+                eq.translation.z,
+                eq.rotation.x,
+                eq.rotation.y,
+                eq.rotation.z,
+            );
+            Ok(DVector::from_column_slice(&d.as_slice()[..m]))
+        })
+        .collect()
 }
 
 /// A gain list as a matrix: k → k·I, a diagonal of the right length, else an error.
@@ -141,14 +200,52 @@ pub fn run(args: Args) -> Result<(), CliError> {
     let prediction = predict_at(&model, &q, &controller, space)?;
     let polytope = deviation_polytope(&prediction.compliance, &wrench_box)?;
     let summary = polytope.summary();
+    let force = args
+        .force
+        .as_ref()
+        .map(|f| vector_of(&f.0, m, "--force").map_err(CliError::input))
+        .transpose()?;
+    let deviation = force.as_ref().map(|f| &prediction.compliance * f);
+    let (exact_vertices, exact_force) = if args.exact {
+        let mut wrenches = wrench_box.corners();
+        wrenches.extend(force.iter().cloned());
+        let mut all = exact_deviations(&model, &q, args.controller, &args.kp.0, m, &wrenches)?;
+        let single = force.as_ref().and_then(|_| all.pop());
+        (Some(all), single)
+    } else {
+        (None, None)
+    };
+    let exact_summary = exact_vertices.as_ref().map(|v| {
+        let extents: Vec<[f64; 2]> = (0..m)
+            .map(|k| {
+                v.iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], d| {
+                    [lo.min(d[k]), hi.max(d[k])]
+                })
+            })
+            .collect();
+        json!({
+            "vertices": v.iter().map(|d| d.iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>(),
+            "extents": extents,
+            "max_norm": v.iter().map(|d| d.norm()).fold(0.0, f64::max),
+        })
+    });
     if args.json {
-        let out = json!({
+        let mut out = json!({
             "controller": format!("{:?}", args.controller).to_lowercase(),
             "space": if m == 3 { "position" } else { "full" },
             "compliance": rows(&prediction.compliance),
             "stiffness": rows(&prediction.stiffness),
             "polytope": summary,
         });
+        if let Some(d) = &deviation {
+            out["deviation"] = json!(d.iter().copied().collect::<Vec<f64>>());
+        }
+        if let Some(e) = exact_summary {
+            out["exact"] = e;
+        }
+        if let Some(d) = &exact_force {
+            out["deviation_exact"] = json!(d.iter().copied().collect::<Vec<f64>>());
+        }
         emit(&out.to_string());
         return Ok(());
     }
@@ -209,6 +306,33 @@ pub fn run(args: Args) -> Result<(), CliError> {
         summary.volume,
         summary.max_norm * 1e3
     ));
+    if let Some(v) = &exact_vertices {
+        let worst = v.iter().map(|d| d.norm()).fold(0.0, f64::max);
+        text.push(format!(
+            "  exact static solve at the {} vertices: worst-case deviation norm {:.4} mm ({:+.3} µm from the linear model)",
+            v.len(),
+            worst * 1e3,
+            (worst - summary.max_norm) * 1e6
+        ));
+    }
+    if let Some(d) = &deviation {
+        let show = |v: &DVector<f64>| {
+            v.iter()
+                .map(|x| format!("{:.5}", x * 1e3))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        text.push(format!(
+            "deviation under --force: [{}] (mm, mrad), linear model",
+            show(d)
+        ));
+        if let Some(e) = &exact_force {
+            text.push(format!(
+                "                         [{}] exact static solve",
+                show(e)
+            ));
+        }
+    }
     emit(&text.join("\n"));
     Ok(())
 }

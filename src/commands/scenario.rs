@@ -28,6 +28,13 @@ pub struct RunArgs {
     /// Leave the per-sample trace out of the JSON.
     #[arg(long)]
     no_trace: bool,
+    /// Also predict every phase by the exact static solve (Newton on the controllers'
+    /// static laws, the welds and the object's balance), from the state before it.
+    #[arg(long)]
+    exact: bool,
+    /// Run the scenario a second time without compensation and draw both in --figure.
+    #[arg(long)]
+    compare: bool,
 }
 
 pub fn run(command: Command) -> Result<(), CliError> {
@@ -39,7 +46,7 @@ pub fn run(command: Command) -> Result<(), CliError> {
 fn run_file(args: RunArgs) -> Result<(), CliError> {
     let scenario = Scenario::load(&args.file)?;
     let duration = scenario.file.duration;
-    let runner = Runner::new(&scenario)?;
+    let runner = Runner::new(&scenario)?.with_exact(args.exact);
     let started = std::time::Instant::now();
     let mut shown = 0.0;
     let mut report = runner.run(|t| {
@@ -54,8 +61,31 @@ fn run_file(args: RunArgs) -> Result<(), CliError> {
             started.elapsed().as_secs_f64()
         );
     }
+    let uncompensated = if args.compare {
+        let mut alone = scenario.clone();
+        alone.file.compensation.enabled = false;
+        let r = Runner::new(&alone)?.run(|_| {})?;
+        if !args.json {
+            for (a, b) in report.phases.iter().zip(&r.phases) {
+                let d = [
+                    b.deviation[0] - a.deviation[0],
+                    b.deviation[1] - a.deviation[1],
+                    b.deviation[2] - a.deviation[2],
+                ];
+                eprintln!(
+                    "without compensation, phase {:.2} – {:.2} s ends {:.3} µm away",
+                    a.from,
+                    a.to,
+                    norm(&d) * 1e6
+                );
+            }
+        }
+        Some(r)
+    } else {
+        None
+    };
     if let Some(path) = &args.figure {
-        draw(path, &report).map_err(|e| CliError::Write {
+        draw(path, &report, uncompensated.as_ref()).map_err(|e| CliError::Write {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
@@ -88,12 +118,13 @@ fn norm(v: &[f64; 3]) -> f64 {
 fn table(r: &Report) -> String {
     let mut out = vec![format!("scenario {}", r.scenario)];
     out.push(format!(
-        "{:>13}  {:^29}  {:^29}  {:^29}  {:>9} {:>9}",
+        "{:>13}  {:^29}  {:^29}  {:^29}  {:>9} {:>11} {:>10}",
         "phase (s)",
         "measured δ_o (mm)",
         "predicted, full 6D (mm)",
         "paper's form (mm)",
         "err (µm)",
+        "nominal (µm)",
         "paper (µm)"
     ));
     for p in &r.phases {
@@ -107,16 +138,41 @@ fn table(r: &Report) -> String {
             p.predicted_paper[1] - p.deviation[1],
             p.predicted_paper[2] - p.deviation[2],
         ];
+        let errn = [
+            p.predicted_nominal[0] - p.deviation[0],
+            p.predicted_nominal[1] - p.deviation[1],
+            p.predicted_nominal[2] - p.deviation[2],
+        ];
         out.push(format!(
-            "{:>5.2} – {:>5.2}  {}  {}  {}  {:>9.3} {:>9.2}",
+            "{:>5.2} – {:>5.2}  {}  {}  {}  {:>9.3} {:>11.2} {:>10.2}",
             p.from,
             p.to,
             mm(&p.deviation),
             mm(&p.predicted),
             mm(&p.predicted_paper),
             norm(&err) * 1e6,
+            norm(&errn) * 1e6,
             norm(&errp) * 1e6
         ));
+    }
+    if r.phases.iter().any(|p| p.predicted_exact.is_some()) {
+        out.push("exact static solve, from the state before each phase:".into());
+        for p in &r.phases {
+            if let Some(e) = &p.predicted_exact {
+                let err = [
+                    e[0] - p.deviation[0],
+                    e[1] - p.deviation[1],
+                    e[2] - p.deviation[2],
+                ];
+                out.push(format!(
+                    "{:>5.2} – {:>5.2}  {}  error {:.4} µm",
+                    p.from,
+                    p.to,
+                    mm(e),
+                    norm(&err) * 1e6
+                ));
+            }
+        }
     }
     for pair in r.phases.windows(2) {
         let (a, b) = (&pair[0], &pair[1]);
@@ -171,6 +227,11 @@ fn table(r: &Report) -> String {
             }
         ));
     }
+    out.push(
+        "err: the full model at the phase's end configuration; nominal: at its start (before \
+         the load); paper: eqs. (21)–(22) position-only"
+            .into(),
+    );
     out.push(format!(
         "largest weld drift {:.2e} m, {:.2e} rad",
         r.max_weld_drift[0], r.max_weld_drift[1]
@@ -178,7 +239,11 @@ fn table(r: &Report) -> String {
     out.join("\n")
 }
 
-fn draw(path: &PathBuf, r: &Report) -> Result<(), Box<dyn std::error::Error>> {
+fn draw(
+    path: &PathBuf,
+    r: &Report,
+    alone: Option<&Report>,
+) -> Result<(), Box<dyn std::error::Error>> {
     let root = SVGBackend::new(path, (1100, 900)).into_drawing_area();
     root.fill(&WHITE)?;
     let t_end = r.trace.last().map_or(1.0, |s| s.t);
@@ -189,9 +254,18 @@ fn draw(path: &PathBuf, r: &Report) -> Result<(), Box<dyn std::error::Error>> {
         };
         let measured = series(|s| s.deviation);
         let predicted = series(|s| s.predicted);
+        let without: Vec<(f64, f64)> = alone
+            .map(|a| {
+                a.trace
+                    .iter()
+                    .map(|s| (s.t, s.deviation[axis] * 1e3))
+                    .collect()
+            })
+            .unwrap_or_default();
         let (lo, hi) = measured
             .iter()
             .chain(&predicted)
+            .chain(&without)
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, y)| {
                 (lo.min(y), hi.max(y))
             });
@@ -210,6 +284,12 @@ fn draw(path: &PathBuf, r: &Report) -> Result<(), Box<dyn std::error::Error>> {
             .y_label_area_size(60)
             .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))?;
         chart.configure_mesh().x_desc("t (s)").y_desc("mm").draw()?;
+        if !without.is_empty() {
+            chart
+                .draw_series(LineSeries::new(without, BLACK.mix(0.5).stroke_width(1)))?
+                .label("simulated without compensation")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5)));
+        }
         chart
             .draw_series(LineSeries::new(measured, BLUE.stroke_width(2)))?
             .label("simulated")

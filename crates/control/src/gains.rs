@@ -290,11 +290,7 @@ pub fn validate_gain(what: &str, m: &DMatrix<f64>, dim: usize) -> Result<(), Con
             what: format!("{what}[{}, {}]", i % dim, i / dim),
         });
     }
-    let min_real_part = m
-        .complex_eigenvalues()
-        .iter()
-        .map(|l| l.re)
-        .fold(f64::INFINITY, f64::min);
+    let min_real_part = dyad_deviation::min_eigenvalue_real_part(m).unwrap_or(f64::NAN);
     if min_real_part.is_nan() || min_real_part <= 0.0 {
         return Err(ControlError::NotPositiveGain {
             what: what.to_string(),

@@ -30,7 +30,10 @@ pub use compliance::{
     Controller, Prediction, Space, apparent_mass, cartesian_stiffness, compliance, stiffness,
 };
 pub use error::{DeviationError, Result};
-pub use linalg::{SINGULAR_RCOND, block_rotation, embed_translational, to_matrix3, to_matrix6};
+pub use linalg::{
+    SINGULAR_RCOND, block_rotation, embed_translational, min_eigenvalue_real_part, to_matrix3,
+    to_matrix6,
+};
 pub use polytope::{
     BoxBounds, HalfSpaces, MAX_DIMENSION, Parallelotope, PolytopeSummary,
     acceptable_wrench_polytope, deviation_polytope,

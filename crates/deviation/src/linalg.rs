@@ -124,6 +124,22 @@ pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DM
     }
 }
 
+/// The smallest real part among the eigenvalues of a square matrix, or `None` when the
+/// Schur iteration does not converge. (nalgebra's `complex_eigenvalues` iterates without
+/// a bound and can hang; this bounds it.)
+pub fn min_eigenvalue_real_part(m: &DMatrix<f64>) -> Option<f64> {
+    // The tolerance is absolute: scale it with the matrix (gains reach 1e4).
+    let eps = f64::EPSILON * m.norm().max(1.0);
+    let schur = nalgebra::Schur::try_new(m.clone(), eps, 10_000)?;
+    Some(
+        schur
+            .complex_eigenvalues()
+            .iter()
+            .map(|l| l.re)
+            .fold(f64::INFINITY, f64::min),
+    )
+}
+
 /// Checks that a square gain matrix is a positive gain — every eigenvalue has a positive
 /// real part, so it gives a stable, positive stiffness — and is well conditioned. Its
 /// symmetric part need not be definite: a compensating gain K_Px = Λ⁻¹ S (S the SPD
@@ -131,11 +147,7 @@ pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DM
 /// indefinite, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2}, all positive.
 pub(crate) fn check_positive_gain(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
     check_finite(m, what)?;
-    let real_part = m
-        .complex_eigenvalues()
-        .iter()
-        .map(|l| l.re)
-        .fold(f64::INFINITY, f64::min);
+    let real_part = min_eigenvalue_real_part(m).unwrap_or(f64::NAN);
     if real_part.is_nan() || real_part <= 0.0 {
         return Err(DeviationError::NotPositiveGain { what, real_part });
     }

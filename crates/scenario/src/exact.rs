@@ -59,7 +59,10 @@ fn newton(
     }
     Err(ScenarioError::field(
         "exact",
-        format!("Newton did not converge in {MAX_ITERATIONS} iterations"),
+        format!(
+            "no static equilibrium found (Newton did not converge in {MAX_ITERATIONS} \
+             iterations): the wrench may be more than the controller can hold"
+        ),
     ))
 }
 
@@ -69,6 +72,8 @@ pub struct ArmEquilibrium {
     pub q: DVector<f64>,
     /// End-effector position displacement from `q_start` (m, base axes).
     pub translation: Vector3<f64>,
+    /// End-effector rotation from `q_start`, log(R R₀ᵀ) (rad, base axes).
+    pub rotation: Vector3<f64>,
     pub iterations: usize,
 }
 
@@ -93,11 +98,12 @@ pub fn arm_equilibrium(
         let g = model.gravity_torque(&mut data, q)?;
         Ok(tau + j.transpose() * &w - g)
     })?;
-    let translation = ee_pose(&model, &mut data, &q)?.translation
-        - ee_pose(&model, &mut data, q_start)?.translation;
+    let end = ee_pose(&model, &mut data, &q)?;
+    let start = ee_pose(&model, &mut data, q_start)?;
     Ok(ArmEquilibrium {
         q,
-        translation,
+        translation: end.translation - start.translation,
+        rotation: log3(&(end.rotation * start.rotation.transpose())),
         iterations,
     })
 }

@@ -9,7 +9,9 @@ use dyad_control::{ArmController, ControllerKind, GainRamp};
 use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_team::{HumanPartner, Plan, RobotPartner, TeamModel, TeamState};
-use nalgebra::{DMatrix, Matrix6, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix6, Vector3, Vector6};
+
+use crate::exact::{TeamArm, arm_equilibrium, team_equilibrium};
 use serde::Serialize;
 
 use crate::error::{Result, ScenarioError};
@@ -33,8 +35,15 @@ pub struct Phase {
     pub deviation: [f64; 3],
     /// The full team model at the phase's end configuration (m).
     pub predicted: [f64; 3],
+    /// The full team model at the phase's start configuration, before its load or gain
+    /// change acts — what a planner sees beforehand (m).
+    pub predicted_nominal: [f64; 3],
     /// The paper's position-only sum, eqs. (21)–(22) (m).
     pub predicted_paper: [f64; 3],
+    /// With `--exact`: the static equilibrium solved from the state at the phase's start,
+    /// before its load or gain change acts, with the loads and gains of its end (m).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predicted_exact: Option<[f64; 3]>,
     /// K_Px of every robot at the phase's end (1/s², base axes; n×n for joint control).
     pub gains: BTreeMap<String, Vec<Vec<f64>>>,
 }
@@ -119,6 +128,7 @@ pub struct Runner {
     dead_band: f64,
     human_period: f64,
     load_times: Vec<f64>,
+    exact: bool,
 }
 
 /// δ_o and the paper's δ under the current loads, at the current configuration.
@@ -202,7 +212,96 @@ impl Runner {
             dead_band: f.compensation.dead_band,
             human_period: f.compensation.human_period,
             load_times: f.loads.iter().map(|l| l.at).collect(),
+            exact: false,
         })
+    }
+
+    /// Also predict each phase by the exact static solve (`--exact`).
+    pub fn with_exact(mut self, exact: bool) -> Self {
+        self.exact = exact;
+        self
+    }
+
+    /// The exact static equilibrium from the joint configurations `start` (one per arm),
+    /// with the gains the controllers have at `t` and the loads acting just before `t`.
+    fn predict_exact(&self, start: &[DVector<f64>], t: f64) -> Result<Vector3<f64>> {
+        let mut controllers = Vec::with_capacity(self.arms.len());
+        for arm in &self.arms {
+            let mut c = arm.setup.controller()?;
+            c.set_gain_ramp(GainRamp::new(arm.controller.gains_at(t).kp, 0.0, 0.0))?;
+            controllers.push(c);
+        }
+        let mut team: Vec<TeamArm<'_>> = controllers
+            .iter_mut()
+            .zip(&self.arms)
+            .zip(start)
+            .map(|((c, arm), q)| TeamArm {
+                controller: c.as_mut(),
+                base: arm.setup.base,
+                q: q.clone(),
+                q_weld: arm.setup.q0.clone(),
+            })
+            .collect();
+        let o_start = self.plant.reference_start().translation;
+        if self.plant.object().is_none() {
+            let (q_start, wrench) = (team[0].q.clone(), self.external_wrench(t));
+            let eq = arm_equilibrium(team[0].controller, &q_start, &wrench, 0.0)?;
+            let q0 = &self.arms[0].setup.q0;
+            let model = &self.arms[0].setup.model;
+            let mut data = dyad_model::Data::new(model);
+            model.forward_kinematics(&mut data, q0)?;
+            let p0 = model.frame_placement(&data, model.end_effector).translation;
+            model.forward_kinematics(&mut data, &eq.q)?;
+            let p = model.frame_placement(&data, model.end_effector).translation;
+            return Ok(self.arms[0].setup.base.rotation * (p - p0));
+        }
+        let load = |r_o: &nalgebra::Matrix3<f64>, o: &Vector3<f64>| self.object_load(r_o, o, t);
+        let eq = team_equilibrium(&mut team, &o_start, &load, 0.0)?;
+        Ok(eq.deviation.fixed_rows::<3>(0).into_owned())
+    }
+
+    /// What pushes on the object at rest when it is at (R_o, o): weights, wrench steps
+    /// and the human's spring, active just before `t`; referred to o, world axes.
+    fn object_load(&self, r_o: &nalgebra::Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
+        let g = *self.plant.gravity();
+        let mut w = Vector6::zeros();
+        let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {
+            let moment = m + (point - o).cross(&f);
+            w += Vector6::new(f.x, f.y, f.z, moment.x, moment.y, moment.z);
+        };
+        if let Some(obj) = self.plant.object() {
+            let spec = obj.spec();
+            if spec.mass > 0.0 {
+                add(o + r_o * spec.com, g * spec.mass, Vector3::zeros());
+            }
+        }
+        for l in self.plant.loads().iter().filter(|l| l.at < t) {
+            add(o + r_o * l.point, g * l.mass, Vector3::zeros());
+        }
+        for s in self
+            .plant
+            .wrench_steps()
+            .iter()
+            .filter(|s| s.start < t && t <= s.end)
+        {
+            add(
+                o + r_o * s.point,
+                s.wrench.fixed_rows::<3>(0).into_owned(),
+                s.wrench.fixed_rows::<3>(3).into_owned(),
+            );
+        }
+        if let Some(h) = &self.human {
+            let offset = crate::file::vec3(&h.setup.spec.grasp_offset);
+            let o_start = self.plant.reference_start().translation;
+            let grasp = o + r_o * offset;
+            let rest = o_start + offset;
+            add(
+                grasp,
+                h.setup.stiffness * h.fatigue.fraction() * (rest - grasp),
+                Vector3::zeros(),
+            );
+        }
+        w
     }
 
     /// The plant, for inspection.
@@ -319,7 +418,12 @@ impl Runner {
     /// δ_o predicted by the full team model and by the paper's sum, now, under the loads
     /// and wrenches active just before `t` (s).
     fn predict(&self, t: f64) -> Result<Prediction> {
-        let team = self.team_state()?;
+        self.predict_with(&self.team_state()?, t)
+    }
+
+    /// The same with the apparent masses and grasp points of `team` (another instant's)
+    /// and the gains and loads of now.
+    fn predict_with(&self, team: &TeamState, t: f64) -> Result<Prediction> {
         let kp_of: BTreeMap<String, Matrix6<f64>> = self
             .arms
             .iter()
@@ -401,6 +505,9 @@ impl Runner {
         let mut drift = [0.0_f64; 2];
         let mut before_event: Option<(usize, Vector3<f64>)> = None;
         let mut torques = Vec::with_capacity(self.arms.len());
+        let mut phase_start_q: Vec<DVector<f64>> =
+            self.arms.iter().map(|a| a.setup.q0.clone()).collect();
+        let mut phase_start_team = self.team_state()?;
 
         for k in 0..=steps {
             let t = k as f64 * self.period;
@@ -418,6 +525,12 @@ impl Runner {
                     window.iter().sum::<Vector3<f64>>() / window.len() as f64
                 };
                 let p = self.predict(end - 1e-9)?;
+                let nominal = self.predict_with(&phase_start_team, end - 1e-9)?;
+                let exact = if self.exact {
+                    Some(xyz(&self.predict_exact(&phase_start_q, end - 1e-9)?))
+                } else {
+                    None
+                };
                 let gains = self
                     .arms
                     .iter()
@@ -428,10 +541,16 @@ impl Runner {
                     to: end,
                     deviation: xyz(&mean),
                     predicted: xyz(&p.full),
+                    predicted_nominal: xyz(&nominal.full),
                     predicted_paper: xyz(&p.paper),
+                    predicted_exact: exact,
                     gains,
                 });
                 phase_start = end;
+                phase_start_team = self.team_state()?;
+                phase_start_q = (0..self.arms.len())
+                    .map(|i| self.plant.arm(i).map(|a| a.q().clone()))
+                    .collect::<std::result::Result<_, _>>()?;
                 window.clear();
                 before_event = None;
             }

@@ -1,0 +1,169 @@
+//! The scenario files of config/scenarios, run in one process: the physics the networked
+//! system is later held to (DESIGN §6–7).
+
+use std::path::PathBuf;
+
+use dyad_scenario::{Report, Runner, Scenario};
+
+fn file(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../config/scenarios")
+        .join(name)
+}
+
+fn run(name: &str, exact: bool) -> Report {
+    let scenario = Scenario::load(&file(name)).expect("the scenario file loads");
+    Runner::new(&scenario)
+        .expect("the scenario builds")
+        .with_exact(exact)
+        .run(|_| {})
+        .expect("the scenario runs")
+}
+
+fn norm(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The phases before and after the weakening event (the last two).
+fn before_after(r: &Report) -> (&dyad_scenario::Phase, &dyad_scenario::Phase) {
+    let n = r.phases.len();
+    (&r.phases[n - 2], &r.phases[n - 1])
+}
+
+#[test]
+fn weakening_is_compensated_to_a_micrometre() {
+    for (name, limit) in [
+        ("two-pandas.toml", 1e-6),
+        ("two-pandas-asymmetric-b.toml", 2e-6),
+        ("two-pandas-asymmetric-c.toml", 2e-6),
+    ] {
+        let r = run(name, false);
+        let (before, after) = before_after(&r);
+        let moved = norm(&before.deviation, &after.deviation);
+        assert!(
+            moved < limit,
+            "{name}: the load moved {moved:e} m after the event"
+        );
+        // The load did sag by millimetres: the test measures something.
+        assert!(
+            before.deviation[2] < -3e-3,
+            "{name}: {:?}",
+            before.deviation
+        );
+        // The right arm stiffened.
+        assert!(after.gains["right"][0][0] > before.gains["right"][0][0]);
+        assert!(r.max_weld_drift[0] < 1e-9 && r.max_weld_drift[1] < 1e-9);
+    }
+}
+
+#[test]
+fn without_compensation_the_load_sags() {
+    let mut scenario = Scenario::load(&file("two-pandas.toml")).expect("loads");
+    scenario.file.compensation.enabled = false;
+    let r = Runner::new(&scenario)
+        .expect("builds")
+        .run(|_| {})
+        .expect("runs");
+    let (before, after) = before_after(&r);
+    let moved = norm(&before.deviation, &after.deviation);
+    // DESIGN §4: ~1.9 mm without compensation.
+    assert!(moved > 1e-3, "moved only {moved:e} m");
+    // The full model predicts the sagged, asymmetric state too (second-order effects of
+    // the tilting object remain: ~2 µm).
+    assert!(norm(&after.predicted, &after.deviation) < 10e-6);
+}
+
+#[test]
+fn six_gain_pairs_full_model_paper_form_and_exact_solve() {
+    for pair in [
+        "500-500", "250-250", "500-250", "250-500", "750-250", "250-750",
+    ] {
+        let r = run(&format!("gain-pairs/two-pandas-{pair}.toml"), true);
+        let loaded = r.phases.last().expect("a loaded phase");
+        let full = norm(&loaded.predicted, &loaded.deviation);
+        let paper = norm(&loaded.predicted_paper, &loaded.deviation);
+        let exact = norm(&loaded.predicted_exact.expect("--exact"), &loaded.deviation);
+        // DESIGN §7: the linear 6D model ≤ 60 µm, the paper's form 240–640 µm off, the
+        // exact static solve ≤ 0.01 µm.
+        assert!(full < 60e-6, "{pair}: full 6D model off by {full:e} m");
+        assert!(
+            paper > 100e-6,
+            "{pair}: the paper's form is off by only {paper:e} m"
+        );
+        assert!(exact < 1e-8, "{pair}: exact solve off by {exact:e} m");
+    }
+}
+
+#[test]
+fn an_announced_ramp_keeps_the_load_still_throughout() {
+    let compensated = run("two-pandas-ramp.toml", false);
+    let mut scenario = Scenario::load(&file("two-pandas-ramp.toml")).expect("loads");
+    scenario.file.compensation.enabled = false;
+    let alone = Runner::new(&scenario)
+        .expect("builds")
+        .run(|_| {})
+        .expect("runs");
+    let with = compensated.events[0].max_excursion;
+    let without = alone.events[0].max_excursion;
+    assert!(
+        without > 1e-3,
+        "the uncompensated ramp moved the load {without:e} m"
+    );
+    assert!(
+        with < 0.05 * without,
+        "extra deviation {with:e} m vs {without:e} m uncompensated"
+    );
+}
+
+#[test]
+fn a_tiring_human_is_compensated_by_the_robot() {
+    let compensated = run("robot-human.toml", false);
+    let mut scenario = Scenario::load(&file("robot-human.toml")).expect("loads");
+    scenario.file.compensation.enabled = false;
+    let alone = Runner::new(&scenario)
+        .expect("builds")
+        .run(|_| {})
+        .expect("runs");
+    // Drift of the reference point from t = 1 s (fatigue starts) to the end.
+    let drift = |r: &Report| {
+        let at = |t: f64| {
+            r.trace
+                .iter()
+                .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
+                .expect("a trace")
+        };
+        let (a, b) = (at(1.0), r.trace.last().expect("a trace"));
+        let size = (a.deviation.iter().map(|x| x * x).sum::<f64>()).sqrt();
+        (
+            norm(&a.deviation, &b.deviation) / size,
+            b.human_fraction.unwrap_or(1.0),
+        )
+    };
+    let (held, fraction) = drift(&compensated);
+    let (drifted, _) = drift(&alone);
+    assert!(fraction < 0.85, "the human tired to {fraction}");
+    assert!(held < 0.02, "compensated drift {held}");
+    assert!(drifted > 0.1, "uncompensated drift {drifted}");
+    assert!(!compensated.compensations.is_empty());
+}
+
+#[test]
+fn bad_scenarios_name_the_field() {
+    let base = std::fs::read_to_string(file("two-pandas.toml")).expect("reads");
+    let cases = [
+        (base.replace("duration = 4.0", "duration = -1.0"), "duration"),
+        (base.replace("q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]\ncontroller = \"cartesian\"\nkp = 500.0                          # K_Px", "q0 = [0.0, -0.3]\ncontroller = \"cartesian\"\nkp = 500.0                          # K_Px"), "robots[0].q0"),
+        (base.replace("robot = \"left\"\nkp = 250.0", "robot = \"middle\"\nkp = 250.0"), "events[0].robot"),
+        (base.replace("mass = 2.0", "mass = -2.0"), "loads[0].mass"),
+        (base.replace("kp = 250.0", "kp = -250.0"), "events[0].kp"),
+        (base.replace("controller = \"cartesian\"\nkp = 500.0                          # K_Px", "controller = \"magic\"\nkp = 500.0                          # K_Px"), "robots[0].controller"),
+        (base.replace("[object]", "[object]\ncolour = \"red\""), "colour"),
+    ];
+    for (text, field) in cases {
+        assert_ne!(text, base, "the replacement for {field} applied");
+        let err = Scenario::parse(&text, &file("two-pandas.toml"))
+            .and_then(|s| Runner::new(&s).map(|_| ()))
+            .expect_err(field);
+        assert!(err.to_string().contains(field), "{field}: {err}");
+    }
+}
