@@ -1,0 +1,29 @@
+//! Zenoh sessions for dyad (DESIGN §8): loopback peer defaults, typed JSON publishing,
+//! subscriptions that hand on only validated messages (refusals counted per reason and
+//! logged), liveliness for membership, and request/reply helpers.
+//!
+//! The wire contract itself (keys, messages, validation) is `dyad-proto`; this crate only
+//! moves its bytes.
+
+mod error;
+mod liveliness;
+mod publish;
+mod query;
+mod settings;
+mod subscribe;
+
+pub use dyad_proto::{RejectCounters, RejectReason, Rejection};
+pub use error::BusError;
+pub use liveliness::{AliveWatcher, Liveness, declare_alive, watch_alive};
+pub use publish::{JsonPublisher, Qos, put_json};
+pub use query::{Served, get_json, get_json_all, get_json_counted, serve_json};
+pub use settings::{
+    DEFAULT_PORT, Mode, ZenohSettings, free_local_port, loopback_endpoint, open, open_config,
+};
+pub use subscribe::{
+    CallbackSubscriber, Check, Received, SubscribeOptions, TypedSubscriber, subscribe,
+    subscribe_callback, subscribe_with,
+};
+
+/// Re-exported so services need no direct zenoh dependency for the common types.
+pub use zenoh::{Session, liveliness::LivelinessToken};
