@@ -460,14 +460,14 @@ pub(crate) fn positive_eigen_real<const N: usize>(
     finite_matrix(what, m)?;
     let a = dmatrix(m);
     let scale = max_abs(&a);
-    let schur = nalgebra::Schur::try_new(a, f64::EPSILON, 10_000).ok_or_else(|| {
+    // The bounded Schur iteration of the deviation layer (its tolerance scales with the
+    // matrix: an absolute ε never converges for gains of 1e3–1e4).
+    let min = dyad_deviation::min_eigenvalue_real_part(&a).ok_or_else(|| {
         Rejection::new(
             RejectReason::NotPositive,
             format!("{what}: eigenvalues did not converge"),
         )
     })?;
-    let eig = schur.complex_eigenvalues();
-    let min = eig.iter().map(|z| z.re).fold(f64::INFINITY, f64::min);
     let ok = if strict {
         min > 0.0
     } else {

@@ -464,3 +464,20 @@ fn messages_must_match_their_keys() {
         RejectReason::Malformed
     );
 }
+
+/// A compensating gain of the reference scenario (full, non-symmetric, entries to 2e4, an
+/// indefinite symmetric part) is a valid gain: eigenvalue checks must converge on it.
+#[test]
+fn a_compensated_full_gain_is_accepted() {
+    let kp: [[f64; 6]; 6] = [
+        [998.9, -3.2, 237.9, 393.8, -3033.3, -4062.2],
+        [-192.8, 819.3, -119.6, -4615.0, 2148.1, 59372.4],
+        [1203.3, 4.9, 1419.9, 588.0, -14725.1, -2476.4],
+        [-3.4, -4.1, -7.2, 1009.3, 53.4, -3397.4],
+        [-459.0, -2.2, -358.5, -203.9, 6368.3, 678.3],
+        [-69.2, 113.5, -42.4, -1691.4, 769.6, 22016.7],
+    ];
+    let m = nalgebra::DMatrix::from_fn(6, 6, |i, j| kp[i][j]);
+    let min = dyad_deviation::min_eigenvalue_real_part(&m).expect("converges");
+    assert!(min > 0.0, "{min}");
+}

@@ -167,18 +167,29 @@ impl CartesianComputedTorque {
         Ok(Self { core, null_space })
     }
 
-    pub fn pose_reference(&self) -> &PoseReference {
-        &self.core.reference
-    }
-
-    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
-        self.core.set_pose_reference(reference)
-    }
-
-    pub fn schedule(&self) -> &GainSchedule {
-        &self.core.schedule
-    }
+    crate::cartesian::task_space_accessors!();
 }
+
+/// The inherent accessors every task-space controller has over its `core`.
+macro_rules! task_space_accessors {
+    () => {
+        pub fn pose_reference(&self) -> &$crate::reference::PoseReference {
+            &self.core.reference
+        }
+
+        pub fn set_pose_reference(
+            &mut self,
+            reference: $crate::reference::PoseReference,
+        ) -> Result<(), $crate::error::ControlError> {
+            self.core.set_pose_reference(reference)
+        }
+
+        pub fn schedule(&self) -> &$crate::gains::GainSchedule {
+            &self.core.schedule
+        }
+    };
+}
+pub(crate) use task_space_accessors;
 
 /// The trait methods every task-space controller answers from its `core`.
 macro_rules! task_space_delegates {

@@ -15,7 +15,6 @@ use crate::common::check_torque;
 use crate::controller::{ArmController, ControllerKind};
 use crate::error::ControlError;
 use crate::gains::GainSchedule;
-use crate::reference::PoseReference;
 
 /// What to do when the solver returns no solution (the limits cannot all hold, or
 /// numerical trouble).
@@ -201,17 +200,7 @@ impl CartesianQp {
         &self.stats
     }
 
-    pub fn pose_reference(&self) -> &PoseReference {
-        &self.core.reference
-    }
-
-    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
-        self.core.set_pose_reference(reference)
-    }
-
-    pub fn schedule(&self) -> &GainSchedule {
-        &self.core.schedule
-    }
+    crate::cartesian::task_space_accessors!();
 }
 
 /// The acceleration bounds of joint `i` implied by its velocity and position limits over

@@ -8,7 +8,6 @@ use crate::common::{NullSpace, ResolvedNullSpace, check_torque};
 use crate::controller::{ArmController, ControllerKind};
 use crate::error::ControlError;
 use crate::gains::GainSchedule;
-use crate::reference::PoseReference;
 
 /// τ = Jᵀ (K_Dx (ẋ* − ẋ) + K_Px (x* ⊖ x)) + g + N τ₀, eqs. (14)–(15) (the paper has
 /// ẋ* = 0; ẍ* is not used).
@@ -40,17 +39,7 @@ impl QuasiStatic {
         Ok(Self { core, null_space })
     }
 
-    pub fn pose_reference(&self) -> &PoseReference {
-        &self.core.reference
-    }
-
-    pub fn set_pose_reference(&mut self, reference: PoseReference) -> Result<(), ControlError> {
-        self.core.set_pose_reference(reference)
-    }
-
-    pub fn schedule(&self) -> &GainSchedule {
-        &self.core.schedule
-    }
+    crate::cartesian::task_space_accessors!();
 }
 
 impl ArmController for QuasiStatic {

@@ -9,7 +9,7 @@ use dyad_control::{ArmController, ControllerKind, GainRamp};
 use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_team::{HumanPartner, Plan, RobotPartner, TeamModel, TeamState};
-use nalgebra::{DMatrix, DVector, Matrix6, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 use crate::exact::{TeamArm, arm_equilibrium, team_equilibrium};
 use serde::Serialize;
@@ -255,51 +255,22 @@ impl Runner {
             let p = model.frame_placement(&data, model.end_effector).translation;
             return Ok(self.arms[0].setup.base.rotation * (p - p0));
         }
-        let load = |r_o: &nalgebra::Matrix3<f64>, o: &Vector3<f64>| self.object_load(r_o, o, t);
+        let load = |r_o: &Matrix3<f64>, o: &Vector3<f64>| self.object_load(r_o, o, t);
         let eq = team_equilibrium(&mut team, &o_start, &load, 0.0)?;
         Ok(eq.deviation.fixed_rows::<3>(0).into_owned())
     }
 
-    /// What pushes on the object at rest when it is at (R_o, o): weights, wrench steps
-    /// and the human's spring, active just before `t`; referred to o, world axes.
-    fn object_load(&self, r_o: &nalgebra::Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
-        let g = *self.plant.gravity();
-        let mut w = Vector6::zeros();
-        let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {
-            let moment = m + (point - o).cross(&f);
-            w += Vector6::new(f.x, f.y, f.z, moment.x, moment.y, moment.z);
-        };
-        if let Some(obj) = self.plant.object() {
-            let spec = obj.spec();
-            if spec.mass > 0.0 {
-                add(o + r_o * spec.com, g * spec.mass, Vector3::zeros());
-            }
-        }
-        for l in self.plant.loads().iter().filter(|l| l.at < t) {
-            add(o + r_o * l.point, g * l.mass, Vector3::zeros());
-        }
-        for s in self
-            .plant
-            .wrench_steps()
-            .iter()
-            .filter(|s| s.start < t && t <= s.end)
-        {
-            add(
-                o + r_o * s.point,
-                s.wrench.fixed_rows::<3>(0).into_owned(),
-                s.wrench.fixed_rows::<3>(3).into_owned(),
-            );
-        }
+    /// What pushes on the object at rest at (R_o, o) for the exact solve: the loads and,
+    /// unlike the team model (where the human is a partner), the human's spring.
+    fn object_load(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
+        let mut w = self.loads_at(r_o, o, t);
         if let Some(h) = &self.human {
             let offset = crate::file::vec3(&h.setup.spec.grasp_offset);
             let o_start = self.plant.reference_start().translation;
             let grasp = o + r_o * offset;
-            let rest = o_start + offset;
-            add(
-                grasp,
-                h.setup.stiffness * h.fatigue.fraction() * (rest - grasp),
-                Vector3::zeros(),
-            );
+            let f = h.setup.stiffness * h.fatigue.fraction() * (o_start + offset - grasp);
+            let m = (grasp - o).cross(&f);
+            w += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
         }
         w
     }
@@ -382,10 +353,17 @@ impl Runner {
     }
 
     /// The loads' weight and the external wrenches active at `t` (s), referred to o
-    /// (world axes). A phase that ends when a load is hung is predicted without it.
+    /// (world axes), at the current pose. A phase that ends when a load is hung is
+    /// predicted without it.
     fn external_wrench(&self, t: f64) -> Vector6<f64> {
         let pose = self.plant.reference_pose();
-        let o = pose.translation;
+        self.loads_at(&pose.rotation, &pose.translation, t)
+    }
+
+    /// Weights and wrench steps active just before `t` on the object at (R_o, o) — R_o
+    /// its rotation from the start (object axes are world axes at the start) — referred
+    /// to o, world axes.
+    fn loads_at(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
         let g = *self.plant.gravity();
         let mut w = Vector6::zeros();
         let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {
@@ -395,22 +373,23 @@ impl Runner {
         if let Some(obj) = self.plant.object() {
             let spec = obj.spec();
             if spec.mass > 0.0 {
-                add(pose.act_point(&spec.com), g * spec.mass, Vector3::zeros());
+                add(o + r_o * spec.com, g * spec.mass, Vector3::zeros());
             }
         }
-        for l in self.plant.loads() {
-            if l.at < t {
-                add(pose.act_point(&l.point), g * l.mass, Vector3::zeros());
-            }
+        for l in self.plant.loads().iter().filter(|l| l.at < t) {
+            add(o + r_o * l.point, g * l.mass, Vector3::zeros());
         }
-        for s in self.plant.wrench_steps() {
-            if s.start < t && t <= s.end {
-                add(
-                    pose.act_point(&s.point),
-                    s.wrench.fixed_rows::<3>(0).into_owned(),
-                    s.wrench.fixed_rows::<3>(3).into_owned(),
-                );
-            }
+        for s in self
+            .plant
+            .wrench_steps()
+            .iter()
+            .filter(|s| s.start < t && t <= s.end)
+        {
+            add(
+                o + r_o * s.point,
+                s.wrench.fixed_rows::<3>(0).into_owned(),
+                s.wrench.fixed_rows::<3>(3).into_owned(),
+            );
         }
         w
     }
