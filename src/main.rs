@@ -35,6 +35,16 @@ enum Command {
     Simulate(commands::simulate::Args),
     /// The paper's §IV sweep: random configurations, ±20 N on x, y, z, model vs simulation.
     Validate(commands::validate::Args),
+    /// The simulator service: the plant of a scenario over Zenoh.
+    Sim(commands::services::SimArgs),
+    /// An agent: one arm's controller at 1 kHz, its state and gain commands over Zenoh.
+    Agent(commands::services::ConfigArgs),
+    /// The coordinator daemon: team stiffness, predictions, compensating gain commands.
+    Coordinator(commands::services::ConfigArgs),
+    /// A human partner's stiffness-estimate publisher.
+    Human(commands::services::ConfigArgs),
+    /// The two-Panda demo: every role a child process on loopback, then a report.
+    Demo(commands::demo::Args),
     /// Scenario files: run one in this process (no network).
     #[command(subcommand)]
     Scenario(commands::scenario::Command),
@@ -48,6 +58,11 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Scenario(command) => commands::scenario::run(command),
         Command::Simulate(args) => commands::simulate::run(args),
         Command::Validate(args) => commands::validate::run(args),
+        Command::Sim(args) => commands::services::sim(args),
+        Command::Agent(args) => commands::services::agent(args),
+        Command::Coordinator(args) => commands::services::coordinator(args),
+        Command::Human(args) => commands::services::human(args),
+        Command::Demo(args) => commands::demo::run(args),
     }
 }
 

@@ -1,7 +1,9 @@
+pub mod demo;
 pub mod model;
 pub mod polytope;
 pub mod predict;
 pub mod scenario;
+pub mod services;
 pub mod simulate;
 pub mod validate;
 

@@ -1,0 +1,309 @@
+//! The agent against a stand-in simulator (this test's session publishes the arm's joint
+//! states at q0): real zenoh sessions in peer mode on loopback, multicast scouting off,
+//! explicit endpoints. Every wait is bounded.
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use dyad_agent::{AgentConfig, Envelope};
+use dyad_bus::{Session, SubscribeOptions, TypedSubscriber, ZenohSettings, free_local_port};
+use dyad_proto::{
+    CommandRef, Event, EventKind, GainCommand, Header, HeaderSource, Id, JointState, Mat6,
+    PartnerConfig, PartnerState, keys,
+};
+use tokio::sync::watch;
+
+fn init_tracing() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_test_writer()
+        .try_init();
+}
+
+async fn bounded<F: Future>(what: &str, d: Duration, f: F) -> F::Output {
+    tokio::time::timeout(d, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out: {what}"))
+}
+
+const Q0: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785];
+
+/// One Panda; an announced event far in the future (shown in planned_ramps thanks to a
+/// long lead) and an unannounced one (never shown).
+const SCENARIO: &str = r#"
+name = "agent-test"
+duration = 1000.0
+
+[[robots]]
+name = "arm"
+robot = "panda"
+q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
+controller = "cartesian"
+kp = 500.0
+
+[[events]]
+at = 500.0
+robot = "arm"
+kp = 250.0
+duration = 1.0
+announced = true
+
+[[events]]
+at = 600.0
+robot = "arm"
+kp = 300.0
+announced = false
+"#;
+
+fn diag6(k: f64) -> Mat6 {
+    let mut m = [[0.0; 6]; 6];
+    for (i, row) in m.iter_mut().enumerate() {
+        row[i] = k;
+    }
+    m
+}
+
+fn command(target: &str, epoch: u64, id: u64, k: f64, stamp: f64, duration: f64) -> GainCommand {
+    GainCommand {
+        header: Header::new(&Id::new("coordinator").unwrap(), stamp, id),
+        target: target.into(),
+        command_id: id,
+        epoch,
+        kp: diag6(k),
+        ramp_start: stamp,
+        ramp_duration: duration,
+        reason: "test".into(),
+    }
+}
+
+/// The newest state within `wait`.
+async fn newest(states: &mut TypedSubscriber<PartnerState>, wait: Duration) -> PartnerState {
+    let first = bounded("a partner state", wait, states.recv())
+        .await
+        .unwrap();
+    states.latest().map(|r| r.msg).unwrap_or(first.msg)
+}
+
+/// Waits (bounded) for a state satisfying `f`.
+async fn until(
+    what: &str,
+    states: &mut TypedSubscriber<PartnerState>,
+    f: impl Fn(&PartnerState) -> bool,
+) -> PartnerState {
+    bounded(what, Duration::from_secs(10), async {
+        loop {
+            let s = states.recv().await.unwrap().msg;
+            if f(&s) {
+                return s;
+            }
+        }
+    })
+    .await
+}
+
+/// Publishes joint states at q0, 1 ms of robot time apart, until `stop`.
+fn fake_sim(session: Arc<Session>, world: Id, arm: Id, stop: Arc<AtomicBool>) {
+    tokio::spawn(async move {
+        let publisher = dyad_bus::JsonPublisher::<JointState>::declare(
+            &session,
+            keys::joint_state(&world, &arm),
+        )
+        .await
+        .unwrap();
+        let mut headers = HeaderSource::new(Id::new("sim").unwrap());
+        let mut tick = 0_u64;
+        let mut interval = tokio::time::interval(Duration::from_millis(1));
+        while !stop.load(Ordering::Relaxed) {
+            interval.tick().await;
+            let t = tick as f64 * 0.001;
+            let msg = JointState {
+                header: headers.next(t),
+                arm: arm.to_string(),
+                tick,
+                sim_time: t,
+                q: Q0.to_vec(),
+                v: vec![0.0; 7],
+                tau_ext: vec![0.0; 7],
+            };
+            if publisher.put(&msg).await.is_err() {
+                break;
+            }
+            tick += 1;
+        }
+    });
+}
+
+fn temp_scenario() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dyad-agent-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("agent-test.toml");
+    std::fs::write(&path, SCENARIO).unwrap();
+    path
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
+    init_tracing();
+    let scenario = temp_scenario();
+    let port = free_local_port().unwrap();
+    let hub = Arc::new(
+        dyad_bus::open(&ZenohSettings::listen_on(port))
+            .await
+            .unwrap(),
+    );
+    let team = Id::team("t2").unwrap();
+    let world = Id::new("w2").unwrap();
+    let arm = Id::new("arm").unwrap();
+
+    let mut config = AgentConfig::new("arm", "t2", &scenario);
+    config.world = "w2".into();
+    config.zenoh = ZenohSettings::connect_to(port);
+    config.announce_lead = 1000.0;
+    config.command_max_age = 0.5;
+    config.envelope = Some(Envelope {
+        kp_min: [100.0; 6],
+        kp_max: [1500.0; 6],
+        off_diagonal_max: 400.0,
+        max_rate: Some(1000.0),
+    });
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let agent = tokio::spawn(dyad_agent::run(config, stop_rx));
+
+    let mut states = dyad_bus::subscribe_with::<PartnerState>(
+        &hub,
+        &keys::partner_state(&team, &arm),
+        SubscribeOptions::default(),
+    )
+    .await
+    .unwrap();
+    let mut events =
+        dyad_bus::subscribe_with::<Event>(&hub, &keys::events(&team), SubscribeOptions::default())
+            .await
+            .unwrap();
+    let stop_sim = Arc::new(AtomicBool::new(false));
+    fake_sim(hub.clone(), world.clone(), arm.clone(), stop_sim.clone());
+
+    // Running: states at nominal gains, the announced event planned, the other not.
+    let s = until("a state after 1 s", &mut states, |s| s.header.stamp >= 1.0).await;
+    assert_eq!(s.kp.unwrap()[0][0], 500.0);
+    assert_eq!(s.own_kp.unwrap(), diag6(500.0));
+    assert_eq!(s.planned_ramps.len(), 1, "{:?}", s.planned_ramps);
+    assert_eq!(s.planned_ramps[0].start, 500.0);
+    assert_eq!(s.planned_ramps[0].target_kp, diag6(250.0));
+    assert!(s.applied_command.is_none());
+    assert!(s.apparent_mass.is_some() && s.pose_error.is_some());
+
+    // Its configuration on request.
+    let reply: dyad_bus::Received<PartnerConfig> = dyad_bus::get_json(
+        &hub,
+        &keys::query_partner_config(&team, &arm),
+        Duration::from_secs(2),
+    )
+    .await
+    .unwrap();
+    assert_eq!(reply.msg.nominal_kp, Some(diag6(500.0)));
+    assert_eq!(reply.msg.dof, Some(7));
+
+    let gains = keys::partner_gains(&team, &arm);
+    let now = s.header.stamp;
+    // Malformed: not a gain command.
+    hub.put(
+        gains.clone(),
+        r#"{"header": {"schema": 1}, "target": "arm"}"#,
+    )
+    .await
+    .unwrap();
+    // Outside the envelope.
+    dyad_bus::put_json(&hub, &gains, &command("arm", 10, 1, 5000.0, now, 10.0))
+        .await
+        .unwrap();
+    // Stale (older than command_max_age).
+    dyad_bus::put_json(&hub, &gains, &command("arm", 10, 2, 700.0, 0.0, 0.5))
+        .await
+        .unwrap();
+    // For another partner.
+    dyad_bus::put_json(&hub, &gains, &command("other", 10, 3, 700.0, now, 0.5))
+        .await
+        .unwrap();
+    // Faster than max_rate allows: 500 → 1000 in 0.1 s is 5000/s > 1000/s.
+    dyad_bus::put_json(&hub, &gains, &command("arm", 10, 4, 1000.0, now, 0.1))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = newest(&mut states, Duration::from_secs(2)).await;
+    assert_eq!(s.kp.unwrap(), diag6(500.0), "nothing refused was applied");
+    assert!(s.applied_command.is_none());
+
+    // A valid one: ramps to the target.
+    let now = s.header.stamp;
+    dyad_bus::put_json(&hub, &gains, &command("arm", 10, 5, 700.0, now, 0.5))
+        .await
+        .unwrap();
+    let s = until("the gains to reach 700", &mut states, |s| {
+        s.kp.is_some_and(|k| (k[0][0] - 700.0).abs() < 1e-9)
+    })
+    .await;
+    assert_eq!(
+        s.applied_command,
+        Some(CommandRef {
+            epoch: 10,
+            command_id: 5
+        })
+    );
+    assert_eq!(s.own_kp.unwrap(), diag6(500.0), "own gains stay nominal");
+
+    // Not newer than the one applied: refused, gains stay.
+    let now = s.header.stamp;
+    dyad_bus::put_json(&hub, &gains, &command("arm", 10, 4, 900.0, now, 1.0))
+        .await
+        .unwrap();
+    dyad_bus::put_json(&hub, &gains, &command("arm", 9, 100, 900.0, now, 1.0))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = newest(&mut states, Duration::from_secs(2)).await;
+    assert_eq!(s.kp.unwrap(), diag6(700.0));
+
+    stop_tx.send(true).unwrap();
+    let summary = bounded("the agent to stop", Duration::from_secs(10), agent)
+        .await
+        .unwrap()
+        .unwrap();
+    stop_sim.store(true, Ordering::Relaxed);
+    println!("agent: {summary:?}");
+    assert_eq!(summary.commands_applied, 1);
+    let r = &summary.rejected;
+    assert_eq!(r.get("malformed"), Some(&1), "{r:?}");
+    assert_eq!(r.get("out_of_bounds"), Some(&2), "{r:?}");
+    assert_eq!(r.get("stale"), Some(&1), "{r:?}");
+    assert_eq!(r.get("wrong_target"), Some(&1), "{r:?}");
+    assert_eq!(r.get("old_command"), Some(&2), "{r:?}");
+    assert!(summary.cycles > 100, "{summary:?}");
+
+    // Each refusal was announced, and the application too.
+    let mut rejected = 0;
+    let mut applied = 0;
+    while let Some(e) = events.try_recv() {
+        match e.msg.kind {
+            EventKind::Rejected => {
+                rejected += e
+                    .msg
+                    .data
+                    .as_ref()
+                    .and_then(|d| d["count"].as_u64())
+                    .unwrap_or(1)
+            }
+            EventKind::CommandApplied => applied += 1,
+            _ => {}
+        }
+    }
+    assert_eq!(rejected, 7);
+    assert_eq!(applied, 1);
+    let _ = std::fs::remove_file(&scenario);
+}

@@ -1,0 +1,224 @@
+//! The coordinator's TOML configuration (`config/coordinator/*.toml`).
+
+use std::path::{Path, PathBuf};
+
+use dyad_bus::{DEFAULT_PORT, ZenohSettings};
+use dyad_proto::Id;
+use dyad_team::TeamModel;
+use serde::{Deserialize, Serialize};
+
+/// What can stop the coordinator.
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    #[error("reading {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("parsing {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("coordinator config: {field}: {message}")]
+    Invalid {
+        field: &'static str,
+        message: String,
+    },
+    #[error(transparent)]
+    Bus(#[from] dyad_bus::BusError),
+}
+
+/// The wrench box of the deviation polytope (world axes at o, `[f; m]`, N and N·m).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WrenchBox {
+    pub lo: [f64; 6],
+    pub hi: [f64; 6],
+}
+
+/// The coordinator daemon's settings. Times are sim time (the partners' stamp clock)
+/// unless they say wall.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordinatorConfig {
+    /// The team it coordinates (`dyad/<team>/...`).
+    pub team: String,
+    /// Its id (sender of its messages, its liveliness token).
+    pub id: String,
+    /// Zenoh: by default a peer listening on `tcp/127.0.0.1:7447`, the hub others join.
+    pub zenoh: ZenohSettings,
+    /// Team model of the plan: `full` (default) or `paper`.
+    pub model: String,
+    /// Reference wrench W_o at o for predictions (world, N and N·m): by default the weight
+    /// of a 2 kg load.
+    pub reference_wrench: [f64; 6],
+    /// Wrench box of the deviation polytope in the status (absent: no polytope).
+    pub wrench_box: Option<WrenchBox>,
+    /// A partner whose last stamp lags "now" by more than this is stale (s); older
+    /// states are refused.
+    pub stale_after: f64,
+    /// Relative change of a partner's stiffness (human estimate, or robot own gains)
+    /// since the last plan that triggers a re-plan.
+    pub dead_band: f64,
+    /// Relative (Frobenius) change of a compensator's gains below which no command is
+    /// sent.
+    pub gain_tolerance: f64,
+    /// Team status rate (Hz, wall clock).
+    pub status_rate: f64,
+    /// Wall-clock seconds after start-up before the first plan or command.
+    pub grace: f64,
+    /// Partners to hear before the first plan (besides `grace`); empty: none required.
+    pub expected_partners: Vec<String>,
+    /// Ramp of a command compensating an unannounced robot drop (s).
+    pub unannounced_ramp: f64,
+    /// Ramp of a command following a human's stiffness estimate (s).
+    pub human_ramp: f64,
+    /// Follow the simulator's clock from `dyad/sim/<world>/status` as well.
+    pub sim_world: Option<String>,
+    /// How long to wait for a partner's config reply (s, wall).
+    pub config_timeout: f64,
+}
+
+impl Default for CoordinatorConfig {
+    fn default() -> CoordinatorConfig {
+        CoordinatorConfig {
+            team: String::new(),
+            id: "coordinator".into(),
+            zenoh: ZenohSettings::listen_on(DEFAULT_PORT),
+            model: "full".into(),
+            reference_wrench: [0.0, 0.0, -19.62, 0.0, 0.0, 0.0],
+            wrench_box: None,
+            stale_after: 0.1,
+            dead_band: 0.01,
+            gain_tolerance: 1e-3,
+            status_rate: 10.0,
+            grace: 0.5,
+            expected_partners: vec![],
+            unannounced_ramp: 0.0,
+            human_ramp: 0.01,
+            sim_world: None,
+            config_timeout: 1.0,
+        }
+    }
+}
+
+/// A configuration checked and turned into the types the daemon uses.
+#[derive(Clone, Debug)]
+pub(crate) struct Checked {
+    pub team: Id,
+    pub id: Id,
+    pub model: TeamModel,
+    pub expected: Vec<Id>,
+    pub sim_world: Option<Id>,
+}
+
+impl CoordinatorConfig {
+    /// Settings for `team` with every default.
+    pub fn new(team: impl Into<String>) -> CoordinatorConfig {
+        CoordinatorConfig {
+            team: team.into(),
+            ..CoordinatorConfig::default()
+        }
+    }
+
+    /// Reads a TOML file (unknown fields are errors) and checks it.
+    pub fn load(path: impl AsRef<Path>) -> Result<CoordinatorConfig, CoordinatorError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| CoordinatorError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let config: CoordinatorConfig =
+            toml::from_str(&text).map_err(|e| CoordinatorError::Parse {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        config.check()?;
+        Ok(config)
+    }
+
+    pub(crate) fn check(&self) -> Result<Checked, CoordinatorError> {
+        let invalid =
+            |field: &'static str, message: String| CoordinatorError::Invalid { field, message };
+        let team = Id::team(self.team.clone()).map_err(|r| invalid("team", r.to_string()))?;
+        let id = Id::new(self.id.clone()).map_err(|r| invalid("id", r.to_string()))?;
+        let model: TeamModel = self.model.parse().map_err(|e| invalid("model", e))?;
+        if self.reference_wrench.iter().any(|x| !x.is_finite()) {
+            return Err(invalid("reference_wrench", "not finite".into()));
+        }
+        if let Some(b) = &self.wrench_box
+            && (b.lo.iter().chain(&b.hi).any(|x| !x.is_finite())
+                || b.lo.iter().zip(&b.hi).any(|(l, h)| l > h))
+        {
+            return Err(invalid(
+                "wrench_box",
+                "lo and hi must be finite with lo ≤ hi".into(),
+            ));
+        }
+        for (field, x, positive) in [
+            ("stale_after", self.stale_after, true),
+            ("dead_band", self.dead_band, false),
+            ("gain_tolerance", self.gain_tolerance, false),
+            ("status_rate", self.status_rate, true),
+            ("grace", self.grace, false),
+            ("unannounced_ramp", self.unannounced_ramp, false),
+            ("human_ramp", self.human_ramp, false),
+            ("config_timeout", self.config_timeout, true),
+        ] {
+            let ok = x.is_finite() && if positive { x > 0.0 } else { x >= 0.0 };
+            if !ok {
+                let what = if positive { "> 0" } else { "≥ 0" };
+                return Err(invalid(field, format!("{x} must be finite and {what}")));
+            }
+        }
+        let expected = self
+            .expected_partners
+            .iter()
+            .map(|p| Id::new(p.clone()).map_err(|r| invalid("expected_partners", r.to_string())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let sim_world = self
+            .sim_world
+            .as_ref()
+            .map(|w| Id::new(w.clone()).map_err(|r| invalid("sim_world", r.to_string())))
+            .transpose()?;
+        Ok(Checked {
+            team,
+            id,
+            model,
+            expected,
+            sim_world,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_configs_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/coordinator");
+        for name in ["two-pandas.toml", "robot-human.toml"] {
+            let c = CoordinatorConfig::load(dir.join(name)).unwrap();
+            assert!(c.check().is_ok(), "{name}");
+            assert_eq!(c.zenoh.listen, vec!["tcp/127.0.0.1:7447".to_string()]);
+        }
+    }
+
+    #[test]
+    fn bad_configs_are_refused_with_the_field() {
+        let bad = |text: &str| -> String {
+            match toml::from_str::<CoordinatorConfig>(text) {
+                Err(e) => e.to_string(),
+                Ok(c) => c
+                    .check()
+                    .map(|_| String::new())
+                    .unwrap_or_else(|e| e.to_string()),
+            }
+        };
+        assert!(bad("team = \"t\"\nstale_aftr = 1.0").contains("stale_aftr"));
+        assert!(bad("team = \"sim\"").contains("team"));
+        assert!(bad("team = \"t\"\nmodel = \"exact\"").contains("model"));
+        assert!(bad("team = \"t\"\nstatus_rate = 0.0").contains("status_rate"));
+        assert!(bad("").contains("team"));
+        assert_eq!(bad("team = \"t\""), "");
+    }
+}

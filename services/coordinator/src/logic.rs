@@ -1,0 +1,834 @@
+//! The coordinator's state machine, without I/O: it takes partner states, liveliness
+//! changes and clock ticks, and says which gain commands, events and status to publish.
+//! The decisions themselves (who weakened, which gains compensate) are `dyad_team`'s.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use dyad_deviation::{BoxBounds, GainBounds, Partner, Team};
+use dyad_proto::{
+    Alarm, AlarmKind, CompensationStatus, Event, EventKind, GainCommand, HeaderSource, Id, Mat6,
+    PartnerConfig, PartnerKind, PartnerState, PartnerSummary, PlannedRamp, PolytopeSummary,
+    PredictionModel, TeamStatus,
+};
+use dyad_team::{HumanPartner, RobotPartner, TeamModel, TeamState};
+use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
+
+use crate::config::{Checked, CoordinatorConfig};
+
+/// What the daemon must publish after an input.
+#[derive(Debug, Default)]
+pub(crate) struct Outputs {
+    pub commands: Vec<GainCommand>,
+    pub events: Vec<Event>,
+    /// The team status changed: publish it now rather than at the next period.
+    pub status_changed: bool,
+}
+
+impl Outputs {
+    pub fn merge_from(&mut self, other: Outputs) {
+        self.merge(other);
+    }
+
+    fn merge(&mut self, other: Outputs) {
+        self.commands.extend(other.commands);
+        self.events.extend(other.events);
+        self.status_changed |= other.status_changed;
+    }
+}
+
+#[derive(Debug, Default)]
+struct PartnerRecord {
+    state: Option<PartnerState>,
+    last_stamp: Option<f64>,
+    alive: bool,
+    config: Option<PartnerConfig>,
+    /// The announced ramp being compensated (its target counts as the partner's own
+    /// gains until the ramp ends, even if the partner stops listing it once started).
+    ramp: Option<PlannedRamp>,
+}
+
+impl PartnerRecord {
+    fn kind(&self) -> Option<PartnerKind> {
+        self.state
+            .as_ref()
+            .map(|s| s.kind)
+            .or(self.config.as_ref().map(|c| c.kind))
+    }
+}
+
+/// Start and duration of the ramp the next plan's commands get.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Timing {
+    Announced { start: f64, duration: f64 },
+    Unannounced,
+    Human,
+}
+
+/// `PartnerConfig.weight` is relative ("larger = changed less"); dyad-team's weight is
+/// an absolute penalty (kg²) traded against the stiffness deficit. Scaled by this, the
+/// weights only choose among the gain changes that close the deficit (to ~1e-10
+/// relative) instead of leaving part of it open, as the scenario runner (weight 0) does.
+const WEIGHT_SCALE: f64 = 1e-12;
+
+pub(crate) struct Logic {
+    cfg: CoordinatorConfig,
+    id: Id,
+    model: TeamModel,
+    expected: Vec<Id>,
+    reference_wrench: Vector6<f64>,
+    wrench_box: Option<BoxBounds>,
+    pub epoch: u64,
+    partners: BTreeMap<Id, PartnerRecord>,
+    /// The coordinator's clock: the latest partner stamp or simulator time seen (s).
+    now: f64,
+    planning: bool,
+    /// A re-plan is due (something changed); with the ramp timing it calls for.
+    pending: Option<Option<Timing>>,
+    next_command_id: u64,
+    last_sent: BTreeMap<String, Matrix6<f64>>,
+    planned_own: BTreeMap<Id, Matrix6<f64>>,
+    planned_human: BTreeMap<Id, Matrix3<f64>>,
+    weakened: Vec<String>,
+    compensation: CompensationStatus,
+    alarms: Vec<Alarm>,
+    events_hdr: HeaderSource,
+    status_hdr: HeaderSource,
+    gains_hdr: BTreeMap<Id, HeaderSource>,
+    pub commands_sent: u64,
+    pub compensations: u64,
+    pub alarms_raised: u64,
+}
+
+fn mat6(m: &Mat6) -> Matrix6<f64> {
+    Matrix6::from_fn(|i, j| m[i][j])
+}
+
+fn to_mat6(m: &Matrix6<f64>) -> Mat6 {
+    let mut out = [[0.0; 6]; 6];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = m[(i, j)];
+        }
+    }
+    out
+}
+
+fn mat3(m: &[[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| m[i][j])
+}
+
+fn vec3(v: &[f64; 3]) -> Vector3<f64> {
+    Vector3::new(v[0], v[1], v[2])
+}
+
+/// ‖a − b‖_F > tol · ‖b‖_F (and a non-zero difference when b = 0).
+fn differs<const R: usize, const C: usize>(
+    a: &nalgebra::SMatrix<f64, R, C>,
+    b: &nalgebra::SMatrix<f64, R, C>,
+    tol: f64,
+) -> bool {
+    let d = (a - b).norm();
+    d > tol * b.norm() && d > 0.0
+}
+
+fn diagonal(m: &Matrix6<f64>) -> Vec<f64> {
+    m.diagonal()
+        .iter()
+        .map(|x| (x * 1e3).round() / 1e3)
+        .collect()
+}
+
+impl Logic {
+    pub fn new(cfg: CoordinatorConfig, checked: Checked, epoch: u64) -> Logic {
+        let w = cfg.reference_wrench;
+        let wrench_box = cfg.wrench_box.as_ref().and_then(|b| {
+            BoxBounds::new(
+                DVector::from_column_slice(&b.lo),
+                DVector::from_column_slice(&b.hi),
+            )
+            .map_err(|e| tracing::warn!(error = %e, "no polytope: bad wrench box"))
+            .ok()
+        });
+        let id = checked.id.clone();
+        Logic {
+            model: checked.model,
+            expected: checked.expected,
+            reference_wrench: Vector6::from_column_slice(&w),
+            wrench_box,
+            epoch,
+            partners: BTreeMap::new(),
+            now: 0.0,
+            planning: false,
+            pending: None,
+            next_command_id: 1,
+            last_sent: BTreeMap::new(),
+            planned_own: BTreeMap::new(),
+            planned_human: BTreeMap::new(),
+            weakened: vec![],
+            compensation: CompensationStatus {
+                active: false,
+                weakened: vec![],
+                compensators: vec![],
+                remaining_deficit_norm: 0.0,
+                bound_binds: false,
+                deviation_growth: None,
+            },
+            alarms: vec![],
+            events_hdr: HeaderSource::new(id.clone()),
+            status_hdr: HeaderSource::new(id.clone()),
+            gains_hdr: BTreeMap::new(),
+            id,
+            cfg,
+            commands_sent: 0,
+            compensations: 0,
+            alarms_raised: 0,
+        }
+    }
+
+    /// Whether every expected partner has published a state.
+    pub fn heard_expected(&self) -> bool {
+        self.expected
+            .iter()
+            .all(|p| self.partners.get(p).is_some_and(|r| r.state.is_some()))
+    }
+
+    /// Missing expected partners (for logs).
+    pub fn missing_expected(&self) -> Vec<String> {
+        self.expected
+            .iter()
+            .filter(|p| self.partners.get(*p).is_none_or(|r| r.state.is_none()))
+            .map(|p| p.to_string())
+            .collect()
+    }
+
+    /// Refuses a state older than `stale_after` before now; advances the clock otherwise.
+    pub fn check_state_fresh(&self, stamp: f64) -> Result<(), dyad_proto::Rejection> {
+        // Stamps ahead of the clock advance it (the clock *is* the latest stamp), so only
+        // staleness is checked here.
+        dyad_proto::check_fresh_with(stamp, self.now, self.cfg.stale_after, f64::INFINITY)
+    }
+
+    pub fn on_sim_time(&mut self, t: f64) {
+        if t.is_finite() && t > self.now {
+            self.now = t;
+        }
+    }
+
+    fn event(&mut self, kind: EventKind, partner: Option<&str>, message: String) -> Event {
+        Event {
+            header: self.events_hdr.next(self.now),
+            kind,
+            partner: partner.map(str::to_string),
+            message,
+            data: None,
+        }
+    }
+
+    fn raise(&mut self, kind: AlarmKind, partner: Option<&Id>, message: String) -> Option<Event> {
+        let p = partner.map(|p| p.to_string());
+        if self.alarms.iter().any(|a| a.kind == kind && a.partner == p) {
+            return None;
+        }
+        tracing::warn!(kind = ?kind, partner = ?p, %message, "alarm");
+        self.alarms.push(Alarm {
+            kind,
+            partner: p.clone(),
+            message: message.clone(),
+            since: self.now,
+        });
+        self.alarms_raised += 1;
+        let mut e = self.event(EventKind::Alarm, p.as_deref(), message);
+        e.data = Some(serde_json::json!({ "alarm": kind }));
+        Some(e)
+    }
+
+    fn clear(&mut self, kind: AlarmKind, partner: Option<&Id>) -> Option<Event> {
+        let p = partner.map(|p| p.to_string());
+        let before = self.alarms.len();
+        self.alarms.retain(|a| !(a.kind == kind && a.partner == p));
+        if self.alarms.len() == before {
+            return None;
+        }
+        tracing::info!(kind = ?kind, partner = ?p, "alarm cleared");
+        let mut e = self.event(
+            EventKind::AlarmCleared,
+            p.as_deref(),
+            format!("{kind:?} cleared"),
+        );
+        e.data = Some(serde_json::json!({ "alarm": kind }));
+        Some(e)
+    }
+
+    fn request_plan(&mut self, timing: Option<Timing>) {
+        let merged = match (self.pending, timing) {
+            // An announced ramp keeps its timing; otherwise the most urgent wins.
+            (Some(Some(t @ Timing::Announced { .. })), _) => Some(t),
+            (_, Some(t)) => Some(t),
+            (Some(old), None) => old,
+            (None, None) => None,
+        };
+        self.pending = Some(merged);
+    }
+
+    /// A liveliness change.
+    pub fn on_liveness(&mut self, id: Id, alive: bool) -> Outputs {
+        let mut out = Outputs::default();
+        if id == self.id {
+            return out;
+        }
+        let rec = self.partners.entry(id.clone()).or_default();
+        if rec.alive == alive {
+            return out;
+        }
+        rec.alive = alive;
+        out.status_changed = true;
+        if alive {
+            tracing::info!(partner = %id, "partner joined");
+            let e = self.event(
+                EventKind::PartnerJoined,
+                Some(id.as_str()),
+                format!("{id} is alive"),
+            );
+            out.events.push(e);
+            out.events
+                .extend(self.clear(AlarmKind::PartnerLost, Some(&id)));
+        } else {
+            tracing::warn!(partner = %id, "partner lost: its liveliness token vanished");
+            let e = self.event(
+                EventKind::PartnerLost,
+                Some(id.as_str()),
+                format!("{id}'s liveliness token vanished"),
+            );
+            out.events.push(e);
+            out.events.extend(self.raise(
+                AlarmKind::PartnerLost,
+                Some(&id),
+                format!("{id} is gone (liveliness token vanished)"),
+            ));
+        }
+        out
+    }
+
+    /// A partner's configuration (weight, whether it compensates).
+    pub fn on_config(&mut self, id: Id, config: PartnerConfig) -> Outputs {
+        let rec = self.partners.entry(id.clone()).or_default();
+        let changed = rec
+            .config
+            .as_ref()
+            .is_none_or(|c| c.compensates != config.compensates || c.weight != config.weight);
+        tracing::info!(partner = %id, compensates = config.compensates, weight = config.weight, "partner config");
+        rec.config = Some(config);
+        if changed {
+            self.request_plan(None);
+        }
+        Outputs::default()
+    }
+
+    /// A validated, fresh partner state from `id` (the key's id).
+    pub fn on_state(&mut self, id: Id, state: PartnerState) -> Outputs {
+        let stamp = state.header.stamp;
+        if stamp > self.now {
+            self.now = stamp;
+        }
+        let now = self.now;
+        let dead_band = self.cfg.dead_band;
+        let rec = self.partners.entry(id.clone()).or_default();
+        let first = rec.state.is_none();
+        rec.last_stamp = Some(stamp);
+        // Announced ramps: the first one that has not ended is what the partner's own
+        // gains are heading to.
+        if let Some(r) = state
+            .planned_ramps
+            .iter()
+            .find(|r| r.start + r.duration > now)
+        {
+            if rec.ramp.as_ref() != Some(r) {
+                tracing::info!(partner = %id, start = r.start, duration = r.duration, reason = %r.reason, "ramp announced");
+            }
+            rec.ramp = Some(r.clone());
+        } else if rec
+            .ramp
+            .as_ref()
+            .is_some_and(|r| r.start + r.duration <= now)
+        {
+            rec.ramp = None;
+        }
+        let kind = state.kind;
+        rec.state = Some(state);
+        let mut timing = None;
+        let mut trigger = first;
+        match kind {
+            PartnerKind::Robot => {
+                if let Some((own, announced)) = effective_own(rec) {
+                    let moved = self
+                        .planned_own
+                        .get(&id)
+                        .is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
+                    if moved && !first {
+                        trigger = true;
+                        timing = Some(match announced {
+                            Some((start, duration)) => Timing::Announced { start, duration },
+                            None => Timing::Unannounced,
+                        });
+                    } else if moved {
+                        timing = announced
+                            .map(|(start, duration)| Timing::Announced { start, duration });
+                    }
+                }
+            }
+            PartnerKind::Human => {
+                if let Some((k, nominal)) = human_estimate(rec) {
+                    let moved = self.planned_human.get(&id).is_none_or(|p| {
+                        let d = (k - p).norm();
+                        d > dead_band * nominal.norm() && d > 0.0
+                    });
+                    if moved {
+                        trigger = true;
+                        timing = Some(Timing::Human);
+                    }
+                }
+            }
+        }
+        let mut out = Outputs::default();
+        if first {
+            tracing::info!(partner = %id, kind = ?kind, stamp, "first state");
+            out.status_changed = true;
+        }
+        if trigger {
+            self.request_plan(timing);
+        }
+        out.merge(self.maybe_plan());
+        out
+    }
+
+    /// Allows planning (after the grace period) and plans if anything is pending.
+    pub fn enable_planning(&mut self) -> Outputs {
+        if !self.planning {
+            self.planning = true;
+            tracing::info!(
+                epoch = self.epoch,
+                now = self.now,
+                partners = self.partners.len(),
+                "grace over: planning from the partners' current states"
+            );
+            self.request_plan(None);
+        }
+        self.maybe_plan()
+    }
+
+    /// Periodic housekeeping: staleness alarms; a pending plan.
+    pub fn tick(&mut self) -> Outputs {
+        let mut out = Outputs::default();
+        let stale: Vec<(Id, bool)> = self
+            .partners
+            .iter()
+            .filter(|(_, r)| r.state.is_some())
+            .map(|(id, r)| (id.clone(), r.alive && self.is_stale(r)))
+            .collect();
+        for (id, silent) in stale {
+            let e = if silent {
+                self.raise(
+                    AlarmKind::PartnerSilent,
+                    Some(&id),
+                    format!(
+                        "{id} is alive but its last state is older than {} s",
+                        self.cfg.stale_after
+                    ),
+                )
+            } else {
+                self.clear(AlarmKind::PartnerSilent, Some(&id))
+            };
+            if let Some(e) = e {
+                out.status_changed = true;
+                out.events.push(e);
+            }
+        }
+        out.merge(self.maybe_plan());
+        out
+    }
+
+    fn is_stale(&self, r: &PartnerRecord) -> bool {
+        !r.alive
+            || r.last_stamp
+                .is_none_or(|s| self.now - s > self.cfg.stale_after)
+    }
+
+    /// The team as dyad-team sees it, with the robots' own gains as they will be once
+    /// their announced ramps end.
+    fn team_state(&self) -> Option<TeamState> {
+        let mut robots = Vec::new();
+        let mut humans = Vec::new();
+        for (id, rec) in &self.partners {
+            let Some(st) = &rec.state else { continue };
+            match st.kind {
+                PartnerKind::Robot => {
+                    let Some(lambda) = &st.apparent_mass else {
+                        tracing::warn!(partner = %id, "robot state without apparent_mass: left out of the plan");
+                        continue;
+                    };
+                    let Some((own, _)) = effective_own(rec) else {
+                        tracing::warn!(partner = %id, "robot state without own_kp or kp: left out of the plan");
+                        continue;
+                    };
+                    let nominal = st.nominal_kp.as_ref().map(mat6).unwrap_or(own);
+                    let bounds = match &st.envelope {
+                        Some(env) => {
+                            let (lo, hi) = env.entry_bounds();
+                            GainBounds::new(mat6(&lo), mat6(&hi)).unwrap_or_else(|e| {
+                                tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
+                                GainBounds::unbounded()
+                            })
+                        }
+                        None => GainBounds::unbounded(),
+                    };
+                    let (compensates, weight) = rec
+                        .config
+                        .as_ref()
+                        .map(|c| (c.compensates, c.weight))
+                        .unwrap_or((true, 1.0));
+                    let weight = weight * WEIGHT_SCALE;
+                    robots.push(RobotPartner {
+                        name: id.to_string(),
+                        apparent_mass: mat6(lambda),
+                        base_rotation: mat3(&st.base_rotation),
+                        grasp_point: vec3(&st.grasp_point),
+                        own_kp: own,
+                        nominal_kp: nominal,
+                        bounds,
+                        weight,
+                        compensates,
+                    });
+                }
+                PartnerKind::Human => {
+                    if let Some((k, nominal)) = human_estimate(rec) {
+                        humans.push(HumanPartner {
+                            name: id.to_string(),
+                            grasp_point: vec3(&st.grasp_point),
+                            stiffness: k,
+                            nominal_stiffness: nominal,
+                        });
+                    }
+                }
+            }
+        }
+        let points: Vec<Vector3<f64>> = if robots.is_empty() {
+            humans.iter().map(|h| h.grasp_point).collect()
+        } else {
+            robots.iter().map(|r| r.grasp_point).collect()
+        };
+        if points.is_empty() {
+            return None;
+        }
+        let reference_point = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
+        Some(TeamState {
+            robots,
+            humans,
+            reference_point,
+        })
+    }
+
+    fn maybe_plan(&mut self) -> Outputs {
+        if !self.planning {
+            return Outputs::default();
+        }
+        let Some(timing) = self.pending.take() else {
+            return Outputs::default();
+        };
+        self.plan(timing)
+    }
+
+    fn plan(&mut self, timing: Option<Timing>) -> Outputs {
+        let mut out = Outputs {
+            status_changed: true,
+            ..Outputs::default()
+        };
+        let Some(team) = self.team_state() else {
+            return out;
+        };
+        let plan = match team.plan(self.model, Some(&self.reference_wrench)) {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::warn!(error = %e, "no compensation plan");
+                return out;
+            }
+        };
+        // What the plan was made for, so the dead band is measured from here.
+        for r in &team.robots {
+            if let Ok(id) = Id::new(r.name.clone()) {
+                self.planned_own.insert(id, r.own_kp);
+            }
+        }
+        for h in &team.humans {
+            if let Ok(id) = Id::new(h.name.clone()) {
+                self.planned_human.insert(id, h.stiffness);
+            }
+        }
+        let (ramp_start, ramp_duration, why) = match timing {
+            Some(Timing::Announced { start, duration }) => (start, duration, "announced ramp"),
+            Some(Timing::Human) => (self.now, self.cfg.human_ramp, "human stiffness estimate"),
+            Some(Timing::Unannounced) | None => {
+                (self.now, self.cfg.unannounced_ramp, "unannounced change")
+            }
+        };
+        let ramp_start = ramp_start.max(0.0);
+
+        // Weakening and recovery events.
+        let old: BTreeSet<String> = self.weakened.iter().cloned().collect();
+        let new: BTreeSet<String> = plan.weakened.iter().cloned().collect();
+        for w in new.difference(&old) {
+            let e = self.event(
+                EventKind::Weakening,
+                Some(w),
+                format!("{w} weakened ({why})"),
+            );
+            out.events.push(e);
+        }
+        for r in old.difference(&new) {
+            let e = self.event(
+                EventKind::Recovery,
+                Some(r),
+                format!("{r} is back to full strength"),
+            );
+            out.events.push(e);
+        }
+        self.weakened = plan.weakened.clone();
+
+        let reason = if plan.weakened.is_empty() {
+            format!("relax to nominal ({why})")
+        } else {
+            format!("compensate {} ({why})", plan.weakened.join(", "))
+        };
+        let mut compensators = Vec::new();
+        for c in &plan.commands {
+            let Some(robot) = team.robots.iter().find(|r| r.name == c.robot) else {
+                continue;
+            };
+            if differs(&c.kp, &robot.nominal_kp, self.cfg.gain_tolerance) {
+                compensators.push(c.robot.clone());
+            }
+            let Ok(target) = Id::new(c.robot.clone()) else {
+                continue;
+            };
+            let reference = self.last_sent.get(&c.robot).copied().or_else(|| {
+                self.partners
+                    .get(&target)
+                    .and_then(|r| r.state.as_ref())
+                    .and_then(|s| s.kp.as_ref().map(mat6))
+            });
+            let send = reference.is_none_or(|k| differs(&c.kp, &k, self.cfg.gain_tolerance));
+            if !send {
+                self.last_sent.entry(c.robot.clone()).or_insert(c.kp);
+                continue;
+            }
+            let header = self
+                .gains_hdr
+                .entry(target.clone())
+                .or_insert_with(|| HeaderSource::new(self.id.clone()))
+                .next(self.now);
+            let cmd = GainCommand {
+                header,
+                target: c.robot.clone(),
+                command_id: self.next_command_id,
+                epoch: self.epoch,
+                kp: to_mat6(&c.kp),
+                ramp_start,
+                ramp_duration,
+                reason: reason.clone(),
+            };
+            self.next_command_id += 1;
+            tracing::info!(
+                weakened = ?plan.weakened,
+                target = %c.robot,
+                kp_diagonal = ?diagonal(&c.kp),
+                ramp_start,
+                ramp_duration,
+                command_id = cmd.command_id,
+                "compensation command"
+            );
+            self.last_sent.insert(c.robot.clone(), c.kp);
+            out.commands.push(cmd);
+        }
+        if !out.commands.is_empty() {
+            self.compensations += 1;
+            self.commands_sent += out.commands.len() as u64;
+            let kind = if plan.weakened.is_empty() {
+                EventKind::Relaxation
+            } else {
+                EventKind::Compensation
+            };
+            let targets: Vec<&str> = out.commands.iter().map(|c| c.target.as_str()).collect();
+            let mut e = self.event(
+                kind,
+                None,
+                format!("{reason}: commanded {}", targets.join(", ")),
+            );
+            e.data = Some(serde_json::json!({
+                "weakened": plan.weakened,
+                "targets": targets,
+                "ramp_start": ramp_start,
+                "ramp_duration": ramp_duration,
+                "remaining_deficit_norm": plan.remaining_deficit_norm,
+            }));
+            out.events.push(e);
+        }
+        self.compensation = CompensationStatus {
+            active: !compensators.is_empty(),
+            weakened: plan.weakened.clone(),
+            compensators,
+            remaining_deficit_norm: plan.remaining_deficit_norm,
+            bound_binds: plan.bound_binds,
+            deviation_growth: plan.deviation_growth.map(|g| {
+                let mut v = [0.0; 6];
+                v.copy_from_slice(g.as_slice());
+                v
+            }),
+        };
+        let e = if plan.bound_binds {
+            let growth = plan
+                .deviation_growth
+                .map(|g| g.fixed_rows::<3>(0).norm())
+                .unwrap_or(0.0);
+            self.raise(
+                AlarmKind::BoundBinds,
+                None,
+                format!(
+                    "a compensator's envelope binds: remaining deficit {:.3}, deviation grows by {:.1} µm",
+                    plan.remaining_deficit_norm,
+                    growth * 1e6
+                ),
+            )
+        } else {
+            self.clear(AlarmKind::BoundBinds, None)
+        };
+        out.events.extend(e);
+        out
+    }
+
+    /// The team status now (full-form K_team from the partners' reported stiffness).
+    pub fn status(&mut self) -> TeamStatus {
+        let mut summaries = Vec::new();
+        let mut partners = Vec::new();
+        let mut robot_points = Vec::new();
+        let mut all_points = Vec::new();
+        for (id, rec) in &self.partners {
+            let Some(kind) = rec.kind() else { continue };
+            summaries.push(PartnerSummary {
+                id: id.to_string(),
+                kind,
+                alive: rec.alive,
+                stale: self.is_stale(rec),
+                last_stamp: rec.last_stamp,
+            });
+            let Some(st) = &rec.state else { continue };
+            let p = vec3(&st.grasp_point);
+            let partner = match kind {
+                PartnerKind::Robot => {
+                    robot_points.push(p);
+                    Partner::robot(id.to_string(), p, mat6(&st.stiffness))
+                }
+                PartnerKind::Human => {
+                    let k = human_estimate(rec)
+                        .map(|(k, _)| k)
+                        .unwrap_or_else(|| mat6(&st.stiffness).fixed_view::<3, 3>(0, 0).into());
+                    Partner::human(id.to_string(), p, k)
+                }
+            };
+            all_points.push(p);
+            match partner {
+                Ok(p) => partners.push(p),
+                Err(e) => tracing::debug!(partner = %id, error = %e, "left out of the status"),
+            }
+        }
+        let points = if robot_points.is_empty() {
+            &all_points
+        } else {
+            &robot_points
+        };
+        let o = if points.is_empty() {
+            Vector3::zeros()
+        } else {
+            points.iter().sum::<Vector3<f64>>() / points.len() as f64
+        };
+        let mut k_team = [[0.0; 6]; 6];
+        let mut deviation = [0.0; 6];
+        let mut polytope = None;
+        let mut singular = None;
+        if !partners.is_empty() {
+            match Team::with_reference_point(partners, o) {
+                Ok(team) => {
+                    k_team = to_mat6(&team.team_stiffness());
+                    match team.deviation(&self.reference_wrench) {
+                        Ok(d) => deviation.copy_from_slice(d.as_slice()),
+                        Err(e) => singular = Some(e.to_string()),
+                    }
+                    if let Some(b) = &self.wrench_box
+                        && let Ok(p) = team.deviation_polytope(b)
+                    {
+                        let s = p.summary();
+                        polytope = Some(PolytopeSummary {
+                            vertices: s.vertices,
+                            volume: s.volume,
+                            extents: s.extents,
+                            max_norm: s.max_norm,
+                        });
+                    }
+                }
+                Err(e) => singular = Some(e.to_string()),
+            }
+        }
+        let _ = match singular {
+            Some(msg) => self.raise(
+                AlarmKind::SingularTeam,
+                None,
+                format!("no prediction: {msg}"),
+            ),
+            None => self.clear(AlarmKind::SingularTeam, None),
+        };
+        TeamStatus {
+            header: self.status_hdr.next(self.now),
+            epoch: self.epoch,
+            model: match self.model {
+                TeamModel::Full => PredictionModel::Full,
+                TeamModel::Paper => PredictionModel::Paper,
+            },
+            reference_point: [o.x, o.y, o.z],
+            reference_wrench: self.cfg.reference_wrench,
+            partners: summaries,
+            team_stiffness: k_team,
+            predicted_deviation: deviation,
+            polytope,
+            compensation: self.compensation.clone(),
+            alarms: self.alarms.clone(),
+        }
+    }
+}
+
+/// A robot's own gains for planning: the target of the announced ramp in progress or
+/// ahead, else `own_kp` (or `kp`); with the ramp's (start, duration) when announced.
+/// Own gains, and the (start, duration) of the announced ramp that leads to them.
+type OwnGains = (Matrix6<f64>, Option<(f64, f64)>);
+
+fn effective_own(rec: &PartnerRecord) -> Option<OwnGains> {
+    let st = rec.state.as_ref()?;
+    if let Some(r) = &rec.ramp {
+        return Some((mat6(&r.target_kp), Some((r.start, r.duration))));
+    }
+    let own = st.own_kp.as_ref().or(st.kp.as_ref())?;
+    Some((mat6(own), None))
+}
+
+/// A human's (estimate, rested) translational stiffness.
+fn human_estimate(rec: &PartnerRecord) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
+    let st = rec.state.as_ref()?;
+    let k = st
+        .stiffness_position
+        .as_ref()
+        .map(mat3)
+        .unwrap_or_else(|| mat6(&st.stiffness).fixed_view::<3, 3>(0, 0).into());
+    let nominal = st
+        .nominal_stiffness_position
+        .as_ref()
+        .map(mat3)
+        .unwrap_or(k);
+    Some((k, nominal))
+}

@@ -1,0 +1,351 @@
+//! A human partner's stiffness-estimate publisher (DESIGN §4, §8).
+//!
+//! The person's translational stiffness K_h is estimated and published as a
+//! `PartnerState` (kind `human`) on `dyad/<team>/partner/<id>/state`, so the coordinator
+//! can stiffen the robots as the person tires. Two sources:
+//!
+//! - `model`: the fatigue model the simulator's truth follows
+//!   ([`dyad_scenario::fatigue::Fatigue`]), driven by the force measured in the handle
+//!   (`HumanWrench.force` on `dyad/sim/<world>/human/<id>/wrench`), plus optional
+//!   multiplicative measurement noise from a seeded generator, so estimate and truth may
+//!   differ. The force of one wrench message is held until the next (zero-order hold).
+//! - `csv`: a replay of a recorded stiffness, rows `t,k` (k·I₃) or `t,kxx,kyy,kzz`,
+//!   linearly interpolated, over sim time (driven by the wrench messages) or UNIX time.
+//!
+//! States are stamped with sim time (or UNIX time for a UNIX-clock replay) at
+//! `state_rate`.
+
+mod config;
+mod csv;
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use dyad_bus::{JsonPublisher, RejectCounters};
+use dyad_proto::{
+    HeaderSource, HumanWrench, Mat3, PartnerConfig, PartnerKind, PartnerState, keys, unix_now,
+};
+use dyad_scenario::fatigue::Fatigue;
+use nalgebra::Matrix3;
+use tokio::sync::watch;
+
+pub use config::{Clock, HumanConfig, HumanError, Source};
+pub use csv::StiffnessTable;
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HumanSummary {
+    pub states_published: u64,
+    pub wrenches_received: u64,
+    /// Last published estimate as a fraction of the rested stiffness (trace ratio).
+    pub final_fraction: f64,
+    /// Refused incoming messages by reason.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+/// A tiny deterministic generator (xorshift64*) with Box–Muller normals: the noise of
+/// one run depends on the seed only.
+#[derive(Clone, Debug)]
+pub struct Noise {
+    state: u64,
+    std: f64,
+}
+
+impl Noise {
+    pub fn new(seed: u64, std: f64) -> Noise {
+        // Zero is xorshift's fixed point; mix the seed so nearby seeds differ.
+        let state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        Noise { state, std }
+    }
+
+    fn uniform(&mut self) -> f64 {
+        let mut x = self.state;
+        x ^= x >> 12;
+        x ^= x << 25;
+        x ^= x >> 27;
+        self.state = x;
+        let r = x.wrapping_mul(0x2545_F491_4F6C_DD1D);
+        // (0, 1]: 53 random bits.
+        ((r >> 11) as f64 + 1.0) / (1u64 << 53) as f64
+    }
+
+    /// The multiplicative factor 1 + std·n (n standard normal), never below 0.
+    pub fn factor(&mut self) -> f64 {
+        if self.std == 0.0 {
+            return 1.0;
+        }
+        let (u1, u2) = (self.uniform(), self.uniform());
+        let n = (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+        (1.0 + self.std * n).max(0.0)
+    }
+}
+
+/// The estimate's source, stepped by time.
+enum Estimator {
+    Model {
+        fatigue: Fatigue,
+        /// The last wrench's (sim time, |force|), held until the next.
+        last: Option<(f64, f64)>,
+    },
+    Csv(StiffnessTable),
+}
+
+impl Estimator {
+    /// The stiffness at `t` (after the force `force` measured at `t`).
+    fn at(&mut self, t: f64, force: f64, rested: &Matrix3<f64>) -> Matrix3<f64> {
+        match self {
+            Estimator::Model { fatigue, last } => {
+                if let Some((t0, f0)) = *last
+                    && t > t0
+                {
+                    fatigue.step(t0, t - t0, f0);
+                }
+                if last.is_none_or(|(t0, _)| t >= t0) {
+                    *last = Some((t, force));
+                }
+                rested * fatigue.fraction()
+            }
+            Estimator::Csv(table) => table.at(t),
+        }
+    }
+}
+
+fn to_mat3(m: &Matrix3<f64>) -> Mat3 {
+    let mut out = [[0.0; 3]; 3];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = m[(i, j)];
+        }
+    }
+    out
+}
+
+const IDENTITY3: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+
+struct Publisher {
+    publisher: JsonPublisher<PartnerState>,
+    header: HeaderSource,
+    rested: Matrix3<f64>,
+    noise: Noise,
+    published: u64,
+    last_fraction: f64,
+}
+
+impl Publisher {
+    async fn publish(&mut self, stamp: f64, estimate: &Matrix3<f64>, grasp_point: [f64; 3]) {
+        let k = estimate * self.noise.factor();
+        // Exactly symmetric, whatever rounding did.
+        let k = (k + k.transpose()) * 0.5;
+        let mut stiffness = [[0.0; 6]; 6];
+        for i in 0..3 {
+            for j in 0..3 {
+                stiffness[i][j] = k[(i, j)];
+            }
+        }
+        let state = PartnerState {
+            header: self.header.next(stamp),
+            kind: PartnerKind::Human,
+            controller: "human".into(),
+            base_rotation: IDENTITY3,
+            grasp_point,
+            grasp_rotation: IDENTITY3,
+            apparent_mass: None,
+            kp: None,
+            kd: None,
+            own_kp: None,
+            nominal_kp: None,
+            stiffness,
+            stiffness_position: Some(to_mat3(&k)),
+            nominal_stiffness_position: Some(to_mat3(&self.rested)),
+            external_wrench: None,
+            pose_error: None,
+            applied_command: None,
+            envelope: None,
+            planned_ramps: vec![],
+        };
+        match self.publisher.put(&state).await {
+            Ok(()) => {
+                self.published += 1;
+                let tr = self.rested.trace();
+                self.last_fraction = if tr > 0.0 { k.trace() / tr } else { 0.0 };
+                if self.published == 1 {
+                    tracing::info!(
+                        stamp,
+                        fraction = self.last_fraction,
+                        "first stiffness estimate published"
+                    );
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "could not publish the stiffness estimate"),
+        }
+    }
+}
+
+/// Runs the human service until `shutdown` turns true (or its sender is dropped).
+pub async fn run(
+    config: HumanConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<HumanSummary, HumanError> {
+    let resolved = config.resolve()?;
+    tracing::info!(id = %resolved.id, team = %resolved.team, world = %resolved.world, source = ?config.source, noise = config.noise, seed = config.seed, "human service starting");
+    let session = dyad_bus::open(&config.zenoh).await?;
+    let result = serve(&session, &config, resolved, &mut shutdown).await;
+    if let Err(e) = session.close().await {
+        tracing::warn!(error = %e, "closing the zenoh session");
+    }
+    if let Ok(s) = &result {
+        tracing::info!(states = s.states_published, wrenches = s.wrenches_received, final_fraction = s.final_fraction, rejected = ?s.rejected, "human service stopped");
+    }
+    result
+}
+
+async fn serve(
+    session: &dyad_bus::Session,
+    config: &HumanConfig,
+    r: config::Resolved,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<HumanSummary, HumanError> {
+    let counters = Arc::new(RejectCounters::new());
+    let _token = dyad_bus::declare_alive(session, &r.team, &r.id).await?;
+    let state_rate = config.state_rate;
+    let me = r.id.clone();
+    let config_seq = std::sync::atomic::AtomicU64::new(0);
+    let _queryable = dyad_bus::serve_json(
+        session,
+        &keys::query_partner_config(&r.team, &r.id),
+        move |_| {
+            let seq = config_seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            Ok(PartnerConfig {
+                header: dyad_proto::Header::new(&me, 0.0, seq),
+                kind: PartnerKind::Human,
+                controller: "human".into(),
+                dof: None,
+                base_position: None,
+                base_rotation: IDENTITY3,
+                state_rate,
+                nominal_kp: None,
+                envelope: None,
+                compensates: false,
+                weight: 1.0,
+            })
+        },
+    )
+    .await?;
+    let mut publisher = Publisher {
+        publisher: JsonPublisher::declare(session, keys::partner_state(&r.team, &r.id)).await?,
+        header: HeaderSource::new(r.id.clone()),
+        rested: r.rested,
+        noise: Noise::new(config.seed, config.noise),
+        published: 0,
+        last_fraction: 1.0,
+    };
+    let mut estimator = match r.table {
+        Some(table) => Estimator::Csv(table),
+        None => Estimator::Model {
+            fatigue: Fatigue::new(r.fatigue.clone()),
+            last: None,
+        },
+    };
+    let mut wrenches = dyad_bus::subscribe::<HumanWrench>(
+        session,
+        &keys::human_wrench(&r.world, &r.id),
+        counters.clone(),
+    )
+    .await?;
+    let period = 1.0 / state_rate;
+    let unix_clock = matches!(config.source, Source::Csv) && config.csv_clock == Clock::Unix;
+    let mut timer = tokio::time::interval(Duration::from_secs_f64(period));
+    timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut grasp_point = config.grasp_point;
+    let mut next_publish: Option<f64> = None;
+    let mut received = 0u64;
+    let mut last_sim_time: Option<f64> = None;
+
+    if *shutdown.borrow() {
+        return Ok(summary(&publisher, received, &counters));
+    }
+    loop {
+        tokio::select! {
+            biased;
+            changed = shutdown.changed() => {
+                if changed.is_err() || *shutdown.borrow() {
+                    tracing::info!("shutdown requested");
+                    break;
+                }
+            }
+            w = wrenches.recv() => {
+                let Some(w) = w else {
+                    tracing::warn!("wrench subscription closed: stopping");
+                    break;
+                };
+                let w = w.msg;
+                received += 1;
+                if received == 1 {
+                    tracing::info!(sim_time = w.sim_time, "first hand wrench");
+                }
+                if last_sim_time.is_some_and(|t0| w.sim_time < t0) {
+                    tracing::warn!(sim_time = w.sim_time, previous = ?last_sim_time, "hand wrench older than the previous one: ignored");
+                    counters.record(dyad_proto::RejectReason::Stale);
+                    continue;
+                }
+                last_sim_time = Some(w.sim_time);
+                grasp_point = Some(w.grasp_point);
+                if unix_clock {
+                    continue;
+                }
+                let f = w.force;
+                let force = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+                let k = estimator.at(w.sim_time, force, &r.rested);
+                let t = w.sim_time;
+                if next_publish.is_none_or(|n| t + 1e-9 >= n) {
+                    publisher.publish(t, &k, w.grasp_point).await;
+                    let n = next_publish.map_or(t, |n| n) + period;
+                    next_publish = Some(if n <= t { t + period } else { n });
+                }
+            }
+            _ = timer.tick(), if unix_clock => {
+                let Some(p) = grasp_point else {
+                    continue;
+                };
+                let t = unix_now();
+                let k = estimator.at(t, 0.0, &r.rested);
+                publisher.publish(t, &k, p).await;
+            }
+        }
+    }
+    Ok(summary(&publisher, received, &counters))
+}
+
+fn summary(p: &Publisher, received: u64, counters: &RejectCounters) -> HumanSummary {
+    HumanSummary {
+        states_published: p.published,
+        wrenches_received: received,
+        final_fraction: p.last_fraction,
+        rejected: counters
+            .snapshot()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn noise_is_seeded_and_centred() {
+        let mut a = Noise::new(7, 0.05);
+        let mut b = Noise::new(7, 0.05);
+        let xs: Vec<f64> = (0..20000).map(|_| a.factor()).collect();
+        let ys: Vec<f64> = (0..20000).map(|_| b.factor()).collect();
+        assert_eq!(xs, ys);
+        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
+        assert!((mean - 1.0).abs() < 2e-3, "{mean}");
+        assert!((var.sqrt() - 0.05).abs() < 2e-3, "{}", var.sqrt());
+        assert_ne!(Noise::new(8, 0.05).factor(), Noise::new(7, 0.05).factor());
+        assert_eq!(Noise::new(1, 0.0).factor(), 1.0);
+    }
+}

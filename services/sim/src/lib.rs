@@ -1,0 +1,667 @@
+//! The plant as a service (DESIGN §8): the scenario's arms welded to the object, its loads
+//! and wrench steps, and a human hand, simulated and spoken to over the wire contract.
+//!
+//! Every control tick the simulator publishes each arm's [`JointState`] on
+//! `dyad/sim/<world>/arm/<id>/joint_state` and each human's [`HumanWrench`], then steps
+//! the plant `substeps` times with the torques held (zero-order hold), as the in-process
+//! runner does. Torques come back on `dyad/sim/<world>/arm/*/torque`; a torque of the
+//! wrong length, for an unknown arm, or that does not validate is refused, counted and
+//! never applied.
+//!
+//! Two pacing modes: **lockstep** (tick k is stepped only once every arm has answered
+//! tick k: deterministic, as fast as the processes allow) and **real time** (a wall-clock
+//! interval, each arm's latest torque held).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dyad_bus::{
+    JsonPublisher, RejectCounters, RejectReason, SubscribeOptions, TypedSubscriber, ZenohSettings,
+};
+use dyad_plant::{Attachment, Plant, StiffnessSchedule};
+use dyad_proto::{
+    HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, TorqueCommand, keys,
+};
+use dyad_scenario::fatigue::Fatigue;
+use dyad_scenario::{Scenario, World};
+use nalgebra::{DVector, Matrix3};
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+use tracing::{debug, info, warn};
+
+/// The simulator's id (`header.sender` of its messages, its liveliness token).
+pub const SIM_ID: &str = "sim";
+
+/// How often the joint states of tick 0 are repeated while waiting for the agents.
+const START_REPEAT: Duration = Duration::from_millis(20);
+/// How long the session stays open after `finished`, so that late subscribers see it.
+const FINISH_LINGER: Duration = Duration::from_millis(500);
+
+/// What can stop the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("reading the simulator config {}: {message}", path.display())]
+    ConfigFile { path: PathBuf, message: String },
+    #[error("simulator config: {0}")]
+    Config(String),
+    #[error("scenario {}: {source}", path.display())]
+    Scenario {
+        path: PathBuf,
+        source: dyad_scenario::ScenarioError,
+    },
+    #[error("bus: {0}")]
+    Bus(#[from] dyad_bus::BusError),
+    #[error("plant at t = {time} s: {source}")]
+    Plant {
+        time: f64,
+        source: dyad_plant::PlantError,
+    },
+    #[error("no torque from {missing:?} within {waited:?} of the start (wait_for_arms)")]
+    ArmsMissing {
+        missing: Vec<String>,
+        waited: Duration,
+    },
+    #[error(
+        "lockstep: no torque for tick {tick} from {missing:?} within {waited:?} (tick_timeout)"
+    )]
+    TickTimeout {
+        tick: u64,
+        missing: Vec<String>,
+        waited: Duration,
+    },
+    #[error("the torque subscription closed (session gone)")]
+    Closed,
+}
+
+/// The simulator's settings (`config/sim/*.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// The scenario file; relative paths in a config file are relative to that file.
+    pub scenario: PathBuf,
+    /// The `<world>` of the simulator's keys.
+    #[serde(default = "default_world")]
+    pub world: String,
+    /// The team whose liveliness key the simulator declares (`dyad/<team>/alive/sim`);
+    /// default: the scenario's name with every non-id character replaced by '-'.
+    #[serde(default)]
+    pub team: String,
+    /// Step tick k only when every arm answered tick k (deterministic); otherwise real time.
+    #[serde(default)]
+    pub lockstep: bool,
+    #[serde(default)]
+    pub zenoh: ZenohSettings,
+    /// How long to wait at the start for every arm's first torque (s).
+    #[serde(default = "default_wait_for_arms")]
+    pub wait_for_arms: f64,
+    /// `SimStatus` rate (Hz, wall clock).
+    #[serde(default = "default_status_rate")]
+    pub status_rate: f64,
+    /// Lockstep: longest wait for the torques of one tick (s).
+    #[serde(default = "default_tick_timeout")]
+    pub tick_timeout: f64,
+}
+
+fn default_world() -> String {
+    "dyad".into()
+}
+fn default_wait_for_arms() -> f64 {
+    30.0
+}
+fn default_status_rate() -> f64 {
+    20.0
+}
+fn default_tick_timeout() -> f64 {
+    5.0
+}
+
+/// `name` with every character that may not appear in an id replaced by '-', cut to 64.
+pub fn sanitize_id(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .take(64)
+        .collect();
+    if s.is_empty() { "dyad".into() } else { s }
+}
+
+/// The scenario's name (or its file stem) as an id: the default team.
+pub fn scenario_team(scenario: &Scenario) -> String {
+    let name = scenario.file.name.clone().unwrap_or_else(|| {
+        scenario
+            .source
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    });
+    sanitize_id(&name)
+}
+
+fn load_scenario(path: &Path) -> Result<Scenario, SimError> {
+    Scenario::load(path).map_err(|source| SimError::Scenario {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+impl SimConfig {
+    /// Defaults for `scenario` (read to name the team): world `dyad`, real time.
+    pub fn new(scenario: impl Into<PathBuf>) -> Result<SimConfig, SimError> {
+        let scenario = scenario.into();
+        let team = scenario_team(&load_scenario(&scenario)?);
+        Ok(SimConfig {
+            scenario,
+            world: default_world(),
+            team,
+            lockstep: false,
+            zenoh: ZenohSettings::default(),
+            wait_for_arms: default_wait_for_arms(),
+            status_rate: default_status_rate(),
+            tick_timeout: default_tick_timeout(),
+        })
+    }
+
+    /// Reads a TOML config; a relative `scenario` is relative to the config file.
+    pub fn load(path: impl AsRef<Path>) -> Result<SimConfig, SimError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::ConfigFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let mut config: SimConfig = toml::from_str(&text).map_err(|e| SimError::ConfigFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        if config.scenario.is_relative() {
+            let dir = path.parent().unwrap_or(Path::new("."));
+            config.scenario = dir.join(&config.scenario);
+        }
+        if config.team.is_empty() {
+            config.team = scenario_team(&load_scenario(&config.scenario)?);
+        }
+        Ok(config)
+    }
+
+    fn check(&self) -> Result<(Id, Id), SimError> {
+        let world = Id::new(self.world.clone())
+            .map_err(|r| SimError::Config(format!("world {:?}: {r}", self.world)))?;
+        let team = Id::team(self.team.clone())
+            .map_err(|r| SimError::Config(format!("team {:?}: {r}", self.team)))?;
+        for (name, v) in [
+            ("wait_for_arms", self.wait_for_arms),
+            ("status_rate", self.status_rate),
+            ("tick_timeout", self.tick_timeout),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SimError::Config(format!("{name} = {v} must be > 0")));
+            }
+        }
+        Ok((world, team))
+    }
+}
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SimSummary {
+    /// Control ticks stepped.
+    pub ticks: u64,
+    /// Simulated time at the end (s).
+    pub sim_time: f64,
+    /// Wall-clock time from the first step to the end (s).
+    pub wall_time: f64,
+    /// `sim_time / wall_time`.
+    pub real_time_factor: f64,
+    /// Refused torque commands per reason.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+struct ArmSlot {
+    id: Id,
+    nq: usize,
+    /// The torque held (zero-order hold) and the tick it answered.
+    tau: DVector<f64>,
+    tick: Option<u64>,
+    state_pub: JsonPublisher<JointState>,
+    headers: HeaderSource,
+}
+
+struct HumanSlot {
+    id: Id,
+    plant_index: usize,
+    grasp: nalgebra::Vector3<f64>,
+    stiffness: Matrix3<f64>,
+    fatigue: Fatigue,
+    fraction: f64,
+    next_update: f64,
+    publisher: JsonPublisher<HumanWrench>,
+    headers: HeaderSource,
+}
+
+struct Sim {
+    plant: Plant,
+    arms: Vec<ArmSlot>,
+    humans: Vec<HumanSlot>,
+    human_period: f64,
+    torques: TypedSubscriber<TorqueCommand>,
+    counters: Arc<RejectCounters>,
+    status_pub: JsonPublisher<SimStatus>,
+    status_headers: HeaderSource,
+    world: Id,
+    scenario_name: String,
+    period: f64,
+    substeps: usize,
+    tick: u64,
+}
+
+/// Resolves once shutdown is requested; never if the sender is gone.
+async fn shutdown_requested(rx: &mut watch::Receiver<bool>) {
+    loop {
+        if *rx.borrow_and_update() {
+            return;
+        }
+        if rx.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}
+
+fn vec_of(v: &DVector<f64>) -> Vec<f64> {
+    v.iter().copied().collect()
+}
+
+fn arr3(v: &nalgebra::Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    let mut out = [[0.0; 3]; 3];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = m[(i, j)];
+        }
+    }
+    out
+}
+
+impl Sim {
+    fn time(&self) -> f64 {
+        self.plant.time()
+    }
+
+    /// Takes one torque command: refused (counted, logged) unless it is for a known arm
+    /// and has its joint count. Returns the arm's index if accepted.
+    fn accept(&mut self, cmd: TorqueCommand, key: &str) -> Option<usize> {
+        let Some(i) = self.arms.iter().position(|a| a.id.as_str() == cmd.arm) else {
+            self.counters.record(RejectReason::WrongTarget);
+            warn!(key, arm = %cmd.arm, reason = "wrong_target", "rejected a torque for an arm this world does not have");
+            return None;
+        };
+        let arm = &mut self.arms[i];
+        if cmd.tau.len() != arm.nq {
+            self.counters.record(RejectReason::Dimension);
+            warn!(key, arm = %cmd.arm, got = cmd.tau.len(), expected = arm.nq, reason = "dimension", "rejected a torque of the wrong length");
+            return None;
+        }
+        // Older than the one held: a late duplicate, ignore quietly.
+        if arm.tick.is_some_and(|t| cmd.tick < t) {
+            debug!(arm = %cmd.arm, tick = cmd.tick, "ignoring an older torque");
+            return None;
+        }
+        arm.tau = DVector::from_vec(cmd.tau);
+        arm.tick = Some(cmd.tick);
+        Some(i)
+    }
+
+    fn drain(&mut self) {
+        while let Some(r) = self.torques.try_recv() {
+            self.accept(r.msg, &r.key);
+        }
+    }
+
+    fn missing(&self, tick: u64) -> Vec<String> {
+        self.arms
+            .iter()
+            .filter(|a| a.tick != Some(tick))
+            .map(|a| a.id.to_string())
+            .collect()
+    }
+
+    async fn publish_states(&mut self) -> Result<(), SimError> {
+        let t = self.time();
+        for (i, slot) in self.arms.iter_mut().enumerate() {
+            let arm = self
+                .plant
+                .arm(i)
+                .map_err(|source| SimError::Plant { time: t, source })?;
+            let msg = JointState {
+                header: slot.headers.next(t),
+                arm: slot.id.to_string(),
+                tick: self.tick,
+                sim_time: t,
+                q: vec_of(arm.q()),
+                v: vec_of(arm.qdot()),
+                tau_ext: vec_of(arm.external_joint_torque()),
+            };
+            slot.state_pub.put(&msg).await?;
+        }
+        let reference = self.plant.reference_pose();
+        for h in &mut self.humans {
+            let wrench = self
+                .plant
+                .human_wrench(h.plant_index)
+                .map_err(|source| SimError::Plant { time: t, source })?;
+            let grasp = reference.act_point(&h.grasp);
+            let msg = HumanWrench {
+                header: h.headers.next(t),
+                human: h.id.to_string(),
+                sim_time: t,
+                force: [wrench[0], wrench[1], wrench[2]],
+                grasp_point: arr3(&grasp),
+                stiffness_truth: Some(rows3(&(h.stiffness * h.fraction))),
+            };
+            h.publisher.put(&msg).await?;
+        }
+        Ok(())
+    }
+
+    /// The human tires or rests, as in the runner: every `human_period`, driven by the
+    /// force its hand carries.
+    fn update_humans(&mut self) -> Result<(), SimError> {
+        let t = self.time();
+        for h in &mut self.humans {
+            if t + 1e-9 < h.next_update {
+                continue;
+            }
+            let force = self
+                .plant
+                .human_wrench(h.plant_index)
+                .map_err(|source| SimError::Plant { time: t, source })?
+                .fixed_rows::<3>(0)
+                .norm();
+            h.fraction = h.fatigue.step(t, self.human_period, force);
+            self.plant
+                .set_human_stiffness(
+                    h.plant_index,
+                    StiffnessSchedule::Constant(h.stiffness * h.fraction),
+                )
+                .map_err(|source| SimError::Plant { time: t, source })?;
+            h.next_update += self.human_period;
+        }
+        Ok(())
+    }
+
+    fn step(&mut self) -> Result<(), SimError> {
+        self.update_humans()?;
+        let torques: Vec<DVector<f64>> = self.arms.iter().map(|a| a.tau.clone()).collect();
+        let dt = self.period / self.substeps as f64;
+        for _ in 0..self.substeps {
+            let time = self.plant.time();
+            self.plant
+                .step(&torques, dt)
+                .map_err(|source| SimError::Plant { time, source })?;
+        }
+        self.tick += 1;
+        Ok(())
+    }
+
+    async fn status(&mut self, state: SimRunState, rtf: f64) -> Result<(), SimError> {
+        let t = self.time();
+        let d = self.plant.deviation();
+        let msg = SimStatus {
+            header: self.status_headers.next(t),
+            world: self.world.to_string(),
+            state,
+            sim_time: t,
+            tick: self.tick,
+            real_time_factor: if rtf.is_finite() { rtf.max(0.0) } else { 0.0 },
+            scenario: self.scenario_name.clone(),
+            reference_point: Some(arr3(&self.plant.reference_start().translation)),
+            reference_deviation: Some([d[0], d[1], d[2], d[3], d[4], d[5]]),
+        };
+        Ok(self.status_pub.put(&msg).await?)
+    }
+}
+
+/// Runs the scenario of `config` until its duration or `shutdown`.
+pub async fn run(
+    config: SimConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<SimSummary, SimError> {
+    let (world_id, team) = config.check()?;
+    let scenario = load_scenario(&config.scenario)?;
+    let f = &scenario.file;
+    let period = 1.0 / f.control_rate;
+    let substeps = (period / f.substep).round().max(1.0) as usize;
+    let steps = (f.duration / period).round() as u64;
+    let human_period = f.compensation.human_period;
+    let scenario_name = f.name.clone().unwrap_or_else(|| scenario_team(&scenario));
+    let World {
+        plant,
+        arms: setups,
+        human,
+    } = World::build(&scenario).map_err(|source| SimError::Scenario {
+        path: config.scenario.clone(),
+        source,
+    })?;
+
+    let session = dyad_bus::open(&config.zenoh).await?;
+    let sim_id = Id::new(SIM_ID).map_err(|r| SimError::Config(r.to_string()))?;
+    let _token = dyad_bus::declare_alive(&session, &team, &sim_id).await?;
+    let counters = Arc::new(RejectCounters::new());
+    let torques = dyad_bus::subscribe_with::<TorqueCommand>(
+        &session,
+        &keys::all_torques(&world_id),
+        SubscribeOptions::new(counters.clone()).capacity(4096),
+    )
+    .await?;
+
+    let mut arms = Vec::with_capacity(setups.len());
+    for (i, s) in setups.iter().enumerate() {
+        let id = Id::new(s.name.clone())
+            .map_err(|r| SimError::Config(format!("robot name {:?}: {r}", s.name)))?;
+        let arm = plant
+            .arm(i)
+            .map_err(|source| SimError::Plant { time: 0.0, source })?;
+        // Before its first torque an arm holds still on gravity compensation.
+        let tau = arm.terms().gravity_torque.clone();
+        arms.push(ArmSlot {
+            nq: arm.q().len(),
+            tau,
+            tick: None,
+            state_pub: JsonPublisher::declare(&session, keys::joint_state(&world_id, &id)).await?,
+            headers: HeaderSource::new(sim_id.clone()),
+            id,
+        });
+    }
+    let mut humans = Vec::new();
+    if let Some(h) = human {
+        let id = Id::new(h.spec.name.clone())
+            .map_err(|r| SimError::Config(format!("human name {:?}: {r}", h.spec.name)))?;
+        let grasp = plant
+            .humans()
+            .nth(h.plant_index)
+            .filter(|s| matches!(s.body, Attachment::Object))
+            .map(|s| s.grasp)
+            .unwrap_or_default();
+        humans.push(HumanSlot {
+            publisher: JsonPublisher::declare(&session, keys::human_wrench(&world_id, &id)).await?,
+            headers: HeaderSource::new(sim_id.clone()),
+            id,
+            plant_index: h.plant_index,
+            grasp,
+            stiffness: h.stiffness,
+            fatigue: Fatigue::new(h.spec.fatigue.clone()),
+            fraction: 1.0,
+            next_update: 0.0,
+        });
+    }
+    let mut sim = Sim {
+        plant,
+        arms,
+        humans,
+        human_period,
+        torques,
+        counters,
+        status_pub: JsonPublisher::declare(&session, keys::sim_status(&world_id)).await?,
+        status_headers: HeaderSource::new(sim_id.clone()),
+        world: world_id.clone(),
+        scenario_name,
+        period,
+        substeps,
+        tick: 0,
+    };
+    info!(
+        scenario = %config.scenario.display(),
+        world = %world_id,
+        team = %team,
+        arms = ?sim.arms.iter().map(|a| a.id.to_string()).collect::<Vec<_>>(),
+        lockstep = config.lockstep,
+        duration = f.duration,
+        "simulator starting"
+    );
+
+    let outcome = simulate(&mut sim, &config, steps, &mut shutdown).await;
+    let (ticks, sim_time) = (sim.tick, sim.time());
+    // Tell late subscribers it is over, whatever happened.
+    let linger = Instant::now();
+    while linger.elapsed() < FINISH_LINGER {
+        if let Err(e) = sim.status(SimRunState::Finished, 0.0).await {
+            warn!(error = %e, "could not publish the final status");
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let rejected: BTreeMap<String, u64> = sim
+        .counters
+        .snapshot()
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+    drop(sim);
+    if let Err(e) = session.close().await {
+        warn!(error = %e, "closing the zenoh session");
+    }
+    let wall_time = outcome?.as_secs_f64();
+    let summary = SimSummary {
+        ticks,
+        sim_time,
+        wall_time,
+        real_time_factor: if wall_time > 0.0 {
+            sim_time / wall_time
+        } else {
+            0.0
+        },
+        rejected,
+    };
+    Ok(summary)
+}
+
+/// Waits for the arms, then steps to `steps` ticks; returns the wall time of the stepping.
+/// On shutdown, returns early (the summary then reports the ticks done).
+async fn simulate(
+    sim: &mut Sim,
+    config: &SimConfig,
+    steps: u64,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<Duration, SimError> {
+    // Start: repeat tick 0 until every arm answered it.
+    let wait = Duration::from_secs_f64(config.wait_for_arms);
+    let deadline = Instant::now() + wait;
+    let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
+    loop {
+        sim.status(SimRunState::Starting, 0.0).await?;
+        sim.publish_states().await?;
+        let repeat = tokio::time::sleep(START_REPEAT);
+        tokio::pin!(repeat);
+        loop {
+            tokio::select! {
+                r = sim.torques.recv() => {
+                    let r = r.ok_or(SimError::Closed)?;
+                    sim.accept(r.msg, &r.key);
+                    if sim.missing(0).is_empty() { break; }
+                }
+                _ = &mut repeat => break,
+                _ = shutdown_requested(shutdown) => {
+                    info!("shutdown requested while waiting for the arms");
+                    return Ok(Duration::ZERO);
+                }
+            }
+        }
+        if sim.missing(0).is_empty() {
+            break;
+        }
+        if Instant::now() >= deadline {
+            return Err(SimError::ArmsMissing {
+                missing: sim.missing(0),
+                waited: wait,
+            });
+        }
+    }
+    info!("every arm answered; running");
+
+    let start = Instant::now();
+    let mut last_status = (start, 0.0_f64);
+    let mut interval = tokio::time::interval(Duration::from_secs_f64(sim.period));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    let tick_wait = Duration::from_secs_f64(config.tick_timeout);
+    while sim.tick < steps {
+        if *shutdown.borrow() {
+            info!(tick = sim.tick, "shutdown requested");
+            break;
+        }
+        if sim.tick > 0 {
+            if config.lockstep {
+                let k = sim.tick;
+                let deadline = tokio::time::Instant::now() + tick_wait;
+                sim.drain();
+                while !sim.missing(k).is_empty() {
+                    tokio::select! {
+                        r = sim.torques.recv() => {
+                            let r = r.ok_or(SimError::Closed)?;
+                            sim.accept(r.msg, &r.key);
+                        }
+                        _ = tokio::time::sleep_until(deadline) => {
+                            return Err(SimError::TickTimeout { tick: k, missing: sim.missing(k), waited: tick_wait });
+                        }
+                        _ = shutdown_requested(shutdown) => {
+                            info!(tick = k, "shutdown requested");
+                            return Ok(start.elapsed());
+                        }
+                    }
+                }
+            } else {
+                interval.tick().await;
+                sim.drain();
+            }
+        }
+        sim.step()?;
+        if sim.tick < steps {
+            sim.publish_states().await?;
+        }
+        let now = Instant::now();
+        let dt = now - last_status.0;
+        if dt >= status_period {
+            let rtf = (sim.time() - last_status.1) / dt.as_secs_f64();
+            sim.status(SimRunState::Running, rtf).await?;
+            last_status = (now, sim.time());
+        }
+    }
+    let wall = start.elapsed();
+    info!(
+        ticks = sim.tick,
+        sim_time = sim.time(),
+        wall_time = wall.as_secs_f64(),
+        real_time_factor = sim.time() / wall.as_secs_f64().max(1e-9),
+        rejected = ?sim.counters.snapshot(),
+        "simulation finished"
+    );
+    Ok(wall)
+}

@@ -1,0 +1,315 @@
+//! The simulator and agents in one process, each with its own zenoh session: peer mode on
+//! loopback, multicast scouting off, the simulator listening on a free port and everyone
+//! else connecting to it. Every wait is bounded.
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use dyad_agent::AgentConfig;
+use dyad_bus::{SubscribeOptions, ZenohSettings, free_local_port};
+use dyad_proto::{Header, Id, SimRunState, SimStatus, TorqueCommand, keys};
+use dyad_scenario::{Runner, Scenario};
+use dyad_sim::SimConfig;
+use tokio::sync::watch;
+
+const DEADLINE: Duration = Duration::from_secs(120);
+
+fn init_tracing() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_test_writer()
+        .try_init();
+}
+
+async fn bounded<F: Future>(what: &str, d: Duration, f: F) -> F::Output {
+    tokio::time::timeout(d, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out: {what}"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dyad-sim-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+const ONE_PANDA: &str = r#"
+name = "one-panda"
+duration = 1.0
+control_rate = 1000.0
+substep = 0.0005
+
+[[robots]]
+name = "arm"
+robot = "panda"
+q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
+controller = "cartesian"
+kp = 500.0
+
+[object]
+mass = 1.0
+"#;
+
+fn spoke(port: u16) -> ZenohSettings {
+    ZenohSettings::connect_to(port)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn lockstep_one_arm_holds_its_pose_and_refuses_bad_torques() {
+    init_tracing();
+    let dir = temp_dir("one");
+    let scenario = dir.join("one-panda.toml");
+    std::fs::write(&scenario, ONE_PANDA).unwrap();
+    let port = free_local_port().unwrap();
+
+    let mut sim_config = SimConfig::new(&scenario).unwrap();
+    assert_eq!(sim_config.team, "one-panda");
+    sim_config.world = "w1".into();
+    sim_config.lockstep = true;
+    sim_config.wait_for_arms = 20.0;
+    sim_config.zenoh = ZenohSettings::listen_on(port);
+    let mut agent_config = AgentConfig::new("arm", "one-panda", &scenario);
+    agent_config.world = "w1".into();
+    agent_config.idle_timeout = 0.5;
+    agent_config.zenoh = spoke(port);
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let sim = tokio::spawn(dyad_sim::run(sim_config, stop_rx.clone()));
+    let agent = tokio::spawn(dyad_agent::run(agent_config, stop_rx.clone()));
+
+    // A third session watches the status and sends bad torques.
+    let test = dyad_bus::open(&ZenohSettings {
+        listen: vec![],
+        ..spoke(port)
+    })
+    .await
+    .unwrap();
+    let world = Id::new("w1").unwrap();
+    let mut status = dyad_bus::subscribe_with::<SimStatus>(
+        &test,
+        &keys::sim_status(&world),
+        SubscribeOptions::default(),
+    )
+    .await
+    .unwrap();
+    let first = bounded("the first status", Duration::from_secs(20), status.recv())
+        .await
+        .unwrap();
+    assert_eq!(first.msg.scenario, "one-panda");
+    let arm = Id::new("arm").unwrap();
+    let torque_key = keys::torque(&world, &arm);
+    // Wrong length: refused (dimension), never applied.
+    let short = TorqueCommand {
+        header: Header::new(&arm, 0.0, 0),
+        arm: "arm".into(),
+        tick: 0,
+        tau: vec![100.0, 100.0, 100.0],
+    };
+    dyad_bus::put_json(&test, &torque_key, &short)
+        .await
+        .unwrap();
+    // Infinity (non_finite), raw bytes as a foreign client could send them.
+    test.put(
+        torque_key.clone(),
+        r#"{"header":{"schema":1,"sender":"arm","stamp":0.0,"seq":1},"arm":"arm","tick":0,"tau":[0,1e999,0,0,0,0,0]}"#,
+    )
+    .await
+    .unwrap();
+    // An arm this world does not have.
+    let ghost = Id::new("ghost").unwrap();
+    let unknown = TorqueCommand {
+        header: Header::new(&ghost, 0.0, 0),
+        arm: "ghost".into(),
+        tick: 0,
+        tau: vec![100.0; 7],
+    };
+    dyad_bus::put_json(&test, &keys::torque(&world, &ghost), &unknown)
+        .await
+        .unwrap();
+
+    let summary = bounded("the simulator", DEADLINE, sim)
+        .await
+        .unwrap()
+        .unwrap();
+    let agent_summary = bounded("the agent", Duration::from_secs(20), agent)
+        .await
+        .unwrap()
+        .unwrap();
+    // The last status the watcher saw is `finished`.
+    let mut last = first.msg;
+    while let Some(r) = status.try_recv() {
+        last = r.msg;
+    }
+    drop(stop_tx);
+    println!("sim: {summary:?}\nagent: {agent_summary:?}");
+
+    assert_eq!(summary.ticks, 1000);
+    assert!((summary.sim_time - 1.0).abs() < 1e-9);
+    assert!(summary.real_time_factor > 0.0);
+    assert_eq!(
+        summary.rejected.get("dimension"),
+        Some(&1),
+        "{:?}",
+        summary.rejected
+    );
+    assert_eq!(
+        summary.rejected.get("non_finite"),
+        Some(&1),
+        "{:?}",
+        summary.rejected
+    );
+    assert_eq!(
+        summary.rejected.get("wrong_target"),
+        Some(&1),
+        "{:?}",
+        summary.rejected
+    );
+    assert!(agent_summary.cycles >= 1000, "{agent_summary:?}");
+    assert!(agent_summary.rejected.is_empty(), "{agent_summary:?}");
+    assert_eq!(last.state, SimRunState::Finished);
+    assert!((last.sim_time - 1.0).abs() < 1e-9);
+
+    // The same scenario in one process: the networked lockstep run reproduces it (the
+    // refused torques were never applied), and the sag is the static deviation.
+    let reference = Runner::new(&Scenario::load(&scenario).unwrap())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    let end = reference.trace.last().unwrap();
+    let dev = last.reference_deviation.unwrap();
+    for (i, (d, e)) in dev.iter().zip(end.deviation).enumerate() {
+        assert!(
+            (d - e).abs() < 1e-6,
+            "axis {i}: networked {d} vs in-process {e}"
+        );
+    }
+    let predicted = reference.phases.last().unwrap().predicted;
+    assert!(dev[2] < -1e-4, "the 1 kg object sags: {dev:?}");
+    for (i, (d, p)) in dev.iter().zip(predicted).enumerate() {
+        assert!(
+            (d - p).abs() < 0.05 * predicted[2].abs() + 1e-5,
+            "axis {i}: {d} vs static prediction {p}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
+}
+
+/// The reference scenario with two agents, lockstep, from the shipped configs (ports
+/// replaced by a free one). Prints the real-time factor.
+#[tokio::test(flavor = "multi_thread")]
+#[ignore = "a full 4 s two-Panda run; run with --ignored (release recommended)"]
+async fn two_pandas_lockstep_with_two_agents() {
+    init_tracing();
+    let root = repo_root();
+    let port = free_local_port().unwrap();
+    let mut sim_config = SimConfig::load(root.join("config/sim/two-pandas.toml")).unwrap();
+    sim_config.zenoh = ZenohSettings::listen_on(port);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let sim = tokio::spawn(dyad_sim::run(sim_config, stop_rx.clone()));
+    let mut agents = Vec::new();
+    for name in ["left", "right"] {
+        let mut c = AgentConfig::load(root.join(format!("config/agents/{name}.toml"))).unwrap();
+        c.zenoh = spoke(port);
+        c.idle_timeout = 0.5;
+        agents.push(tokio::spawn(dyad_agent::run(c, stop_rx.clone())));
+    }
+    let summary = bounded("the simulator", Duration::from_secs(600), sim)
+        .await
+        .unwrap()
+        .unwrap();
+    for a in agents {
+        let s = bounded("an agent", Duration::from_secs(20), a)
+            .await
+            .unwrap()
+            .unwrap();
+        println!("agent: {s:?}");
+        assert!(s.cycles >= 4000);
+    }
+    drop(stop_tx);
+    println!(
+        "two-pandas lockstep: {} ticks, {:.3} s simulated in {:.3} s: real-time factor {:.3}",
+        summary.ticks, summary.sim_time, summary.wall_time, summary.real_time_factor
+    );
+    assert_eq!(summary.ticks, 4000);
+    assert!(summary.rejected.is_empty(), "{:?}", summary.rejected);
+}
+
+#[test]
+fn shipped_configs_load() {
+    let root = repo_root();
+    let sim = SimConfig::load(root.join("config/sim/two-pandas.toml")).unwrap();
+    assert!(sim.scenario.ends_with("scenarios/two-pandas.toml"));
+    assert!(sim.lockstep);
+    assert!(!sim.zenoh.multicast_scouting);
+    for name in ["left", "right"] {
+        let a = AgentConfig::load(root.join(format!("config/agents/{name}.toml"))).unwrap();
+        assert_eq!(a.id, name);
+        assert_eq!(
+            (a.team.as_str(), a.world.as_str()),
+            (sim.team.as_str(), sim.world.as_str())
+        );
+        assert_eq!(
+            a.scenario.canonicalize().unwrap(),
+            sim.scenario.canonicalize().unwrap()
+        );
+    }
+    // Unknown fields are refused, with the file named.
+    let dir = temp_dir("cfg");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "scenario = \"x.toml\"\nlokstep = true\n").unwrap();
+    let e = SimConfig::load(&bad).unwrap_err();
+    assert!(e.to_string().contains("bad.toml"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn real_time_one_arm_runs_at_wall_clock_pace() {
+    init_tracing();
+    let dir = temp_dir("rt");
+    let scenario = dir.join("one-panda-rt.toml");
+    std::fs::write(
+        &scenario,
+        ONE_PANDA.replace("duration = 1.0", "duration = 0.5"),
+    )
+    .unwrap();
+    let port = free_local_port().unwrap();
+    let mut sim_config = SimConfig::new(&scenario).unwrap();
+    sim_config.world = "w3".into();
+    sim_config.lockstep = false;
+    sim_config.zenoh = ZenohSettings::listen_on(port);
+    let mut agent_config = AgentConfig::new("arm", sim_config.team.clone(), &scenario);
+    agent_config.world = "w3".into();
+    agent_config.idle_timeout = 0.5;
+    agent_config.zenoh = spoke(port);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let sim = tokio::spawn(dyad_sim::run(sim_config, stop_rx.clone()));
+    let agent = tokio::spawn(dyad_agent::run(agent_config, stop_rx));
+    let summary = bounded("the simulator", DEADLINE, sim)
+        .await
+        .unwrap()
+        .unwrap();
+    let agent_summary = bounded("the agent", Duration::from_secs(20), agent)
+        .await
+        .unwrap()
+        .unwrap();
+    drop(stop_tx);
+    println!("sim: {summary:?}\nagent: {agent_summary:?}");
+    assert_eq!(summary.ticks, 500);
+    assert!(
+        summary.real_time_factor < 1.1 && summary.real_time_factor > 0.3,
+        "{summary:?}"
+    );
+    assert!(agent_summary.cycles > 100);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,529 @@
+//! `dyad demo`: the whole system on loopback — the simulator, the coordinator, a human
+//! partner if the scenario has one and an agent per arm, each a child process of this
+//! executable — run to the scenario's end, then a report of what the load did.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dyad_deviation::{Partner, Team};
+use dyad_proto::keys::{self, Id};
+use dyad_proto::messages::{PartnerKind, PartnerState, SimRunState, SimStatus};
+use dyad_proto::validate::RejectCounters;
+use dyad_scenario::Scenario;
+use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
+use serde::Serialize;
+use tokio::process::{Child, Command};
+
+use crate::error::CliError;
+use crate::format::emit;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Scenario to play.
+    #[arg(long, default_value = "config/scenarios/two-pandas.toml")]
+    scenario: PathBuf,
+    /// Step the simulator as fast as the processes allow (each tick waits for every
+    /// arm's torque) instead of in real time.
+    #[arg(long)]
+    lockstep: bool,
+    /// Loopback port the coordinator listens on (the hub every process connects to).
+    #[arg(long, default_value_t = dyad_bus::DEFAULT_PORT)]
+    port: u16,
+    /// Print the report as JSON: the phases of `dyad scenario run` plus
+    /// compensation_latency_s.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One phase, as `dyad scenario run` reports it.
+#[derive(Clone, Debug, Serialize)]
+struct Phase {
+    from: f64,
+    to: f64,
+    deviation: [f64; 3],
+    predicted: [f64; 3],
+    predicted_paper: [f64; 3],
+    gains: BTreeMap<String, Vec<Vec<f64>>>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+struct DemoReport {
+    scenario: String,
+    phases: Vec<Phase>,
+    /// Per compensation: wall time from the weakening being published to the
+    /// compensating gains being applied (s).
+    compensation_latency_s: Vec<f64>,
+    sim_time: f64,
+    wall_time: f64,
+    real_time_factor: f64,
+}
+
+/// A child process with its role name.
+struct Role {
+    name: String,
+    child: Child,
+}
+
+fn sanitize(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .take(64)
+        .collect();
+    if s.is_empty() || s == "sim" {
+        "dyad".into()
+    } else {
+        s
+    }
+}
+
+fn zenoh_block(listen_port: Option<u16>, port: u16) -> String {
+    match listen_port {
+        Some(p) => format!(
+            "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:{p}\"]\nconnect = []\nmulticast_scouting = false\n"
+        ),
+        None => format!(
+            "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
+        ),
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
+    let path = dir.join(name);
+    std::fs::write(&path, text).map_err(|e| CliError::Write {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    Ok(path)
+}
+
+fn spawn(name: &str, args: &[&str]) -> Result<Role, CliError> {
+    let exe = std::env::current_exe()
+        .map_err(|e| CliError::input(format!("cannot find this executable: {e}")))?;
+    let child = Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| CliError::input(format!("cannot start the {name}: {e}")))?;
+    Ok(Role {
+        name: name.to_string(),
+        child,
+    })
+}
+
+/// Asks a child to stop (SIGTERM), the way Ctrl-C would.
+fn terminate(role: &Role) {
+    if let Some(pid) = role.child.id() {
+        // SAFETY: kill(2) on a pid we spawned and still own; no memory is touched.
+        unsafe {
+            libc::kill(pid as libc::pid_t, libc::SIGTERM);
+        }
+    }
+}
+
+async fn stop_all(roles: &mut [Role]) -> Vec<(String, Option<i32>)> {
+    for r in roles.iter() {
+        terminate(r);
+    }
+    let mut out = Vec::new();
+    for r in roles.iter_mut() {
+        let code = match tokio::time::timeout(Duration::from_secs(5), r.child.wait()).await {
+            Ok(Ok(status)) => status.code(),
+            _ => {
+                let _ = r.child.kill().await;
+                None
+            }
+        };
+        out.push((r.name.clone(), code));
+    }
+    out
+}
+
+fn mat6(m: &[[f64; 6]; 6]) -> Matrix6<f64> {
+    Matrix6::from_fn(|i, j| m[i][j])
+}
+
+fn mat3(m: &[[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| m[i][j])
+}
+
+/// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
+fn predict(
+    states: &BTreeMap<String, PartnerState>,
+    status: &SimStatus,
+    scenario: &Scenario,
+    t: f64,
+) -> Option<([f64; 3], [f64; 3])> {
+    let o = Vector3::from(status.reference_point?);
+    let dev = status.reference_deviation?;
+    let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner();
+    let mut partners = Vec::new();
+    for (name, s) in states {
+        let partner = match s.kind {
+            PartnerKind::Robot => {
+                let (lambda, kp) = (s.apparent_mass?, s.kp?);
+                let r = mat3(&s.base_rotation);
+                let k = dyad_deviation::robot_world_stiffness(&mat6(&lambda), &r, &mat6(&kp));
+                Partner::robot(name.clone(), Vector3::from(s.grasp_point), k).ok()?
+            }
+            PartnerKind::Human => Partner::human(
+                name.clone(),
+                Vector3::from(s.grasp_point),
+                mat3(&s.stiffness_position?),
+            )
+            .ok()?,
+        };
+        partners.push(partner);
+    }
+    let team = Team::with_reference_point(partners, o).ok()?;
+    let g = Vector3::from(scenario.file.gravity);
+    let mut w = Vector6::zeros();
+    for l in scenario.file.loads.iter().filter(|l| l.at < t) {
+        let f = g * l.mass;
+        let m = (r_o * Vector3::from(l.offset)).cross(&f);
+        w += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
+    }
+    let full = team.deviation(&w).ok()?;
+    let paper = team
+        .deviation_paper(&w.fixed_rows::<3>(0).into_owned())
+        .ok()?;
+    Some(([full[0], full[1], full[2]], [paper.x, paper.y, paper.z]))
+}
+
+fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
+    m.iter().map(|r| r.to_vec()).collect()
+}
+
+pub fn run(args: Args) -> Result<(), CliError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::input(format!("cannot start the runtime: {e}")))?;
+    let report = rt.block_on(demo(&args))?;
+    if args.json {
+        let text = serde_json::to_string(&report).map_err(|e| CliError::input(e.to_string()))?;
+        emit(&text);
+    } else {
+        emit(&text_report(&report));
+    }
+    Ok(())
+}
+
+fn text_report(r: &DemoReport) -> String {
+    let mm = |v: &[f64; 3]| {
+        format!(
+            "{:>9.4} {:>9.4} {:>9.4}",
+            v[0] * 1e3,
+            v[1] * 1e3,
+            v[2] * 1e3
+        )
+    };
+    let dist = |a: &[f64; 3], b: &[f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let mut out = vec![format!(
+        "demo {}: {:.1} s simulated in {:.1} s (real-time factor {:.1}), every role a process on loopback",
+        r.scenario, r.sim_time, r.wall_time, r.real_time_factor
+    )];
+    out.push(format!(
+        "{:>13}  {:^29}  {:^29}  {:>9} {:>10}",
+        "phase (s)", "measured δ_o (mm)", "predicted, full 6D (mm)", "err (µm)", "paper (µm)"
+    ));
+    for p in &r.phases {
+        out.push(format!(
+            "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2}",
+            p.from,
+            p.to,
+            mm(&p.deviation),
+            mm(&p.predicted),
+            dist(&p.predicted, &p.deviation) * 1e6,
+            dist(&p.predicted_paper, &p.deviation) * 1e6
+        ));
+    }
+    for w in r.phases.windows(2) {
+        out.push(format!(
+            "the phase {:.2}–{:.2} s ends {:.3} µm from where the phase {:.2}–{:.2} s ended",
+            w[1].from,
+            w[1].to,
+            dist(&w[0].deviation, &w[1].deviation) * 1e6,
+            w[0].from,
+            w[0].to
+        ));
+    }
+    for (i, l) in r.compensation_latency_s.iter().enumerate() {
+        out.push(format!(
+            "compensation {}: {:.2} ms from the weakening to the applied gains",
+            i + 1,
+            l * 1e3
+        ));
+    }
+    out.join("\n")
+}
+
+async fn demo(args: &Args) -> Result<DemoReport, CliError> {
+    let scenario = Scenario::load(&args.scenario)?;
+    let scenario_path = std::fs::canonicalize(&args.scenario)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.scenario.display())))?;
+    let name = scenario.file.name.clone().unwrap_or_else(|| "dyad".into());
+    let team = sanitize(&name);
+    let world = "dyad";
+    let dir = std::env::temp_dir().join(format!("dyad-demo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| CliError::Write {
+        path: dir.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let scen = scenario_path.display().to_string();
+    let port = args.port;
+    let coordinator = write(
+        &dir,
+        "coordinator.toml",
+        &format!("team = \"{team}\"\n{}", zenoh_block(Some(port), port)),
+    )?;
+    let sim = write(
+        &dir,
+        "sim.toml",
+        &format!(
+            "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\n{}",
+            args.lockstep,
+            zenoh_block(None, port)
+        ),
+    )?;
+    let mut agents = Vec::new();
+    for r in &scenario.file.robots {
+        agents.push((
+            r.name.clone(),
+            write(
+                &dir,
+                &format!("agent-{}.toml", r.name),
+                &format!(
+                    "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
+                    r.name,
+                    zenoh_block(None, port)
+                ),
+            )?,
+        ));
+    }
+    let human = match &scenario.file.human {
+        Some(h) => Some(write(
+            &dir,
+            "human.toml",
+            &format!(
+                "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
+                h.name,
+                zenoh_block(None, port)
+            ),
+        )?),
+        None => None,
+    };
+
+    let started = Instant::now();
+    let mut roles = vec![spawn(
+        "coordinator",
+        &[
+            "coordinator",
+            "--config",
+            &coordinator.display().to_string(),
+        ],
+    )?];
+    // Our own window on the system: a peer of the hub.
+    let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(port))
+        .await
+        .map_err(|e| CliError::input(e.to_string()))?;
+    let team_id = Id::team(team.clone()).map_err(|e| CliError::input(e.to_string()))?;
+    let world_id = Id::new(world).map_err(|e| CliError::input(e.to_string()))?;
+    let counters = Arc::new(RejectCounters::new());
+    let mut states = dyad_bus::subscribe::<PartnerState>(
+        &session,
+        &keys::all_partner_states(&team_id),
+        counters.clone(),
+    )
+    .await
+    .map_err(|e| CliError::input(e.to_string()))?;
+    let mut statuses =
+        dyad_bus::subscribe::<SimStatus>(&session, &keys::sim_status(&world_id), counters.clone())
+            .await
+            .map_err(|e| CliError::input(e.to_string()))?;
+    // The simulator first: it waits for its arms, announcing itself; once its status
+    // reaches us the link is up and no phase can be missed. Then the partners.
+    roles.push(spawn(
+        "simulator",
+        &["sim", "--config", &sim.display().to_string()],
+    )?);
+    match tokio::time::timeout(Duration::from_secs(20), statuses.recv()).await {
+        Ok(Some(_)) => {}
+        _ => {
+            stop_all(&mut roles).await;
+            return Err(CliError::input(
+                "demo failed: no status from the simulator within 20 s",
+            ));
+        }
+    }
+    for (id, config) in &agents {
+        roles.push(spawn(
+            &format!("agent {id}"),
+            &["agent", "--config", &config.display().to_string()],
+        )?);
+    }
+    if let Some(h) = &human {
+        roles.push(spawn(
+            "human",
+            &["human", "--config", &h.display().to_string()],
+        )?);
+    }
+
+    let mut boundaries: Vec<f64> = scenario
+        .file
+        .loads
+        .iter()
+        .map(|l| l.at)
+        .chain(scenario.file.events.iter().map(|e| e.at))
+        .filter(|&t| t > 0.0 && t < scenario.file.duration)
+        .collect();
+    boundaries.push(scenario.file.duration);
+    boundaries.sort_by(f64::total_cmp);
+    boundaries.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+
+    let mut latest: BTreeMap<String, PartnerState> = BTreeMap::new();
+    // The partners as they were at the last status before the next phase boundary: a
+    // phase is predicted with its own gains, not with those of the event that ends it.
+    let mut before_boundary: BTreeMap<String, PartnerState> = BTreeMap::new();
+    let mut window: Vec<[f64; 3]> = Vec::new();
+    let mut phases = Vec::new();
+    let mut phase_start = 0.0;
+    let mut next = 0;
+    let mut last_status: Option<SimStatus> = None;
+    let mut weakened_at: Option<Instant> = None;
+    let mut applied: BTreeMap<String, Option<(u64, u64)>> = BTreeMap::new();
+    let mut latencies = Vec::new();
+    let mut failure: Option<String> = None;
+    let ctrl_c = tokio::signal::ctrl_c();
+    tokio::pin!(ctrl_c);
+    loop {
+        tokio::select! {
+            _ = &mut ctrl_c => {
+                failure = Some("interrupted".into());
+                break;
+            }
+            Some(s) = states.recv() => {
+                let msg = s.msg;
+                let id = msg.header.sender.clone();
+                let weak = !msg.planned_ramps.is_empty()
+                    || matches!((msg.own_kp, msg.nominal_kp), (Some(o), Some(n)) if o != n);
+                if weak && weakened_at.is_none() {
+                    weakened_at = Some(Instant::now());
+                }
+                let now_applied = msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id));
+                let before = applied.insert(id.clone(), now_applied);
+                if let (Some(t0), Some(prev)) = (weakened_at, before)
+                    && prev != now_applied
+                    && now_applied.is_some()
+                {
+                    latencies.push(t0.elapsed().as_secs_f64());
+                    weakened_at = None;
+                }
+                latest.insert(id, msg);
+            }
+            Some(s) = statuses.recv() => {
+                let st = s.msg;
+                let t = st.sim_time;
+                while next < boundaries.len() && t + 1e-9 >= boundaries[next] {
+                    let end = boundaries[next];
+                    next += 1;
+                    let (predicted, paper) = last_status
+                        .as_ref()
+                        .and_then(|ls| predict(&before_boundary, ls, &scenario, end - 1e-9))
+                        .unwrap_or(([f64::NAN; 3], [f64::NAN; 3]));
+                    // The simulator's status period is wall time: in lockstep a short phase
+                    // may end between two statuses; then its last status stands alone.
+                    let last_dev = last_status
+                        .as_ref()
+                        .and_then(|ls| ls.reference_deviation)
+                        .map(|d| [d[0], d[1], d[2]]);
+                    let mean = if window.is_empty() {
+                        last_dev.unwrap_or([f64::NAN; 3])
+                    } else {
+                        let n = window.len() as f64;
+                        [0, 1, 2].map(|k| window.iter().map(|w| w[k]).sum::<f64>() / n)
+                    };
+                    phases.push(Phase {
+                        from: phase_start,
+                        to: end,
+                        deviation: mean,
+                        predicted,
+                        predicted_paper: paper,
+                        gains: before_boundary
+                            .iter()
+                            .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
+                            .collect(),
+                    });
+                    phase_start = end;
+                    window.clear();
+                }
+                if let Some(d) = st.reference_deviation
+                    && next < boundaries.len()
+                    && t > boundaries[next] - dyad_scenario::runner::PHASE_AVERAGE
+                {
+                    window.push([d[0], d[1], d[2]]);
+                }
+                let finished = st.state == SimRunState::Finished;
+                if next < boundaries.len() && t + 1e-9 < boundaries[next] {
+                    before_boundary = latest.clone();
+                    last_status = Some(st);
+                }
+                if finished {
+                    break;
+                }
+            }
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {
+                for r in roles.iter_mut() {
+                    if let Ok(Some(status)) = r.child.try_wait() {
+                        failure = Some(format!("the {} exited early ({status})", r.name));
+                    }
+                }
+                if failure.is_some() {
+                    break;
+                }
+            }
+        }
+    }
+    let wall_time = started.elapsed().as_secs_f64();
+    let codes = stop_all(&mut roles).await;
+    let _ = std::fs::remove_dir_all(&dir);
+    if let Some(why) = failure {
+        return Err(CliError::input(format!("demo failed: {why}")));
+    }
+    let bad: Vec<String> = codes
+        .iter()
+        .filter(|(_, c)| !matches!(c, Some(0) | Some(143) | None))
+        .map(|(n, c)| format!("{n} exited with {c:?}"))
+        .collect();
+    if !bad.is_empty() {
+        return Err(CliError::input(format!("demo failed: {}", bad.join(", "))));
+    }
+    let sim_time = scenario.file.duration.min(
+        last_status
+            .as_ref()
+            .map_or(0.0, |s| s.sim_time + 1.0 / 100.0),
+    );
+    Ok(DemoReport {
+        scenario: name,
+        phases,
+        compensation_latency_s: latencies,
+        sim_time,
+        wall_time,
+        real_time_factor: sim_time / wall_time.max(1e-9),
+    })
+}

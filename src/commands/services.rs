@@ -1,0 +1,120 @@
+//! The long-running roles: `dyad sim`, `agent`, `coordinator`, `human`. Each reads its
+//! config, logs to stderr (RUST_LOG, default info), runs until its work ends or SIGINT /
+//! SIGTERM asks it to stop, and prints a one-line summary on stdout.
+
+use std::fmt::Debug;
+use std::future::Future;
+use std::path::PathBuf;
+
+use tokio::sync::watch;
+
+use crate::error::CliError;
+use crate::format::emit;
+
+#[derive(clap::Args, Debug)]
+pub struct SimArgs {
+    /// Scenario to simulate (the defaults: world "dyad", team from the scenario's name,
+    /// peer on loopback connecting to the hub on tcp/127.0.0.1:7447).
+    #[arg(long, required_unless_present = "config")]
+    scenario: Option<PathBuf>,
+    /// A simulator config file (config/sim/*.toml) instead.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Lockstep: each tick waits for every arm's torque (deterministic, faster than real
+    /// time); otherwise real time.
+    #[arg(long)]
+    lockstep: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ConfigArgs {
+    /// The service's config file (config/agents/*.toml, config/coordinator/*.toml,
+    /// config/human/*.toml).
+    #[arg(long)]
+    config: PathBuf,
+}
+
+fn init_logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Runs a service future on a small runtime, with SIGINT/SIGTERM turned into its shutdown.
+fn serve<F, S, E>(name: &str, body: impl FnOnce(watch::Receiver<bool>) -> F) -> Result<(), CliError>
+where
+    F: Future<Output = Result<S, E>>,
+    S: Debug,
+    E: std::fmt::Display,
+{
+    init_logs();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::input(format!("cannot start the runtime: {e}")))?;
+    rt.block_on(async {
+        let (tx, rx) = watch::channel(false);
+        tokio::spawn(async move {
+            let term = async {
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(mut s) => {
+                        s.recv().await;
+                    }
+                    Err(_) => std::future::pending::<()>().await,
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term => {}
+            }
+            tracing::info!("stop requested");
+            let _ = tx.send(true);
+        });
+        match body(rx).await {
+            Ok(summary) => {
+                emit(&format!("{name} done: {summary:?}"));
+                Ok(())
+            }
+            Err(e) => Err(CliError::input(format!("{name}: {e}"))),
+        }
+    })
+}
+
+pub fn sim(args: SimArgs) -> Result<(), CliError> {
+    let mut config = match (&args.config, &args.scenario) {
+        (Some(c), _) => dyad_sim::SimConfig::load(c).map_err(|e| CliError::input(e.to_string()))?,
+        (None, Some(s)) => {
+            dyad_sim::SimConfig::new(s.clone()).map_err(|e| CliError::input(e.to_string()))?
+        }
+        (None, None) => return Err(CliError::input("give --scenario FILE or --config FILE")),
+    };
+    if let (Some(_), Some(s)) = (&args.config, &args.scenario) {
+        config.scenario = s.clone();
+    }
+    if args.lockstep {
+        config.lockstep = true;
+    }
+    serve("sim", |rx| dyad_sim::run(config, rx))
+}
+
+pub fn agent(args: ConfigArgs) -> Result<(), CliError> {
+    let config =
+        dyad_agent::AgentConfig::load(&args.config).map_err(|e| CliError::input(e.to_string()))?;
+    serve("agent", |rx| dyad_agent::run(config, rx))
+}
+
+pub fn coordinator(args: ConfigArgs) -> Result<(), CliError> {
+    let config = dyad_coordinator::CoordinatorConfig::load(&args.config)
+        .map_err(|e| CliError::input(e.to_string()))?;
+    serve("coordinator", |rx| dyad_coordinator::run(config, rx))
+}
+
+pub fn human(args: ConfigArgs) -> Result<(), CliError> {
+    let config =
+        dyad_human::HumanConfig::load(&args.config).map_err(|e| CliError::input(e.to_string()))?;
+    serve("human", |rx| dyad_human::run(config, rx))
+}

@@ -1,0 +1,207 @@
+//! The networked system as users run it: real `dyad` processes on loopback (Zenoh peers,
+//! multicast scouting off, explicit endpoints), compared with the physics.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn dyad() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dyad"));
+    c.stdin(Stdio::null()).env("RUST_LOG", "warn");
+    c
+}
+
+fn scenario(name: &str) -> String {
+    format!("{}/config/scenarios/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn demo(name: &str) -> Value {
+    let port = dyad_bus::free_local_port().expect("a free port");
+    let out = dyad()
+        .args([
+            "demo",
+            "--lockstep",
+            "--json",
+            "--port",
+            &port.to_string(),
+            "--scenario",
+            &scenario(name),
+        ])
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("dyad demo runs");
+    assert!(out.status.success(), "demo {name} failed");
+    serde_json::from_slice(&out.stdout).expect("the demo prints JSON")
+}
+
+fn vec3(v: &Value) -> [f64; 3] {
+    [0, 1, 2].map(|k| v[k].as_f64().unwrap_or(f64::NAN))
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// b. The weakening run over the network: the load is back within 1 µm after the left
+/// arm weakens, because the coordinator stiffened the right one; the compensation latency
+/// is reported.
+#[test]
+fn weakening_is_compensated_over_the_network() {
+    let r = demo("two-pandas.toml");
+    let phases = r["phases"].as_array().expect("phases");
+    assert_eq!(phases.len(), 3);
+    let before = vec3(&phases[1]["deviation"]);
+    let after = vec3(&phases[2]["deviation"]);
+    assert!(before[2] < -3e-3, "the load sags: {before:?}");
+    assert!(
+        dist(before, after) < 1e-6,
+        "moved {:e} m after the event",
+        dist(before, after)
+    );
+    let right = &phases[2]["gains"]["right"];
+    assert!(
+        right[5][5].as_f64().unwrap_or(0.0) > 1000.0,
+        "the right arm stiffened: {right}"
+    );
+    let latency = r["compensation_latency_s"].as_array().expect("latencies");
+    assert!(!latency.is_empty());
+}
+
+/// a. Gain pairs: the deviation measured over the network matches the full team model
+/// built from what the agents publish.
+#[test]
+fn gain_pairs_measured_vs_predicted() {
+    for pair in ["500-250", "250-750"] {
+        let r = demo(&format!("gain-pairs/two-pandas-{pair}.toml"));
+        let loaded = &r["phases"][1];
+        let measured = vec3(&loaded["deviation"]);
+        let predicted = vec3(&loaded["predicted"]);
+        let paper = vec3(&loaded["predicted_paper"]);
+        assert!(measured[2] < -3e-3, "{pair}: {measured:?}");
+        assert!(
+            dist(measured, predicted) < 60e-6,
+            "{pair}: {:e}",
+            dist(measured, predicted)
+        );
+        assert!(
+            dist(measured, paper) > 100e-6,
+            "{pair}: paper's form {:e}",
+            dist(measured, paper)
+        );
+    }
+}
+
+struct Kill(Child);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// e. An agent killed (SIGKILL): the coordinator raises a partner-lost alarm within
+/// 200 ms.
+#[test]
+fn a_killed_agent_raises_an_alarm_within_200_ms() {
+    let port = dyad_bus::free_local_port().expect("a free port");
+    let dir = std::env::temp_dir().join(format!("dyad-kill-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let zenoh = |listen: bool| {
+        if listen {
+            format!(
+                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nconnect = []\nmulticast_scouting = false\n"
+            )
+        } else {
+            format!(
+                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
+            )
+        }
+    };
+    let scen = scenario("two-pandas.toml");
+    let write = |name: &str, text: String| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).expect("write config");
+        p.display().to_string()
+    };
+    let coord = write(
+        "coordinator.toml",
+        format!("team = \"kill\"\n{}", zenoh(true)),
+    );
+    let sim = write(
+        "sim.toml",
+        format!(
+            "scenario = \"{scen}\"\nworld = \"kill\"\nteam = \"kill\"\nlockstep = false\n{}",
+            zenoh(false)
+        ),
+    );
+    let agent = |id: &str| {
+        write(
+            &format!("{id}.toml"),
+            format!(
+                "id = \"{id}\"\nteam = \"kill\"\nworld = \"kill\"\nscenario = \"{scen}\"\n{}",
+                zenoh(false)
+            ),
+        )
+    };
+    let (left, right) = (agent("left"), agent("right"));
+    let _coordinator = Kill(
+        dyad()
+            .args(["coordinator", "--config", &coord])
+            .spawn()
+            .expect("coordinator"),
+    );
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(port))
+            .await
+            .expect("session");
+        let team = dyad_proto::keys::Id::team("kill").expect("team");
+        let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
+        let mut events = dyad_bus::subscribe::<dyad_proto::messages::Event>(
+            &session,
+            &dyad_proto::keys::events(&team),
+            counters,
+        )
+        .await
+        .expect("subscribe");
+        let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
+        let mut victim = Kill(
+            dyad()
+                .args(["agent", "--config", &left])
+                .spawn()
+                .expect("left"),
+        );
+        let _right = Kill(
+            dyad()
+                .args(["agent", "--config", &right])
+                .spawn()
+                .expect("right"),
+        );
+        // Let the system run, then kill the left agent without warning.
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        victim.0.kill().expect("SIGKILL");
+        let killed = Instant::now();
+        let deadline = killed + Duration::from_secs(5);
+        let mut seen = None;
+        while Instant::now() < deadline {
+            match tokio::time::timeout(Duration::from_millis(100), events.recv()).await {
+                Ok(Some(e)) => {
+                    let lost = matches!(e.msg.kind, dyad_proto::messages::EventKind::PartnerLost)
+                        || (matches!(e.msg.kind, dyad_proto::messages::EventKind::Alarm)
+                            && e.msg.message.contains("lost"));
+                    if lost && e.msg.partner.as_deref() == Some("left") {
+                        seen = Some(killed.elapsed());
+                        break;
+                    }
+                }
+                Ok(None) => break,
+                Err(_) => {}
+            }
+        }
+        let seen = seen.expect("a partner-lost alarm for the killed agent");
+        assert!(seen < Duration::from_millis(200), "alarm after {seen:?}");
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+}
