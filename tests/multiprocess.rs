@@ -205,3 +205,186 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
     });
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Configs for a team of processes on one loopback hub.
+struct Rig {
+    dir: std::path::PathBuf,
+    port: u16,
+}
+
+impl Rig {
+    fn new(tag: &str) -> Rig {
+        let dir = std::env::temp_dir().join(format!("dyad-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        Rig {
+            dir,
+            port: dyad_bus::free_local_port().expect("a free port"),
+        }
+    }
+
+    fn zenoh(&self, hub: bool) -> String {
+        let port = self.port;
+        if hub {
+            format!(
+                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nconnect = []\nmulticast_scouting = false\n"
+            )
+        } else {
+            format!(
+                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
+            )
+        }
+    }
+
+    fn write(&self, name: &str, text: String) -> String {
+        let p = self.dir.join(name);
+        std::fs::write(&p, text).expect("write config");
+        p.display().to_string()
+    }
+}
+
+impl Drop for Rig {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// The right arm's rotational gain about z (500 until compensated, ≈ 2.2e4 after), the
+/// last one it published within `deadline`.
+async fn right_kp(
+    states: &mut dyad_bus::TypedSubscriber<dyad_proto::messages::PartnerState>,
+    deadline: Duration,
+) -> Option<f64> {
+    let end = Instant::now() + deadline;
+    let mut last = None;
+    while Instant::now() < end {
+        if let Ok(Some(s)) = tokio::time::timeout(Duration::from_millis(50), states.recv()).await
+            && s.msg.header.sender == "right"
+        {
+            last = s.msg.kp.map(|k| k[5][5]);
+        }
+    }
+    last
+}
+
+/// d. The coordinator is killed (SIGKILL) after it compensated, and restarted mid-run: the
+/// agents hold their gains meanwhile, and the restarted coordinator (a new epoch)
+/// resumes from what the partners publish without changing the compensated gains.
+#[test]
+fn a_restarted_coordinator_resumes_without_a_jolt() {
+    use dyad_proto::messages::{PartnerState, TeamStatus};
+    let rig = Rig::new("restart");
+    let base = std::fs::read_to_string(scenario("two-pandas.toml")).expect("scenario");
+    let scen = rig.write(
+        "scenario.toml",
+        base.replace("duration = 4.0", "duration = 10.0"),
+    );
+    let coord = rig.write(
+        "coordinator.toml",
+        format!("team = \"restart\"\n{}", rig.zenoh(true)),
+    );
+    let sim = rig.write(
+        "sim.toml",
+        format!(
+            "scenario = \"{scen}\"\nworld = \"restart\"\nteam = \"restart\"\nlockstep = false\n{}",
+            rig.zenoh(false)
+        ),
+    );
+    let agent = |id: &str| {
+        rig.write(
+            &format!("{id}.toml"),
+            format!(
+                "id = \"{id}\"\nteam = \"restart\"\nworld = \"restart\"\nscenario = \"{scen}\"\n{}",
+                rig.zenoh(false)
+            ),
+        )
+    };
+    let (left, right) = (agent("left"), agent("right"));
+    let mut coordinator = Kill(
+        dyad()
+            .args(["coordinator", "--config", &coord])
+            .spawn()
+            .expect("coordinator"),
+    );
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(rig.port))
+            .await
+            .expect("session");
+        let team = dyad_proto::keys::Id::team("restart").expect("team");
+        let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
+        let mut states = dyad_bus::subscribe::<PartnerState>(
+            &session,
+            &dyad_proto::keys::all_partner_states(&team),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe");
+        let mut statuses = dyad_bus::subscribe::<TeamStatus>(
+            &session,
+            &dyad_proto::keys::team_status(&team),
+            counters,
+        )
+        .await
+        .expect("subscribe");
+        let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
+        let _left = Kill(
+            dyad()
+                .args(["agent", "--config", &left])
+                .spawn()
+                .expect("left"),
+        );
+        let _right = Kill(
+            dyad()
+                .args(["agent", "--config", &right])
+                .spawn()
+                .expect("right"),
+        );
+        let mut compensated = None;
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(20) {
+            if let Some(k) = right_kp(&mut states, Duration::from_millis(200)).await
+                && k > 1000.0
+            {
+                compensated = Some(k);
+                break;
+            }
+        }
+        let compensated = compensated.expect("the right arm was compensated");
+        coordinator.0.kill().expect("SIGKILL the coordinator");
+        let _ = coordinator.0.wait();
+        // Meanwhile the agents hold their gains.
+        let held = right_kp(&mut states, Duration::from_millis(800))
+            .await
+            .expect("right keeps publishing");
+        assert!(
+            (held - compensated).abs() < 1e-9 * compensated,
+            "{held} vs {compensated}"
+        );
+        let _again = Kill(
+            dyad()
+                .args(["coordinator", "--config", &coord])
+                .spawn()
+                .expect("coordinator again"),
+        );
+        let end = Instant::now() + Duration::from_secs(10);
+        let mut resumed = None;
+        while Instant::now() < end {
+            if let Ok(Some(s)) =
+                tokio::time::timeout(Duration::from_millis(100), statuses.recv()).await
+            {
+                resumed = Some(s.msg);
+                break;
+            }
+        }
+        let resumed = resumed.expect("the restarted coordinator publishes the team status");
+        assert!(resumed.partners.iter().any(|p| p.id == "right"));
+        // After its grace period it plans from the published states: nothing jolts.
+        let after = right_kp(&mut states, Duration::from_millis(1500))
+            .await
+            .expect("right keeps publishing");
+        assert!(
+            (after - compensated).abs() < 1e-6 * compensated,
+            "{after} vs {compensated}"
+        );
+    });
+}

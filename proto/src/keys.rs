@@ -114,6 +114,27 @@ impl PartialEq<&str> for Id {
     }
 }
 
+/// An id made from any name: every character that may not appear in an id replaced by
+/// '-', cut to 64; "dyad" for an empty name or the reserved team name "sim".
+pub fn sanitize_id(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .take(64)
+        .collect();
+    if s.is_empty() || s == "sim" {
+        "dyad".into()
+    } else {
+        s
+    }
+}
+
 /// Checks the id syntax: non-empty, ≤ 64 characters, `[A-Za-z0-9_-]` only.
 pub fn check_id(s: &str) -> Result<(), Rejection> {
     if s.is_empty() {

@@ -67,25 +67,6 @@ struct Role {
     child: Child,
 }
 
-fn sanitize(name: &str) -> String {
-    let s: String = name
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '-'
-            }
-        })
-        .take(64)
-        .collect();
-    if s.is_empty() || s == "sim" {
-        "dyad".into()
-    } else {
-        s
-    }
-}
-
 fn zenoh_block(listen_port: Option<u16>, port: u16) -> String {
     match listen_port {
         Some(p) => format!(
@@ -278,7 +259,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let scenario_path = std::fs::canonicalize(&args.scenario)
         .map_err(|e| CliError::input(format!("{}: {e}", args.scenario.display())))?;
     let name = scenario.file.name.clone().unwrap_or_else(|| "dyad".into());
-    let team = sanitize(&name);
+    let team = keys::sanitize_id(&name);
     let world = "dyad";
     let dir = std::env::temp_dir().join(format!("dyad-demo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| CliError::Write {

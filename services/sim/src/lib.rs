@@ -117,22 +117,6 @@ fn default_tick_timeout() -> f64 {
     5.0
 }
 
-/// `name` with every character that may not appear in an id replaced by '-', cut to 64.
-pub fn sanitize_id(name: &str) -> String {
-    let s: String = name
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '-'
-            }
-        })
-        .take(64)
-        .collect();
-    if s.is_empty() { "dyad".into() } else { s }
-}
-
 /// The scenario's name (or its file stem) as an id: the default team.
 pub fn scenario_team(scenario: &Scenario) -> String {
     let name = scenario.file.name.clone().unwrap_or_else(|| {
@@ -142,7 +126,7 @@ pub fn scenario_team(scenario: &Scenario) -> String {
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default()
     });
-    sanitize_id(&name)
+    dyad_proto::keys::sanitize_id(&name)
 }
 
 fn load_scenario(path: &Path) -> Result<Scenario, SimError> {
