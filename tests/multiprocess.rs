@@ -105,43 +105,25 @@ impl Drop for Kill {
 /// 200 ms.
 #[test]
 fn a_killed_agent_raises_an_alarm_within_200_ms() {
-    let port = dyad_bus::free_local_port().expect("a free port");
-    let dir = std::env::temp_dir().join(format!("dyad-kill-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let zenoh = |listen: bool| {
-        if listen {
-            format!(
-                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nconnect = []\nmulticast_scouting = false\n"
-            )
-        } else {
-            format!(
-                "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
-            )
-        }
-    };
+    let rig = Rig::new("kill");
     let scen = scenario("two-pandas.toml");
-    let write = |name: &str, text: String| {
-        let p = dir.join(name);
-        std::fs::write(&p, text).expect("write config");
-        p.display().to_string()
-    };
-    let coord = write(
+    let coord = rig.write(
         "coordinator.toml",
-        format!("team = \"kill\"\n{}", zenoh(true)),
+        format!("team = \"kill\"\n{}", rig.zenoh(true)),
     );
-    let sim = write(
+    let sim = rig.write(
         "sim.toml",
         format!(
             "scenario = \"{scen}\"\nworld = \"kill\"\nteam = \"kill\"\nlockstep = false\n{}",
-            zenoh(false)
+            rig.zenoh(false)
         ),
     );
     let agent = |id: &str| {
-        write(
+        rig.write(
             &format!("{id}.toml"),
             format!(
                 "id = \"{id}\"\nteam = \"kill\"\nworld = \"kill\"\nscenario = \"{scen}\"\n{}",
-                zenoh(false)
+                rig.zenoh(false)
             ),
         )
     };
@@ -154,7 +136,7 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
     );
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     rt.block_on(async {
-        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(port))
+        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(rig.port))
             .await
             .expect("session");
         let team = dyad_proto::keys::Id::team("kill").expect("team");
@@ -203,7 +185,6 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
         let seen = seen.expect("a partner-lost alarm for the killed agent");
         assert!(seen < Duration::from_millis(200), "alarm after {seen:?}");
     });
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Configs for a team of processes on one loopback hub.
