@@ -6,6 +6,16 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// One system at a time: several of them on 2 cores would make the timing assertions
+/// (an alarm within 200 ms) measure the machine's load instead of the system.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn dyad() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_dyad"));
     c.stdin(Stdio::null()).env("RUST_LOG", "warn");
@@ -48,6 +58,7 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// is reported.
 #[test]
 fn weakening_is_compensated_over_the_network() {
+    let _serial = serial();
     let r = demo("two-pandas.toml");
     let phases = r["phases"].as_array().expect("phases");
     assert_eq!(phases.len(), 3);
@@ -72,6 +83,7 @@ fn weakening_is_compensated_over_the_network() {
 /// built from what the agents publish.
 #[test]
 fn gain_pairs_measured_vs_predicted() {
+    let _serial = serial();
     for pair in ["500-250", "250-750"] {
         let r = demo(&format!("gain-pairs/two-pandas-{pair}.toml"));
         let loaded = &r["phases"][1];
@@ -105,6 +117,7 @@ impl Drop for Kill {
 /// 200 ms.
 #[test]
 fn a_killed_agent_raises_an_alarm_within_200_ms() {
+    let _serial = serial();
     let rig = Rig::new("kill");
     let scen = scenario("two-pandas.toml");
     let coord = rig.write(
@@ -252,6 +265,7 @@ async fn right_kp(
 /// resumes from what the partners publish without changing the compensated gains.
 #[test]
 fn a_restarted_coordinator_resumes_without_a_jolt() {
+    let _serial = serial();
     use dyad_proto::messages::{PartnerState, TeamStatus};
     let rig = Rig::new("restart");
     let base = std::fs::read_to_string(scenario("two-pandas.toml")).expect("scenario");
@@ -331,6 +345,11 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
             }
         }
         let compensated = compensated.expect("the right arm was compensated");
+        // The first coordinator's epoch, from the statuses it published so far.
+        let mut first_epoch = 0;
+        while let Some(s) = statuses.try_recv() {
+            first_epoch = s.msg.epoch;
+        }
         coordinator.0.kill().expect("SIGKILL the coordinator");
         let _ = coordinator.0.wait();
         // Meanwhile the agents hold their gains.
@@ -348,17 +367,20 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
                 .expect("coordinator again"),
         );
         let end = Instant::now() + Duration::from_secs(10);
+        // A status of the new epoch that has heard the partners again.
         let mut resumed = None;
         while Instant::now() < end {
             if let Ok(Some(s)) =
                 tokio::time::timeout(Duration::from_millis(100), statuses.recv()).await
+                && s.msg.epoch > first_epoch
+                && s.msg.partners.iter().any(|p| p.id == "right")
             {
                 resumed = Some(s.msg);
                 break;
             }
         }
         let resumed = resumed.expect("the restarted coordinator publishes the team status");
-        assert!(resumed.partners.iter().any(|p| p.id == "right"));
+        assert!(resumed.epoch > first_epoch);
         // After its grace period it plans from the published states: nothing jolts.
         let after = right_kp(&mut states, Duration::from_millis(1500))
             .await
