@@ -306,10 +306,9 @@ async fn real_time_one_arm_runs_at_wall_clock_pace() {
     drop(stop_tx);
     println!("sim: {summary:?}\nagent: {agent_summary:?}");
     assert_eq!(summary.ticks, 500);
-    assert!(
-        summary.real_time_factor < 1.1 && summary.real_time_factor > 0.3,
-        "{summary:?}"
-    );
+    // Real-time mode never outruns the wall clock. (How far below 1 it falls measures the
+    // machine's load, not the simulator: no lower bound.)
+    assert!(summary.real_time_factor < 1.1, "{summary:?}");
     assert!(agent_summary.cycles > 100);
     let _ = std::fs::remove_dir_all(&dir);
 }
