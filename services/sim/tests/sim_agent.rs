@@ -79,7 +79,6 @@ async fn lockstep_one_arm_holds_its_pose_and_refuses_bad_torques() {
 
     let (stop_tx, stop_rx) = watch::channel(false);
     let sim = tokio::spawn(dyad_sim::run(sim_config, stop_rx.clone()));
-    let agent = tokio::spawn(dyad_agent::run(agent_config, stop_rx.clone()));
 
     // A third session watches the status and sends bad torques.
     let test = dyad_bus::open(&ZenohSettings {
@@ -100,6 +99,9 @@ async fn lockstep_one_arm_holds_its_pose_and_refuses_bad_torques() {
         .await
         .unwrap();
     assert_eq!(first.msg.scenario, "one-panda");
+    // Only now the arm: the simulator announces itself while it waits for its arms, so
+    // this session cannot miss the run, however fast the lockstep goes.
+    let agent = tokio::spawn(dyad_agent::run(agent_config, stop_rx.clone()));
     let arm = Id::new("arm").unwrap();
     let torque_key = keys::torque(&world, &arm);
     // Wrong length: refused (dimension), never applied.
