@@ -386,7 +386,8 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let mut phase_start = 0.0;
     let mut next = 0;
     let mut last_status: Option<SimStatus> = None;
-    let mut weakened_at: Option<Instant> = None;
+    let mut weak_now: BTreeMap<String, bool> = BTreeMap::new();
+    let mut pending: Vec<(String, Instant)> = Vec::new();
     let mut applied: BTreeMap<String, Option<(u64, u64)>> = BTreeMap::new();
     let mut latencies = Vec::new();
     let mut failure: Option<String> = None;
@@ -401,19 +402,26 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             Some(s) = states.recv() => {
                 let msg = s.msg;
                 let id = msg.header.sender.clone();
-                let weak = !msg.planned_ramps.is_empty()
-                    || matches!((msg.own_kp, msg.nominal_kp), (Some(o), Some(n)) if o != n);
-                if weak && weakened_at.is_none() {
-                    weakened_at = Some(Instant::now());
+                // Weak: below its nominal gains now, or announcing a ramp away from them.
+                let weak = match msg.nominal_kp {
+                    Some(n) => msg.own_kp.is_some_and(|o| o != n)
+                        || msg.planned_ramps.iter().any(|r| r.target_kp != n),
+                    None => false,
+                };
+                let was = weak_now.insert(id.clone(), weak).unwrap_or(false);
+                if weak && !was {
+                    pending.push((id.clone(), Instant::now()));
                 }
                 let now_applied = msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id));
                 let before = applied.insert(id.clone(), now_applied);
-                if let (Some(t0), Some(prev)) = (weakened_at, before)
-                    && prev != now_applied
+                // A compensator applied a new command: the oldest weakening of another
+                // partner still waiting is answered.
+                if before.is_some_and(|b| b != now_applied)
                     && now_applied.is_some()
+                    && let Some(k) = pending.iter().position(|(w, _)| *w != id)
                 {
+                    let (_, t0) = pending.remove(k);
                     latencies.push(t0.elapsed().as_secs_f64());
-                    weakened_at = None;
                 }
                 latest.insert(id, msg);
             }
