@@ -120,27 +120,9 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
     let _serial = serial();
     let rig = Rig::new("kill");
     let scen = scenario("two-pandas.toml");
-    let coord = rig.write(
-        "coordinator.toml",
-        format!("team = \"kill\"\n{}", rig.zenoh(true)),
-    );
-    let sim = rig.write(
-        "sim.toml",
-        format!(
-            "scenario = \"{scen}\"\nworld = \"kill\"\nteam = \"kill\"\nlockstep = false\n{}",
-            rig.zenoh(false)
-        ),
-    );
-    let agent = |id: &str| {
-        rig.write(
-            &format!("{id}.toml"),
-            format!(
-                "id = \"{id}\"\nteam = \"kill\"\nworld = \"kill\"\nscenario = \"{scen}\"\n{}",
-                rig.zenoh(false)
-            ),
-        )
-    };
-    let (left, right) = (agent("left"), agent("right"));
+    let coord = rig.coordinator();
+    let sim = rig.sim(&scen, false);
+    let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
     let _coordinator = Kill(
         dyad()
             .args(["coordinator", "--config", &coord])
@@ -204,6 +186,8 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
 struct Rig {
     dir: std::path::PathBuf,
     port: u16,
+    /// Team and world name of this system.
+    name: String,
 }
 
 impl Rig {
@@ -213,6 +197,7 @@ impl Rig {
         Rig {
             dir,
             port: dyad_bus::free_local_port().expect("a free port"),
+            name: tag.to_string(),
         }
     }
 
@@ -227,6 +212,35 @@ impl Rig {
                 "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
             )
         }
+    }
+
+    /// The coordinator's config; it is the hub.
+    fn coordinator(&self) -> String {
+        self.write(
+            "coordinator.toml",
+            format!("team = \"{}\"\n{}", self.name, self.zenoh(true)),
+        )
+    }
+
+    /// The simulator's config for scenario file `scen`, in real time.
+    fn sim(&self, scen: &str, hub: bool) -> String {
+        let n = &self.name;
+        self.write(
+            "sim.toml",
+            format!(
+                "scenario = \"{scen}\"\nworld = \"{n}\"\nteam = \"{n}\"\nlockstep = false\n{}",
+                self.zenoh(hub)
+            ),
+        )
+    }
+
+    /// An agent's config for the scenario robot `id`, with `extra` TOML (an envelope).
+    fn agent(&self, id: &str, scen: &str, extra: &str) -> String {
+        let n = &self.name;
+        self.write(
+            &format!("{id}.toml"),
+            format!("id = \"{id}\"\nteam = \"{n}\"\nworld = \"{n}\"\nscenario = \"{scen}\"\n{extra}\n{}", self.zenoh(false)),
+        )
     }
 
     fn write(&self, name: &str, text: String) -> String {
@@ -273,27 +287,9 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
         "scenario.toml",
         base.replace("duration = 4.0", "duration = 10.0"),
     );
-    let coord = rig.write(
-        "coordinator.toml",
-        format!("team = \"restart\"\n{}", rig.zenoh(true)),
-    );
-    let sim = rig.write(
-        "sim.toml",
-        format!(
-            "scenario = \"{scen}\"\nworld = \"restart\"\nteam = \"restart\"\nlockstep = false\n{}",
-            rig.zenoh(false)
-        ),
-    );
-    let agent = |id: &str| {
-        rig.write(
-            &format!("{id}.toml"),
-            format!(
-                "id = \"{id}\"\nteam = \"restart\"\nworld = \"restart\"\nscenario = \"{scen}\"\n{}",
-                rig.zenoh(false)
-            ),
-        )
-    };
-    let (left, right) = (agent("left"), agent("right"));
+    let coord = rig.coordinator();
+    let sim = rig.sim(&scen, false);
+    let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
     let mut coordinator = Kill(
         dyad()
             .args(["coordinator", "--config", &coord])
@@ -406,23 +402,12 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
         "scenario.toml",
         base.replace("duration = 4.0", "duration = 30.0"),
     );
-    let sim = rig.write(
-        "sim.toml",
-        format!(
-            "scenario = \"{scen}\"\nworld = \"refuse\"\nteam = \"refuse\"\nlockstep = false\n{}",
-            rig.zenoh(true)
-        ),
+    let sim = rig.sim(&scen, true);
+    let envelope = "[envelope]\nkp_min = [100.0, 100.0, 100.0, 100.0, 100.0, 100.0]\nkp_max = [1500.0, 1500.0, 1500.0, 1500.0, 1500.0, 1500.0]\noff_diagonal_max = 100.0\n";
+    let (left, right) = (
+        rig.agent("left", &scen, envelope),
+        rig.agent("right", &scen, envelope),
     );
-    let agent = |id: &str| {
-        rig.write(
-            &format!("{id}.toml"),
-            format!(
-                "id = \"{id}\"\nteam = \"refuse\"\nworld = \"refuse\"\nscenario = \"{scen}\"\n\n[envelope]\nkp_min = [100.0, 100.0, 100.0, 100.0, 100.0, 100.0]\nkp_max = [1500.0, 1500.0, 1500.0, 1500.0, 1500.0, 1500.0]\noff_diagonal_max = 100.0\n\n{}",
-                rig.zenoh(false)
-            ),
-        )
-    };
-    let (left, right) = (agent("left"), agent("right"));
     let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
     let _left = Kill(
         dyad()
