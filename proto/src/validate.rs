@@ -314,11 +314,13 @@ pub(crate) fn finite(what: &str, x: f64) -> Result<(), Rejection> {
     Ok(())
 }
 
+// The element's name is formatted only for a refusal: these run on every message of the
+// control loop, where formatting a name per number cost more than the rest of the check.
 pub(crate) fn finite_slice(what: &str, xs: &[f64]) -> Result<(), Rejection> {
-    for (i, x) in xs.iter().enumerate() {
-        finite(&format!("{what}[{i}]"), *x)?;
+    match xs.iter().position(|x| !x.is_finite()) {
+        Some(i) => finite(&format!("{what}[{i}]"), xs[i]),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 pub(crate) fn finite_matrix<const N: usize>(
@@ -326,8 +328,8 @@ pub(crate) fn finite_matrix<const N: usize>(
     m: &[[f64; N]; N],
 ) -> Result<(), Rejection> {
     for (i, row) in m.iter().enumerate() {
-        for (j, x) in row.iter().enumerate() {
-            finite(&format!("{what}[{i}][{j}]"), *x)?;
+        if let Some(j) = row.iter().position(|x| !x.is_finite()) {
+            return finite(&format!("{what}[{i}][{j}]"), row[j]);
         }
     }
     Ok(())

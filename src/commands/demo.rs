@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use dyad_deviation::{Partner, Team};
 use dyad_proto::keys::{self, Id};
-use dyad_proto::messages::{PartnerKind, PartnerState, SimRunState, SimStatus};
+use dyad_proto::messages::{Event, EventKind, PartnerKind, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::Scenario;
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
@@ -53,11 +53,15 @@ struct Phase {
 struct DemoReport {
     scenario: String,
     phases: Vec<Phase>,
-    /// Per compensation: wall time from the weakening being published to the
-    /// compensating gains being applied (s).
+    /// Per compensation of a weakening: wall time from the arrival of the partner state
+    /// that caused it to the arrival of a compensator's state reporting the command
+    /// applied (s), both as the demo hears them ([`LatencyMatcher`]).
     compensation_latency_s: Vec<f64>,
     sim_time: f64,
+    /// From starting the first process to the simulator's end (s).
     wall_time: f64,
+    /// Simulated time over wall time while the simulator stepped (its first running
+    /// status to its last), start-up excluded.
     real_time_factor: f64,
 }
 
@@ -268,10 +272,29 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     })?;
     let scen = scenario_path.display().to_string();
     let port = args.port;
+    // Plan as soon as every partner is heard (a short grace, not the default 0.5 s: a
+    // lockstep run reaches its first announcement within half a second of wall time).
+    let expected: Vec<String> = scenario
+        .file
+        .robots
+        .iter()
+        .map(|r| format!("\"{}\"", r.name))
+        .chain(
+            scenario
+                .file
+                .human
+                .iter()
+                .map(|h| format!("\"{}\"", h.name)),
+        )
+        .collect();
     let coordinator = write(
         &dir,
         "coordinator.toml",
-        &format!("team = \"{team}\"\n{}", zenoh_block(Some(port), port)),
+        &format!(
+            "team = \"{team}\"\ngrace = 0.05\nexpected_partners = [{}]\n{}",
+            expected.join(", "),
+            zenoh_block(Some(port), port)
+        ),
     )?;
     let sim = write(
         &dir,
@@ -337,6 +360,10 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         dyad_bus::subscribe::<SimStatus>(&session, &keys::sim_status(&world_id), counters.clone())
             .await
             .map_err(|e| CliError::input(e.to_string()))?;
+    let mut events =
+        dyad_bus::subscribe::<Event>(&session, &keys::events(&team_id), counters.clone())
+            .await
+            .map_err(|e| CliError::input(e.to_string()))?;
     // The simulator first: it waits for its arms, announcing itself; once its status
     // reaches us the link is up and no phase can be missed. Then the partners.
     roles.push(spawn(
@@ -386,10 +413,9 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let mut phase_start = 0.0;
     let mut next = 0;
     let mut last_status: Option<SimStatus> = None;
-    let mut weak_now: BTreeMap<String, bool> = BTreeMap::new();
-    let mut pending: Vec<(String, Instant)> = Vec::new();
-    let mut applied: BTreeMap<String, Option<(u64, u64)>> = BTreeMap::new();
-    let mut latencies = Vec::new();
+    let mut latency = LatencyMatcher::default();
+    let mut stepping: Option<(Instant, f64)> = None;
+    let mut stepped: Option<(Instant, f64)> = None;
     let mut failure: Option<String> = None;
     let ctrl_c = tokio::signal::ctrl_c();
     tokio::pin!(ctrl_c);
@@ -402,32 +428,24 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             Some(s) = states.recv() => {
                 let msg = s.msg;
                 let id = msg.header.sender.clone();
-                // Weak: below its nominal gains now, or announcing a ramp away from them.
-                let weak = match msg.nominal_kp {
-                    Some(n) => msg.own_kp.is_some_and(|o| o != n)
-                        || msg.planned_ramps.iter().any(|r| r.target_kp != n),
-                    None => false,
-                };
-                let was = weak_now.insert(id.clone(), weak).unwrap_or(false);
-                if weak && !was {
-                    pending.push((id.clone(), Instant::now()));
-                }
-                let now_applied = msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id));
-                let before = applied.insert(id.clone(), now_applied);
-                // A compensator applied a new command: the oldest weakening of another
-                // partner still waiting is answered.
-                if before.is_some_and(|b| b != now_applied)
-                    && now_applied.is_some()
-                    && let Some(k) = pending.iter().position(|(w, _)| *w != id)
-                {
-                    let (_, t0) = pending.remove(k);
-                    latencies.push(t0.elapsed().as_secs_f64());
-                }
+                latency.on_state(
+                    &id,
+                    msg.header.seq,
+                    msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id)),
+                    Instant::now(),
+                );
                 latest.insert(id, msg);
             }
+            Some(e) = events.recv() => latency.on_event(&e.msg, Instant::now()),
             Some(s) = statuses.recv() => {
                 let st = s.msg;
                 let t = st.sim_time;
+                // The stepping's own pace: from the first running status to the last.
+                if matches!(st.state, SimRunState::Running | SimRunState::Finished) {
+                    let mark = (Instant::now(), t);
+                    stepping.get_or_insert(mark);
+                    stepped = Some(mark);
+                }
                 while next < boundaries.len() && t + 1e-9 >= boundaries[next] {
                     let end = boundaries[next];
                     next += 1;
@@ -507,12 +525,153 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             .as_ref()
             .map_or(0.0, |s| s.sim_time + 1.0 / 100.0),
     );
+    let real_time_factor = match (stepping, stepped) {
+        (Some((w0, t0)), Some((w1, t1))) if w1 > w0 && t1 > t0 => {
+            (t1 - t0) / (w1 - w0).as_secs_f64()
+        }
+        _ => sim_time / wall_time.max(1e-9),
+    };
     Ok(DemoReport {
         scenario: name,
         phases,
-        compensation_latency_s: latencies,
+        compensation_latency_s: latency.latencies,
         sim_time,
         wall_time,
-        real_time_factor: sim_time / wall_time.max(1e-9),
+        real_time_factor,
     })
+}
+
+/// Times the coordinator's compensations from what the demo hears, whatever the order the
+/// three messages arrive in: the partner state that caused a plan (named by the
+/// coordinator's `compensation` event: `cause` = sender and seq), the event itself (its
+/// `epoch` and `command_ids`), and the first state of a compensator whose
+/// `applied_command` is one of them. The latency is from the cause's arrival to that
+/// state's arrival (proto/README.md, Event).
+#[derive(Default)]
+struct LatencyMatcher {
+    /// Arrival of recent states by (sender, seq), oldest first in `order`.
+    arrivals: BTreeMap<(String, u64), Instant>,
+    order: std::collections::VecDeque<(String, u64)>,
+    /// Arrival of the first state reporting each applied (epoch, command id).
+    applied: BTreeMap<(u64, u64), Instant>,
+    /// Compensations heard, not matched yet: cause, epoch, command ids.
+    open: Vec<((String, u64), u64, Vec<u64>)>,
+    latencies: Vec<f64>,
+}
+
+impl LatencyMatcher {
+    /// States remembered per run: far more than arrive between a cause and its answer.
+    const REMEMBERED: usize = 20_000;
+
+    fn on_state(&mut self, sender: &str, seq: u64, applied: Option<(u64, u64)>, at: Instant) {
+        let key = (sender.to_string(), seq);
+        if self.arrivals.insert(key.clone(), at).is_none() {
+            self.order.push_back(key);
+        }
+        while self.order.len() > Self::REMEMBERED {
+            if let Some(old) = self.order.pop_front() {
+                self.arrivals.remove(&old);
+            }
+        }
+        if let Some(cmd) = applied {
+            self.applied.entry(cmd).or_insert(at);
+        }
+        self.complete();
+    }
+
+    fn on_event(&mut self, e: &Event, _at: Instant) {
+        if e.kind != EventKind::Compensation {
+            return;
+        }
+        let Some(data) = &e.data else { return };
+        let cause = data.get("cause").and_then(|c| {
+            Some((
+                c.get("partner")?.as_str()?.to_string(),
+                c.get("seq")?.as_u64()?,
+            ))
+        });
+        let epoch = data.get("epoch").and_then(serde_json::Value::as_u64);
+        let ids: Vec<u64> = data
+            .get("command_ids")
+            .and_then(serde_json::Value::as_array)
+            .map(|a| a.iter().filter_map(serde_json::Value::as_u64).collect())
+            .unwrap_or_default();
+        if let (Some(cause), Some(epoch)) = (cause, epoch)
+            && !ids.is_empty()
+        {
+            self.open.push((cause, epoch, ids));
+            self.complete();
+        }
+    }
+
+    fn complete(&mut self) {
+        let (arrivals, applied) = (&self.arrivals, &self.applied);
+        let mut done = Vec::new();
+        self.open.retain(|(cause, epoch, ids)| {
+            let Some(t0) = arrivals.get(cause) else {
+                return true;
+            };
+            let Some(t1) = ids
+                .iter()
+                .filter_map(|id| applied.get(&(*epoch, *id)))
+                .min()
+            else {
+                return true;
+            };
+            // Over different paths the answer may overtake its cause by a few µs.
+            done.push(t1.saturating_duration_since(*t0).as_secs_f64());
+            false
+        });
+        self.latencies.extend(done);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyad_proto::Header;
+
+    fn compensation(cause: (&str, u64), epoch: u64, ids: &[u64]) -> Event {
+        Event {
+            header: Header::new(&Id::new("coordinator").unwrap(), 0.0, 0),
+            kind: EventKind::Compensation,
+            partner: None,
+            message: "compensate left".into(),
+            data: Some(serde_json::json!({
+                "cause": { "partner": cause.0, "seq": cause.1 },
+                "epoch": epoch, "command_ids": ids,
+            })),
+        }
+    }
+
+    #[test]
+    fn a_compensation_is_timed_from_its_cause_whatever_the_arrival_order() {
+        let t = Instant::now();
+        let ms = |k: u64| t + Duration::from_millis(k);
+        // In order: cause, event, applied.
+        let mut m = LatencyMatcher::default();
+        m.on_state("left", 7, None, ms(0));
+        m.on_state("right", 3, None, ms(1));
+        m.on_event(&compensation(("left", 7), 1, &[4]), ms(2));
+        m.on_state("right", 4, Some((1, 4)), ms(3));
+        assert_eq!(m.latencies, vec![0.003]);
+        // The answer first, then the event, then the cause it came from.
+        let mut m = LatencyMatcher::default();
+        m.on_state("right", 4, Some((1, 9)), ms(5));
+        m.on_event(&compensation(("left", 8), 1, &[9]), ms(6));
+        assert!(m.latencies.is_empty());
+        m.on_state("left", 8, None, ms(2));
+        assert_eq!(m.latencies, vec![0.003]);
+        // An older applied command, another epoch or a relaxation does not answer it.
+        let mut m = LatencyMatcher::default();
+        m.on_state("left", 1, None, ms(0));
+        m.on_state("right", 1, Some((1, 2)), ms(1));
+        m.on_event(&compensation(("left", 1), 2, &[2]), ms(1));
+        let mut relax = compensation(("left", 1), 1, &[2]);
+        relax.kind = EventKind::Relaxation;
+        m.on_event(&relax, ms(1));
+        assert!(m.latencies.is_empty());
+        m.on_state("right", 2, Some((2, 2)), ms(4));
+        assert_eq!(m.latencies, vec![0.004]);
+    }
 }

@@ -8,6 +8,7 @@
 //!
 //! - `raw`: pre-encoded bytes, timed in zenoh's subscriber callback (zenoh alone);
 //! - `raw express`: the same with express (no batching), dyad's control-loop QoS;
+//! - `round trip`: a ping answered from the other session's callback (raw, express);
 //! - `typed`: `JsonPublisher::put` (validate + encode) to `TypedSubscriber::recv`
 //!   (decode + validate + queue wake-up), dyad's state QoS: what a service sees;
 //! - `encode`, `decode`: the typed path's CPU cost alone (validation included).
@@ -15,20 +16,18 @@
 //! Run (release, the numbers of a debug build mean little):
 //!
 //! ```text
-//! CARGO_TARGET_DIR=/work/target-bus cargo run --release -p dyad-bus --example hop -- [N] [period_us]
+//! cargo run --release -p dyad-bus --example hop -- [N] [period_us]
 //! ```
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use dyad_bus::{
-    JsonPublisher, Qos, RejectCounters, Session, ZenohSettings, free_local_port, open, subscribe,
+    JsonPublisher, Qos, RejectCounters,
+    probe::{self, WARMUP, pair},
+    subscribe,
 };
 use dyad_proto::{Header, Id, PartnerKind, PartnerState, encode, keys};
-use zenoh::Wait;
-use zenoh::bytes::Encoding;
-
-const WARMUP: usize = 200;
 
 type Error = Box<dyn std::error::Error + Send + Sync>;
 
@@ -90,85 +89,6 @@ fn report(name: &str, mut d: Vec<Duration>) {
         pct(99),
         d[d.len() - 1].as_secs_f64() * 1e6
     );
-}
-
-async fn pair() -> Result<(Session, Session), Error> {
-    let port = free_local_port()?;
-    let a = open(&ZenohSettings::listen_on(port)).await?;
-    let b = open(&ZenohSettings {
-        listen: vec![],
-        ..ZenohSettings::connect_to(port)
-    })
-    .await?;
-    Ok((a, b))
-}
-
-/// Raw zenoh: bytes out, callback in; the attachment carries the index.
-async fn raw(n: usize, period: Duration, express: bool) -> Result<Vec<Duration>, Error> {
-    let (a, b) = pair().await?;
-    let key = "dyad/bench/partner/left/state";
-    let total = WARMUP + n;
-    let arrivals = Arc::new(Mutex::new(vec![None::<Instant>; total]));
-    let sink = arrivals.clone();
-    let _sub = a
-        .declare_subscriber(key)
-        .callback(move |sample| {
-            let now = Instant::now();
-            let idx = sample
-                .attachment()
-                .and_then(|z| <[u8; 8]>::try_from(z.to_bytes().as_ref()).ok())
-                .map(|b| u64::from_le_bytes(b) as usize);
-            if let (Some(i), Ok(mut v)) = (idx, sink.lock())
-                && i < v.len()
-            {
-                v[i] = Some(now);
-            }
-        })
-        .await?;
-    let qos = if express {
-        Qos::ControlLoop
-    } else {
-        Qos::State
-    };
-    let publisher = b
-        .declare_publisher(key)
-        .encoding(Encoding::APPLICATION_JSON)
-        .congestion_control(qos.congestion_control())
-        .priority(qos.priority())
-        .express(qos.express())
-        .await?;
-    while !publisher.matching_status().await?.matching() {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let payloads: Vec<Vec<u8>> = (0..total)
-        .map(|i| state(i as u64).map(|s| encode(&s)))
-        .collect::<Result<_, _>>()?;
-    let mut sent = Vec::with_capacity(total);
-    let mut next = Instant::now();
-    for (i, p) in payloads.into_iter().enumerate() {
-        next += period;
-        let t0 = Instant::now();
-        publisher
-            .put(p)
-            .attachment((i as u64).to_le_bytes().to_vec())
-            .wait()?;
-        sent.push(t0);
-        tokio::time::sleep_until(next.into()).await;
-    }
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let arrivals = arrivals.lock().map_err(|_| "poisoned")?.clone();
-    let lost = arrivals[WARMUP..].iter().filter(|a| a.is_none()).count();
-    if lost > 0 {
-        println!("(raw: {lost} of {n} messages not received)");
-    }
-    a.close().await?;
-    b.close().await?;
-    Ok(sent
-        .iter()
-        .zip(&arrivals)
-        .skip(WARMUP)
-        .filter_map(|(s, a)| a.map(|a| a - *s))
-        .collect())
 }
 
 /// dyad's typed path: validate + encode, decode + validate, queue.
@@ -263,8 +183,16 @@ async fn main() -> Result<(), Error> {
     println!(
         "pub→sub hop on tcp/127.0.0.1, {n} messages of {bytes} B JSON (PartnerState), one every {period_us} µs, after {WARMUP} warm-up"
     );
-    report("raw", raw(n, period, false).await?);
-    report("raw express", raw(n, period, true).await?);
+    let payload = encode(&state(0)?);
+    report("raw", probe::hop(n, period, &payload, Qos::State).await?);
+    report(
+        "raw express",
+        probe::hop(n, period, &payload, Qos::ControlLoop).await?,
+    );
+    report(
+        "round trip",
+        probe::round_trip(n, &payload, Qos::ControlLoop).await?,
+    );
     report("typed", typed(n, period).await?);
     let (enc, dec) = codec(n)?;
     report("encode", enc);

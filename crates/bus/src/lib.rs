@@ -7,6 +7,7 @@
 
 mod error;
 mod liveliness;
+pub mod probe;
 mod publish;
 mod query;
 mod settings;

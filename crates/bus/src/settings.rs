@@ -58,6 +58,12 @@ pub struct ZenohSettings {
     pub multicast_scouting: bool,
     /// Gossip discovery through the peers already connected.
     pub gossip: bool,
+    /// Zenoh's low-latency transport: a put is written to the socket by the caller, with
+    /// no batching queue and no transmit thread in between (a loopback round trip of
+    /// ~105 µs instead of ~145 µs on a 2-core machine). It replaces QoS priorities, so it
+    /// turns QoS off; a link is low-latency only if both ends ask for it (others still
+    /// connect, with the normal transport). Messages must fit one batch (64 kB).
+    pub low_latency: bool,
     /// A full zenoh JSON5 configuration. When set it is the whole configuration, and
     /// the fields above must keep their defaults (one source of truth).
     pub config_file: Option<PathBuf>,
@@ -71,6 +77,7 @@ impl Default for ZenohSettings {
             connect: vec![loopback_endpoint(DEFAULT_PORT)],
             multicast_scouting: false,
             gossip: true,
+            low_latency: std::env::var_os("DYAD_NOLL").is_none(),
             config_file: None,
         }
     }
@@ -131,6 +138,16 @@ impl ZenohSettings {
                 to_json(&self.multicast_scouting),
             ),
             ("scouting/gossip/enabled", to_json(&self.gossip)),
+            // Two peers that learn of each other at once must not both connect: the two
+            // opens refuse each other and leave them with no link at all (seen with the
+            // low-latency transport when two agents start together). Only the one with
+            // the greater id connects; on loopback each can reach the other.
+            (
+                "scouting/gossip/autoconnect_strategy",
+                r#"{ peer: { to_peer: "greater-zid" } }"#.to_string(),
+            ),
+            ("transport/unicast/lowlatency", to_json(&self.low_latency)),
+            ("transport/unicast/qos/enabled", to_json(&!self.low_latency)),
         ] {
             config
                 .insert_json5(key, &value)

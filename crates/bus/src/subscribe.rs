@@ -4,6 +4,7 @@
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use dyad_proto::{Message, RejectCounters, Rejection, Topic, check_key, decode};
 use tokio::sync::Notify;
@@ -206,6 +207,23 @@ impl<T: Message> TypedSubscriber<T> {
     /// The next valid message; `None` once the subscription or session is closed.
     pub async fn recv(&mut self) -> Option<Received<T>> {
         self.queue.pop().await
+    }
+
+    /// [`TypedSubscriber::recv`], polling for up to `spin` first (yielding the core to
+    /// other runnable threads between polls) before parking. For a lock-step loop whose
+    /// answer comes back within tens of microseconds: parking and being woken again costs
+    /// more than that on a virtual machine, where an idle core halts.
+    pub async fn recv_spinning(&mut self, spin: Duration) -> Option<Received<T>> {
+        let until = Instant::now() + spin;
+        loop {
+            if let Some(r) = self.queue.try_pop() {
+                return Some(r);
+            }
+            if self.queue.closed.load(Ordering::Acquire) || Instant::now() >= until {
+                return self.queue.pop().await;
+            }
+            std::thread::yield_now();
+        }
     }
 
     /// The next valid message if one is waiting.

@@ -10,6 +10,7 @@
 //! n×n for the joint controller.
 
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use std::cell::RefCell;
 
 use crate::error::ControlError;
 
@@ -147,6 +148,10 @@ pub struct GainSchedule {
     max_rate: Option<f64>,
     /// Latest controller time seen; a ramp never starts before it.
     now: f64,
+    /// The last K_P and its K_D = 2ζ·sqrtm(K_P): K_P is constant outside ramps, and the
+    /// principal root of a non-symmetric compensated K_P (Denman–Beavers) cost more than
+    /// the rest of a control cycle.
+    kd_cache: RefCell<Option<(DMatrix<f64>, DMatrix<f64>)>>,
 }
 
 impl GainSchedule {
@@ -183,6 +188,7 @@ impl GainSchedule {
             dim,
             base: kp,
             segments: Vec::new(),
+            kd_cache: RefCell::new(None),
             damping,
             max_rate,
             now: f64::NEG_INFINITY,
@@ -214,7 +220,17 @@ impl GainSchedule {
     pub fn gains_at(&self, t: f64) -> Gains {
         let kp = self.kp_at(t);
         let kd = match &self.damping {
-            Damping::Ratio(z) => sqrtm(&kp) * (2.0 * z),
+            Damping::Ratio(z) => {
+                let mut cache = self.kd_cache.borrow_mut();
+                match cache.as_ref() {
+                    Some((k, d)) if *k == kp => d.clone(),
+                    _ => {
+                        let d = sqrtm(&kp) * (2.0 * z);
+                        *cache = Some((kp.clone(), d.clone()));
+                        d
+                    }
+                }
+            }
             Damping::Fixed(kd) => kd.clone(),
         };
         Gains { kp, kd }

@@ -316,7 +316,8 @@ struct Arm {
 impl Arm {
     /// Starts the own events that are due at `now` (as the runner does: the ramp starts at
     /// the event's time, before the torque of that tick).
-    fn own_events(&mut self, now: f64) -> Result<(), AgentError> {
+    fn own_events(&mut self, now: f64) -> Result<bool, AgentError> {
+        let mut started = false;
         for e in self
             .events
             .iter_mut()
@@ -329,8 +330,9 @@ impl Arm {
                 .map_err(|source| AgentError::Control { time: now, source })?;
             self.own_kp = e.kp;
             info!(arm = %self.id, at = e.at, duration = e.duration, announced = e.announced, "own gain change started");
+            started = true;
         }
-        Ok(())
+        Ok(started)
     }
 
     /// Every check of a gain command that needs the agent's state; the gate it would
@@ -379,12 +381,24 @@ impl Arm {
         Ok(())
     }
 
-    fn planned_ramps(&self, now: f64) -> Vec<PlannedRamp> {
+    /// The own events announced at `now`: inside their lead, not started yet.
+    fn announced_events(&self, now: f64) -> impl Iterator<Item = &OwnEvent> {
+        self.events.iter().filter(move |e| {
+            e.announced && !e.started && now + 1e-9 >= e.at - self.announce_lead && now < e.at
+        })
+    }
+
+    /// How many events have been announced so far (started or not): a new one is
+    /// published at once.
+    fn announced_count(&self, now: f64) -> usize {
         self.events
             .iter()
-            .filter(|e| {
-                e.announced && !e.started && now + 1e-9 >= e.at - self.announce_lead && now < e.at
-            })
+            .filter(|e| e.announced && (e.started || now + 1e-9 >= e.at - self.announce_lead))
+            .count()
+    }
+
+    fn planned_ramps(&self, now: f64) -> Vec<PlannedRamp> {
+        self.announced_events(now)
             .map(|e| PlannedRamp {
                 start: e.at,
                 duration: e.duration,
@@ -667,19 +681,88 @@ async fn run_with<R: RobotInterface>(
     let poll = Duration::from_millis(100);
     let mut now = 0.0_f64;
     let mut outgoing: Vec<Event> = Vec::new();
+    let mut pending_before_start: Vec<Received<GainCommand>> = Vec::new();
+    // The last joint state: a gain command arriving between two of them is applied at
+    // once and the new state published from it (the compensation latency is measured
+    // up to that state, so it must not wait for the next control cycle).
+    let mut last_sample: Option<JointSample> = None;
+    let mut announced = 0_usize;
 
     loop {
         if *shutdown.borrow() {
             info!(arm = %id, "shutdown requested");
             break;
         }
-        let sample = match tokio::time::timeout(poll, robot.next_state()).await {
-            Ok(Some(s)) => s,
-            Ok(None) => {
+        // Commands first: in lockstep the joint states never pause.
+        let next = tokio::select! {
+            biased;
+            r = commands.recv() => Next::Command(r),
+            s = tokio::time::timeout(poll, robot.next_state()) => Next::State(s),
+        };
+        let mut gains_changed = false;
+        let sample = match next {
+            Next::Command(Some(r)) => {
+                // Before the first joint state there is no clock to check it against.
+                let Some(s) = last_sample.clone() else {
+                    pending_before_start.push(r);
+                    continue;
+                };
+                gains_changed |= handle_command(
+                    &mut arm,
+                    r,
+                    now,
+                    &id,
+                    &mut event_headers,
+                    &mut outgoing,
+                    &own_counters,
+                    &mut applied,
+                );
+                s
+            }
+            Next::Command(None) => {
+                info!(arm = %id, "the gain command subscription closed");
+                break;
+            }
+            Next::State(Ok(Some(s))) => {
+                let started = Instant::now();
+                last_state_at = started;
+                if s.q.len() != nq || s.v.len() != nq {
+                    own_counters.record(RejectReason::Dimension);
+                    warn!(arm = %id, got = s.q.len(), expected = nq, reason = "dimension", "rejected a joint state");
+                    continue;
+                }
+                if s.time > now {
+                    now = s.time;
+                }
+                clock.store(now.to_bits(), Ordering::Relaxed);
+                gains_changed |= arm.own_events(now)?;
+                for r in pending_before_start.drain(..) {
+                    gains_changed |= handle_command(
+                        &mut arm,
+                        r,
+                        now,
+                        &id,
+                        &mut event_headers,
+                        &mut outgoing,
+                        &own_counters,
+                        &mut applied,
+                    );
+                }
+                let tau = arm
+                    .controller
+                    .torque(now, &s.q, &s.v)
+                    .map_err(|source| AgentError::Control { time: now, source })?;
+                robot.send_torque(s.tick, s.time, &tau).await?;
+                cycles += 1;
+                max_cycle = max_cycle.max(started.elapsed());
+                last_sample = Some(s.clone());
+                s
+            }
+            Next::State(Ok(None)) => {
                 info!(arm = %id, "the joint state stream closed");
                 break;
             }
-            Err(_) => {
+            Next::State(Err(_)) => {
                 if finished.load(Ordering::Relaxed) && last_state_at.elapsed() >= idle {
                     info!(arm = %id, "the simulator finished and the joint states stopped");
                     break;
@@ -687,75 +770,20 @@ async fn run_with<R: RobotInterface>(
                 continue;
             }
         };
-        let started = Instant::now();
-        last_state_at = started;
-        if sample.q.len() != nq || sample.v.len() != nq {
-            own_counters.record(RejectReason::Dimension);
-            warn!(arm = %id, got = sample.q.len(), expected = nq, reason = "dimension", "rejected a joint state");
-            continue;
-        }
-        if sample.time > now {
-            now = sample.time;
-        }
-        clock.store(now.to_bits(), Ordering::Relaxed);
 
-        arm.own_events(now)?;
-        while let Ok(r) = commands.try_recv() {
-            let cmd = r.msg;
-            let outcome = arm
-                .check_command(&cmd, now)
-                .and_then(|gate| arm.apply(&cmd, gate));
-            match outcome {
-                Ok(()) => {
-                    applied += 1;
-                    outgoing.push(Event {
-                        header: event_headers.next(now),
-                        kind: EventKind::CommandApplied,
-                        partner: Some(id.to_string()),
-                        message: format!(
-                            "{id} applied command (epoch {}, id {}): {}",
-                            cmd.epoch, cmd.command_id, cmd.reason
-                        ),
-                        data: Some(serde_json::json!({
-                            "epoch": cmd.epoch, "command_id": cmd.command_id,
-                            "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
-                        })),
-                    });
-                }
-                Err(rej) => {
-                    own_counters.record(rej.reason);
-                    warn!(
-                        arm = %id, key = %r.key, epoch = cmd.epoch, command_id = cmd.command_id,
-                        reason = rej.reason.as_str(), detail = %rej.detail, "rejected a gain command"
-                    );
-                    outgoing.push(rejected_event(
-                        &mut event_headers,
-                        now,
-                        &id,
-                        &r.key,
-                        rej.reason,
-                        &rej.detail,
-                        1,
-                    ));
-                }
+        // Off the torque path: the state at its rate, and at once when the gains changed
+        // or a new ramp is announced (partners react to it, not to the next period).
+        let planned = arm.announced_count(now);
+        let announce = planned > announced;
+        announced = planned;
+        if gains_changed || announce || now + 1e-9 >= next_state {
+            if now + 1e-9 >= next_state {
+                next_state = if next_state + state_period > now {
+                    next_state + state_period
+                } else {
+                    now + state_period
+                };
             }
-        }
-
-        let tau = arm
-            .controller
-            .torque(now, &sample.q, &sample.v)
-            .map_err(|source| AgentError::Control { time: now, source })?;
-        robot.send_torque(sample.tick, sample.time, &tau).await?;
-        cycles += 1;
-        max_cycle = max_cycle.max(started.elapsed());
-
-        // Off the torque path: the state at its rate, events.
-        if now + 1e-9 >= next_state {
-            next_state = if next_state + state_period > now {
-                next_state + state_period
-            } else {
-                now + state_period
-            };
             let header = state_headers.next(now);
             if let Some(state) = arm.state(header, now, &sample)
                 && let Err(e) = state_pub.put(&state).await
@@ -802,6 +830,67 @@ async fn run_with<R: RobotInterface>(
         debug!(arm = %id, "no joint state ever arrived");
     }
     Ok(summary)
+}
+
+/// What woke the agent's loop.
+enum Next {
+    Command(Option<Received<GainCommand>>),
+    State(Result<Option<JointSample>, tokio::time::error::Elapsed>),
+}
+
+/// Checks and applies one gain command at robot time `now`; the outcome goes out as an
+/// event (applied, or refused with its reason, counted). True if the gains changed.
+#[allow(clippy::too_many_arguments)]
+fn handle_command(
+    arm: &mut Arm,
+    r: Received<GainCommand>,
+    now: f64,
+    id: &Id,
+    event_headers: &mut HeaderSource,
+    outgoing: &mut Vec<Event>,
+    counters: &RejectCounters,
+    applied: &mut u64,
+) -> bool {
+    let cmd = r.msg;
+    let outcome = arm
+        .check_command(&cmd, now)
+        .and_then(|gate| arm.apply(&cmd, gate));
+    match outcome {
+        Ok(()) => {
+            *applied += 1;
+            outgoing.push(Event {
+                header: event_headers.next(now),
+                kind: EventKind::CommandApplied,
+                partner: Some(id.to_string()),
+                message: format!(
+                    "{id} applied command (epoch {}, id {}): {}",
+                    cmd.epoch, cmd.command_id, cmd.reason
+                ),
+                data: Some(serde_json::json!({
+                    "epoch": cmd.epoch, "command_id": cmd.command_id,
+                    "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
+                })),
+            });
+            true
+        }
+        Err(rej) => {
+            counters.record(rej.reason);
+            warn!(
+                arm = %id, key = %r.key, epoch = cmd.epoch, command_id = cmd.command_id,
+                reason = rej.reason.as_str(), detail = %rej.detail, "rejected a gain command"
+            );
+            outgoing.push(rejected_event(
+                event_headers,
+                now,
+                id,
+                &r.key,
+                rej.reason,
+                &rej.detail,
+                1,
+            ));
+            false
+        }
+    }
 }
 
 fn rejected_event(

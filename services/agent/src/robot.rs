@@ -38,6 +38,11 @@ pub trait RobotInterface: Send {
     ) -> impl Future<Output = Result<(), AgentError>> + Send;
 }
 
+/// How long the agent polls for the next joint state before parking (wall). In lock-step
+/// the next state follows the torque within a round trip; in real time (1 kHz) most of
+/// the period is spent parked anyway.
+const STATE_SPIN: std::time::Duration = std::time::Duration::from_micros(300);
+
 /// The simulator backend: joint states on `dyad/sim/<world>/arm/<id>/joint_state`,
 /// torques on `…/torque`.
 pub struct SimRobot {
@@ -45,6 +50,9 @@ pub struct SimRobot {
     states: TypedSubscriber<JointState>,
     torques: JsonPublisher<TorqueCommand>,
     headers: HeaderSource,
+    /// When the last state arrived, and how long after the one before (wall).
+    last_arrival: std::time::Instant,
+    last_gap: std::time::Duration,
 }
 
 impl SimRobot {
@@ -68,6 +76,8 @@ impl SimRobot {
             states,
             torques,
             headers: HeaderSource::new(arm.clone()),
+            last_arrival: std::time::Instant::now(),
+            last_gap: std::time::Duration::MAX,
         })
     }
 }
@@ -77,8 +87,20 @@ impl RobotInterface for SimRobot {
         // Behind (real-time mode)? Answer the newest state, not a backlog.
         let r = match self.states.latest() {
             Some(r) => r,
-            None => self.states.recv().await?,
+            None => {
+                // Poll only while the states come faster than the spin (lock-step): in
+                // real time it would burn a third of a core per agent for nothing.
+                let spin = if self.last_gap < STATE_SPIN {
+                    STATE_SPIN
+                } else {
+                    std::time::Duration::ZERO
+                };
+                self.states.recv_spinning(spin).await?
+            }
         };
+        let now = std::time::Instant::now();
+        self.last_gap = now - self.last_arrival;
+        self.last_arrival = now;
         let m = r.msg;
         Some(JointSample {
             tick: m.tick,

@@ -84,6 +84,9 @@ pub(crate) struct Logic {
     planning: bool,
     /// A re-plan is due (something changed); with the ramp timing it calls for.
     pending: Option<Option<Timing>>,
+    /// The partner state that made the pending plan due (its sender and `header.seq`):
+    /// reported with the compensation, so a listener can time the answer to it.
+    cause: Option<(String, u64)>,
     next_command_id: u64,
     last_sent: BTreeMap<String, Matrix6<f64>>,
     planned_own: BTreeMap<Id, Matrix6<f64>>,
@@ -160,6 +163,7 @@ impl Logic {
             now: 0.0,
             planning: false,
             pending: None,
+            cause: None,
             next_command_id: 1,
             last_sent: BTreeMap::new(),
             planned_own: BTreeMap::new(),
@@ -354,6 +358,7 @@ impl Logic {
             rec.ramp = None;
         }
         let kind = state.kind;
+        let seq = state.header.seq;
         rec.state = Some(state);
         let mut timing = None;
         let mut trigger = first;
@@ -395,6 +400,9 @@ impl Logic {
             out.status_changed = true;
         }
         if trigger {
+            if !first {
+                self.cause = Some((id.to_string(), seq));
+            }
             self.request_plan(timing);
         }
         out.merge(self.maybe_plan());
@@ -534,7 +542,9 @@ impl Logic {
         let Some(timing) = self.pending.take() else {
             return Outputs::default();
         };
-        self.plan(timing)
+        let out = self.plan(timing);
+        self.cause = None;
+        out
     }
 
     fn plan(&mut self, timing: Option<Timing>) -> Outputs {
@@ -662,9 +672,15 @@ impl Logic {
                 None,
                 format!("{reason}: commanded {}", targets.join(", ")),
             );
+            let command_ids: Vec<u64> = out.commands.iter().map(|c| c.command_id).collect();
             e.data = Some(serde_json::json!({
                 "weakened": plan.weakened,
                 "targets": targets,
+                "epoch": self.epoch,
+                "command_ids": command_ids,
+                "cause": self.cause.as_ref().map(|(partner, seq)| serde_json::json!({
+                    "partner": partner, "seq": seq,
+                })),
                 "ramp_start": ramp_start,
                 "ramp_duration": ramp_duration,
                 "remaining_deficit_norm": plan.remaining_deficit_norm,

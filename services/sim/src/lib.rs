@@ -414,6 +414,11 @@ impl Sim {
     }
 }
 
+/// How long a lock-step tick polls for the torques before parking (wall): longer than
+/// a loopback round trip with the controllers' work, short enough to give the core back
+/// when an agent stalls.
+const LOCKSTEP_SPIN: Duration = Duration::from_micros(500);
+
 /// Runs the scenario of `config` until its duration or `shutdown`.
 pub async fn run(
     config: SimConfig,
@@ -608,7 +613,7 @@ async fn simulate(
                 sim.drain();
                 while !sim.missing(k).is_empty() {
                     tokio::select! {
-                        r = sim.torques.recv() => {
+                        r = sim.torques.recv_spinning(LOCKSTEP_SPIN) => {
                             let r = r.ok_or(SimError::Closed)?;
                             sim.accept(r.msg, &r.key);
                         }

@@ -1,0 +1,239 @@
+//! The networked system's speed, in one run on this machine (issue 4's benchmarks):
+//!
+//! 1. the raw Zenoh pub→sub hop on loopback (a partner state's bytes, one every 1 ms, as
+//!    dyad's sessions are configured) and a raw round trip, for scale;
+//! 2. the compensation latency of `dyad demo` in real time: from a partner's weakening
+//!    being published to the compensating gains being applied by the other, over many
+//!    unannounced weakenings (a generated variant of the reference scenario);
+//! 3. the lock-step real-time factor of the two-Panda demo (the reference scenario).
+//!
+//! Goals (issue 4): latency p99 ≤ 1 ms and ≤ 3× the raw hop's p99; real-time factor ≥ 10.
+//! Run: `cargo bench --bench network` (`-- --weakenings N --lockstep-runs M` to change
+//! the sample sizes; `-- --json` for machine-readable figures).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use dyad_bus::Qos;
+use dyad_bus::probe::{self, percentile};
+use serde_json::{Value, json};
+
+type Error = Box<dyn std::error::Error + Send + Sync>;
+
+const HOPS: usize = 2000;
+
+struct Options {
+    weakenings: usize,
+    lockstep_runs: usize,
+    json: bool,
+}
+
+fn options() -> Result<Options, Error> {
+    let mut o = Options {
+        weakenings: 100,
+        lockstep_runs: 3,
+        json: false,
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--weakenings" => o.weakenings = args.next().ok_or("--weakenings N")?.parse()?,
+            "--lockstep-runs" => {
+                o.lockstep_runs = args.next().ok_or("--lockstep-runs N")?.parse()?
+            }
+            "--json" => o.json = true,
+            // cargo bench passes --bench; other harness flags are not ours.
+            _ => {}
+        }
+    }
+    if o.weakenings == 0 || o.lockstep_runs == 0 {
+        return Err("--weakenings and --lockstep-runs must be at least 1".into());
+    }
+    Ok(o)
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The reference scenario with its one announced step replaced by `n` unannounced
+/// weakenings of the left arm (500 → 250 1/s²), each recovered 40 ms later, 80 ms apart
+/// from 0.8 s on: every weakening is detected from the published state, not announced.
+fn weakening_scenario(n: usize, dir: &Path) -> Result<PathBuf, Error> {
+    let path = root().join("config/scenarios/two-pandas.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut table: toml::Table = toml::from_str(&text)?;
+    let first = 0.8;
+    let spacing = 0.08;
+    let mut events = Vec::with_capacity(2 * n);
+    for i in 0..n {
+        let at = first + spacing * i as f64;
+        for (t, kp) in [(at, 250.0), (at + spacing / 2.0, 500.0)] {
+            let mut e = toml::Table::new();
+            e.insert("at".into(), toml::Value::Float((t * 1e4).round() / 1e4));
+            e.insert("robot".into(), "left".into());
+            e.insert("kp".into(), toml::Value::Float(kp));
+            e.insert("duration".into(), toml::Value::Float(0.0));
+            e.insert("announced".into(), toml::Value::Boolean(false));
+            events.push(toml::Value::Table(e));
+        }
+    }
+    table.insert("events".into(), toml::Value::Array(events));
+    table.insert(
+        "duration".into(),
+        toml::Value::Float(first + spacing * n as f64 + 0.2),
+    );
+    table.insert("name".into(), "two-pandas-weakenings".into());
+    let out = dir.join("two-pandas-weakenings.toml");
+    std::fs::write(&out, toml::to_string(&table)?)?;
+    Ok(out)
+}
+
+/// Runs `dyad demo --json` with `extra` arguments; its report.
+fn demo(extra: &[&str]) -> Result<Value, Error> {
+    let port = dyad_bus::free_local_port()?.to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_dyad"))
+        .args(["demo", "--json", "--port", &port])
+        .args(extra)
+        .current_dir(root())
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stderr(Stdio::inherit())
+        .output()?;
+    if !out.status.success() {
+        return Err(format!("dyad demo {extra:?} failed ({})", out.status).into());
+    }
+    Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+fn us(d: Option<Duration>) -> f64 {
+    d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e6)
+}
+
+fn summary(name: &str, samples: &[Duration]) -> Value {
+    json!({
+        "name": name,
+        "n": samples.len(),
+        "p50_us": us(percentile(samples, 50.0)),
+        "p90_us": us(percentile(samples, 90.0)),
+        "p99_us": us(percentile(samples, 99.0)),
+        "max_us": us(percentile(samples, 100.0)),
+    })
+}
+
+fn line(v: &Value) -> String {
+    format!(
+        "{:<24} n={:<5} p50 {:>8.1} µs   p90 {:>8.1} µs   p99 {:>8.1} µs   max {:>8.1} µs",
+        v["name"].as_str().unwrap_or("?"),
+        v["n"],
+        v["p50_us"].as_f64().unwrap_or(f64::NAN),
+        v["p90_us"].as_f64().unwrap_or(f64::NAN),
+        v["p99_us"].as_f64().unwrap_or(f64::NAN),
+        v["max_us"].as_f64().unwrap_or(f64::NAN),
+    )
+}
+
+#[tokio::main(flavor = "multi_thread")]
+async fn main() {
+    if let Err(e) = run().await {
+        eprintln!("network bench failed: {e}");
+        std::process::exit(1);
+    }
+}
+
+async fn run() -> Result<(), Error> {
+    let o = options()?;
+    let say = |s: &str| {
+        if !o.json {
+            println!("{s}");
+        }
+    };
+    // A partner state's size on the wire (~2.4 kB of JSON).
+    let payload = vec![b'0'; 2400];
+    say(&format!(
+        "network bench: raw hop ({HOPS} × {} B, 1 kHz) and round trip on tcp/127.0.0.1 …",
+        payload.len()
+    ));
+    let hops = probe::hop(HOPS, Duration::from_millis(1), &payload, Qos::State).await?;
+    let trips = probe::round_trip(HOPS, &payload, Qos::ControlLoop).await?;
+    let hop = summary("raw hop", &hops);
+    let trip = summary("raw round trip", &trips);
+    say(&line(&hop));
+    say(&line(&trip));
+
+    let dir = std::env::temp_dir().join(format!("dyad-bench-network-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let scenario = weakening_scenario(o.weakenings, &dir)?;
+    say(&format!(
+        "compensation latency: dyad demo in real time, {} unannounced weakenings …",
+        o.weakenings
+    ));
+    let report = demo(&["--scenario", &scenario.display().to_string()])?;
+    let latencies: Vec<Duration> = report["compensation_latency_s"]
+        .as_array()
+        .ok_or("the demo report has no compensation_latency_s")?
+        .iter()
+        .filter_map(Value::as_f64)
+        .map(Duration::from_secs_f64)
+        .collect();
+    let latency = summary("compensation latency", &latencies);
+    say(&line(&latency));
+    if latencies.len() < o.weakenings {
+        say(&format!(
+            "  ({} of {} weakenings were answered)",
+            latencies.len(),
+            o.weakenings
+        ));
+    }
+
+    say(&format!(
+        "lock-step real-time factor: dyad demo --lockstep, reference scenario × {} …",
+        o.lockstep_runs
+    ));
+    let mut rtf = Vec::new();
+    for _ in 0..o.lockstep_runs {
+        let r = demo(&["--lockstep"])?;
+        let f = r["real_time_factor"]
+            .as_f64()
+            .ok_or("the demo report has no real_time_factor")?;
+        say(&format!(
+            "  {:.1} s simulated in {:.2} s: real-time factor {f:.2}",
+            r["sim_time"].as_f64().unwrap_or(f64::NAN),
+            r["wall_time"].as_f64().unwrap_or(f64::NAN)
+        ));
+        rtf.push(f);
+    }
+    rtf.sort_by(f64::total_cmp);
+    let rtf_median = rtf[rtf.len() / 2];
+
+    let p99 = latency["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let hop99 = hop["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let goals = json!({
+        "latency_p99_le_1ms": p99 <= 1000.0,
+        "latency_p99_le_3x_hop_p99": p99 <= 3.0 * hop99,
+        "real_time_factor_ge_10": rtf_median >= 10.0,
+    });
+    if o.json {
+        println!(
+            "{}",
+            json!({
+                "raw_hop": hop, "raw_round_trip": trip, "compensation_latency": latency,
+                "lockstep_real_time_factor": rtf, "lockstep_real_time_factor_median": rtf_median,
+                "goals": goals,
+            })
+        );
+    } else {
+        let mark = |b: bool| if b { "met" } else { "NOT met" };
+        println!(
+            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {}",
+            p99,
+            mark(goals["latency_p99_le_1ms"] == true),
+            3.0 * hop99,
+            mark(goals["latency_p99_le_3x_hop_p99"] == true),
+            mark(goals["real_time_factor_ge_10"] == true),
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}

@@ -1,0 +1,215 @@
+//! Loopback latency probes: what one pub→sub hop and one round trip cost on this machine
+//! with dyad's session settings, the yardstick for dyad's own latencies (the network
+//! bench, `benches/network.rs`, and the `hop` example).
+//!
+//! Two sessions, one listening on a free `tcp/127.0.0.1` port and one connecting to it,
+//! so the bytes cross a real TCP loopback connection; both in this process, so one clock
+//! times both ends. Payloads are raw bytes: zenoh alone, no encoding or validation.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+
+use crate::{BusError, Qos, Session, ZenohSettings, free_local_port, open};
+
+/// Messages sent before timing starts (connection warm-up, allocator, caches).
+pub const WARMUP: usize = 200;
+
+/// A hub session and a spoke connected to it, with dyad's default settings.
+pub async fn pair() -> Result<(Session, Session), BusError> {
+    let port = free_local_port()?;
+    let hub = open(&ZenohSettings::listen_on(port)).await?;
+    let spoke = open(&ZenohSettings {
+        listen: vec![],
+        ..ZenohSettings::connect_to(port)
+    })
+    .await?;
+    Ok((hub, spoke))
+}
+
+fn declare_err(key: &str) -> impl Fn(zenoh::Error) -> BusError + '_ {
+    move |source| BusError::Declare {
+        what: "probe publisher or subscriber",
+        key: key.to_string(),
+        source,
+    }
+}
+
+async fn publisher(
+    session: &Session,
+    key: &'static str,
+    qos: Qos,
+) -> Result<zenoh::pubsub::Publisher<'static>, BusError> {
+    let p = session
+        .declare_publisher(key)
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(qos.congestion_control())
+        .priority(qos.priority())
+        .express(qos.express())
+        .await
+        .map_err(declare_err(key))?;
+    // The subscriber's declaration travels to us first; sending before it arrived would
+    // time nothing.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !p
+        .matching_status()
+        .await
+        .map_err(declare_err(key))?
+        .matching()
+    {
+        if Instant::now() > deadline {
+            return Err(BusError::NoReply {
+                key: key.to_string(),
+                timeout: Duration::from_secs(5),
+                last: None,
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    Ok(p)
+}
+
+/// One-way hops: `n` messages of `payload` (after [`WARMUP`]), one every `period`, each
+/// timed from just before the put to its arrival in zenoh's subscriber callback.
+/// Messages lost (none expected on loopback) are left out.
+pub async fn hop(
+    n: usize,
+    period: Duration,
+    payload: &[u8],
+    qos: Qos,
+) -> Result<Vec<Duration>, BusError> {
+    let (a, b) = pair().await?;
+    let key = "dyad/probe/hop";
+    let total = WARMUP + n;
+    let arrivals = Arc::new(Mutex::new(vec![None::<Instant>; total]));
+    let sink = arrivals.clone();
+    let _sub = a
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let now = Instant::now();
+            let idx = sample
+                .attachment()
+                .and_then(|z| <[u8; 8]>::try_from(z.to_bytes().as_ref()).ok())
+                .map(|b| u64::from_le_bytes(b) as usize);
+            if let (Some(i), Ok(mut v)) = (idx, sink.lock())
+                && i < v.len()
+            {
+                v[i] = Some(now);
+            }
+        })
+        .await
+        .map_err(declare_err(key))?;
+    let p = publisher(&b, key, qos).await?;
+    let mut sent = Vec::with_capacity(total);
+    let mut next = Instant::now();
+    for i in 0..total {
+        next += period;
+        let t0 = Instant::now();
+        p.put(payload.to_vec())
+            .attachment((i as u64).to_le_bytes().to_vec())
+            .wait()
+            .map_err(|source| BusError::Put {
+                key: key.to_string(),
+                source,
+            })?;
+        sent.push(t0);
+        tokio::time::sleep_until(next.into()).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let arrivals = arrivals.lock().map(|v| v.clone()).unwrap_or_default();
+    let _ = a.close().await;
+    let _ = b.close().await;
+    Ok(sent
+        .iter()
+        .zip(&arrivals)
+        .skip(WARMUP)
+        .filter_map(|(s, a)| a.map(|a| a - *s))
+        .collect())
+}
+
+/// Round trips: `n` pings of `payload` (after [`WARMUP`]), each answered from the other
+/// session's subscriber callback, timed from the put to the answer's arrival.
+pub async fn round_trip(n: usize, payload: &[u8], qos: Qos) -> Result<Vec<Duration>, BusError> {
+    let (a, b) = pair().await?;
+    let (ping, pong) = ("dyad/probe/ping", "dyad/probe/pong");
+    // b's answer subscription first: the pong publisher waits until it matches.
+    let (tx, rx) = std::sync::mpsc::channel::<Instant>();
+    let _back = b
+        .declare_subscriber(pong)
+        .callback(move |_| {
+            let _ = tx.send(Instant::now());
+        })
+        .await
+        .map_err(declare_err(pong))?;
+    let answer = publisher(&a, pong, qos).await?;
+    let _echo = a
+        .declare_subscriber(ping)
+        .callback(move |sample| {
+            let _ = answer.put(sample.payload().clone()).wait();
+        })
+        .await
+        .map_err(declare_err(ping))?;
+    let p = publisher(&b, ping, qos).await?;
+    let mut out = Vec::with_capacity(n);
+    for i in 0..WARMUP + n {
+        let t0 = Instant::now();
+        p.put(payload.to_vec())
+            .wait()
+            .map_err(|source| BusError::Put {
+                key: ping.to_string(),
+                source,
+            })?;
+        let back = tokio::task::block_in_place(|| rx.recv_timeout(Duration::from_secs(2)));
+        match back {
+            Ok(t1) if i >= WARMUP => out.push(t1 - t0),
+            Ok(_) => {}
+            Err(_) => {
+                return Err(BusError::NoReply {
+                    key: pong.to_string(),
+                    timeout: Duration::from_secs(2),
+                    last: None,
+                });
+            }
+        }
+    }
+    let _ = a.close().await;
+    let _ = b.close().await;
+    Ok(out)
+}
+
+/// The `p`-th percentile (0–100) of `samples`, nearest rank; `None` when empty.
+pub fn percentile(samples: &[Duration], p: f64) -> Option<Duration> {
+    let mut s = samples.to_vec();
+    s.sort();
+    let rank = ((p / 100.0) * s.len() as f64).ceil() as usize;
+    s.get(rank.clamp(1, s.len().max(1)) - 1).copied()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank() {
+        let s: Vec<Duration> = (1..=100).map(Duration::from_micros).collect();
+        assert_eq!(percentile(&s, 50.0), Some(Duration::from_micros(50)));
+        assert_eq!(percentile(&s, 99.0), Some(Duration::from_micros(99)));
+        assert_eq!(percentile(&s, 100.0), Some(Duration::from_micros(100)));
+        assert_eq!(percentile(&s, 0.0), Some(Duration::from_micros(1)));
+        assert_eq!(percentile(&[], 50.0), None);
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_hop_and_a_round_trip_are_timed_on_loopback() {
+        let hops = hop(20, Duration::from_millis(1), b"{}", Qos::ControlLoop)
+            .await
+            .unwrap();
+        assert_eq!(hops.len(), 20, "no message lost on loopback");
+        let trips = round_trip(20, b"{}", Qos::ControlLoop).await.unwrap();
+        assert_eq!(trips.len(), 20);
+        // A round trip is two hops: never shorter than the fastest one-way hop.
+        assert!(percentile(&trips, 50.0) >= percentile(&hops, 0.0));
+    }
+}
