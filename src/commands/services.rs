@@ -24,6 +24,10 @@ pub struct SimArgs {
     /// time); otherwise real time.
     #[arg(long)]
     lockstep: bool,
+    /// Write the reference point's deviation to this CSV file (t,dx,dy,dz,drx,dry,drz;
+    /// s, m, rad, world axes) every 5 ms of sim time; overrides the config's `trace`.
+    #[arg(long, value_name = "FILE")]
+    trace: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -97,6 +101,9 @@ pub fn sim(args: SimArgs) -> Result<(), CliError> {
     }
     if args.lockstep {
         config.lockstep = true;
+    }
+    if let Some(path) = args.trace {
+        config.trace = Some(path);
     }
     serve("sim", |rx| dyad_sim::run(config, rx))
 }

@@ -11,6 +11,11 @@
 //! Two pacing modes: **lockstep** (tick k is stepped only once every arm has answered
 //! tick k: deterministic, as fast as the processes allow) and **real time** (a wall-clock
 //! interval, each arm's latest torque held).
+//!
+//! With `trace` set, the reference point's deviation is also written to a CSV file every
+//! [`TRACE_PERIOD`] of sim time (module [`trace`]).
+
+pub mod trace;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -25,6 +30,7 @@ use dyad_proto::{
     HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, TorqueCommand, keys,
 };
 use dyad_scenario::fatigue::Fatigue;
+pub use dyad_scenario::runner::TRACE_PERIOD;
 use dyad_scenario::{Scenario, World};
 use nalgebra::{DVector, Matrix3};
 use serde::{Deserialize, Serialize};
@@ -73,6 +79,17 @@ pub enum SimError {
     },
     #[error("the torque subscription closed (session gone)")]
     Closed,
+    #[error("trace {}: {source}", path.display())]
+    Trace {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("trace {}, line {line}: {message}", path.display())]
+    TraceFormat {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
 }
 
 /// The simulator's settings (`config/sim/*.toml`).
@@ -102,6 +119,11 @@ pub struct SimConfig {
     /// Lockstep: longest wait for the torques of one tick (s).
     #[serde(default = "default_tick_timeout")]
     pub tick_timeout: f64,
+    /// Write the reference point's deviation to this CSV file every [`TRACE_PERIOD`] of
+    /// sim time (see [`trace`]): statuses come at a wall-clock rate and miss transients
+    /// in a fast lockstep run. Relative paths in a config file are relative to that file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace: Option<PathBuf>,
 }
 
 fn default_world() -> String {
@@ -150,6 +172,7 @@ impl SimConfig {
             wait_for_arms: default_wait_for_arms(),
             status_rate: default_status_rate(),
             tick_timeout: default_tick_timeout(),
+            trace: None,
         })
     }
 
@@ -167,6 +190,11 @@ impl SimConfig {
         if config.scenario.is_relative() {
             let dir = path.parent().unwrap_or(Path::new("."));
             config.scenario = dir.join(&config.scenario);
+        }
+        if let Some(trace) = config.trace.as_mut()
+            && trace.is_relative()
+        {
+            *trace = path.parent().unwrap_or(Path::new(".")).join(&*trace);
         }
         if config.team.is_empty() {
             config.team = scenario_team(&load_scenario(&config.scenario)?);
@@ -243,6 +271,8 @@ struct Sim {
     period: f64,
     substeps: usize,
     tick: u64,
+    /// The deviation trace in sim time, when configured.
+    trace: Option<trace::TraceWriter>,
 }
 
 /// Resolves once shutdown is requested; never if the sender is gone.
@@ -435,6 +465,15 @@ pub async fn run(
         path: config.scenario.clone(),
         source,
     })?;
+    // Created before the session: a bad path fails the start, not the run.
+    let trace = match &config.trace {
+        Some(path) => {
+            let mut w = trace::TraceWriter::create(path, TRACE_PERIOD)?;
+            w.record(plant.time(), &plant.deviation())?;
+            Some(w)
+        }
+        None => None,
+    };
 
     let session = dyad_bus::open(&config.zenoh).await?;
     let sim_id = Id::new(SIM_ID).map_err(|r| SimError::Config(r.to_string()))?;
@@ -501,6 +540,7 @@ pub async fn run(
         period,
         substeps,
         tick: 0,
+        trace,
     };
     info!(
         scenario = %config.scenario.display(),
@@ -513,6 +553,8 @@ pub async fn run(
     );
 
     let outcome = simulate(&mut sim, &config, steps, &mut shutdown).await;
+    // Complete on disk before anyone hears `finished` (kept even after a failed run).
+    let traced = sim.finish_trace();
     let (ticks, sim_time) = (sim.tick, sim.time());
     // Tell late subscribers it is over, whatever happened.
     let linger = Instant::now();
@@ -534,6 +576,7 @@ pub async fn run(
         warn!(error = %e, "closing the zenoh session");
     }
     let wall_time = outcome?.as_secs_f64();
+    traced?;
     let summary = SimSummary {
         ticks,
         sim_time,
@@ -627,6 +670,7 @@ async fn simulate(
             }
         }
         sim.step()?;
+        sim.record_trace()?;
         if sim.tick < steps {
             sim.publish_states().await?;
         }

@@ -72,6 +72,8 @@ async fn lockstep_one_arm_holds_its_pose_and_refuses_bad_torques() {
     sim_config.lockstep = true;
     sim_config.wait_for_arms = 20.0;
     sim_config.zenoh = ZenohSettings::listen_on(port);
+    let trace_path = dir.join("trace.csv");
+    sim_config.trace = Some(trace_path.clone());
     let mut agent_config = AgentConfig::new("arm", "one-panda", &scenario);
     agent_config.world = "w1".into();
     agent_config.idle_timeout = 0.5;
@@ -189,6 +191,34 @@ async fn lockstep_one_arm_holds_its_pose_and_refuses_bad_torques() {
             "axis {i}: networked {d} vs in-process {e}"
         );
     }
+    // The trace: every 5 ms of sim time from 0 to the end, its last row the final state,
+    // and at each of the runner's trace instants the runner's deviation.
+    let trace = dyad_sim::trace::read_trace(&trace_path).unwrap();
+    assert_eq!(trace.len(), 201);
+    for (k, p) in trace.iter().enumerate() {
+        assert!(
+            (p.t - k as f64 * dyad_sim::TRACE_PERIOD).abs() < 1e-9,
+            "row {k}: t = {}",
+            p.t
+        );
+    }
+    let final_row = trace.last().unwrap();
+    assert_eq!(final_row.deviation, [dev[0], dev[1], dev[2]]);
+    assert_eq!(final_row.rotation, [dev[3], dev[4], dev[5]]);
+    let mut compared = 0;
+    for s in &reference.trace {
+        if let Some(p) = trace.iter().find(|p| (p.t - s.t).abs() < 1e-9) {
+            for (d, e) in p.deviation.iter().zip(s.deviation) {
+                assert!(
+                    (d - e).abs() < 1e-6,
+                    "t = {}: traced {d} vs in-process {e}",
+                    s.t
+                );
+            }
+            compared += 1;
+        }
+    }
+    assert!(compared >= 199, "{compared} instants compared");
     let predicted = reference.phases.last().unwrap().predicted;
     assert!(dev[2] < -1e-4, "the 1 kg object sags: {dev:?}");
     for (i, (d, p)) in dev.iter().zip(predicted).enumerate() {
@@ -272,6 +302,16 @@ fn shipped_configs_load() {
     std::fs::write(&bad, "scenario = \"x.toml\"\nlokstep = true\n").unwrap();
     let e = SimConfig::load(&bad).unwrap_err();
     assert!(e.to_string().contains("bad.toml"), "{e}");
+    // A relative trace path is relative to the config file, like the scenario.
+    let traced = dir.join("traced.toml");
+    std::fs::write(
+        &traced,
+        "scenario = \"x.toml\"\nteam = \"t\"\ntrace = \"out/trace.csv\"\n",
+    )
+    .unwrap();
+    let c = SimConfig::load(&traced).unwrap();
+    assert_eq!(c.trace, Some(dir.join("out/trace.csv")));
+    assert_eq!(sim.trace, None);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
