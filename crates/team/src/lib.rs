@@ -176,13 +176,8 @@ impl TeamState {
         Ok(k)
     }
 
-    /// The gains that compensate every weak partner, given `reference_wrench` at o for the
-    /// deviation-growth report.
-    pub fn plan(
-        &self,
-        model: TeamModel,
-        reference_wrench: Option<&Vector6<f64>>,
-    ) -> Result<Plan, TeamError> {
+    /// The weak partners' stiffness drops, and their names.
+    fn drops(&self) -> Result<(Vec<StiffnessDrop>, Vec<String>), TeamError> {
         let mut drops = Vec::new();
         let mut weakened = Vec::new();
         for r in &self.robots {
@@ -203,6 +198,41 @@ impl TeamState {
                 weakened.push(h.name.clone());
             }
         }
+        Ok((drops, weakened))
+    }
+
+    /// What a monitor that commands nothing reports: the weak partners, and the deficit
+    /// ‖K_team,nominal − K_team,now‖_F that stays open because nobody compensates (N/m
+    /// and mixed), with the deviation growth it causes under `reference_wrench` at o (m,
+    /// rad). No commands; `bound_binds` is false (no envelope was asked).
+    pub fn monitor(&self, reference_wrench: Option<&Vector6<f64>>) -> Result<Plan, TeamError> {
+        let (_, weakened) = self.drops()?;
+        let nominal = self.nominal_team_stiffness()?;
+        let deficit = nominal - self.team(&|r| r.own_kp)?.team_stiffness();
+        let remaining_deficit_norm = deficit.norm();
+        let deviation_growth = match reference_wrench {
+            Some(w) if remaining_deficit_norm > 0.0 => {
+                Some(deviation_growth(&nominal, &deficit, w)?)
+            }
+            _ => None,
+        };
+        Ok(Plan {
+            commands: vec![],
+            weakened,
+            remaining_deficit_norm,
+            bound_binds: false,
+            deviation_growth,
+        })
+    }
+
+    /// The gains that compensate every weak partner, given `reference_wrench` at o for the
+    /// deviation-growth report.
+    pub fn plan(
+        &self,
+        model: TeamModel,
+        reference_wrench: Option<&Vector6<f64>>,
+    ) -> Result<Plan, TeamError> {
+        let (drops, weakened) = self.drops()?;
         let compensators: Vec<&RobotPartner> = self
             .robots
             .iter()
@@ -386,6 +416,29 @@ mod tests {
             .team_stiffness();
         assert!((after - before).norm() < 1e-9 * before.norm());
         assert!(kp_right.trace() > 6.0 * 500.0, "the right arm stiffens");
+    }
+
+    #[test]
+    fn a_monitor_reports_the_open_deficit_and_commands_nothing() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 250.0;
+        let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
+        let m = team.monitor(Some(&w)).unwrap();
+        assert!(m.commands.is_empty());
+        assert_eq!(m.weakened, vec!["left".to_string()]);
+        assert!(!m.bound_binds);
+        // The deficit is the left arm's whole drop, seen at o.
+        let nominal = team.team(&|r| r.nominal_kp).unwrap().team_stiffness();
+        let now = team.team(&|r| r.own_kp).unwrap().team_stiffness();
+        assert!((m.remaining_deficit_norm - (nominal - now).norm()).abs() < 1e-9);
+        assert!(m.remaining_deficit_norm > 0.0);
+        let growth = m.deviation_growth.unwrap();
+        assert!(growth[2] < 0.0, "the load sags further: {growth:?}");
+        // At full strength: nothing weak, nothing open.
+        let m = two_robots().monitor(Some(&w)).unwrap();
+        assert!(m.weakened.is_empty() && m.commands.is_empty());
+        assert_eq!(m.remaining_deficit_norm, 0.0);
+        assert!(m.deviation_growth.is_none());
     }
 
     #[test]

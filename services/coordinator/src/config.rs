@@ -75,6 +75,12 @@ pub struct CoordinatorConfig {
     pub sim_world: Option<String>,
     /// How long to wait for a partner's config reply (s, wall).
     pub config_timeout: f64,
+    /// Send compensating gain commands (default). `false` is monitor-only: partners are
+    /// still tracked, the deviation predicted, weakenings, alarms and the team status
+    /// published (its compensation shows the deficit left open), but no gain command is
+    /// ever sent — to measure what the load does without compensation, or to watch a
+    /// team another coordinator commands.
+    pub compensate: bool,
 }
 
 impl Default for CoordinatorConfig {
@@ -96,6 +102,7 @@ impl Default for CoordinatorConfig {
             human_ramp: 0.01,
             sim_world: None,
             config_timeout: 1.0,
+            compensate: true,
         }
     }
 }
@@ -220,5 +227,14 @@ mod tests {
         assert!(bad("team = \"t\"\nstatus_rate = 0.0").contains("status_rate"));
         assert!(bad("").contains("team"));
         assert_eq!(bad("team = \"t\""), "");
+        assert!(bad("team = \"t\"\ncompensate = \"no\"").contains("compensate"));
+    }
+
+    #[test]
+    fn compensation_is_on_unless_switched_off() {
+        let on: CoordinatorConfig = toml::from_str("team = \"t\"").unwrap();
+        assert!(on.compensate);
+        let off: CoordinatorConfig = toml::from_str("team = \"t\"\ncompensate = false").unwrap();
+        assert!(!off.compensate);
     }
 }

@@ -2,7 +2,8 @@
 //! `dyad/<team>/partner/*/state` and to the team's liveliness tokens, predicts the team's
 //! deviation, and when a partner weakens commands the others' gains (through
 //! `dyad_team`) so that the team stiffness stays as it was. Announced ramps are matched
-//! by compensating ramps with the same start and duration.
+//! by compensating ramps with the same start and duration. With `compensate = false` it
+//! only monitors: the same tracking, predictions, events and status, no commands.
 //!
 //! Time: the partners' stamps (sim time when simulated); the coordinator's "now" is the
 //! latest stamp seen (or the simulator's time). Liveliness and the status period are
@@ -51,7 +52,12 @@ pub async fn run(
 ) -> Result<CoordinatorSummary, CoordinatorError> {
     let checked = config.check()?;
     let epoch = new_epoch();
-    tracing::info!(team = %checked.team, id = %checked.id, epoch, model = %config.model, "coordinator starting");
+    tracing::info!(team = %checked.team, id = %checked.id, epoch, model = %config.model, compensate = config.compensate, "coordinator starting");
+    if !config.compensate {
+        tracing::info!(
+            "monitor only (compensate = false): tracking, predicting and alarming, never sending gain commands"
+        );
+    }
     let session = dyad_bus::open(&config.zenoh).await?;
     let result = serve(&session, config, checked, epoch, &mut shutdown).await;
     if let Err(e) = session.close().await {

@@ -545,7 +545,14 @@ impl Logic {
         let Some(team) = self.team_state() else {
             return out;
         };
-        let plan = match team.plan(self.model, Some(&self.reference_wrench)) {
+        // Monitor-only: the same bookkeeping, events and status, from a plan that commands
+        // nothing and reports the deficit left open.
+        let planned = if self.cfg.compensate {
+            team.plan(self.model, Some(&self.reference_wrench))
+        } else {
+            team.monitor(Some(&self.reference_wrench))
+        };
+        let plan = match planned {
             Ok(p) => p,
             Err(e) => {
                 tracing::warn!(error = %e, "no compensation plan");
@@ -831,4 +838,134 @@ fn human_estimate(rec: &PartnerRecord) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
         .map(mat3)
         .unwrap_or(k);
     Some((k, nominal))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyad_deviation::robot_world_stiffness;
+
+    fn diag6(k: f64) -> Matrix6<f64> {
+        Matrix6::identity() * k
+    }
+
+    /// A robot partner's state: a symmetric positive definite Λ (not a Panda's: the logic
+    /// does not care), nominal K_Px 500·I, own gains `own`·I, applied `kp`·I.
+    fn robot(name: &str, own: f64, kp: f64, stamp: f64, seq: u64) -> (Id, PartnerState) {
+        let id = Id::new(name).unwrap();
+        let (rotation, grasp) = match name {
+            "left" => (Matrix3::identity(), [0.5, 0.0, 0.5]),
+            _ => (
+                *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+                    .matrix(),
+                [0.8, 0.0, 0.5],
+            ),
+        };
+        let lambda = Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 });
+        let mut header = HeaderSource::new(id.clone()).next(stamp);
+        header.seq = seq;
+        let state = PartnerState {
+            header,
+            kind: PartnerKind::Robot,
+            controller: "cartesian_computed_torque".into(),
+            base_rotation: rows3(&rotation),
+            grasp_point: grasp,
+            grasp_rotation: rows3(&Matrix3::identity()),
+            apparent_mass: Some(to_mat6(&lambda)),
+            kp: Some(to_mat6(&diag6(kp))),
+            kd: None,
+            own_kp: Some(to_mat6(&diag6(own))),
+            nominal_kp: Some(to_mat6(&diag6(500.0))),
+            stiffness: to_mat6(&robot_world_stiffness(&lambda, &rotation, &diag6(kp))),
+            stiffness_position: None,
+            nominal_stiffness_position: None,
+            external_wrench: None,
+            pose_error: None,
+            applied_command: None,
+            envelope: None,
+            planned_ramps: vec![],
+        };
+        (id, state)
+    }
+
+    fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+        [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]))
+    }
+
+    /// Two robots at full strength, planning enabled, then the left one weakens to 250
+    /// (unannounced): what the logic publishes for the weakening, and its status after.
+    fn left_weakens(compensate: bool) -> (Logic, Outputs, TeamStatus) {
+        let cfg = CoordinatorConfig {
+            compensate,
+            ..CoordinatorConfig::new("team")
+        };
+        let checked = cfg.check().unwrap();
+        let mut logic = Logic::new(cfg, checked, 1);
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.0, 0),
+            robot("right", 500.0, 500.0, 0.0, 0),
+        ] {
+            logic.on_liveness(id.clone(), true);
+            logic.on_state(id, s);
+        }
+        let out = logic.enable_planning();
+        assert!(
+            out.commands.is_empty(),
+            "nothing to compensate at full strength"
+        );
+        let (id, s) = robot("left", 250.0, 250.0, 0.1, 1);
+        let out = logic.on_state(id, s);
+        let status = logic.status();
+        (logic, out, status)
+    }
+
+    #[test]
+    fn a_compensating_coordinator_commands_the_partner() {
+        let (logic, out, status) = left_weakens(true);
+        assert_eq!(out.commands.len(), 1);
+        assert_eq!(out.commands[0].target, "right");
+        assert!(out.commands[0].kp[2][2] > 500.0, "the right arm stiffens");
+        assert_eq!(logic.commands_sent, 1);
+        assert!(status.compensation.active);
+        assert_eq!(status.compensation.compensators, vec!["right".to_string()]);
+        assert!(status.compensation.remaining_deficit_norm < 1e-6);
+    }
+
+    #[test]
+    fn a_monitor_only_coordinator_reports_the_weakening_and_commands_nothing() {
+        let (mut logic, out, status) = left_weakens(false);
+        assert!(out.commands.is_empty(), "{:?}", out.commands);
+        assert_eq!(logic.commands_sent, 0);
+        assert_eq!(logic.compensations, 0);
+        assert!(
+            out.events
+                .iter()
+                .any(|e| e.kind == EventKind::Weakening && e.partner.as_deref() == Some("left")),
+            "{:?}",
+            out.events
+        );
+        assert!(out.events.iter().all(|e| e.kind != EventKind::Compensation));
+        let c = &status.compensation;
+        assert_eq!(c.weakened, vec!["left".to_string()]);
+        assert!(!c.active);
+        assert!(c.compensators.is_empty());
+        // The deficit stays open, and the load sags further under the reference wrench.
+        assert!(
+            c.remaining_deficit_norm > 100.0,
+            "{}",
+            c.remaining_deficit_norm
+        );
+        let growth = c.deviation_growth.expect("deviation growth");
+        assert!(growth[2] < 0.0, "{growth:?}");
+        assert!(status.predicted_deviation[2] < 0.0);
+        assert!(status.alarms.is_empty(), "{:?}", status.alarms);
+        // The left arm recovers: a recovery, still no command, nothing left open.
+        let (id, s) = robot("left", 500.0, 500.0, 0.2, 2);
+        let out = logic.on_state(id, s);
+        assert!(out.commands.is_empty());
+        assert!(out.events.iter().any(|e| e.kind == EventKind::Recovery));
+        let c = logic.status().compensation;
+        assert!(c.weakened.is_empty());
+        assert_eq!(c.remaining_deficit_norm, 0.0);
+    }
 }
