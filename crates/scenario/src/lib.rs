@@ -15,5 +15,5 @@ pub mod world;
 
 pub use error::{Result, ScenarioError};
 pub use file::{GainSpec, Scenario, ScenarioFile};
-pub use runner::{Phase, Report, Runner};
+pub use runner::{EventRecord, Phase, Report, Runner};
 pub use world::{ArmSetup, World};

@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::error::{Result, ScenarioError};
 use crate::fatigue::Fatigue;
-use crate::file::{EventSpec, Scenario};
+use crate::file::{EventSpec, Scenario, ScenarioFile};
 use crate::world::{ArmSetup, HumanSetup, World};
 
 /// How long the end of a phase is averaged over (s).
@@ -97,6 +97,97 @@ pub struct Report {
     pub trace: Vec<Sample>,
 }
 
+/// Tolerance on instants (s): sample times are sums of steps.
+const TIME_TOLERANCE: f64 = 1e-9;
+
+/// The instants that end a phase (s): every load and gain-event time inside
+/// (0, duration), then the duration; sorted, those closer than 1 ns merged. Phase i runs
+/// from boundary i − 1 (0 for the first) to boundary i.
+pub fn phase_boundaries(file: &ScenarioFile) -> Vec<f64> {
+    let mut boundaries: Vec<f64> = file
+        .loads
+        .iter()
+        .map(|l| l.at)
+        .chain(file.events.iter().map(|e| e.at))
+        .filter(|&t| t > 0.0 && t < file.duration)
+        .collect();
+    boundaries.push(file.duration);
+    boundaries.sort_by(f64::total_cmp);
+    boundaries.dedup_by(|a, b| (*a - *b).abs() < TIME_TOLERANCE);
+    boundaries
+}
+
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The deviation of the last sample at or before `t` (the first sample if none is).
+fn sample_at(samples: &[(f64, [f64; 3])], t: f64) -> Option<[f64; 3]> {
+    let n = samples.partition_point(|(ts, _)| *ts <= t + TIME_TOLERANCE);
+    samples.get(n.saturating_sub(1)).map(|(_, d)| *d)
+}
+
+/// The largest ‖δ(t) − `before`‖ over the samples with `from` < t ≤ `to` (m).
+fn excursion(samples: &[(f64, [f64; 3])], before: &[f64; 3], from: f64, to: f64) -> f64 {
+    samples
+        .iter()
+        .filter(|(t, _)| *t > from + TIME_TOLERANCE && *t <= to + TIME_TOLERANCE)
+        .map(|(_, d)| dist(d, before))
+        .fold(0.0, f64::max)
+}
+
+/// How far the load moved while each gain event happened: for every event before the
+/// last boundary, in time order, the largest ‖δ(t) − δ(before)‖ from the event to the end
+/// of its phase (m), δ(before) the last sample at or before the event time — the
+/// deviation just before the event acts. `samples` are (t, δ) in time order (s; m, world
+/// axes), such as the runner's every control period or the simulator's trace.
+pub fn event_excursions(
+    events: &[EventSpec],
+    boundaries: &[f64],
+    samples: &[(f64, [f64; 3])],
+) -> Vec<EventRecord> {
+    let end = boundaries.last().copied().unwrap_or(0.0);
+    let mut events: Vec<&EventSpec> = events
+        .iter()
+        .filter(|e| e.at < end - TIME_TOLERANCE)
+        .collect();
+    events.sort_by(|a, b| a.at.total_cmp(&b.at));
+    events
+        .into_iter()
+        .map(|e| {
+            let phase_end = boundaries
+                .iter()
+                .copied()
+                .find(|&b| b > e.at + TIME_TOLERANCE)
+                .unwrap_or(end);
+            let max_excursion = sample_at(samples, e.at)
+                .map_or(0.0, |before| excursion(samples, &before, e.at, phase_end));
+            EventRecord {
+                at: e.at,
+                robot: e.robot.clone(),
+                duration: e.duration,
+                max_excursion,
+            }
+        })
+        .collect()
+}
+
+/// How far the load moved within each phase: the largest ‖δ(t) − δ(from)‖ over the
+/// samples in (from, to] of phase i (m), δ(from) the last sample at or before its start.
+/// Unlike [`event_excursions`] it sees phases without an event, such as a human tiring.
+pub fn phase_excursions(boundaries: &[f64], samples: &[(f64, [f64; 3])]) -> Vec<f64> {
+    let mut from = 0.0;
+    boundaries
+        .iter()
+        .map(|&to| {
+            let e = sample_at(samples, from)
+                .map_or(0.0, |before| excursion(samples, &before, from, to));
+            from = to;
+            e
+        })
+        .collect()
+}
+
 /// Per-arm runtime state.
 struct ArmRun {
     setup: ArmSetup,
@@ -127,7 +218,8 @@ pub struct Runner {
     reevaluate_after: Option<f64>,
     dead_band: f64,
     human_period: f64,
-    load_times: Vec<f64>,
+    /// [`phase_boundaries`] of the file (s).
+    boundaries: Vec<f64>,
     exact: bool,
 }
 
@@ -211,7 +303,7 @@ impl Runner {
             reevaluate_after: f.compensation.reevaluate_after,
             dead_band: f.compensation.dead_band,
             human_period: f.compensation.human_period,
-            load_times: f.loads.iter().map(|l| l.at).collect(),
+            boundaries: phase_boundaries(f),
             exact: false,
         })
     }
@@ -460,29 +552,24 @@ impl Runner {
     /// Runs to the end; `progress` gets the simulated time now and then.
     pub fn run(mut self, mut progress: impl FnMut(f64)) -> Result<Report> {
         let steps = (self.duration / self.period).round() as usize;
-        let mut boundaries: Vec<f64> = self
-            .load_times
-            .iter()
-            .chain(self.events.iter().map(|e| &e.at))
-            .copied()
-            .filter(|&t| t > 0.0 && t < self.duration)
-            .collect();
-        boundaries.push(self.duration);
-        boundaries.sort_by(f64::total_cmp);
-        boundaries.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+        let all_boundaries = self.boundaries.clone();
+        let mut boundaries = self.boundaries.clone();
 
         let mut phases = Vec::new();
         let mut phase_start = 0.0;
         let mut window: Vec<Vector3<f64>> = Vec::new();
         let mut compensations = Vec::new();
-        let mut event_records: Vec<EventRecord> = Vec::new();
+        // δ at the start and after every control period, for the event excursions.
+        let mut samples: Vec<(f64, [f64; 3])> = vec![(
+            0.0,
+            xyz(&self.plant.deviation().fixed_rows::<3>(0).into_owned()),
+        )];
         let mut next_event = 0;
         let mut reevaluations: Vec<f64> = Vec::new();
         let mut trace = Vec::new();
         let mut next_trace = 0.0;
         let mut next_human = 0.0;
         let mut drift = [0.0_f64; 2];
-        let mut before_event: Option<(usize, Vector3<f64>)> = None;
         let mut torques = Vec::with_capacity(self.arms.len());
         let mut phase_start_q: Vec<DVector<f64>> =
             self.arms.iter().map(|a| a.setup.q0.clone()).collect();
@@ -531,7 +618,6 @@ impl Runner {
                     .map(|i| self.plant.arm(i).map(|a| a.q().clone()))
                     .collect::<std::result::Result<_, _>>()?;
                 window.clear();
-                before_event = None;
             }
             if k == steps {
                 break;
@@ -547,18 +633,6 @@ impl Runner {
                     .iter()
                     .position(|a| a.setup.name == e.robot)
                     .ok_or_else(|| ScenarioError::field("events.robot", e.robot.clone()))?;
-                let mean = if window.is_empty() {
-                    deviation
-                } else {
-                    window.iter().sum::<Vector3<f64>>() / window.len() as f64
-                };
-                before_event = Some((event_records.len(), mean));
-                event_records.push(EventRecord {
-                    at: e.at,
-                    robot: e.robot.clone(),
-                    duration: e.duration,
-                    max_excursion: 0.0,
-                });
                 let arm = &mut self.arms[i];
                 arm.own_kp = Some(kp);
                 arm.controller.set_gain_ramp(GainRamp::new(
@@ -653,10 +727,7 @@ impl Runner {
             {
                 window.push(deviation);
             }
-            if let Some((idx, before)) = before_event {
-                let rec = &mut event_records[idx];
-                rec.max_excursion = rec.max_excursion.max((deviation - before).norm());
-            }
+            samples.push((t_next, xyz(&deviation)));
             if t_next + 1e-9 >= next_trace {
                 let p = self.predict(t_next + 1e-9)?;
                 trace.push(Sample {
@@ -672,10 +743,71 @@ impl Runner {
         Ok(Report {
             scenario: self.name,
             phases,
-            events: event_records,
+            events: event_excursions(&self.events, &all_boundaries, &samples),
             compensations,
             max_weld_drift: drift,
             trace,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::file::GainSpec;
+
+    fn event(at: f64) -> EventSpec {
+        EventSpec {
+            at,
+            robot: "left".into(),
+            kp: GainSpec::Scalar(250.0),
+            duration: 0.0,
+            announced: true,
+        }
+    }
+
+    /// δ_z = −1 mm after 0.3 s (a load), then after 2 s a dip to −3 mm that comes back
+    /// to −2 mm; sampled every 5 ms from 0 to 4 s (a sample at an instant is the state
+    /// before what happens at it acts).
+    fn samples() -> Vec<(f64, [f64; 3])> {
+        (0..=800)
+            .map(|k| {
+                let t = k as f64 * 0.005;
+                let z = if t < 0.3 + 1e-9 {
+                    0.0
+                } else if t <= 2.0 + 1e-9 {
+                    -1e-3
+                } else if t < 2.5 {
+                    -3e-3
+                } else {
+                    -2e-3
+                };
+                (t, [0.0, 0.0, z])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn excursions_are_measured_from_just_before_to_the_phase_end() {
+        let boundaries = [0.3, 2.0, 4.0];
+        let s = samples();
+        // Two events at once get the same record; one at the end never acts.
+        let events = [event(2.0), event(4.0), event(2.0)];
+        let records = event_excursions(&events, &boundaries, &s);
+        assert_eq!(records.len(), 2);
+        for r in &records {
+            assert_eq!(r.at, 2.0);
+            assert!((r.max_excursion - 2e-3).abs() < 1e-15, "{r:?}");
+        }
+        let phases = phase_excursions(&boundaries, &s);
+        assert_eq!(phases.len(), 3);
+        assert_eq!(phases[0], 0.0, "nothing moves before the load");
+        assert!((phases[1] - 1e-3).abs() < 1e-15, "{phases:?}");
+        assert!((phases[2] - 2e-3).abs() < 1e-15, "{phases:?}");
+        assert!(
+            event_excursions(&events, &boundaries, &[])
+                .iter()
+                .all(|r| r.max_excursion == 0.0)
+        );
     }
 }
