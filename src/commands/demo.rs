@@ -1,6 +1,12 @@
 //! `dyad demo`: the whole system on loopback — the simulator, the coordinator, a human
 //! partner if the scenario has one and an agent per arm, each a child process of this
 //! executable — run to the scenario's end, then a report of what the load did.
+//!
+//! The phases' mean deviations come from the simulator's `SimStatus` messages, which
+//! arrive at a wall-clock rate; the excursions (per gain event and per phase) and the
+//! per-sample trace come from the simulator's trace, written every
+//! `dyad_scenario::runner::TRACE_PERIOD` of sim time, so a fast lockstep run is measured
+//! as finely as `dyad scenario run`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -13,6 +19,8 @@ use dyad_proto::keys::{self, Id};
 use dyad_proto::messages::{PartnerKind, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::Scenario;
+use dyad_scenario::runner::{EventRecord, event_excursions, phase_boundaries, phase_excursions};
+use dyad_sim::trace::{TracePoint, read_trace};
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use serde::Serialize;
 use tokio::process::{Child, Command};
@@ -32,10 +40,19 @@ pub struct Args {
     /// Loopback port the coordinator listens on (the hub every process connects to).
     #[arg(long, default_value_t = dyad_bus::DEFAULT_PORT)]
     port: u16,
-    /// Print the report as JSON: the phases of `dyad scenario run` plus
-    /// compensation_latency_s.
+    /// Print the report as JSON: the phases of `dyad scenario run` (each with its
+    /// max_excursion), events (per gain event, max_excursion), the trace (t, deviation,
+    /// rotation every 5 ms of sim time) plus compensation_latency_s.
     #[arg(long)]
     json: bool,
+    /// Run the coordinator monitor-only (compensate = false): it tracks the team and
+    /// raises alarms but sends no gain commands, to see what the load does without
+    /// compensation. A scenario with `[compensation] enabled = false` runs so anyway.
+    #[arg(long)]
+    no_compensation: bool,
+    /// Leave the per-sample trace out of the JSON.
+    #[arg(long)]
+    no_trace: bool,
 }
 
 /// One phase, as `dyad scenario run` reports it.
@@ -47,18 +64,30 @@ struct Phase {
     predicted: [f64; 3],
     predicted_paper: [f64; 3],
     gains: BTreeMap<String, Vec<Vec<f64>>>,
+    /// Largest ‖δ(t) − δ(from)‖ over the phase, from the simulator's trace (m): how far
+    /// the load moved within it, also when no event happened (a human tiring).
+    max_excursion: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
 struct DemoReport {
     scenario: String,
+    /// Whether the coordinator sent compensating gains (false: monitor-only, from
+    /// `--no-compensation` or the scenario's `[compensation] enabled = false`).
+    compensated: bool,
     phases: Vec<Phase>,
+    /// Per gain event of the scenario: the largest ‖δ(t) − δ(before)‖ from the event to
+    /// the end of its phase (m), as `dyad scenario run` reports it, from the trace.
+    events: Vec<EventRecord>,
     /// Per compensation: wall time from the weakening being published to the
     /// compensating gains being applied (s).
     compensation_latency_s: Vec<f64>,
     sim_time: f64,
     wall_time: f64,
     real_time_factor: f64,
+    /// The reference point's deviation every `TRACE_PERIOD` of sim time (s; m and rad,
+    /// world axes), from the simulator; empty with `--no-trace`.
+    trace: Vec<TracePoint>,
 }
 
 /// A child process with its role name.
@@ -193,8 +222,11 @@ pub fn run(args: Args) -> Result<(), CliError> {
         .enable_all()
         .build()
         .map_err(|e| CliError::input(format!("cannot start the runtime: {e}")))?;
-    let report = rt.block_on(demo(&args))?;
+    let mut report = rt.block_on(demo(&args))?;
     if args.json {
+        if args.no_trace {
+            report.trace.clear();
+        }
         let text = serde_json::to_string(&report).map_err(|e| CliError::input(e.to_string()))?;
         emit(&text);
     } else {
@@ -216,22 +248,49 @@ fn text_report(r: &DemoReport) -> String {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
     let mut out = vec![format!(
-        "demo {}: {:.1} s simulated in {:.1} s (real-time factor {:.1}), every role a process on loopback",
-        r.scenario, r.sim_time, r.wall_time, r.real_time_factor
+        "demo {}: {:.1} s simulated in {:.1} s (real-time factor {:.1}), every role a process on loopback, {}",
+        r.scenario,
+        r.sim_time,
+        r.wall_time,
+        r.real_time_factor,
+        if r.compensated {
+            "compensated"
+        } else {
+            "without compensation (monitor-only coordinator)"
+        }
     )];
     out.push(format!(
-        "{:>13}  {:^29}  {:^29}  {:>9} {:>10}",
-        "phase (s)", "measured δ_o (mm)", "predicted, full 6D (mm)", "err (µm)", "paper (µm)"
+        "{:>13}  {:^29}  {:^29}  {:>9} {:>10} {:>13}",
+        "phase (s)",
+        "measured δ_o (mm)",
+        "predicted, full 6D (mm)",
+        "err (µm)",
+        "paper (µm)",
+        "max exc. (µm)"
     ));
     for p in &r.phases {
         out.push(format!(
-            "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2}",
+            "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2} {:>13.3}",
             p.from,
             p.to,
             mm(&p.deviation),
             mm(&p.predicted),
             dist(&p.predicted, &p.deviation) * 1e6,
-            dist(&p.predicted_paper, &p.deviation) * 1e6
+            dist(&p.predicted_paper, &p.deviation) * 1e6,
+            p.max_excursion * 1e6
+        ));
+    }
+    for e in &r.events {
+        out.push(format!(
+            "event at {:.2} s ({} gains, {}): the load moved at most {:.3} µm from where it was just before, until its phase ended",
+            e.at,
+            e.robot,
+            if e.duration > 0.0 {
+                format!("{:.2} s ramp", e.duration)
+            } else {
+                "step".to_string()
+            },
+            e.max_excursion * 1e6
         ));
     }
     for w in r.phases.windows(2) {
@@ -268,17 +327,24 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     })?;
     let scen = scenario_path.display().to_string();
     let port = args.port;
+    let compensate = !args.no_compensation && scenario.file.compensation.enabled;
     let coordinator = write(
         &dir,
         "coordinator.toml",
-        &format!("team = \"{team}\"\n{}", zenoh_block(Some(port), port)),
+        &format!(
+            "team = \"{team}\"\ncompensate = {compensate}\n{}",
+            zenoh_block(Some(port), port)
+        ),
     )?;
+    // The simulator's trace in sim time: the excursions are measured from it.
+    let trace_path = dir.join("trace.csv");
     let sim = write(
         &dir,
         "sim.toml",
         &format!(
-            "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\n{}",
+            "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\ntrace = \"{}\"\n{}",
             args.lockstep,
+            trace_path.display(),
             zenoh_block(None, port)
         ),
     )?;
@@ -365,17 +431,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         )?);
     }
 
-    let mut boundaries: Vec<f64> = scenario
-        .file
-        .loads
-        .iter()
-        .map(|l| l.at)
-        .chain(scenario.file.events.iter().map(|e| e.at))
-        .filter(|&t| t > 0.0 && t < scenario.file.duration)
-        .collect();
-    boundaries.push(scenario.file.duration);
-    boundaries.sort_by(f64::total_cmp);
-    boundaries.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+    let boundaries = phase_boundaries(&scenario.file);
 
     let mut latest: BTreeMap<String, PartnerState> = BTreeMap::new();
     // The partners as they were at the last status before the next phase boundary: a
@@ -457,6 +513,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                             .iter()
                             .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
                             .collect(),
+                        max_excursion: 0.0,
                     });
                     phase_start = end;
                     window.clear();
@@ -490,6 +547,8 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     }
     let wall_time = started.elapsed().as_secs_f64();
     let codes = stop_all(&mut roles).await;
+    // The simulator flushed its trace before announcing `finished`, and has exited.
+    let trace = failure.is_none().then(|| read_trace(&trace_path));
     let _ = std::fs::remove_dir_all(&dir);
     if let Some(why) = failure {
         return Err(CliError::input(format!("demo failed: {why}")));
@@ -502,6 +561,18 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     if !bad.is_empty() {
         return Err(CliError::input(format!("demo failed: {}", bad.join(", "))));
     }
+    let trace = trace
+        .transpose()
+        .map_err(|e| CliError::input(format!("demo failed: {e}")))?
+        .unwrap_or_default();
+    let samples: Vec<(f64, [f64; 3])> = trace.iter().map(|p| (p.t, p.deviation)).collect();
+    let events = event_excursions(&scenario.file.events, &boundaries, &samples);
+    for (p, e) in phases
+        .iter_mut()
+        .zip(phase_excursions(&boundaries, &samples))
+    {
+        p.max_excursion = e;
+    }
     let sim_time = scenario.file.duration.min(
         last_status
             .as_ref()
@@ -509,10 +580,13 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     );
     Ok(DemoReport {
         scenario: name,
+        compensated: compensate,
         phases,
+        events,
         compensation_latency_s: latencies,
         sim_time,
         wall_time,
         real_time_factor: sim_time / wall_time.max(1e-9),
+        trace,
     })
 }
