@@ -26,7 +26,9 @@ fn scenario(name: &str) -> String {
     format!("{}/config/scenarios/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
-fn demo(name: &str) -> Value {
+/// `dyad demo --lockstep --json` of scenario `name`, with `extra` arguments
+/// (`--no-compensation`, `--no-trace`).
+fn demo(name: &str, extra: &[&str]) -> Value {
     let port = dyad_bus::free_local_port().expect("a free port");
     let out = dyad()
         .args([
@@ -38,11 +40,26 @@ fn demo(name: &str) -> Value {
             "--scenario",
             &scenario(name),
         ])
+        .args(extra)
         .stderr(Stdio::inherit())
         .output()
         .expect("dyad demo runs");
-    assert!(out.status.success(), "demo {name} failed");
+    assert!(out.status.success(), "demo {name} {extra:?} failed");
     serde_json::from_slice(&out.stdout).expect("the demo prints JSON")
+}
+
+/// The simulator's trace in a demo report: (t, δ) every 5 ms of sim time (s, m).
+fn trace(r: &Value) -> Vec<(f64, [f64; 3])> {
+    r["trace"]
+        .as_array()
+        .expect("trace")
+        .iter()
+        .map(|s| (s["t"].as_f64().unwrap_or(f64::NAN), vec3(&s["deviation"])))
+        .collect()
+}
+
+fn norm(v: [f64; 3]) -> f64 {
+    dist(v, [0.0; 3])
 }
 
 fn vec3(v: &Value) -> [f64; 3] {
@@ -55,11 +72,12 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// b. The weakening run over the network: the load is back within 1 µm after the left
 /// arm weakens, because the coordinator stiffened the right one; the compensation latency
-/// is reported.
+/// is reported. Without compensation (a monitor-only coordinator) the same weakening
+/// moves the load by ≈ 1.9 mm; with it, by at most 5 % of that (from the sim-time trace).
 #[test]
 fn weakening_is_compensated_over_the_network() {
     let _serial = serial();
-    let r = demo("two-pandas.toml");
+    let r = demo("two-pandas.toml", &[]);
     let phases = r["phases"].as_array().expect("phases");
     assert_eq!(phases.len(), 3);
     let before = vec3(&phases[1]["deviation"]);
@@ -77,6 +95,98 @@ fn weakening_is_compensated_over_the_network() {
     );
     let latency = r["compensation_latency_s"].as_array().expect("latencies");
     assert!(!latency.is_empty());
+    assert_eq!(r["compensated"], Value::Bool(true));
+    assert!(
+        trace(&r).len() > 700,
+        "the trace covers the 4 s run every 5 ms"
+    );
+
+    let alone = demo("two-pandas.toml", &["--no-compensation", "--no-trace"]);
+    assert_eq!(alone["compensated"], Value::Bool(false));
+    assert!(
+        alone["trace"].as_array().is_some_and(|t| t.is_empty()),
+        "--no-trace leaves the trace out"
+    );
+    let excursion = |r: &Value| {
+        let e = &r["events"][0];
+        assert_eq!(e["robot"], "left");
+        assert_eq!(e["at"].as_f64(), Some(2.0));
+        e["max_excursion"].as_f64().expect("max_excursion")
+    };
+    let (with, without) = (excursion(&r), excursion(&alone));
+    println!(
+        "two-pandas over the network: the weakening moves the load {:.4} µm compensated, {:.1} µm without",
+        with * 1e6,
+        without * 1e6
+    );
+    assert!(
+        without > 1e-3,
+        "without compensation the load moves: {without:e} m"
+    );
+    assert!(
+        with <= 0.05 * without,
+        "compensated {with:e} m vs uncompensated {without:e} m"
+    );
+    let right = &alone["phases"][2]["gains"]["right"];
+    assert_eq!(
+        right[5][5].as_f64(),
+        Some(500.0),
+        "nobody stiffened: {right}"
+    );
+}
+
+/// c. A robot and a simulated person whose stiffness fatigues under the load (from
+/// `human.fatigue.start`, 1 s): the coordinator stiffens the robot as the person's
+/// estimate falls, so over the whole loaded fatigue period the deviation stays within 2 %
+/// of where it was when the tiring began; a monitor-only coordinator lets it drift by
+/// more (offline ≈ 17 %: 1.7 mm of 9.8 mm).
+#[test]
+fn a_tiring_human_is_compensated_over_the_network() {
+    let _serial = serial();
+    let file = dyad_scenario::Scenario::load(std::path::Path::new(&scenario("robot-human.toml")))
+        .expect("scenario");
+    let t0 = file.file.human.as_ref().expect("a human").fatigue.start;
+    // Largest ‖δ(t) − δ(t₀)‖ for t ≥ t₀, and ‖δ(t₀)‖ (m).
+    let drift = |r: &Value| {
+        let samples = trace(r);
+        let from = samples
+            .iter()
+            .position(|(t, _)| *t >= t0 - 1e-9)
+            .expect("the trace reaches the fatigue start");
+        let d0 = samples[from].1;
+        let max = samples[from..]
+            .iter()
+            .map(|(_, d)| dist(*d, d0))
+            .fold(0.0, f64::max);
+        assert!(
+            samples.last().is_some_and(|(t, _)| *t > 7.99),
+            "the trace covers the run"
+        );
+        (max, norm(d0))
+    };
+    let r = demo("robot-human.toml", &[]);
+    let (with, d0) = drift(&r);
+    let alone = demo("robot-human.toml", &["--no-compensation"]);
+    let (without, d0_alone) = drift(&alone);
+    println!(
+        "robot-human over the network, from t = {t0} s (|δ| = {:.4} mm): drift {:.1} µm compensated, {:.1} µm without",
+        d0 * 1e3,
+        with * 1e6,
+        without * 1e6
+    );
+    assert!(d0 > 3e-3, "the load sags before the person tires: {d0:e} m");
+    assert!(
+        (d0 - d0_alone).abs() < 1e-6 * d0,
+        "same start: {d0} vs {d0_alone}"
+    );
+    assert!(
+        with <= 0.02 * d0,
+        "compensated: drifted {with:e} m of {d0:e} m"
+    );
+    assert!(
+        without > 0.02 * d0,
+        "uncompensated: drifted only {without:e} m of {d0:e} m"
+    );
 }
 
 /// a. Gain pairs: the deviation measured over the network matches the full team model
@@ -85,7 +195,10 @@ fn weakening_is_compensated_over_the_network() {
 fn gain_pairs_measured_vs_predicted() {
     let _serial = serial();
     for pair in ["500-250", "250-750"] {
-        let r = demo(&format!("gain-pairs/two-pandas-{pair}.toml"));
+        let r = demo(
+            &format!("gain-pairs/two-pandas-{pair}.toml"),
+            &["--no-trace"],
+        );
         let loaded = &r["phases"][1];
         let measured = vec3(&loaded["deviation"]);
         let predicted = vec3(&loaded["predicted"]);
