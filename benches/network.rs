@@ -169,7 +169,7 @@ async fn run() -> Result<(), Error> {
         "compensation latency: dyad demo in real time, {} unannounced weakenings …",
         o.weakenings
     ));
-    let report = demo(&["--scenario", &scenario.display().to_string()])?;
+    let report = demo(&["--no-trace", "--scenario", &scenario.display().to_string()])?;
     let latencies: Vec<Duration> = report["compensation_latency_s"]
         .as_array()
         .ok_or("the demo report has no compensation_latency_s")?
@@ -193,7 +193,7 @@ async fn run() -> Result<(), Error> {
     ));
     let mut rtf = Vec::new();
     for _ in 0..o.lockstep_runs {
-        let r = demo(&["--lockstep"])?;
+        let r = demo(&["--lockstep", "--no-trace"])?;
         let f = r["real_time_factor"]
             .as_f64()
             .ok_or("the demo report has no real_time_factor")?;

@@ -189,12 +189,15 @@ fn a_tiring_human_is_compensated_over_the_network() {
     );
 }
 
-/// a. Gain pairs: the deviation measured over the network matches the full team model
-/// built from what the agents publish.
+/// a. The six gain pairs of the reference scenario: the deviation measured over the
+/// network matches the full team model built from what the agents publish, and the
+/// paper's position-only form misses it by more than 0.1 mm.
 #[test]
 fn gain_pairs_measured_vs_predicted() {
     let _serial = serial();
-    for pair in ["500-250", "250-750"] {
+    for pair in [
+        "500-500", "250-250", "500-250", "250-500", "750-250", "250-750",
+    ] {
         let r = demo(
             &format!("gain-pairs/two-pandas-{pair}.toml"),
             &["--no-trace"],

@@ -314,10 +314,15 @@ pub(crate) fn finite(what: &str, x: f64) -> Result<(), Rejection> {
     Ok(())
 }
 
+/// Finite and within ±[`MAX_MAGNITUDE`]: what [`finite`] accepts.
+fn within_magnitude(x: f64) -> bool {
+    x.is_finite() && x.abs() <= MAX_MAGNITUDE
+}
+
 // The element's name is formatted only for a refusal: these run on every message of the
 // control loop, where formatting a name per number cost more than the rest of the check.
 pub(crate) fn finite_slice(what: &str, xs: &[f64]) -> Result<(), Rejection> {
-    match xs.iter().position(|x| !x.is_finite()) {
+    match xs.iter().position(|x| !within_magnitude(*x)) {
         Some(i) => finite(&format!("{what}[{i}]"), xs[i]),
         None => Ok(()),
     }
@@ -328,7 +333,7 @@ pub(crate) fn finite_matrix<const N: usize>(
     m: &[[f64; N]; N],
 ) -> Result<(), Rejection> {
     for (i, row) in m.iter().enumerate() {
-        if let Some(j) = row.iter().position(|x| !x.is_finite()) {
+        if let Some(j) = row.iter().position(|x| !within_magnitude(*x)) {
             return finite(&format!("{what}[{i}][{j}]"), row[j]);
         }
     }

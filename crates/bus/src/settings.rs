@@ -77,7 +77,7 @@ impl Default for ZenohSettings {
             connect: vec![loopback_endpoint(DEFAULT_PORT)],
             multicast_scouting: false,
             gossip: true,
-            low_latency: std::env::var_os("DYAD_NOLL").is_none(),
+            low_latency: true,
             config_file: None,
         }
     }
@@ -258,6 +258,37 @@ mod tests {
         std::fs::write(&path, "{ mode: ").unwrap();
         assert!(ZenohSettings::from_json5_file(&path).is_err());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_shipped_peer_file_is_the_embedded_default() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/zenoh/peer.json5");
+        let file = ZenohSettings::from_json5_file(path).unwrap();
+        let ours = ZenohSettings::connect_to(DEFAULT_PORT).to_config().unwrap();
+        for key in [
+            "mode",
+            "listen/endpoints",
+            "connect/endpoints",
+            "scouting/multicast/enabled",
+            "scouting/gossip/enabled",
+            "scouting/gossip/autoconnect_strategy",
+            "transport/unicast/lowlatency",
+            "transport/unicast/qos/enabled",
+        ] {
+            assert_eq!(
+                file.get_json(key).unwrap(),
+                ours.get_json(key).unwrap(),
+                "{key}"
+            );
+        }
+    }
+
+    #[test]
+    fn low_latency_can_be_turned_off() {
+        let s: ZenohSettings = serde_json::from_str(r#"{"low_latency": false}"#).unwrap();
+        let c = s.to_config().unwrap();
+        assert_eq!(c.get_json("transport/unicast/lowlatency").unwrap(), "false");
+        assert_eq!(c.get_json("transport/unicast/qos/enabled").unwrap(), "true");
     }
 
     #[test]

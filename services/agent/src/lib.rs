@@ -696,7 +696,7 @@ async fn run_with<R: RobotInterface>(
         // Commands first: in lockstep the joint states never pause.
         let next = tokio::select! {
             biased;
-            r = commands.recv() => Next::Command(r),
+            r = commands.recv() => Next::Command(r.map(Box::new)),
             s = tokio::time::timeout(poll, robot.next_state()) => Next::State(s),
         };
         let mut gains_changed = false;
@@ -704,12 +704,12 @@ async fn run_with<R: RobotInterface>(
             Next::Command(Some(r)) => {
                 // Before the first joint state there is no clock to check it against.
                 let Some(s) = last_sample.clone() else {
-                    pending_before_start.push(r);
+                    pending_before_start.push(*r);
                     continue;
                 };
                 gains_changed |= handle_command(
                     &mut arm,
-                    r,
+                    *r,
                     now,
                     &id,
                     &mut event_headers,
@@ -834,7 +834,7 @@ async fn run_with<R: RobotInterface>(
 
 /// What woke the agent's loop.
 enum Next {
-    Command(Option<Received<GainCommand>>),
+    Command(Option<Box<Received<GainCommand>>>),
     State(Result<Option<JointSample>, tokio::time::error::Elapsed>),
 }
 

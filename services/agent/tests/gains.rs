@@ -307,3 +307,66 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     assert_eq!(applied, 1);
     let _ = std::fs::remove_file(&scenario);
 }
+
+/// A command is applied when it arrives and the state saying so goes out at once, not at
+/// the agent's next state period: the compensation latency ends there.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_applied_command_is_published_at_once() {
+    init_tracing();
+    let scenario = temp_scenario();
+    let port = free_local_port().unwrap();
+    let hub = Arc::new(
+        dyad_bus::open(&ZenohSettings::listen_on(port))
+            .await
+            .unwrap(),
+    );
+    let team = Id::team("t3").unwrap();
+    let world = Id::new("w3").unwrap();
+    let arm = Id::new("arm").unwrap();
+    let mut config = AgentConfig::new("arm", "t3", &scenario);
+    config.world = "w3".into();
+    config.zenoh = ZenohSettings::connect_to(port);
+    // One periodic state every 4 s of robot time.
+    config.state_rate = 0.25;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let agent = tokio::spawn(dyad_agent::run(config, stop_rx));
+    let mut states = dyad_bus::subscribe_with::<PartnerState>(
+        &hub,
+        &keys::partner_state(&team, &arm),
+        SubscribeOptions::default(),
+    )
+    .await
+    .unwrap();
+    let stop_sim = Arc::new(AtomicBool::new(false));
+    fake_sim(hub.clone(), world.clone(), arm.clone(), stop_sim.clone());
+
+    // The first periodic state (robot time 0) tells the agent is running.
+    let first = until("the first state", &mut states, |_| true).await;
+    assert!(first.applied_command.is_none());
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let gains = keys::partner_gains(&team, &arm);
+    // Stamped with the first state's time: well within command_max_age (1 s).
+    dyad_bus::put_json(
+        &hub,
+        &gains,
+        &command("arm", 1, 1, 800.0, first.header.stamp, 0.0),
+    )
+    .await
+    .unwrap();
+    let s = until("the applied command", &mut states, |s| {
+        s.applied_command.is_some()
+    })
+    .await;
+    assert_eq!(s.kp.unwrap(), diag6(800.0));
+    assert!(
+        s.header.stamp < 2.0,
+        "published at robot time {} (the next periodic state is at 4 s)",
+        s.header.stamp
+    );
+    stop_tx.send(true).unwrap();
+    bounded("the agent to stop", Duration::from_secs(10), agent)
+        .await
+        .unwrap()
+        .unwrap();
+    stop_sim.store(true, Ordering::Relaxed);
+}
