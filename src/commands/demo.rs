@@ -485,11 +485,11 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                     &id,
                     msg.header.seq,
                     msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id)),
-                    Instant::now(),
+                    s.arrived,
                 );
                 latest.insert(id, msg);
             }
-            Some(e) = events.recv() => latency.on_event(&e.msg, Instant::now()),
+            Some(e) = events.recv() => latency.on_event(&e.msg),
             Some(s) = statuses.recv() => {
                 let st = s.msg;
                 let t = st.sim_time;
@@ -650,7 +650,7 @@ impl LatencyMatcher {
         self.complete();
     }
 
-    fn on_event(&mut self, e: &Event, _at: Instant) {
+    fn on_event(&mut self, e: &Event) {
         if e.kind != EventKind::Compensation {
             return;
         }
@@ -723,13 +723,13 @@ mod tests {
         let mut m = LatencyMatcher::default();
         m.on_state("left", 7, None, ms(0));
         m.on_state("right", 3, None, ms(1));
-        m.on_event(&compensation(("left", 7), 1, &[4]), ms(2));
+        m.on_event(&compensation(("left", 7), 1, &[4]));
         m.on_state("right", 4, Some((1, 4)), ms(3));
         assert_eq!(m.latencies, vec![0.003]);
         // The answer first, then the event, then the cause it came from.
         let mut m = LatencyMatcher::default();
         m.on_state("right", 4, Some((1, 9)), ms(5));
-        m.on_event(&compensation(("left", 8), 1, &[9]), ms(6));
+        m.on_event(&compensation(("left", 8), 1, &[9]));
         assert!(m.latencies.is_empty());
         m.on_state("left", 8, None, ms(2));
         assert_eq!(m.latencies, vec![0.003]);
@@ -737,10 +737,10 @@ mod tests {
         let mut m = LatencyMatcher::default();
         m.on_state("left", 1, None, ms(0));
         m.on_state("right", 1, Some((1, 2)), ms(1));
-        m.on_event(&compensation(("left", 1), 2, &[2]), ms(1));
+        m.on_event(&compensation(("left", 1), 2, &[2]));
         let mut relax = compensation(("left", 1), 1, &[2]);
         relax.kind = EventKind::Relaxation;
-        m.on_event(&relax, ms(1));
+        m.on_event(&relax);
         assert!(m.latencies.is_empty());
         m.on_state("right", 2, Some((2, 2)), ms(4));
         assert_eq!(m.latencies, vec![0.004]);

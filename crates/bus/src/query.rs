@@ -94,7 +94,11 @@ async fn collect<T: Message>(
                     let key = sample.key_expr().as_str().to_string();
                     match decode::<T>(&sample.payload().to_bytes()) {
                         Ok(msg) => {
-                            valid.push(Received { key, msg });
+                            valid.push(Received {
+                                key,
+                                msg,
+                                arrived: std::time::Instant::now(),
+                            });
                             if first_only {
                                 return;
                             }

@@ -18,6 +18,9 @@ use crate::BusError;
 pub struct Received<T> {
     pub key: String,
     pub msg: T,
+    /// When zenoh handed the sample over, before any queueing (this process's monotonic
+    /// clock): what latencies are timed with.
+    pub arrived: Instant,
 }
 
 /// An extra check run on each decoded message with its key, e.g. freshness against the
@@ -81,6 +84,7 @@ fn accept<T: Message>(
     check_key_on: bool,
     check: Option<&Check<T>>,
 ) -> Option<Received<T>> {
+    let arrived = Instant::now();
     let key = sample.key_expr().as_str();
     if sample.kind() == SampleKind::Delete {
         tracing::debug!(key, "ignoring a delete sample");
@@ -100,6 +104,7 @@ fn accept<T: Message>(
         Ok(msg) => Some(Received {
             key: key.to_string(),
             msg,
+            arrived,
         }),
         Err(r) => {
             counters.record(r.reason);

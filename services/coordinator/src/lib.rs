@@ -125,6 +125,7 @@ async fn serve(
 
     let started = Instant::now();
     let mut planning = false;
+    let mut grace_over = false;
     let mut waiting_logged = false;
     let mut status_timer = tokio::time::interval(status_period);
     status_timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -194,7 +195,9 @@ async fn serve(
                     out = logic.on_config(id, c);
                 }
             },
-            () = &mut grace_timer, if !planning => {},
+            // Once: a finished Sleep stays ready, and polling it again would spin the loop
+            // until every expected partner is heard (the status timer re-checks meanwhile).
+            () = &mut grace_timer, if !planning && !grace_over => grace_over = true,
             _ = status_timer.tick() => {
                 periodic = true;
                 out = logic.tick();
