@@ -630,7 +630,6 @@ async fn run_with<R: RobotInterface>(
 
     // Gain commands: decoded and validated on zenoh's thread, checked here.
     let bus_counters = Arc::new(RejectCounters::new());
-    let own_counters = RejectCounters::new();
     let (tx, mut commands) = mpsc::unbounded_channel::<Received<GainCommand>>();
     let _gains = dyad_bus::subscribe_callback(
         session,
@@ -663,7 +662,7 @@ async fn run_with<R: RobotInterface>(
     let events_pub: JsonPublisher<Event> =
         JsonPublisher::declare(session, keys::events(team)).await?;
     let mut state_headers = HeaderSource::new(id.clone());
-    let mut event_headers = HeaderSource::new(id.clone());
+    let mut outbox = Outbox::new(id.clone());
     let state_period = 1.0 / config.state_rate;
     let nq = arm.setup.q0.len();
     info!(
@@ -673,14 +672,12 @@ async fn run_with<R: RobotInterface>(
 
     let mut next_state = f64::NEG_INFINITY;
     let mut cycles = 0_u64;
-    let mut applied = 0_u64;
     let mut max_cycle = Duration::ZERO;
     let mut bus_seen = BTreeMap::new();
     let mut last_state_at = Instant::now();
     let idle = Duration::from_secs_f64(config.idle_timeout);
     let poll = Duration::from_millis(100);
     let mut now = 0.0_f64;
-    let mut outgoing: Vec<Event> = Vec::new();
     let mut pending_before_start: Vec<Received<GainCommand>> = Vec::new();
     // The last joint state: a gain command arriving between two of them is applied at
     // once and the new state published from it (the compensation latency is measured
@@ -707,16 +704,7 @@ async fn run_with<R: RobotInterface>(
                     pending_before_start.push(*r);
                     continue;
                 };
-                gains_changed |= handle_command(
-                    &mut arm,
-                    *r,
-                    now,
-                    &id,
-                    &mut event_headers,
-                    &mut outgoing,
-                    &own_counters,
-                    &mut applied,
-                );
+                gains_changed |= outbox.command(&mut arm, *r, now);
                 s
             }
             Next::Command(None) => {
@@ -727,7 +715,7 @@ async fn run_with<R: RobotInterface>(
                 let started = Instant::now();
                 last_state_at = started;
                 if s.q.len() != nq || s.v.len() != nq {
-                    own_counters.record(RejectReason::Dimension);
+                    outbox.counters.record(RejectReason::Dimension);
                     warn!(arm = %id, got = s.q.len(), expected = nq, reason = "dimension", "rejected a joint state");
                     continue;
                 }
@@ -737,16 +725,7 @@ async fn run_with<R: RobotInterface>(
                 clock.store(now.to_bits(), Ordering::Relaxed);
                 gains_changed |= arm.own_events(now)?;
                 for r in pending_before_start.drain(..) {
-                    gains_changed |= handle_command(
-                        &mut arm,
-                        r,
-                        now,
-                        &id,
-                        &mut event_headers,
-                        &mut outgoing,
-                        &own_counters,
-                        &mut applied,
-                    );
+                    gains_changed |= outbox.command(&mut arm, r, now);
                 }
                 let tau = arm
                     .controller
@@ -799,8 +778,8 @@ async fn run_with<R: RobotInterface>(
                         .copied()
                         .find(|r| r.as_str() == reason)
                         .unwrap_or(RejectReason::Malformed);
-                    outgoing.push(rejected_event(
-                        &mut event_headers,
+                    outbox.events.push(rejected_event(
+                        &mut outbox.headers,
                         now,
                         &id,
                         &keys::partner_gains(team, &id),
@@ -812,7 +791,7 @@ async fn run_with<R: RobotInterface>(
                 }
             }
         }
-        for e in outgoing.drain(..) {
+        for e in outbox.events.drain(..) {
             if let Err(err) = events_pub.put(&e).await {
                 warn!(arm = %id, error = %err, "could not publish an event");
             }
@@ -821,11 +800,11 @@ async fn run_with<R: RobotInterface>(
 
     let summary = AgentSummary {
         cycles,
-        commands_applied: applied,
-        rejected: merged(&[&bus_counters, &own_counters]),
+        commands_applied: outbox.applied,
+        rejected: merged(&[&bus_counters, &outbox.counters]),
         max_cycle_us: u64::try_from(max_cycle.as_micros()).unwrap_or(u64::MAX),
     };
-    info!(arm = %id, cycles, commands_applied = applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
+    info!(arm = %id, cycles, commands_applied = outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
     if cycles == 0 {
         debug!(arm = %id, "no joint state ever arrived");
     }
@@ -838,57 +817,76 @@ enum Next {
     State(Result<Option<JointSample>, tokio::time::error::Elapsed>),
 }
 
-/// Checks and applies one gain command at robot time `now`; the outcome goes out as an
-/// event (applied, or refused with its reason, counted). True if the gains changed.
-#[allow(clippy::too_many_arguments)]
-fn handle_command(
-    arm: &mut Arm,
-    r: Received<GainCommand>,
-    now: f64,
-    id: &Id,
-    event_headers: &mut HeaderSource,
-    outgoing: &mut Vec<Event>,
-    counters: &RejectCounters,
-    applied: &mut u64,
-) -> bool {
-    let cmd = r.msg;
-    let outcome = arm
-        .check_command(&cmd, now)
-        .and_then(|gate| arm.apply(&cmd, gate));
-    match outcome {
-        Ok(()) => {
-            *applied += 1;
-            outgoing.push(Event {
-                header: event_headers.next(now),
-                kind: EventKind::CommandApplied,
-                partner: Some(id.to_string()),
-                message: format!(
-                    "{id} applied command (epoch {}, id {}): {}",
-                    cmd.epoch, cmd.command_id, cmd.reason
-                ),
-                data: Some(serde_json::json!({
-                    "epoch": cmd.epoch, "command_id": cmd.command_id,
-                    "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
-                })),
-            });
-            true
+/// What the agent reports about itself: events waiting to go out (with their headers),
+/// its own refusals by reason, and the commands it applied.
+struct Outbox {
+    id: Id,
+    headers: HeaderSource,
+    events: Vec<Event>,
+    counters: RejectCounters,
+    applied: u64,
+}
+
+impl Outbox {
+    fn new(id: Id) -> Outbox {
+        Outbox {
+            headers: HeaderSource::new(id.clone()),
+            id,
+            events: Vec::new(),
+            counters: RejectCounters::new(),
+            applied: 0,
         }
-        Err(rej) => {
-            counters.record(rej.reason);
-            warn!(
-                arm = %id, key = %r.key, epoch = cmd.epoch, command_id = cmd.command_id,
-                reason = rej.reason.as_str(), detail = %rej.detail, "rejected a gain command"
-            );
-            outgoing.push(rejected_event(
-                event_headers,
-                now,
-                id,
-                &r.key,
-                rej.reason,
-                &rej.detail,
-                1,
-            ));
-            false
+    }
+
+    /// Checks and applies one gain command at robot time `now`; the outcome goes out as
+    /// an event (applied, or refused with its reason, counted). True if the gains changed.
+    fn command(&mut self, arm: &mut Arm, r: Received<GainCommand>, now: f64) -> bool {
+        let Outbox {
+            id,
+            headers: event_headers,
+            events: outgoing,
+            counters,
+            applied,
+        } = self;
+        let cmd = r.msg;
+        let outcome = arm
+            .check_command(&cmd, now)
+            .and_then(|gate| arm.apply(&cmd, gate));
+        match outcome {
+            Ok(()) => {
+                *applied += 1;
+                outgoing.push(Event {
+                    header: event_headers.next(now),
+                    kind: EventKind::CommandApplied,
+                    partner: Some(id.to_string()),
+                    message: format!(
+                        "{id} applied command (epoch {}, id {}): {}",
+                        cmd.epoch, cmd.command_id, cmd.reason
+                    ),
+                    data: Some(serde_json::json!({
+                        "epoch": cmd.epoch, "command_id": cmd.command_id,
+                        "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
+                    })),
+                });
+                true
+            }
+            Err(rej) => {
+                counters.record(rej.reason);
+                warn!(
+                    arm = %id, key = %r.key, epoch = cmd.epoch, command_id = cmd.command_id,
+                    reason = rej.reason.as_str(), detail = %rej.detail, "rejected a gain command"
+                );
+                outgoing.push(rejected_event(
+                    event_headers,
+                    now,
+                    id,
+                    &r.key,
+                    rej.reason,
+                    &rej.detail,
+                    1,
+                ));
+                false
+            }
         }
     }
 }

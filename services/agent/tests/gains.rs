@@ -139,58 +139,114 @@ fn fake_sim(session: Arc<Session>, world: Id, arm: Id, stop: Arc<AtomicBool>) {
     });
 }
 
-fn temp_scenario() -> PathBuf {
+/// The scenario in a file of its own per test (tests run concurrently).
+fn temp_scenario(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dyad-agent-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("agent-test.toml");
+    let path = dir.join(format!("agent-test-{tag}.toml"));
     std::fs::write(&path, SCENARIO).unwrap();
     path
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
-    init_tracing();
-    let scenario = temp_scenario();
+/// A hub session, an agent of arm "arm" in team `team` / world `world` connected to it
+/// (its config adjusted by `tweak`), a subscription to its states, and the stand-in
+/// simulator publishing its joint states.
+struct Rig {
+    hub: Arc<Session>,
+    team: Id,
+    arm: Id,
+    states: TypedSubscriber<PartnerState>,
+    stop: watch::Sender<bool>,
+    stop_sim: Arc<AtomicBool>,
+    scenario: PathBuf,
+    agent: tokio::task::JoinHandle<Result<dyad_agent::AgentSummary, dyad_agent::AgentError>>,
+}
+
+async fn rig(team: &str, world: &str, tweak: impl FnOnce(&mut AgentConfig)) -> Rig {
+    let scenario = temp_scenario(team);
     let port = free_local_port().unwrap();
     let hub = Arc::new(
         dyad_bus::open(&ZenohSettings::listen_on(port))
             .await
             .unwrap(),
     );
-    let team = Id::team("t2").unwrap();
-    let world = Id::new("w2").unwrap();
     let arm = Id::new("arm").unwrap();
-
-    let mut config = AgentConfig::new("arm", "t2", &scenario);
-    config.world = "w2".into();
+    let mut config = AgentConfig::new("arm", team, &scenario);
+    config.world = world.into();
     config.zenoh = ZenohSettings::connect_to(port);
-    config.announce_lead = 1000.0;
-    config.command_max_age = 0.5;
-    config.envelope = Some(Envelope {
-        kp_min: [100.0; 6],
-        kp_max: [1500.0; 6],
-        off_diagonal_max: 400.0,
-        max_rate: Some(1000.0),
-    });
-    let (stop_tx, stop_rx) = watch::channel(false);
+    tweak(&mut config);
+    let (stop, stop_rx) = watch::channel(false);
     let agent = tokio::spawn(dyad_agent::run(config, stop_rx));
-
-    let mut states = dyad_bus::subscribe_with::<PartnerState>(
+    let team = Id::team(team).unwrap();
+    let states = dyad_bus::subscribe_with::<PartnerState>(
         &hub,
         &keys::partner_state(&team, &arm),
         SubscribeOptions::default(),
     )
     .await
     .unwrap();
+    let stop_sim = Arc::new(AtomicBool::new(false));
+    Rig {
+        hub,
+        team,
+        arm,
+        states,
+        stop,
+        stop_sim,
+        scenario,
+        agent,
+    }
+}
+
+impl Rig {
+    fn start_sim(&self, world: &str) {
+        fake_sim(
+            self.hub.clone(),
+            Id::new(world).unwrap(),
+            self.arm.clone(),
+            self.stop_sim.clone(),
+        );
+    }
+
+    /// Stops the agent (bounded) and the stand-in simulator; the agent's summary.
+    async fn stop(self) -> dyad_agent::AgentSummary {
+        self.stop.send(true).unwrap();
+        let summary = bounded("the agent to stop", Duration::from_secs(10), self.agent)
+            .await
+            .unwrap()
+            .unwrap();
+        self.stop_sim.store(true, Ordering::Relaxed);
+        let _ = std::fs::remove_file(&self.scenario);
+        summary
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
+    init_tracing();
+    let mut rig = rig("t2", "w2", |config| {
+        config.announce_lead = 1000.0;
+        config.command_max_age = 0.5;
+        config.envelope = Some(Envelope {
+            kp_min: [100.0; 6],
+            kp_max: [1500.0; 6],
+            off_diagonal_max: 400.0,
+            max_rate: Some(1000.0),
+        });
+    })
+    .await;
+    let (hub, team, arm) = (rig.hub.clone(), rig.team.clone(), rig.arm.clone());
     let mut events =
         dyad_bus::subscribe_with::<Event>(&hub, &keys::events(&team), SubscribeOptions::default())
             .await
             .unwrap();
-    let stop_sim = Arc::new(AtomicBool::new(false));
-    fake_sim(hub.clone(), world.clone(), arm.clone(), stop_sim.clone());
+    rig.start_sim("w2");
 
     // Running: states at nominal gains, the announced event planned, the other not.
-    let s = until("a state after 1 s", &mut states, |s| s.header.stamp >= 1.0).await;
+    let s = until("a state after 1 s", &mut rig.states, |s| {
+        s.header.stamp >= 1.0
+    })
+    .await;
     assert_eq!(s.kp.unwrap()[0][0], 500.0);
     assert_eq!(s.own_kp.unwrap(), diag6(500.0));
     assert_eq!(s.planned_ramps.len(), 1, "{:?}", s.planned_ramps);
@@ -236,7 +292,7 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
         .await
         .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let s = newest(&mut states, Duration::from_secs(2)).await;
+    let s = newest(&mut rig.states, Duration::from_secs(2)).await;
     assert_eq!(s.kp.unwrap(), diag6(500.0), "nothing refused was applied");
     assert!(s.applied_command.is_none());
 
@@ -245,7 +301,7 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     dyad_bus::put_json(&hub, &gains, &command("arm", 10, 5, 700.0, now, 0.5))
         .await
         .unwrap();
-    let s = until("the gains to reach 700", &mut states, |s| {
+    let s = until("the gains to reach 700", &mut rig.states, |s| {
         s.kp.is_some_and(|k| (k[0][0] - 700.0).abs() < 1e-9)
     })
     .await;
@@ -267,15 +323,10 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
         .await
         .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let s = newest(&mut states, Duration::from_secs(2)).await;
+    let s = newest(&mut rig.states, Duration::from_secs(2)).await;
     assert_eq!(s.kp.unwrap(), diag6(700.0));
 
-    stop_tx.send(true).unwrap();
-    let summary = bounded("the agent to stop", Duration::from_secs(10), agent)
-        .await
-        .unwrap()
-        .unwrap();
-    stop_sim.store(true, Ordering::Relaxed);
+    let summary = rig.stop().await;
     println!("agent: {summary:?}");
     assert_eq!(summary.commands_applied, 1);
     let r = &summary.rejected;
@@ -305,7 +356,6 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     }
     assert_eq!(rejected, 7);
     assert_eq!(applied, 1);
-    let _ = std::fs::remove_file(&scenario);
 }
 
 /// A command is applied when it arrives and the state saying so goes out at once, not at
@@ -313,47 +363,24 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
 #[tokio::test(flavor = "multi_thread")]
 async fn an_applied_command_is_published_at_once() {
     init_tracing();
-    let scenario = temp_scenario();
-    let port = free_local_port().unwrap();
-    let hub = Arc::new(
-        dyad_bus::open(&ZenohSettings::listen_on(port))
-            .await
-            .unwrap(),
-    );
-    let team = Id::team("t3").unwrap();
-    let world = Id::new("w3").unwrap();
-    let arm = Id::new("arm").unwrap();
-    let mut config = AgentConfig::new("arm", "t3", &scenario);
-    config.world = "w3".into();
-    config.zenoh = ZenohSettings::connect_to(port);
     // One periodic state every 4 s of robot time.
-    config.state_rate = 0.25;
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let agent = tokio::spawn(dyad_agent::run(config, stop_rx));
-    let mut states = dyad_bus::subscribe_with::<PartnerState>(
-        &hub,
-        &keys::partner_state(&team, &arm),
-        SubscribeOptions::default(),
-    )
-    .await
-    .unwrap();
-    let stop_sim = Arc::new(AtomicBool::new(false));
-    fake_sim(hub.clone(), world.clone(), arm.clone(), stop_sim.clone());
+    let mut rig = rig("t3", "w3", |config| config.state_rate = 0.25).await;
+    rig.start_sim("w3");
 
     // The first periodic state (robot time 0) tells the agent is running.
-    let first = until("the first state", &mut states, |_| true).await;
+    let first = until("the first state", &mut rig.states, |_| true).await;
     assert!(first.applied_command.is_none());
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let gains = keys::partner_gains(&team, &arm);
+    let gains = keys::partner_gains(&rig.team, &rig.arm);
     // Stamped with the first state's time: well within command_max_age (1 s).
     dyad_bus::put_json(
-        &hub,
+        &rig.hub,
         &gains,
         &command("arm", 1, 1, 800.0, first.header.stamp, 0.0),
     )
     .await
     .unwrap();
-    let s = until("the applied command", &mut states, |s| {
+    let s = until("the applied command", &mut rig.states, |s| {
         s.applied_command.is_some()
     })
     .await;
@@ -363,10 +390,5 @@ async fn an_applied_command_is_published_at_once() {
         "published at robot time {} (the next periodic state is at 4 s)",
         s.header.stamp
     );
-    stop_tx.send(true).unwrap();
-    bounded("the agent to stop", Duration::from_secs(10), agent)
-        .await
-        .unwrap()
-        .unwrap();
-    stop_sim.store(true, Ordering::Relaxed);
+    rig.stop().await;
 }
