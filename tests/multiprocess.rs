@@ -166,6 +166,11 @@ fn a_tiring_human_is_compensated_over_the_network() {
     };
     let r = demo("robot-human.toml", &[]);
     let (with, d0) = drift(&r);
+    // The team model from what the robot and the person's estimate publish, at the
+    // current configuration, predicts where the load ended (offline: 24 µm).
+    let loaded = &r["phases"][1];
+    let miss = dist(vec3(&loaded["deviation"]), vec3(&loaded["predicted"]));
+    assert!(miss < 100e-6, "predicted vs measured: {miss:e} m");
     let alone = demo("robot-human.toml", &["--no-compensation"]);
     let (without, d0_alone) = drift(&alone);
     println!(

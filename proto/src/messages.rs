@@ -904,6 +904,10 @@ pub struct SimStatus {
     /// Its measured displacement from the start pose (world, `[δp; δθ]`, m, rad).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_deviation: Option<Vec6>,
+    /// The reference frame's orientation at the start (object axes in world axes): with
+    /// the deviation it gives the frame now, in which loads' offsets are written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_rotation: Option<Mat3>,
 }
 
 impl Validate for SimStatus {
@@ -918,6 +922,9 @@ impl Validate for SimStatus {
         }
         if let Some(d) = &self.reference_deviation {
             finite_slice("reference_deviation", d)?;
+        }
+        if let Some(r) = &self.reference_rotation {
+            rotation("reference_rotation", r)?;
         }
         Ok(())
     }

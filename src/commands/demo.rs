@@ -180,9 +180,17 @@ fn predict(
     scenario: &Scenario,
     t: f64,
 ) -> Option<([f64; 3], [f64; 3])> {
-    let o = Vector3::from(status.reference_point?);
+    // The team model at the current configuration (as `dyad scenario run`): o where it
+    // is now, its start plus the measured displacement.
     let dev = status.reference_deviation?;
-    let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner();
+    let o = Vector3::from(status.reference_point?) + Vector3::new(dev[0], dev[1], dev[2]);
+    // The frame now: the measured rotation after the start orientation (identity when an
+    // older simulator does not send it).
+    let r_start = status
+        .reference_rotation
+        .as_ref()
+        .map_or_else(Matrix3::identity, mat3);
+    let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner() * r_start;
     let mut partners = Vec::new();
     for (name, s) in states {
         let partner = match s.kind {

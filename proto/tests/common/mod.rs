@@ -263,5 +263,6 @@ pub fn sim_status() -> SimStatus {
         scenario: "weakening".into(),
         reference_point: Some([0.65, 0.0, 0.54]),
         reference_deviation: Some([1e-5, 0.0, -4.8e-3, 0.0, 3e-4, 0.0]),
+        reference_rotation: Some([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]),
     }
 }

@@ -439,6 +439,7 @@ impl Sim {
             scenario: self.scenario_name.clone(),
             reference_point: Some(arr3(&self.plant.reference_start().translation)),
             reference_deviation: Some([d[0], d[1], d[2], d[3], d[4], d[5]]),
+            reference_rotation: Some(rows3(&self.plant.reference_start().rotation)),
         };
         Ok(self.status_pub.put(&msg).await?)
     }
