@@ -234,6 +234,16 @@ impl Drop for Kill {
     }
 }
 
+/// Starts `dyad <role> --config <config>`, killed when dropped.
+fn spawn(role: &str, config: &str) -> Kill {
+    Kill(
+        dyad()
+            .args([role, "--config", config])
+            .spawn()
+            .unwrap_or_else(|e| panic!("dyad {role} --config {config}: {e}")),
+    )
+}
+
 /// e. An agent killed (SIGKILL): the coordinator raises a partner-lost alarm within
 /// 200 ms.
 #[test]
@@ -244,18 +254,10 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
     let coord = rig.coordinator();
     let sim = rig.sim(&scen, false);
     let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
-    let _coordinator = Kill(
-        dyad()
-            .args(["coordinator", "--config", &coord])
-            .spawn()
-            .expect("coordinator"),
-    );
+    let _coordinator = spawn("coordinator", &coord);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     rt.block_on(async {
-        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(rig.port))
-            .await
-            .expect("session");
-        let team = dyad_proto::keys::Id::team("kill").expect("team");
+        let (session, team) = rig.session().await;
         let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
         let mut events = dyad_bus::subscribe::<dyad_proto::messages::Event>(
             &session,
@@ -264,19 +266,9 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
         )
         .await
         .expect("subscribe");
-        let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
-        let mut victim = Kill(
-            dyad()
-                .args(["agent", "--config", &left])
-                .spawn()
-                .expect("left"),
-        );
-        let _right = Kill(
-            dyad()
-                .args(["agent", "--config", &right])
-                .spawn()
-                .expect("right"),
-        );
+        let _sim = spawn("sim", &sim);
+        let mut victim = spawn("agent", &left);
+        let _right = spawn("agent", &right);
         // Let the system run, then kill the left agent without warning.
         tokio::time::sleep(Duration::from_secs(3)).await;
         victim.0.kill().expect("SIGKILL");
@@ -320,6 +312,17 @@ impl Rig {
             port: dyad_bus::free_local_port().expect("a free port"),
             name: tag.to_string(),
         }
+    }
+
+    /// A session of this test on the rig's hub, and the rig's team.
+    async fn session(&self) -> (dyad_bus::Session, dyad_proto::keys::Id) {
+        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(self.port))
+            .await
+            .expect("session");
+        (
+            session,
+            dyad_proto::keys::Id::team(self.name.clone()).expect("team"),
+        )
     }
 
     fn zenoh(&self, hub: bool) -> String {
@@ -411,18 +414,10 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
     let coord = rig.coordinator();
     let sim = rig.sim(&scen, false);
     let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
-    let mut coordinator = Kill(
-        dyad()
-            .args(["coordinator", "--config", &coord])
-            .spawn()
-            .expect("coordinator"),
-    );
+    let mut coordinator = spawn("coordinator", &coord);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     rt.block_on(async {
-        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(rig.port))
-            .await
-            .expect("session");
-        let team = dyad_proto::keys::Id::team("restart").expect("team");
+        let (session, team) = rig.session().await;
         let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
         let mut states = dyad_bus::subscribe::<PartnerState>(
             &session,
@@ -438,19 +433,9 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
         )
         .await
         .expect("subscribe");
-        let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
-        let _left = Kill(
-            dyad()
-                .args(["agent", "--config", &left])
-                .spawn()
-                .expect("left"),
-        );
-        let _right = Kill(
-            dyad()
-                .args(["agent", "--config", &right])
-                .spawn()
-                .expect("right"),
-        );
+        let _sim = spawn("sim", &sim);
+        let _left = spawn("agent", &left);
+        let _right = spawn("agent", &right);
         let mut compensated = None;
         let start = Instant::now();
         while start.elapsed() < Duration::from_secs(20) {
@@ -477,12 +462,7 @@ fn a_restarted_coordinator_resumes_without_a_jolt() {
             (held - compensated).abs() < 1e-9 * compensated,
             "{held} vs {compensated}"
         );
-        let _again = Kill(
-            dyad()
-                .args(["coordinator", "--config", &coord])
-                .spawn()
-                .expect("coordinator again"),
-        );
+        let _again = spawn("coordinator", &coord);
         let end = Instant::now() + Duration::from_secs(10);
         // A status of the new epoch that has heard the partners again.
         let mut resumed = None;
@@ -529,23 +509,12 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
         rig.agent("left", &scen, envelope),
         rig.agent("right", &scen, envelope),
     );
-    let _sim = Kill(dyad().args(["sim", "--config", &sim]).spawn().expect("sim"));
-    let _left = Kill(
-        dyad()
-            .args(["agent", "--config", &left])
-            .spawn()
-            .expect("left"),
-    );
-    let _right = Kill(
-        dyad()
-            .args(["agent", "--config", &right])
-            .spawn()
-            .expect("right"),
-    );
+    let _sim = spawn("sim", &sim);
+    let _left = spawn("agent", &left);
+    let _right = spawn("agent", &right);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     rt.block_on(async {
-        let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(rig.port)).await.expect("session");
-        let team = dyad_proto::keys::Id::team("refuse").expect("team");
+        let (session, team) = rig.session().await;
         let right_id = dyad_proto::keys::Id::new("right").expect("id");
         let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
         let mut states =
