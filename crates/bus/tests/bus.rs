@@ -18,25 +18,15 @@ const DEADLINE: Duration = Duration::from_secs(30);
 const WAIT: Duration = Duration::from_secs(5);
 
 fn init_tracing() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_test_writer()
-        .try_init();
+    dyad_testkit::init_tracing("warn");
 }
 
 async fn bounded<F: Future>(f: F) -> F::Output {
-    tokio::time::timeout(DEADLINE, f)
-        .await
-        .expect("test exceeded its deadline")
+    dyad_testkit::within("the whole test", DEADLINE, f).await
 }
 
 async fn within<F: Future>(what: &str, f: F) -> F::Output {
-    tokio::time::timeout(WAIT, f)
-        .await
-        .unwrap_or_else(|_| panic!("timed out waiting for {what}"))
+    dyad_testkit::within(what, WAIT, f).await
 }
 
 fn id(s: &str) -> Id {

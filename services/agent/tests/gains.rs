@@ -2,7 +2,7 @@
 //! states at q0): real zenoh sessions in peer mode on loopback, multicast scouting off,
 //! explicit endpoints. Every wait is bounded.
 
-use std::future::Future;
+use dyad_testkit::within as bounded;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,19 +17,7 @@ use dyad_proto::{
 use tokio::sync::watch;
 
 fn init_tracing() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_test_writer()
-        .try_init();
-}
-
-async fn bounded<F: Future>(what: &str, d: Duration, f: F) -> F::Output {
-    tokio::time::timeout(d, f)
-        .await
-        .unwrap_or_else(|_| panic!("timed out: {what}"))
+    dyad_testkit::init_tracing("info");
 }
 
 const Q0: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785];

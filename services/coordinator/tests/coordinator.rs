@@ -21,25 +21,15 @@ const DEADLINE: Duration = Duration::from_secs(60);
 const WAIT: Duration = Duration::from_secs(5);
 
 fn init_tracing() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_test_writer()
-        .try_init();
+    dyad_testkit::init_tracing("info");
 }
 
 async fn bounded<F: Future>(f: F) -> F::Output {
-    tokio::time::timeout(DEADLINE, f)
-        .await
-        .expect("test exceeded its deadline")
+    dyad_testkit::within("the whole test", DEADLINE, f).await
 }
 
 async fn within<F: Future>(what: &str, f: F) -> F::Output {
-    tokio::time::timeout(WAIT, f)
-        .await
-        .unwrap_or_else(|_| panic!("timed out waiting for {what}"))
+    dyad_testkit::within(what, WAIT, f).await
 }
 
 fn id(s: &str) -> Id {

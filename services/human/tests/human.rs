@@ -17,15 +17,11 @@ const DEADLINE: Duration = Duration::from_secs(60);
 const WAIT: Duration = Duration::from_secs(5);
 
 async fn bounded<F: Future>(f: F) -> F::Output {
-    tokio::time::timeout(DEADLINE, f)
-        .await
-        .expect("test exceeded its deadline")
+    dyad_testkit::within("the whole test", DEADLINE, f).await
 }
 
 async fn within<F: Future>(what: &str, f: F) -> F::Output {
-    tokio::time::timeout(WAIT, f)
-        .await
-        .unwrap_or_else(|_| panic!("timed out waiting for {what}"))
+    dyad_testkit::within(what, WAIT, f).await
 }
 
 fn id(s: &str) -> Id {
@@ -34,13 +30,7 @@ fn id(s: &str) -> Id {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn the_estimate_decays_as_the_fatigue_model_says() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_test_writer()
-        .try_init();
+    dyad_testkit::init_tracing("info");
     bounded(async {
         let port = free_local_port().unwrap();
         let hub = open(&ZenohSettings::listen_on(port)).await.unwrap();

@@ -2,7 +2,7 @@
 //! loopback, multicast scouting off, the simulator listening on a free port and everyone
 //! else connecting to it. Every wait is bounded.
 
-use std::future::Future;
+use dyad_testkit::within as bounded;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -16,19 +16,7 @@ use tokio::sync::watch;
 const DEADLINE: Duration = Duration::from_secs(120);
 
 fn init_tracing() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_test_writer()
-        .try_init();
-}
-
-async fn bounded<F: Future>(what: &str, d: Duration, f: F) -> F::Output {
-    tokio::time::timeout(d, f)
-        .await
-        .unwrap_or_else(|_| panic!("timed out: {what}"))
+    dyad_testkit::init_tracing("info");
 }
 
 fn temp_dir(name: &str) -> PathBuf {
