@@ -203,9 +203,8 @@ impl<T> Drop for CloseOnDrop<T> {
 /// A subscription that yields only valid messages.
 pub struct TypedSubscriber<T> {
     queue: Arc<Queue<Received<T>>>,
-    counters: Arc<RejectCounters>,
-    key: String,
-    _subscriber: zenoh::pubsub::Subscriber<()>,
+    /// The subscription filling the queue (its counters and key).
+    inner: CallbackSubscriber,
 }
 
 impl<T: Message> TypedSubscriber<T> {
@@ -243,7 +242,7 @@ impl<T: Message> TypedSubscriber<T> {
     }
 
     pub fn counters(&self) -> &Arc<RejectCounters> {
-        &self.counters
+        self.inner.counters()
     }
 
     /// Valid messages discarded because the consumer fell behind.
@@ -253,7 +252,7 @@ impl<T: Message> TypedSubscriber<T> {
 
     /// The key expression subscribed to.
     pub fn key(&self) -> &str {
-        &self.key
+        self.inner.key()
     }
 }
 
@@ -273,34 +272,10 @@ pub async fn subscribe_with<T: Message>(
     options: SubscribeOptions<T>,
 ) -> Result<TypedSubscriber<T>, BusError> {
     let queue = Arc::new(Queue::new(options.capacity));
-    let counters = options.counters.clone();
+    // Dropped with zenoh's callback (undeclared, or the session closed): closes the queue.
     let guard = CloseOnDrop(queue.clone());
-    let SubscribeOptions {
-        counters: cb_counters,
-        check_key,
-        check,
-        ..
-    } = options;
-    let subscriber = session
-        .declare_subscriber(key.to_string())
-        .callback(move |sample| {
-            let queue = &guard.0;
-            if let Some(r) = accept(&sample, &cb_counters, check_key, check.as_ref()) {
-                queue.push(r);
-            }
-        })
-        .await
-        .map_err(|source| BusError::Declare {
-            what: "subscriber",
-            key: key.to_string(),
-            source,
-        })?;
-    Ok(TypedSubscriber {
-        queue,
-        counters,
-        key: key.to_string(),
-        _subscriber: subscriber,
-    })
+    let inner = subscribe_callback(session, key, options, move |r| guard.0.push(r)).await?;
+    Ok(TypedSubscriber { queue, inner })
 }
 
 /// A subscription that calls a function with each valid message; undeclared on drop.
