@@ -45,3 +45,21 @@ pub fn emit(text: &str) {
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{text}").and_then(|_| out.flush());
 }
+
+/// A point or displacement (m) as three millimetre columns, for the report tables.
+pub fn millimetres(v: &[f64; 3]) -> String {
+    format!(
+        "{:>9.4} {:>9.4} {:>9.4}",
+        v[0] * 1e3,
+        v[1] * 1e3,
+        v[2] * 1e3
+    )
+}
+
+/// Prints `value` as one line of JSON ([`emit`]).
+pub fn emit_json<T: serde::Serialize>(value: &T) -> Result<(), crate::error::CliError> {
+    let text = serde_json::to_string(value)
+        .map_err(|e| crate::error::CliError::input(format!("encoding the report: {e}")))?;
+    emit(&text);
+    Ok(())
+}

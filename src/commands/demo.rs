@@ -26,7 +26,7 @@ use serde::Serialize;
 use tokio::process::{Child, Command};
 
 use crate::error::CliError;
-use crate::format::emit;
+use crate::format::{emit, emit_json, millimetres};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -239,8 +239,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
         if args.no_trace {
             report.trace.clear();
         }
-        let text = serde_json::to_string(&report).map_err(|e| CliError::input(e.to_string()))?;
-        emit(&text);
+        emit_json(&report)?;
     } else {
         emit(&text_report(&report));
     }
@@ -248,14 +247,6 @@ pub fn run(args: Args) -> Result<(), CliError> {
 }
 
 fn text_report(r: &DemoReport) -> String {
-    let mm = |v: &[f64; 3]| {
-        format!(
-            "{:>9.4} {:>9.4} {:>9.4}",
-            v[0] * 1e3,
-            v[1] * 1e3,
-            v[2] * 1e3
-        )
-    };
     let dist = |a: &[f64; 3], b: &[f64; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
@@ -285,8 +276,8 @@ fn text_report(r: &DemoReport) -> String {
             "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2} {:>13.3}",
             p.from,
             p.to,
-            mm(&p.deviation),
-            mm(&p.predicted),
+            millimetres(&p.deviation),
+            millimetres(&p.predicted),
             dist(&p.predicted, &p.deviation) * 1e6,
             dist(&p.predicted_paper, &p.deviation) * 1e6,
             p.max_excursion * 1e6

@@ -6,7 +6,7 @@ use dyad_scenario::{Report, Runner, Scenario};
 use plotters::prelude::*;
 
 use crate::error::CliError;
-use crate::format::emit;
+use crate::format::{emit, emit_json, millimetres};
 
 #[derive(clap::Subcommand, Debug)]
 pub enum Command {
@@ -94,21 +94,11 @@ fn run_file(args: RunArgs) -> Result<(), CliError> {
         if args.no_trace {
             report.trace.clear();
         }
-        let text = serde_json::to_string(&report).map_err(|e| CliError::input(e.to_string()))?;
-        emit(&text);
+        emit_json(&report)?;
     } else {
         emit(&table(&report));
     }
     Ok(())
-}
-
-fn mm(v: &[f64; 3]) -> String {
-    format!(
-        "{:>9.4} {:>9.4} {:>9.4}",
-        v[0] * 1e3,
-        v[1] * 1e3,
-        v[2] * 1e3
-    )
 }
 
 fn norm(v: &[f64; 3]) -> f64 {
@@ -147,9 +137,9 @@ fn table(r: &Report) -> String {
             "{:>5.2} – {:>5.2}  {}  {}  {}  {:>9.3} {:>11.2} {:>10.2}",
             p.from,
             p.to,
-            mm(&p.deviation),
-            mm(&p.predicted),
-            mm(&p.predicted_paper),
+            millimetres(&p.deviation),
+            millimetres(&p.predicted),
+            millimetres(&p.predicted_paper),
             norm(&err) * 1e6,
             norm(&errn) * 1e6,
             norm(&errp) * 1e6
@@ -168,7 +158,7 @@ fn table(r: &Report) -> String {
                     "{:>5.2} – {:>5.2}  {}  error {:.4} µm",
                     p.from,
                     p.to,
-                    mm(e),
+                    millimetres(e),
                     norm(&err) * 1e6
                 ));
             }
