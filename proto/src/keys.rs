@@ -206,6 +206,9 @@ pub enum Topic {
     HumanWrench { world: Id, human: Id },
     /// `dyad/sim/<world>/status`
     SimStatus { world: Id },
+    /// `dyad/sim/<world>/alive`: the simulator's liveliness token, outside every team's
+    /// namespace (the simulator is not a partner).
+    SimAlive { world: Id },
 }
 
 impl Topic {
@@ -226,7 +229,8 @@ impl Topic {
             Topic::Team { .. }
             | Topic::Events { .. }
             | Topic::QueryTeam { .. }
-            | Topic::SimStatus { .. } => None,
+            | Topic::SimStatus { .. }
+            | Topic::SimAlive { .. } => None,
         }
     }
 
@@ -243,7 +247,8 @@ impl Topic {
             Topic::JointState { .. }
             | Topic::Torque { .. }
             | Topic::HumanWrench { .. }
-            | Topic::SimStatus { .. } => None,
+            | Topic::SimStatus { .. }
+            | Topic::SimAlive { .. } => None,
         }
     }
 
@@ -271,6 +276,7 @@ impl Topic {
                 human: id(human)?,
             }),
             [ROOT, SIM, world, "status"] => Ok(Topic::SimStatus { world: id(world)? }),
+            [ROOT, SIM, world, "alive"] => Ok(Topic::SimAlive { world: id(world)? }),
             [ROOT, SIM, ..] => Err(unknown()),
             [ROOT, team, rest @ ..] => {
                 let team = id(team)?;
@@ -328,6 +334,7 @@ impl fmt::Display for Topic {
                 write!(f, "{ROOT}/{SIM}/{world}/human/{human}/wrench")
             }
             Topic::SimStatus { world } => write!(f, "{ROOT}/{SIM}/{world}/status"),
+            Topic::SimAlive { world } => write!(f, "{ROOT}/{SIM}/{world}/alive"),
         }
     }
 }
@@ -443,6 +450,14 @@ pub fn sim_status(world: &Id) -> String {
     .key()
 }
 
+/// `dyad/sim/<world>/alive`: the simulator's liveliness token.
+pub fn sim_alive(world: &Id) -> String {
+    Topic::SimAlive {
+        world: world.clone(),
+    }
+    .key()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -511,6 +526,7 @@ mod tests {
                 world: w.clone(),
                 human: p.clone(),
             },
+            Topic::SimAlive { world: w.clone() },
             Topic::SimStatus { world: w.clone() },
         ];
         for topic in topics {

@@ -15,8 +15,8 @@ use serde::de::DeserializeOwned;
 pub use keys::{Id, Topic};
 pub use messages::*;
 pub use validate::{
-    CommandGate, FUTURE_TOLERANCE_S, MAX_MAGNITUDE, RejectCounters, RejectReason, Rejection,
-    Validate, check_fresh, check_fresh_with, check_sender, check_target,
+    CommandGate, FUTURE_TOLERANCE_S, MAX_MAGNITUDE, RejectCounters, RejectReason, RejectTally,
+    Rejection, Validate, check_fresh, check_fresh_with, check_sender, check_target,
 };
 
 /// Largest payload [`decode`] parses (bytes). The largest dyad message (a team status with
@@ -27,6 +27,12 @@ pub const MAX_PAYLOAD_BYTES: usize = 256 * 1024;
 /// except: a literal beyond f64 (`1e999`, JSON's only way to say ∞) is `non_finite`; a
 /// fixed-size vector or matrix of the wrong length is `dimension`; a message of another
 /// schema is `schema` even when its body would not parse.
+///
+/// The checks run cheapest first, so that what a refusal costs is bounded by the cheapest
+/// fault of the message: the size (no parsing beyond [`MAX_PAYLOAD_BYTES`]), then the JSON
+/// shape (serde, linear in the size, nesting bounded by serde_json's recursion limit),
+/// then every cheap check of the whole message ([`Validate::validate_cheap`]), and only
+/// when all of them passed the eigenvalue checks ([`Validate::validate_costly`]).
 pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, Rejection> {
     if bytes.len() > MAX_PAYLOAD_BYTES {
         return Err(Rejection::new(
@@ -39,7 +45,8 @@ pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, Rejecti
     }
     match serde_json::from_slice::<T>(bytes) {
         Ok(msg) => {
-            msg.validate()?;
+            msg.validate_cheap()?;
+            msg.validate_costly()?;
             Ok(msg)
         }
         Err(e) => {
@@ -74,18 +81,84 @@ fn is_json(bytes: &[u8]) -> bool {
 }
 
 /// `header.schema` of a document that may not parse as any message of this schema.
+///
+/// Reads only the path to `header.schema`, skipping the other members (`IgnoredAny`, which
+/// still checks the JSON syntax of the whole document). Anything else on that path ends
+/// the probe at once with a fixed error: no second serde message quoting a mistyped value
+/// (a 200 kB string formatted once more), no walk through an array of arrays.
 fn probe_schema(bytes: &[u8]) -> Option<u64> {
-    #[derive(serde::Deserialize)]
-    struct Probe {
-        header: ProbeHeader,
+    use serde::de::{DeserializeSeed, Deserializer, Error, IgnoredAny, MapAccess, SeqAccess};
+    use std::fmt;
+
+    /// Visits the document (0), its `header` (1) or `header.schema` (2).
+    struct Probe(u8);
+
+    fn absent<E: Error>() -> E {
+        E::custom("no integer header.schema")
     }
-    #[derive(serde::Deserialize)]
-    struct ProbeHeader {
-        schema: u64,
+
+    impl<'de> DeserializeSeed<'de> for Probe {
+        type Value = Option<u64>;
+        fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Option<u64>, D::Error> {
+            d.deserialize_any(self)
+        }
     }
-    serde_json::from_slice::<Probe>(bytes)
-        .ok()
-        .map(|p| p.header.schema)
+
+    impl<'de> serde::de::Visitor<'de> for Probe {
+        type Value = Option<u64>;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("any JSON value")
+        }
+        fn visit_u64<E: Error>(self, v: u64) -> Result<Option<u64>, E> {
+            if self.0 == 2 {
+                Ok(Some(v))
+            } else {
+                Err(absent())
+            }
+        }
+        fn visit_bool<E: Error>(self, _: bool) -> Result<Option<u64>, E> {
+            Err(absent())
+        }
+        fn visit_i64<E: Error>(self, _: i64) -> Result<Option<u64>, E> {
+            Err(absent())
+        }
+        fn visit_f64<E: Error>(self, _: f64) -> Result<Option<u64>, E> {
+            Err(absent())
+        }
+        fn visit_str<E: Error>(self, _: &str) -> Result<Option<u64>, E> {
+            Err(absent())
+        }
+        fn visit_unit<E: Error>(self) -> Result<Option<u64>, E> {
+            Err(absent())
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, _: A) -> Result<Option<u64>, A::Error> {
+            Err(absent())
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Option<u64>, A::Error> {
+            let want = match self.0 {
+                0 => "header",
+                1 => "schema",
+                _ => return Err(absent()),
+            };
+            let mut found = None;
+            while let Some(key) = map.next_key::<std::borrow::Cow<'_, str>>()? {
+                if key != want {
+                    map.next_value::<IgnoredAny>()?;
+                } else if found.is_none() {
+                    found = Some(map.next_value_seed(Probe(self.0 + 1))?);
+                } else {
+                    // A duplicate: which one would count is anyone's guess.
+                    return Err(absent());
+                }
+            }
+            Ok(found.flatten())
+        }
+    }
+
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let schema = Probe(0).deserialize(&mut de).ok()?;
+    de.end().ok()?;
+    schema
 }
 
 /// Serialises a message to JSON bytes.

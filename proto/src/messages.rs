@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 
 use crate::keys::{Id, Topic};
 use crate::validate::{
-    MAX_ITEMS, MAX_JOINTS, RejectReason, Rejection, Validate, check_sender, count, finite,
-    finite_matrix, finite_slice, id, non_negative, positive_eigen_real, rotation, spd, sym_psd,
-    text,
+    MAX_ITEMS, MAX_JOINTS, Pass, Positivity, RejectReason, RejectTally, Rejection, Validate,
+    check_sender, count, finite, finite_matrix, finite_slice, id, json_numbers, non_negative,
+    rotation, tally, text,
 };
 
 /// Version of this wire contract. A message with another `header.schema` is refused.
@@ -66,7 +66,7 @@ impl Header {
 }
 
 impl Validate for Header {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         if self.schema != SCHEMA_VERSION {
             return Err(Rejection::new(
                 RejectReason::Schema,
@@ -192,7 +192,7 @@ impl GainEnvelope {
 }
 
 impl Validate for GainEnvelope {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         finite_slice("envelope.kp_min", &self.kp_min)?;
         finite_slice("envelope.kp_max", &self.kp_max)?;
         for i in 0..6 {
@@ -240,11 +240,15 @@ pub struct PlannedRamp {
 }
 
 impl Validate for PlannedRamp {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         non_negative("start", self.start)?;
         non_negative("duration", self.duration)?;
-        positive_eigen_real("target_kp", &self.target_kp, true)?;
+        Positivity::PositiveReal.cheap("target_kp", &self.target_kp)?;
         text("reason", &self.reason)
+    }
+
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        Positivity::PositiveReal.costly("target_kp", &self.target_kp)
     }
 }
 
@@ -321,17 +325,17 @@ pub struct PartnerState {
     /// Own gain changes announced ahead (at most 64).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub planned_ramps: Vec<PlannedRamp>,
+    /// What this partner's service refused since it started, by reason.
+    #[serde(default, skip_serializing_if = "RejectTally::is_empty")]
+    pub rejected: RejectTally,
 }
 
-impl Validate for PartnerState {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
-        text("controller", &self.controller)?;
-        rotation("base_rotation", &self.base_rotation)?;
-        finite_slice("grasp_point", &self.grasp_point)?;
-        rotation("grasp_rotation", &self.grasp_rotation)?;
+impl PartnerState {
+    /// The matrices that must be positive, each with its rule, in check order: `pass`
+    /// picks the cheap half (finite, symmetric) or the costly one (eigenvalues).
+    fn positive_matrices(&self, pass: Pass) -> Result<(), Rejection> {
         if let Some(m) = &self.apparent_mass {
-            spd("apparent_mass", m)?;
+            Positivity::Definite.check(pass, "apparent_mass", m)?;
         }
         for (name, k) in [
             ("kp", &self.kp),
@@ -339,22 +343,36 @@ impl Validate for PartnerState {
             ("nominal_kp", &self.nominal_kp),
         ] {
             if let Some(k) = k {
-                positive_eigen_real(name, k, true)?;
+                Positivity::PositiveReal.check(pass, name, k)?;
             }
         }
         if let Some(kd) = &self.kd {
-            positive_eigen_real("kd", kd, false)?;
+            Positivity::NonNegativeReal.check(pass, "kd", kd)?;
         }
-        match self.kind {
-            PartnerKind::Robot => positive_eigen_real("stiffness", &self.stiffness, true)?,
-            PartnerKind::Human => sym_psd("stiffness", &self.stiffness)?,
-        }
+        let stiffness = match self.kind {
+            PartnerKind::Robot => Positivity::PositiveReal,
+            PartnerKind::Human => Positivity::Semidefinite,
+        };
+        stiffness.check(pass, "stiffness", &self.stiffness)?;
         if let Some(k) = &self.stiffness_position {
-            sym_psd("stiffness_position", k)?;
+            Positivity::Semidefinite.check(pass, "stiffness_position", k)?;
         }
         if let Some(k) = &self.nominal_stiffness_position {
-            sym_psd("nominal_stiffness_position", k)?;
+            Positivity::Semidefinite.check(pass, "nominal_stiffness_position", k)?;
         }
+        Ok(())
+    }
+}
+
+impl Validate for PartnerState {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
+        tally("rejected", &self.rejected)?;
+        text("controller", &self.controller)?;
+        rotation("base_rotation", &self.base_rotation)?;
+        finite_slice("grasp_point", &self.grasp_point)?;
+        rotation("grasp_rotation", &self.grasp_rotation)?;
+        self.positive_matrices(Pass::Cheap)?;
         if let Some(w) = &self.external_wrench {
             finite_slice("external_wrench", w)?;
         }
@@ -362,11 +380,20 @@ impl Validate for PartnerState {
             finite_slice("pose_error", e)?;
         }
         if let Some(env) = &self.envelope {
-            env.validate()?;
+            env.validate_cheap()?;
         }
         count("planned_ramps", self.planned_ramps.len(), MAX_ITEMS)?;
         for (i, r) in self.planned_ramps.iter().enumerate() {
-            r.validate()
+            r.validate_cheap()
+                .map_err(|e| e.context(format!("planned_ramps[{i}]")))?;
+        }
+        Ok(())
+    }
+
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        self.positive_matrices(Pass::Costly)?;
+        for (i, r) in self.planned_ramps.iter().enumerate() {
+            r.validate_costly()
                 .map_err(|e| e.context(format!("planned_ramps[{i}]")))?;
         }
         Ok(())
@@ -398,13 +425,17 @@ pub struct GainCommand {
 }
 
 impl Validate for GainCommand {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         id("target", &self.target)?;
-        positive_eigen_real("kp", &self.kp, true)?;
+        Positivity::PositiveReal.cheap("kp", &self.kp)?;
         non_negative("ramp_start", self.ramp_start)?;
         non_negative("ramp_duration", self.ramp_duration)?;
         text("reason", &self.reason)
+    }
+
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        Positivity::PositiveReal.costly("kp", &self.kp)
     }
 }
 
@@ -424,7 +455,7 @@ pub struct PartnerSummary {
 }
 
 impl Validate for PartnerSummary {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         id("id", &self.id)?;
         if let Some(s) = self.last_stamp {
             non_negative("last_stamp", s)?;
@@ -450,7 +481,7 @@ pub struct PolytopeSummary {
 }
 
 impl Validate for PolytopeSummary {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         let d = self.extents.len();
         if d != 3 && d != 6 {
             return Err(Rejection::new(
@@ -508,7 +539,7 @@ pub struct CompensationStatus {
 }
 
 impl Validate for CompensationStatus {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         count("compensation.weakened", self.weakened.len(), MAX_ITEMS)?;
         count(
             "compensation.compensators",
@@ -547,6 +578,8 @@ pub enum AlarmKind {
     DeviationLimit,
     /// Another coordinator (other epoch) commands the same team.
     EpochConflict,
+    /// A partner's input oscillates faster than re-planning may follow: held.
+    Flapping,
 }
 
 /// A standing alarm.
@@ -562,7 +595,7 @@ pub struct Alarm {
 }
 
 impl Validate for Alarm {
-    fn validate(&self) -> Result<(), Rejection> {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
         if let Some(p) = &self.partner {
             id("alarm.partner", p)?;
         }
@@ -606,27 +639,59 @@ pub struct TeamStatus {
     pub compensation: CompensationStatus,
     #[serde(default)]
     pub alarms: Vec<Alarm>,
+    /// What the coordinator refused since it started, by reason.
+    #[serde(default, skip_serializing_if = "RejectTally::is_empty")]
+    pub rejected: RejectTally,
+}
+
+impl TeamStatus {
+    /// The status of a coordinator that knows no partner yet: its epoch, nothing to
+    /// predict or compensate (what it publishes at start-up).
+    pub fn without_partners(header: Header, epoch: u64, model: PredictionModel) -> TeamStatus {
+        TeamStatus {
+            header,
+            epoch,
+            model,
+            reference_point: [0.0; 3],
+            reference_wrench: [0.0; 6],
+            partners: vec![],
+            team_stiffness: [[0.0; 6]; 6],
+            predicted_deviation: [0.0; 6],
+            polytope: None,
+            compensation: CompensationStatus {
+                active: false,
+                weakened: vec![],
+                compensators: vec![],
+                remaining_deficit_norm: 0.0,
+                bound_binds: false,
+                deviation_growth: None,
+            },
+            alarms: vec![],
+            rejected: RejectTally::new(),
+        }
+    }
 }
 
 impl Validate for TeamStatus {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
+        tally("rejected", &self.rejected)?;
         finite_slice("reference_point", &self.reference_point)?;
         finite_slice("reference_wrench", &self.reference_wrench)?;
         count("partners", self.partners.len(), MAX_ITEMS)?;
         for (i, p) in self.partners.iter().enumerate() {
-            p.validate()
+            p.validate_cheap()
                 .map_err(|e| e.context(format!("partners[{i}]")))?;
         }
         finite_matrix("team_stiffness", &self.team_stiffness)?;
         finite_slice("predicted_deviation", &self.predicted_deviation)?;
         if let Some(p) = &self.polytope {
-            p.validate()?;
+            p.validate_cheap()?;
         }
-        self.compensation.validate()?;
+        self.compensation.validate_cheap()?;
         count("alarms", self.alarms.len(), MAX_ITEMS)?;
         for (i, a) in self.alarms.iter().enumerate() {
-            a.validate()
+            a.validate_cheap()
                 .map_err(|e| e.context(format!("alarms[{i}]")))?;
         }
         Ok(())
@@ -659,6 +724,15 @@ pub enum EventKind {
     CommandApplied,
     /// A partner announced a ramp.
     RampAnnounced,
+    /// The coordinator stopped following a partner whose input oscillates faster than
+    /// its re-planning limits allow (`data`: partner, re-plans and commands in the window).
+    Flapping,
+    /// A key went over its sender's message budget: its messages are being dropped unread
+    /// (`data`: key, dropped count, budget).
+    Flooding,
+    /// A service's loop did not run for longer than its watchdog allows (`data`: loop,
+    /// stalled_s, limit_s).
+    Watchdog,
     /// Anything else worth a line in a log.
     Info,
 }
@@ -679,12 +753,16 @@ pub struct Event {
 }
 
 impl Validate for Event {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         if let Some(p) = &self.partner {
             id("partner", p)?;
         }
-        text("message", &self.message)
+        text("message", &self.message)?;
+        if let Some(d) = &self.data {
+            json_numbers("data", d)?;
+        }
+        Ok(())
     }
 }
 
@@ -725,8 +803,8 @@ fn default_weight() -> f64 {
 }
 
 impl Validate for PartnerConfig {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         text("controller", &self.controller)?;
         if let Some(n) = self.dof
             && (n == 0 || n as usize > MAX_JOINTS)
@@ -748,12 +826,19 @@ impl Validate for PartnerConfig {
             ));
         }
         if let Some(k) = &self.nominal_kp {
-            positive_eigen_real("nominal_kp", k, true)?;
+            Positivity::PositiveReal.cheap("nominal_kp", k)?;
         }
         if let Some(env) = &self.envelope {
-            env.validate()?;
+            env.validate_cheap()?;
         }
         non_negative("weight", self.weight)
+    }
+
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        if let Some(k) = &self.nominal_kp {
+            Positivity::PositiveReal.costly("nominal_kp", k)?;
+        }
+        Ok(())
     }
 }
 
@@ -800,8 +885,8 @@ pub struct JointState {
 }
 
 impl Validate for JointState {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         id("arm", &self.arm)?;
         non_negative("sim_time", self.sim_time)?;
         let n = self.q.len();
@@ -827,8 +912,8 @@ pub struct TorqueCommand {
 }
 
 impl Validate for TorqueCommand {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         id("arm", &self.arm)?;
         joint_count("tau", self.tau.len())?;
         finite_slice("tau", &self.tau)
@@ -857,14 +942,21 @@ pub struct HumanWrench {
 }
 
 impl Validate for HumanWrench {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         id("human", &self.human)?;
         non_negative("sim_time", self.sim_time)?;
         finite_slice("force", &self.force)?;
         finite_slice("grasp_point", &self.grasp_point)?;
         if let Some(k) = &self.stiffness_truth {
-            sym_psd("stiffness_truth", k)?;
+            Positivity::Semidefinite.cheap("stiffness_truth", k)?;
+        }
+        Ok(())
+    }
+
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        if let Some(k) = &self.stiffness_truth {
+            Positivity::Semidefinite.costly("stiffness_truth", k)?;
         }
         Ok(())
     }
@@ -911,8 +1003,8 @@ pub struct SimStatus {
 }
 
 impl Validate for SimStatus {
-    fn validate(&self) -> Result<(), Rejection> {
-        self.header.validate()?;
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
         id("world", &self.world)?;
         non_negative("sim_time", self.sim_time)?;
         non_negative("real_time_factor", self.real_time_factor)?;

@@ -51,11 +51,18 @@ pub enum RejectReason {
     OldCommand,
     /// A payload larger than [`crate::MAX_PAYLOAD_BYTES`].
     TooLarge,
+    /// A gain command from an epoch that is not the one of the coordinator the agent sees
+    /// alive (its liveliness token and its team status): no command without a coordinator.
+    NoCoordinator,
+    /// Dropped unread: its key was over its sender's message budget (a flood).
+    Flooding,
+    /// Dropped unread: a newer message on the same latest-wins key had arrived.
+    Superseded,
 }
 
 impl RejectReason {
     /// Every reason, in a fixed order (the index of counters).
-    pub const ALL: [RejectReason; 16] = [
+    pub const ALL: [RejectReason; 19] = [
         RejectReason::Malformed,
         RejectReason::Schema,
         RejectReason::NonFinite,
@@ -72,6 +79,9 @@ impl RejectReason {
         RejectReason::WrongSender,
         RejectReason::OldCommand,
         RejectReason::TooLarge,
+        RejectReason::NoCoordinator,
+        RejectReason::Flooding,
+        RejectReason::Superseded,
     ];
 
     /// Stable snake-case name, identical to the serde representation.
@@ -93,6 +103,9 @@ impl RejectReason {
             RejectReason::WrongSender => "wrong_sender",
             RejectReason::OldCommand => "old_command",
             RejectReason::TooLarge => "too_large",
+            RejectReason::NoCoordinator => "no_coordinator",
+            RejectReason::Flooding => "flooding",
+            RejectReason::Superseded => "superseded",
         }
     }
 
@@ -115,17 +128,35 @@ pub struct Rejection {
     pub detail: String,
 }
 
+/// Longest [`Rejection::detail`] (bytes; longer ones are cut, ending in `…`). A detail
+/// may quote what it refuses — serde quotes a mistyped string whole — and a refusal must
+/// not carry a payload's worth of text into every log line and `rejected` event.
+pub const MAX_DETAIL: usize = 512;
+
+fn bounded_detail(mut s: String) -> String {
+    if s.len() > MAX_DETAIL {
+        let mut end = MAX_DETAIL - '…'.len_utf8();
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        s.truncate(end);
+        s.push('…');
+    }
+    s
+}
+
 impl Rejection {
+    /// A refusal; `detail` is cut to [`MAX_DETAIL`] bytes.
     pub fn new(reason: RejectReason, detail: impl Into<String>) -> Rejection {
         Rejection {
             reason,
-            detail: detail.into(),
+            detail: bounded_detail(detail.into()),
         }
     }
 
     /// Prefixes the detail with where the problem was found (e.g. a field path).
     pub fn context(mut self, what: impl fmt::Display) -> Rejection {
-        self.detail = format!("{what}: {}", self.detail);
+        self.detail = bounded_detail(format!("{what}: {}", self.detail));
         self
     }
 }
@@ -133,8 +164,32 @@ impl Rejection {
 /// Checks everything a receiver can check from the message alone. Freshness, target and
 /// command order need the receiver's state: see [`check_fresh`], [`check_target`],
 /// [`CommandGate`].
+///
+/// Two passes, so that the cost of refusing a message is bounded by its cheapest fault:
+/// [`Validate::validate_cheap`] runs every check whose cost is a small constant per number
+/// or character of the message, and only when all of them passed does
+/// [`Validate::validate_costly`] run the iterative linear algebra (eigenvalues). A message
+/// that is wrong in a cheap way is refused with the cheap reason without paying for a
+/// decomposition. Each pass of a message calls the same pass of its parts.
 pub trait Validate {
-    fn validate(&self) -> Result<(), Rejection>;
+    /// Header, finiteness and |x| ≤ [`MAX_MAGNITUDE`], dimensions and counts, ids, text,
+    /// bounds, symmetry, rotations (fixed 3×3 arithmetic, no iteration), and the cheap
+    /// half (finite entries, symmetry) of every positivity check.
+    fn validate_cheap(&self) -> Result<(), Rejection>;
+
+    /// The costly half of the positivity checks: eigenvalues (positive definite,
+    /// semidefinite, positive real parts). Run only after [`Validate::validate_cheap`]
+    /// passed, so it may rely on finite entries and on symmetry where that is required.
+    /// Nothing by default.
+    fn validate_costly(&self) -> Result<(), Rejection> {
+        Ok(())
+    }
+
+    /// Both passes, cheap first.
+    fn validate(&self) -> Result<(), Rejection> {
+        self.validate_cheap()?;
+        self.validate_costly()
+    }
 }
 
 /// Largest magnitude accepted in any number (|x| ≤ 1e12). Beyond it products of two
@@ -275,7 +330,11 @@ impl RejectCounters {
     }
 
     pub fn record(&self, reason: RejectReason) {
-        self.counts[reason.index()].fetch_add(1, Ordering::Relaxed);
+        self.record_n(reason, 1);
+    }
+
+    pub fn record_n(&self, reason: RejectReason, n: u64) {
+        self.counts[reason.index()].fetch_add(n, Ordering::Relaxed);
     }
 
     pub fn get(&self, reason: RejectReason) -> u64 {
@@ -294,6 +353,38 @@ impl RejectCounters {
             .filter(|(_, n)| *n > 0)
             .collect()
     }
+
+    /// [`RejectCounters::snapshot`] as it goes on the wire (`rejected` of a status).
+    pub fn tally(&self) -> RejectTally {
+        self.snapshot()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
+    }
+
+    /// Adds every count of `other` to these.
+    pub fn absorb(&self, other: &RejectCounters) {
+        for r in RejectReason::ALL {
+            self.counts[r.index()].fetch_add(other.get(r), Ordering::Relaxed);
+        }
+    }
+}
+
+/// Refusals counted by reason name (`rejected` in `TeamStatus` and `PartnerState`): what
+/// a service refused since it started, so that a flood or a forger shows in its status.
+pub type RejectTally = BTreeMap<String, u64>;
+
+/// A tally names known reasons only (so its size is bounded too).
+pub(crate) fn tally(what: &str, t: &RejectTally) -> Result<(), Rejection> {
+    for name in t.keys() {
+        if !RejectReason::ALL.iter().any(|r| r.as_str() == name) {
+            return Err(Rejection::new(
+                RejectReason::Malformed,
+                format!("{what}: {name:?} is not a rejection reason"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 // ---- checks used by the Validate impls ----
@@ -326,6 +417,30 @@ pub(crate) fn finite_slice(what: &str, xs: &[f64]) -> Result<(), Rejection> {
         Some(i) => finite(&format!("{what}[{i}]"), xs[i]),
         None => Ok(()),
     }
+}
+
+/// Every floating-point number inside free-form JSON (an event's `data`) within
+/// ±[`MAX_MAGNITUDE`], like the numbers of typed fields. Integers (JSON numbers without a
+/// fraction or exponent that fit 64 bits: epochs, command ids, counts) are exempt, as
+/// typed integer fields are. JSON itself cannot carry NaN or ±∞. Iterative (an explicit
+/// stack), linear in the size of the value.
+pub(crate) fn json_numbers(what: &str, v: &serde_json::Value) -> Result<(), Rejection> {
+    use serde_json::Value;
+    let mut stack = vec![v];
+    while let Some(v) = stack.pop() {
+        match v {
+            Value::Number(n) if n.is_f64() => {
+                let x = n.as_f64().unwrap_or(f64::NAN);
+                if !within_magnitude(x) {
+                    return finite(&format!("a number in {what}"), x);
+                }
+            }
+            Value::Array(a) => stack.extend(a),
+            Value::Object(m) => stack.extend(m.values()),
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 pub(crate) fn finite_matrix<const N: usize>(
@@ -392,12 +507,20 @@ fn max_abs(m: &DMatrix<f64>) -> f64 {
     m.iter().fold(0.0_f64, |a, x| a.max(x.abs()))
 }
 
-/// Finite and symmetric within [`SYMMETRY_TOLERANCE`].
+/// Finite and symmetric within [`SYMMETRY_TOLERANCE`]. Cheap: N² comparisons, no
+/// allocation.
 pub(crate) fn symmetric<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
     finite_matrix(what, m)?;
-    let a = dmatrix(m);
-    let scale = max_abs(&a).max(1.0);
-    let asym = max_abs(&(&a - a.transpose()));
+    let mut scale = 1.0_f64;
+    let mut asym = 0.0_f64;
+    for (i, row) in m.iter().enumerate() {
+        for (j, x) in row.iter().enumerate() {
+            scale = scale.max(x.abs());
+            if j > i {
+                asym = asym.max((x - m[j][i]).abs());
+            }
+        }
+    }
     if asym > SYMMETRY_TOLERANCE * scale {
         return Err(Rejection::new(
             RejectReason::NotSymmetric,
@@ -405,6 +528,76 @@ pub(crate) fn symmetric<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result
         ));
     }
     Ok(())
+}
+
+/// Which pass of [`Validate`] a check is asked for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Pass {
+    /// [`Validate::validate_cheap`].
+    Cheap,
+    /// [`Validate::validate_costly`].
+    Costly,
+}
+
+/// What a matrix must be, beyond finite. Each rule has a cheap half (finite entries within
+/// ±[`MAX_MAGNITUDE`], and symmetry when the rule asks for it) and a costly half (the
+/// eigenvalues), run in the two passes of [`Validate`]: a message lists its matrices once,
+/// in a function taking the [`Pass`], and each pass calls it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Positivity {
+    /// Symmetric positive definite (mass matrices).
+    Definite,
+    /// Symmetric positive semidefinite within [`PSD_TOLERANCE`] (springs: human stiffness).
+    Semidefinite,
+    /// Every eigenvalue with a positive real part, symmetry not required (gains, a robot's
+    /// stiffness).
+    PositiveReal,
+    /// Every eigenvalue with a non-negative real part within [`PSD_TOLERANCE`] (damping).
+    NonNegativeReal,
+}
+
+impl Positivity {
+    /// The half of the check that belongs to `pass`.
+    pub(crate) fn check<const N: usize>(
+        self,
+        pass: Pass,
+        what: &str,
+        m: &[[f64; N]; N],
+    ) -> Result<(), Rejection> {
+        match pass {
+            Pass::Cheap => self.cheap(what, m),
+            Pass::Costly => self.costly(what, m),
+        }
+    }
+
+    /// Finite entries, and symmetry for [`Positivity::Definite`] and
+    /// [`Positivity::Semidefinite`].
+    pub(crate) fn cheap<const N: usize>(
+        self,
+        what: &str,
+        m: &[[f64; N]; N],
+    ) -> Result<(), Rejection> {
+        match self {
+            Positivity::Definite | Positivity::Semidefinite => symmetric(what, m),
+            Positivity::PositiveReal | Positivity::NonNegativeReal => finite_matrix(what, m),
+        }
+    }
+
+    /// The eigenvalues. Expects the cheap half to have passed; still refuses a non-finite
+    /// matrix (36 comparisons) rather than iterate on it.
+    pub(crate) fn costly<const N: usize>(
+        self,
+        what: &str,
+        m: &[[f64; N]; N],
+    ) -> Result<(), Rejection> {
+        finite_matrix(what, m)?;
+        match self {
+            Positivity::Definite => spd_eigen(what, m),
+            Positivity::Semidefinite => psd_eigen(what, m),
+            Positivity::PositiveReal => eigen_real_part(what, m, true),
+            Positivity::NonNegativeReal => eigen_real_part(what, m, false),
+        }
+    }
 }
 
 fn symmetric_eigenvalues<const N: usize>(
@@ -423,11 +616,11 @@ fn symmetric_eigenvalues<const N: usize>(
         })
 }
 
-/// Symmetric positive definite: symmetric and every eigenvalue above numerical zero
-/// (N·ε·λ_max), for mass matrices. Near a singularity Λ grows large along the lost
-/// direction; it does not lose positivity, so a huge condition number still passes.
-pub(crate) fn spd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
-    symmetric(what, m)?;
+/// Positive definite (the costly half of [`Positivity::Definite`]): every eigenvalue of
+/// the symmetric part above numerical zero (N·ε·λ_max), for mass matrices. Near a
+/// singularity Λ grows large along the lost direction; it does not lose positivity, so a
+/// huge condition number still passes.
+fn spd_eigen<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
     let eig = symmetric_eigenvalues(what, m)?;
     let min = eig.iter().copied().fold(f64::INFINITY, f64::min);
     let max = eig.iter().copied().fold(0.0_f64, f64::max);
@@ -440,9 +633,9 @@ pub(crate) fn spd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), R
     Ok(())
 }
 
-/// Symmetric positive semidefinite within [`PSD_TOLERANCE`] (springs: human stiffness).
-pub(crate) fn sym_psd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
-    symmetric(what, m)?;
+/// Positive semidefinite within [`PSD_TOLERANCE`] (the costly half of
+/// [`Positivity::Semidefinite`]).
+fn psd_eigen<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
     let eig = symmetric_eigenvalues(what, m)?;
     let min = eig.iter().copied().fold(f64::INFINITY, f64::min);
     let scale = eig.iter().fold(0.0_f64, |a, x| a.max(x.abs()));
@@ -456,15 +649,16 @@ pub(crate) fn sym_psd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(
 }
 
 /// Every eigenvalue has a positive real part (`strict`) or a non-negative one within
-/// [`PSD_TOLERANCE`]. Gains after compensation, and Λ K_Px, are full non-symmetric
-/// matrices, so symmetry is not asked for; what matters is that the closed loop restores
-/// every direction (K_Px) and that the static map f → δ is invertible (stiffness).
-pub(crate) fn positive_eigen_real<const N: usize>(
+/// [`PSD_TOLERANCE`] (the costly half of [`Positivity::PositiveReal`] and
+/// [`Positivity::NonNegativeReal`]). Gains after compensation, and Λ K_Px, are full
+/// non-symmetric matrices, so symmetry is not asked for; what matters is that the closed
+/// loop restores every direction (K_Px) and that the static map f → δ is invertible
+/// (stiffness).
+fn eigen_real_part<const N: usize>(
     what: &str,
     m: &[[f64; N]; N],
     strict: bool,
 ) -> Result<(), Rejection> {
-    finite_matrix(what, m)?;
     let a = dmatrix(m);
     let scale = max_abs(&a);
     // The bounded Schur iteration of the deviation layer (its tolerance scales with the
@@ -496,7 +690,8 @@ pub(crate) fn positive_eigen_real<const N: usize>(
     Ok(())
 }
 
-/// Orthonormal with determinant +1, within [`ROTATION_TOLERANCE`].
+/// Orthonormal with determinant +1, within [`ROTATION_TOLERANCE`]. Cheap: fixed 3×3
+/// arithmetic (RᵀR and the determinant), no iteration.
 pub(crate) fn rotation(what: &str, m: &[[f64; 3]; 3]) -> Result<(), Rejection> {
     finite_matrix(what, m)?;
     let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
@@ -516,6 +711,77 @@ pub(crate) fn rotation(what: &str, m: &[[f64; 3]; 3]) -> Result<(), Rejection> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Both halves of a positivity rule, as a message's two passes run them.
+    fn positive<const N: usize>(
+        p: Positivity,
+        what: &str,
+        m: &[[f64; N]; N],
+    ) -> Result<(), Rejection> {
+        p.cheap(what, m)?;
+        p.costly(what, m)
+    }
+
+    fn spd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
+        positive(Positivity::Definite, what, m)
+    }
+
+    fn sym_psd<const N: usize>(what: &str, m: &[[f64; N]; N]) -> Result<(), Rejection> {
+        positive(Positivity::Semidefinite, what, m)
+    }
+
+    fn positive_eigen_real<const N: usize>(
+        what: &str,
+        m: &[[f64; N]; N],
+        strict: bool,
+    ) -> Result<(), Rejection> {
+        let p = if strict {
+            Positivity::PositiveReal
+        } else {
+            Positivity::NonNegativeReal
+        };
+        positive(p, what, m)
+    }
+
+    #[test]
+    fn cheap_halves_do_not_decompose() {
+        // Symmetric, finite, indefinite: the cheap half passes, the costly half refuses.
+        let mut a = [[0.0; 3]; 3];
+        a[0][0] = 1.0;
+        a[1][1] = -1.0;
+        a[2][2] = 1.0;
+        for p in [
+            Positivity::Definite,
+            Positivity::Semidefinite,
+            Positivity::PositiveReal,
+        ] {
+            assert!(p.cheap("a", &a).is_ok(), "{p:?}");
+            assert_eq!(
+                p.costly("a", &a).unwrap_err().reason,
+                RejectReason::NotPositive,
+                "{p:?}"
+            );
+            assert!(p.check(Pass::Cheap, "a", &a).is_ok());
+            assert!(p.check(Pass::Costly, "a", &a).is_err());
+        }
+        // The cheap half is where symmetry and finiteness are refused.
+        a[0][1] = 3.0;
+        assert_eq!(
+            Positivity::Semidefinite.cheap("a", &a).unwrap_err().reason,
+            RejectReason::NotSymmetric
+        );
+        assert!(Positivity::PositiveReal.cheap("a", &a).is_ok());
+        a[2][2] = f64::NAN;
+        assert_eq!(
+            Positivity::PositiveReal.cheap("a", &a).unwrap_err().reason,
+            RejectReason::NonFinite
+        );
+        // The costly half alone still refuses a non-finite matrix instead of iterating.
+        assert_eq!(
+            Positivity::PositiveReal.costly("a", &a).unwrap_err().reason,
+            RejectReason::NonFinite
+        );
+    }
 
     #[test]
     fn names_are_stable_and_match_serde() {

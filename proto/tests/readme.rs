@@ -7,48 +7,9 @@
 
 use dyad_proto::*;
 
-const README: &str = include_str!("../README.md");
+mod common;
 
-enum Expect {
-    Valid(String),
-    Reject(String, String),
-}
-
-fn blocks() -> Vec<(usize, Expect, String)> {
-    let lines: Vec<&str> = README.lines().collect();
-    let mut out = Vec::new();
-    let mut marker: Option<(usize, Expect)> = None;
-    let mut i = 0;
-    while i < lines.len() {
-        let line = lines[i].trim();
-        if let Some(rest) = line.strip_prefix("<!-- example:") {
-            let t = rest.trim_end_matches("-->").trim().to_string();
-            marker = Some((i + 1, Expect::Valid(t)));
-        } else if let Some(rest) = line.strip_prefix("<!-- reject:") {
-            let mut words = rest.trim_end_matches("-->").split_whitespace();
-            let reason = words.next().unwrap_or_default().to_string();
-            let t = words.next().unwrap_or_default().to_string();
-            marker = Some((i + 1, Expect::Reject(reason, t)));
-        } else if line.starts_with("```json") {
-            let start = i + 1;
-            let mut body = String::new();
-            i += 1;
-            while i < lines.len() && !lines[i].trim_start().starts_with("```") {
-                body.push_str(lines[i]);
-                body.push('\n');
-                i += 1;
-            }
-            let (_, expect) = marker
-                .take()
-                .unwrap_or_else(|| panic!("README line {start}: ```json block without a marker"));
-            out.push((start, expect, body));
-        } else if !line.is_empty() && marker.is_some() {
-            panic!("README line {}: text between a marker and its block", i + 1);
-        }
-        i += 1;
-    }
-    out
-}
+use common::{Expect, README, readme_blocks as blocks};
 
 fn check<T: Message>(line: usize, expect: &Expect, body: &str) -> Option<RejectReason> {
     match (decode::<T>(body.as_bytes()), expect) {

@@ -353,9 +353,19 @@ fn every_reason_can_be_triggered() {
         WrongSender,
     );
 
+    // Refused by the receiving service's state, not by anything proto can see: tested
+    // where they are decided.
+    let elsewhere = [
+        // services/agent/src/admission.rs and tests/gains.rs (commands need the live
+        // coordinator's epoch).
+        NoCoordinator,
+        // crates/bus/src/subscribe.rs (a key over its budget; latest-wins backlog).
+        Flooding,
+        Superseded,
+    ];
     let missing: Vec<_> = RejectReason::ALL
         .iter()
-        .filter(|r| !seen.0.contains(r))
+        .filter(|r| !seen.0.contains(r) && !elsewhere.contains(r))
         .collect();
     assert!(missing.is_empty(), "never triggered: {missing:?}");
 }

@@ -95,6 +95,7 @@ pub fn robot_state() -> PartnerState {
             target_kp: diag6(250.0),
             reason: "weakens".into(),
         }],
+        rejected: Default::default(),
     }
 }
 
@@ -130,6 +131,7 @@ pub fn human_state() -> PartnerState {
         applied_command: None,
         envelope: None,
         planned_ramps: vec![],
+        rejected: Default::default(),
     }
 }
 
@@ -191,6 +193,7 @@ pub fn team_status() -> TeamStatus {
             message: "right at kp_max".into(),
             since: 1.2,
         }],
+        rejected: Default::default(),
     }
 }
 
@@ -265,4 +268,62 @@ pub fn sim_status() -> SimStatus {
         reference_deviation: Some([1e-5, 0.0, -4.8e-3, 0.0, 3e-4, 0.0]),
         reference_rotation: Some([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]),
     }
+}
+
+/// The wire contract's README: its ```json blocks are part of the contract
+/// (`tests/readme.rs` checks them, `tests/fuzz.rs` mutates them).
+pub const README: &str = include_str!("../../README.md");
+
+/// What a block's marker says: `<!-- example: T -->` (decodes and validates as `T`) or
+/// `<!-- reject: reason T -->` (refused with that reason).
+pub enum Expect {
+    Valid(String),
+    Reject(String, String),
+}
+
+impl Expect {
+    /// The message type the block is for.
+    pub fn type_name(&self) -> &str {
+        match self {
+            Expect::Valid(t) | Expect::Reject(_, t) => t,
+        }
+    }
+}
+
+/// Every ```json block of the README: the line it starts on, its marker, its text. Panics
+/// on a block without a marker, or text between a marker and its block.
+pub fn readme_blocks() -> Vec<(usize, Expect, String)> {
+    let lines: Vec<&str> = README.lines().collect();
+    let mut out = Vec::new();
+    let mut marker: Option<(usize, Expect)> = None;
+    let mut i = 0;
+    while i < lines.len() {
+        let line = lines[i].trim();
+        if let Some(rest) = line.strip_prefix("<!-- example:") {
+            let t = rest.trim_end_matches("-->").trim().to_string();
+            marker = Some((i + 1, Expect::Valid(t)));
+        } else if let Some(rest) = line.strip_prefix("<!-- reject:") {
+            let mut words = rest.trim_end_matches("-->").split_whitespace();
+            let reason = words.next().unwrap_or_default().to_string();
+            let t = words.next().unwrap_or_default().to_string();
+            marker = Some((i + 1, Expect::Reject(reason, t)));
+        } else if line.starts_with("```json") {
+            let start = i + 1;
+            let mut body = String::new();
+            i += 1;
+            while i < lines.len() && !lines[i].trim_start().starts_with("```") {
+                body.push_str(lines[i]);
+                body.push('\n');
+                i += 1;
+            }
+            let (_, expect) = marker
+                .take()
+                .unwrap_or_else(|| panic!("README line {start}: ```json block without a marker"));
+            out.push((start, expect, body));
+        } else if !line.is_empty() && marker.is_some() {
+            panic!("README line {}: text between a marker and its block", i + 1);
+        }
+        i += 1;
+    }
+    out
 }
