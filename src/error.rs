@@ -9,6 +9,8 @@ pub enum CliError {
     Scenario(#[from] dyad_scenario::ScenarioError),
     #[error(transparent)]
     Control(#[from] dyad_control::ControlError),
+    #[error(transparent)]
+    Certs(#[from] dyad_certs::CertError),
     #[error("{0}")]
     Input(String),
     #[error("cannot write {path}: {message}")]

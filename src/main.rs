@@ -48,6 +48,9 @@ enum Command {
     /// Scenario files: run one in this process (no network).
     #[command(subcommand)]
     Scenario(commands::scenario::Command),
+    /// Identities on the bus: a team CA and one certificate per role (mutual TLS).
+    #[command(subcommand)]
+    Certs(commands::certs::Command),
 }
 
 fn run(cli: Cli) -> Result<(), CliError> {
@@ -63,6 +66,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Coordinator(args) => commands::services::coordinator(args),
         Command::Human(args) => commands::services::human(args),
         Command::Demo(args) => commands::demo::run(args),
+        Command::Certs(command) => commands::certs::run(command),
     }
 }
 

@@ -498,7 +498,8 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
     let _serial = serial();
     let rig = Rig::new("refuse");
     let base = std::fs::read_to_string(scenario("two-pandas.toml")).expect("scenario");
-    // No coordinator: nobody but the test commands the right arm.
+    // No coordinator process: the test stands in for it, and nobody else commands the
+    // right arm.
     let scen = rig.write(
         "scenario.toml",
         base.replace("duration = 4.0", "duration = 30.0"),
@@ -538,11 +539,15 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
         let now = now.expect("the right arm publishes its state");
         let key = dyad_proto::keys::partner_gains(&team, &right_id);
         let coordinator = dyad_proto::keys::Id::new("coordinator").expect("id");
+        // The test stands in for the coordinator the agents must see.
+        let epoch = dyad_testkit::epoch_now();
+        let _presence = dyad_testkit::coordinator_presence(&session, &team, epoch).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
         let command = |kp: [[f64; 6]; 6], stamp: f64, target: &str, id: u64| GainCommand {
             header: Header::new(&coordinator, stamp, id),
             target: target.into(),
             command_id: id,
-            epoch: 1,
+            epoch,
             kp,
             ramp_start: stamp,
             ramp_duration: 0.0,
@@ -571,6 +576,13 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
         raw(encode(&command(diag(700.0), now, "left", 12))).await;
         // Stale: two seconds old (the agent accepts 1 s).
         raw(encode(&command(diag(700.0), now - 2.0, "right", 13))).await;
+        // Valid but of another epoch than the live coordinator's (the "epoch 1 is newer
+        // than nothing" hole), and of an epoch an hour ahead (the lock-out attack).
+        let mut other = command(diag(700.0), now, "right", 14);
+        other.epoch = 1;
+        raw(encode(&other)).await;
+        other.epoch = epoch + 3_600_000;
+        raw(encode(&other)).await;
         // Collect the refusals and watch the gains for a while.
         let mut reasons = std::collections::BTreeSet::new();
         let mut kp_seen = Vec::new();
@@ -594,7 +606,7 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
         }
         assert!(kp_seen.len() > 10, "the right arm kept publishing");
         assert!(kp_seen.iter().all(|&k| (k - 500.0).abs() < 1e-9), "a refused command was applied: {kp_seen:?}");
-        for reason in ["malformed", "non_finite", "out_of_bounds", "wrong_target", "stale"] {
+        for reason in ["malformed", "non_finite", "out_of_bounds", "wrong_target", "stale", "no_coordinator", "from_future"] {
             assert!(reasons.contains(reason), "no refusal for {reason}: {reasons:?}");
         }
     });

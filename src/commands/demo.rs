@@ -53,6 +53,14 @@ pub struct Args {
     /// Leave the per-sample trace out of the JSON.
     #[arg(long)]
     no_trace: bool,
+    /// Use the credentials in DIR (`dyad certs init DIR --team <the scenario's team>
+    /// --partner …`) instead of a fresh set made for this run in a temporary directory.
+    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
+    certs: Option<PathBuf>,
+    /// Plain TCP without certificates or access control, for debugging: anyone who
+    /// reaches the port can command the arms' gains.
+    #[arg(long)]
+    insecure: bool,
 }
 
 /// One phase, as `dyad scenario run` reports it.
@@ -100,15 +108,91 @@ struct Role {
     child: Child,
 }
 
-fn zenoh_block(listen_port: Option<u16>, port: u16) -> String {
-    match listen_port {
+/// A child's `[zenoh]` block: the hub listens on `port`, the others connect to it; over
+/// mutual TLS with the credentials in `certs` (the child presents its own id's).
+fn zenoh_block(listen_port: Option<u16>, port: u16, certs: Option<&Path>) -> String {
+    // Secure: TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
+    let proto = if certs.is_some() { "quic" } else { "tcp" };
+    let mut block = match listen_port {
         Some(p) => format!(
-            "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:{p}\"]\nconnect = []\nmulticast_scouting = false\n"
+            "[zenoh]\nmode = \"peer\"\nlisten = [\"{proto}/127.0.0.1:{p}\"]\nconnect = []\nmulticast_scouting = false\n"
         ),
         None => format!(
-            "[zenoh]\nmode = \"peer\"\nlisten = [\"tcp/127.0.0.1:0\"]\nconnect = [\"tcp/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
+            "[zenoh]\nmode = \"peer\"\nlisten = [\"{proto}/127.0.0.1:0\"]\nconnect = [\"{proto}/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
         ),
+    };
+    if let Some(dir) = certs {
+        block.push_str(&format!("\n[zenoh.tls]\ncerts = \"{}\"\n", dir.display()));
     }
+    block
+}
+
+/// The credentials of the run: `--certs DIR` (checked against the scenario's team), or a
+/// fresh set in `dir/certs` whose roster is the scenario's; `None` with `--insecure`.
+fn credentials(
+    args: &Args,
+    scenario: &Scenario,
+    team: &str,
+    world: &str,
+    dir: &Path,
+) -> Result<Option<PathBuf>, CliError> {
+    if args.insecure {
+        tracing::warn!(
+            "--insecure: plain TCP, no certificates, no access control — anyone who reaches the port can command the arms"
+        );
+        eprintln!(
+            "dyad: warning: --insecure: plain TCP without certificates or access control; anyone who reaches 127.0.0.1:{} can command the arms' gains",
+            args.port
+        );
+        return Ok(None);
+    }
+    let id = |s: &str| Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")));
+    let partners: Vec<String> = scenario
+        .file
+        .robots
+        .iter()
+        .map(|r| r.name.clone())
+        .chain(scenario.file.human.iter().map(|h| h.name.clone()))
+        .collect();
+    if let Some(certs) = &args.certs {
+        let roster = dyad_certs::Roster::load(&certs.join(dyad_certs::ROSTER_FILE))?;
+        let missing: Vec<&String> = partners
+            .iter()
+            .filter(|p| !roster.partners.iter().any(|r| r.as_str() == p.as_str()))
+            .collect();
+        if roster.team.as_str() != team || roster.world.as_str() != world || !missing.is_empty() {
+            return Err(CliError::input(format!(
+                "--certs {}: made for team {} (world {}, partners {:?}); this scenario needs team {team}, world {world}, partners {partners:?}",
+                certs.display(),
+                roster.team,
+                roster.world,
+                roster
+                    .partners
+                    .iter()
+                    .map(|p| p.as_str())
+                    .collect::<Vec<_>>()
+            )));
+        }
+        return Ok(Some(
+            std::path::absolute(certs).unwrap_or_else(|_| certs.clone()),
+        ));
+    }
+    let certs = dir.join("certs");
+    let roster = dyad_certs::Roster {
+        team: Id::team(team).map_err(|r| CliError::input(r.to_string()))?,
+        world: id(world)?,
+        coordinator: id("coordinator")?,
+        simulator: id(dyad_sim::SIM_ID)?,
+        partners: partners.iter().map(|p| id(p)).collect::<Result<_, _>>()?,
+    };
+    let options = dyad_certs::InitOptions {
+        roster,
+        days: 1,
+        ..dyad_certs::InitOptions::default()
+    };
+    dyad_certs::init(&certs, &options)?;
+    dyad_bus::write_role_configs(&certs, args.port).map_err(|e| CliError::input(e.to_string()))?;
+    Ok(Some(certs))
 }
 
 fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
@@ -330,6 +414,14 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     })?;
     let scen = scenario_path.display().to_string();
     let port = args.port;
+    let certs = credentials(args, &scenario, &team, world, &dir)?;
+    if let Some(c) = &certs {
+        eprintln!(
+            "dyad: every role on mutual TLS with access control; the observer's zenoh config is {}",
+            c.join("observer.json5").display()
+        );
+    }
+    let certs_dir = certs.as_deref();
     // Plan as soon as every partner is heard (a short grace, not the default 0.5 s: a
     // lockstep run reaches its first announcement within half a second of wall time).
     let expected: Vec<String> = scenario
@@ -352,7 +444,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         &format!(
             "team = \"{team}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
             expected.join(", "),
-            zenoh_block(Some(port), port)
+            zenoh_block(Some(port), port, certs_dir)
         ),
     )?;
     // The simulator's trace in sim time: the excursions are measured from it.
@@ -364,7 +456,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\ntrace = \"{}\"\n{}",
             args.lockstep,
             trace_path.display(),
-            zenoh_block(None, port)
+            zenoh_block(None, port, certs_dir)
         ),
     )?;
     let mut agents = Vec::new();
@@ -377,7 +469,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                 &format!(
                     "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                     r.name,
-                    zenoh_block(None, port)
+                    zenoh_block(None, port, certs_dir)
                 ),
             )?,
         ));
@@ -389,7 +481,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             &format!(
                 "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                 h.name,
-                zenoh_block(None, port)
+                zenoh_block(None, port, certs_dir)
             ),
         )?),
         None => None,
@@ -405,7 +497,11 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         ],
     )?];
     // Our own window on the system: a peer of the hub.
-    let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(port))
+    let mut window = dyad_bus::ZenohSettings::connect_to(port);
+    if let Some(c) = certs_dir {
+        window = window.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
+    }
+    let session = dyad_bus::open(&window)
         .await
         .map_err(|e| CliError::input(e.to_string()))?;
     let team_id = Id::team(team.clone()).map_err(|e| CliError::input(e.to_string()))?;

@@ -1,3 +1,4 @@
+pub mod certs;
 pub mod demo;
 pub mod model;
 pub mod polytope;

@@ -71,6 +71,7 @@ fn state(seq: u64) -> Result<PartnerState, Error> {
         applied_command: None,
         envelope: None,
         planned_ramps: vec![],
+        rejected: Default::default(),
     })
 }
 

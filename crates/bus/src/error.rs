@@ -12,6 +12,10 @@ pub enum BusError {
     ConfigFile { path: PathBuf, source: zenoh::Error },
     #[error("opening the zenoh session: {0}")]
     Open(zenoh::Error),
+    /// The secure mode's credentials are missing, unreadable, expired, from another CA,
+    /// or another service's: the service does not start.
+    #[error("credentials: {0}")]
+    Credentials(String),
     #[error("declaring {what} on {key:?}: {source}")]
     Declare {
         what: &'static str,

@@ -12,19 +12,23 @@ mod publish;
 mod query;
 mod settings;
 mod subscribe;
+mod watchdog;
 
 pub use dyad_proto::{RejectCounters, RejectReason, Rejection};
 pub use error::BusError;
-pub use liveliness::{AliveWatcher, Liveness, declare_alive, watch_alive};
-pub use publish::{JsonPublisher, Qos, put_json};
+pub use liveliness::{AliveWatcher, Liveness, declare_alive, declare_token, watch_alive};
+pub use publish::{JsonPublisher, Qos, put_json, put_json_wait};
 pub use query::{Served, get_json, get_json_all, get_json_counted, serve_json};
 pub use settings::{
-    DEFAULT_PORT, Mode, ZenohSettings, free_local_port, loopback_endpoint, open, open_config,
+    DEFAULT_PORT, Mode, Tls, ZenohSettings, free_local_port, loopback_endpoint, open, open_as,
+    open_config, write_role_configs,
 };
 pub use subscribe::{
-    CallbackSubscriber, Check, Received, SubscribeOptions, TypedSubscriber, subscribe,
-    subscribe_callback, subscribe_with,
+    Budget, Budgets, CallbackSubscriber, Check, Flood, FloodLog, Received, SubscribeOptions,
+    TypedSubscriber, subscribe, subscribe_callback, subscribe_with,
 };
+
+pub use watchdog::{Stall, Watchdog};
 
 /// Re-exported so services need no direct zenoh dependency for the common types.
 pub use zenoh::{Session, liveliness::LivelinessToken};

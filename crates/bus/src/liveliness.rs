@@ -23,7 +23,15 @@ pub async fn declare_alive(
     team: &Id,
     id: &Id,
 ) -> Result<LivelinessToken, BusError> {
-    let key = keys::alive(team, id);
+    declare_token(session, &keys::alive(team, id)).await
+}
+
+/// Declares a liveliness token on `key` (e.g. the simulator's `dyad/sim/<world>/alive`).
+pub async fn declare_token(
+    session: &zenoh::Session,
+    key: &str,
+) -> Result<LivelinessToken, BusError> {
+    let key = key.to_string();
     session
         .liveliness()
         .declare_token(key.clone())

@@ -38,9 +38,10 @@ impl Qos {
             Topic::JointState { .. } | Topic::Torque { .. } | Topic::HumanWrench { .. } => {
                 Qos::ControlLoop
             }
-            Topic::Alive { .. } | Topic::QueryTeam { .. } | Topic::QueryPartnerConfig { .. } => {
-                Qos::Status
-            }
+            Topic::Alive { .. }
+            | Topic::SimAlive { .. }
+            | Topic::QueryTeam { .. }
+            | Topic::QueryPartnerConfig { .. } => Qos::Status,
         }
     }
 
@@ -104,6 +105,28 @@ pub async fn put_json<T: Message>(
             key: key.to_string(),
             source,
         })
+}
+
+/// [`put_json`] from a thread outside the async runtime (a watchdog's): blocks until sent.
+pub fn put_json_wait<T: Message>(
+    session: &zenoh::Session,
+    key: &str,
+    msg: &T,
+) -> Result<(), BusError> {
+    let bytes = payload(key, msg)?;
+    let qos = Qos::for_key(key);
+    zenoh::Wait::wait(
+        session
+            .put(key, bytes)
+            .encoding(Encoding::APPLICATION_JSON)
+            .congestion_control(qos.congestion_control())
+            .priority(qos.priority())
+            .express(qos.express()),
+    )
+    .map_err(|source| BusError::Put {
+        key: key.to_string(),
+        source,
+    })
 }
 
 /// A long-lived publisher of one message type on one key.

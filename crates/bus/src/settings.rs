@@ -67,6 +67,22 @@ pub struct ZenohSettings {
     /// A full zenoh JSON5 configuration. When set it is the whole configuration, and
     /// the fields above must keep their defaults (one source of truth).
     pub config_file: Option<PathBuf>,
+    /// The secure mode: mutual TLS with the team's certificates and Zenoh's access
+    /// control ([`Tls`]). Every endpoint must then be `quic/…` (TLS 1.3 over QUIC, what
+    /// dyad uses) or `tls/…`: nothing listens on plain TCP.
+    pub tls: Option<Tls>,
+}
+
+/// Where a service's credentials are (`dyad certs init DIR`) and whose they are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tls {
+    /// The credential directory: `ca.pem`, `roster.json`, `<identity>.pem` / `.key`.
+    pub certs: PathBuf,
+    /// Whose certificate this service presents: by default the service's own id (a
+    /// service refuses to start with another's).
+    #[serde(default)]
+    pub identity: Option<String>,
 }
 
 impl Default for ZenohSettings {
@@ -79,6 +95,7 @@ impl Default for ZenohSettings {
             gossip: true,
             low_latency: true,
             config_file: None,
+            tls: None,
         }
     }
 }
@@ -110,8 +127,34 @@ impl ZenohSettings {
         })
     }
 
-    /// The zenoh configuration these settings describe.
+    /// The same settings over mutual TLS with the credentials in `certs`: every `tcp/`
+    /// endpoint becomes `quic/` (same address, the UDP port of that number). Zenoh's QUIC
+    /// link is TLS 1.3 configured by the same `transport.link.tls` block; its TLS-over-TCP
+    /// link (`tls/`, also accepted) lost messages of a 1 kHz lock-step loop in our runs
+    /// (proto/README.md, *Security*).
+    pub fn with_tls(mut self, certs: impl Into<PathBuf>, identity: Option<String>) -> Self {
+        let to_tls = |e: &String| match e.strip_prefix("tcp/") {
+            Some(rest) => format!("quic/{rest}"),
+            None => e.clone(),
+        };
+        self.listen = self.listen.iter().map(to_tls).collect();
+        self.connect = self.connect.iter().map(to_tls).collect();
+        self.tls = Some(Tls {
+            certs: certs.into(),
+            identity,
+        });
+        self
+    }
+
+    /// The zenoh configuration these settings describe (for a service with no id of its
+    /// own: in the secure mode `tls.identity` must then be set).
     pub fn to_config(&self) -> Result<zenoh::Config, BusError> {
+        self.to_config_as(None)
+    }
+
+    /// The zenoh configuration of service `id`: in the secure mode its credentials are
+    /// checked first (present, valid now, from the team's CA, its own).
+    pub fn to_config_as(&self, id: Option<&str>) -> Result<zenoh::Config, BusError> {
         if let Some(path) = &self.config_file {
             let rest = ZenohSettings {
                 config_file: None,
@@ -126,43 +169,249 @@ impl ZenohSettings {
                     source: "conflicting settings".into(),
                 });
             }
-            return ZenohSettings::from_json5_file(path);
+            let config = ZenohSettings::from_json5_file(path)?;
+            check_file_credentials(path, &config)?;
+            return Ok(config);
         }
-        let mut config = zenoh::Config::default();
-        for (key, value) in [
-            ("mode", to_json(&self.mode.as_str())),
-            ("listen/endpoints", to_json(&self.listen)),
-            ("connect/endpoints", to_json(&self.connect)),
+        let tree = self.to_json(id)?;
+        zenoh::Config::from_json5(&tree.to_string()).map_err(|source| BusError::Config {
+            what: "the configuration built from the settings".into(),
+            source,
+        })
+    }
+
+    /// The configuration as a JSON tree (what [`ZenohSettings::to_config_as`] gives zenoh,
+    /// and what `dyad certs init` writes as each role's JSON5 file). Each setting is
+    /// checked by zenoh itself, so a bad one is reported with its key.
+    pub fn to_json(&self, id: Option<&str>) -> Result<serde_json::Value, BusError> {
+        // Not over a `tls/` link: zenoh 1.10's TLS-over-TCP link sometimes holds a message
+        // (a lock-step demo's torque of tick k never reached the simulator while both
+        // waited: 2 runs in 4 with the low-latency transport, 5 in 5 without). The secure
+        // mode uses the QUIC link instead (`with_tls`), which kept every message.
+        let low_latency = self.low_latency
+            && !self
+                .listen
+                .iter()
+                .chain(&self.connect)
+                .any(|e| e.starts_with("tls/"));
+        let mut pairs: Vec<(&str, serde_json::Value)> = vec![
+            ("mode", serde_json::json!(self.mode.as_str())),
+            ("listen/endpoints", serde_json::json!(self.listen)),
+            ("connect/endpoints", serde_json::json!(self.connect)),
             (
                 "scouting/multicast/enabled",
-                to_json(&self.multicast_scouting),
+                serde_json::json!(self.multicast_scouting),
             ),
-            ("scouting/gossip/enabled", to_json(&self.gossip)),
+            ("scouting/gossip/enabled", serde_json::json!(self.gossip)),
             // Two peers that learn of each other at once must not both connect: the two
             // opens refuse each other and leave them with no link at all (seen with the
             // low-latency transport when two agents start together). Only the one with
             // the greater id connects; on loopback each can reach the other.
             (
                 "scouting/gossip/autoconnect_strategy",
-                r#"{ peer: { to_peer: "greater-zid" } }"#.to_string(),
+                serde_json::json!({ "peer": { "to_peer": "greater-zid" } }),
             ),
-            ("transport/unicast/lowlatency", to_json(&self.low_latency)),
-            ("transport/unicast/qos/enabled", to_json(&!self.low_latency)),
-        ] {
+            (
+                "transport/unicast/lowlatency",
+                serde_json::json!(low_latency),
+            ),
+            (
+                "transport/unicast/qos/enabled",
+                serde_json::json!(!low_latency),
+            ),
+        ];
+        if let Some(tls) = &self.tls {
+            let (tls_block, acl) = secure_blocks(tls, id)?;
+            if let Some(plain) = self
+                .listen
+                .iter()
+                .chain(&self.connect)
+                .find(|e| !e.starts_with("tls/") && !e.starts_with("quic/"))
+            {
+                return Err(BusError::Config {
+                    what: format!("endpoint {plain:?} in the secure mode"),
+                    source: "every endpoint must be quic/… or tls/… (nothing listens on plain TCP)"
+                        .into(),
+                });
+            }
+            pairs.push(("transport/link/tls", tls_block));
+            if let Some(acl) = acl {
+                pairs.push(("access_control", acl));
+            }
+        }
+        let mut config = zenoh::Config::default();
+        let mut tree = serde_json::json!({});
+        for (key, value) in pairs {
+            // Zenoh checks each value against its schema, so an error names the key.
             config
-                .insert_json5(key, &value)
+                .insert_json5(key, &value.to_string())
                 .map_err(|source| BusError::Config {
                     what: format!("{key} = {value}"),
                     source,
                 })?;
+            let mut node = &mut tree;
+            let parts: Vec<&str> = key.split('/').collect();
+            for part in &parts[..parts.len() - 1] {
+                node = node
+                    .as_object_mut()
+                    .map(|o| o.entry(part.to_string()).or_insert(serde_json::json!({})))
+                    .ok_or_else(|| BusError::Config {
+                        what: key.to_string(),
+                        source: "clashes with another setting".into(),
+                    })?;
+            }
+            if let (Some(o), Some(last)) = (node.as_object_mut(), parts.last()) {
+                o.insert(last.to_string(), value);
+            }
         }
-        Ok(config)
+        Ok(tree)
     }
+}
+
+/// The TLS and access-control blocks of a secure session, after checking the
+/// credentials of the identity it presents.
+fn secure_blocks(
+    tls: &Tls,
+    id: Option<&str>,
+) -> Result<(serde_json::Value, Option<serde_json::Value>), BusError> {
+    let identity = match (&tls.identity, id) {
+        (Some(i), Some(id)) if i != id => {
+            return Err(BusError::Credentials(format!(
+                "tls.identity {i:?} is not this service's id {id:?}: a service presents its own certificate"
+            )));
+        }
+        (Some(i), _) => i.as_str(),
+        (None, Some(id)) => id,
+        (None, None) => {
+            return Err(BusError::Credentials(
+                "tls.identity must name whose certificate to present".into(),
+            ));
+        }
+    };
+    let roster_path = tls.certs.join(dyad_certs::ROSTER_FILE);
+    let roster =
+        dyad_certs::Roster::load(&roster_path).map_err(|e| BusError::Credentials(e.to_string()))?;
+    let role = roster
+        .roles()
+        .into_iter()
+        .find(|r| r.common_name() == identity)
+        .ok_or_else(|| {
+            BusError::Credentials(format!(
+                "{}: no role {identity:?} in the team {} (it has {})",
+                roster_path.display(),
+                roster.team,
+                roster
+                    .roles()
+                    .iter()
+                    .map(|r| r.common_name().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
+    let paths = dyad_certs::IdentityPaths::in_dir(&absolute(&tls.certs), &role);
+    dyad_certs::check_identity_as(&paths, &role, std::time::SystemTime::now())
+        .map_err(|e| BusError::Credentials(e.to_string()))?;
+    // The observer only reads: its own session guards nothing, and what it reads may
+    // come through the peer it connects to.
+    let acl = (role != dyad_certs::Role::Observer)
+        .then(|| dyad_certs::access_control(&roster, dyad_certs::Topology::Mesh));
+    Ok((dyad_certs::tls_block(&paths), acl))
+}
+
+/// Writes `DIR/<role>.json5` for every role of the credentials in `dir` that runs a
+/// session (not the router): the zenoh configuration of that role — mutual TLS with its
+/// certificate, the access control, the hub (the coordinator) on
+/// `quic/127.0.0.1:<port>` — which `zenoh.Config.from_file` opens in Python and a dyad
+/// service's `[zenoh] config_file` can name. The observer's is a client of the hub.
+/// Refuses to overwrite a file.
+pub fn write_role_configs(dir: &Path, port: u16) -> Result<Vec<PathBuf>, BusError> {
+    let dir = absolute(dir);
+    let roster_path = dir.join(dyad_certs::ROSTER_FILE);
+    let roster =
+        dyad_certs::Roster::load(&roster_path).map_err(|e| BusError::Credentials(e.to_string()))?;
+    let mut written = Vec::new();
+    for role in roster.roles() {
+        let settings = match &role {
+            dyad_certs::Role::Router => continue,
+            dyad_certs::Role::Coordinator(_) => ZenohSettings::listen_on(port),
+            dyad_certs::Role::Observer => ZenohSettings {
+                mode: Mode::Client,
+                listen: vec![],
+                ..ZenohSettings::connect_to(port)
+            },
+            _ => ZenohSettings::connect_to(port),
+        };
+        let cn = role.common_name().to_string();
+        let tree = settings
+            .with_tls(&dir, Some(cn.clone()))
+            .to_json(Some(&cn))?;
+        let path = dir.join(format!("{}.json5", role.file_stem()));
+        let text = format!(
+            "// The zenoh configuration of {} {cn:?} of team {} (written by `dyad certs init`):\n// mutual TLS with {cn}.pem, the team's access control, the hub on port {port}.\n{}\n",
+            role.kind(),
+            roster.team,
+            serde_json::to_string_pretty(&tree)
+                .map_err(|e| BusError::Credentials(e.to_string()))?
+        );
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| BusError::Credentials(format!("{}: {e}", path.display())))?;
+        std::io::Write::write_all(&mut file, text.as_bytes())
+            .map_err(|e| BusError::Credentials(format!("{}: {e}", path.display())))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+/// A zenoh file that configures TLS: its certificate, key and CA are checked as the
+/// secure mode's are (present, valid now, the certificate from that CA, the key its own).
+fn check_file_credentials(path: &Path, config: &zenoh::Config) -> Result<(), BusError> {
+    let get = |key: &str| -> Option<PathBuf> {
+        let v = config.get_json(&format!("transport/link/tls/{key}")).ok()?;
+        serde_json::from_str::<Option<String>>(&v)
+            .ok()
+            .flatten()
+            .map(PathBuf::from)
+    };
+    let (Some(ca), Some(cert), Some(key)) = (
+        get("root_ca_certificate"),
+        get("connect_certificate").or_else(|| get("listen_certificate")),
+        get("connect_private_key").or_else(|| get("listen_private_key")),
+    ) else {
+        return Ok(());
+    };
+    dyad_certs::check_identity(
+        &dyad_certs::IdentityPaths { ca, cert, key },
+        std::time::SystemTime::now(),
+    )
+    .map(|_| ())
+    .map_err(|e| BusError::Credentials(format!("{} names {e}", path.display())))
+}
+
+/// `p` made absolute against the working directory (zenoh opens the files later, maybe
+/// from another directory).
+fn absolute(p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        return p.to_path_buf();
+    }
+    std::env::current_dir()
+        .map(|d| d.join(p))
+        .unwrap_or_else(|_| p.to_path_buf())
 }
 
 /// Opens a session with these settings.
 pub async fn open(settings: &ZenohSettings) -> Result<zenoh::Session, BusError> {
     open_config(settings.to_config()?).await
+}
+
+/// Opens the session of service `id` (in the secure mode, with its own certificate).
+pub async fn open_as(settings: &ZenohSettings, id: &str) -> Result<zenoh::Session, BusError> {
+    if let Some(tls) = &settings.tls {
+        tracing::info!(identity = id, certs = %tls.certs.display(), "secure mode: mutual TLS and access control");
+    }
+    open_config(settings.to_config_as(Some(id))?).await
 }
 
 /// Opens a session with a ready zenoh configuration.
@@ -176,11 +425,6 @@ pub async fn open_config(config: zenoh::Config) -> Result<zenoh::Session, BusErr
 pub fn free_local_port() -> Result<u16, BusError> {
     let listener = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(BusError::Io)?;
     Ok(listener.local_addr().map_err(BusError::Io)?.port())
-}
-
-/// JSON of the strings, lists and booleans settings hold (which cannot fail to serialise).
-fn to_json<T: Serialize + ?Sized>(v: &T) -> String {
-    serde_json::to_string(v).unwrap_or_default()
 }
 
 #[cfg(test)]

@@ -1,12 +1,13 @@
 //! Typed, validated subscriptions: every sample is decoded and validated in zenoh's
 //! callback; a refused one is counted per reason and logged, and never handed on.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use dyad_proto::{Message, RejectCounters, Rejection, Topic, check_key, decode};
+use dyad_proto::{Message, RejectCounters, RejectReason, Rejection, Topic, check_key, decode};
+use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 use zenoh::sample::{Sample, SampleKind};
 
@@ -27,17 +28,234 @@ pub struct Received<T> {
 /// receiver's clock. A refusal is counted and logged like a validation failure.
 pub type Check<T> = Arc<dyn Fn(&str, &T) -> Result<(), Rejection> + Send + Sync>;
 
+/// A key's message budget: a token bucket of `burst` messages refilled at `rate` per
+/// second (wall clock). A message over it is dropped before it is decoded — counted as
+/// `flooding` and reported through [`FloodLog`] — so a flood costs a hash look-up per
+/// message, not a parse. Under the access-control policy every dyad key has one sender
+/// (proto/README.md, *Security*), so a key's budget is its sender's.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// Sustained messages per second on one key.
+    pub rate: f64,
+    /// Messages accepted at once above the sustained rate.
+    pub burst: f64,
+}
+
+impl Budget {
+    /// `rate` per second with a burst of a tenth of a second's worth (at least 10).
+    pub fn per_second(rate: f64) -> Budget {
+        Budget {
+            rate,
+            burst: (rate * 0.1).max(10.0),
+        }
+    }
+
+    /// Positive and finite, or the config error to report.
+    pub fn check(&self, what: &str) -> Result<(), String> {
+        if !(self.rate.is_finite()
+            && self.rate > 0.0
+            && self.burst.is_finite()
+            && self.burst >= 1.0)
+        {
+            return Err(format!(
+                "{what}: budget rate {} /s and burst {} must be > 0 and ≥ 1",
+                self.rate, self.burst
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The budgets of a service's subscriptions, by the class of key (`[budgets]` in each
+/// service's config; messages per second per key). The defaults leave room for a
+/// lock-step run at 20× real time: partner states at 100 Hz of sim time arrive at 2 kHz.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Budgets {
+    /// Partner states (`…/partner/<id>/state`).
+    pub state: f64,
+    /// Gain commands (`…/partner/<id>/gains`).
+    pub command: f64,
+    /// Team and simulator status.
+    pub status: f64,
+    /// The control loop: joint states, torques, hand wrenches (1 kHz of sim time).
+    pub control: f64,
+    /// Events.
+    pub event: f64,
+}
+
+impl Default for Budgets {
+    fn default() -> Budgets {
+        Budgets {
+            state: 2_000.0,
+            command: 200.0,
+            status: 200.0,
+            control: 50_000.0,
+            event: 1_000.0,
+        }
+    }
+}
+
+impl Budgets {
+    /// The budget of one class, as a bucket.
+    pub fn state(&self) -> Budget {
+        Budget::per_second(self.state)
+    }
+    pub fn command(&self) -> Budget {
+        Budget::per_second(self.command)
+    }
+    pub fn status(&self) -> Budget {
+        Budget::per_second(self.status)
+    }
+    pub fn control(&self) -> Budget {
+        Budget::per_second(self.control)
+    }
+    pub fn event(&self) -> Budget {
+        Budget::per_second(self.event)
+    }
+
+    /// Every rate positive and finite.
+    pub fn check(&self) -> Result<(), String> {
+        for (what, b) in [
+            ("budgets.state", self.state()),
+            ("budgets.command", self.command()),
+            ("budgets.status", self.status()),
+            ("budgets.control", self.control()),
+            ("budgets.event", self.event()),
+        ] {
+            b.check(what)?;
+        }
+        Ok(())
+    }
+}
+
+/// A key that went over its budget: what a service reports as a `flooding` event.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Flood {
+    pub key: String,
+    /// Messages dropped unread on that key so far.
+    pub dropped: u64,
+    pub budget: Budget,
+}
+
+/// Which keys are flooding, shared by a service's subscriptions and read by its loop.
+/// Edge-triggered: [`FloodLog::take_new`] returns a key once when it starts dropping, and
+/// again only after it has kept within its budget for [`FloodLog::QUIET`].
+#[derive(Debug, Default)]
+pub struct FloodLog {
+    inner: Mutex<FloodState>,
+}
+
+#[derive(Debug, Default)]
+struct FloodState {
+    /// Per key: dropped so far, last drop, reported since its last quiet spell.
+    keys: HashMap<String, (u64, Instant, bool)>,
+}
+
+impl FloodLog {
+    /// How long a key must keep within its budget before a new flood on it is reported.
+    pub const QUIET: Duration = Duration::from_secs(1);
+
+    pub fn new() -> FloodLog {
+        FloodLog::default()
+    }
+
+    fn lock(&self) -> MutexGuard<'_, FloodState> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn dropped(&self, key: &str, now: Instant) {
+        let mut st = self.lock();
+        if let Some(e) = st.keys.get_mut(key) {
+            if now.duration_since(e.1) > FloodLog::QUIET {
+                e.2 = false;
+            }
+            e.0 += 1;
+            e.1 = now;
+        } else if st.keys.len() < MAX_TRACKED_KEYS {
+            st.keys.insert(key.to_string(), (1, now, false));
+        }
+    }
+
+    /// Keys that started flooding since the last call (with their budgets).
+    pub fn take_new(&self, budget_of: impl Fn(&str) -> Budget) -> Vec<Flood> {
+        let mut st = self.lock();
+        let mut out = Vec::new();
+        for (key, e) in st.keys.iter_mut() {
+            if !e.2 {
+                e.2 = true;
+                out.push(Flood {
+                    key: key.clone(),
+                    dropped: e.0,
+                    budget: budget_of(key),
+                });
+            }
+        }
+        out.sort_by(|a, b| a.key.cmp(&b.key));
+        out
+    }
+
+    /// Messages dropped over budget so far, over every key.
+    pub fn total(&self) -> u64 {
+        self.lock().keys.values().map(|e| e.0).sum()
+    }
+}
+
+/// Keys a subscription tracks (budgets, queues). Beyond it — only a wildcard flooded with
+/// made-up ids gets there — further keys share one bucket and one queue.
+const MAX_TRACKED_KEYS: usize = 256;
+/// The key the untracked keys share.
+const OVERFLOW_KEY: &str = "<other keys>";
+
+/// Token buckets per key.
+#[derive(Debug)]
+struct Buckets {
+    budget: Budget,
+    keys: HashMap<String, (f64, Instant)>,
+}
+
+impl Buckets {
+    fn new(budget: Budget) -> Buckets {
+        Buckets {
+            budget,
+            keys: HashMap::new(),
+        }
+    }
+
+    /// Takes one token of `key`'s bucket; false if it is empty.
+    fn take(&mut self, key: &str, now: Instant) -> bool {
+        let Budget { rate, burst } = self.budget;
+        let tracked = self.keys.contains_key(key) || self.keys.len() < MAX_TRACKED_KEYS;
+        let key = if tracked { key } else { OVERFLOW_KEY };
+        let (tokens, last) = self.keys.entry(key.to_string()).or_insert((burst, now));
+        *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * rate).min(burst);
+        *last = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
 /// How to subscribe.
 pub struct SubscribeOptions<T> {
     /// Where refusals are counted (share one `Arc` across a service's subscriptions).
     pub counters: Arc<RejectCounters>,
-    /// Messages held for a slow consumer; beyond it the oldest is dropped (and counted),
-    /// since for dyad's streams the newest message supersedes older ones.
+    /// Messages held per key for a slow consumer; beyond it the oldest of that key is
+    /// dropped (counted as `superseded`), since for dyad's streams the newest message
+    /// supersedes older ones. 1: latest-wins, the consumer only ever sees the newest.
     pub capacity: usize,
     /// Refuse a message whose own id disagrees with the id in its key
     /// ([`dyad_proto::check_key`]: `wrong_sender`). On by default; only applies to keys
     /// that are dyad keys.
     pub check_key: bool,
+    /// Each key's message budget (none: unlimited).
+    pub budget: Option<Budget>,
+    /// Where keys over their budget are reported.
+    pub floods: Option<Arc<FloodLog>>,
     check: Option<Check<T>>,
 }
 
@@ -47,6 +265,8 @@ impl<T> SubscribeOptions<T> {
             counters,
             capacity: 256,
             check_key: true,
+            budget: None,
+            floods: None,
             check: None,
         }
     }
@@ -58,6 +278,13 @@ impl<T> SubscribeOptions<T> {
 
     pub fn check_key(mut self, on: bool) -> SubscribeOptions<T> {
         self.check_key = on;
+        self
+    }
+
+    /// Drops, unread, a key's messages beyond `budget`, reporting the key to `floods`.
+    pub fn budget(mut self, budget: Budget, floods: Arc<FloodLog>) -> SubscribeOptions<T> {
+        self.budget = Some(budget);
+        self.floods = Some(floods);
         self
     }
 
@@ -77,37 +304,85 @@ impl<T> Default for SubscribeOptions<T> {
     }
 }
 
-/// Decodes, validates and checks one sample; counts and logs a refusal.
-fn accept<T: Message>(
-    sample: &Sample,
-    counters: &RejectCounters,
-    check_key_on: bool,
-    check: Option<&Check<T>>,
-) -> Option<Received<T>> {
-    let arrived = Instant::now();
-    let key = sample.key_expr().as_str();
-    if sample.kind() == SampleKind::Delete {
-        tracing::debug!(key, "ignoring a delete sample");
-        return None;
+/// What a subscription's callback runs before handing a message on: the key's budget
+/// (before anything is decoded), then decode + validation + checks, each refusal counted
+/// and logged — at most [`LOG_BURST`] lines a second, then one line saying how many were
+/// not logged, so a flood cannot turn into a flood of log writes.
+struct Intake<T> {
+    counters: Arc<RejectCounters>,
+    check_key: bool,
+    check: Option<Check<T>>,
+    budget: Option<(Mutex<Buckets>, Arc<FloodLog>)>,
+    log: Mutex<LogLimit>,
+}
+
+/// Refusals logged per second by one subscription before it only counts them.
+const LOG_BURST: u32 = 10;
+
+#[derive(Debug)]
+struct LogLimit {
+    window: Instant,
+    logged: u32,
+    suppressed: u64,
+}
+
+impl LogLimit {
+    /// Whether to log one more line now; reports what was suppressed in the last window.
+    fn allow(&mut self, now: Instant, key: &str) -> bool {
+        if now.duration_since(self.window) >= Duration::from_secs(1) {
+            if self.suppressed > 0 {
+                tracing::warn!(
+                    key,
+                    suppressed = self.suppressed,
+                    "more refusals in the last second than logged (all are counted)"
+                );
+            }
+            self.window = now;
+            self.logged = 0;
+            self.suppressed = 0;
+        }
+        if self.logged < LOG_BURST {
+            self.logged += 1;
+            true
+        } else {
+            self.suppressed += 1;
+            false
+        }
     }
-    let bytes = sample.payload().to_bytes();
-    let result = decode::<T>(&bytes).and_then(|msg| {
-        if check_key_on && Topic::parse(key).is_ok() {
-            check_key(key, &msg)?;
+}
+
+impl<T: Message> Intake<T> {
+    fn new(options: SubscribeOptions<T>) -> Intake<T> {
+        let SubscribeOptions {
+            counters,
+            check_key,
+            budget,
+            floods,
+            check,
+            ..
+        } = options;
+        Intake {
+            counters,
+            check_key,
+            check,
+            budget: budget.map(|b| {
+                (
+                    Mutex::new(Buckets::new(b)),
+                    floods.unwrap_or_else(|| Arc::new(FloodLog::new())),
+                )
+            }),
+            log: Mutex::new(LogLimit {
+                window: Instant::now(),
+                logged: 0,
+                suppressed: 0,
+            }),
         }
-        if let Some(check) = check {
-            check(key, &msg)?;
-        }
-        Ok(msg)
-    });
-    match result {
-        Ok(msg) => Some(Received {
-            key: key.to_string(),
-            msg,
-            arrived,
-        }),
-        Err(r) => {
-            counters.record(r.reason);
+    }
+
+    fn refuse(&self, key: &str, r: &Rejection, now: Instant) {
+        self.counters.record(r.reason);
+        let mut log = self.log.lock().unwrap_or_else(|e| e.into_inner());
+        if log.allow(now, key) {
             tracing::warn!(
                 key,
                 msg_type = T::NAME,
@@ -115,46 +390,116 @@ fn accept<T: Message>(
                 detail = %r.detail,
                 "rejected a message"
             );
-            None
+        }
+    }
+
+    /// One sample: the message if it is within budget, valid and passes the checks.
+    fn accept(&self, sample: &Sample) -> Option<Received<T>> {
+        let arrived = Instant::now();
+        let key = sample.key_expr().as_str();
+        if sample.kind() == SampleKind::Delete {
+            tracing::debug!(key, "ignoring a delete sample");
+            return None;
+        }
+        if let Some((buckets, floods)) = &self.budget {
+            let within = buckets
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .take(key, arrived);
+            if !within {
+                floods.dropped(key, arrived);
+                self.counters.record(RejectReason::Flooding);
+                return None;
+            }
+        }
+        let bytes = sample.payload().to_bytes();
+        let result = decode::<T>(&bytes).and_then(|msg| {
+            if self.check_key && Topic::parse(key).is_ok() {
+                check_key(key, &msg)?;
+            }
+            if let Some(check) = &self.check {
+                check(key, &msg)?;
+            }
+            Ok(msg)
+        });
+        match result {
+            Ok(msg) => Some(Received {
+                key: key.to_string(),
+                msg,
+                arrived,
+            }),
+            Err(r) => {
+                self.refuse(key, &r, arrived);
+                None
+            }
         }
     }
 }
 
-/// A bounded queue that drops its oldest item when full; closed when zenoh drops the
+/// Per-key bounded queues served in turn: within a key messages come out in arrival
+/// order, across keys one at a time, so a burst on one key cannot delay another. A full
+/// key drops its oldest item (counted as `superseded`). Closed when zenoh drops the
 /// subscriber's callback (undeclared, or session closed).
 struct Queue<T> {
-    items: Mutex<VecDeque<T>>,
+    inner: Mutex<Lanes<T>>,
     capacity: usize,
     notify: Notify,
     closed: AtomicBool,
     dropped: AtomicU64,
+    counters: Arc<RejectCounters>,
+}
+
+struct Lanes<T> {
+    lanes: HashMap<String, VecDeque<T>>,
+    /// Keys with waiting items, in the order they are served.
+    turn: VecDeque<String>,
 }
 
 impl<T> Queue<T> {
-    fn new(capacity: usize) -> Queue<T> {
+    fn new(capacity: usize, counters: Arc<RejectCounters>) -> Queue<T> {
         Queue {
-            items: Mutex::new(VecDeque::with_capacity(capacity.min(1024))),
+            inner: Mutex::new(Lanes {
+                lanes: HashMap::new(),
+                turn: VecDeque::new(),
+            }),
             capacity,
             notify: Notify::new(),
             closed: AtomicBool::new(false),
             dropped: AtomicU64::new(0),
+            counters,
         }
     }
 
-    fn lock(&self) -> MutexGuard<'_, VecDeque<T>> {
-        // A panic while holding the lock cannot leave a VecDeque half-updated.
-        self.items.lock().unwrap_or_else(|e| e.into_inner())
+    fn lock(&self) -> MutexGuard<'_, Lanes<T>> {
+        // A panic while holding the lock cannot leave the lanes half-updated.
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn push(&self, item: T) {
+    fn supersede(&self, n: u64) {
+        if n > 0 {
+            self.dropped.fetch_add(n, Ordering::Relaxed);
+            self.counters.record_n(RejectReason::Superseded, n);
+        }
+    }
+
+    fn push(&self, key: &str, item: T) {
+        let mut dropped = 0;
         {
-            let mut items = self.lock();
-            if items.len() >= self.capacity {
-                items.pop_front();
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+            let mut q = self.lock();
+            let tracked = q.lanes.contains_key(key) || q.lanes.len() < MAX_TRACKED_KEYS;
+            let key = if tracked { key } else { OVERFLOW_KEY };
+            let Lanes { lanes, turn } = &mut *q;
+            let lane = lanes.entry(key.to_string()).or_default();
+            if lane.is_empty() {
+                turn.push_back(key.to_string());
             }
-            items.push_back(item);
+            while lane.len() >= self.capacity {
+                lane.pop_front();
+                dropped += 1;
+            }
+            lane.push_back(item);
         }
+        self.supersede(dropped);
         self.notify.notify_one();
     }
 
@@ -164,15 +509,38 @@ impl<T> Queue<T> {
     }
 
     fn try_pop(&self) -> Option<T> {
-        self.lock().pop_front()
+        let mut q = self.lock();
+        let Lanes { lanes, turn } = &mut *q;
+        while let Some(key) = turn.pop_front() {
+            let Some(lane) = lanes.get_mut(&key) else {
+                continue;
+            };
+            if let Some(item) = lane.pop_front() {
+                if !lane.is_empty() {
+                    turn.push_back(key);
+                }
+                return Some(item);
+            }
+        }
+        None
     }
 
+    /// The newest waiting item, discarding every older one (for a one-key stream whose
+    /// consumer only needs the current value).
     fn pop_latest(&self) -> Option<T> {
-        let mut items = self.lock();
-        let last = items.pop_back();
-        let older = items.len() as u64;
-        items.clear();
-        self.dropped.fetch_add(older, Ordering::Relaxed);
+        let (last, older) = {
+            let mut q = self.lock();
+            let Lanes { lanes, turn } = &mut *q;
+            let mut waiting: Vec<T> = Vec::new();
+            for key in turn.drain(..) {
+                if let Some(lane) = lanes.get_mut(&key) {
+                    waiting.extend(lane.drain(..));
+                }
+            }
+            let last = waiting.pop();
+            (last, waiting.len() as u64)
+        };
+        self.supersede(older);
         last
     }
 
@@ -271,10 +639,14 @@ pub async fn subscribe_with<T: Message>(
     key: &str,
     options: SubscribeOptions<T>,
 ) -> Result<TypedSubscriber<T>, BusError> {
-    let queue = Arc::new(Queue::new(options.capacity));
+    let queue = Arc::new(Queue::new(options.capacity, options.counters.clone()));
     // Dropped with zenoh's callback (undeclared, or the session closed): closes the queue.
     let guard = CloseOnDrop(queue.clone());
-    let inner = subscribe_callback(session, key, options, move |r| guard.0.push(r)).await?;
+    let inner = subscribe_callback(session, key, options, move |r| {
+        let key = r.key.clone();
+        guard.0.push(&key, r)
+    })
+    .await?;
     Ok(TypedSubscriber { queue, inner })
 }
 
@@ -304,16 +676,11 @@ pub async fn subscribe_callback<T: Message>(
     f: impl Fn(Received<T>) + Send + Sync + 'static,
 ) -> Result<CallbackSubscriber, BusError> {
     let counters = options.counters.clone();
-    let SubscribeOptions {
-        counters: cb_counters,
-        check_key,
-        check,
-        ..
-    } = options;
+    let intake = Intake::new(options);
     let subscriber = session
         .declare_subscriber(key.to_string())
         .callback(move |sample| {
-            if let Some(r) = accept(&sample, &cb_counters, check_key, check.as_ref()) {
+            if let Some(r) = intake.accept(&sample) {
                 f(r);
             }
         })
@@ -336,23 +703,107 @@ mod tests {
 
     #[tokio::test]
     async fn queue_drops_oldest_and_closes() {
-        let q = Arc::new(Queue::new(2));
-        q.push(1);
-        q.push(2);
-        q.push(3);
+        let counters = Arc::new(RejectCounters::new());
+        let q = Arc::new(Queue::new(2, counters.clone()));
+        q.push("k", 1);
+        q.push("k", 2);
+        q.push("k", 3);
         assert_eq!(q.dropped.load(Ordering::Relaxed), 1);
+        assert_eq!(counters.get(RejectReason::Superseded), 1);
         assert_eq!(q.pop().await, Some(2));
         assert_eq!(q.pop().await, Some(3));
         let q2 = q.clone();
         let waiter = tokio::spawn(async move { q2.pop().await });
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-        q.push(4);
+        q.push("k", 4);
         assert_eq!(waiter.await.unwrap(), Some(4));
-        q.push(5);
-        q.push(6);
+        q.push("k", 5);
+        q.push("k", 6);
         assert_eq!(q.pop_latest(), Some(6));
         assert_eq!(q.dropped.load(Ordering::Relaxed), 2);
+        assert_eq!(counters.get(RejectReason::Superseded), 2);
         drop(CloseOnDrop(q.clone()));
         assert_eq!(q.pop().await, None);
+    }
+
+    #[test]
+    fn a_burst_on_one_key_does_not_delay_another() {
+        let q = Queue::new(1000, Arc::new(RejectCounters::new()));
+        for i in 0..500 {
+            q.push("flood", ("flood", i));
+        }
+        q.push("genuine", ("genuine", 0));
+        // Served in turn: the genuine message comes second, not after 500 others.
+        assert_eq!(q.try_pop(), Some(("flood", 0)));
+        assert_eq!(q.try_pop(), Some(("genuine", 0)));
+        assert_eq!(q.try_pop(), Some(("flood", 1)));
+        // Within a key, arrival order.
+        let rest: Vec<i32> = std::iter::from_fn(|| q.try_pop()).map(|(_, i)| i).collect();
+        assert_eq!(rest, (2..500).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn latest_wins_keeps_one_per_key() {
+        let counters = Arc::new(RejectCounters::new());
+        let q = Queue::new(1, counters.clone());
+        for i in 0..10 {
+            q.push("a", i);
+            q.push("b", 100 + i);
+        }
+        assert_eq!(q.try_pop(), Some(9));
+        assert_eq!(q.try_pop(), Some(109));
+        assert_eq!(q.try_pop(), None);
+        assert_eq!(counters.get(RejectReason::Superseded), 18);
+    }
+
+    #[test]
+    fn a_key_over_its_budget_is_dropped_and_reported_once() {
+        let budget = Budget {
+            rate: 100.0,
+            burst: 10.0,
+        };
+        let mut buckets = Buckets::new(budget);
+        let floods = FloodLog::new();
+        let t0 = Instant::now();
+        let mut taken = 0;
+        for _ in 0..1000 {
+            if buckets.take("dyad/t/partner/a/state", t0) {
+                taken += 1;
+            } else {
+                floods.dropped("dyad/t/partner/a/state", t0);
+            }
+        }
+        // The burst only, at one instant; another key has its own bucket.
+        assert_eq!(taken, 10);
+        assert!(buckets.take("dyad/t/partner/b/state", t0));
+        // Refilled at the rate: 0.5 s later, 50 more.
+        let t1 = t0 + Duration::from_millis(500);
+        let more = (0..1000)
+            .filter(|_| buckets.take("dyad/t/partner/a/state", t1))
+            .count();
+        assert_eq!(more, 10, "capped at the burst");
+        let new = floods.take_new(|_| budget);
+        assert_eq!(new.len(), 1);
+        assert_eq!(new[0].dropped, 990);
+        assert!(floods.take_new(|_| budget).is_empty(), "reported once");
+        assert_eq!(floods.total(), 990);
+    }
+
+    #[test]
+    fn made_up_keys_share_one_bucket_beyond_the_tracked_ones() {
+        let mut buckets = Buckets::new(Budget {
+            rate: 1.0,
+            burst: 1.0,
+        });
+        let t0 = Instant::now();
+        for i in 0..MAX_TRACKED_KEYS {
+            assert!(buckets.take(&format!("k{i}"), t0));
+        }
+        assert!(buckets.take("one more", t0));
+        assert!(
+            !buckets.take("and another", t0),
+            "shares the overflow bucket"
+        );
+        assert_eq!(buckets.keys.len(), MAX_TRACKED_KEYS + 1);
     }
 }

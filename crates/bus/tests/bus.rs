@@ -104,6 +104,7 @@ fn state(sender: &str, seq: u64) -> PartnerState {
         applied_command: None,
         envelope: None,
         planned_ramps: vec![],
+        rejected: Default::default(),
     }
 }
 
@@ -127,6 +128,7 @@ fn team_status(team_seq: u64) -> TeamStatus {
             deviation_growth: None,
         },
         alarms: vec![],
+        rejected: Default::default(),
     }
 }
 

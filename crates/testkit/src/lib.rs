@@ -1,5 +1,6 @@
 //! What dyad's async tests share (a dev-dependency only): tracing into the test output,
-//! and waits that fail with what was awaited instead of hanging the suite.
+//! waits that fail with what was awaited instead of hanging the suite, and the presence
+//! of a stand-in coordinator (what an agent must see before it admits gain commands).
 
 use std::future::Future;
 use std::time::Duration;
@@ -21,6 +22,49 @@ pub async fn within<F: Future>(what: &str, limit: Duration, f: F) -> F::Output {
     tokio::time::timeout(limit, f)
         .await
         .unwrap_or_else(|_| panic!("timed out after {limit:?}: {what}"))
+}
+
+/// A stand-in coordinator `coordinator` of `team` with `epoch`, as an agent must see it
+/// before it admits commands of that epoch: its liveliness token (held by the returned
+/// value) and its team status, every 50 ms while the session is open.
+pub async fn coordinator_presence(
+    session: &dyad_bus::Session,
+    team: &dyad_proto::Id,
+    epoch: u64,
+) -> dyad_bus::LivelinessToken {
+    let me = dyad_proto::Id::new("coordinator").unwrap_or_else(|r| panic!("{r}"));
+    let token = dyad_bus::declare_alive(session, team, &me)
+        .await
+        .unwrap_or_else(|e| panic!("declaring the coordinator's token: {e}"));
+    let publisher = dyad_bus::JsonPublisher::<dyad_proto::TeamStatus>::declare(
+        session,
+        dyad_proto::keys::team_status(team),
+    )
+    .await
+    .unwrap_or_else(|e| panic!("declaring the team status publisher: {e}"));
+    tokio::spawn(async move {
+        let mut headers = dyad_proto::HeaderSource::new(me);
+        loop {
+            let status = dyad_proto::TeamStatus::without_partners(
+                headers.next(0.0),
+                epoch,
+                dyad_proto::PredictionModel::Full,
+            );
+            if publisher.put(&status).await.is_err() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    token
+}
+
+/// Now in UNIX ms: an epoch as a coordinator starting now picks it.
+pub fn epoch_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
 }
 
 #[cfg(test)]

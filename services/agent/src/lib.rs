@@ -8,6 +8,7 @@
 //!
 //! Clock: the robot's (the simulator's `sim_time`); every stamp is on it.
 
+pub mod admission;
 pub mod robot;
 
 use std::collections::BTreeMap;
@@ -17,20 +18,22 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use dyad_bus::{
-    JsonPublisher, Received, RejectCounters, RejectReason, SubscribeOptions, ZenohSettings,
+    FloodLog, JsonPublisher, Liveness, Received, RejectCounters, RejectReason, SubscribeOptions,
+    TypedSubscriber, ZenohSettings,
 };
 use dyad_control::{ArmController, ControllerKind, GainRamp, Reference, pose_error};
 use dyad_proto::{
     CommandGate, CommandRef, Event, EventKind, GainCommand, GainEnvelope, HeaderSource, Id,
     MAX_MAGNITUDE, Mat6, PartnerConfig, PartnerKind, PartnerState, PlannedRamp, Rejection,
-    SimRunState, SimStatus, check_fresh, check_target, keys,
+    SimRunState, SimStatus, TeamStatus, Topic, check_fresh, check_target, keys,
 };
 use dyad_scenario::{ArmSetup, Scenario, World};
 use nalgebra::{DMatrix, Matrix3, Matrix6};
 use serde::{Deserialize, Serialize};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 use tracing::{debug, info, warn};
 
+pub use admission::{Admission, CoordinatorWatch};
 pub use robot::{JointSample, RobotInterface, SimRobot};
 
 /// What can stop an agent.
@@ -129,6 +132,22 @@ pub struct AgentConfig {
     /// After the simulator finished: stop once no joint state came for this long (s, wall).
     #[serde(default = "default_idle_timeout")]
     pub idle_timeout: f64,
+    /// The coordinator's id: gain commands are admitted only from the epoch of this
+    /// coordinator, seen alive (its liveliness token) with its team status.
+    #[serde(default = "default_coordinator")]
+    pub coordinator: String,
+    /// How far a command's or status's epoch (UNIX ms) may be ahead of this host's clock
+    /// (s); further is `from_future`.
+    #[serde(default = "default_epoch_future_tolerance")]
+    pub epoch_future_tolerance: f64,
+    /// Message budgets per key (messages/s); beyond them messages are dropped unread,
+    /// counted as `flooding` and reported as a `flooding` event.
+    #[serde(default)]
+    pub budgets: dyad_bus::Budgets,
+    /// The watchdog reports a stall when the control loop has not run for this long (s,
+    /// wall).
+    #[serde(default = "default_watchdog")]
+    pub watchdog: f64,
     #[serde(default)]
     pub zenoh: ZenohSettings,
 }
@@ -148,6 +167,15 @@ fn default_command_max_age() -> f64 {
 fn default_idle_timeout() -> f64 {
     3.0
 }
+fn default_coordinator() -> String {
+    "coordinator".into()
+}
+fn default_epoch_future_tolerance() -> f64 {
+    5.0
+}
+fn default_watchdog() -> f64 {
+    0.25
+}
 
 impl AgentConfig {
     /// Defaults for arm `id` of `scenario` in `team`.
@@ -166,6 +194,10 @@ impl AgentConfig {
             envelope: None,
             command_max_age: default_command_max_age(),
             idle_timeout: default_idle_timeout(),
+            coordinator: default_coordinator(),
+            epoch_future_tolerance: default_epoch_future_tolerance(),
+            budgets: dyad_bus::Budgets::default(),
+            watchdog: default_watchdog(),
             zenoh: ZenohSettings::default(),
         }
     }
@@ -197,10 +229,14 @@ impl AgentConfig {
         let id = Id::new(self.id.clone()).map_err(|r| bad("id", &self.id, r))?;
         let team = Id::team(self.team.clone()).map_err(|r| bad("team", &self.team, r))?;
         let world = Id::new(self.world.clone()).map_err(|r| bad("world", &self.world, r))?;
+        Id::new(self.coordinator.clone()).map_err(|r| bad("coordinator", &self.coordinator, r))?;
+        self.budgets.check().map_err(AgentError::Config)?;
         for (name, v) in [
             ("state_rate", self.state_rate),
             ("command_max_age", self.command_max_age),
             ("idle_timeout", self.idle_timeout),
+            ("epoch_future_tolerance", self.epoch_future_tolerance),
+            ("watchdog", self.watchdog),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(AgentError::Config(format!("{name} = {v} must be > 0")));
@@ -337,9 +373,18 @@ impl Arm {
 
     /// Every check of a gain command that needs the agent's state; the gate it would
     /// leave behind if applied.
-    fn check_command(&self, cmd: &GainCommand, now: f64) -> Result<CommandGate, Rejection> {
+    /// `None`: no coordinator seen yet, the command waits for one.
+    fn check_command(
+        &self,
+        cmd: &GainCommand,
+        now: f64,
+        coordinator: &CoordinatorWatch,
+    ) -> Result<Option<CommandGate>, Rejection> {
         check_target(self.id.as_str(), &cmd.target)?;
         check_fresh(cmd.header.stamp, now, self.command_max_age)?;
+        if coordinator.admit(cmd.epoch, admission::unix_ms())? == Admission::Wait {
+            return Ok(None);
+        }
         let mut gate = self.gate;
         gate.admit(cmd.epoch, cmd.command_id)?;
         self.wire_envelope.check(&cmd.kp)?;
@@ -358,7 +403,7 @@ impl Arm {
                 ));
             }
         }
-        Ok(gate)
+        Ok(Some(gate))
     }
 
     /// Applies a checked command.
@@ -466,6 +511,7 @@ impl Arm {
             applied_command: self.applied,
             envelope: Some(self.wire_envelope.clone()),
             planned_ramps: self.planned_ramps(now),
+            rejected: Default::default(),
         })
     }
 }
@@ -583,7 +629,7 @@ pub async fn run(
 ) -> Result<AgentSummary, AgentError> {
     let (id, team, world) = config.check()?;
     let arm = build_arm(&config, &id)?;
-    let session = dyad_bus::open(&config.zenoh).await?;
+    let session = dyad_bus::open_as(&config.zenoh, id.as_str()).await?;
     let state_counters = Arc::new(RejectCounters::new());
     let robot = SimRobot::connect(&session, &world, &id, state_counters.clone()).await?;
     let result = run_with(&session, robot, arm, &config, &team, shutdown).await;
@@ -597,6 +643,106 @@ pub async fn run(
     Ok(summary)
 }
 
+/// What the agent listens to and publishes on, besides its robot.
+struct Links {
+    commands: TypedSubscriber<GainCommand>,
+    team_status: TypedSubscriber<TeamStatus>,
+    alive: dyad_bus::AliveWatcher,
+    finished: Arc<AtomicBool>,
+    state_pub: JsonPublisher<PartnerState>,
+    events_pub: JsonPublisher<Event>,
+    /// Refusals on the bus (decoding, budgets) of the subscriptions above.
+    bus_counters: Arc<RejectCounters>,
+    floods: Arc<FloodLog>,
+    budgets: dyad_bus::Budgets,
+    _token: dyad_bus::LivelinessToken,
+    _served: dyad_bus::Served,
+    _status: dyad_bus::CallbackSubscriber,
+}
+
+impl Links {
+    async fn declare(
+        session: &dyad_bus::Session,
+        id: &Id,
+        prepared: PartnerConfig,
+        config: &AgentConfig,
+        team: &Id,
+        world: &Id,
+        clock: Arc<AtomicU64>,
+    ) -> Result<Links, AgentError> {
+        let _token = dyad_bus::declare_alive(session, team, id).await?;
+        // The config queryable answers with the robot clock of the moment.
+        let reply_seq = AtomicU64::new(0);
+        let reply_id = id.clone();
+        let _served =
+            dyad_bus::serve_json(session, &keys::query_partner_config(team, id), move |_| {
+                let mut c = prepared.clone();
+                c.header = dyad_proto::Header::new(
+                    &reply_id,
+                    f64::from_bits(clock.load(Ordering::Relaxed)),
+                    reply_seq.fetch_add(1, Ordering::Relaxed),
+                );
+                Ok(c)
+            })
+            .await?;
+        let bus_counters = Arc::new(RejectCounters::new());
+        let floods = Arc::new(FloodLog::new());
+        // Gain commands: decoded and validated on zenoh's thread, within their budget;
+        // checked here. The target is checked here (`wrong_target`), not as a key mismatch.
+        let commands = dyad_bus::subscribe_with(
+            session,
+            &keys::partner_gains(team, id),
+            SubscribeOptions::new(bus_counters.clone())
+                .check_key(false)
+                .capacity(COMMAND_QUEUE)
+                .budget(config.budgets.command(), floods.clone()),
+        )
+        .await?;
+        let team_status = dyad_bus::subscribe_with(
+            session,
+            &keys::team_status(team),
+            SubscribeOptions::new(bus_counters.clone())
+                .capacity(1)
+                .budget(config.budgets.status(), floods.clone()),
+        )
+        .await?;
+        let alive = dyad_bus::watch_alive(session, team).await?;
+        let finished = Arc::new(AtomicBool::new(false));
+        let finished_cb = finished.clone();
+        let _status = dyad_bus::subscribe_callback(
+            session,
+            &keys::sim_status(world),
+            SubscribeOptions::<SimStatus>::new(bus_counters.clone())
+                .budget(config.budgets.status(), floods.clone()),
+            move |r| {
+                if r.msg.state == SimRunState::Finished {
+                    finished_cb.store(true, Ordering::Relaxed);
+                }
+            },
+        )
+        .await?;
+        Ok(Links {
+            commands,
+            team_status,
+            alive,
+            finished,
+            state_pub: JsonPublisher::declare(session, keys::partner_state(team, id)).await?,
+            events_pub: JsonPublisher::declare(session, keys::events(team)).await?,
+            bus_counters,
+            floods,
+            budgets: config.budgets,
+            _token,
+            _served,
+            _status,
+        })
+    }
+}
+
+/// Gain commands held for a slow loop (the newest supersede the oldest).
+const COMMAND_QUEUE: usize = 16;
+/// Commands held while no coordinator has been seen yet.
+const WAITING_COMMANDS: usize = 8;
+
 /// The agent's loop on any robot backend, in an open session.
 async fn run_with<R: RobotInterface>(
     session: &dyad_bus::Session,
@@ -608,66 +754,31 @@ async fn run_with<R: RobotInterface>(
 ) -> Result<AgentSummary, AgentError> {
     let id = arm.id.clone();
     let world = Id::new(config.world.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
-    let _token = dyad_bus::declare_alive(session, team, &id).await?;
-
-    // The clock (robot time, f64 bits) and config, for the queryable's replies.
+    let coordinator_id =
+        Id::new(config.coordinator.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
+    // The clock (robot time, f64 bits) for the queryable's replies and the watchdog.
     let clock = Arc::new(AtomicU64::new(0.0_f64.to_bits()));
-    let prepared = config_reply(&arm, config);
-    let reply_clock = clock.clone();
-    let reply_seq = AtomicU64::new(0);
-    let reply_id = id.clone();
-    let _served =
-        dyad_bus::serve_json(session, &keys::query_partner_config(team, &id), move |_| {
-            let mut c = prepared.clone();
-            c.header = dyad_proto::Header::new(
-                &reply_id,
-                f64::from_bits(reply_clock.load(Ordering::Relaxed)),
-                reply_seq.fetch_add(1, Ordering::Relaxed),
-            );
-            Ok(c)
-        })
-        .await?;
-
-    // Gain commands: decoded and validated on zenoh's thread, checked here.
-    let bus_counters = Arc::new(RejectCounters::new());
-    let (tx, mut commands) = mpsc::unbounded_channel::<Received<GainCommand>>();
-    let _gains = dyad_bus::subscribe_callback(
+    let reply = config_reply(&arm, config);
+    let mut links =
+        Links::declare(session, &id, reply, config, team, &world, clock.clone()).await?;
+    let watchdog = dyad_bus::Watchdog::with_events(
+        "control",
+        Duration::from_secs_f64(config.watchdog),
         session,
-        &keys::partner_gains(team, &id),
-        // The target is checked here (`wrong_target`), not as a key mismatch.
-        SubscribeOptions::new(bus_counters.clone()).check_key(false),
-        move |r| {
-            // The receiver is gone only when the agent stops.
-            let _ = tx.send(r);
-        },
+        keys::events(team),
+        &id,
+        clock.clone(),
     )
-    .await?;
-
-    let finished = Arc::new(AtomicBool::new(false));
-    let finished_cb = finished.clone();
-    let _status = dyad_bus::subscribe_callback(
-        session,
-        &keys::sim_status(&world),
-        SubscribeOptions::<SimStatus>::default(),
-        move |r| {
-            if r.msg.state == SimRunState::Finished {
-                finished_cb.store(true, Ordering::Relaxed);
-            }
-        },
-    )
-    .await?;
-
-    let state_pub: JsonPublisher<PartnerState> =
-        JsonPublisher::declare(session, keys::partner_state(team, &id)).await?;
-    let events_pub: JsonPublisher<Event> =
-        JsonPublisher::declare(session, keys::events(team)).await?;
+    .map_err(|e| AgentError::Config(format!("cannot start the watchdog thread: {e}")))?;
+    let mut coordinator = CoordinatorWatch::new(config.epoch_future_tolerance);
     let mut state_headers = HeaderSource::new(id.clone());
     let mut outbox = Outbox::new(id.clone());
     let state_period = 1.0 / config.state_rate;
     let nq = arm.setup.q0.len();
     info!(
         arm = %id, team = %team, world = %world, controller = %arm.setup.kind,
-        own_events = arm.events.len(), envelope = ?arm.envelope, "agent starting"
+        coordinator = %coordinator_id, own_events = arm.events.len(), envelope = ?arm.envelope,
+        "agent starting"
     );
 
     let mut next_state = f64::NEG_INFINITY;
@@ -678,7 +789,9 @@ async fn run_with<R: RobotInterface>(
     let idle = Duration::from_secs_f64(config.idle_timeout);
     let poll = Duration::from_millis(100);
     let mut now = 0.0_f64;
-    let mut pending_before_start: Vec<Received<GainCommand>> = Vec::new();
+    // Commands before the first joint state (no clock to check them against) or before
+    // a coordinator was seen: held, re-checked when either arrives.
+    let mut waiting: std::collections::VecDeque<Received<GainCommand>> = Default::default();
     // The last joint state: a gain command arriving between two of them is applied at
     // once and the new state published from it (the compensation latency is measured
     // up to that state, so it must not wait for the next control cycle).
@@ -686,6 +799,7 @@ async fn run_with<R: RobotInterface>(
     let mut announced = 0_usize;
 
     loop {
+        watchdog.beat();
         if *shutdown.borrow() {
             info!(arm = %id, "shutdown requested");
             break;
@@ -693,22 +807,54 @@ async fn run_with<R: RobotInterface>(
         // Commands first: in lockstep the joint states never pause.
         let next = tokio::select! {
             biased;
-            r = commands.recv() => Next::Command(r.map(Box::new)),
+            r = links.commands.recv() => Next::Command(r.map(Box::new)),
+            st = links.team_status.recv() => Next::Status(st.map(|r| r.msg.epoch)),
+            change = links.alive.recv() => Next::Alive(change),
             s = tokio::time::timeout(poll, robot.next_state()) => Next::State(s),
         };
         let mut gains_changed = false;
+        let mut recheck = false;
         let sample = match next {
             Next::Command(Some(r)) => {
-                // Before the first joint state there is no clock to check it against.
+                hold(&mut waiting, *r, &outbox.counters);
                 let Some(s) = last_sample.clone() else {
-                    pending_before_start.push(*r);
                     continue;
                 };
-                gains_changed |= outbox.command(&mut arm, *r, now);
+                recheck = true;
                 s
             }
             Next::Command(None) => {
                 info!(arm = %id, "the gain command subscription closed");
+                break;
+            }
+            Next::Status(Some(epoch)) => {
+                if coordinator.epoch() != Some(epoch) {
+                    match coordinator.on_status(epoch, admission::unix_ms()) {
+                        Ok(()) => info!(arm = %id, epoch, "coordinator epoch seen"),
+                        Err(rej) => outbox.refuse(now, &keys::team_status(team), &rej),
+                    }
+                }
+                let Some(s) = last_sample.clone() else {
+                    continue;
+                };
+                recheck = !waiting.is_empty();
+                s
+            }
+            Next::Alive(Some(change)) => {
+                match change {
+                    Liveness::Alive(who) if who == coordinator_id => {
+                        coordinator.on_liveliness(true)
+                    }
+                    Liveness::Gone(who) if who == coordinator_id => {
+                        warn!(arm = %id, coordinator = %who, "coordinator lost: no gain command is admitted until one is seen again");
+                        coordinator.on_liveliness(false)
+                    }
+                    _ => {}
+                }
+                continue;
+            }
+            Next::Status(None) | Next::Alive(None) => {
+                info!(arm = %id, "a subscription closed");
                 break;
             }
             Next::State(Ok(Some(s))) => {
@@ -724,8 +870,8 @@ async fn run_with<R: RobotInterface>(
                 }
                 clock.store(now.to_bits(), Ordering::Relaxed);
                 gains_changed |= arm.own_events(now)?;
-                for r in pending_before_start.drain(..) {
-                    gains_changed |= outbox.command(&mut arm, r, now);
+                if last_sample.is_none() {
+                    recheck = true;
                 }
                 let tau = arm
                     .controller
@@ -742,13 +888,16 @@ async fn run_with<R: RobotInterface>(
                 break;
             }
             Next::State(Err(_)) => {
-                if finished.load(Ordering::Relaxed) && last_state_at.elapsed() >= idle {
+                if links.finished.load(Ordering::Relaxed) && last_state_at.elapsed() >= idle {
                     info!(arm = %id, "the simulator finished and the joint states stopped");
                     break;
                 }
                 continue;
             }
         };
+        if recheck {
+            gains_changed |= outbox.commands(&mut arm, &mut waiting, now, &coordinator);
+        }
 
         // Off the torque path: the state at its rate, and at once when the gains changed
         // or a new ramp is announced (partners react to it, not to the next period).
@@ -764,35 +913,16 @@ async fn run_with<R: RobotInterface>(
                 };
             }
             let header = state_headers.next(now);
-            if let Some(state) = arm.state(header, now, &sample)
-                && let Err(e) = state_pub.put(&state).await
-            {
-                warn!(arm = %id, error = %e, "could not publish the partner state");
-            }
-            // Gain commands the bus refused (not JSON, invalid, …).
-            for (reason, n) in bus_counters.snapshot() {
-                let seen = bus_seen.entry(reason).or_insert(0_u64);
-                if n > *seen {
-                    let r = RejectReason::ALL
-                        .iter()
-                        .copied()
-                        .find(|r| r.as_str() == reason)
-                        .unwrap_or(RejectReason::Malformed);
-                    outbox.events.push(rejected_event(
-                        &mut outbox.headers,
-                        now,
-                        &id,
-                        &keys::partner_gains(team, &id),
-                        r,
-                        "refused on decoding",
-                        n - *seen,
-                    ));
-                    *seen = n;
+            if let Some(mut state) = arm.state(header, now, &sample) {
+                state.rejected = merged(&[&links.bus_counters, &outbox.counters]);
+                if let Err(e) = links.state_pub.put(&state).await {
+                    warn!(arm = %id, error = %e, "could not publish the partner state");
                 }
             }
+            outbox.bus_refusals(&links, &mut bus_seen, now, team);
         }
         for e in outbox.events.drain(..) {
-            if let Err(err) = events_pub.put(&e).await {
+            if let Err(err) = links.events_pub.put(&e).await {
                 warn!(arm = %id, error = %err, "could not publish an event");
             }
         }
@@ -801,7 +931,7 @@ async fn run_with<R: RobotInterface>(
     let summary = AgentSummary {
         cycles,
         commands_applied: outbox.applied,
-        rejected: merged(&[&bus_counters, &outbox.counters]),
+        rejected: merged(&[&links.bus_counters, &outbox.counters]),
         max_cycle_us: u64::try_from(max_cycle.as_micros()).unwrap_or(u64::MAX),
     };
     info!(arm = %id, cycles, commands_applied = outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
@@ -811,9 +941,25 @@ async fn run_with<R: RobotInterface>(
     Ok(summary)
 }
 
+/// Holds a command until it can be checked; the oldest gives way beyond the bound.
+fn hold(
+    waiting: &mut std::collections::VecDeque<Received<GainCommand>>,
+    r: Received<GainCommand>,
+    counters: &RejectCounters,
+) {
+    if waiting.len() >= WAITING_COMMANDS {
+        waiting.pop_front();
+        counters.record(RejectReason::Superseded);
+    }
+    waiting.push_back(r);
+}
+
 /// What woke the agent's loop.
 enum Next {
     Command(Option<Box<Received<GainCommand>>>),
+    /// A team status: the coordinator's epoch.
+    Status(Option<u64>),
+    Alive(Option<Liveness>),
     State(Result<Option<JointSample>, tokio::time::error::Elapsed>),
 }
 
@@ -825,6 +971,19 @@ struct Outbox {
     events: Vec<Event>,
     counters: RejectCounters,
     applied: u64,
+    /// Refusals announced as events in the current wall-clock second: beyond
+    /// [`REFUSAL_EVENTS`] they are only counted (and summed up with the bus's).
+    refusal_window: (Instant, u32),
+}
+
+/// Refused commands announced one event each per second; the rest are counted.
+const REFUSAL_EVENTS: u32 = 10;
+
+/// A command held or checked: applied, refused, or waiting for a coordinator.
+enum Outcome {
+    Applied,
+    Refused,
+    Waiting(Box<Received<GainCommand>>),
 }
 
 impl Outbox {
@@ -835,28 +994,51 @@ impl Outbox {
             events: Vec::new(),
             counters: RejectCounters::new(),
             applied: 0,
+            refusal_window: (Instant::now(), 0),
         }
     }
 
+    /// Checks the held commands in arrival order; those still without a coordinator stay.
+    /// True if the gains changed.
+    fn commands(
+        &mut self,
+        arm: &mut Arm,
+        waiting: &mut std::collections::VecDeque<Received<GainCommand>>,
+        now: f64,
+        coordinator: &CoordinatorWatch,
+    ) -> bool {
+        let mut changed = false;
+        for r in std::mem::take(waiting) {
+            match self.command(arm, r, now, coordinator) {
+                Outcome::Applied => changed = true,
+                Outcome::Refused => {}
+                Outcome::Waiting(r) => waiting.push_back(*r),
+            }
+        }
+        changed
+    }
+
     /// Checks and applies one gain command at robot time `now`; the outcome goes out as
-    /// an event (applied, or refused with its reason, counted). True if the gains changed.
-    fn command(&mut self, arm: &mut Arm, r: Received<GainCommand>, now: f64) -> bool {
-        let Outbox {
-            id,
-            headers: event_headers,
-            events: outgoing,
-            counters,
-            applied,
-        } = self;
-        let cmd = r.msg;
-        let outcome = arm
-            .check_command(&cmd, now)
-            .and_then(|gate| arm.apply(&cmd, gate));
+    /// an event (applied, or refused with its reason, counted).
+    fn command(
+        &mut self,
+        arm: &mut Arm,
+        r: Received<GainCommand>,
+        now: f64,
+        coordinator: &CoordinatorWatch,
+    ) -> Outcome {
+        let cmd = &r.msg;
+        let outcome = match arm.check_command(cmd, now, coordinator) {
+            Ok(None) => return Outcome::Waiting(Box::new(r)),
+            Ok(Some(gate)) => arm.apply(cmd, gate),
+            Err(rej) => Err(rej),
+        };
         match outcome {
             Ok(()) => {
-                *applied += 1;
-                outgoing.push(Event {
-                    header: event_headers.next(now),
+                self.applied += 1;
+                let id = &self.id;
+                self.events.push(Event {
+                    header: self.headers.next(now),
                     kind: EventKind::CommandApplied,
                     partner: Some(id.to_string()),
                     message: format!(
@@ -868,25 +1050,94 @@ impl Outbox {
                         "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
                     })),
                 });
-                true
+                Outcome::Applied
             }
             Err(rej) => {
-                counters.record(rej.reason);
-                warn!(
-                    arm = %id, key = %r.key, epoch = cmd.epoch, command_id = cmd.command_id,
-                    reason = rej.reason.as_str(), detail = %rej.detail, "rejected a gain command"
-                );
-                outgoing.push(rejected_event(
-                    event_headers,
-                    now,
-                    id,
-                    &r.key,
-                    rej.reason,
-                    &rej.detail,
-                    1,
-                ));
-                false
+                self.refuse(now, &r.key, &rej);
+                Outcome::Refused
             }
+        }
+    }
+
+    /// Counts a refusal; logs it and announces it as an event while within
+    /// [`REFUSAL_EVENTS`] a second.
+    fn refuse(&mut self, now: f64, key: &str, rej: &Rejection) {
+        self.counters.record(rej.reason);
+        let (since, n) = &mut self.refusal_window;
+        if since.elapsed() >= Duration::from_secs(1) {
+            *since = Instant::now();
+            *n = 0;
+        }
+        if *n >= REFUSAL_EVENTS {
+            return;
+        }
+        *n += 1;
+        warn!(
+            arm = %self.id, key, reason = rej.reason.as_str(), detail = %rej.detail,
+            "rejected a message"
+        );
+        let e = rejected_event(
+            &mut self.headers,
+            now,
+            &self.id,
+            key,
+            rej.reason,
+            &rej.detail,
+            1,
+        );
+        self.events.push(e);
+    }
+
+    /// Events for what the bus refused or dropped since the last call (decoding, budgets):
+    /// one per reason with the count, and a `flooding` event per key newly over budget.
+    fn bus_refusals(
+        &mut self,
+        links: &Links,
+        seen: &mut BTreeMap<&'static str, u64>,
+        now: f64,
+        team: &Id,
+    ) {
+        let key = keys::partner_gains(team, &self.id);
+        for (reason, n) in links.bus_counters.snapshot() {
+            let was = seen.entry(reason).or_insert(0_u64);
+            if n > *was {
+                let r = RejectReason::ALL
+                    .iter()
+                    .copied()
+                    .find(|r| r.as_str() == reason)
+                    .unwrap_or(RejectReason::Malformed);
+                let e = rejected_event(
+                    &mut self.headers,
+                    now,
+                    &self.id,
+                    &key,
+                    r,
+                    "refused or dropped on arrival",
+                    n - *was,
+                );
+                self.events.push(e);
+                *was = n;
+            }
+        }
+        let budgets = links.budgets;
+        let budget_of = |key: &str| match Topic::parse(key) {
+            Ok(Topic::PartnerGains { .. }) => budgets.command(),
+            _ => budgets.status(),
+        };
+        for f in links.floods.take_new(budget_of) {
+            warn!(arm = %self.id, key = %f.key, dropped = f.dropped, "flooding: dropping messages unread");
+            self.events.push(Event {
+                header: self.headers.next(now),
+                kind: EventKind::Flooding,
+                partner: Some(self.id.to_string()),
+                message: format!(
+                    "{} is over its budget of {} messages/s: {} dropped unread",
+                    f.key, f.budget.rate, f.dropped
+                ),
+                data: Some(serde_json::json!({
+                    "key": f.key, "dropped": f.dropped, "budget_per_s": f.budget.rate,
+                })),
+            });
         }
     }
 }
@@ -909,7 +1160,7 @@ fn rejected_event(
         header: headers.next(now),
         kind: EventKind::Rejected,
         partner: Some(id.to_string()),
-        message: format!("{id} rejected {count} gain command(s): {reason}"),
+        message: format!("{id} rejected {count} message(s) on {key}: {reason}"),
         data: Some(
             serde_json::json!({ "reason": reason.as_str(), "key": key, "detail": detail, "count": count }),
         ),

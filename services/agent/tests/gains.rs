@@ -127,6 +127,8 @@ fn fake_sim(session: Arc<Session>, world: Id, arm: Id, stop: Arc<AtomicBool>) {
     });
 }
 
+use dyad_testkit::coordinator_presence;
+
 /// The scenario in a file of its own per test (tests run concurrently).
 fn temp_scenario(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dyad-agent-test-{}", std::process::id()));
@@ -255,6 +257,7 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     assert_eq!(reply.msg.dof, Some(7));
 
     let gains = keys::partner_gains(&team, &arm);
+    let _coordinator = coordinator_presence(&hub, &team, 10).await;
     let now = s.header.stamp;
     // Malformed: not a gain command.
     hub.put(
@@ -302,7 +305,8 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     );
     assert_eq!(s.own_kp.unwrap(), diag6(500.0), "own gains stay nominal");
 
-    // Not newer than the one applied: refused, gains stay.
+    // Not newer than the one applied: refused, gains stay. Another epoch than the live
+    // coordinator's: refused, whatever its command id.
     let now = s.header.stamp;
     dyad_bus::put_json(&hub, &gains, &command("arm", 10, 4, 900.0, now, 1.0))
         .await
@@ -322,7 +326,8 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
     assert_eq!(r.get("out_of_bounds"), Some(&2), "{r:?}");
     assert_eq!(r.get("stale"), Some(&1), "{r:?}");
     assert_eq!(r.get("wrong_target"), Some(&1), "{r:?}");
-    assert_eq!(r.get("old_command"), Some(&2), "{r:?}");
+    assert_eq!(r.get("old_command"), Some(&1), "{r:?}");
+    assert_eq!(r.get("no_coordinator"), Some(&1), "{r:?}");
     assert!(summary.cycles > 100, "{summary:?}");
 
     // Each refusal was announced, and the application too.
@@ -358,6 +363,7 @@ async fn an_applied_command_is_published_at_once() {
     // The first periodic state (robot time 0) tells the agent is running.
     let first = until("the first state", &mut rig.states, |_| true).await;
     assert!(first.applied_command.is_none());
+    let _coordinator = coordinator_presence(&rig.hub, &rig.team, 1).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
     let gains = keys::partner_gains(&rig.team, &rig.arm);
     // Stamped with the first state's time: well within command_max_age (1 s).
@@ -379,4 +385,75 @@ async fn an_applied_command_is_published_at_once() {
         s.header.stamp
     );
     rig.stop().await;
+}
+
+/// No command without a coordinator: before one is seen alive with its status, a command
+/// waits and is not applied; one from another epoch is refused once a coordinator is
+/// seen; an epoch from the future (the lock-out attack) is refused and the genuine
+/// coordinator's next command still applies.
+#[tokio::test(flavor = "multi_thread")]
+async fn commands_need_the_live_coordinators_epoch() {
+    init_tracing();
+    let mut rig = rig("t4", "w4", |config| config.command_max_age = 5.0).await;
+    rig.start_sim("w4");
+    let first = until("a state", &mut rig.states, |s| s.header.stamp > 0.1).await;
+    let gains = keys::partner_gains(&rig.team, &rig.arm);
+    let now = first.header.stamp;
+    // Epoch 1, id 1: "newer than nothing" used to be enough.
+    dyad_bus::put_json(&rig.hub, &gains, &command("arm", 1, 1, 800.0, now, 0.0))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = newest(&mut rig.states, Duration::from_secs(2)).await;
+    assert_eq!(
+        s.kp.unwrap(),
+        diag6(500.0),
+        "nothing applied without a coordinator"
+    );
+    assert!(s.applied_command.is_none());
+
+    let epoch = dyad_testkit::epoch_now();
+    let _coordinator = coordinator_presence(&rig.hub, &rig.team, epoch).await;
+    // The held command (epoch 1) is now refused; a future epoch too.
+    let s = until("a later state", &mut rig.states, |st| {
+        st.rejected.get("no_coordinator") == Some(&1)
+    })
+    .await;
+    assert_eq!(s.kp.unwrap(), diag6(500.0));
+    let now = s.header.stamp;
+    let future = epoch + 3_600_000;
+    dyad_bus::put_json(
+        &rig.hub,
+        &gains,
+        &command("arm", future, 1, 900.0, now, 0.0),
+    )
+    .await
+    .unwrap();
+    let s = until("the future epoch refused", &mut rig.states, |st| {
+        st.rejected.get("from_future") == Some(&1)
+    })
+    .await;
+    assert_eq!(s.kp.unwrap(), diag6(500.0));
+    // The genuine coordinator is not locked out.
+    dyad_bus::put_json(
+        &rig.hub,
+        &gains,
+        &command("arm", epoch, 1, 700.0, s.header.stamp, 0.0),
+    )
+    .await
+    .unwrap();
+    let s = until("the genuine command applied", &mut rig.states, |st| {
+        st.applied_command.is_some()
+    })
+    .await;
+    assert_eq!(s.kp.unwrap(), diag6(700.0));
+    assert_eq!(
+        s.applied_command,
+        Some(CommandRef {
+            epoch,
+            command_id: 1
+        })
+    );
+    let summary = rig.stop().await;
+    assert_eq!(summary.commands_applied, 1, "{summary:?}");
 }

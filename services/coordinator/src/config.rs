@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use dyad_bus::{DEFAULT_PORT, ZenohSettings};
+use dyad_bus::{Budgets, DEFAULT_PORT, ZenohSettings};
 use dyad_proto::Id;
 use dyad_team::TeamModel;
 use serde::{Deserialize, Serialize};
@@ -81,6 +81,25 @@ pub struct CoordinatorConfig {
     /// ever sent — to measure what the load does without compensation, or to watch a
     /// team another coordinator commands.
     pub compensate: bool,
+    /// A state stamped further ahead than this of the latest stamp of the other partners
+    /// and the simulator's time is refused as `from_future` (s).
+    pub future_tolerance: f64,
+    /// Shortest time between two plans (s, the partners' clock): a change within it waits
+    /// and is planned from the latest states once it has passed.
+    pub min_replan_interval: f64,
+    /// Most gain commands sent to one partner in any second of the partners' clock;
+    /// beyond it a command waits.
+    pub max_commands_per_s: u32,
+    /// A partner whose stiffness changes direction `flap_reversals` times within
+    /// `flap_window` seconds is flapping: the coordinator raises an alarm and holds its
+    /// plan instead of following it, until it has kept one direction for `flap_window`.
+    pub flap_window: f64,
+    pub flap_reversals: u32,
+    /// Message budgets per key (messages/s): beyond them messages are dropped unread,
+    /// counted as `flooding`, and a `flooding` event is published.
+    pub budgets: Budgets,
+    /// The watchdog reports a stall when the loop has not run for this long (s, wall).
+    pub watchdog: f64,
 }
 
 impl Default for CoordinatorConfig {
@@ -103,6 +122,13 @@ impl Default for CoordinatorConfig {
             sim_world: None,
             config_timeout: 1.0,
             compensate: true,
+            future_tolerance: 1.0,
+            min_replan_interval: 0.001,
+            max_commands_per_s: 50,
+            flap_window: 1.0,
+            flap_reversals: 6,
+            budgets: Budgets::default(),
+            watchdog: 0.5,
         }
     }
 }
@@ -169,6 +195,10 @@ impl CoordinatorConfig {
             ("unannounced_ramp", self.unannounced_ramp, false),
             ("human_ramp", self.human_ramp, false),
             ("config_timeout", self.config_timeout, true),
+            ("future_tolerance", self.future_tolerance, true),
+            ("min_replan_interval", self.min_replan_interval, false),
+            ("flap_window", self.flap_window, true),
+            ("watchdog", self.watchdog, true),
         ] {
             let ok = x.is_finite() && if positive { x > 0.0 } else { x >= 0.0 };
             if !ok {
@@ -176,6 +206,13 @@ impl CoordinatorConfig {
                 return Err(invalid(field, format!("{x} must be finite and {what}")));
             }
         }
+        if self.max_commands_per_s == 0 {
+            return Err(invalid("max_commands_per_s", "must be ≥ 1".into()));
+        }
+        if self.flap_reversals < 2 {
+            return Err(invalid("flap_reversals", "must be ≥ 2".into()));
+        }
+        self.budgets.check().map_err(|e| invalid("budgets", e))?;
         let expected = self
             .expected_partners
             .iter()

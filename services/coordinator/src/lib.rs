@@ -6,8 +6,14 @@
 //! only monitors: the same tracking, predictions, events and status, no commands.
 //!
 //! Time: the partners' stamps (sim time when simulated); the coordinator's "now" is the
-//! latest stamp seen (or the simulator's time). Liveliness and the status period are
-//! wall-clock.
+//! latest of the partners' stamps and a clock no partner sets (the simulator's time),
+//! capped near the second latest, so that no single sender can push it
+//! far ahead.
+//! Liveliness, the status period and the watchdog are wall-clock.
+//!
+//! Intake: partner states are latest-wins per partner, within a message budget per key;
+//! what is over it is dropped unread, counted, and reported as a `flooding` event. The
+//! team status carries every refusal counted by reason.
 
 mod config;
 mod logic;
@@ -58,7 +64,7 @@ pub async fn run(
             "monitor only (compensate = false): tracking, predicting and alarming, never sending gain commands"
         );
     }
-    let session = dyad_bus::open(&config.zenoh).await?;
+    let session = dyad_bus::open_as(&config.zenoh, checked.id.as_str()).await?;
     let result = serve(&session, config, checked, epoch, &mut shutdown).await;
     if let Err(e) = session.close().await {
         tracing::warn!(error = %e, "closing the zenoh session");
@@ -78,6 +84,182 @@ async fn recv_opt<T: dyad_proto::Message>(
     }
 }
 
+/// The coordinator's subscriptions and publishers.
+struct Wiring {
+    team: Id,
+    alive: dyad_bus::AliveWatcher,
+    states: TypedSubscriber<PartnerState>,
+    sim: Option<TypedSubscriber<SimStatus>>,
+    events: JsonPublisher<Event>,
+    status_pub: JsonPublisher<TeamStatus>,
+    /// The status the queryable answers with.
+    latest: Arc<Mutex<TeamStatus>>,
+    counters: Arc<RejectCounters>,
+    floods: Arc<dyad_bus::FloodLog>,
+    budgets: dyad_bus::Budgets,
+    cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
+    asked_config: BTreeSet<Id>,
+    config_timeout: Duration,
+    _token: dyad_bus::LivelinessToken,
+    _queryable: dyad_bus::Served,
+}
+
+impl Wiring {
+    async fn declare(
+        session: &dyad_bus::Session,
+        config: &CoordinatorConfig,
+        checked: &config::Checked,
+        status: TeamStatus,
+        cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
+    ) -> Result<Wiring, CoordinatorError> {
+        let team = checked.team.clone();
+        let counters = Arc::new(RejectCounters::new());
+        let floods = Arc::new(dyad_bus::FloodLog::new());
+        let budgets = config.budgets;
+        let _token = dyad_bus::declare_alive(session, &team, &checked.id).await?;
+        let alive = dyad_bus::watch_alive(session, &team).await?;
+        let team_for_check = team.clone();
+        // Latest-wins per partner: a burst on one partner's key neither delays another's
+        // states nor queues up behind itself.
+        let states = dyad_bus::subscribe_with(
+            session,
+            &keys::all_partner_states(&team),
+            SubscribeOptions::new(counters.clone())
+                .capacity(1)
+                .budget(budgets.state(), floods.clone())
+                .check(move |key, _m: &PartnerState| {
+                    Topic::parse_in_team(key, &team_for_check).map(|_| ())
+                }),
+        )
+        .await?;
+        let sim = match &checked.sim_world {
+            Some(w) => Some(
+                dyad_bus::subscribe_with(
+                    session,
+                    &keys::sim_status(w),
+                    SubscribeOptions::new(counters.clone())
+                        .capacity(1)
+                        .budget(budgets.status(), floods.clone()),
+                )
+                .await?,
+            ),
+            None => None,
+        };
+        let events = JsonPublisher::declare(session, keys::events(&team)).await?;
+        let status_pub = JsonPublisher::declare(session, keys::team_status(&team)).await?;
+        let latest = Arc::new(Mutex::new(status));
+        let for_query = latest.clone();
+        let _queryable = dyad_bus::serve_json(session, &keys::query_team(&team), move |_| {
+            Ok(for_query.lock().unwrap_or_else(|e| e.into_inner()).clone())
+        })
+        .await?;
+        Ok(Wiring {
+            team,
+            alive,
+            states,
+            sim,
+            events,
+            status_pub,
+            latest,
+            counters,
+            floods,
+            budgets,
+            cfg_tx,
+            asked_config: BTreeSet::new(),
+            config_timeout: Duration::from_secs_f64(config.config_timeout),
+            _token,
+            _queryable,
+        })
+    }
+
+    /// Asks a partner heard for the first time for its config (in the background).
+    fn ask_config(&mut self, session: &dyad_bus::Session, id: &Id) {
+        if !self.asked_config.insert(id.clone()) {
+            return;
+        }
+        let session = session.clone();
+        let key = keys::query_partner_config(&self.team, id);
+        let tx = self.cfg_tx.clone();
+        let pid = id.clone();
+        let timeout = self.config_timeout;
+        tokio::spawn(async move {
+            match dyad_bus::get_json::<PartnerConfig>(&session, &key, timeout).await {
+                Ok(c) => {
+                    let _ = tx.send((pid, c.msg));
+                }
+                Err(e) => {
+                    tracing::info!(partner = %pid, error = %e, "no partner config: robots compensate with weight 1")
+                }
+            }
+        });
+    }
+
+    /// Publishes what the logic decided: commands, events, and the status when due.
+    async fn publish(
+        &self,
+        session: &dyad_bus::Session,
+        logic: &mut Logic,
+        out: &Outputs,
+        status_due: bool,
+    ) {
+        for cmd in &out.commands {
+            let Ok(target) = Id::new(cmd.target.clone()) else {
+                continue;
+            };
+            let key = keys::partner_gains(&self.team, &target);
+            if let Err(e) = dyad_bus::put_json(session, &key, cmd).await {
+                tracing::warn!(error = %e, "could not send a gain command");
+            }
+        }
+        for e in &out.events {
+            if let Err(err) = self.events.put(e).await {
+                tracing::warn!(error = %err, "could not publish an event");
+            }
+        }
+        if status_due || out.status_changed {
+            let mut status = logic.status();
+            status.rejected = self.counters.tally();
+            if let Err(e) = self.status_pub.put(&status).await {
+                tracing::warn!(error = %e, "could not publish the team status");
+            }
+            *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = status;
+        }
+    }
+
+    /// `flooding` events for the keys that went over their budget since the last call.
+    fn flood_events(&self, logic: &mut Logic) -> Vec<Event> {
+        let budgets = self.budgets;
+        self.floods
+            .take_new(|key| match Topic::parse(key) {
+                Ok(Topic::SimStatus { .. }) => budgets.status(),
+                _ => budgets.state(),
+            })
+            .into_iter()
+            .map(|f| logic.flooding(&f.key, f.dropped, f.budget.rate))
+            .collect()
+    }
+}
+
+/// A partner state as it arrives: refused (counted, logged) or handed to the logic.
+fn on_partner_state(
+    logic: &mut Logic,
+    wiring: &mut Wiring,
+    session: &dyad_bus::Session,
+    r: dyad_bus::Received<PartnerState>,
+) -> Outputs {
+    let id = match Topic::parse(&r.key) {
+        Ok(Topic::PartnerState { id, .. }) => id,
+        _ => return Outputs::default(),
+    };
+    if let Err(rej) = logic.admit_state(&id, r.msg.header.stamp) {
+        wiring.counters.record(rej.reason);
+        tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
+        return Outputs::default();
+    }
+    wiring.ask_config(session, &id);
+    logic.on_state(id, r.msg)
+}
+
 async fn serve(
     session: &dyad_bus::Session,
     config: CoordinatorConfig,
@@ -85,43 +267,25 @@ async fn serve(
     epoch: u64,
     shutdown: &mut watch::Receiver<bool>,
 ) -> Result<CoordinatorSummary, CoordinatorError> {
-    let team = checked.team.clone();
-    let me = checked.id.clone();
-    let sim_world = checked.sim_world.clone();
-    let counters = Arc::new(RejectCounters::new());
     let grace = Duration::from_secs_f64(config.grace);
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
-    let config_timeout = Duration::from_secs_f64(config.config_timeout);
-    let mut logic = Logic::new(config, checked, epoch);
-
-    let _token = dyad_bus::declare_alive(session, &team, &me).await?;
-    let mut alive = dyad_bus::watch_alive(session, &team).await?;
-    let team_for_check = team.clone();
-    let mut states: TypedSubscriber<PartnerState> = dyad_bus::subscribe_with(
-        session,
-        &keys::all_partner_states(&team),
-        SubscribeOptions::new(counters.clone()).check(move |key, _m: &PartnerState| {
-            Topic::parse_in_team(key, &team_for_check).map(|_| ())
-        }),
-    )
-    .await?;
-    let mut sim: Option<TypedSubscriber<SimStatus>> = match &sim_world {
-        Some(w) => {
-            Some(dyad_bus::subscribe(session, &keys::sim_status(w), counters.clone()).await?)
-        }
-        None => None,
-    };
-    let events: JsonPublisher<Event> = JsonPublisher::declare(session, keys::events(&team)).await?;
-    let status_pub: JsonPublisher<TeamStatus> =
-        JsonPublisher::declare(session, keys::team_status(&team)).await?;
-    let latest: Arc<Mutex<TeamStatus>> = Arc::new(Mutex::new(logic.status()));
-    let for_query = latest.clone();
-    let _queryable = dyad_bus::serve_json(session, &keys::query_team(&team), move |_| {
-        Ok(for_query.lock().unwrap_or_else(|e| e.into_inner()).clone())
-    })
-    .await?;
+    let watchdog_limit = Duration::from_secs_f64(config.watchdog).max(status_period * 2);
     let (cfg_tx, mut cfg_rx) = mpsc::unbounded_channel::<(Id, PartnerConfig)>();
-    let mut asked_config: BTreeSet<Id> = BTreeSet::new();
+    let mut logic = Logic::new(config.clone(), checked.clone(), epoch);
+    let mut w = Wiring::declare(session, &config, &checked, logic.status(), cfg_tx).await?;
+    let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let watchdog = dyad_bus::Watchdog::with_events(
+        "coordinator",
+        watchdog_limit,
+        session,
+        keys::events(&w.team),
+        &checked.id,
+        clock.clone(),
+    )
+    .map_err(|e| CoordinatorError::Invalid {
+        field: "watchdog",
+        message: format!("cannot start its thread: {e}"),
+    })?;
 
     let started = Instant::now();
     let mut planning = false;
@@ -132,11 +296,12 @@ async fn serve(
     let grace_timer = tokio::time::sleep_until(started + grace);
     tokio::pin!(grace_timer);
 
-    tracing::info!(team = %team, epoch, "coordinator running");
+    tracing::info!(team = %w.team, epoch, "coordinator running");
     if *shutdown.borrow() {
-        return Ok(summary(&logic, &counters));
+        return Ok(summary(&logic, &w.counters));
     }
     loop {
+        watchdog.beat();
         let mut out = Outputs::default();
         let mut periodic = false;
         tokio::select! {
@@ -147,7 +312,7 @@ async fn serve(
                     break;
                 }
             }
-            change = alive.recv() => match change {
+            change = w.alive.recv() => match change {
                 Some(Liveness::Alive(id)) => out = logic.on_liveness(id, true),
                 Some(Liveness::Gone(id)) => out = logic.on_liveness(id, false),
                 None => {
@@ -155,37 +320,14 @@ async fn serve(
                     break;
                 }
             },
-            received = states.recv() => {
+            received = w.states.recv() => {
                 let Some(r) = received else {
                     tracing::warn!("state subscription closed: stopping");
                     break;
                 };
-                let id = match Topic::parse(&r.key) {
-                    Ok(Topic::PartnerState { id, .. }) => id,
-                    _ => continue,
-                };
-                if let Err(rej) = logic.check_state_fresh(r.msg.header.stamp) {
-                    counters.record(rej.reason);
-                    tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
-                    continue;
-                }
-                if asked_config.insert(id.clone()) {
-                    let session = session.clone();
-                    let key = keys::query_partner_config(&team, &id);
-                    let tx = cfg_tx.clone();
-                    let pid = id.clone();
-                    tokio::spawn(async move {
-                        match dyad_bus::get_json::<PartnerConfig>(&session, &key, config_timeout).await {
-                            Ok(c) => {
-                                let _ = tx.send((pid, c.msg));
-                            }
-                            Err(e) => tracing::info!(partner = %pid, error = %e, "no partner config: robots compensate with weight 1"),
-                        }
-                    });
-                }
-                out = logic.on_state(id, r.msg);
+                out = on_partner_state(&mut logic, &mut w, session, r);
             },
-            s = recv_opt(&mut sim) => {
+            s = recv_opt(&mut w.sim) => {
                 if let Some(s) = s {
                     logic.on_sim_time(s.msg.sim_time);
                 }
@@ -201,6 +343,7 @@ async fn serve(
             _ = status_timer.tick() => {
                 periodic = true;
                 out = logic.tick();
+                out.events.extend(w.flood_events(&mut logic));
             },
         }
         if !planning && started.elapsed() >= grace {
@@ -216,29 +359,10 @@ async fn serve(
                 tracing::info!(missing = ?logic.missing_expected(), "grace over, waiting for expected partners");
             }
         }
-        for cmd in &out.commands {
-            let Ok(target) = Id::new(cmd.target.clone()) else {
-                continue;
-            };
-            let key = keys::partner_gains(&team, &target);
-            if let Err(e) = dyad_bus::put_json(session, &key, cmd).await {
-                tracing::warn!(error = %e, "could not send a gain command");
-            }
-        }
-        for e in &out.events {
-            if let Err(err) = events.put(e).await {
-                tracing::warn!(error = %err, "could not publish an event");
-            }
-        }
-        if periodic || out.status_changed {
-            let status = logic.status();
-            if let Err(e) = status_pub.put(&status).await {
-                tracing::warn!(error = %e, "could not publish the team status");
-            }
-            *latest.lock().unwrap_or_else(|e| e.into_inner()) = status;
-        }
+        clock.store(logic.now().to_bits(), std::sync::atomic::Ordering::Relaxed);
+        w.publish(session, &mut logic, &out, periodic).await;
     }
-    Ok(summary(&logic, &counters))
+    Ok(summary(&logic, &w.counters))
 }
 
 fn summary(logic: &Logic, counters: &RejectCounters) -> CoordinatorSummary {

@@ -40,6 +40,10 @@ impl Outputs {
 struct PartnerRecord {
     state: Option<PartnerState>,
     last_stamp: Option<f64>,
+    /// Recent triggers: (time, direction of the stiffness change, +1 or −1).
+    triggers: std::collections::VecDeque<(f64, f64)>,
+    /// Since when its input has been flapping (held, not followed).
+    flapping_since: Option<f64>,
     alive: bool,
     config: Option<PartnerConfig>,
     /// The announced ramp being compensated (its target counts as the partner's own
@@ -70,6 +74,9 @@ enum Timing {
 /// relative) instead of leaving part of it open, as the scenario runner (weight 0) does.
 const WEIGHT_SCALE: f64 = 1e-12;
 
+/// Most partners tracked: a team status lists at most this many (proto's list bound).
+const MAX_PARTNERS: usize = 64;
+
 pub(crate) struct Logic {
     cfg: CoordinatorConfig,
     id: Id,
@@ -79,8 +86,17 @@ pub(crate) struct Logic {
     wrench_box: Option<BoxBounds>,
     pub epoch: u64,
     partners: BTreeMap<Id, PartnerRecord>,
-    /// The coordinator's clock: the latest partner stamp or simulator time seen (s).
+    /// The coordinator's clock (s, on the partners' clock): the latest of the partners'
+    /// stamps and the trusted clock, capped near the second latest ([`Logic::clock`]).
     now: f64,
+    /// The clock no partner sets: the simulator's time (from its status, which only the
+    /// simulator may publish). Without a simulator the partners' stamps are the only
+    /// clock (their stamps may be on any common clock, not necessarily this host's).
+    trusted: Option<f64>,
+    /// When the last plan was made (for `min_replan_interval`).
+    last_plan: Option<f64>,
+    /// Per partner, when its last commands were sent (for `max_commands_per_s`).
+    sent_at: BTreeMap<String, std::collections::VecDeque<f64>>,
     planning: bool,
     /// A re-plan is due (something changed); with the ramp timing it calls for.
     pending: Option<Option<Timing>>,
@@ -161,6 +177,9 @@ impl Logic {
             epoch,
             partners: BTreeMap::new(),
             now: 0.0,
+            trusted: None,
+            last_plan: None,
+            sent_at: BTreeMap::new(),
             planning: false,
             pending: None,
             cause: None,
@@ -205,16 +224,93 @@ impl Logic {
             .collect()
     }
 
-    /// Refuses a state older than `stale_after` before now; advances the clock otherwise.
-    pub fn check_state_fresh(&self, stamp: f64) -> Result<(), dyad_proto::Rejection> {
-        // Stamps ahead of the clock advance it (the clock *is* the latest stamp), so only
-        // staleness is checked here.
-        dyad_proto::check_fresh_with(stamp, self.now, self.cfg.stale_after, f64::INFINITY)
+    /// Refuses a state of `id` older than `stale_after` before now, or stamped more than
+    /// `future_tolerance` ahead of the latest clock reading it did not make itself (the
+    /// other partners' and the trusted clock), or of a partner beyond the most a team
+    /// status can list.
+    pub fn admit_state(&self, id: &Id, stamp: f64) -> Result<(), dyad_proto::Rejection> {
+        if !self.partners.contains_key(id) && self.partners.len() >= MAX_PARTNERS {
+            return Err(dyad_proto::Rejection::new(
+                dyad_proto::RejectReason::OutOfBounds,
+                format!(
+                    "{id} would be partner {} (at most {MAX_PARTNERS})",
+                    MAX_PARTNERS + 1
+                ),
+            ));
+        }
+        dyad_proto::check_fresh_with(stamp, self.now, self.cfg.stale_after, f64::INFINITY)?;
+        let others = self
+            .partners
+            .iter()
+            .filter(|(other, _)| *other != id)
+            .filter_map(|(_, r)| r.last_stamp)
+            .chain(self.trusted)
+            .reduce(f64::max);
+        match others {
+            Some(reference) => dyad_proto::check_fresh_with(
+                stamp,
+                reference,
+                f64::INFINITY,
+                self.cfg.future_tolerance,
+            ),
+            // The only clock there is: it can only be wrong about itself.
+            None => Ok(()),
+        }
     }
 
-    pub fn on_sim_time(&mut self, t: f64) {
-        if t.is_finite() && t > self.now {
+    /// The latest clock reading — each partner's latest stamp and the trusted clock are
+    /// voters — but never more than half a `stale_after` ahead of the second latest: one
+    /// sender (a partner whose software misbehaves, or a forger) cannot push the clock so
+    /// far that every genuine state looks stale, while genuine stamps, which agree to
+    /// within a state period, advance it at once.
+    fn clock(&self) -> Option<f64> {
+        let mut voters: Vec<f64> = self
+            .partners
+            .values()
+            .filter_map(|r| r.last_stamp)
+            .chain(self.trusted)
+            .collect();
+        voters.sort_by(|a, b| b.total_cmp(a));
+        match voters.as_slice() {
+            [] => None,
+            [only] => Some(*only),
+            [first, second, ..] => Some(first.min(second + 0.5 * self.cfg.stale_after)),
+        }
+    }
+
+    fn update_clock(&mut self) {
+        if let Some(t) = self.clock() {
             self.now = t;
+        }
+    }
+
+    /// The coordinator's clock (s, the partners' clock).
+    pub fn now(&self) -> f64 {
+        self.now
+    }
+
+    /// The `flooding` event for a key whose messages are dropped over their budget.
+    pub fn flooding(&mut self, key: &str, dropped: u64, rate: f64) -> Event {
+        tracing::warn!(
+            key,
+            dropped,
+            budget_per_s = rate,
+            "flooding: dropping messages unread"
+        );
+        let mut e = self.event(
+            EventKind::Flooding,
+            None,
+            format!("{key} is over its budget of {rate} messages/s: {dropped} dropped unread"),
+        );
+        e.data = Some(serde_json::json!({ "key": key, "dropped": dropped, "budget_per_s": rate }));
+        e
+    }
+
+    /// The simulator's time (s) from its status.
+    pub fn on_sim_time(&mut self, t: f64) {
+        if t.is_finite() && self.trusted.is_none_or(|old| t > old) {
+            self.trusted = Some(t);
+            self.update_clock();
         }
     }
 
@@ -331,14 +427,12 @@ impl Logic {
     /// A validated, fresh partner state from `id` (the key's id).
     pub fn on_state(&mut self, id: Id, state: PartnerState) -> Outputs {
         let stamp = state.header.stamp;
-        if stamp > self.now {
-            self.now = stamp;
-        }
+        self.partners.entry(id.clone()).or_default().last_stamp = Some(stamp);
+        self.update_clock();
         let now = self.now;
         let dead_band = self.cfg.dead_band;
         let rec = self.partners.entry(id.clone()).or_default();
         let first = rec.state.is_none();
-        rec.last_stamp = Some(stamp);
         // Announced ramps: the first one that has not ended is what the partner's own
         // gains are heading to.
         if let Some(r) = state
@@ -362,13 +456,16 @@ impl Logic {
         rec.state = Some(state);
         let mut timing = None;
         let mut trigger = first;
+        // Which way the stiffness moved since the last plan (+1 stiffer, −1 weaker).
+        let mut direction = 0.0;
         match kind {
             PartnerKind::Robot => {
                 if let Some((own, announced)) = effective_own(rec) {
-                    let moved = self
-                        .planned_own
-                        .get(&id)
-                        .is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
+                    let planned = self.planned_own.get(&id);
+                    let moved = planned.is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
+                    if let Some(p) = planned {
+                        direction = (own.norm() - p.norm()).signum();
+                    }
                     if moved && !first {
                         trigger = true;
                         timing = Some(match announced {
@@ -383,10 +480,14 @@ impl Logic {
             }
             PartnerKind::Human => {
                 if let Some((k, nominal)) = human_estimate(rec) {
-                    let moved = self.planned_human.get(&id).is_none_or(|p| {
+                    let planned = self.planned_human.get(&id);
+                    let moved = planned.is_none_or(|p| {
                         let d = (k - p).norm();
                         d > dead_band * nominal.norm() && d > 0.0
                     });
+                    if let Some(p) = planned {
+                        direction = (k.norm() - p.norm()).signum();
+                    }
                     if moved {
                         trigger = true;
                         timing = Some(Timing::Human);
@@ -399,13 +500,90 @@ impl Logic {
             tracing::info!(partner = %id, kind = ?kind, stamp, "first state");
             out.status_changed = true;
         }
-        if trigger {
+        if trigger && !first {
+            out.events.extend(self.note_trigger(&id, now, direction));
+        }
+        let held = self
+            .partners
+            .get(&id)
+            .is_some_and(|r| r.flapping_since.is_some());
+        if trigger && !held {
             if !first {
                 self.cause = Some((id.to_string(), seq));
             }
             self.request_plan(timing);
         }
+        out.merge(self.unflap());
         out.merge(self.maybe_plan());
+        out
+    }
+
+    /// Records a trigger of `id` going `direction`; raises the flapping alarm when its
+    /// input reversed `flap_reversals` times within `flap_window`.
+    fn note_trigger(&mut self, id: &Id, now: f64, direction: f64) -> Option<Event> {
+        let window = self.cfg.flap_window;
+        let limit = self.cfg.flap_reversals as usize;
+        let rec = self.partners.get_mut(id)?;
+        rec.triggers.push_back((now, direction));
+        while rec.triggers.front().is_some_and(|(t, _)| now - t > window) {
+            rec.triggers.pop_front();
+        }
+        if rec.flapping_since.is_some() || reversals(&rec.triggers) < limit {
+            return None;
+        }
+        rec.flapping_since = Some(now);
+        let n = rec.triggers.len();
+        let mut e = self.raise(
+            AlarmKind::Flapping,
+            Some(id),
+            format!(
+                "{id}'s stiffness reversed {limit} times within {window} s: holding the plan instead of following it"
+            ),
+        );
+        let mut flap = self.event(
+            EventKind::Flapping,
+            Some(id.as_str()),
+            format!("{id} is flapping: {n} changes within {window} s, holding"),
+        );
+        flap.data = Some(serde_json::json!({
+            "partner": id.as_str(), "changes": n, "window_s": window, "reversals": limit,
+        }));
+        tracing::warn!(partner = %id, changes = n, "flapping input: holding the plan");
+        // One event for both: the alarm's, carrying the flapping details.
+        if let Some(alarm) = e.as_mut() {
+            alarm.data =
+                Some(serde_json::json!({ "alarm": AlarmKind::Flapping, "flapping": flap.data }));
+        }
+        e.or(Some(flap))
+    }
+
+    /// Releases partners that kept one direction for `flap_window`: their current state
+    /// is planned for.
+    fn unflap(&mut self) -> Outputs {
+        let now = self.now;
+        let window = self.cfg.flap_window;
+        let calm: Vec<Id> = self
+            .partners
+            .iter_mut()
+            .filter_map(|(id, r)| {
+                let since = r.flapping_since?;
+                while r.triggers.front().is_some_and(|(t, _)| now - t > window) {
+                    r.triggers.pop_front();
+                }
+                (now - since >= window && reversals(&r.triggers) == 0).then(|| id.clone())
+            })
+            .collect();
+        let mut out = Outputs::default();
+        for id in calm {
+            if let Some(r) = self.partners.get_mut(&id) {
+                r.flapping_since = None;
+            }
+            tracing::info!(partner = %id, "input steady again: following it");
+            out.events
+                .extend(self.clear(AlarmKind::Flapping, Some(&id)));
+            out.status_changed = true;
+            self.request_plan(Some(Timing::Unannounced));
+        }
         out
     }
 
@@ -451,6 +629,7 @@ impl Logic {
                 out.events.push(e);
             }
         }
+        out.merge(self.unflap());
         out.merge(self.maybe_plan());
         out
     }
@@ -539,9 +718,18 @@ impl Logic {
         if !self.planning {
             return Outputs::default();
         }
+        if self.pending.is_none()
+            || self
+                .last_plan
+                .is_some_and(|t| self.now - t < self.cfg.min_replan_interval)
+        {
+            // Too soon after the last plan: the next state or tick plans from the latest.
+            return Outputs::default();
+        }
         let Some(timing) = self.pending.take() else {
             return Outputs::default();
         };
+        self.last_plan = Some(self.now);
         let out = self.plan(timing);
         self.cause = None;
         out
@@ -616,6 +804,7 @@ impl Logic {
             format!("compensate {} ({why})", plan.weakened.join(", "))
         };
         let mut compensators = Vec::new();
+        let mut deferred = false;
         for c in &plan.commands {
             let Some(robot) = team.robots.iter().find(|r| r.name == c.robot) else {
                 continue;
@@ -637,6 +826,19 @@ impl Logic {
                 self.last_sent.entry(c.robot.clone()).or_insert(c.kp);
                 continue;
             }
+            // At most max_commands_per_s to one partner in any second: beyond it the
+            // command waits and the plan is made again from the latest states.
+            let now = self.now;
+            let recent = self.sent_at.entry(c.robot.clone()).or_default();
+            while recent.front().is_some_and(|t| now - t >= 1.0) {
+                recent.pop_front();
+            }
+            if recent.len() >= self.cfg.max_commands_per_s as usize {
+                tracing::warn!(target = %c.robot, limit = self.cfg.max_commands_per_s, "command rate limit: waiting");
+                deferred = true;
+                continue;
+            }
+            recent.push_back(now);
             let header = self
                 .gains_hdr
                 .entry(target.clone())
@@ -664,6 +866,9 @@ impl Logic {
             );
             self.last_sent.insert(c.robot.clone(), c.kp);
             out.commands.push(cmd);
+        }
+        if deferred {
+            self.request_plan(timing);
         }
         if !out.commands.is_empty() {
             self.compensations += 1;
@@ -822,6 +1027,7 @@ impl Logic {
             polytope,
             compensation: self.compensation.clone(),
             alarms: self.alarms.clone(),
+            rejected: Default::default(),
         }
     }
 }
@@ -830,6 +1036,15 @@ impl Logic {
 /// ahead, else `own_kp` (or `kp`); with the ramp's (start, duration) when announced.
 /// Own gains, and the (start, duration) of the announced ramp that leads to them.
 type OwnGains = (Matrix6<f64>, Option<(f64, f64)>);
+
+/// How often a trigger history changed direction.
+fn reversals(triggers: &std::collections::VecDeque<(f64, f64)>) -> usize {
+    triggers
+        .iter()
+        .zip(triggers.iter().skip(1))
+        .filter(|((_, a), (_, b))| a * b < 0.0)
+        .count()
+}
 
 fn effective_own(rec: &PartnerRecord) -> Option<OwnGains> {
     let st = rec.state.as_ref()?;
@@ -900,6 +1115,7 @@ mod tests {
             applied_command: None,
             envelope: None,
             planned_ramps: vec![],
+            rejected: Default::default(),
         };
         (id, state)
     }
@@ -929,6 +1145,8 @@ mod tests {
             out.commands.is_empty(),
             "nothing to compensate at full strength"
         );
+        // The trusted clock (the simulator's) runs on with the partners.
+        logic.on_sim_time(0.1);
         let (id, s) = robot("left", 250.0, 250.0, 0.1, 1);
         let out = logic.on_state(id, s);
         let status = logic.status();
@@ -976,6 +1194,7 @@ mod tests {
         assert!(status.predicted_deviation[2] < 0.0);
         assert!(status.alarms.is_empty(), "{:?}", status.alarms);
         // The left arm recovers: a recovery, still no command, nothing left open.
+        logic.on_sim_time(0.2);
         let (id, s) = robot("left", 500.0, 500.0, 0.2, 2);
         let out = logic.on_state(id, s);
         assert!(out.commands.is_empty());
@@ -983,5 +1202,143 @@ mod tests {
         let c = logic.status().compensation;
         assert!(c.weakened.is_empty());
         assert_eq!(c.remaining_deficit_norm, 0.0);
+    }
+
+    /// A team of two robots at full strength, planning, with the trusted clock at 0.
+    fn planning_pair(cfg: CoordinatorConfig) -> Logic {
+        let checked = cfg.check().unwrap();
+        let mut logic = Logic::new(cfg, checked, 1);
+        logic.on_sim_time(0.0);
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.0, 0),
+            robot("right", 500.0, 500.0, 0.0, 0),
+        ] {
+            logic.on_liveness(id.clone(), true);
+            logic.on_state(id, s);
+        }
+        assert!(logic.enable_planning().commands.is_empty());
+        logic
+    }
+
+    #[test]
+    fn one_sender_cannot_push_the_clock_away_from_the_team() {
+        let mut logic = planning_pair(CoordinatorConfig {
+            sim_world: Some("w".into()),
+            ..CoordinatorConfig::new("team")
+        });
+        // Far ahead of everybody else: refused outright.
+        let left = Id::new("left").unwrap();
+        let e = logic.admit_state(&left, 1e11).unwrap_err();
+        assert_eq!(e.reason, dyad_proto::RejectReason::FromFuture);
+        // Just inside the tolerance, again and again: the clock stays within half a
+        // stale_after of the others, so the right arm's genuine states stay fresh.
+        for k in 0..100 {
+            let stamp = 0.01 * k as f64;
+            logic.on_sim_time(stamp);
+            let (id, s) = robot("right", 500.0, 500.0, stamp, k);
+            logic.admit_state(&id, stamp).unwrap();
+            logic.on_state(id, s);
+            let forged = stamp + 0.99;
+            logic.admit_state(&left, forged).unwrap();
+            let (id, s) = robot("left", 500.0, 500.0, forged, 1000 + k);
+            logic.on_state(id, s);
+            assert!(
+                logic.now() <= stamp + 0.05 + 1e-12,
+                "{} at {stamp}",
+                logic.now()
+            );
+            let right = Id::new("right").unwrap();
+            assert!(logic.admit_state(&right, stamp).is_ok());
+        }
+        let out = logic.tick();
+        assert!(
+            !out.events
+                .iter()
+                .any(|e| e.kind == EventKind::Alarm && e.partner.as_deref() == Some("right")),
+            "{:?}",
+            out.events
+        );
+    }
+
+    #[test]
+    fn an_oscillating_partner_is_held_not_followed() {
+        let mut logic = planning_pair(CoordinatorConfig::new("team"));
+        let mut commands = 0;
+        let mut flapping = 0;
+        // Forged and genuine states alternating: 250, 500, 250, 500, … every 10 ms.
+        for k in 1..=100_u64 {
+            let t = 0.01 * k as f64;
+            logic.on_sim_time(t);
+            let kp = if k % 2 == 1 { 250.0 } else { 500.0 };
+            let (id, s) = robot("left", kp, kp, t, k);
+            let mut out = logic.on_state(id, s);
+            let (rid, mut rs) = robot("right", 500.0, 500.0, t, k);
+            rs.kp = logic.last_sent.get("right").map(to_mat6).or(rs.kp);
+            out.merge(logic.on_state(rid, rs));
+            out.merge(logic.tick());
+            commands += out.commands.len();
+            for e in &out.events {
+                if e.kind == EventKind::Flapping
+                    || (e.kind == EventKind::Alarm
+                        && e.data.as_ref().is_some_and(|d| d["alarm"] == "flapping"))
+                {
+                    flapping += 1;
+                }
+            }
+        }
+        // Six reversals make it flapping: a handful of commands, then none.
+        assert_eq!(flapping, 1, "one flapping report");
+        assert!(
+            commands <= 8,
+            "{commands} commands for 100 alternating states"
+        );
+        let status = logic.status();
+        assert!(
+            status.alarms.iter().any(|a| a.kind == AlarmKind::Flapping),
+            "{:?}",
+            status.alarms
+        );
+        // Steady again (a genuine weakening that stays): followed once the window passed.
+        let mut sent = 0;
+        for k in 101..=300_u64 {
+            let t = 0.01 * k as f64;
+            logic.on_sim_time(t);
+            let (id, s) = robot("left", 250.0, 250.0, t, k);
+            sent += logic.on_state(id, s).commands.len();
+            sent += logic.tick().commands.len();
+        }
+        assert!(sent >= 1, "the steady weakening is compensated");
+        assert!(
+            !logic
+                .status()
+                .alarms
+                .iter()
+                .any(|a| a.kind == AlarmKind::Flapping),
+            "the flapping alarm cleared"
+        );
+    }
+
+    #[test]
+    fn commands_to_one_partner_are_capped_per_second() {
+        let mut logic = planning_pair(CoordinatorConfig {
+            max_commands_per_s: 5,
+            flap_reversals: 1000,
+            ..CoordinatorConfig::new("team")
+        });
+        let mut times = Vec::new();
+        // A partner whose gains fall a little every 10 ms for 2 s: 200 re-plans due.
+        for k in 1..=200_u64 {
+            let t = 0.01 * k as f64;
+            logic.on_sim_time(t);
+            let kp = 500.0 - k as f64;
+            let (id, s) = robot("left", kp, kp, t, k);
+            let mut out = logic.on_state(id, s);
+            out.merge(logic.tick());
+            times.extend(out.commands.iter().map(|c| c.header.stamp));
+        }
+        for w in times.windows(6) {
+            assert!(w[5] - w[0] >= 1.0 - 1e-9, "6 commands within 1 s: {w:?}");
+        }
+        assert!(times.len() >= 10, "{} commands", times.len());
     }
 }

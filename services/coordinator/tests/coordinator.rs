@@ -143,6 +143,7 @@ fn state(arm: &Arm, g: &Gains, hdr: &mut HeaderSource, stamp: f64) -> PartnerSta
             max_rate: 1e6,
         }),
         planned_ramps: g.ramps.clone(),
+        rejected: Default::default(),
     }
 }
 

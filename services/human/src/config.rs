@@ -85,6 +85,11 @@ pub struct HumanConfig {
     pub grasp_point: Option<[f64; 3]>,
     /// Zenoh: by default a peer connecting to the hub on `tcp/127.0.0.1:7447`.
     pub zenoh: ZenohSettings,
+    /// Message budgets per key (messages/s): hand wrenches beyond theirs are dropped
+    /// unread and counted as `flooding`.
+    pub budgets: dyad_bus::Budgets,
+    /// The watchdog reports a stall when the loop has not run for this long (s, wall).
+    pub watchdog: f64,
 }
 
 impl Default for HumanConfig {
@@ -104,6 +109,8 @@ impl Default for HumanConfig {
             state_rate: 100.0,
             grasp_point: None,
             zenoh: ZenohSettings::default(),
+            budgets: dyad_bus::Budgets::default(),
+            watchdog: 0.5,
         }
     }
 }
@@ -161,6 +168,13 @@ impl HumanConfig {
         if !(self.noise.is_finite() && self.noise >= 0.0) {
             return Err(invalid("noise", format!("{} must be ≥ 0", self.noise)));
         }
+        if !(self.watchdog.is_finite() && self.watchdog > 0.0) {
+            return Err(invalid(
+                "watchdog",
+                format!("{} s must be > 0", self.watchdog),
+            ));
+        }
+        self.budgets.check().map_err(|e| invalid("budgets", e))?;
         if !(self.state_rate.is_finite() && self.state_rate > 0.0 && self.state_rate <= 10_000.0) {
             return Err(invalid(
                 "state_rate",

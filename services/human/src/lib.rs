@@ -163,6 +163,7 @@ impl Publisher {
             applied_command: None,
             envelope: None,
             planned_ramps: vec![],
+            rejected: Default::default(),
         };
         match self.publisher.put(&state).await {
             Ok(()) => {
@@ -189,7 +190,7 @@ pub async fn run(
 ) -> Result<HumanSummary, HumanError> {
     let resolved = config.resolve()?;
     tracing::info!(id = %resolved.id, team = %resolved.team, world = %resolved.world, source = ?config.source, noise = config.noise, seed = config.seed, "human service starting");
-    let session = dyad_bus::open(&config.zenoh).await?;
+    let session = dyad_bus::open_as(&config.zenoh, resolved.id.as_str()).await?;
     let result = serve(&session, &config, resolved, &mut shutdown).await;
     if let Err(e) = session.close().await {
         tracing::warn!(error = %e, "closing the zenoh session");
@@ -247,12 +248,28 @@ async fn serve(
             last: None,
         },
     };
-    let mut wrenches = dyad_bus::subscribe::<HumanWrench>(
+    let mut wrenches = dyad_bus::subscribe_with::<HumanWrench>(
         session,
         &keys::human_wrench(&r.world, &r.id),
-        counters.clone(),
+        dyad_bus::SubscribeOptions::new(counters.clone()).budget(
+            config.budgets.control(),
+            Arc::new(dyad_bus::FloodLog::new()),
+        ),
     )
     .await?;
+    let clock = Arc::new(std::sync::atomic::AtomicU64::new(0.0_f64.to_bits()));
+    let watchdog = dyad_bus::Watchdog::with_events(
+        "estimate",
+        Duration::from_secs_f64(config.watchdog).max(Duration::from_secs_f64(2.0 / state_rate)),
+        session,
+        keys::events(&r.team),
+        &r.id,
+        clock.clone(),
+    )
+    .map_err(|e| HumanError::Invalid {
+        field: "watchdog",
+        message: format!("cannot start its thread: {e}"),
+    })?;
     let period = 1.0 / state_rate;
     let unix_clock = matches!(config.source, Source::Csv) && config.csv_clock == Clock::Unix;
     let mut timer = tokio::time::interval(Duration::from_secs_f64(period));
@@ -266,6 +283,10 @@ async fn serve(
         return Ok(summary(&publisher, received, &counters));
     }
     loop {
+        watchdog.beat();
+        if let Some(t) = last_sim_time {
+            clock.store(t.to_bits(), std::sync::atomic::Ordering::Relaxed);
+        }
         tokio::select! {
             biased;
             changed = shutdown.changed() => {

@@ -101,8 +101,9 @@ pub struct SimConfig {
     /// The `<world>` of the simulator's keys.
     #[serde(default = "default_world")]
     pub world: String,
-    /// The team whose liveliness key the simulator declares (`dyad/<team>/alive/sim`);
-    /// default: the scenario's name with every non-id character replaced by '-'.
+    /// The team the simulated arms serve (named in the simulator's logs; its liveliness
+    /// token is `dyad/sim/<world>/alive`, outside the team's namespace); default: the
+    /// scenario's name with every non-id character replaced by '-'.
     #[serde(default)]
     pub team: String,
     /// Step tick k only when every arm answered tick k (deterministic); otherwise real time.
@@ -119,6 +120,14 @@ pub struct SimConfig {
     /// Lockstep: longest wait for the torques of one tick (s).
     #[serde(default = "default_tick_timeout")]
     pub tick_timeout: f64,
+    /// Message budgets per key (messages/s): torques beyond theirs are dropped unread and
+    /// counted as `flooding`.
+    #[serde(default)]
+    pub budgets: dyad_bus::Budgets,
+    /// The watchdog reports a stall when the stepping loop has not run for this long (s,
+    /// wall).
+    #[serde(default = "default_watchdog")]
+    pub watchdog: f64,
     /// Write the reference point's deviation to this CSV file every [`TRACE_PERIOD`] of
     /// sim time (see [`trace`]): statuses come at a wall-clock rate and miss transients
     /// in a fast lockstep run. Relative paths in a config file are relative to that file.
@@ -137,6 +146,9 @@ fn default_status_rate() -> f64 {
 }
 fn default_tick_timeout() -> f64 {
     5.0
+}
+fn default_watchdog() -> f64 {
+    0.5
 }
 
 /// The scenario's name (or its file stem) as an id: the default team.
@@ -172,6 +184,8 @@ impl SimConfig {
             wait_for_arms: default_wait_for_arms(),
             status_rate: default_status_rate(),
             tick_timeout: default_tick_timeout(),
+            budgets: dyad_bus::Budgets::default(),
+            watchdog: default_watchdog(),
             trace: None,
         })
     }
@@ -211,11 +225,13 @@ impl SimConfig {
             ("wait_for_arms", self.wait_for_arms),
             ("status_rate", self.status_rate),
             ("tick_timeout", self.tick_timeout),
+            ("watchdog", self.watchdog),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::Config(format!("{name} = {v} must be > 0")));
             }
         }
+        self.budgets.check().map_err(SimError::Config)?;
         Ok((world, team))
     }
 }
@@ -273,6 +289,21 @@ struct Sim {
     tick: u64,
     /// The deviation trace in sim time, when configured.
     trace: Option<trace::TraceWriter>,
+    /// Beaten on every pass of the stepping loop; stopped when the stepping ends.
+    watchdog: Option<dyad_bus::Watchdog>,
+    /// Sim time (f64 bits), for the watchdog's event stamps.
+    clock: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Sim {
+    /// Tells the watchdog the stepping loop runs, at sim time `time()`.
+    fn beat(&self) {
+        self.clock
+            .store(self.time().to_bits(), std::sync::atomic::Ordering::Relaxed);
+        if let Some(w) = &self.watchdog {
+            w.beat();
+        }
+    }
 }
 
 /// Resolves once shutdown is requested; never if the sender is gone.
@@ -481,16 +512,31 @@ pub async fn run(
         None => None,
     };
 
-    let session = dyad_bus::open(&config.zenoh).await?;
+    let session = dyad_bus::open_as(&config.zenoh, SIM_ID).await?;
     let sim_id = Id::new(SIM_ID).map_err(|r| SimError::Config(r.to_string()))?;
-    let _token = dyad_bus::declare_alive(&session, &team, &sim_id).await?;
+    let _token = dyad_bus::declare_token(&session, &keys::sim_alive(&world_id)).await?;
     let counters = Arc::new(RejectCounters::new());
     let torques = dyad_bus::subscribe_with::<TorqueCommand>(
         &session,
         &keys::all_torques(&world_id),
-        SubscribeOptions::new(counters.clone()).capacity(4096),
+        SubscribeOptions::new(counters.clone())
+            .capacity(4096)
+            .budget(
+                config.budgets.control(),
+                Arc::new(dyad_bus::FloodLog::new()),
+            ),
     )
     .await?;
+    let clock = Arc::new(std::sync::atomic::AtomicU64::new(0.0_f64.to_bits()));
+    let watchdog = dyad_bus::Watchdog::with_events(
+        "stepping",
+        Duration::from_secs_f64(config.watchdog),
+        &session,
+        keys::events(&team),
+        &sim_id,
+        clock.clone(),
+    )
+    .map_err(|e| SimError::Config(format!("cannot start the watchdog thread: {e}")))?;
 
     let mut arms = Vec::with_capacity(setups.len());
     for (i, s) in setups.iter().enumerate() {
@@ -547,6 +593,8 @@ pub async fn run(
         substeps,
         tick: 0,
         trace,
+        watchdog: Some(watchdog),
+        clock,
     };
     info!(
         scenario = %config.scenario.display(),
@@ -610,6 +658,7 @@ async fn simulate(
     let deadline = Instant::now() + wait;
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     loop {
+        sim.beat();
         sim.status(SimRunState::Starting, 0.0).await?;
         sim.publish_states().await?;
         let repeat = tokio::time::sleep(START_REPEAT);
@@ -646,6 +695,7 @@ async fn simulate(
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
     let tick_wait = Duration::from_secs_f64(config.tick_timeout);
     while sim.tick < steps {
+        sim.beat();
         if *shutdown.borrow() {
             info!(tick = sim.tick, "shutdown requested");
             break;
@@ -689,6 +739,7 @@ async fn simulate(
         }
     }
     let wall = start.elapsed();
+    sim.watchdog = None;
     info!(
         ticks = sim.tick,
         sim_time = sim.time(),
