@@ -27,6 +27,9 @@ struct Options {
     weakenings: usize,
     lockstep_runs: usize,
     json: bool,
+    /// Run the demos with `--insecure` (plain TCP) instead of their secure default
+    /// (mutual TLS over QUIC, access control), to compare the two.
+    insecure: bool,
 }
 
 fn options() -> Result<Options, Error> {
@@ -34,6 +37,7 @@ fn options() -> Result<Options, Error> {
         weakenings: 100,
         lockstep_runs: 3,
         json: false,
+        insecure: false,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -43,6 +47,7 @@ fn options() -> Result<Options, Error> {
                 o.lockstep_runs = args.next().ok_or("--lockstep-runs N")?.parse()?
             }
             "--json" => o.json = true,
+            "--insecure" => o.insecure = true,
             // cargo bench passes --bench; other harness flags are not ours.
             _ => {}
         }
@@ -91,10 +96,12 @@ fn weakening_scenario(n: usize, dir: &Path) -> Result<PathBuf, Error> {
 }
 
 /// Runs `dyad demo --json` with `extra` arguments; its report.
-fn demo(extra: &[&str]) -> Result<Value, Error> {
+fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
     let port = dyad_bus::free_local_port()?.to_string();
+    let security: &[&str] = if o.insecure { &["--insecure"] } else { &[] };
     let out = Command::new(env!("CARGO_BIN_EXE_dyad"))
         .args(["demo", "--json", "--port", &port])
+        .args(security)
         .args(extra)
         .current_dir(root())
         .env("RUST_LOG", "warn")
@@ -169,7 +176,15 @@ async fn run() -> Result<(), Error> {
         "compensation latency: dyad demo in real time, {} unannounced weakenings …",
         o.weakenings
     ));
-    let report = demo(&["--no-trace", "--scenario", &scenario.display().to_string()])?;
+    say(if o.insecure {
+        "  (--insecure: plain TCP, no access control)"
+    } else {
+        "  (secure: mutual TLS over QUIC, access control on every session)"
+    });
+    let report = demo(
+        o,
+        &["--no-trace", "--scenario", &scenario.display().to_string()],
+    )?;
     let latencies: Vec<Duration> = report["compensation_latency_s"]
         .as_array()
         .ok_or("the demo report has no compensation_latency_s")?
@@ -193,7 +208,7 @@ async fn run() -> Result<(), Error> {
     ));
     let mut rtf = Vec::new();
     for _ in 0..o.lockstep_runs {
-        let r = demo(&["--lockstep", "--no-trace"])?;
+        let r = demo(o, &["--lockstep", "--no-trace"])?;
         let f = r["real_time_factor"]
             .as_f64()
             .ok_or("the demo report has no real_time_factor")?;

@@ -2,6 +2,8 @@
 //! waits that fail with what was awaited instead of hanging the suite, and the presence
 //! of a stand-in coordinator (what an agent must see before it admits gain commands).
 
+pub mod mutate;
+
 use std::future::Future;
 use std::time::Duration;
 

@@ -1,0 +1,480 @@
+//! Trust on the bus and floods, over real processes: `dyad demo` in its secure mode with
+//! credentials this test made (`dyad_certs::init`), and this test's own sessions as a
+//! stranger, as members presenting their certificates, and as the observer. Real time,
+//! so that latencies are wall-clock ones.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dyad_bus::{Session, ZenohSettings};
+use dyad_proto::keys::{self, Id};
+use dyad_proto::messages::{Event, EventKind, GainCommand, PartnerState, TeamStatus};
+use dyad_proto::validate::RejectCounters;
+use dyad_testkit::mutate::Mutator;
+use serde_json::Value;
+
+/// The reference scenario, long enough for the attacks: the left arm weakens at 10 s.
+fn long_scenario(dir: &Path) -> PathBuf {
+    let base = std::fs::read_to_string(format!(
+        "{}/config/scenarios/two-pandas.toml",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .expect("the reference scenario");
+    let text = base
+        .replace("duration = 4.0 ", "duration = 12.0 ")
+        .replace("at = 2.0 ", "at = 10.0 ");
+    assert!(text.contains("duration = 12.0") && text.contains("at = 10.0"));
+    let path = dir.join("scenario.toml");
+    std::fs::write(&path, text).expect("write the scenario");
+    path
+}
+
+/// A directory for this test, its credentials for team two-pandas (world dyad, left and
+/// right), the long scenario, and the hub's port.
+struct Setup {
+    dir: PathBuf,
+    certs: PathBuf,
+    scenario: PathBuf,
+    port: u16,
+}
+
+impl Setup {
+    fn new(tag: &str) -> Setup {
+        let dir = std::env::temp_dir().join(format!("dyad-sec-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let certs = dir.join("certs");
+        dyad_certs::init(&certs, &dyad_certs::InitOptions::default()).expect("credentials");
+        Setup {
+            scenario: long_scenario(&dir),
+            certs,
+            port: dyad_bus::free_local_port().expect("a free port"),
+            dir,
+        }
+    }
+
+    /// `dyad demo` of the long scenario with our credentials, in real time, JSON out.
+    fn demo(&self) -> std::process::Child {
+        Command::new(env!("CARGO_BIN_EXE_dyad"))
+            .args(["demo", "--json", "--no-trace", "--port"])
+            .arg(self.port.to_string())
+            .arg("--scenario")
+            .arg(&self.scenario)
+            .arg("--certs")
+            .arg(&self.certs)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("dyad demo starts")
+    }
+
+    /// A session on the demo's hub presenting `identity`'s certificate, once it is linked
+    /// to the right arm's agent (peers do not forward for one another: a put before the
+    /// link would reach nobody).
+    async fn member(&self, identity: &str) -> Session {
+        let settings =
+            ZenohSettings::connect_to(self.port).with_tls(&self.certs, Some(identity.to_string()));
+        let session = dyad_bus::open(&settings)
+            .await
+            .unwrap_or_else(|e| panic!("a session as {identity}: {e}"));
+        let probe = dyad_bus::JsonPublisher::<GainCommand>::declare(
+            &session,
+            keys::partner_gains(&team(), &id("right")),
+        )
+        .await
+        .expect("publisher");
+        assert!(
+            probe
+                .wait_for_subscribers(Duration::from_secs(20))
+                .await
+                .expect("matching status"),
+            "{identity} never linked to the right arm"
+        );
+        session
+    }
+}
+
+impl Drop for Setup {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn team() -> Id {
+    Id::team("two-pandas").expect("team")
+}
+
+fn id(s: &str) -> Id {
+    Id::new(s).expect("id")
+}
+
+/// The demo's report once it exits.
+fn report(child: std::process::Child) -> Value {
+    let out = child.wait_with_output().expect("the demo ends");
+    assert!(out.status.success(), "the demo failed");
+    serde_json::from_slice(&out.stdout).expect("the demo prints JSON")
+}
+
+/// Waits for the first team status (the coordinator's epoch) and for the right arm's
+/// states, as the observer sees them.
+async fn running(
+    states: &mut dyad_bus::TypedSubscriber<PartnerState>,
+    status: &mut dyad_bus::TypedSubscriber<TeamStatus>,
+) -> (u64, PartnerState, PartnerState) {
+    let epoch = dyad_testkit::within("a team status", Duration::from_secs(30), status.recv())
+        .await
+        .expect("status")
+        .msg
+        .epoch;
+    let (mut left, mut right) = (None, None);
+    dyad_testkit::within("states of both arms", Duration::from_secs(30), async {
+        while left.is_none() || right.is_none() {
+            let s = states.recv().await.expect("states").msg;
+            if s.header.stamp > 0.5 {
+                match s.header.sender.as_str() {
+                    "left" => left = Some(s),
+                    "right" => right = Some(s),
+                    _ => {}
+                }
+            }
+        }
+    })
+    .await;
+    (epoch, right.expect("right"), left.expect("left"))
+}
+
+/// How late each state of `sender` arrives, relative to the earliest one: arrival (wall,
+/// s since `t0`) minus its stamp (sim time, real time), minus the smallest such offset
+/// seen. Collected for `span`.
+async fn delays(
+    states: &mut dyad_bus::TypedSubscriber<PartnerState>,
+    sender: &str,
+    t0: Instant,
+    span: Duration,
+    applied: &mut Vec<dyad_proto::messages::CommandRef>,
+) -> Vec<f64> {
+    let end = Instant::now() + span;
+    let mut offsets = Vec::new();
+    while Instant::now() < end {
+        if let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(50), states.recv()).await
+            && r.msg.header.sender == sender
+        {
+            offsets.push(r.arrived.duration_since(t0).as_secs_f64() - r.msg.header.stamp);
+            applied.extend(r.msg.applied_command);
+        }
+    }
+    offsets
+}
+
+fn p99(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() as f64 * 0.99) as usize).min(v.len() - 1)]
+}
+
+/// Issue 13: during a run, a member (the left agent's own certificate) floods its own
+/// state key with ≈ 6 000 mutated states a second for 4 s, and a stranger (plain TCP, no
+/// certificate) floods the right arm's gains. Nothing invalid is applied, the right
+/// arm's genuine states keep their delay, every dropped message is counted by reason in
+/// the coordinator's status, and the genuine weakening at 10 s is compensated after it
+/// (the load within 1 µm).
+#[test]
+fn a_flood_does_not_silence_the_team() {
+    let setup = Setup::new("flood");
+    let demo = setup.demo();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let (sent, quiet, flooded, rejected, applied, epoch) = rt.block_on(async {
+        let observer = setup.member("observer").await;
+        let counters = std::sync::Arc::new(RejectCounters::new());
+        let mut states = dyad_bus::subscribe::<PartnerState>(
+            &observer,
+            &keys::all_partner_states(&team()),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe");
+        let mut status =
+            dyad_bus::subscribe::<TeamStatus>(&observer, &keys::team_status(&team()), counters)
+                .await
+                .expect("subscribe");
+        let (epoch, _right, left_state) = running(&mut states, &mut status).await;
+        let t0 = Instant::now();
+        let mut applied = Vec::new();
+        // The right arm's delay when all is quiet (its stamps are sim time in real time).
+        let quiet = delays(
+            &mut states,
+            "right",
+            t0,
+            Duration::from_secs(2),
+            &mut applied,
+        )
+        .await;
+
+        // The flood: left's own certificate on left's own key, and a stranger.
+        let left = setup.member("left").await;
+        let stranger = dyad_bus::open(&ZenohSettings::connect_to(setup.port))
+            .await
+            .expect("a plain session opens (and links to nobody)");
+        let state_text = serde_json::to_string(&left_state).expect("json");
+        let command_text = serde_json::to_string(&GainCommand {
+            header: dyad_proto::messages::Header::new(&id("coordinator"), 1.0, 1),
+            target: "right".into(),
+            command_id: 1,
+            epoch: 1,
+            kp: [[0.0; 6]; 6].map(|_| [100.0; 6]),
+            ramp_start: 1.0,
+            ramp_duration: 0.0,
+            reason: "flood".into(),
+        })
+        .expect("json");
+        let left_key = keys::partner_state(&team(), &id("left"));
+        let gains_key = keys::partner_gains(&team(), &id("right"));
+        let flood = tokio::spawn(async move {
+            let mut m = Mutator::new(13);
+            let mut sent = 0_u64;
+            let end = Instant::now() + Duration::from_secs(4);
+            let mut tick = tokio::time::interval(Duration::from_millis(1));
+            while Instant::now() < end {
+                tick.tick().await;
+                for _ in 0..6 {
+                    let _ = left.put(&left_key, m.mutate(&state_text)).await;
+                    let _ = stranger.put(&gains_key, m.mutate(&command_text)).await;
+                    sent += 1;
+                }
+            }
+            (sent, left, stranger)
+        });
+        let flooded = delays(
+            &mut states,
+            "right",
+            t0,
+            Duration::from_secs(4),
+            &mut applied,
+        )
+        .await;
+        let (sent, left, stranger) = flood.await.expect("the flood ran");
+        assert_eq!(
+            stranger.info().peers_zid().await.count(),
+            0,
+            "the stranger got a link"
+        );
+        // After the flood: the latest status's refusals, and the gains up to the end.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let mut rejected = Value::Null;
+        while let Some(s) = status.try_recv() {
+            rejected = serde_json::to_value(&s.msg.rejected).expect("json");
+        }
+        let _ = delays(
+            &mut states,
+            "right",
+            t0,
+            Duration::from_secs(1),
+            &mut applied,
+        )
+        .await;
+        drop((left, stranger));
+        (sent, quiet, flooded, rejected, applied, epoch)
+    });
+    let r = report(demo);
+    let (q, f) = (p99(quiet.clone()), p99(flooded.clone()));
+    let base = quiet.iter().copied().fold(f64::INFINITY, f64::min);
+    println!(
+        "flood: {sent} mutated left states at ≈ {:.0}/s and as many stranger gain commands; right's state delay p99 {:.3} ms quiet, {:.3} ms flooded ({} and {} states); coordinator refusals {rejected}",
+        sent as f64 / 4.0,
+        (q - base) * 1e3,
+        (f - base) * 1e3,
+        quiet.len(),
+        flooded.len()
+    );
+    assert!(sent > 10_000, "the flood was a flood: {sent}");
+    // Genuine states kept coming (100 Hz: ≈ 200 in the 2 s quiet, ≈ 400 in the 4 s
+    // flood), not starved behind the flood: their delay is printed above against the
+    // quiet one; bounded here only coarsely, since a 2-core machine's scheduling decides
+    // the milliseconds.
+    assert!(
+        flooded.len() * 2 > quiet.len() * 3,
+        "{} vs {}",
+        flooded.len(),
+        quiet.len()
+    );
+    assert!(
+        f - base <= 2.0 * (q - base) + 0.05,
+        "flooded p99 {f} vs quiet {q} (base {base})"
+    );
+    // Nothing but the live coordinator's commands was applied (the stranger's never
+    // reached the right arm).
+    assert!(applied.iter().all(|c| c.epoch == epoch), "{applied:?}");
+    // The member's flood was counted: over its budget, or refused when read.
+    let count = |k: &str| rejected[k].as_u64().unwrap_or(0);
+    assert!(count("flooding") > 0, "{rejected}");
+    assert!(count("malformed") + count("non_finite") > 0, "{rejected}");
+    // The genuine weakening after the flood is compensated as without it.
+    let e = &r["events"][0];
+    assert_eq!(e["at"].as_f64(), Some(10.0));
+    let moved = e["max_excursion"].as_f64().expect("max_excursion");
+    println!(
+        "after the flood the weakening moved the load {:.4} µm; phases {}; latencies {}",
+        moved * 1e6,
+        r["phases"],
+        r["compensation_latency_s"]
+    );
+    assert!(moved < 1e-6, "the weakening moved the load {moved:e} m");
+}
+
+/// Issue 8, over real processes: a session without a certificate links to nobody; the
+/// observer's forged command and forged state are not applied; an authenticated agent
+/// `left` cannot publish as `right`; a future-epoch command with the real coordinator's
+/// certificate is refused and the next normal one still applies; and the team keeps
+/// compensating (the load within 1 µm after the weakening).
+#[test]
+fn strangers_and_wrong_members_change_nothing() {
+    let setup = Setup::new("trust");
+    let demo = setup.demo();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    // Forged gains carry 300 or 100 on the diagonal: the right arm's genuine gains are 500
+    // until the weakening at 10 s.
+    let (reasons, kp_seen, applied, epoch) = rt.block_on(async {
+        let observer = setup.member("observer").await;
+        let counters = std::sync::Arc::new(RejectCounters::new());
+        let mut states = dyad_bus::subscribe::<PartnerState>(
+            &observer,
+            &keys::all_partner_states(&team()),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe");
+        let mut status = dyad_bus::subscribe::<TeamStatus>(
+            &observer,
+            &keys::team_status(&team()),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe");
+        let mut events = dyad_bus::subscribe::<Event>(&observer, &keys::events(&team()), counters)
+            .await
+            .expect("subscribe");
+        let (epoch, right, _left) = running(&mut states, &mut status).await;
+        let now = right.header.stamp;
+        let gains = keys::partner_gains(&team(), &id("right"));
+        let command = |epoch: u64, command_id: u64, k: f64| GainCommand {
+            header: dyad_proto::messages::Header::new(&id("coordinator"), now, command_id),
+            target: "right".into(),
+            command_id,
+            epoch,
+            kp: std::array::from_fn(|i| std::array::from_fn(|j| if i == j { k } else { 0.0 })),
+            ramp_start: now,
+            ramp_duration: 0.0,
+            reason: "test".into(),
+        };
+        // No certificate: nothing listens on TCP, and QUIC wants a certificate.
+        let stranger = dyad_bus::open(&ZenohSettings::connect_to(setup.port))
+            .await
+            .expect("a plain session opens");
+        // The observer: a gain command of the live epoch, and a state as left.
+        dyad_bus::put_json(&observer, &gains, &command(epoch, 1_000_000, 300.0))
+            .await
+            .expect("put");
+        let mut forged = right.clone();
+        forged.header.sender = "left".into();
+        forged.kp = Some(command(0, 0, 100.0).kp);
+        forged.own_kp = forged.kp;
+        dyad_bus::put_json(
+            &observer,
+            &keys::partner_state(&team(), &id("left")),
+            &forged,
+        )
+        .await
+        .expect("put");
+        // Agent left's certificate speaking for right.
+        let left = setup.member("left").await;
+        let mut as_right = right.clone();
+        as_right.kp = Some(command(0, 0, 100.0).kp);
+        as_right.own_kp = as_right.kp;
+        dyad_bus::put_json(
+            &left,
+            &keys::partner_state(&team(), &id("right")),
+            &as_right,
+        )
+        .await
+        .expect("put");
+        dyad_bus::put_json(&left, &gains, &command(epoch, 1_000_001, 300.0))
+            .await
+            .expect("put");
+        // The real coordinator's certificate: an epoch an hour ahead (the lock-out).
+        let coordinator = setup.member("coordinator").await;
+        dyad_bus::put_json(&coordinator, &gains, &command(epoch + 3_600_000, 1, 300.0))
+            .await
+            .expect("put");
+        // The real coordinator's next command (its compensation of the weakening at 10 s)
+        // must still apply: the report's excursion below says so.
+        let mut kp_seen = Vec::new();
+        let mut applied = Vec::new();
+        let mut reasons = std::collections::BTreeSet::new();
+        let end = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < end {
+            tokio::select! {
+                Some(e) = events.recv() => {
+                    if e.msg.kind == EventKind::Rejected
+                        && let Some(r) = e.msg.data.as_ref().and_then(|d| d["reason"].as_str())
+                    {
+                        reasons.insert(r.to_string());
+                    }
+                    if e.msg.kind == EventKind::Compensation {
+                        panic!("a forged state made the coordinator compensate: {:?}", e.msg);
+                    }
+                }
+                Some(s) = states.recv() => {
+                    // The observer has no access control of its own (it reads), so it
+                    // also sees the forgeries this test sent (kp 100): what matters is
+                    // that no service acted on them.
+                    let kp = s.msg.kp.map(|k| k[0][0]).unwrap_or(f64::NAN);
+                    if s.msg.header.sender == "right" && kp != 100.0 {
+                        kp_seen.push(kp);
+                        applied.extend(s.msg.applied_command);
+                    }
+                }
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        assert_eq!(
+            stranger.info().peers_zid().await.count(),
+            0,
+            "the stranger got a link"
+        );
+        (reasons, kp_seen, applied, epoch)
+    });
+    let r = report(demo);
+    println!("refusals announced by right: {reasons:?}; commands it applied: {applied:?}");
+    assert!(kp_seen.len() > 10, "the right arm kept publishing");
+    assert!(
+        kp_seen.iter().all(|&k| (k - 500.0).abs() < 1e-9),
+        "a forged command was applied: {kp_seen:?}"
+    );
+    assert!(reasons.contains("from_future"), "{reasons:?}");
+    assert!(
+        !applied
+            .iter()
+            .any(|c| c.command_id >= 1_000_000 || c.epoch != epoch),
+        "a forged command applied: {applied:?}"
+    );
+    // The genuine coordinator was not locked out: its compensation of the weakening at
+    // 10 s applied, and the load stayed put.
+    let moved = r["events"][0]["max_excursion"]
+        .as_f64()
+        .expect("max_excursion");
+    println!(
+        "the weakening after the attacks moved the load {:.4} µm",
+        moved * 1e6
+    );
+    assert!(moved < 1e-6, "the weakening moved the load {moved:e} m");
+    let right = &r["phases"][2]["gains"]["right"];
+    assert!(
+        right[5][5].as_f64().unwrap_or(0.0) > 1000.0,
+        "the right arm stiffened: {right}"
+    );
+}
