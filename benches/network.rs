@@ -63,14 +63,16 @@ fn root() -> PathBuf {
 }
 
 /// The reference scenario with its one announced step replaced by `n` unannounced
-/// weakenings of the left arm (500 → 250 1/s²), each recovered 40 ms later, 80 ms apart
+/// weakenings of the left arm (500 → 250 1/s²), each recovered 0.2 s later, 0.4 s apart
 /// from 0.8 s on: every weakening is detected from the published state, not announced.
+/// Five reversals a second: slower than the coordinator's flapping limit (six within a
+/// second), which would hold its plan rather than follow a faster oscillation.
 fn weakening_scenario(n: usize, dir: &Path) -> Result<PathBuf, Error> {
     let path = root().join("config/scenarios/two-pandas.toml");
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut table: toml::Table = toml::from_str(&text)?;
     let first = 0.8;
-    let spacing = 0.08;
+    let spacing = 0.4;
     let mut events = Vec::with_capacity(2 * n);
     for i in 0..n {
         let at = first + spacing * i as f64;
@@ -182,7 +184,7 @@ async fn run() -> Result<(), Error> {
         "  (secure: mutual TLS over QUIC, access control on every session)"
     });
     let report = demo(
-        o,
+        &o,
         &["--no-trace", "--scenario", &scenario.display().to_string()],
     )?;
     let latencies: Vec<Duration> = report["compensation_latency_s"]
@@ -208,7 +210,7 @@ async fn run() -> Result<(), Error> {
     ));
     let mut rtf = Vec::new();
     for _ in 0..o.lockstep_runs {
-        let r = demo(o, &["--lockstep", "--no-trace"])?;
+        let r = demo(&o, &["--lockstep", "--no-trace"])?;
         let f = r["real_time_factor"]
             .as_f64()
             .ok_or("the demo report has no real_time_factor")?;

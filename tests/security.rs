@@ -478,3 +478,130 @@ fn strangers_and_wrong_members_change_nothing() {
         "the right arm stiffened: {right}"
     );
 }
+
+/// The Python virtual environment of the interop test, made from the pinned
+/// `tests/python/requirements.txt` on first use (the project's own install step).
+fn python() -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let venv = root.join("target").join("python-venv");
+    let python = venv.join("bin").join("python");
+    if !python.exists() {
+        let made = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&venv)
+            .status()
+            .expect("python3 runs");
+        assert!(made.success(), "python3 -m venv {}", venv.display());
+    }
+    let installed = Command::new(&python)
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            "-r",
+        ])
+        .arg(root.join("tests/python/requirements.txt"))
+        .status()
+        .expect("pip runs");
+    assert!(
+        installed.success(),
+        "pip install -r tests/python/requirements.txt"
+    );
+    python
+}
+
+/// Issue 8, interop: a real Python client (eclipse-zenoh from PyPI) with the observer's
+/// credential reads the team status; the gain command and the partner state it forges
+/// are not applied (no service acts on them).
+#[test]
+fn a_python_observer_reads_the_team_and_cannot_write() {
+    let python = python();
+    let setup = Setup::new("python");
+    dyad_bus::write_role_configs(&setup.certs, setup.port).expect("role configs");
+    let demo = setup.demo();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let (client, kp_seen, compensations) = rt.block_on(async {
+        let observer = setup.member("observer").await;
+        let counters = std::sync::Arc::new(RejectCounters::new());
+        let mut states = dyad_bus::subscribe::<PartnerState>(
+            &observer,
+            &keys::all_partner_states(&team()),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe");
+        let mut events = dyad_bus::subscribe::<Event>(&observer, &keys::events(&team()), counters)
+            .await
+            .expect("subscribe");
+        let script = Command::new(&python)
+            .arg(format!(
+                "{}/tests/python/observer.py",
+                env!("CARGO_MANIFEST_DIR")
+            ))
+            .arg(setup.certs.join("observer.json5"))
+            .arg("two-pandas")
+            .arg("20")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("the python client starts");
+        let mut kp_seen = Vec::new();
+        let mut compensations = 0;
+        let end = Instant::now() + Duration::from_secs(8);
+        while Instant::now() < end {
+            tokio::select! {
+                Some(e) = events.recv() => {
+                    compensations += usize::from(e.msg.kind == EventKind::Compensation);
+                }
+                Some(s) = states.recv() => {
+                    let kp = s.msg.kp.map(|k| k[0][0]).unwrap_or(f64::NAN);
+                    // This test's observer sees the client's forged left states (it reads
+                    // everything); the right arm's gains are what a command would change.
+                    if s.msg.header.sender == "right" {
+                        kp_seen.push(kp);
+                    }
+                }
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        let out = script.wait_with_output().expect("the python client ends");
+        assert!(out.status.success(), "the python client failed");
+        let client: Value =
+            serde_json::from_slice(&out.stdout).expect("the python client prints JSON");
+        (client, kp_seen, compensations)
+    });
+    let r = report(demo);
+    println!("python observer: {client}");
+    let status = &client["status"];
+    assert_eq!(status["sender"], "coordinator", "{client}");
+    assert!(
+        status["epoch"].as_u64().unwrap_or(0) > 1_700_000_000_000,
+        "{client}"
+    );
+    assert_eq!(
+        status["partners"],
+        serde_json::json!(["left", "right"]),
+        "{client}"
+    );
+    assert_eq!(client["forged_commands"], 20);
+    assert_eq!(
+        client["forged_states"], 20,
+        "the client saw left's states to copy"
+    );
+    assert!(kp_seen.len() > 10, "the right arm kept publishing");
+    assert!(
+        kp_seen.iter().all(|&k| (k - 500.0).abs() < 1e-9),
+        "a forged command was applied: {kp_seen:?}"
+    );
+    assert_eq!(
+        compensations, 0,
+        "a forged state made the coordinator compensate"
+    );
+    let moved = r["events"][0]["max_excursion"]
+        .as_f64()
+        .expect("max_excursion");
+    assert!(moved < 1e-6, "the weakening moved the load {moved:e} m");
+}

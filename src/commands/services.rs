@@ -40,7 +40,13 @@ pub struct ConfigArgs {
 
 fn init_logs() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        // Zenoh's access control warns of "multiple network interfaces" on every QUIC
+        // link; dyad's rules name certificates, never interfaces, so it does not apply.
+        .unwrap_or_else(|_| {
+            tracing_subscriber::EnvFilter::new(
+                "info,zenoh::net::routing::interceptor::access_control=error",
+            )
+        });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

@@ -539,4 +539,104 @@ mod tests {
     fn free_port_is_nonzero() {
         assert_ne!(free_local_port().unwrap(), 0);
     }
+
+    fn temp(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("dyad-bus-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[test]
+    fn the_secure_mode_checks_the_credentials_before_a_session() {
+        let dir = temp("secure");
+        dyad_certs::init(&dir, &dyad_certs::InitOptions::default()).unwrap();
+        let secure = ZenohSettings::connect_to(7447).with_tls(&dir, None);
+        // Plain endpoints become QUIC ones, and the TLS and ACL blocks are there.
+        let c = secure.to_config_as(Some("left")).unwrap();
+        assert!(
+            c.get_json("connect/endpoints")
+                .unwrap()
+                .contains("quic/127.0.0.1:7447")
+        );
+        assert!(
+            c.get_json("access_control/enabled")
+                .unwrap()
+                .contains("true")
+        );
+        assert!(
+            c.get_json("transport/link/tls/connect_certificate")
+                .unwrap()
+                .contains("left.pem")
+        );
+        // Whose certificate: the service's own, and one of the team.
+        let e = secure.to_config_as(None).unwrap_err().to_string();
+        assert!(e.contains("tls.identity"), "{e}");
+        let e = secure
+            .to_config_as(Some("stranger"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no role \"stranger\""), "{e}");
+        let mine = ZenohSettings::connect_to(7447).with_tls(&dir, Some("left".into()));
+        let e = mine.to_config_as(Some("right")).unwrap_err().to_string();
+        assert!(e.contains("not this service's id"), "{e}");
+        // A missing key refuses to start, naming the file.
+        std::fs::remove_file(dir.join("right.key")).unwrap();
+        let e = secure.to_config_as(Some("right")).unwrap_err().to_string();
+        assert!(e.contains("right.key"), "{e}");
+        // A plain endpoint in the secure mode is refused.
+        let plain = ZenohSettings {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            ..secure.clone()
+        };
+        let e = plain.to_config_as(Some("left")).unwrap_err().to_string();
+        assert!(e.contains("plain TCP"), "{e}");
+        // Another team's CA: the same identity from a second set is not issued by ours.
+        let other = temp("other");
+        dyad_certs::init(&other, &dyad_certs::InitOptions::default()).unwrap();
+        std::fs::copy(other.join("left.pem"), dir.join("left.pem")).unwrap();
+        std::fs::copy(other.join("left.key"), dir.join("left.key")).unwrap();
+        let e = secure.to_config_as(Some("left")).unwrap_err().to_string();
+        assert!(e.contains("left.pem") && e.contains("not issued by"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+        let _ = std::fs::remove_dir_all(&other);
+    }
+
+    #[test]
+    fn role_files_open_as_they_are_written() {
+        let dir = temp("roles");
+        dyad_certs::init(&dir, &dyad_certs::InitOptions::default()).unwrap();
+        let written = write_role_configs(&dir, 7500).unwrap();
+        let names: Vec<String> = written
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "coordinator.json5",
+                "sim.json5",
+                "left.json5",
+                "right.json5",
+                "observer.json5"
+            ]
+        );
+        for path in &written {
+            let c = ZenohSettings::from_json5_file(path).unwrap();
+            assert!(
+                c.get_json("transport/link/tls/enable_mtls")
+                    .unwrap()
+                    .contains("true")
+            );
+        }
+        let coordinator = ZenohSettings::from_json5_file(&written[0]).unwrap();
+        assert!(
+            coordinator
+                .get_json("listen/endpoints")
+                .unwrap()
+                .contains("quic/127.0.0.1:7500")
+        );
+        // Written once: a second call refuses to overwrite.
+        assert!(write_role_configs(&dir, 7500).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
