@@ -358,7 +358,21 @@ fn strangers_and_wrong_members_change_nothing() {
         let mut events = dyad_bus::subscribe::<Event>(&observer, &keys::events(&team()), counters)
             .await
             .expect("subscribe");
-        let (epoch, right, _left) = running(&mut states, &mut status).await;
+        let (epoch, _right, _left) = running(&mut states, &mut status).await;
+        // Every forger linked first (a put before its link reaches nobody), then a fresh
+        // state of right for the stamps: the agents refuse commands older than 1 s.
+        let left = setup.member("left").await;
+        let coordinator = setup.member("coordinator").await;
+        let right = dyad_testkit::within("a fresh state of right", Duration::from_secs(5), async {
+            while states.try_recv().is_some() {}
+            loop {
+                let s = states.recv().await.expect("states").msg;
+                if s.header.sender == "right" {
+                    return s;
+                }
+            }
+        })
+        .await;
         let now = right.header.stamp;
         let gains = keys::partner_gains(&team(), &id("right"));
         let command = |epoch: u64, command_id: u64, k: f64| GainCommand {
@@ -391,7 +405,6 @@ fn strangers_and_wrong_members_change_nothing() {
         .await
         .expect("put");
         // Agent left's certificate speaking for right.
-        let left = setup.member("left").await;
         let mut as_right = right.clone();
         as_right.kp = Some(command(0, 0, 100.0).kp);
         as_right.own_kp = as_right.kp;
@@ -406,7 +419,6 @@ fn strangers_and_wrong_members_change_nothing() {
             .await
             .expect("put");
         // The real coordinator's certificate: an epoch an hour ahead (the lock-out).
-        let coordinator = setup.member("coordinator").await;
         dyad_bus::put_json(&coordinator, &gains, &command(epoch + 3_600_000, 1, 300.0))
             .await
             .expect("put");
