@@ -518,7 +518,7 @@ impl Validate for PolytopeSummary {
 }
 
 /// What compensation is doing.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct CompensationStatus {
     /// Some partner's gains differ from nominal because of a command.
@@ -658,14 +658,7 @@ impl TeamStatus {
             team_stiffness: [[0.0; 6]; 6],
             predicted_deviation: [0.0; 6],
             polytope: None,
-            compensation: CompensationStatus {
-                active: false,
-                weakened: vec![],
-                compensators: vec![],
-                remaining_deficit_norm: 0.0,
-                bound_binds: false,
-                deviation_growth: None,
-            },
+            compensation: CompensationStatus::default(),
             alarms: vec![],
             rejected: RejectTally::new(),
         }

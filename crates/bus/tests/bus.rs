@@ -119,14 +119,7 @@ fn team_status(team_seq: u64) -> TeamStatus {
         team_stiffness: diag6(1000.0),
         predicted_deviation: [0.0, 0.0, -0.0196, 0.0, 0.0, 0.0],
         polytope: None,
-        compensation: dyad_proto::CompensationStatus {
-            active: false,
-            weakened: vec![],
-            compensators: vec![],
-            remaining_deficit_norm: 0.0,
-            bound_binds: false,
-            deviation_growth: None,
-        },
+        compensation: dyad_proto::CompensationStatus::default(),
         alarms: vec![],
         rejected: Default::default(),
     }
