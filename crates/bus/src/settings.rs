@@ -186,7 +186,7 @@ impl ZenohSettings {
     pub fn to_json(&self, id: Option<&str>) -> Result<serde_json::Value, BusError> {
         // Not over a `tls/` link: zenoh 1.10's TLS-over-TCP link sometimes holds a message
         // (a lock-step demo's torque of tick k never reached the simulator while both
-        // waited: 2 runs in 4 with the low-latency transport, 5 in 5 without). The secure
+        // waited: 2 runs in 8 with the low-latency transport, 5 in 6 without). The secure
         // mode uses the QUIC link instead (`with_tls`), which kept every message.
         let low_latency = self.low_latency
             && !self
