@@ -14,17 +14,18 @@ use dyad_proto::validate::RejectCounters;
 use dyad_testkit::mutate::Mutator;
 use serde_json::Value;
 
-/// The reference scenario, long enough for the attacks: the left arm weakens at 10 s.
-fn long_scenario(dir: &Path) -> PathBuf {
+/// The reference scenario, long enough for the attacks: `duration` s, the left arm
+/// weakens 2 s before the end.
+fn long_scenario(dir: &Path, duration: f64) -> PathBuf {
     let base = std::fs::read_to_string(format!(
         "{}/config/scenarios/two-pandas.toml",
         env!("CARGO_MANIFEST_DIR")
     ))
     .expect("the reference scenario");
     let text = base
-        .replace("duration = 4.0 ", "duration = 12.0 ")
-        .replace("at = 2.0 ", "at = 10.0 ");
-    assert!(text.contains("duration = 12.0") && text.contains("at = 10.0"));
+        .replace("duration = 4.0 ", &format!("duration = {duration:.1} "))
+        .replace("at = 2.0 ", &format!("at = {:.1} ", duration - 2.0));
+    assert!(text.contains(&format!("duration = {duration:.1}")));
     let path = dir.join("scenario.toml");
     std::fs::write(&path, text).expect("write the scenario");
     path
@@ -41,13 +42,18 @@ struct Setup {
 
 impl Setup {
     fn new(tag: &str) -> Setup {
+        Setup::lasting(tag, 12.0)
+    }
+
+    /// A setup whose scenario lasts `duration` s (the weakening 2 s before its end).
+    fn lasting(tag: &str, duration: f64) -> Setup {
         let dir = std::env::temp_dir().join(format!("dyad-sec-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("temp dir");
         let certs = dir.join("certs");
         dyad_certs::init(&certs, &dyad_certs::InitOptions::default()).expect("credentials");
         Setup {
-            scenario: long_scenario(&dir),
+            scenario: long_scenario(&dir, duration),
             certs,
             port: dyad_bus::free_local_port().expect("a free port"),
             dir,
@@ -633,4 +639,162 @@ fn a_python_observer_reads_the_team_and_cannot_write() {
         .as_f64()
         .expect("max_excursion");
     compensated(&r, moved);
+}
+
+/// Resident memory (kB) of each of the demo's child processes with `role` in their command
+/// line (`agent-right`, `coordinator`, …), read from /proc.
+fn rss_kb(demo_pid: u32, role: &str) -> Option<u64> {
+    let marker = format!("dyad-demo-{demo_pid}/{role}");
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        if String::from_utf8_lossy(&cmdline).contains(&marker) {
+            let status = std::fs::read_to_string(entry.path().join("status")).ok()?;
+            return status
+                .lines()
+                .find_map(|l| l.strip_prefix("VmRSS:"))
+                .and_then(|v| v.trim().trim_end_matches(" kB").trim().parse().ok());
+        }
+    }
+    None
+}
+
+/// Issue 8.6b: mutated messages on every key a member may write, each with its own valid
+/// credential, at a running agent and coordinator — gain commands (coordinator's), the left
+/// state (left's), the right arm's joint states (the simulator's) and torques (right's).
+/// No process dies, memory stays bounded, and every refusal is counted by reason.
+/// `DYAD_FLOOD_PER_KEY` messages per key (default 5 000; the note reports a 10⁵ run).
+#[test]
+fn mutated_messages_on_every_key_crash_nothing() {
+    let per_key: u64 = std::env::var("DYAD_FLOOD_PER_KEY")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5_000);
+    // Long enough for the flood (≈ 2 300 messages a second per key here) and the checks.
+    let setup = Setup::lasting("fuzz", (12.0 + per_key as f64 / 2000.0).round());
+    let demo = setup.demo();
+    let pid = demo.id();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let (before, after, agent_rejected, coordinator_rejected, took) = rt.block_on(async {
+        let observer = setup.member("observer").await;
+        let Watch {
+            mut states,
+            mut status,
+            ..
+        } = watch(&observer).await;
+        let (epoch, right, left) = running(&mut states, &mut status).await;
+        let rss = || {
+            ["coordinator", "agent-right", "agent-left", "sim"].map(|r| rss_kb(pid, r).unwrap_or(0))
+        };
+        let before = rss();
+        let command = GainCommand {
+            header: dyad_proto::messages::Header::new(&id("coordinator"), right.header.stamp, 1),
+            target: "right".into(),
+            command_id: 1,
+            epoch,
+            kp: std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 500.0 } else { 0.0 })),
+            ramp_start: right.header.stamp,
+            ramp_duration: 0.0,
+            reason: "fuzz".into(),
+        };
+        let joint = dyad_proto::messages::JointState {
+            header: dyad_proto::messages::Header::new(&id("sim"), right.header.stamp, 1),
+            arm: "right".into(),
+            tick: 1,
+            sim_time: right.header.stamp,
+            q: vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
+            v: vec![0.0; 7],
+            tau_ext: vec![0.0; 7],
+        };
+        let torque = dyad_proto::messages::TorqueCommand {
+            header: dyad_proto::messages::Header::new(&id("right"), right.header.stamp, 1),
+            arm: "right".into(),
+            tick: 1,
+            tau: vec![0.0; 7],
+        };
+        let world = id("dyad");
+        let floods = [
+            (
+                "coordinator",
+                keys::partner_gains(&team(), &id("right")),
+                serde_json::to_string(&command),
+            ),
+            (
+                "left",
+                keys::partner_state(&team(), &id("left")),
+                serde_json::to_string(&left),
+            ),
+            (
+                "sim",
+                keys::joint_state(&world, &id("right")),
+                serde_json::to_string(&joint),
+            ),
+            (
+                "right",
+                keys::torque(&world, &id("right")),
+                serde_json::to_string(&torque),
+            ),
+        ];
+        let started = Instant::now();
+        let mut tasks = Vec::new();
+        for (k, (identity, key, text)) in floods.into_iter().enumerate() {
+            let session = setup.member(identity).await;
+            let text = text.expect("json");
+            tasks.push(tokio::spawn(async move {
+                let mut m = Mutator::new(100 + k as u64);
+                for i in 0..per_key {
+                    let _ = session.put(&key, m.mutate(&text)).await;
+                    if i % 8 == 7 {
+                        tokio::time::sleep(Duration::from_millis(1)).await;
+                    }
+                }
+                session
+            }));
+        }
+        for t in tasks {
+            drop(t.await.expect("a flood task"));
+        }
+        let took = started.elapsed();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let after = rss();
+        // The refusals as the services report them.
+        let mut agent_rejected = Value::Null;
+        let mut coordinator_rejected = Value::Null;
+        let end = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < end {
+            tokio::select! {
+                Some(s) = states.recv() => if s.msg.header.sender == "right" {
+                    agent_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
+                },
+                Some(s) = status.recv() => {
+                    coordinator_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
+                },
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        (before, after, agent_rejected, coordinator_rejected, took)
+    });
+    let r = report(demo);
+    println!(
+        "mutated messages: {per_key} per key × 4 keys in {:.1} s; RSS kB (coordinator, right, left, sim) before {before:?} after {after:?}; right refused {agent_rejected}; coordinator refused {coordinator_rejected}",
+        took.as_secs_f64()
+    );
+    assert!(
+        before.iter().all(|&k| k > 0),
+        "every process found: {before:?}"
+    );
+    for (b, a) in before.iter().zip(&after) {
+        assert!(*a > 0, "a process died: {after:?}");
+        assert!(*a < b + 64 * 1024, "memory grew from {b} to {a} kB");
+    }
+    let total = |v: &Value| {
+        v.as_object()
+            .map(|o| o.values().filter_map(Value::as_u64).sum::<u64>())
+            .unwrap_or(0)
+    };
+    assert!(total(&agent_rejected) > 0, "{agent_rejected}");
+    assert!(total(&coordinator_rejected) > 0, "{coordinator_rejected}");
+    assert!(
+        r["phases"].as_array().is_some_and(|p| p.len() == 3),
+        "the run completed"
+    );
 }
