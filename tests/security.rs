@@ -674,105 +674,129 @@ fn mutated_messages_on_every_key_crash_nothing() {
     let demo = setup.demo();
     let pid = demo.id();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
-    let (before, after, agent_rejected, coordinator_rejected, took) = rt.block_on(async {
-        let observer = setup.member("observer").await;
-        let Watch {
-            mut states,
-            mut status,
-            ..
-        } = watch(&observer).await;
-        let (epoch, right, left) = running(&mut states, &mut status).await;
-        let rss = || {
-            ["coordinator", "agent-right", "agent-left", "sim"].map(|r| rss_kb(pid, r).unwrap_or(0))
-        };
-        let before = rss();
-        let command = GainCommand {
-            header: dyad_proto::messages::Header::new(&id("coordinator"), right.header.stamp, 1),
-            target: "right".into(),
-            command_id: 1,
-            epoch,
-            kp: std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 500.0 } else { 0.0 })),
-            ramp_start: right.header.stamp,
-            ramp_duration: 0.0,
-            reason: "fuzz".into(),
-        };
-        let joint = dyad_proto::messages::JointState {
-            header: dyad_proto::messages::Header::new(&id("sim"), right.header.stamp, 1),
-            arm: "right".into(),
-            tick: 1,
-            sim_time: right.header.stamp,
-            q: vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
-            v: vec![0.0; 7],
-            tau_ext: vec![0.0; 7],
-        };
-        let torque = dyad_proto::messages::TorqueCommand {
-            header: dyad_proto::messages::Header::new(&id("right"), right.header.stamp, 1),
-            arm: "right".into(),
-            tick: 1,
-            tau: vec![0.0; 7],
-        };
-        let world = id("dyad");
-        let floods = [
-            (
-                "coordinator",
-                keys::partner_gains(&team(), &id("right")),
-                serde_json::to_string(&command),
-            ),
-            (
-                "left",
-                keys::partner_state(&team(), &id("left")),
-                serde_json::to_string(&left),
-            ),
-            (
-                "sim",
-                keys::joint_state(&world, &id("right")),
-                serde_json::to_string(&joint),
-            ),
-            (
-                "right",
-                keys::torque(&world, &id("right")),
-                serde_json::to_string(&torque),
-            ),
-        ];
-        let started = Instant::now();
-        let mut tasks = Vec::new();
-        for (k, (identity, key, text)) in floods.into_iter().enumerate() {
-            let session = setup.member(identity).await;
-            let text = text.expect("json");
-            tasks.push(tokio::spawn(async move {
-                let mut m = Mutator::new(100 + k as u64);
-                for i in 0..per_key {
-                    let _ = session.put(&key, m.mutate(&text)).await;
-                    if i % 8 == 7 {
-                        tokio::time::sleep(Duration::from_millis(1)).await;
+    let (before, after, agent_rejected, coordinator_rejected, took, clock_lag) =
+        rt.block_on(async {
+            let observer = setup.member("observer").await;
+            let Watch {
+                mut states,
+                mut status,
+                ..
+            } = watch(&observer).await;
+            let (epoch, right, left) = running(&mut states, &mut status).await;
+            let rss = || {
+                ["coordinator", "agent-right", "agent-left", "sim"]
+                    .map(|r| rss_kb(pid, r).unwrap_or(0))
+            };
+            let before = rss();
+            let command = GainCommand {
+                header: dyad_proto::messages::Header::new(
+                    &id("coordinator"),
+                    right.header.stamp,
+                    1,
+                ),
+                target: "right".into(),
+                command_id: 1,
+                epoch,
+                kp: std::array::from_fn(|i| {
+                    std::array::from_fn(|j| if i == j { 500.0 } else { 0.0 })
+                }),
+                ramp_start: right.header.stamp,
+                ramp_duration: 0.0,
+                reason: "fuzz".into(),
+            };
+            let joint = dyad_proto::messages::JointState {
+                header: dyad_proto::messages::Header::new(&id("sim"), right.header.stamp, 1),
+                arm: "right".into(),
+                tick: 1,
+                sim_time: right.header.stamp,
+                q: vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
+                v: vec![0.0; 7],
+                tau_ext: vec![0.0; 7],
+            };
+            let torque = dyad_proto::messages::TorqueCommand {
+                header: dyad_proto::messages::Header::new(&id("right"), right.header.stamp, 1),
+                arm: "right".into(),
+                tick: 1,
+                tau: vec![0.0; 7],
+            };
+            let world = id("dyad");
+            let floods = [
+                (
+                    "coordinator",
+                    keys::partner_gains(&team(), &id("right")),
+                    serde_json::to_string(&command),
+                ),
+                (
+                    "left",
+                    keys::partner_state(&team(), &id("left")),
+                    serde_json::to_string(&left),
+                ),
+                (
+                    "sim",
+                    keys::joint_state(&world, &id("right")),
+                    serde_json::to_string(&joint),
+                ),
+                (
+                    "right",
+                    keys::torque(&world, &id("right")),
+                    serde_json::to_string(&torque),
+                ),
+            ];
+            let started = Instant::now();
+            let mut tasks = Vec::new();
+            for (k, (identity, key, text)) in floods.into_iter().enumerate() {
+                let session = setup.member(identity).await;
+                let text = text.expect("json");
+                tasks.push(tokio::spawn(async move {
+                    let mut m = Mutator::new(100 + k as u64);
+                    for i in 0..per_key {
+                        let _ = session.put(&key, m.mutate(&text)).await;
+                        if i % 8 == 7 {
+                            tokio::time::sleep(Duration::from_millis(1)).await;
+                        }
                     }
-                }
-                session
-            }));
-        }
-        for t in tasks {
-            drop(t.await.expect("a flood task"));
-        }
-        let took = started.elapsed();
-        tokio::time::sleep(Duration::from_millis(500)).await;
-        let after = rss();
-        // The refusals as the services report them.
-        let mut agent_rejected = Value::Null;
-        let mut coordinator_rejected = Value::Null;
-        let end = Instant::now() + Duration::from_secs(2);
-        while Instant::now() < end {
-            tokio::select! {
-                Some(s) = states.recv() => if s.msg.header.sender == "right" {
-                    agent_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
-                },
-                Some(s) = status.recv() => {
-                    coordinator_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
-                },
-                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+                    session
+                }));
             }
-        }
-        (before, after, agent_rejected, coordinator_rejected, took)
-    });
+            for t in tasks {
+                drop(t.await.expect("a flood task"));
+            }
+            let took = started.elapsed();
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            let after = rss();
+            // The refusals as the services report them.
+            let mut agent_rejected = Value::Null;
+            let mut coordinator_rejected = Value::Null;
+            // The coordinator's clock against the partners' latest stamps once it is over:
+            // a coordinator that stopped admitting states would fall behind for good.
+            let mut latest_state = f64::NEG_INFINITY;
+            let mut latest_status = f64::NEG_INFINITY;
+            let end = Instant::now() + Duration::from_secs(2);
+            while Instant::now() < end {
+                tokio::select! {
+                    Some(s) = states.recv() => {
+                        latest_state = latest_state.max(s.msg.header.stamp);
+                        if s.msg.header.sender == "right" {
+                            agent_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
+                        }
+                    },
+                    Some(s) = status.recv() => {
+                        coordinator_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
+                        latest_status = latest_status.max(s.msg.header.stamp);
+                    },
+                    _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+                }
+            }
+            let clock_lag = latest_state - latest_status;
+            (
+                before,
+                after,
+                agent_rejected,
+                coordinator_rejected,
+                took,
+                clock_lag,
+            )
+        });
     let r = report(demo);
     println!(
         "mutated messages: {per_key} per key × 4 keys in {:.1} s; RSS kB (coordinator, right, left, sim) before {before:?} after {after:?}; right refused {agent_rejected}; coordinator refused {coordinator_rejected}",
@@ -791,6 +815,12 @@ fn mutated_messages_on_every_key_crash_nothing() {
             .map(|o| o.values().filter_map(Value::as_u64).sum::<u64>())
             .unwrap_or(0)
     };
+    // Converged back: the coordinator's latest status within its own period (0.1 s) and
+    // a state period of the partners' latest stamps.
+    assert!(
+        clock_lag < 0.15,
+        "the coordinator's clock is {clock_lag} s behind the partners' after the flood"
+    );
     assert!(total(&agent_rejected) > 0, "{agent_rejected}");
     assert!(total(&coordinator_rejected) > 0, "{coordinator_rejected}");
     assert!(

@@ -442,7 +442,8 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         &dir,
         "coordinator.toml",
         &format!(
-            "team = \"{team}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
+            // The simulator's clock is the one no partner sets (sim_world).
+            "team = \"{team}\"\nsim_world = \"{world}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
             expected.join(", "),
             zenoh_block(Some(port), port, certs_dir)
         ),

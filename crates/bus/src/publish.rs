@@ -85,6 +85,36 @@ fn payload<T: Message>(key: &str, msg: &T) -> Result<Vec<u8>, BusError> {
     })
 }
 
+/// A put of `msg` on `key` (validated and encoded first) with the QoS of its topic, ready
+/// to be awaited or waited on.
+fn json_put<'a, T: Message>(
+    session: &'a zenoh::Session,
+    key: &'a str,
+    msg: &T,
+) -> Result<
+    zenoh::pubsub::PublicationBuilder<
+        zenoh::pubsub::PublisherBuilder<'a, 'a>,
+        zenoh::pubsub::PublicationBuilderPut,
+    >,
+    BusError,
+> {
+    let bytes = payload(key, msg)?;
+    let qos = Qos::for_key(key);
+    Ok(session
+        .put(key, bytes)
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(qos.congestion_control())
+        .priority(qos.priority())
+        .express(qos.express()))
+}
+
+fn put_error(key: &str) -> impl FnOnce(zenoh::Error) -> BusError + '_ {
+    move |source| BusError::Put {
+        key: key.to_string(),
+        source,
+    }
+}
+
 /// Publishes one message on `key` with the QoS of its topic. For a stream of messages on
 /// one key, [`JsonPublisher`] saves the per-message declaration.
 pub async fn put_json<T: Message>(
@@ -92,19 +122,7 @@ pub async fn put_json<T: Message>(
     key: &str,
     msg: &T,
 ) -> Result<(), BusError> {
-    let bytes = payload(key, msg)?;
-    let qos = Qos::for_key(key);
-    session
-        .put(key, bytes)
-        .encoding(Encoding::APPLICATION_JSON)
-        .congestion_control(qos.congestion_control())
-        .priority(qos.priority())
-        .express(qos.express())
-        .await
-        .map_err(|source| BusError::Put {
-            key: key.to_string(),
-            source,
-        })
+    json_put(session, key, msg)?.await.map_err(put_error(key))
 }
 
 /// [`put_json`] from a thread outside the async runtime (a watchdog's): blocks until sent.
@@ -113,20 +131,7 @@ pub fn put_json_wait<T: Message>(
     key: &str,
     msg: &T,
 ) -> Result<(), BusError> {
-    let bytes = payload(key, msg)?;
-    let qos = Qos::for_key(key);
-    zenoh::Wait::wait(
-        session
-            .put(key, bytes)
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(qos.congestion_control())
-            .priority(qos.priority())
-            .express(qos.express()),
-    )
-    .map_err(|source| BusError::Put {
-        key: key.to_string(),
-        source,
-    })
+    zenoh::Wait::wait(json_put(session, key, msg)?).map_err(put_error(key))
 }
 
 /// A long-lived publisher of one message type on one key.

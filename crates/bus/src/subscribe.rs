@@ -149,8 +149,9 @@ pub struct FloodLog {
 
 #[derive(Debug, Default)]
 struct FloodState {
-    /// Per key: dropped so far, last drop, reported since its last quiet spell.
-    keys: HashMap<String, (u64, Instant, bool)>,
+    /// Per key: dropped so far, last drop, reported since its last quiet spell, and the
+    /// budget it went over.
+    keys: HashMap<String, (u64, Instant, bool, Budget)>,
 }
 
 impl FloodLog {
@@ -165,21 +166,22 @@ impl FloodLog {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn dropped(&self, key: &str, now: Instant) {
+    fn dropped(&self, key: &str, now: Instant, budget: Budget) {
         let mut st = self.lock();
-        if let Some(e) = st.keys.get_mut(key) {
-            if now.duration_since(e.1) > FloodLog::QUIET {
-                e.2 = false;
-            }
-            e.0 += 1;
-            e.1 = now;
-        } else if st.keys.len() < MAX_TRACKED_KEYS {
-            st.keys.insert(key.to_string(), (1, now, false));
+        let key = tracked(&st.keys, key);
+        let e = st
+            .keys
+            .entry(key.to_string())
+            .or_insert((0, now, false, budget));
+        if now.duration_since(e.1) > FloodLog::QUIET {
+            e.2 = false;
         }
+        e.0 += 1;
+        e.1 = now;
     }
 
-    /// Keys that started flooding since the last call (with their budgets).
-    pub fn take_new(&self, budget_of: impl Fn(&str) -> Budget) -> Vec<Flood> {
+    /// Keys that started flooding since the last call, with the budgets they went over.
+    pub fn take_new(&self) -> Vec<Flood> {
         let mut st = self.lock();
         let mut out = Vec::new();
         for (key, e) in st.keys.iter_mut() {
@@ -188,7 +190,7 @@ impl FloodLog {
                 out.push(Flood {
                     key: key.clone(),
                     dropped: e.0,
-                    budget: budget_of(key),
+                    budget: e.3,
                 });
             }
         }
@@ -208,6 +210,15 @@ const MAX_TRACKED_KEYS: usize = 256;
 /// The key the untracked keys share.
 const OVERFLOW_KEY: &str = "<other keys>";
 
+/// `key` itself while `map` tracks it or has room for it, else [`OVERFLOW_KEY`].
+fn tracked<'a, V>(map: &HashMap<String, V>, key: &'a str) -> &'a str {
+    if map.contains_key(key) || map.len() < MAX_TRACKED_KEYS {
+        key
+    } else {
+        OVERFLOW_KEY
+    }
+}
+
 /// Token buckets per key.
 #[derive(Debug)]
 struct Buckets {
@@ -226,8 +237,7 @@ impl Buckets {
     /// Takes one token of `key`'s bucket; false if it is empty.
     fn take(&mut self, key: &str, now: Instant) -> bool {
         let Budget { rate, burst } = self.budget;
-        let tracked = self.keys.contains_key(key) || self.keys.len() < MAX_TRACKED_KEYS;
-        let key = if tracked { key } else { OVERFLOW_KEY };
+        let key = tracked(&self.keys, key);
         let (tokens, last) = self.keys.entry(key.to_string()).or_insert((burst, now));
         *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * rate).min(burst);
         *last = now;
@@ -402,12 +412,9 @@ impl<T: Message> Intake<T> {
             return None;
         }
         if let Some((buckets, floods)) = &self.budget {
-            let within = buckets
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .take(key, arrived);
-            if !within {
-                floods.dropped(key, arrived);
+            let mut buckets = buckets.lock().unwrap_or_else(|e| e.into_inner());
+            if !buckets.take(key, arrived) {
+                floods.dropped(key, arrived, buckets.budget);
                 self.counters.record(RejectReason::Flooding);
                 return None;
             }
@@ -486,8 +493,7 @@ impl<T> Queue<T> {
         let mut dropped = 0;
         {
             let mut q = self.lock();
-            let tracked = q.lanes.contains_key(key) || q.lanes.len() < MAX_TRACKED_KEYS;
-            let key = if tracked { key } else { OVERFLOW_KEY };
+            let key = tracked(&q.lanes, key);
             let Lanes { lanes, turn } = &mut *q;
             let lane = lanes.entry(key.to_string()).or_default();
             if lane.is_empty() {
@@ -770,7 +776,7 @@ mod tests {
             if buckets.take("dyad/t/partner/a/state", t0) {
                 taken += 1;
             } else {
-                floods.dropped("dyad/t/partner/a/state", t0);
+                floods.dropped("dyad/t/partner/a/state", t0, budget);
             }
         }
         // The burst only, at one instant; another key has its own bucket.
@@ -782,10 +788,11 @@ mod tests {
             .filter(|_| buckets.take("dyad/t/partner/a/state", t1))
             .count();
         assert_eq!(more, 10, "capped at the burst");
-        let new = floods.take_new(|_| budget);
+        let new = floods.take_new();
         assert_eq!(new.len(), 1);
         assert_eq!(new[0].dropped, 990);
-        assert!(floods.take_new(|_| budget).is_empty(), "reported once");
+        assert_eq!(new[0].budget, budget);
+        assert!(floods.take_new().is_empty(), "reported once");
         assert_eq!(floods.total(), 990);
     }
 

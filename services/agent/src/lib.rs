@@ -25,7 +25,7 @@ use dyad_control::{ArmController, ControllerKind, GainRamp, Reference, pose_erro
 use dyad_proto::{
     CommandGate, CommandRef, Event, EventKind, GainCommand, GainEnvelope, HeaderSource, Id,
     MAX_MAGNITUDE, Mat6, PartnerConfig, PartnerKind, PartnerState, PlannedRamp, Rejection,
-    SimRunState, SimStatus, TeamStatus, Topic, check_fresh, check_target, keys,
+    SimRunState, SimStatus, TeamStatus, check_fresh, check_target, keys,
 };
 use dyad_scenario::{ArmSetup, Scenario, World};
 use nalgebra::{DMatrix, Matrix3, Matrix6};
@@ -654,7 +654,6 @@ struct Links {
     /// Refusals on the bus (decoding, budgets) of the subscriptions above.
     bus_counters: Arc<RejectCounters>,
     floods: Arc<FloodLog>,
-    budgets: dyad_bus::Budgets,
     _token: dyad_bus::LivelinessToken,
     _served: dyad_bus::Served,
     _status: dyad_bus::CallbackSubscriber,
@@ -730,7 +729,6 @@ impl Links {
             events_pub: JsonPublisher::declare(session, keys::events(team)).await?,
             bus_counters,
             floods,
-            budgets: config.budgets,
             _token,
             _served,
             _status,
@@ -1119,12 +1117,7 @@ impl Outbox {
                 *was = n;
             }
         }
-        let budgets = links.budgets;
-        let budget_of = |key: &str| match Topic::parse(key) {
-            Ok(Topic::PartnerGains { .. }) => budgets.command(),
-            _ => budgets.status(),
-        };
-        for f in links.floods.take_new(budget_of) {
+        for f in links.floods.take_new() {
             warn!(arm = %self.id, key = %f.key, dropped = f.dropped, "flooding: dropping messages unread");
             self.events.push(Event {
                 header: self.headers.next(now),

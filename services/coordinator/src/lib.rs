@@ -96,7 +96,6 @@ struct Wiring {
     latest: Arc<Mutex<TeamStatus>>,
     counters: Arc<RejectCounters>,
     floods: Arc<dyad_bus::FloodLog>,
-    budgets: dyad_bus::Budgets,
     cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
     asked_config: BTreeSet<Id>,
     config_timeout: Duration,
@@ -163,7 +162,6 @@ impl Wiring {
             latest,
             counters,
             floods,
-            budgets,
             cfg_tx,
             asked_config: BTreeSet::new(),
             config_timeout: Duration::from_secs_f64(config.config_timeout),
@@ -228,12 +226,8 @@ impl Wiring {
 
     /// `flooding` events for the keys that went over their budget since the last call.
     fn flood_events(&self, logic: &mut Logic) -> Vec<Event> {
-        let budgets = self.budgets;
         self.floods
-            .take_new(|key| match Topic::parse(key) {
-                Ok(Topic::SimStatus { .. }) => budgets.status(),
-                _ => budgets.state(),
-            })
+            .take_new()
             .into_iter()
             .map(|f| logic.flooding(&f.key, f.dropped, f.budget.rate))
             .collect()

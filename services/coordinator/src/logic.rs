@@ -93,6 +93,13 @@ pub(crate) struct Logic {
     /// simulator may publish). Without a simulator the partners' stamps are the only
     /// clock (their stamps may be on any common clock, not necessarily this host's).
     trusted: Option<f64>,
+    /// Per partner, the latest stamp it has sent on its own key, admitted or not: what
+    /// the others' stamps are checked against for `from_future`. When the whole team's
+    /// clock jumps (the coordinator stalled, a simulator ran ahead), each partner's new
+    /// stamps are ahead of the others' last admitted ones; checked against the others'
+    /// claims they are admitted again, while a single sender still cannot vouch for
+    /// itself.
+    claimed: BTreeMap<Id, f64>,
     /// When the last plan was made (for `min_replan_interval`).
     last_plan: Option<f64>,
     /// Per partner, when its last commands were sent (for `max_commands_per_s`).
@@ -178,6 +185,7 @@ impl Logic {
             partners: BTreeMap::new(),
             now: 0.0,
             trusted: None,
+            claimed: BTreeMap::new(),
             last_plan: None,
             sent_at: BTreeMap::new(),
             planning: false,
@@ -219,9 +227,9 @@ impl Logic {
 
     /// Refuses a state of `id` older than `stale_after` before now, or stamped more than
     /// `future_tolerance` ahead of the latest clock reading it did not make itself (the
-    /// other partners' and the trusted clock), or of a partner beyond the most a team
-    /// status can list.
-    pub fn admit_state(&self, id: &Id, stamp: f64) -> Result<(), dyad_proto::Rejection> {
+    /// other partners' claims and the trusted clock), or of a partner beyond the most a
+    /// team status can list. Its stamp counts as `id`'s claim either way.
+    pub fn admit_state(&mut self, id: &Id, stamp: f64) -> Result<(), dyad_proto::Rejection> {
         if !self.partners.contains_key(id) && self.partners.len() >= MAX_PARTNERS {
             return Err(dyad_proto::Rejection::new(
                 dyad_proto::RejectReason::OutOfBounds,
@@ -231,12 +239,17 @@ impl Logic {
                 ),
             ));
         }
+        if stamp.is_finite() && (self.claimed.len() < MAX_PARTNERS || self.claimed.contains_key(id))
+        {
+            let c = self.claimed.entry(id.clone()).or_insert(stamp);
+            *c = c.max(stamp);
+        }
         dyad_proto::check_fresh_with(stamp, self.now, self.cfg.stale_after, f64::INFINITY)?;
         let others = self
-            .partners
+            .claimed
             .iter()
             .filter(|(other, _)| *other != id)
-            .filter_map(|(_, r)| r.last_stamp)
+            .map(|(_, c)| *c)
             .chain(self.trusted)
             .reduce(f64::max);
         match others {
@@ -1251,6 +1264,41 @@ mod tests {
             "{:?}",
             out.events
         );
+    }
+
+    #[test]
+    fn a_team_whose_clock_jumps_together_is_admitted_again() {
+        // No trusted clock: the partners' stamps are the only clock (the coordinator
+        // stalled for 5 s of their time, say).
+        let checked = CoordinatorConfig::new("team").check().unwrap();
+        let mut logic = Logic::new(CoordinatorConfig::new("team"), checked, 1);
+        let admit = |logic: &mut Logic, name: &str, stamp: f64, seq: u64| {
+            let (id, s) = robot(name, 500.0, 500.0, stamp, seq);
+            let r = logic.admit_state(&id, stamp);
+            if r.is_ok() {
+                logic.on_state(id, s);
+            }
+            r.map_err(|e| e.reason)
+        };
+        assert_eq!(admit(&mut logic, "left", 1.0, 0), Ok(()));
+        assert_eq!(admit(&mut logic, "right", 1.0, 0), Ok(()));
+        // The first jumped state is ahead of everybody else's: refused, but claimed.
+        assert_eq!(
+            admit(&mut logic, "left", 6.0, 1),
+            Err(dyad_proto::RejectReason::FromFuture)
+        );
+        // The other partner agrees with that claim: admitted, and then the first too.
+        assert_eq!(admit(&mut logic, "right", 6.0, 1), Ok(()));
+        assert_eq!(admit(&mut logic, "left", 6.01, 2), Ok(()));
+        assert!((logic.now() - 6.01).abs() < 1e-12, "{}", logic.now());
+        // One sender alone still cannot vouch for itself, however often it claims.
+        for k in 0..10 {
+            assert_eq!(
+                admit(&mut logic, "left", 100.0 + k as f64, 3 + k),
+                Err(dyad_proto::RejectReason::FromFuture)
+            );
+        }
+        assert_eq!(admit(&mut logic, "right", 6.02, 2), Ok(()));
     }
 
     #[test]
