@@ -1,32 +1,59 @@
-# dyad across machines: a zenohd router and one service per role, each the `dyad`
-# binary built by the Dockerfile, each with its config from config/compose/. On one
-# machine, `cargo run --release -- demo` does the same without a router.
+# dyad across machines: Zenoh's router and one service per role, each the `dyad` binary
+# built by the Dockerfile, each with its config from config/compose/. Every link is mutual
+# TLS over QUIC (UDP 7447) and the router enforces the team's access control
+# (config/zenoh/router.json5); the services are its clients and take only what it
+# forwards. The first `docker compose up` makes the team's credentials in the `certs`
+# volume (`dyad certs init`); the observer's (read-only) is there too:
+#   docker compose cp coordinator:/etc/dyad/certs ./certs
+# On one machine, `cargo run --release -- demo` (peers) or `… demo --router` does the same
+# without Docker.
 services:
+  certs:
+    build: .
+    image: dyad
+    # Once: a later `up` finds the roster and keeps the credentials.
+    command: ["sh", "-c", "test -f /etc/dyad/certs/roster.json || dyad certs init /etc/dyad/certs --router router --listen 0.0.0.0 --san router --paths-as /etc/dyad/certs"]
+    volumes:
+      - certs:/etc/dyad/certs
+
   router:
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
       - ./config/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - certs:/etc/dyad/certs:ro
     ports:
-      - "7447:7447"
+      - "7447:7447/udp"
+    depends_on:
+      certs: { condition: service_completed_successfully }
 
   coordinator:
-    build: .
     image: dyad
     command: ["dyad", "coordinator", "--config", "config/compose/coordinator.toml"]
+    volumes:
+      - certs:/etc/dyad/certs:ro
     depends_on: [router]
 
   agent-left:
     image: dyad
     command: ["dyad", "agent", "--config", "config/compose/agent-left.toml"]
+    volumes:
+      - certs:/etc/dyad/certs:ro
     depends_on: [router, coordinator]
 
   agent-right:
     image: dyad
     command: ["dyad", "agent", "--config", "config/compose/agent-right.toml"]
+    volumes:
+      - certs:/etc/dyad/certs:ro
     depends_on: [router, coordinator]
 
   sim:
     image: dyad
     command: ["dyad", "sim", "--config", "config/compose/sim.toml"]
+    volumes:
+      - certs:/etc/dyad/certs:ro
     depends_on: [router, agent-left, agent-right]
+
+volumes:
+  certs:

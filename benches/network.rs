@@ -30,6 +30,9 @@ struct Options {
     /// Run the demos with `--insecure` (plain TCP) instead of their secure default
     /// (mutual TLS over QUIC, access control), to compare the two.
     insecure: bool,
+    /// Every service a client of a Zenoh router (`dyad demo --router`) instead of a peer
+    /// of the coordinator.
+    router: bool,
 }
 
 fn options() -> Result<Options, Error> {
@@ -38,6 +41,7 @@ fn options() -> Result<Options, Error> {
         lockstep_runs: 3,
         json: false,
         insecure: false,
+        router: false,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -48,6 +52,7 @@ fn options() -> Result<Options, Error> {
             }
             "--json" => o.json = true,
             "--insecure" => o.insecure = true,
+            "--router" => o.router = true,
             // cargo bench passes --bench; other harness flags are not ours.
             _ => {}
         }
@@ -104,6 +109,7 @@ fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
     let out = Command::new(env!("CARGO_BIN_EXE_dyad"))
         .args(["demo", "--json", "--port", &port])
         .args(security)
+        .args(o.router.then_some("--router"))
         .args(extra)
         .current_dir(root())
         .env("RUST_LOG", "warn")
@@ -178,10 +184,15 @@ async fn run() -> Result<(), Error> {
         "compensation latency: dyad demo in real time, {} unannounced weakenings …",
         o.weakenings
     ));
-    say(if o.insecure {
-        "  (--insecure: plain TCP, no access control)"
-    } else {
-        "  (secure: mutual TLS over QUIC, access control on every session)"
+    say(match (o.insecure, o.router) {
+        (true, false) => "  (--insecure: plain TCP, no access control, peers)",
+        (false, false) => {
+            "  (secure: mutual TLS over QUIC, access control on every session, peers)"
+        }
+        (true, true) => "  (--insecure --router: plain TCP, every service a client of a router)",
+        (false, true) => {
+            "  (secure --router: mutual TLS over QUIC, every service a client of a router that enforces access control)"
+        }
     });
     let report = demo(
         &o,

@@ -1,4 +1,4 @@
-//! `dyad`: one binary, a subcommand per role (DESIGN §8).
+//! `dyad`: one binary, a subcommand per role (docs/architecture.md §CLI).
 
 mod commands;
 mod error;
@@ -43,6 +43,9 @@ enum Command {
     Coordinator(commands::services::ConfigArgs),
     /// A human partner's stiffness-estimate publisher.
     Human(commands::services::ConfigArgs),
+    /// Zenoh's router (what zenohd runs) for services that are its clients; in the
+    /// secure mode it enforces the team's access control.
+    Router(commands::router::Args),
     /// The two-Panda demo: every role a child process on loopback, then a report.
     Demo(commands::demo::Args),
     /// Scenario files: run one in this process (no network).
@@ -65,6 +68,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Agent(args) => commands::services::agent(args),
         Command::Coordinator(args) => commands::services::coordinator(args),
         Command::Human(args) => commands::services::human(args),
+        Command::Router(args) => commands::router::run(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Certs(command) => commands::certs::run(command),
     }

@@ -297,7 +297,8 @@ fn validate_prints_the_paper_table() {
             "{key}"
         );
     }
-    // DESIGN §7: at the current configuration the median error is ≤ 0.01 µm.
+    // docs/reference-scenario.md §Numbers to beat: at the current configuration the median
+    // error is ≤ 0.01 µm.
     assert!(out["actual"]["median"].as_f64().expect("median").abs() < 1e-8);
     assert_eq!(
         out["actual"]["per_axis"]["x"]["count"],

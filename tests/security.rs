@@ -38,6 +38,8 @@ struct Setup {
     certs: PathBuf,
     scenario: PathBuf,
     port: u16,
+    /// Every service a client of a router (`dyad demo --router`) instead of a peer.
+    router: bool,
 }
 
 impl Setup {
@@ -57,7 +59,15 @@ impl Setup {
             certs,
             port: dyad_bus::free_local_port().expect("a free port"),
             dir,
+            router: false,
         }
+    }
+
+    /// The same, with every service a client of a Zenoh router that enforces the access
+    /// control.
+    fn through_router(mut self) -> Setup {
+        self.router = true;
+        self
     }
 
     /// `dyad demo` of the long scenario with our credentials, in real time, JSON out.
@@ -69,6 +79,7 @@ impl Setup {
             .arg(&self.scenario)
             .arg("--certs")
             .arg(&self.certs)
+            .args(self.router.then_some("--router"))
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -81,8 +92,12 @@ impl Setup {
     /// to the right arm's agent (peers do not forward for one another: a put before the
     /// link would reach nobody).
     async fn member(&self, identity: &str) -> Session {
-        let settings =
-            ZenohSettings::connect_to(self.port).with_tls(&self.certs, Some(identity.to_string()));
+        let mut settings = ZenohSettings::connect_to(self.port);
+        if self.router {
+            settings.mode = dyad_bus::Mode::Client;
+            settings.listen = vec![];
+        }
+        let settings = settings.with_tls(&self.certs, Some(identity.to_string()));
         let session = dyad_bus::open(&settings)
             .await
             .unwrap_or_else(|e| panic!("a session as {identity}: {e}"));
@@ -301,7 +316,7 @@ fn a_flood_does_not_silence_the_team() {
         .await;
         let (sent, left, stranger) = flood.await.expect("the flood ran");
         assert_eq!(
-            stranger.info().peers_zid().await.count(),
+            stranger.info().peers_zid().await.count() + stranger.info().routers_zid().await.count(),
             0,
             "the stranger got a link"
         );
@@ -375,7 +390,17 @@ fn a_flood_does_not_silence_the_team() {
 /// compensating (the load within 1 µm after the weakening).
 #[test]
 fn strangers_and_wrong_members_change_nothing() {
-    let setup = Setup::new("trust");
+    strangers_and_wrong_members(Setup::new("trust"));
+}
+
+/// The same attacks at a team whose services are all clients of a router: the router
+/// enforces the access control, and its clients take only what it forwards.
+#[test]
+fn strangers_and_wrong_members_change_nothing_through_a_router() {
+    strangers_and_wrong_members(Setup::new("trust-router").through_router());
+}
+
+fn strangers_and_wrong_members(setup: Setup) {
     let demo = setup.demo();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     // Forged gains carry 300 or 100 on the diagonal: the right arm's genuine gains are 500
@@ -560,7 +585,8 @@ fn python() -> PathBuf {
 fn a_python_observer_reads_the_team_and_cannot_write() {
     let python = python();
     let setup = Setup::new("python");
-    dyad_bus::write_role_configs(&setup.certs, setup.port).expect("role configs");
+    dyad_bus::write_role_configs(&setup.certs, &dyad_bus::Deployment::mesh(setup.port))
+        .expect("role configs");
     let demo = setup.demo();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let (client, kp_seen, compensations) = rt.block_on(async {

@@ -1,5 +1,5 @@
 //! dyad's wire contract: key expressions, JSON messages with a schema version, and the
-//! validation every receiver applies before using one (DESIGN §8).
+//! validation every receiver applies before using one (docs/architecture.md §Proto).
 //!
 //! No transport here: the bus crate carries these bytes over Zenoh, and a Python or C
 //! client can speak dyad from `README.md` alone. Everything a receiver gets from outside

@@ -130,9 +130,9 @@ pub enum PartnerKind {
     Human,
 }
 
-/// The gains an agent will accept (DESIGN §8: applied gains stay inside it), in its base
-/// axes. Entry-wise: diagonal entries within `[kp_min, kp_max]`, off-diagonal entries
-/// within `±off_diagonal_max`.
+/// The gains an agent will accept (applied gains stay inside it: docs/decisions.md
+/// §Command admission), in its base axes. Entry-wise: diagonal entries within
+/// `[kp_min, kp_max]`, off-diagonal entries within `±off_diagonal_max`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GainEnvelope {
@@ -464,7 +464,8 @@ impl Validate for PartnerSummary {
     }
 }
 
-/// The deviation polytope P_δ = {H f : f in the reference wrench box} (DESIGN §3).
+/// The deviation polytope P_δ = {H f : f in the reference wrench box} (docs/team-model.md
+/// §Polytopes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolytopeSummary {
@@ -604,7 +605,7 @@ impl Validate for Alarm {
     }
 }
 
-/// Which team model made the prediction (DESIGN §4).
+/// Which team model made the prediction (docs/team-model.md §Team stiffness).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PredictionModel {

@@ -49,10 +49,27 @@ pub struct InitArgs {
     /// 127.0.0.1 are always included; Zenoh checks the name it connects to against them.
     #[arg(long = "san", value_name = "NAME")]
     sans: Vec<String>,
-    /// The hub's port in the per-role Zenoh files (`<id>.json5`): the coordinator listens
-    /// on quic/127.0.0.1:PORT (UDP), the others connect there.
+    /// The hub's port in the per-role Zenoh files (`<id>.json5`): the coordinator (or,
+    /// with --router, the router) listens on quic/<--listen>:PORT (UDP), the others
+    /// connect there.
     #[arg(long, default_value_t = dyad_bus::DEFAULT_PORT, value_name = "PORT")]
     port: u16,
+    /// Every service a client of a Zenoh router reached at HOST (`dyad router --config
+    /// DIR/router.json5`, or zenohd -c): the router enforces the access control, the
+    /// clients accept only what it forwards. Also writes router.json5. Without it the
+    /// services are peers of the coordinator on loopback, each enforcing it. The router's
+    /// certificate must carry HOST (it does for localhost and 127.0.0.1; else --san HOST).
+    #[arg(long, value_name = "HOST")]
+    router: Option<String>,
+    /// The address the coordinator (or the router) listens on in its Zenoh file: 0.0.0.0
+    /// for a router in a container.
+    #[arg(long, default_value = "127.0.0.1", value_name = "ADDR")]
+    listen: String,
+    /// Name the credentials in the Zenoh files as MOUNT/<file> instead of DIR's own path:
+    /// where DIR will be mounted in the containers that use them (compose.yaml mounts
+    /// its credentials at /etc/dyad/certs).
+    #[arg(long, value_name = "MOUNT")]
+    paths_as: Option<PathBuf>,
 }
 
 pub fn run(command: Command) -> Result<(), CliError> {
@@ -87,12 +104,27 @@ fn init(args: InitArgs) -> Result<(), CliError> {
         valid_from: None,
     };
     let set = dyad_certs::init(&args.dir, &options)?;
-    let configs = dyad_bus::write_role_configs(&args.dir, args.port)
+    let deployment = dyad_bus::Deployment {
+        port: args.port,
+        listen: args.listen.clone(),
+        router: args.router.clone(),
+        paths_as: args.paths_as.clone(),
+    };
+    let configs = dyad_bus::write_role_configs(&args.dir, &deployment)
         .map_err(|e| CliError::input(e.to_string()))?;
     print!("{}", summary(&set, &options));
+    let place = match &args.router {
+        Some(host) => format!(
+            "clients of the router at quic/{host}:{}, which enforces access control",
+            args.port
+        ),
+        None => format!(
+            "peers enforcing access control, hub on quic/{}:{}",
+            args.listen, args.port
+        ),
+    };
     println!(
-        "zenoh configurations (mutual TLS over QUIC, access control, hub on quic/127.0.0.1:{}): {}",
-        args.port,
+        "zenoh configurations (mutual TLS over QUIC; {place}): {}",
         configs
             .iter()
             .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))

@@ -61,6 +61,42 @@ pub struct Args {
     /// reaches the port can command the arms' gains.
     #[arg(long)]
     insecure: bool,
+    /// Every service a client of a Zenoh router (a `dyad router` child listening on
+    /// --port) instead of a peer of the coordinator: the deployment across machines, on
+    /// loopback. In the secure mode the router enforces the access control.
+    #[arg(long)]
+    router: bool,
+}
+
+/// Where a service sits on the demo's bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Place {
+    /// The coordinator of a mesh: the hub every peer connects to.
+    Hub,
+    /// Any other service of a mesh: a peer of the hub.
+    Spoke,
+    /// The router of a `--router` demo.
+    Router,
+    /// Any service of a `--router` demo: a client of the router.
+    Client,
+}
+
+impl Place {
+    fn of_coordinator(args: &Args) -> Place {
+        if args.router {
+            Place::Client
+        } else {
+            Place::Hub
+        }
+    }
+
+    fn of_service(args: &Args) -> Place {
+        if args.router {
+            Place::Client
+        } else {
+            Place::Spoke
+        }
+    }
 }
 
 /// One phase, as `dyad scenario run` reports it.
@@ -110,17 +146,28 @@ struct Role {
 
 /// A child's `[zenoh]` block: the hub listens on `port`, the others connect to it; over
 /// mutual TLS with the credentials in `certs` (the child presents its own id's).
-fn zenoh_block(listen_port: Option<u16>, port: u16, certs: Option<&Path>) -> String {
+fn zenoh_block(place: Place, port: u16, certs: Option<&Path>) -> String {
     // Secure: TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
     let proto = if certs.is_some() { "quic" } else { "tcp" };
-    let mut block = match listen_port {
-        Some(p) => format!(
-            "[zenoh]\nmode = \"peer\"\nlisten = [\"{proto}/127.0.0.1:{p}\"]\nconnect = []\nmulticast_scouting = false\n"
-        ),
-        None => format!(
-            "[zenoh]\nmode = \"peer\"\nlisten = [\"{proto}/127.0.0.1:0\"]\nconnect = [\"{proto}/127.0.0.1:{port}\"]\nmulticast_scouting = false\n"
-        ),
+    let here = format!("{proto}/127.0.0.1:{port}");
+    let (mode, listen, connect) = match place {
+        Place::Hub => ("peer", here, String::new()),
+        Place::Spoke => ("peer", format!("{proto}/127.0.0.1:0"), here),
+        Place::Router => ("router", here, String::new()),
+        Place::Client => ("client", String::new(), here),
     };
+    let list = |e: &str| {
+        if e.is_empty() {
+            "[]".to_string()
+        } else {
+            format!("[\"{e}\"]")
+        }
+    };
+    let mut block = format!(
+        "[zenoh]\nmode = \"{mode}\"\nlisten = {}\nconnect = {}\nmulticast_scouting = false\n",
+        list(&listen),
+        list(&connect)
+    );
     if let Some(dir) = certs {
         block.push_str(&format!("\n[zenoh.tls]\ncerts = \"{}\"\n", dir.display()));
     }
@@ -191,7 +238,13 @@ fn credentials(
         ..dyad_certs::InitOptions::default()
     };
     dyad_certs::init(&certs, &options)?;
-    dyad_bus::write_role_configs(&certs, args.port).map_err(|e| CliError::input(e.to_string()))?;
+    let deployment = if args.router {
+        dyad_bus::Deployment::loopback_router(args.port)
+    } else {
+        dyad_bus::Deployment::mesh(args.port)
+    };
+    dyad_bus::write_role_configs(&certs, &deployment)
+        .map_err(|e| CliError::input(e.to_string()))?;
     Ok(Some(certs))
 }
 
@@ -445,7 +498,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             // The simulator's clock is the one no partner sets (sim_world).
             "team = \"{team}\"\nsim_world = \"{world}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
             expected.join(", "),
-            zenoh_block(Some(port), port, certs_dir)
+            zenoh_block(Place::of_coordinator(args), port, certs_dir)
         ),
     )?;
     // The simulator's trace in sim time: the excursions are measured from it.
@@ -457,7 +510,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\ntrace = \"{}\"\n{}",
             args.lockstep,
             trace_path.display(),
-            zenoh_block(None, port, certs_dir)
+            zenoh_block(Place::of_service(args), port, certs_dir)
         ),
     )?;
     let mut agents = Vec::new();
@@ -470,7 +523,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                 &format!(
                     "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                     r.name,
-                    zenoh_block(None, port, certs_dir)
+                    zenoh_block(Place::of_service(args), port, certs_dir)
                 ),
             )?,
         ));
@@ -482,23 +535,39 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             &format!(
                 "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                 h.name,
-                zenoh_block(None, port, certs_dir)
+                zenoh_block(Place::of_service(args), port, certs_dir)
             ),
         )?),
         None => None,
     };
 
     let started = Instant::now();
-    let mut roles = vec![spawn(
+    let mut roles = Vec::new();
+    if args.router {
+        let router = write(
+            &dir,
+            "router.toml",
+            &zenoh_block(Place::Router, port, certs_dir),
+        )?;
+        roles.push(spawn(
+            "router",
+            &["router", "--config", &router.display().to_string()],
+        )?);
+    }
+    roles.push(spawn(
         "coordinator",
         &[
             "coordinator",
             "--config",
             &coordinator.display().to_string(),
         ],
-    )?];
-    // Our own window on the system: a peer of the hub.
+    )?);
+    // Our own window on the system: a peer of the hub, or a client of the router.
     let mut window = dyad_bus::ZenohSettings::connect_to(port);
+    if args.router {
+        window.mode = dyad_bus::Mode::Client;
+        window.listen = vec![];
+    }
     if let Some(c) = certs_dir {
         window = window.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
     }

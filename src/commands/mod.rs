@@ -3,6 +3,7 @@ pub mod demo;
 pub mod model;
 pub mod polytope;
 pub mod predict;
+pub mod router;
 pub mod scenario;
 pub mod services;
 pub mod simulate;

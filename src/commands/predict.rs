@@ -1,5 +1,5 @@
-//! `dyad predict`: the static deviation of one arm (DESIGN §2–3, paper eqs. (8), (13),
-//! (17)–(20)).
+//! `dyad predict`: the static deviation of one arm (docs/team-model.md §One arm,
+//! §Polytopes; paper eqs. (8), (13), (17)–(20)).
 
 use dyad_control::{ControllerKind, ControllerOptions, build_controller};
 use dyad_deviation::{BoxBounds, Controller, Prediction, Space, deviation_polytope};

@@ -1,4 +1,5 @@
-//! `dyad scenario run FILE`: a scenario in one process, no network (DESIGN §6).
+//! `dyad scenario run FILE`: a scenario in one process, no network (docs/architecture.md
+//! §Scenario).
 
 use std::path::PathBuf;
 

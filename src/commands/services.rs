@@ -54,7 +54,10 @@ fn init_logs() {
 }
 
 /// Runs a service future on a small runtime, with SIGINT/SIGTERM turned into its shutdown.
-fn serve<F, S, E>(name: &str, body: impl FnOnce(watch::Receiver<bool>) -> F) -> Result<(), CliError>
+pub(crate) fn serve<F, S, E>(
+    name: &str,
+    body: impl FnOnce(watch::Receiver<bool>) -> F,
+) -> Result<(), CliError>
 where
     F: Future<Output = Result<S, E>>,
     S: Debug,

@@ -1,6 +1,6 @@
-//! Zenoh sessions for dyad (DESIGN §8): loopback peer defaults, typed JSON publishing,
-//! subscriptions that hand on only validated messages (refusals counted per reason and
-//! logged), liveliness for membership, and request/reply helpers.
+//! Zenoh sessions for dyad (docs/architecture.md §Bus): loopback peer defaults, typed JSON
+//! publishing, subscriptions that hand on only validated messages (refusals counted per
+//! reason and logged), liveliness for membership, and request/reply helpers.
 //!
 //! The wire contract itself (keys, messages, validation) is `dyad-proto`; this crate only
 //! moves its bytes.
@@ -20,8 +20,8 @@ pub use liveliness::{AliveWatcher, Liveness, declare_alive, declare_token, watch
 pub use publish::{JsonPublisher, Qos, put_json, put_json_wait};
 pub use query::{Served, get_json, get_json_all, get_json_counted, serve_json};
 pub use settings::{
-    DEFAULT_PORT, Mode, Tls, ZenohSettings, free_local_port, loopback_endpoint, open, open_as,
-    open_config, write_role_configs,
+    DEFAULT_PORT, Deployment, Mode, Tls, ZenohSettings, free_local_port, loopback_endpoint, open,
+    open_as, open_config, write_role_configs,
 };
 pub use subscribe::{
     Budget, Budgets, CallbackSubscriber, Check, Flood, FloodLog, Received, SubscribeOptions,

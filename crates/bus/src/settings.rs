@@ -220,8 +220,17 @@ impl ZenohSettings {
                 serde_json::json!(!low_latency),
             ),
         ];
+        if self.mode == Mode::Client {
+            // A client has its router or nothing: wait for it a while (a service may
+            // start before its router), then fail with the endpoint named, rather than
+            // zenoh's default of one attempt.
+            pairs.push((
+                "connect/timeout_ms",
+                serde_json::json!(CLIENT_CONNECT_TIMEOUT_MS),
+            ));
+        }
         if let Some(tls) = &self.tls {
-            let (tls_block, acl) = secure_blocks(tls, id)?;
+            let (tls_block, acl) = secure_blocks(tls, id, self.mode)?;
             if let Some(plain) = self
                 .listen
                 .iter()
@@ -273,6 +282,7 @@ impl ZenohSettings {
 fn secure_blocks(
     tls: &Tls,
     id: Option<&str>,
+    mode: Mode,
 ) -> Result<(serde_json::Value, Option<serde_json::Value>), BusError> {
     let identity = match (&tls.identity, id) {
         (Some(i), Some(id)) if i != id => {
@@ -311,43 +321,145 @@ fn secure_blocks(
     let paths = dyad_certs::IdentityPaths::in_dir(&absolute(&tls.certs), &role);
     dyad_certs::check_identity_as(&paths, &role, std::time::SystemTime::now())
         .map_err(|e| BusError::Credentials(e.to_string()))?;
-    // The observer only reads: its own session guards nothing, and what it reads may
-    // come through the peer it connects to.
-    let acl = (role != dyad_certs::Role::Observer)
-        .then(|| dyad_certs::access_control(&roster, dyad_certs::Topology::Mesh));
+    // Who enforces the role table: each peer of a mesh on what its links bring; the
+    // router for its clients, which then take only what the router forwards. The
+    // observer only reads: its own session guards nothing.
+    let acl = match (&role, mode) {
+        (dyad_certs::Role::Observer, _) => None,
+        (_, Mode::Peer) => Some(dyad_certs::access_control(
+            &roster,
+            dyad_certs::Topology::Mesh,
+        )),
+        (_, Mode::Router) => Some(dyad_certs::access_control(
+            &roster,
+            dyad_certs::Topology::Router,
+        )),
+        (_, Mode::Client) => Some(dyad_certs::client_access_control(&roster)),
+    };
     Ok((dyad_certs::tls_block(&paths), acl))
 }
 
+/// How long a client keeps trying to reach its router when it opens (ms).
+const CLIENT_CONNECT_TIMEOUT_MS: i64 = 30_000;
+
+/// How the per-role Zenoh files of [`write_role_configs`] join the services.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Deployment {
+    /// The port of the hub (the coordinator, in a mesh) or of the router.
+    pub port: u16,
+    /// The address the hub or the router listens on (default loopback; `0.0.0.0` for a
+    /// router in a container).
+    pub listen: String,
+    /// `Some(host)`: every service is a client of a Zenoh router reached at `host`, which
+    /// enforces the access control (`router.json5` is written too). `None`: the services
+    /// are peers of the coordinator on loopback, each enforcing it.
+    pub router: Option<String>,
+    /// Where the files name the credentials: `Some(mount)` writes `mount/<file>` for each
+    /// (the directory as a container sees it); `None`, the directory's own absolute path.
+    pub paths_as: Option<PathBuf>,
+}
+
+impl Deployment {
+    /// Peers of the coordinator on `quic/127.0.0.1:<port>`.
+    pub fn mesh(port: u16) -> Deployment {
+        Deployment {
+            port,
+            listen: "127.0.0.1".into(),
+            router: None,
+            paths_as: None,
+        }
+    }
+
+    /// Clients of a router on `quic/127.0.0.1:<port>`.
+    pub fn loopback_router(port: u16) -> Deployment {
+        Deployment {
+            router: Some("127.0.0.1".into()),
+            ..Deployment::mesh(port)
+        }
+    }
+
+    /// The zenoh settings of `role` (before TLS), or `None` for a role that runs no
+    /// session in this deployment (the router of a mesh).
+    pub fn settings(&self, role: &dyad_certs::Role) -> Option<ZenohSettings> {
+        let listen = vec![format!("tcp/{}:{}", self.listen, self.port)];
+        let client = |host: &str| ZenohSettings {
+            mode: Mode::Client,
+            listen: vec![],
+            connect: vec![format!("tcp/{host}:{}", self.port)],
+            ..ZenohSettings::default()
+        };
+        Some(match (&self.router, role) {
+            (None, dyad_certs::Role::Router) => return None,
+            (None, dyad_certs::Role::Coordinator(_)) => ZenohSettings {
+                listen,
+                connect: vec![],
+                ..ZenohSettings::default()
+            },
+            (None, dyad_certs::Role::Observer) => client("127.0.0.1"),
+            (None, _) => ZenohSettings::connect_to(self.port),
+            (Some(_), dyad_certs::Role::Router) => ZenohSettings {
+                mode: Mode::Router,
+                listen,
+                connect: vec![],
+                ..ZenohSettings::default()
+            },
+            (Some(host), _) => client(host),
+        })
+    }
+}
+
 /// Writes `DIR/<role>.json5` for every role of the credentials in `dir` that runs a
-/// session (not the router): the zenoh configuration of that role — mutual TLS with its
-/// certificate, the access control, the hub (the coordinator) on
-/// `quic/127.0.0.1:<port>` — which `zenoh.Config.from_file` opens in Python and a dyad
-/// service's `[zenoh] config_file` can name. The observer's is a client of the hub.
-/// Refuses to overwrite a file.
-pub fn write_role_configs(dir: &Path, port: u16) -> Result<Vec<PathBuf>, BusError> {
+/// session in `deployment`: the zenoh configuration of that role — mutual TLS with its
+/// certificate, the access control its place in the deployment calls for, its
+/// endpoints — which `zenoh.Config.from_file` opens in Python, `zenohd -c` opens for the
+/// router, and a dyad service's `[zenoh] config_file` can name. Refuses to overwrite a
+/// file.
+pub fn write_role_configs(dir: &Path, deployment: &Deployment) -> Result<Vec<PathBuf>, BusError> {
     let dir = absolute(dir);
     let roster_path = dir.join(dyad_certs::ROSTER_FILE);
     let roster =
         dyad_certs::Roster::load(&roster_path).map_err(|e| BusError::Credentials(e.to_string()))?;
+    let port = deployment.port;
     let mut written = Vec::new();
     for role in roster.roles() {
-        let settings = match &role {
-            dyad_certs::Role::Router => continue,
-            dyad_certs::Role::Coordinator(_) => ZenohSettings::listen_on(port),
-            dyad_certs::Role::Observer => ZenohSettings {
-                mode: Mode::Client,
-                listen: vec![],
-                ..ZenohSettings::connect_to(port)
-            },
-            _ => ZenohSettings::connect_to(port),
+        let Some(settings) = deployment.settings(&role) else {
+            continue;
         };
         let cn = role.common_name().to_string();
-        let tree = settings
+        let mut tree = settings
             .with_tls(&dir, Some(cn.clone()))
             .to_json(Some(&cn))?;
+        if let (Some(mount), Some(block)) = (
+            &deployment.paths_as,
+            tree.pointer_mut("/transport/link/tls")
+                .and_then(serde_json::Value::as_object_mut),
+        ) {
+            for value in block.values_mut() {
+                let moved = value
+                    .as_str()
+                    .and_then(|v| Path::new(v).strip_prefix(&dir).ok())
+                    .map(|file| mount.join(file).to_string_lossy().into_owned());
+                if let Some(moved) = moved {
+                    *value = serde_json::Value::String(moved);
+                }
+            }
+        }
         let path = dir.join(format!("{}.json5", role.file_stem()));
+        let place = match (&deployment.router, &role) {
+            (Some(_), dyad_certs::Role::Router) => format!(
+                "enforced here for every client; listening on quic/{}:{port}",
+                deployment.listen
+            ),
+            (Some(host), _) => format!("the router at {host}:{port}, which enforces it"),
+            (None, _) => format!("the hub (the coordinator) on port {port}"),
+        };
+        let guard = if role == dyad_certs::Role::Observer {
+            "no access control of its own (it only reads)"
+        } else {
+            "the team's access control"
+        };
         let text = format!(
-            "// The zenoh configuration of {} {cn:?} of team {} (written by `dyad certs init`):\n// mutual TLS with {cn}.pem, the team's access control, the hub on port {port}.\n{}\n",
+            "// The zenoh configuration of {} {cn:?} of team {} (written by `dyad certs init`):\n// mutual TLS with {cn}.pem, {guard}, {place}.\n{}\n",
             role.kind(),
             roster.team,
             serde_json::to_string_pretty(&tree)
@@ -605,7 +717,7 @@ mod tests {
     fn role_files_open_as_they_are_written() {
         let dir = temp("roles");
         dyad_certs::init(&dir, &dyad_certs::InitOptions::default()).unwrap();
-        let written = write_role_configs(&dir, 7500).unwrap();
+        let written = write_role_configs(&dir, &Deployment::mesh(7500)).unwrap();
         let names: Vec<String> = written
             .iter()
             .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
@@ -636,7 +748,53 @@ mod tests {
                 .contains("quic/127.0.0.1:7500")
         );
         // Written once: a second call refuses to overwrite.
-        assert!(write_role_configs(&dir, 7500).is_err());
+        assert!(write_role_configs(&dir, &Deployment::mesh(7500)).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn router_deployment_files_make_clients_of_a_router_that_enforces_the_rules() {
+        let dir = temp("router-roles");
+        dyad_certs::init(&dir, &dyad_certs::InitOptions::default()).unwrap();
+        let deployment = Deployment {
+            listen: "0.0.0.0".into(),
+            router: Some("router".into()),
+            paths_as: Some("/etc/dyad/certs".into()),
+            ..Deployment::mesh(7501)
+        };
+        let written = write_role_configs(&dir, &deployment).unwrap();
+        assert_eq!(written.len(), 6, "{written:?}");
+        let c = ZenohSettings::from_json5_file(dir.join("router.json5")).unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"router\"");
+        assert!(
+            c.get_json("listen/endpoints")
+                .unwrap()
+                .contains("quic/0.0.0.0:7501")
+        );
+        // The router holds the role table: left may put only its own state.
+        let acl = c.get_json("access_control").unwrap();
+        assert!(
+            acl.contains("partner-left-put") && acl.contains("\"deny\""),
+            "{acl}"
+        );
+        assert!(
+            c.get_json("transport/link/tls/root_ca_certificate")
+                .unwrap()
+                .contains("/etc/dyad/certs/ca.pem")
+        );
+        // A client connects to the router by name and accepts only what it forwards.
+        let c = ZenohSettings::from_json5_file(dir.join("left.json5")).unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
+        assert!(
+            c.get_json("connect/endpoints")
+                .unwrap()
+                .contains("quic/router:7501")
+        );
+        let acl = c.get_json("access_control").unwrap();
+        assert!(
+            acl.contains("from-router") && !acl.contains("partner-left-put"),
+            "{acl}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

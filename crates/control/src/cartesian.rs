@@ -1,5 +1,5 @@
-//! Cartesian computed torque, analytic form, eqs. (9)–(11) and DESIGN §5; and the state
-//! every task-space controller shares.
+//! Cartesian computed torque, analytic form, eqs. (9)–(11) (docs/conventions.md
+//! §Controllers); and the state every task-space controller shares.
 
 use dyad_model::{AllTerms, Model};
 use nalgebra::{DVector, Matrix6, Vector6};
@@ -123,8 +123,9 @@ impl TaskCore {
     }
 }
 
-/// The analytic law of DESIGN §5, τ = Jᵀ Λ (ẍ_d − J̇q̇) + h + g + N τ₀ with τ₀ = M a₀, in
-/// the form τ = Jᵀ Λ (ẍ_d − J̇q̇ − J a₀) + M a₀ + h + g (N M a₀ = M a₀ − Jᵀ Λ J a₀).
+/// The analytic law τ = Jᵀ Λ (ẍ_d − J̇q̇) + h + g + N τ₀ with τ₀ = M a₀
+/// (docs/conventions.md §Controllers), in the form
+/// τ = Jᵀ Λ (ẍ_d − J̇q̇ − J a₀) + M a₀ + h + g (N M a₀ = M a₀ − Jᵀ Λ J a₀).
 ///
 /// It makes the task acceleration J q̈ + J̇q̇ equal ẍ_d exactly, eq. (11), whatever a₀.
 pub fn cartesian_torque(
@@ -142,11 +143,11 @@ pub fn cartesian_torque(
 
 /// Cartesian computed torque, eqs. (9)–(11): τ = Jᵀ Λ (ẍ_d − J̇q̇) + h + g + N τ₀.
 ///
-/// With f applied to the end effector (τ_ext = Jᵀ f, DESIGN §1) the task error obeys
-/// ε̈ + K_Dx ε̇ + K_Px ε = −Λ⁻¹ f (the paper's eq. (12), whose f has the opposite sign),
-/// so the static deviation δ = x − x* = K_Px⁻¹ Λ⁻¹ f, eq. (13). The null-space term τ₀ =
-/// M (k_null (q_posture − q) − d_null q̇) goes through the dynamically consistent N and
-/// changes neither.
+/// With f applied to the end effector (τ_ext = Jᵀ f, docs/conventions.md §Sign of f) the
+/// task error obeys ε̈ + K_Dx ε̇ + K_Px ε = −Λ⁻¹ f (the paper's eq. (12), whose f has the
+/// opposite sign), so the static deviation δ = x − x* = K_Px⁻¹ Λ⁻¹ f, eq. (13). The
+/// null-space term τ₀ = M (k_null (q_posture − q) − d_null q̇) goes through the dynamically
+/// consistent N and changes neither.
 #[derive(Clone, Debug)]
 pub struct CartesianComputedTorque {
     core: TaskCore,

@@ -132,8 +132,9 @@ pub(crate) fn to_matrix6(m: &DMatrix<f64>) -> Matrix6<f64> {
 }
 
 /// The null-space term τ₀ = M (k_null (q_posture − q) − d_null q̇) of a redundant arm's
-/// Cartesian laws, applied through the dynamically consistent projector N (DESIGN §5), so
-/// it settles the self-motion without touching the task or its static deviation.
+/// Cartesian laws, applied through the dynamically consistent projector N
+/// (docs/conventions.md §Controllers), so it settles the self-motion without touching the
+/// task or its static deviation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NullSpace {
     /// k_null (1/s²).

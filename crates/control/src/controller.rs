@@ -118,7 +118,8 @@ impl FromStr for ControllerKind {
     }
 }
 
-/// Everything but K_P that [`build_controller`] needs; the defaults are those of DESIGN §5.
+/// Everything but K_P that [`build_controller`] needs; the defaults are those of
+/// docs/conventions.md §Controllers.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ControllerOptions {
     /// An explicit, fixed K_D; `None`: K_D = 2ζ·sqrtm(K_P), following K_P through ramps.

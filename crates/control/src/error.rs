@@ -38,8 +38,9 @@ pub enum ControlError {
     /// M(q) failed its Cholesky factorisation (a broken model).
     #[error("the mass matrix is not positive definite at q = {q:?}")]
     MassMatrix { q: Vec<f64> },
-    /// Near a kinematic singularity Λ = (J M⁻¹ Jᵀ)⁻¹ blows up (DESIGN §2): the task-space
-    /// laws cannot be evaluated, so say so instead of returning huge torques or NaN.
+    /// Near a kinematic singularity Λ = (J M⁻¹ Jᵀ)⁻¹ blows up (docs/conventions.md
+    /// §Apparent mass): the task-space laws cannot be evaluated, so say so instead of
+    /// returning huge torques or NaN.
     #[error(
         "near a singularity: J M⁻¹ Jᵀ has condition number {condition:e} (limit {limit:e}), smallest eigenvalue {min_eigenvalue:e}"
     )]

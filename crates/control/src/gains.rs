@@ -1,10 +1,10 @@
 //! Gain matrices and their ramps.
 //!
-//! Gains an agent applies change by ramps only (DESIGN §4, §8): a ramp moves K_P from its
-//! value at the ramp's start to a target along a quintic smoothstep (C², zero slope and
-//! curvature at both ends), so the arm never feels a step in stiffness. K_D follows K_P
-//! (2ζ·sqrtm of its symmetric part, critical damping of the unit-mass error dynamics of
-//! eq. (12) for ζ = 1) unless a fixed K_D was configured.
+//! Gains an agent applies change by ramps only (docs/conventions.md §Gains and stiffness):
+//! a ramp moves K_P from its value at the ramp's start to a target along a quintic
+//! smoothstep (C², zero slope and curvature at both ends), so the arm never feels a step in
+//! stiffness. K_D follows K_P (2ζ·sqrtm of its symmetric part, critical damping of the
+//! unit-mass error dynamics of eq. (12) for ζ = 1) unless a fixed K_D was configured.
 //!
 //! Matrices are `DMatrix`: 6×6 for the task-space controllers (rows `[v; ω]`, base axes),
 //! n×n for the joint controller.
@@ -290,9 +290,10 @@ impl GainSchedule {
 
 /// Checks that `m` is `dim`×`dim`, finite, and a positive gain: every eigenvalue has a
 /// positive real part. The symmetric part need not be definite — a compensating gain
-/// K_Px = Λ⁻¹ S (S the SPD stiffness to add, DESIGN §4) is neither symmetric nor has a
-/// definite symmetric part, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2} > 0 and
-/// the arm's physical stiffness Λ K_Px and damping Λ K_Dx stay symmetric positive definite.
+/// K_Px = Λ⁻¹ S (S the SPD stiffness to add, docs/team-model.md §Compensation) is neither
+/// symmetric nor has a definite symmetric part, yet its eigenvalues are those of
+/// Λ^{-1/2} S Λ^{-1/2} > 0 and the arm's physical stiffness Λ K_Px and damping Λ K_Dx stay
+/// symmetric positive definite.
 pub fn validate_gain(what: &str, m: &DMatrix<f64>, dim: usize) -> Result<(), ControlError> {
     if m.nrows() != dim || m.ncols() != dim {
         return Err(ControlError::Dimension {

@@ -12,8 +12,9 @@ use crate::reference::{JointReference, Reference};
 /// τ = M (q̈* + K_Dq (q̇* − q̇) + K_Pq (q* − q)) + h + g, eqs. (2)–(3).
 ///
 /// Feedback linearisation makes the joint error obey eq. (4); an external wrench f on the
-/// end effector (τ_ext = Jᵀ f, DESIGN §1) gives ë_q + K_Dq ė_q + K_Pq e_q = −M⁻¹ Jᵀ f, so
-/// the static deviation is δ = J K_Pq⁻¹ M⁻¹ Jᵀ f, eqs. (7)–(8) with the joint gain.
+/// end effector (τ_ext = Jᵀ f, docs/conventions.md §Sign of f) gives
+/// ë_q + K_Dq ė_q + K_Pq e_q = −M⁻¹ Jᵀ f, so the static deviation is δ = J K_Pq⁻¹ M⁻¹ Jᵀ f,
+/// eqs. (7)–(8) with the joint gain.
 #[derive(Clone, Debug)]
 pub struct JointComputedTorque {
     plant: Plant,

@@ -1,4 +1,5 @@
-//! The controllers an agent runs at 1 kHz (DESIGN §5): state in, torque out.
+//! The controllers an agent runs at 1 kHz (docs/conventions.md §Controllers): state in,
+//! torque out.
 //!
 //! Four laws of the paper's §II and §V-A, behind one object-safe trait,
 //! [`ArmController`]:
@@ -10,16 +11,16 @@
 //! | [`CartesianQp`] | the QP of eq. (25), with joint limits | eq. (13) up to O(ω_reg) while no limit is active |
 //! | [`QuasiStatic`] | eqs. (14)–(15) | K_Px⁻¹ f, eq. (18) |
 //!
-//! Conventions (DESIGN §1): everything in the arm's base frame; twists, pose errors and
-//! wrenches are `[linear; angular]` at the end-effector origin in base axes; the pose
-//! error is x* ⊖ x = `[p* − p; log(R* Rᵀ)]`; f is the wrench applied *to* the end
-//! effector, entering the dynamics as +Jᵀ f (the paper's eq. (1) has −Jᵀ f, so its
-//! eqs. (4), (12) and (16) read with −f here; the compliances are the same). SI units.
+//! Conventions (docs/conventions.md): everything in the arm's base frame; twists, pose
+//! errors and wrenches are `[linear; angular]` at the end-effector origin in base axes; the
+//! pose error is x* ⊖ x = `[p* − p; log(R* Rᵀ)]`; f is the wrench applied *to* the end
+//! effector, entering the dynamics as +Jᵀ f (the paper's eq. (1) has −Jᵀ f, so its eqs.
+//! (4), (12) and (16) read with −f here; the compliances are the same). SI units.
 //!
 //! Gains change only through smooth, rate-limited ramps ([`GainRamp`], [`GainSchedule`]);
-//! full 6×6 K_Px are accepted (compensation, DESIGN §4, produces them). Every failure
-//! is a typed [`ControlError`]; near a singularity the task-space laws report
-//! [`ControlError::Singular`] rather than return huge torques.
+//! full 6×6 K_Px are accepted (compensation produces them, docs/team-model.md
+//! §Compensation). Every failure is a typed [`ControlError`]; near a singularity the
+//! task-space laws report [`ControlError::Singular`] rather than return huge torques.
 
 pub mod cartesian;
 mod common;

@@ -2,7 +2,7 @@
 //! apparent mass Λ and the dynamically consistent null-space projector.
 //!
 //! All in the arm's base frame; twists and errors are `[v; ω]` at the end-effector
-//! origin, base axes (DESIGN §1).
+//! origin, base axes (docs/conventions.md §Frames).
 
 use dyad_model::{AllTerms, Se3, log3};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix6, OMatrix, SymmetricEigen, U6, Vector6};
@@ -14,7 +14,8 @@ use crate::error::ControlError;
 /// workspace stays below 1e5.
 pub const DEFAULT_MAX_TASK_CONDITION: f64 = 1e9;
 
-/// The pose error x* ⊖ x = `[p* − p; log(R* Rᵀ)]` of eq. (9), base axes (DESIGN §1).
+/// The pose error x* ⊖ x = `[p* − p; log(R* Rᵀ)]` of eq. (9), base axes
+/// (docs/conventions.md §Pose error).
 pub fn pose_error(reference: &Se3, current: &Se3) -> Vector6<f64> {
     let ep = reference.translation - current.translation;
     let er = log3(&(reference.rotation * current.rotation.transpose()));
@@ -78,9 +79,10 @@ impl TaskSpace {
         })
     }
 
-    /// The null-space projector N = I − Jᵀ J#ᵀ with J# = M⁻¹ Jᵀ Λ (DESIGN §5), so
-    /// N = I − Jᵀ Λ J M⁻¹. It is dynamically consistent: J M⁻¹ N = 0, so a torque N τ₀
-    /// never accelerates the end effector and never changes the static deviation.
+    /// The null-space projector N = I − Jᵀ J#ᵀ with J# = M⁻¹ Jᵀ Λ (docs/conventions.md
+    /// §Controllers), so N = I − Jᵀ Λ J M⁻¹. It is dynamically consistent: J M⁻¹ N = 0, so
+    /// a torque N τ₀ never accelerates the end effector and never changes the static
+    /// deviation.
     pub fn null_space_projector(&self, terms: &AllTerms) -> DMatrix<f64> {
         let n = terms.jacobian.ncols();
         let jt_lambda = terms.jacobian.transpose() * self.lambda;

@@ -30,7 +30,7 @@ proptest! {
     #![proptest_config(cases(48))]
 
     /// With f applied to the end effector (q̈ = M⁻¹ (τ + Jᵀ f − h − g)), the task error obeys
-    /// ε̈ + K_D ε̇ + K_P ε = −Λ⁻¹ f exactly (eq. (12) with DESIGN's sign of f), with
+    /// ε̈ + K_D ε̇ + K_P ε = −Λ⁻¹ f exactly (eq. (12) with dyad's sign of f), with
     /// ε = x* ⊖ x, ε̇ = ẋ* − ẋ, ε̈ = ẍ* − ẍ, ẋ = J q̇, ẍ = J q̈ + J̇q̇; at random
     /// configurations, velocities, wrenches, full non-symmetric K_P, a moving reference and
     /// an active null-space posture term.

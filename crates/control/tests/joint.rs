@@ -23,7 +23,8 @@ proptest! {
     #![proptest_config(cases(48))]
 
     /// With f on the end effector the joint error e_q = q* − q obeys
-    /// ë_q + K_Dq ė_q + K_Pq e_q = −M⁻¹ Jᵀ f, eq. (4) with DESIGN's sign of f; K_Dq = 2√K_Pq.
+    /// ë_q + K_Dq ė_q + K_Pq e_q = −M⁻¹ Jᵀ f, eq. (4) with dyad's sign of f
+    /// (docs/conventions.md); K_Dq = 2√K_Pq.
     #[test]
     fn closed_loop_obeys_eq_4(
         q in arb_q(),
@@ -57,7 +58,8 @@ proptest! {
 
     /// Static deviation, eqs. (7)–(8): at rest with e_q = −K_Pq⁻¹ M⁻¹ Jᵀ f the arm does not
     /// accelerate, and the end-effector deviation is J K_Pq⁻¹ M⁻¹ Jᵀ f to first order (the
-    /// paper prints K_Px in eq. (8); it is the joint gain, DESIGN §2).
+    /// paper prints K_Px in eq. (8); it is the joint gain: docs/paper-corrections.md
+    /// §Eq. 8).
     #[test]
     fn static_deviation_is_eq_7_and_8(q in arb_q(), f in arb_vec6(20.0, 3.0)) {
         let mut plant = Plant::new();

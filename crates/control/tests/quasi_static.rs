@@ -54,8 +54,8 @@ proptest! {
 
     /// The law is eqs. (14)–(15) in the task: with f on the end effector the wrench
     /// balance Λ (ẍ − J̇q̇ − J M⁻¹ (Jᵀ(f_d + f) − h)) = 0 reads, projected through Λ,
-    /// ẍ = J M⁻¹ (Jᵀ (K_D ε̇ + K_P ε + f) − h) + J̇q̇, eq. (16) with DESIGN's sign of f; and
-    /// the null-space damping dissipates: q̇ᵀ N τ₀ ≤ 0.
+    /// ẍ = J M⁻¹ (Jᵀ (K_D ε̇ + K_P ε + f) − h) + J̇q̇, eq. (16) with dyad's sign of f
+    /// (docs/conventions.md); and the null-space damping dissipates: q̇ᵀ N τ₀ ≤ 0.
     #[test]
     fn task_acceleration_is_eq_16_and_damping_dissipates(
         q in arb_q(),

@@ -1,4 +1,5 @@
-//! Keeping the team stiffness when a partner weakens (DESIGN §4, eq. (23) and eq. (24)).
+//! Keeping the team stiffness when a partner weakens (docs/team-model.md §Compensation,
+//! eq. (23) and eq. (24)).
 //!
 //! Gain changes follow the paper's sign: a drop ΔK_Px means the gains become
 //! K_Px − ΔK_Px. A Cartesian computed-torque robot c with apparent mass Λ_c (its base
@@ -313,6 +314,54 @@ pub fn stiffness_deficit(reference_point: &Vector3<f64>, drops: &[StiffnessDrop]
 /// [`stiffness_drop_of_robot`] for a robot, blkdiag(ΔK_h, 0) for a human. The result
 /// does not depend on `reference_point` (X_w X_c⁻¹ = X(p_w, p_c)); it is taken for
 /// symmetry with [`compensate`].
+///
+/// # Examples
+///
+/// The left robot's gains drop from 500 to 250 (1/s²); the right one, 35 cm away and
+/// turned by π about z, takes the whole drop: the team stiffness at o is what it was.
+/// Because the grasp points differ, its new gains are a full 6×6 matrix.
+///
+/// ```
+/// use dyad_deviation::{
+///     Compensator, Partner, Team, compensate_closed_form, robot_world_stiffness,
+///     stiffness_drop_of_robot,
+/// };
+/// use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
+///
+/// let lambda = Matrix6::from_diagonal(&Vector6::new(3.0, 3.0, 3.0, 0.05, 0.05, 0.05));
+/// let left_rot = Matrix3::identity();
+/// let right_rot = *Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::PI).matrix();
+/// let (p_left, p_right) = (Vector3::new(0.475, 0.0, 0.5), Vector3::new(0.825, 0.0, 0.5));
+/// let o = (p_left + p_right) / 2.0;
+/// let nominal = Matrix6::identity() * 500.0;
+/// // K_team at o for the two arms' gains (eq. (21), full form).
+/// let k_team = |kp_left: &Matrix6<f64>, kp_right: &Matrix6<f64>| {
+///     let left = robot_world_stiffness(&lambda, &left_rot, kp_left);
+///     let right = robot_world_stiffness(&lambda, &right_rot, kp_right);
+///     let partners = vec![
+///         Partner::robot("left", p_left, left)?,
+///         Partner::robot("right", p_right, right)?,
+///     ];
+///     Team::with_reference_point(partners, o).map(|t| t.team_stiffness())
+/// };
+///
+/// let drop = Matrix6::identity() * 250.0; // ΔK_Px of the left arm
+/// let right = Compensator::new("right", lambda, right_rot, p_right, nominal)?;
+/// let delta = compensate_closed_form(
+///     &right,
+///     &o,
+///     &p_left,
+///     &stiffness_drop_of_robot(&lambda, &left_rot, &drop),
+/// )?;
+/// let new_kp = nominal - delta;
+///
+/// let before = k_team(&nominal, &nominal)?;
+/// let after = k_team(&(nominal - drop), &new_kp)?;
+/// assert!((after - before).norm() < 1e-9 * before.norm());
+/// assert!(new_kp[(0, 0)] > 500.0, "the right arm stiffens");
+/// assert!(new_kp[(1, 5)].abs() > 1.0, "a full gain matrix");
+/// # Ok::<(), dyad_deviation::DeviationError>(())
+/// ```
 pub fn compensate_closed_form(
     compensator: &Compensator,
     reference_point: &Vector3<f64>,
@@ -390,7 +439,7 @@ pub struct CompensationPlan {
     pub remaining_deficit: Matrix6<f64>,
     /// ‖remaining_deficit‖_F.
     pub remaining_deficit_norm: f64,
-    /// Whether some bound binds (the alarm of DESIGN §4).
+    /// Whether some bound binds (the `bound_binds` alarm, docs/decisions.md §Alarms).
     pub bound_binds: bool,
     /// The binding entries.
     pub binding: Vec<BindingBound>,

@@ -1,5 +1,6 @@
 //! Static compliance H (δ = H f) of an arm under each of the paper's three
-//! controllers (DESIGN §2, paper §II), and the apparent mass it depends on.
+//! controllers (docs/conventions.md §Controllers, paper §II), and the apparent mass it
+//! depends on.
 //!
 //! Inputs are the end-effector Jacobian J (6×n or 3×n, rows `[v; ω]`, in the axes the
 //! caller wants the result in — world or base, Pinocchio's LOCAL_WORLD_ALIGNED) and
@@ -111,6 +112,38 @@ fn mobility(
 ///
 /// Pass the 6×n Jacobian for the full Λ, or J_v (3×n) for Λ_p — which is not the
 /// top-left block of Λ. Singular error near a kinematic singularity, where Λ blows up.
+///
+/// # Examples
+///
+/// The Panda at the first configuration of the Pinocchio reference file (J and M computed
+/// by Pinocchio): Λ is symmetric positive definite and matches Pinocchio's; Λ_p, from the
+/// first three rows of J, differs from the top-left block of Λ.
+///
+/// ```
+/// use dyad_deviation::apparent_mass;
+/// use nalgebra::DMatrix;
+///
+/// let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../model/tests/data/panda_pinocchio.json");
+/// let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+/// let case = &doc["cases"][0];
+/// let matrix = |key: &str| -> DMatrix<f64> {
+///     let rows: Vec<Vec<f64>> = serde_json::from_value(case[key].clone()).unwrap();
+///     DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
+/// };
+/// let (j, m) = (matrix("jacobian"), matrix("mass_matrix"));
+///
+/// let lambda = apparent_mass(&j, &m)?;
+/// assert_eq!(lambda.shape(), (6, 6));
+/// assert!((&lambda - lambda.transpose()).amax() < 1e-9 * lambda.amax());
+/// assert!(lambda.clone().cholesky().is_some(), "positive definite");
+/// let pinocchio = matrix("apparent_mass");
+/// assert!((&lambda - &pinocchio).amax() < 1e-9 * pinocchio.amax());
+///
+/// let lambda_p = apparent_mass(&j.rows(0, 3).into_owned(), &m)?;
+/// assert!((&lambda_p - matrix("apparent_mass_position")).amax() < 1e-9 * lambda_p.amax());
+/// assert!((&lambda_p - lambda.view((0, 0), (3, 3))).amax() > 1e-3 * lambda_p.amax());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub fn apparent_mass(jacobian: &DMatrix<f64>, mass_matrix: &DMatrix<f64>) -> Result<DMatrix<f64>> {
     let j = task_jacobian(jacobian, Space::Full)?;
     let (_, lambda, _) = mobility(&j, mass_matrix)?;
@@ -135,6 +168,47 @@ fn check_task_gain(kp: &DMatrix<f64>, m: usize) -> Result<()> {
 /// All three refuse a configuration where J M⁻¹ Jᵀ is singular (Singular error):
 /// eq. (17) needs its inverse, and the others would return a compliance with no
 /// stiffness.
+///
+/// # Examples
+///
+/// A six-joint arm at a configuration where J = I₆, so that Λ = M: 2 kg in translation,
+/// 0.1 kg·m² in rotation. Under Cartesian computed torque with K_Px = 500·I₆ (1/s²) the
+/// end effector is K = Λ K_Px = 1000 N/m stiff: a 20 N push moves it 2 cm. The
+/// quasi-static law's compliance is K_Px⁻¹ whatever the mass.
+///
+/// ```
+/// use dyad_deviation::{Controller, Prediction, Space, compliance};
+/// use nalgebra::{DMatrix, DVector};
+///
+/// let j = DMatrix::<f64>::identity(6, 6);
+/// let m = DMatrix::from_diagonal(&DVector::from_row_slice(&[2.0, 2.0, 2.0, 0.1, 0.1, 0.1]));
+/// let kp = DMatrix::identity(6, 6) * 500.0;
+///
+/// let cartesian = Controller::CartesianComputedTorque { kp: kp.clone() };
+/// let h = compliance(&cartesian, &j, &m, Space::Full)?;
+/// assert!((h[(0, 0)] - 1e-3).abs() < 1e-15); // m/N
+/// assert!((h[(3, 3)] - 2e-2).abs() < 1e-15); // rad/(N·m)
+/// assert!((&h - h.transpose()).amax() < 1e-15);
+///
+/// let push = DVector::from_row_slice(&[20.0, 0.0, 0.0, 0.0, 0.0, 0.0]); // N, N·m
+/// let p = Prediction::new(&cartesian, &j, &m, Space::Full)?;
+/// assert!((p.deviation(&push)?[0] - 0.02).abs() < 1e-12); // m
+/// assert!((p.stiffness[(0, 0)] - 1000.0).abs() < 1e-9); // N/m
+///
+/// let quasi_static = Controller::QuasiStatic { kp: kp.clone() };
+/// let h = compliance(&quasi_static, &j, &m, Space::Full)?;
+/// assert!((h - DMatrix::identity(6, 6) / 500.0).amax() < 1e-15);
+///
+/// // Position only: 3×3, from the first three rows of J.
+/// let h = compliance(
+///     &Controller::CartesianComputedTorque { kp: DMatrix::identity(3, 3) * 500.0 },
+///     &j,
+///     &m,
+///     Space::PositionOnly,
+/// )?;
+/// assert_eq!(h.shape(), (3, 3));
+/// # Ok::<(), dyad_deviation::DeviationError>(())
+/// ```
 pub fn compliance(
     controller: &Controller,
     jacobian: &DMatrix<f64>,

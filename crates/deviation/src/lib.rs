@@ -3,11 +3,11 @@
 //! gains to keep that deviation when one of them weakens.
 //!
 //! Pure maths on nalgebra matrices; callers pass the Jacobian J (6×n or 3×n) and the
-//! mass matrix M (n×n) from their robot model. Convention (DESIGN §1): a wrench is
-//! `[f; m]`, a small displacement `[v; ω]`, linear part first; f is the wrench applied
-//! **to** the end effector and δ = H f its displacement, H the compliance. Team
-//! quantities are in world axes (SI: m, rad, N, N·m); a robot's stiffness computed in
-//! its base axes is rotated with [`rotate_stiffness`].
+//! mass matrix M (n×n) from their robot model. Convention (docs/conventions.md): a wrench
+//! is `[f; m]`, a small displacement `[v; ω]`, linear part first; f is the wrench applied
+//! **to** the end effector and δ = H f its displacement, H the compliance. Team quantities
+//! are in world axes (SI: m, rad, N, N·m); a robot's stiffness computed in its base axes is
+//! rotated with [`rotate_stiffness`].
 //!
 //! - [`compliance`](mod@compliance): Λ and H of each controller, eq. (8), eq. (13), eq. (17), eq. (18);
 //! - [`polytope`]: deviation and acceptable-wrench polytopes, eq. (19) and eq. (20);

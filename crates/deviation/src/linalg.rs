@@ -143,8 +143,9 @@ pub fn min_eigenvalue_real_part(m: &DMatrix<f64>) -> Option<f64> {
 /// Checks that a square gain matrix is a positive gain — every eigenvalue has a positive
 /// real part, so it gives a stable, positive stiffness — and is well conditioned. Its
 /// symmetric part need not be definite: a compensating gain K_Px = Λ⁻¹ S (S the SPD
-/// stiffness the arm must add, DESIGN §4) is not symmetric and its symmetric part can be
-/// indefinite, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2}, all positive.
+/// stiffness the arm must add, docs/team-model.md §Compensation) is not symmetric and its
+/// symmetric part can be indefinite, yet its eigenvalues are those of Λ^{-1/2} S Λ^{-1/2},
+/// all positive.
 pub(crate) fn check_positive_gain(m: &DMatrix<f64>, what: &'static str) -> Result<()> {
     check_finite(m, what)?;
     let real_part = min_eigenvalue_real_part(m).unwrap_or(f64::NAN);

@@ -1,4 +1,4 @@
-//! Deviation and acceptable-wrench polytopes (DESIGN §3, paper §III-A).
+//! Deviation and acceptable-wrench polytopes (docs/team-model.md §Polytopes, paper §III-A).
 //!
 //! The image of a box under a square linear map is a parallelotope, so every
 //! quantity a user watches (vertices, half-spaces, volume, per-axis extents,
@@ -294,6 +294,25 @@ impl Parallelotope {
 
 /// Deviation polytope of eq. (19): {H f | f ∈ wrench box}, H the compliance (one arm,
 /// or a team's K_team⁻¹), the box in the wrench's axes (N, N·m).
+///
+/// # Examples
+///
+/// An end effector that is 1000 N/m stiff along x, y and z, under any force of at most
+/// 20 N per axis: the polytope is a cube of ±2 cm with 8 vertices, and the worst case is
+/// its corner, 2√3 cm away.
+///
+/// ```
+/// use dyad_deviation::{BoxBounds, deviation_polytope};
+/// use nalgebra::DMatrix;
+///
+/// let h = DMatrix::<f64>::identity(3, 3) * 1e-3; // m/N
+/// let p = deviation_polytope(&h, &BoxBounds::cube(3, 20.0)?)?;
+/// assert_eq!(p.vertices().len(), 8);
+/// assert!((p.max_norm() - 0.02 * 3f64.sqrt()).abs() < 1e-15);
+/// assert!((p.volume() - 0.04f64.powi(3)).abs() < 1e-15); // m³
+/// assert_eq!(p.extents()[2], [-0.02, 0.02]);
+/// # Ok::<(), dyad_deviation::DeviationError>(())
+/// ```
 pub fn deviation_polytope(
     compliance: &DMatrix<f64>,
     wrench_box: &BoxBounds,

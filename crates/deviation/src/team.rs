@@ -1,4 +1,4 @@
-//! Several partners holding one rigid object (DESIGN §4, paper §III-B).
+//! Several partners holding one rigid object (docs/team-model.md, paper §III-B).
 //!
 //! Each partner i holds the object at its grasp point p_i (world, m) with a stiffness
 //! K_i (6×6, world axes, at p_i). The object's small displacement δ_o = `[v; ω]` at a
@@ -256,6 +256,41 @@ impl Team {
     }
 
     /// K_team = Σ X_iᵀ K_i X_i (6×6, world axes, at o): eq. (21) and eq. (22) in full form.
+    ///
+    /// # Examples
+    ///
+    /// Two robots 35 cm apart, each 10⁴ N/m and 100 N·m/rad stiff at its grasp point. At
+    /// their midpoint o the translational stiffnesses add; the grasp offsets add
+    /// k_t·|p − o|² to the rotational stiffness about y and z, which the paper's
+    /// position-only sum leaves out; the couplings cancel by symmetry. The 2 kg load at o
+    /// sags by 19.62 N / 2·10⁴ N/m.
+    ///
+    /// ```
+    /// use dyad_deviation::{Partner, Team, TeamModel};
+    /// use nalgebra::{Matrix6, Vector3, Vector6};
+    ///
+    /// let k = Matrix6::from_diagonal(&Vector6::new(1e4, 1e4, 1e4, 100.0, 100.0, 100.0));
+    /// let team = Team::new(vec![
+    ///     Partner::robot("left", Vector3::new(0.475, 0.0, 0.5), k)?,
+    ///     Partner::robot("right", Vector3::new(0.825, 0.0, 0.5), k)?,
+    /// ])?;
+    /// assert!((team.reference_point() - Vector3::new(0.65, 0.0, 0.5)).norm() < 1e-12);
+    ///
+    /// let k_team = team.team_stiffness();
+    /// assert!((k_team - k_team.transpose()).amax() < 1e-9);
+    /// assert!(k_team.cholesky().is_some(), "positive definite");
+    /// assert!((k_team[(0, 0)] - 2e4).abs() < 1e-9);
+    /// assert!((k_team[(3, 3)] - 200.0).abs() < 1e-9);
+    /// assert!((k_team[(4, 4)] - (200.0 + 2.0 * 1e4 * 0.175_f64.powi(2))).abs() < 1e-9);
+    /// assert!(k_team.fixed_view::<3, 3>(0, 3).amax() < 1e-9);
+    ///
+    /// let weight = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
+    /// let sag = team.deviation(&weight)?;
+    /// assert!((sag[2] + 19.62 / 2e4).abs() < 1e-12); // m
+    /// let paper = team.translational_deviation(TeamModel::PaperPositionOnly, &weight.xyz())?;
+    /// assert!((paper.z - sag[2]).abs() < 1e-12); // the same here: a symmetric team
+    /// # Ok::<(), dyad_deviation::DeviationError>(())
+    /// ```
     pub fn team_stiffness(&self) -> Matrix6<f64> {
         self.partners
             .iter()

@@ -97,6 +97,31 @@ impl Model {
 
     /// Frame Jacobian at the frame origin, in base axes (LOCAL_WORLD_ALIGNED): maps q̇ to
     /// `[v; ω]` of the frame. Needs [`Model::forward_kinematics`] first.
+    ///
+    /// # Examples
+    ///
+    /// At q = 0 the Panda's flange is at (0.088, 0, 0.926) m in its base frame. Joint 1
+    /// turns about the base z axis, so the first column of J is `[z × p; z]`.
+    ///
+    /// ```
+    /// use dyad_model::{Data, RobotConfig};
+    /// use nalgebra::{DVector, Vector3};
+    ///
+    /// let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/robots/panda.toml");
+    /// let model = RobotConfig::load(std::path::Path::new(path))?.model()?;
+    /// let mut data = Data::new(&model);
+    /// model.forward_kinematics(&mut data, &DVector::zeros(model.nq()))?;
+    /// let flange = model.frame_placement(&data, model.end_effector).translation;
+    /// assert!((flange - Vector3::new(0.088, 0.0, 0.926)).norm() < 1e-12);
+    ///
+    /// let j = model.frame_jacobian(&data, model.end_effector);
+    /// assert_eq!(j.shape(), (6, 7));
+    /// let z = Vector3::z();
+    /// let first = j.column(0);
+    /// assert!((first.fixed_rows::<3>(0) - z.cross(&flange)).norm() < 1e-12);
+    /// assert!((first.fixed_rows::<3>(3) - z).norm() < 1e-12);
+    /// # Ok::<(), dyad_model::ModelError>(())
+    /// ```
     pub fn frame_jacobian(&self, data: &Data, frame: usize) -> Matrix6xX<f64> {
         let n = self.nq();
         let mut j = Matrix6xX::zeros(n);
@@ -204,6 +229,33 @@ impl Model {
     }
 
     /// CRBA: the joint-space inertia matrix M(q), symmetric, from composite rigid bodies.
+    ///
+    /// # Examples
+    ///
+    /// M is symmetric positive definite at any configuration, here the reference
+    /// scenario's start; and an arm at rest whose torque is its gravity torque g(q) does not
+    /// accelerate ([`Model::forward_dynamics`]).
+    ///
+    /// ```
+    /// use dyad_model::{Data, RobotConfig};
+    /// use nalgebra::DVector;
+    ///
+    /// let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/robots/panda.toml");
+    /// let model = RobotConfig::load(std::path::Path::new(path))?.model()?;
+    /// let mut data = Data::new(&model);
+    /// let q = DVector::from_row_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]);
+    ///
+    /// let m = model.crba(&mut data, &q)?;
+    /// assert_eq!(m.shape(), (7, 7));
+    /// assert!((&m - m.transpose()).amax() < 1e-12);
+    /// assert!(m.clone().cholesky().is_some(), "positive definite");
+    ///
+    /// let rest = DVector::zeros(7);
+    /// let g = model.gravity_torque(&mut data, &q)?;
+    /// let qdd = model.forward_dynamics(&mut data, &q, &rest, &g)?;
+    /// assert!(qdd.amax() < 1e-9);
+    /// # Ok::<(), dyad_model::ModelError>(())
+    /// ```
     pub fn crba(&self, data: &mut Data, q: &DVector<f64>) -> Result<DMatrix<f64>> {
         self.forward_kinematics(data, q)?;
         Ok(self.crba_after_kinematics(data))

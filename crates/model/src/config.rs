@@ -94,6 +94,25 @@ impl RobotConfig {
     }
 
     /// Reads a robot TOML file; its `urdf` path is relative to the file.
+    ///
+    /// # Examples
+    ///
+    /// The Panda as the reference scenario uses it: the two finger joints are locked, so
+    /// the chain to the flange (`panda_link8`) has seven joints.
+    ///
+    /// ```
+    /// use dyad_model::RobotConfig;
+    ///
+    /// let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/robots/panda.toml");
+    /// let config = RobotConfig::load(std::path::Path::new(path))?;
+    /// assert_eq!(config.end_effector, "panda_link8");
+    /// let model = config.model()?;
+    /// assert_eq!(model.nq(), 7);
+    /// assert_eq!(model.frames[model.end_effector].name, "panda_link8");
+    /// // Gravity in the base frame (m/s², z up).
+    /// assert_eq!(model.gravity.z, -9.81);
+    /// # Ok::<(), dyad_model::ModelError>(())
+    /// ```
     pub fn load(path: &Path) -> Result<RobotConfig> {
         let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
             path: path.to_path_buf(),

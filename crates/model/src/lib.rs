@@ -2,8 +2,8 @@
 //!
 //! The first layer of dyad's data path (model → deviation → control → plant): forward
 //! kinematics, the frame Jacobian, J̇q̇, the mass matrix (CRBA), inverse dynamics (RNEA)
-//! and forward dynamics, in Pinocchio's conventions and vocabulary (DESIGN §1, §5). It is
-//! proven against Pinocchio's values in `tests/data/panda_pinocchio.json`.
+//! and forward dynamics, in Pinocchio's conventions and vocabulary (docs/conventions.md).
+//! It is proven against Pinocchio's values in `tests/data/panda_pinocchio.json`.
 //!
 //! Conventions: twists `[v; ω]`, wrenches `[f; n]`, linear part first; the Jacobian is
 //! LOCAL_WORLD_ALIGNED (frame origin, base axes); SI units.

@@ -2,8 +2,8 @@
 //! linear part first, expressed in a frame whose origin is the reference point.
 //!
 //! Hand-written on nalgebra's fixed-size types because no maintained Rust crate offers
-//! Featherstone's spatial algebra (DESIGN §5); nalgebra's `Isometry3` stores a
-//! quaternion, and the algorithms below want the rotation matrix.
+//! Featherstone's spatial algebra (docs/architecture.md §Model); nalgebra's `Isometry3`
+//! stores a quaternion, and the algorithms below want the rotation matrix.
 
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3, Vector6};
 

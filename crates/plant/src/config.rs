@@ -1,11 +1,11 @@
-//! What a plant is made of (DESIGN §5 "Plant", §6): arms with base poses, an optional
+//! What a plant is made of (docs/architecture.md §Plant): arms with base poses, an optional
 //! rigid object welded to their end effectors, point loads, wrench steps and human
 //! impedances. Plain data with public fields, validated by [`crate::Plant::new`].
 //!
-//! Frames: "world" is z up with gravity (0, 0, −9.81) (DESIGN §1); "object axes" are the
-//! object's body axes, equal to the world axes at t = 0, with origin at the reference
-//! point o (the centroid of the end-effector origins at t = 0); "EE axes" are an arm's
-//! end-effector frame axes with origin at the end-effector frame origin.
+//! Frames: "world" is z up with gravity (0, 0, −9.81) (docs/conventions.md §Frames);
+//! "object axes" are the object's body axes, equal to the world axes at t = 0, with origin
+//! at the reference point o (the centroid of the end-effector origins at t = 0); "EE axes"
+//! are an arm's end-effector frame axes with origin at the end-effector frame origin.
 
 use std::fmt;
 use std::sync::Arc;
@@ -16,10 +16,10 @@ use nalgebra::{DVector, Matrix3, Vector3, Vector6};
 use crate::error::{PlantError, Result, check_finite, check_vector};
 
 /// The default integration substep (s): 0.5 ms, two substeps per 1 kHz control period
-/// (DESIGN §5).
+/// (docs/architecture.md §Plant).
 pub const DEFAULT_SUBSTEP: f64 = 0.5e-3;
 
-/// Gravity in the world frame (m/s², z up; DESIGN §1).
+/// Gravity in the world frame (m/s², z up; docs/conventions.md §Frames).
 pub const WORLD_GRAVITY: [f64; 3] = [0.0, 0.0, -9.81];
 
 /// One arm: its model, where its base stands in the world, where it starts.
@@ -59,7 +59,8 @@ impl ArmSpec {
 /// The rigid object (or interface) welded to every end effector.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ObjectSpec {
-    /// Mass (kg), ≥ 0: the reference scenario's interface is massless (DESIGN §6).
+    /// Mass (kg), ≥ 0: the reference scenario's interface is massless
+    /// (docs/reference-scenario.md).
     pub mass: f64,
     /// Centre of mass relative to the reference point o, in object axes (m).
     pub com: Vector3<f64>,
@@ -69,7 +70,7 @@ pub struct ObjectSpec {
 }
 
 impl ObjectSpec {
-    /// The massless rigid interface of DESIGN §6.
+    /// The massless rigid interface of the reference scenario (docs/reference-scenario.md).
     pub fn massless() -> Self {
         Self {
             mass: 0.0,
@@ -80,9 +81,10 @@ impl ObjectSpec {
 }
 
 /// A point mass hung from a point fixed to the object, rigidly attached from time `at`
-/// on: from then on it adds its weight and its inertia to the object (DESIGN §6: 2 kg,
-/// 5 cm below the midpoint of the flanges, at t = 0.3 s). It is taken to move with its
-/// attachment point from `at` on (no impact: the scenarios hang it at rest).
+/// on: from then on it adds its weight and its inertia to the object
+/// (docs/reference-scenario.md: 2 kg, 5 cm below the midpoint of the flanges, at
+/// t = 0.3 s). It is taken to move with its attachment point from `at` on (no impact: the
+/// scenarios hang it at rest).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PointLoad {
     /// Mass (kg), > 0.
@@ -103,7 +105,8 @@ pub enum Attachment {
 }
 
 /// A constant wrench applied between `start` and `end`: force `f` at a point fixed to a
-/// body, plus a pure moment `m`, both in world axes (`wrench = [f; m]`, DESIGN §1).
+/// body, plus a pure moment `m`, both in world axes (`wrench = [f; m]`, docs/conventions.md
+/// §Wrenches and twists).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct WrenchStep {
     pub body: Attachment,
@@ -212,8 +215,9 @@ pub struct RotationalImpedance {
     pub equilibrium: Option<Matrix3<f64>>,
 }
 
-/// A human hand as a spring-damper (DESIGN §5): force `K_h(t)(p_eq − p) − D_h ṗ` at a
-/// grasp point p fixed to a body, with p_eq the hand's equilibrium point in the world.
+/// A human hand as a spring-damper (docs/architecture.md §Plant): force
+/// `K_h(t)(p_eq − p) − D_h ṗ` at a grasp point p fixed to a body, with p_eq the hand's
+/// equilibrium point in the world.
 #[derive(Clone, Debug)]
 pub struct HumanImpedance {
     pub body: Attachment,
@@ -248,15 +252,17 @@ impl HumanImpedance {
 }
 
 /// Baumgarte gains of the weld constraints, dimensionless, scaled by the step:
-/// the constraint acceleration gets `−(rate/dt) φ̇ − (position/dt²) φ` (DESIGN §5), with
-/// the rate φ̇ measured at the half step where semi-implicit Euler's velocity lives.
+/// the constraint acceleration gets `−(rate/dt) φ̇ − (position/dt²) φ`
+/// (docs/architecture.md §Plant), with the rate φ̇ measured at the half step where
+/// semi-implicit Euler's velocity lives.
 ///
 /// With semi-implicit Euler the weld error then evolves, to first order, as
 /// `(φ, dt φ̇) ← [[1−p, 1−r], [−p, 1−r]] (φ, dt φ̇)`: stable for 0 < r ≤ 1, 0 < p ≤ 1,
 /// dead-beat (both eigenvalues 0) at the default r = p = 1. What remains of the drift is
-/// the O(dt³ |u|³) error of a single step: 6e-12 m in the reference scenario (DESIGN §5
-/// asks for < 1e-9). At a static state φ = 0 exactly, whatever the gains and the step.
-/// Zero gains give the exact continuous-time accelerations (and a drifting weld).
+/// the O(dt³ |u|³) error of a single step: 6e-12 m in the reference scenario
+/// (docs/architecture.md §Plant asks for < 1e-9). At a static state φ = 0 exactly, whatever
+/// the gains and the step. Zero gains give the exact continuous-time accelerations (and a
+/// drifting weld).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Stabilisation {
     pub rate: f64,

@@ -1,4 +1,4 @@
-//! The simulated plant every result of dyad is judged on (DESIGN §5 "Plant", §6).
+//! The simulated plant every result of dyad is judged on (docs/architecture.md §Plant).
 //!
 //! n arms (each a [`dyad_model::Model`] with a base pose in the world) whose end-effector
 //! frames are welded to one rigid object — possibly massless, as the reference scenario's
@@ -10,12 +10,12 @@
 //! runs under a 1 kHz zero-order-hold controller that lives outside the plant (the caller
 //! calls [`Plant::step`] twice per control period).
 //!
-//! Conventions (DESIGN §1): SI units; world frame z up, gravity (0, 0, −9.81); twists
-//! `[v; ω]` and wrenches `[f; m]`, linear part first, in world axes unless named otherwise.
-//! The constraint wrench λ_i of arm i is the wrench the object applies **to** its end
-//! effector, at the EE origin; the arm's external joint torque is `J_iᵀ λ_i`. At rest,
-//! `Σ_i X_iᵀ λ_i` balances the object's weight, its loads and the external wrenches, and
-//! each arm's torques are `τ_i = g_i − J_iᵀ λ_i`.
+//! Conventions (docs/conventions.md): SI units; world frame z up, gravity (0, 0, −9.81);
+//! twists `[v; ω]` and wrenches `[f; m]`, linear part first, in world axes unless named
+//! otherwise. The constraint wrench λ_i of arm i is the wrench the object applies **to**
+//! its end effector, at the EE origin; the arm's external joint torque is `J_iᵀ λ_i`. At
+//! rest, `Σ_i X_iᵀ λ_i` balances the object's weight, its loads and the external wrenches,
+//! and each arm's torques are `τ_i = g_i − J_iᵀ λ_i`.
 
 mod chol;
 pub mod config;

@@ -1,5 +1,5 @@
 //! The plant: n arms welded to one rigid object, stepped by semi-implicit Euler through
-//! the KKT system of the welds (DESIGN §5 "Plant").
+//! the KKT system of the welds (docs/architecture.md §Plant).
 //!
 //! Generalised velocities `u = [q̇_1, …, q̇_n, ν_o]`, with `ν_o = [v_o; ω_o]` the object's
 //! velocity at its reference point o, in world axes (classical, not spatial). For arm i
@@ -15,7 +15,7 @@
 //!   J_w,i q̈_i − X_i ν̇_o = γ_i                                           (weld i)
 //! ```
 //!
-//! i.e. the KKT system `[M −J_cᵀ; J_c 0][u̇; λ] = [f; γ]` (DESIGN writes it with `+J_cᵀ`
+//! i.e. the KKT system `[M −J_cᵀ; J_c 0][u̇; λ] = [f; γ]` (often written with `+J_cᵀ`
 //! and the multiplier of the opposite sign). At rest this gives the force balance
 //! `Σ_i X_iᵀ λ_i = w_o + W_o` on the object and `τ_i = g_i − J_iᵀ λ_i` on each arm.
 //! `γ_i = −J̇_c,i u − (ρ/dt)(J_c,i u − ½dt J̇_c,i u) − (π/dt²) φ_i` with
@@ -663,7 +663,8 @@ impl Plant {
     }
 
     /// The deviation the scenarios measure: `[p − p₀; log(R R₀ᵀ)]` of the reference frame
-    /// (m, rad; world axes), the displacement of o from its start (DESIGN §6).
+    /// (m, rad; world axes), the displacement of o from its start
+    /// (docs/reference-scenario.md §Setup).
     pub fn deviation(&self) -> Vector6<f64> {
         let now = self.reference_pose();
         let start = &self.reference_start;

@@ -1,5 +1,5 @@
-//! The reference scenario "two Pandas" (DESIGN §6), so that the simulator, the examples
-//! and the tests build the same plant.
+//! The reference scenario "two Pandas" (docs/reference-scenario.md), so that the simulator,
+//! the examples and the tests build the same plant.
 
 use dyad_model::{RobotConfig, Se3};
 use nalgebra::{DVector, Vector3};

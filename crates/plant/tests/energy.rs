@@ -1,8 +1,9 @@
-//! The passive plant conserves kinetic energy (DESIGN §5): two Pandas welded to an object
-//! with mass, gravity off, τ = 0, no friction, set moving with a random weld-consistent
-//! velocity. Any error in the object's Newton–Euler terms at o, in J̇_c u or in the sign of
-//! λ injects or removes energy at O(1), independent of the step; what semi-implicit Euler
-//! itself does is O(dt). One simulated second twice: ignored in debug builds (`--release`).
+//! The passive plant conserves kinetic energy (docs/architecture.md §Plant): two Pandas
+//! welded to an object with mass, gravity off, τ = 0, no friction, set moving with a random
+//! weld-consistent velocity. Any error in the object's Newton–Euler terms at o, in J̇_c u
+//! or in the sign of λ injects or removes energy at O(1), independent of the step; what
+//! semi-implicit Euler itself does is O(dt). One simulated second twice: ignored in debug
+//! builds (`--release`).
 
 mod common;
 

@@ -1,8 +1,9 @@
-//! The reference scenario of DESIGN §6 (two Pandas welded to a massless interface, 2 kg
-//! hung 5 cm below the flanges' midpoint at 0.3 s), held by a joint-space hold controller
-//! at 1 kHz (zero-order hold): the welds stay within 1e-9 m and rad, the static state does
-//! not depend on the step, and at rest the constraint wrenches balance the loads exactly.
-//! Seconds of simulated physics: ignored in debug builds, run with `--release` (as CI does).
+//! The reference scenario (docs/reference-scenario.md; two Pandas welded to a massless
+//! interface, 2 kg hung 5 cm below the flanges' midpoint at 0.3 s), held by a joint-space
+//! hold controller at 1 kHz (zero-order hold): the welds stay within 1e-9 m and rad, the
+//! static state does not depend on the step, and at rest the constraint wrenches balance
+//! the loads exactly. Seconds of simulated physics: ignored in debug builds, run with
+//! `--release` (as CI does).
 
 mod common;
 
@@ -20,7 +21,7 @@ fn reference_plant() -> Plant {
 #[test]
 #[cfg_attr(debug_assertions, ignore = "seconds of physics: run with --release")]
 fn welds_drift_less_than_a_nanometre_in_the_reference_scenario() {
-    // The 2 kg load at 0.3 s, then a 20 N push along x (DESIGN §7's sweep amplitude) on the
+    // The 2 kg load at 0.3 s, then a 20 N push along x (the §IV sweep's amplitude) on the
     // interface from 0.8 s to 1.3 s: the fastest transients the scenarios see.
     let mut plant = reference_plant();
     let push = WrenchStep {
@@ -65,7 +66,7 @@ fn settle(substeps: usize) -> Plant {
 fn halving_the_step_does_not_move_the_static_state() {
     // 0.5 ms and 0.25 ms substeps under the same 1 kHz zero-order-hold controller: at a
     // static state u = 0 = u̇ and the weld error is exactly zero, so the equilibrium is the
-    // continuous one whatever the step (DESIGN §5: < 1 nm).
+    // continuous one whatever the step (docs/architecture.md §Plant: < 1 nm).
     let coarse = settle(2);
     let fine = settle(4);
     let (a, b) = (coarse.deviation(), fine.deviation());

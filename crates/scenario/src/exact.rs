@@ -2,7 +2,8 @@
 //! static equilibrium the controllers and the kinematics reach — Newton's method on the
 //! controllers' own static laws (their torque at q̇ = 0), the welds and the object's
 //! force balance. What the linear model leaves (second order in the load: Λ and J change
-//! along the deviation, the object tilts when gains differ) goes away (DESIGN §4).
+//! along the deviation, the object tilts when gains differ) goes away
+//! (docs/paper-corrections.md §Second-order residual).
 
 use dyad_control::ArmController;
 use dyad_model::{Data, Model, Se3, log3};

@@ -1,5 +1,6 @@
-//! A human partner's stiffness as it tires and recovers (DESIGN §4): the simulator's true
-//! impedance and the human service's estimate follow this same model.
+//! A human partner's stiffness as it tires and recovers (docs/paper-corrections.md
+//! §Human partners): the simulator's true impedance and the human service's estimate
+//! follow this same model.
 
 use crate::file::FatigueSpec;
 

@@ -174,12 +174,13 @@ pub struct EventSpec {
     #[serde(default)]
     pub duration: f64,
     /// Whether the partner announces the change before it starts: the coordinator then
-    /// ramps the compensation with the same start and duration (DESIGN §4).
+    /// ramps the compensation with the same start and duration
+    /// (docs/decisions.md §Ramp timing).
     #[serde(default = "yes")]
     pub announced: bool,
 }
 
-/// A human partner holding the object through an impedance (DESIGN §5).
+/// A human partner holding the object through an impedance (docs/architecture.md §Plant).
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HumanSpec {

@@ -1,4 +1,5 @@
-//! Scenarios: what the simulator, the offline runner and the demo play (DESIGN §6).
+//! Scenarios: what the simulator, the offline runner and the demo play
+//! (docs/architecture.md §Scenario).
 //!
 //! `file` parses and validates `config/scenarios/*.toml`; `world` turns a scenario into a
 //! plant and per-arm controller settings; `runner` plays it in one process with the

@@ -643,7 +643,8 @@ impl Runner {
                 if self.compensate {
                     let plan = self.plan()?;
                     // Announced: the compensating ramp has the event's start and duration,
-                    // so K_team stays constant through the transition (DESIGN §4).
+                    // so K_team stays constant through the transition (docs/decisions.md
+                    // §Ramp timing).
                     let (start, duration) = if e.announced {
                         (e.at, e.duration)
                     } else {

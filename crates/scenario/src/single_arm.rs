@@ -1,6 +1,7 @@
 //! One arm, one step wrench (`dyad simulate`, and each run of `dyad validate`): the arm
 //! starts at rest at its reference pose, the wrench acts on the end effector from t = 0,
-//! and the static deviation is compared with the model of its controller (DESIGN §2).
+//! and the static deviation is compared with the model of its controller
+//! (docs/conventions.md §Controllers).
 
 use dyad_control::{ArmController, ControllerKind, ControllerOptions, KpSpec, build_controller};
 use dyad_deviation::{Controller, Space, compliance};

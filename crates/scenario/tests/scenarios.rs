@@ -1,5 +1,5 @@
 //! The scenario files of config/scenarios, run in one process: the physics the networked
-//! system is later held to (DESIGN §6–7).
+//! system is later held to (docs/reference-scenario.md).
 
 use std::path::PathBuf;
 
@@ -66,7 +66,7 @@ fn without_compensation_the_load_sags() {
         .expect("runs");
     let (before, after) = before_after(&r);
     let moved = norm(&before.deviation, &after.deviation);
-    // DESIGN §4: ~1.9 mm without compensation.
+    // docs/reference-scenario.md §Numbers to beat: ~1.9 mm without compensation.
     assert!(moved > 1e-3, "moved only {moved:e} m");
     // The full model predicts the sagged, asymmetric state too (second-order effects of
     // the tilting object remain: ~2 µm).
@@ -83,8 +83,8 @@ fn six_gain_pairs_full_model_paper_form_and_exact_solve() {
         let full = norm(&loaded.predicted, &loaded.deviation);
         let paper = norm(&loaded.predicted_paper, &loaded.deviation);
         let exact = norm(&loaded.predicted_exact.expect("--exact"), &loaded.deviation);
-        // DESIGN §7: the linear 6D model ≤ 60 µm, the paper's form 240–640 µm off, the
-        // exact static solve ≤ 0.01 µm.
+        // docs/reference-scenario.md §Numbers to beat: the linear 6D model ≤ 60 µm, the
+        // paper's form 240–640 µm off, the exact static solve ≤ 0.01 µm.
         assert!(full < 60e-6, "{pair}: full 6D model off by {full:e} m");
         assert!(
             paper > 100e-6,

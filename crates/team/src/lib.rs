@@ -1,6 +1,7 @@
-//! What the coordinator decides, without I/O (DESIGN §4): the partners it knows, which of
-//! them weakened, and the gains that compensate them. The offline scenario runner and the
-//! networked coordinator daemon both call this crate, so they cannot disagree.
+//! What the coordinator decides, without I/O (docs/team-model.md §Planning a team): the
+//! partners it knows, which of them weakened, and the gains that compensate them. The
+//! offline scenario runner and the networked coordinator daemon both call this crate, so
+//! they cannot disagree.
 //!
 //! A robot reports two gains: `own_kp`, what it chose itself (its nominal gains, or
 //! lower ones when it weakens), and `nominal_kp`, its gains at full strength. The drop
@@ -227,6 +228,63 @@ impl TeamState {
 
     /// The gains that compensate every weak partner, given `reference_wrench` at o for the
     /// deviation-growth report.
+    ///
+    /// # Examples
+    ///
+    /// Two robots hold a load, the right one's base turned by π about z. The left one's own
+    /// gains drop from 500 to 250 (1/s²): the plan commands the right one so that the team
+    /// stiffness K_team = Σ X_iᵀ K_i X_i at o is what it was at full strength.
+    ///
+    /// ```
+    /// use dyad_deviation::GainBounds;
+    /// use dyad_team::{RobotPartner, TeamModel, TeamState};
+    /// use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
+    ///
+    /// let robot = |name: &str, yaw: f64, x: f64| RobotPartner {
+    ///     name: name.into(),
+    ///     // Λ in base axes (kg, kg·m²): any symmetric positive definite matrix.
+    ///     apparent_mass: Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 }),
+    ///     base_rotation: *Rotation3::from_euler_angles(0.0, 0.0, yaw).matrix(),
+    ///     grasp_point: Vector3::new(x, 0.0, 0.5),
+    ///     own_kp: Matrix6::identity() * 500.0,
+    ///     nominal_kp: Matrix6::identity() * 500.0,
+    ///     bounds: GainBounds::unbounded(),
+    ///     weight: 0.0,
+    ///     compensates: true,
+    /// };
+    /// let mut team = TeamState {
+    ///     robots: vec![robot("left", 0.0, 0.475), robot("right", std::f64::consts::PI, 0.825)],
+    ///     humans: vec![],
+    ///     reference_point: Vector3::new(0.65, 0.0, 0.5),
+    /// };
+    ///
+    /// // At full strength K_team is symmetric positive definite, and nothing is weak.
+    /// let nominal = team.team(&|r| r.nominal_kp)?.team_stiffness();
+    /// assert!((nominal - nominal.transpose()).amax() < 1e-9 * nominal.amax());
+    /// assert!(nominal.cholesky().is_some());
+    /// assert!(team.plan(TeamModel::Full, None)?.weakened.is_empty());
+    ///
+    /// team.robots[0].own_kp = Matrix6::identity() * 250.0;
+    /// let weight = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0); // 2 kg at o (N)
+    /// let plan = team.plan(TeamModel::Full, Some(&weight))?;
+    /// assert_eq!(plan.weakened, vec!["left".to_string()]);
+    /// assert_eq!(plan.commands.len(), 1);
+    /// assert_eq!(plan.commands[0].robot, "right");
+    /// assert!(!plan.bound_binds && plan.remaining_deficit_norm < 1e-9 * nominal.norm());
+    ///
+    /// let right_kp = plan.commands[0].kp;
+    /// let after = team
+    ///     .team(&|r| if r.name == "right" { right_kp } else { r.own_kp })?
+    ///     .team_stiffness();
+    /// assert!((after - nominal).norm() < 1e-9 * nominal.norm());
+    /// assert!(right_kp.trace() > 6.0 * 500.0, "the right arm stiffens");
+    ///
+    /// // Nobody compensating: the monitor reports the deficit left open and the extra sag.
+    /// let open = team.monitor(Some(&weight))?;
+    /// assert!(open.commands.is_empty() && open.remaining_deficit_norm > 0.0);
+    /// assert!(open.deviation_growth.expect("a growth")[2] < 0.0, "the load sags further");
+    /// # Ok::<(), dyad_team::TeamError>(())
+    /// ```
     pub fn plan(
         &self,
         model: TeamModel,

@@ -1,4 +1,4 @@
-//! One arm as a dyad partner (DESIGN §8): runs the scenario robot's controller on every
+//! One arm as a dyad partner (docs/architecture.md §Agent): runs the scenario robot's controller on every
 //! joint state and answers with a torque for the same tick; publishes what the arm feels
 //! like at its grasp point ([`PartnerState`]); applies the coordinator's gain commands
 //! once they pass every check (valid, addressed to it, fresh, newer, inside the envelope,

@@ -1,4 +1,4 @@
-//! The coordinator daemon (DESIGN §4, §8): listens to every partner's state on
+//! The coordinator daemon (docs/decisions.md): listens to every partner's state on
 //! `dyad/<team>/partner/*/state` and to the team's liveliness tokens, predicts the team's
 //! deviation, and when a partner weakens commands the others' gains (through
 //! `dyad_team`) so that the team stiffness stays as it was. Announced ramps are matched

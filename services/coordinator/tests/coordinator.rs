@@ -61,7 +61,7 @@ fn to_mat3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
 }
 
 /// One fake arm: the real Panda at q = [0, −0.3, 0, −2.2, 0, 2.0, 0.785], based as in
-/// DESIGN §6.
+/// docs/reference-scenario.md.
 #[derive(Clone)]
 struct Arm {
     name: &'static str,

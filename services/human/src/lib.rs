@@ -1,4 +1,4 @@
-//! A human partner's stiffness-estimate publisher (DESIGN §4, §8).
+//! A human partner's stiffness-estimate publisher (docs/architecture.md §Human).
 //!
 //! The person's translational stiffness K_h is estimated and published as a
 //! `PartnerState` (kind `human`) on `dyad/<team>/partner/<id>/state`, so the coordinator

@@ -1,5 +1,6 @@
-//! The plant as a service (DESIGN §8): the scenario's arms welded to the object, its loads
-//! and wrench steps, and a human hand, simulated and spoken to over the wire contract.
+//! The plant as a service (docs/architecture.md §Sim): the scenario's arms welded to the
+//! object, its loads and wrench steps, and a human hand, simulated and spoken to over the
+//! wire contract.
 //!
 //! Every control tick the simulator publishes each arm's [`JointState`] on
 //! `dyad/sim/<world>/arm/<id>/joint_state` and each human's [`HumanWrench`], then steps

@@ -7,7 +7,7 @@ use dyad_model::{Data, Model, RobotConfig, Se3};
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use proptest::prelude::*;
 
-/// The reference configuration of DESIGN §6.
+/// The reference configuration (docs/reference-scenario.md).
 pub const Q_REF: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785];
 
 pub fn panda() -> Model {

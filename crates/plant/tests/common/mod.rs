@@ -1,6 +1,6 @@
-//! Shared helpers of the plant's integration tests: the DESIGN §6 plant, a deterministic
-//! random generator and the joint-space hold controller the tests use (not the project's
-//! controllers: those live in dyad-control and are judged on this plant).
+//! Shared helpers of the plant's integration tests: the reference-scenario plant, a
+//! deterministic random generator and the joint-space hold controller the tests use (not
+//! the project's controllers: those live in dyad-control and are judged on this plant).
 
 #![allow(dead_code)]
 
