@@ -167,3 +167,48 @@ fn bad_scenarios_name_the_field() {
         assert!(err.to_string().contains(field), "{field}: {err}");
     }
 }
+
+/// Two weakenings of different partners, the second of the arm that was compensating
+/// the first: each phase ends within 1 µm of the loaded phase, and the second event,
+/// which used to erase the compensation and leave nobody to compensate, moves the load
+/// at most 5 % of what it moves uncompensated.
+#[test]
+fn a_second_weakening_of_the_compensating_arm_is_compensated() {
+    let r = run("two-pandas-sequential.toml", false);
+    let mut scenario = Scenario::load(&file("two-pandas-sequential.toml")).expect("loads");
+    scenario.file.compensation.enabled = false;
+    let alone = Runner::new(&scenario)
+        .expect("builds")
+        .run(|_| {})
+        .expect("runs");
+    assert_eq!(r.phases.len(), 4, "before the load, loaded, two events");
+    let loaded = r.phases[1].deviation;
+    assert!(loaded[2] < -3e-3, "the load sags: {loaded:?}");
+    for p in &r.phases[2..] {
+        let moved = norm(&loaded, &p.deviation);
+        assert!(
+            moved < 1e-6,
+            "the phase from {} s ends {moved:e} m off",
+            p.from
+        );
+    }
+    assert_eq!(r.events.len(), 2);
+    for (with, without) in r.events.iter().zip(&alone.events) {
+        assert!(
+            without.max_excursion > 1e-4,
+            "uncompensated, the event at {} s moved the load {:e} m",
+            without.at,
+            without.max_excursion
+        );
+        assert!(
+            with.max_excursion < 0.05 * without.max_excursion,
+            "the event at {} s moved the load {:e} m ({:e} m uncompensated)",
+            with.at,
+            with.max_excursion,
+            without.max_excursion
+        );
+    }
+    // Both arms are weak at the end; the right one is stiffer than its own 400 (1/s²).
+    let right = &r.phases[3].gains["right"];
+    assert!(right[0][0] > 400.0, "{right:?}");
+}

@@ -6,12 +6,16 @@
 //! A robot reports two gains: `own_kp`, what it chose itself (its nominal gains, or
 //! lower ones when it weakens), and `nominal_kp`, its gains at full strength. The drop
 //! `nominal − own` of a weakened robot, and `nominal − estimate` of a tiring human, are
-//! compensated by the partners that did not weaken; when the weak partner recovers the
-//! drop vanishes and the plan relaxes the others back to their nominal gains.
+//! compensated by every robot that compensates — a weakened one too, from its own
+//! gains up to its envelope — so that a second weakening, of the arm that was
+//! compensating the first, is compensated as well; when the weak partner recovers the
+//! drop vanishes and the plan relaxes the others back to their own gains. When the
+//! envelopes (or nobody compensating) leave part of the deficit open, the plan says how
+//! much: never zero for a deficit it did not close.
 
 use dyad_deviation::{
     CompensationPlan, Compensator, DeviationError, GainBounds, Partner, StiffnessDrop, Team,
-    compensate, deviation_growth, embed_translational, robot_world_stiffness,
+    compensate, deviation_growth, embed_translational, robot_world_stiffness, stiffness_deficit,
 };
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use serde::Serialize;
@@ -149,6 +153,10 @@ pub struct TeamState {
 /// Relative gain change below which a robot counts as at full strength.
 pub const WEAKENING_TOLERANCE: f64 = 1e-9;
 
+/// Part of the deficit (relative, Frobenius) a stage of the plan may leave and still
+/// count as closed: the least-squares solve is exact to ~1e-12.
+const CLOSED_TOLERANCE: f64 = 1e-9;
+
 impl TeamState {
     /// The full-form team (eq. (21) with the grasp-point transforms) for given robot gains.
     pub fn team(&self, kp: &dyn Fn(&RobotPartner) -> Matrix6<f64>) -> Result<Team, DeviationError> {
@@ -268,11 +276,14 @@ impl TeamState {
     /// let weight = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0); // 2 kg at o (N)
     /// let plan = team.plan(TeamModel::Full, Some(&weight))?;
     /// assert_eq!(plan.weakened, vec!["left".to_string()]);
-    /// assert_eq!(plan.commands.len(), 1);
-    /// assert_eq!(plan.commands[0].robot, "right");
+    /// // One command per compensating robot; the strong one makes the deficit up, the
+    /// // weakened one keeps its own gains.
+    /// assert_eq!(plan.commands.len(), 2);
+    /// assert_eq!(plan.commands[0].kp, Matrix6::identity() * 250.0);
+    /// assert_eq!(plan.commands[1].robot, "right");
     /// assert!(!plan.bound_binds && plan.remaining_deficit_norm < 1e-9 * nominal.norm());
     ///
-    /// let right_kp = plan.commands[0].kp;
+    /// let right_kp = plan.commands[1].kp;
     /// let after = team
     ///     .team(&|r| if r.name == "right" { right_kp } else { r.own_kp })?
     ///     .team_stiffness();
@@ -291,18 +302,21 @@ impl TeamState {
         reference_wrench: Option<&Vector6<f64>>,
     ) -> Result<Plan, TeamError> {
         let (drops, weakened) = self.drops()?;
+        // The paper's eq. (24) moves one strong arm for one weak one; the full form lets
+        // every compensating robot take a share, a weakened one from its own gains.
         let compensators: Vec<&RobotPartner> = self
             .robots
             .iter()
-            .filter(|r| r.compensates && !weakened.contains(&r.name))
+            .filter(|r| r.compensates && (model == TeamModel::Full || !weakened.contains(&r.name)))
             .collect();
-        if compensators.is_empty() || drops.is_empty() {
+        if drops.is_empty() {
+            // Nothing to make up: every compensator back to its own gains.
             return Ok(Plan {
                 commands: compensators
                     .iter()
                     .map(|r| GainCommand {
                         robot: r.name.clone(),
-                        kp: r.nominal_kp,
+                        kp: r.own_kp,
                     })
                     .collect(),
                 remaining_deficit_norm: 0.0,
@@ -311,12 +325,20 @@ impl TeamState {
                 weakened,
             });
         }
+        if compensators.is_empty() {
+            // Nobody may stiffen: the whole deficit stays open, and the plan says so.
+            return self.monitor(reference_wrench);
+        }
         match model {
             TeamModel::Full => self.plan_full(&compensators, &drops, weakened, reference_wrench),
             TeamModel::Paper => self.plan_paper(&compensators, weakened),
         }
     }
 
+    /// The full form in two stages: the robots that did not weaken close what they can
+    /// (all of it unless an envelope binds); only what they leave open goes to the
+    /// weakened robots that compensate, each from its own gains, so a weakened arm is
+    /// stiffened again only when nobody else can make its deficit up.
     fn plan_full(
         &self,
         compensators: &[&RobotPartner],
@@ -324,43 +346,71 @@ impl TeamState {
         weakened: Vec<String>,
         reference_wrench: Option<&Vector6<f64>>,
     ) -> Result<Plan, TeamError> {
-        let comps = compensators
+        let (strong, weak): (Vec<&RobotPartner>, Vec<&RobotPartner>) = compensators
             .iter()
-            .map(|r| {
-                Compensator::new(
-                    r.name.clone(),
-                    r.apparent_mass,
-                    r.base_rotation,
-                    r.grasp_point,
-                    r.nominal_kp,
-                )
-                .map(|c| c.with_bounds(r.bounds.clone()))
-                .and_then(|c| c.with_weight(r.weight))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let CompensationPlan {
-            gain_changes,
-            remaining_deficit,
-            remaining_deficit_norm,
-            bound_binds,
-            ..
-        } = compensate(&comps, &self.reference_point, drops)?;
+            .partition(|r| !weakened.contains(&r.name));
+        let deficit = stiffness_deficit(&self.reference_point, drops);
+        let closed = CLOSED_TOLERANCE * deficit.norm();
+        let mut to_close = drops.to_vec();
+        let mut remaining = deficit;
+        let mut bound_binds = false;
+        let mut commands = Vec::new();
+        for stage in [strong, weak] {
+            if stage.is_empty() {
+                continue;
+            }
+            if remaining.norm() <= closed {
+                // Nothing left for this stage: its robots keep their own gains.
+                commands.extend(stage.iter().map(|r| GainCommand {
+                    robot: r.name.clone(),
+                    kp: r.own_kp,
+                }));
+                continue;
+            }
+            let comps = stage
+                .iter()
+                .map(|r| {
+                    // From the gains it runs without compensation: its own (its nominal
+                    // ones unless it weakened).
+                    Compensator::new(
+                        r.name.clone(),
+                        r.apparent_mass,
+                        r.base_rotation,
+                        r.grasp_point,
+                        r.own_kp,
+                    )
+                    .map(|c| c.with_bounds(r.bounds.clone()))
+                    .and_then(|c| c.with_weight(r.weight))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let CompensationPlan {
+                gain_changes,
+                remaining_deficit,
+                bound_binds: binds,
+                ..
+            } = compensate(&comps, &self.reference_point, &to_close)?;
+            commands.extend(gain_changes.into_iter().map(|g| GainCommand {
+                robot: g.name,
+                kp: g.new_kp,
+            }));
+            remaining = remaining_deficit;
+            bound_binds = binds;
+            // What is left, as one drop at o (no transform), for the next stage.
+            to_close = vec![StiffnessDrop::new(self.reference_point, remaining)?];
+        }
+        // In the robots' order, whatever stage planned them.
+        commands.sort_by_key(|c| self.robots.iter().position(|r| r.name == c.robot));
+        let remaining_deficit_norm = remaining.norm();
         let deviation_growth = match reference_wrench {
-            Some(w) if remaining_deficit_norm > 0.0 => Some(deviation_growth(
+            Some(w) if remaining_deficit_norm > closed => Some(deviation_growth(
                 &self.nominal_team_stiffness()?,
-                &remaining_deficit,
+                &remaining,
                 w,
             )?),
             _ => None,
         };
         Ok(Plan {
-            commands: gain_changes
-                .into_iter()
-                .map(|g| GainCommand {
-                    robot: g.name,
-                    kp: g.new_kp,
-                })
-                .collect(),
+            commands,
             weakened,
             remaining_deficit_norm,
             bound_binds,
@@ -460,8 +510,10 @@ mod tests {
         let before = team.team(&|r| r.nominal_kp).unwrap().team_stiffness();
         let plan = team.plan(TeamModel::Full, None).unwrap();
         assert_eq!(plan.weakened, vec!["left".to_string()]);
-        assert_eq!(plan.commands.len(), 1);
-        let kp_right = plan.commands[0].kp;
+        // One command per compensating robot: the weakened one keeps its own gains.
+        assert_eq!(plan.commands.len(), 2);
+        assert_eq!(plan.commands[0].kp, Matrix6::identity() * 250.0);
+        let kp_right = plan.commands[1].kp;
         let after = team
             .team(&|r| {
                 if r.name == "right" {
@@ -497,6 +549,104 @@ mod tests {
         assert!(m.weakened.is_empty() && m.commands.is_empty());
         assert_eq!(m.remaining_deficit_norm, 0.0);
         assert!(m.deviation_growth.is_none());
+    }
+
+    /// K_team with each robot at the plan's gains (its own gains if not commanded).
+    fn planned_team(team: &TeamState, plan: &Plan) -> Matrix6<f64> {
+        team.team(&|r| {
+            plan.commands
+                .iter()
+                .find(|c| c.robot == r.name)
+                .map_or(r.own_kp, |c| c.kp)
+        })
+        .unwrap()
+        .team_stiffness()
+    }
+
+    #[test]
+    fn a_second_weakening_of_the_compensating_arm_is_compensated_too() {
+        // Left weakened (300) and right, which was compensating it, steps to 400: both
+        // weak, both compensate, from their own gains.
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 300.0;
+        team.robots[1].own_kp = Matrix6::identity() * 400.0;
+        let nominal = team.nominal_team_stiffness().unwrap();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        assert_eq!(plan.weakened, vec!["left".to_string(), "right".to_string()]);
+        assert_eq!(plan.commands.len(), 2);
+        assert!(
+            plan.remaining_deficit_norm < 1e-9 * nominal.norm(),
+            "{}",
+            plan.remaining_deficit_norm
+        );
+        let after = planned_team(&team, &plan);
+        assert!((after - nominal).norm() < 1e-9 * nominal.norm());
+        assert!(!plan.bound_binds);
+    }
+
+    #[test]
+    fn the_strong_arm_compensates_first_and_the_weak_one_keeps_its_own_gains() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 300.0;
+        let nominal = team.nominal_team_stiffness().unwrap();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        let left = plan.commands.iter().find(|c| c.robot == "left").unwrap();
+        assert_eq!(
+            left.kp,
+            Matrix6::identity() * 300.0,
+            "left is not stiffened again"
+        );
+        assert!((planned_team(&team, &plan) - nominal).norm() < 1e-9 * nominal.norm());
+    }
+
+    #[test]
+    fn a_bounded_strong_arm_leaves_the_rest_to_the_weak_one_and_then_reports_the_deficit() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 300.0;
+        // Right may not go past 550 on the diagonal (and 0 off it): not enough alone.
+        team.robots[1].bounds = GainBounds::diagonal(0.0, 550.0, 0.0).unwrap();
+        let nominal = team.nominal_team_stiffness().unwrap();
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        let left = plan.commands.iter().find(|c| c.robot == "left").unwrap();
+        assert!(
+            left.kp.trace() > 6.0 * 300.0,
+            "the weak arm makes up the rest"
+        );
+        assert!(
+            plan.remaining_deficit_norm < 1e-6 * nominal.norm(),
+            "{}",
+            plan.remaining_deficit_norm
+        );
+        // Left bounded at its own gains too: the deficit stays open, and the plan says so.
+        team.robots[0].bounds = GainBounds::diagonal(0.0, 300.0, 0.0).unwrap();
+        let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
+        let plan = team.plan(TeamModel::Full, Some(&w)).unwrap();
+        let open = (nominal - planned_team(&team, &plan)).norm();
+        assert!(plan.bound_binds);
+        assert!(plan.remaining_deficit_norm > 1e-3 * nominal.norm());
+        assert!(
+            (plan.remaining_deficit_norm - open).abs() < 1e-6 * nominal.norm(),
+            "{} vs {open}",
+            plan.remaining_deficit_norm
+        );
+        assert!(
+            plan.deviation_growth.is_some_and(|g| g[2] < 0.0),
+            "the load sags further"
+        );
+    }
+
+    #[test]
+    fn nobody_compensating_reports_the_whole_deficit_not_zero() {
+        let mut team = two_robots();
+        team.robots[0].own_kp = Matrix6::identity() * 250.0;
+        for r in &mut team.robots {
+            r.compensates = false;
+        }
+        let plan = team.plan(TeamModel::Full, None).unwrap();
+        let monitor = team.monitor(None).unwrap();
+        assert!(plan.commands.is_empty());
+        assert!(plan.remaining_deficit_norm > 0.0);
+        assert_eq!(plan.remaining_deficit_norm, monitor.remaining_deficit_norm);
     }
 
     #[test]
@@ -543,18 +693,15 @@ mod tests {
         let mut team = two_robots();
         team.robots[0].own_kp = Matrix6::identity() * 250.0;
         team.robots[1].bounds = GainBounds::diagonal(100.0, 600.0, 0.0).unwrap();
+        // The weakened left arm may not go above its own gains either.
+        team.robots[0].bounds = GainBounds::diagonal(100.0, 250.0, 0.0).unwrap();
         let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
         let plan = team.plan(TeamModel::Full, Some(&w)).unwrap();
         assert!(plan.bound_binds);
         assert!(plan.remaining_deficit_norm > 0.0);
         let growth = plan.deviation_growth.unwrap();
         assert!(growth.fixed_rows::<3>(0).norm() > 0.0);
-        assert!(
-            plan.commands[0]
-                .kp
-                .diagonal()
-                .iter()
-                .all(|&k| k <= 600.0 + 1e-9)
-        );
+        let right = plan.commands.iter().find(|c| c.robot == "right").unwrap();
+        assert!(right.kp.diagonal().iter().all(|&k| k <= 600.0 + 1e-9));
     }
 }
