@@ -135,6 +135,51 @@ fn weakening_is_compensated_over_the_network() {
     );
 }
 
+/// Two weakenings of different partners over the network (issue 9): the left arm's
+/// unannounced ramp, then an announced step of the right arm, which was compensating it.
+/// Each phase ends within 1 µm of the loaded one and each event moves the load at most
+/// 5 % of what it moves without compensation (the second used to move it 3× more than
+/// that: the step erased the right arm's compensation and nobody was left to make it up).
+#[test]
+fn a_second_weakening_of_the_compensating_arm_is_compensated_over_the_network() {
+    let _serial = serial();
+    let name = "two-pandas-sequential.toml";
+    let r = demo(name, &["--no-trace"]);
+    let alone = demo(name, &["--no-compensation", "--no-trace"]);
+    let phases = r["phases"].as_array().expect("phases");
+    assert_eq!(phases.len(), 4);
+    let loaded = vec3(&phases[1]["deviation"]);
+    for p in &phases[2..] {
+        let moved = dist(loaded, vec3(&p["deviation"]));
+        assert!(
+            moved < 1e-6,
+            "the phase from {} s ends {moved:e} m off",
+            p["from"]
+        );
+    }
+    for k in 0..2 {
+        let with = r["events"][k]["max_excursion"]
+            .as_f64()
+            .expect("max_excursion");
+        let without = alone["events"][k]["max_excursion"]
+            .as_f64()
+            .expect("max_excursion");
+        println!(
+            "{name} event {k} over the network: {:.3} µm compensated, {:.1} µm without",
+            with * 1e6,
+            without * 1e6
+        );
+        assert!(
+            without > 1e-4,
+            "event {k}: uncompensated it moved {without:e} m"
+        );
+        assert!(
+            with <= 0.05 * without,
+            "event {k}: compensated {with:e} m vs uncompensated {without:e} m"
+        );
+    }
+}
+
 /// c. A robot and a simulated person whose stiffness fatigues under the load (from
 /// `human.fatigue.start`, 1 s): the coordinator stiffens the robot as the person's
 /// estimate falls, so over the whole loaded fatigue period the deviation stays within 2 %

@@ -1,7 +1,7 @@
 //! What the coordinator decides, without I/O (docs/team-model.md §Planning a team): the
 //! partners it knows, which of them weakened, and the gains that compensate them. The
-//! offline scenario runner and the networked coordinator daemon both call this crate, so
-//! they cannot disagree.
+//! offline scenario runner and the networked coordinator daemon both plan with this
+//! crate (when to plan is still decided separately: docs/decisions.md §Known gaps).
 //!
 //! A robot reports two gains: `own_kp`, what it chose itself (its nominal gains, or
 //! lower ones when it weakens), and `nominal_kp`, its gains at full strength. The drop

@@ -345,6 +345,10 @@ struct Arm {
     wire_envelope: GainEnvelope,
     gate: CommandGate,
     applied: Option<CommandRef>,
+    /// The applied command's K_Px and the own gains it was planned against (the target
+    /// of an own event already announced when it arrived, else the own gains then): an
+    /// own event that starts later composes with it instead of erasing it.
+    compensation: Option<(Matrix6<f64>, Matrix6<f64>)>,
     command_max_age: f64,
     announce_lead: f64,
 }
@@ -360,11 +364,37 @@ impl Arm {
             .filter(|e| !e.started && e.at <= now + 1e-9)
         {
             e.started = true;
-            let target = DMatrix::from_column_slice(6, 6, e.kp.as_slice());
-            self.controller
-                .set_gain_ramp(GainRamp::new(target, e.at, e.duration))
-                .map_err(|source| AgentError::Control { time: now, source })?;
             self.own_kp = e.kp;
+            // With a compensation applied, the own change moves the gains by its own
+            // amount from the commanded ones: K = K_cmd + (K_own,new − K_own,planned).
+            // A command planned for this very event (its target) already holds it.
+            let target = match self.compensation {
+                Some((_, base)) if (base - e.kp).amax() <= 1e-9 * e.kp.amax().max(1.0) => {
+                    info!(arm = %self.id, at = e.at, "own gain change already in the applied command");
+                    started = true;
+                    continue;
+                }
+                Some((commanded, base)) => commanded + e.kp - base,
+                None => e.kp,
+            };
+            let ramp = |k: &Matrix6<f64>| {
+                GainRamp::new(
+                    DMatrix::from_column_slice(6, 6, k.as_slice()),
+                    e.at,
+                    e.duration,
+                )
+            };
+            if let Err(error) = self.controller.set_gain_ramp(ramp(&target)) {
+                // The composed gains are not a valid K_Px: the own change alone.
+                tracing::warn!(arm = %self.id, %error, "own gain change cannot compose with the compensation; applying it alone");
+                self.compensation = None;
+                self.controller
+                    .set_gain_ramp(ramp(&e.kp))
+                    .map_err(|source| AgentError::Control { time: now, source })?;
+            } else if let Some((commanded, base)) = &mut self.compensation {
+                *commanded = target;
+                *base = e.kp;
+            }
             info!(arm = %self.id, at = e.at, duration = e.duration, announced = e.announced, "own gain change started");
             started = true;
         }
@@ -407,7 +437,7 @@ impl Arm {
     }
 
     /// Applies a checked command.
-    fn apply(&mut self, cmd: &GainCommand, gate: CommandGate) -> Result<(), Rejection> {
+    fn apply(&mut self, cmd: &GainCommand, gate: CommandGate, now: f64) -> Result<(), Rejection> {
         let target = DMatrix::from_fn(6, 6, |i, j| cmd.kp[i][j]);
         let scheduled = self
             .controller
@@ -418,6 +448,13 @@ impl Arm {
             epoch: cmd.epoch,
             command_id: cmd.command_id,
         });
+        // The coordinator plans against the target of an announced own change (see
+        // `planned_ramps`), else against the own gains the agent reports.
+        let base = self
+            .announced_events(now)
+            .next()
+            .map_or(self.own_kp, |e| e.kp);
+        self.compensation = Some((Matrix6::from_fn(|i, j| cmd.kp[i][j]), base));
         info!(
             arm = %self.id, epoch = cmd.epoch, command_id = cmd.command_id,
             start = scheduled.start, duration = scheduled.duration, reason = %cmd.reason,
@@ -588,6 +625,7 @@ fn build_arm(config: &AgentConfig, id: &Id) -> Result<Arm, AgentError> {
         wire_envelope,
         gate: CommandGate::new(),
         applied: None,
+        compensation: None,
         command_max_age: config.command_max_age,
         announce_lead: config.announce_lead,
         setup,
@@ -1028,7 +1066,7 @@ impl Outbox {
         let cmd = &r.msg;
         let outcome = match arm.check_command(cmd, now, coordinator) {
             Ok(None) => return Outcome::Waiting(Box::new(r)),
-            Ok(Some(gate)) => arm.apply(cmd, gate),
+            Ok(Some(gate)) => arm.apply(cmd, gate, now),
             Err(rej) => Err(rej),
         };
         match outcome {
