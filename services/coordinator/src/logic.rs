@@ -815,21 +815,23 @@ impl Logic {
             let Some(robot) = team.robots.iter().find(|r| r.name == c.robot) else {
                 continue;
             };
-            if differs(&c.kp, &robot.nominal_kp, self.cfg.gain_tolerance) {
+            // Compensating: commanded away from its own gains (a weakened one too).
+            if differs(&c.kp, &robot.own_kp, self.cfg.gain_tolerance) {
                 compensators.push(c.robot.clone());
             }
             let Ok(target) = Id::new(c.robot.clone()) else {
                 continue;
             };
+            // What it runs without a new command: the last one we sent, else the gains
+            // it reports (nothing is recorded for a command not sent, so a weakened
+            // partner whose plan is its own gains is sent nothing once it runs them).
             let reference = self.last_sent.get(&c.robot).copied().or_else(|| {
                 self.partners
                     .get(&target)
                     .and_then(|r| r.state.as_ref())
                     .and_then(|s| s.kp.as_ref().map(mat6))
             });
-            let send = reference.is_none_or(|k| differs(&c.kp, &k, self.cfg.gain_tolerance));
-            if !send {
-                self.last_sent.entry(c.robot.clone()).or_insert(c.kp);
+            if reference.is_some_and(|k| !differs(&c.kp, &k, self.cfg.gain_tolerance)) {
                 continue;
             }
             // At most max_commands_per_s to one partner in any second: beyond it the

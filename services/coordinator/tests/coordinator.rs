@@ -413,7 +413,9 @@ async fn weakening_recovery_and_announced_ramp_are_compensated() {
             .await
             .unwrap()
             .unwrap();
-        assert_eq!(summary.commands_sent, 3);
+        // Compensate, relax, and for the announced ramp two: the right arm's share and
+        // the left arm's own target (a weakened robot is commanded its own gains).
+        assert_eq!(summary.commands_sent, 4);
         assert!(summary.rejected.is_empty(), "{:?}", summary.rejected);
     })
     .await;
