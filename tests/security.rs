@@ -92,12 +92,12 @@ impl Setup {
     /// to the right arm's agent (peers do not forward for one another: a put before the
     /// link would reach nobody).
     async fn member(&self, identity: &str) -> Session {
-        let mut settings = ZenohSettings::connect_to(self.port);
-        if self.router {
-            settings.mode = dyad_bus::Mode::Client;
-            settings.listen = vec![];
+        let settings = if self.router {
+            ZenohSettings::client_of("127.0.0.1", self.port)
+        } else {
+            ZenohSettings::connect_to(self.port)
         }
-        let settings = settings.with_tls(&self.certs, Some(identity.to_string()));
+        .with_tls(&self.certs, Some(identity.to_string()));
         let session = dyad_bus::open(&settings)
             .await
             .unwrap_or_else(|e| panic!("a session as {identity}: {e}"));

@@ -68,33 +68,14 @@ pub struct Args {
     router: bool,
 }
 
-/// Where a service sits on the demo's bus.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Place {
-    /// The coordinator of a mesh: the hub every peer connects to.
-    Hub,
-    /// Any other service of a mesh: a peer of the hub.
-    Spoke,
-    /// The router of a `--router` demo.
-    Router,
-    /// Any service of a `--router` demo: a client of the router.
-    Client,
-}
-
-impl Place {
-    fn of_coordinator(args: &Args) -> Place {
-        if args.router {
-            Place::Client
+impl Args {
+    /// How the demo's services reach each other: peers of the coordinator, or clients of
+    /// a router (`--router`), on loopback at `--port`.
+    fn deployment(&self) -> dyad_bus::Deployment {
+        if self.router {
+            dyad_bus::Deployment::loopback_router(self.port)
         } else {
-            Place::Hub
-        }
-    }
-
-    fn of_service(args: &Args) -> Place {
-        if args.router {
-            Place::Client
-        } else {
-            Place::Spoke
+            dyad_bus::Deployment::mesh(self.port)
         }
     }
 }
@@ -144,34 +125,25 @@ struct Role {
     child: Child,
 }
 
-/// A child's `[zenoh]` block: the hub listens on `port`, the others connect to it; over
-/// mutual TLS with the credentials in `certs` (the child presents its own id's).
-fn zenoh_block(place: Place, port: u16, certs: Option<&Path>) -> String {
-    // Secure: TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
-    let proto = if certs.is_some() { "quic" } else { "tcp" };
-    let here = format!("{proto}/127.0.0.1:{port}");
-    let (mode, listen, connect) = match place {
-        Place::Hub => ("peer", here, String::new()),
-        Place::Spoke => ("peer", format!("{proto}/127.0.0.1:0"), here),
-        Place::Router => ("router", here, String::new()),
-        Place::Client => ("client", String::new(), here),
-    };
-    let list = |e: &str| {
-        if e.is_empty() {
-            "[]".to_string()
-        } else {
-            format!("[\"{e}\"]")
-        }
-    };
-    let mut block = format!(
-        "[zenoh]\nmode = \"{mode}\"\nlisten = {}\nconnect = {}\nmulticast_scouting = false\n",
-        list(&listen),
-        list(&connect)
-    );
-    if let Some(dir) = certs {
-        block.push_str(&format!("\n[zenoh.tls]\ncerts = \"{}\"\n", dir.display()));
+/// A child's `[zenoh]` table: its place in the deployment, over mutual TLS with the
+/// credentials in `certs` when given (the child presents its own id's certificate).
+fn zenoh_block(
+    deployment: &dyad_bus::Deployment,
+    role: &dyad_certs::Role,
+    certs: Option<&Path>,
+) -> Result<String, CliError> {
+    #[derive(Serialize)]
+    struct Block {
+        zenoh: dyad_bus::ZenohSettings,
     }
-    block
+    let mut zenoh = deployment
+        .settings(role)
+        .ok_or_else(|| CliError::input(format!("the {} runs no session here", role.kind())))?;
+    if let Some(dir) = certs {
+        // TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
+        zenoh = zenoh.with_tls(dir, None);
+    }
+    toml::to_string(&Block { zenoh }).map_err(|e| CliError::input(format!("a zenoh config: {e}")))
 }
 
 /// The credentials of the run: `--certs DIR` (checked against the scenario's team), or a
@@ -238,12 +210,7 @@ fn credentials(
         ..dyad_certs::InitOptions::default()
     };
     dyad_certs::init(&certs, &options)?;
-    let deployment = if args.router {
-        dyad_bus::Deployment::loopback_router(args.port)
-    } else {
-        dyad_bus::Deployment::mesh(args.port)
-    };
-    dyad_bus::write_role_configs(&certs, &deployment)
+    dyad_bus::write_role_configs(&certs, &args.deployment())
         .map_err(|e| CliError::input(e.to_string()))?;
     Ok(Some(certs))
 }
@@ -491,6 +458,15 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         )
         .collect();
     let compensate = !args.no_compensation && scenario.file.compensation.enabled;
+    let deployment = args.deployment();
+    let as_id = |s: &str| Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")));
+    let partner_block = |name: &str| {
+        zenoh_block(
+            &deployment,
+            &dyad_certs::Role::Partner(as_id(name)?),
+            certs_dir,
+        )
+    };
     let coordinator = write(
         &dir,
         "coordinator.toml",
@@ -498,7 +474,11 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             // The simulator's clock is the one no partner sets (sim_world).
             "team = \"{team}\"\nsim_world = \"{world}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
             expected.join(", "),
-            zenoh_block(Place::of_coordinator(args), port, certs_dir)
+            zenoh_block(
+                &deployment,
+                &dyad_certs::Role::Coordinator(as_id("coordinator")?),
+                certs_dir
+            )?
         ),
     )?;
     // The simulator's trace in sim time: the excursions are measured from it.
@@ -510,7 +490,11 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\ntrace = \"{}\"\n{}",
             args.lockstep,
             trace_path.display(),
-            zenoh_block(Place::of_service(args), port, certs_dir)
+            zenoh_block(
+                &deployment,
+                &dyad_certs::Role::Simulator(as_id(dyad_sim::SIM_ID)?),
+                certs_dir
+            )?
         ),
     )?;
     let mut agents = Vec::new();
@@ -523,7 +507,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                 &format!(
                     "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                     r.name,
-                    zenoh_block(Place::of_service(args), port, certs_dir)
+                    partner_block(&r.name)?
                 ),
             )?,
         ));
@@ -535,7 +519,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             &format!(
                 "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
                 h.name,
-                zenoh_block(Place::of_service(args), port, certs_dir)
+                partner_block(&h.name)?
             ),
         )?),
         None => None,
@@ -547,7 +531,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         let router = write(
             &dir,
             "router.toml",
-            &zenoh_block(Place::Router, port, certs_dir),
+            &zenoh_block(&deployment, &dyad_certs::Role::Router, certs_dir)?,
         )?;
         roles.push(spawn(
             "router",
@@ -563,11 +547,11 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         ],
     )?);
     // Our own window on the system: a peer of the hub, or a client of the router.
-    let mut window = dyad_bus::ZenohSettings::connect_to(port);
-    if args.router {
-        window.mode = dyad_bus::Mode::Client;
-        window.listen = vec![];
-    }
+    let mut window = if args.router {
+        dyad_bus::ZenohSettings::client_of("127.0.0.1", port)
+    } else {
+        dyad_bus::ZenohSettings::connect_to(port)
+    };
     if let Some(c) = certs_dir {
         window = window.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
     }

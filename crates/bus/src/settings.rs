@@ -118,6 +118,16 @@ impl ZenohSettings {
         }
     }
 
+    /// A client of the router (or hub) at `tcp/<host>:<port>`: it listens nowhere.
+    pub fn client_of(host: &str, port: u16) -> ZenohSettings {
+        ZenohSettings {
+            mode: Mode::Client,
+            listen: vec![],
+            connect: vec![format!("tcp/{host}:{port}")],
+            ..ZenohSettings::default()
+        }
+    }
+
     /// Loads a full zenoh configuration file (JSON5, JSON or YAML by extension).
     pub fn from_json5_file(path: impl AsRef<Path>) -> Result<zenoh::Config, BusError> {
         let path = path.as_ref();
@@ -382,12 +392,7 @@ impl Deployment {
     /// session in this deployment (the router of a mesh).
     pub fn settings(&self, role: &dyad_certs::Role) -> Option<ZenohSettings> {
         let listen = vec![format!("tcp/{}:{}", self.listen, self.port)];
-        let client = |host: &str| ZenohSettings {
-            mode: Mode::Client,
-            listen: vec![],
-            connect: vec![format!("tcp/{host}:{}", self.port)],
-            ..ZenohSettings::default()
-        };
+        let client = |host: &str| ZenohSettings::client_of(host, self.port);
         Some(match (&self.router, role) {
             (None, dyad_certs::Role::Router) => return None,
             (None, dyad_certs::Role::Coordinator(_)) => ZenohSettings {

@@ -178,32 +178,42 @@ fn read(path: &Path) -> Result<Vec<u8>, CertError> {
 }
 
 fn one_certificate(path: &Path, pem: &[u8]) -> Result<CertificateDer<'static>, CertError> {
-    let problem = |problem: String| CertError::Parse {
-        path: path.to_owned(),
-        problem,
-    };
-    let certs = CertificateDer::pem_slice_iter(pem)
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| problem(format!("bad PEM ({})", one_line(e))))?;
-    match certs.len() {
-        1 => Ok(certs.into_iter().next().expect("one")),
-        0 => Err(problem("no PEM certificate in it".into())),
-        n => Err(problem(format!("{n} certificates in it, expected one"))),
-    }
+    exactly_one(
+        path,
+        CertificateDer::pem_slice_iter(pem),
+        "certificate",
+        "certificates",
+    )
 }
 
 fn one_key(path: &Path, pem: &[u8]) -> Result<PrivateKeyDer<'static>, CertError> {
+    exactly_one(
+        path,
+        PrivateKeyDer::pem_slice_iter(pem),
+        "private key",
+        "private keys",
+    )
+}
+
+/// The one PEM item of kind `what` in the file at `path`: none, several or bad PEM is
+/// a parse error naming the file.
+fn exactly_one<T, E: std::fmt::Display>(
+    path: &Path,
+    items: impl Iterator<Item = Result<T, E>>,
+    what: &str,
+    whats: &str,
+) -> Result<T, CertError> {
     let problem = |problem: String| CertError::Parse {
         path: path.to_owned(),
         problem,
     };
-    let keys = PrivateKeyDer::pem_slice_iter(pem)
+    let mut items = items
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| problem(format!("bad PEM ({})", one_line(e))))?;
-    match keys.len() {
-        1 => Ok(keys.into_iter().next().expect("one")),
-        0 => Err(problem("no PEM private key in it".into())),
-        n => Err(problem(format!("{n} private keys in it, expected one"))),
+    match (items.pop(), items.len()) {
+        (Some(item), 0) => Ok(item),
+        (None, _) => Err(problem(format!("no PEM {what} in it"))),
+        (Some(_), n) => Err(problem(format!("{} {whats} in it, expected one", n + 1))),
     }
 }
 

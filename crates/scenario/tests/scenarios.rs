@@ -20,6 +20,16 @@ fn run(name: &str, exact: bool) -> Report {
         .expect("the scenario runs")
 }
 
+/// Scenario `name` with its `[compensation]` disabled: what the load does alone.
+fn run_uncompensated(name: &str) -> Report {
+    let mut scenario = Scenario::load(&file(name)).expect("the scenario file loads");
+    scenario.file.compensation.enabled = false;
+    Runner::new(&scenario)
+        .expect("the scenario builds")
+        .run(|_| {})
+        .expect("the scenario runs")
+}
+
 fn norm(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
@@ -58,12 +68,7 @@ fn weakening_is_compensated_to_a_micrometre() {
 
 #[test]
 fn without_compensation_the_load_sags() {
-    let mut scenario = Scenario::load(&file("two-pandas.toml")).expect("loads");
-    scenario.file.compensation.enabled = false;
-    let r = Runner::new(&scenario)
-        .expect("builds")
-        .run(|_| {})
-        .expect("runs");
+    let r = run_uncompensated("two-pandas.toml");
     let (before, after) = before_after(&r);
     let moved = norm(&before.deviation, &after.deviation);
     // docs/reference-scenario.md §Numbers to beat: ~1.9 mm without compensation.
@@ -97,12 +102,7 @@ fn six_gain_pairs_full_model_paper_form_and_exact_solve() {
 #[test]
 fn an_announced_ramp_keeps_the_load_still_throughout() {
     let compensated = run("two-pandas-ramp.toml", false);
-    let mut scenario = Scenario::load(&file("two-pandas-ramp.toml")).expect("loads");
-    scenario.file.compensation.enabled = false;
-    let alone = Runner::new(&scenario)
-        .expect("builds")
-        .run(|_| {})
-        .expect("runs");
+    let alone = run_uncompensated("two-pandas-ramp.toml");
     let with = compensated.events[0].max_excursion;
     let without = alone.events[0].max_excursion;
     assert!(
@@ -118,12 +118,7 @@ fn an_announced_ramp_keeps_the_load_still_throughout() {
 #[test]
 fn a_tiring_human_is_compensated_by_the_robot() {
     let compensated = run("robot-human.toml", false);
-    let mut scenario = Scenario::load(&file("robot-human.toml")).expect("loads");
-    scenario.file.compensation.enabled = false;
-    let alone = Runner::new(&scenario)
-        .expect("builds")
-        .run(|_| {})
-        .expect("runs");
+    let alone = run_uncompensated("robot-human.toml");
     // Drift of the reference point from t = 1 s (fatigue starts) to the end.
     let drift = |r: &Report| {
         let at = |t: f64| {
@@ -175,12 +170,7 @@ fn bad_scenarios_name_the_field() {
 #[test]
 fn a_second_weakening_of_the_compensating_arm_is_compensated() {
     let r = run("two-pandas-sequential.toml", false);
-    let mut scenario = Scenario::load(&file("two-pandas-sequential.toml")).expect("loads");
-    scenario.file.compensation.enabled = false;
-    let alone = Runner::new(&scenario)
-        .expect("builds")
-        .run(|_| {})
-        .expect("runs");
+    let alone = run_uncompensated("two-pandas-sequential.toml");
     assert_eq!(r.phases.len(), 4, "before the load, loaded, two events");
     let loaded = r.phases[1].deviation;
     assert!(loaded[2] < -3e-3, "the load sags: {loaded:?}");
