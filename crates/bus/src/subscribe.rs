@@ -169,10 +169,7 @@ impl FloodLog {
     fn dropped(&self, key: &str, now: Instant, budget: Budget) {
         let mut st = self.lock();
         let key = tracked(&st.keys, key);
-        let e = st
-            .keys
-            .entry(key.to_string())
-            .or_insert((0, now, false, budget));
+        let e = entry(&mut st.keys, key, || (0, now, false, budget));
         if now.duration_since(e.1) > FloodLog::QUIET {
             e.2 = false;
         }
@@ -219,6 +216,15 @@ fn tracked<'a, V>(map: &HashMap<String, V>, key: &'a str) -> &'a str {
     }
 }
 
+/// `map[key]`, inserted with `new()` first if absent: the key is copied only then, not
+/// for every message of a key already known.
+fn entry<'m, V>(map: &'m mut HashMap<String, V>, key: &str, new: impl FnOnce() -> V) -> &'m mut V {
+    if !map.contains_key(key) {
+        map.insert(key.to_owned(), new());
+    }
+    map.get_mut(key).expect("inserted above")
+}
+
 /// Token buckets per key.
 #[derive(Debug)]
 struct Buckets {
@@ -238,7 +244,7 @@ impl Buckets {
     fn take(&mut self, key: &str, now: Instant) -> bool {
         let Budget { rate, burst } = self.budget;
         let key = tracked(&self.keys, key);
-        let (tokens, last) = self.keys.entry(key.to_string()).or_insert((burst, now));
+        let (tokens, last) = entry(&mut self.keys, key, || (burst, now));
         *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * rate).min(burst);
         *last = now;
         if *tokens >= 1.0 {
@@ -495,7 +501,7 @@ impl<T> Queue<T> {
             let mut q = self.lock();
             let key = tracked(&q.lanes, key);
             let Lanes { lanes, turn } = &mut *q;
-            let lane = lanes.entry(key.to_string()).or_default();
+            let lane = entry(lanes, key, VecDeque::new);
             if lane.is_empty() {
                 turn.push_back(key.to_string());
             }
