@@ -793,18 +793,18 @@ fn mutated_messages_on_every_key_crash_nothing() {
             // The refusals as the services report them.
             let mut agent_rejected = Value::Null;
             let mut coordinator_rejected = Value::Null;
-            // The coordinator's clock against the partners' latest stamps once it is over:
-            // a coordinator that stopped admitting states would fall behind for good.
+            // The coordinator's clock against the right arm's latest stamp once it is
+            // over: a coordinator that stopped admitting states would fall behind for
+            // good. Right's key was not flooded; the observer (no access control) also
+            // hears the mutated left states, whose stamps may be anything.
             let mut latest_state = f64::NEG_INFINITY;
             let mut latest_status = f64::NEG_INFINITY;
             let end = Instant::now() + Duration::from_secs(2);
             while Instant::now() < end {
                 tokio::select! {
-                    Some(s) = states.recv() => {
+                    Some(s) = states.recv() => if s.msg.header.sender == "right" {
                         latest_state = latest_state.max(s.msg.header.stamp);
-                        if s.msg.header.sender == "right" {
-                            agent_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
-                        }
+                        agent_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
                     },
                     Some(s) = status.recv() => {
                         coordinator_rejected = serde_json::to_value(&s.msg.rejected).expect("json");
@@ -842,7 +842,7 @@ fn mutated_messages_on_every_key_crash_nothing() {
             .unwrap_or(0)
     };
     // Converged back: the coordinator's latest status within its own period (0.1 s) and
-    // a state period of the partners' latest stamps.
+    // a state period of the right arm's latest stamp.
     assert!(
         clock_lag < 0.15,
         "the coordinator's clock is {clock_lag} s behind the partners' after the flood"

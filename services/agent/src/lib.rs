@@ -351,6 +351,8 @@ struct Arm {
     compensation: Option<(Matrix6<f64>, Matrix6<f64>)>,
     command_max_age: f64,
     announce_lead: f64,
+    /// The simulator's control period (s): it steps this much per tick.
+    control_period: f64,
 }
 
 impl Arm {
@@ -628,6 +630,7 @@ fn build_arm(config: &AgentConfig, id: &Id) -> Result<Arm, AgentError> {
         compensation: None,
         command_max_age: config.command_max_age,
         announce_lead: config.announce_lead,
+        control_period: 1.0 / scenario.file.control_rate,
         setup,
     })
 }
@@ -669,7 +672,14 @@ pub async fn run(
     let arm = build_arm(&config, &id)?;
     let session = dyad_bus::open_as(&config.zenoh, id.as_str()).await?;
     let state_counters = Arc::new(RejectCounters::new());
-    let robot = SimRobot::connect(&session, &world, &id, state_counters.clone()).await?;
+    let robot = SimRobot::connect(
+        &session,
+        &world,
+        &id,
+        state_counters.clone(),
+        arm.control_period,
+    )
+    .await?;
     let result = run_with(&session, robot, arm, &config, &team, shutdown).await;
     if let Err(e) = session.close().await {
         warn!(error = %e, "closing the zenoh session");

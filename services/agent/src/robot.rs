@@ -5,7 +5,7 @@ use std::future::Future;
 use std::sync::Arc;
 
 use dyad_bus::{JsonPublisher, RejectCounters, SubscribeOptions, TypedSubscriber};
-use dyad_proto::{HeaderSource, Id, JointState, TorqueCommand, keys};
+use dyad_proto::{HeaderSource, Id, JointState, RejectReason, Rejection, TorqueCommand, keys};
 use nalgebra::DVector;
 
 use crate::AgentError;
@@ -45,9 +45,19 @@ const STATE_SPIN: std::time::Duration = std::time::Duration::from_micros(300);
 
 /// The simulator backend: joint states on `dyad/sim/<world>/arm/<id>/joint_state`,
 /// torques on `…/torque`.
+///
+/// The simulator steps one control period per tick from tick 0 at t = 0, so its state
+/// of tick k is at k·period and ticks never go back. A joint state that breaks either
+/// (a corrupted or replayed message from a session that may send them) is refused
+/// before the controller sees it: otherwise one such state would move the agent's
+/// clock, which only goes forward, seconds ahead, and its genuine states would be
+/// older than it until the simulator caught up.
 pub struct SimRobot {
     arm: Id,
     states: TypedSubscriber<JointState>,
+    counters: Arc<RejectCounters>,
+    /// The newest tick answered.
+    last_tick: Option<u64>,
     torques: JsonPublisher<TorqueCommand>,
     headers: HeaderSource,
     /// When the last state arrived, and how long after the one before (wall).
@@ -56,24 +66,29 @@ pub struct SimRobot {
 }
 
 impl SimRobot {
-    /// Subscribes to the arm's joint states (refusals counted in `counters`) and declares
-    /// its torque publisher.
+    /// Subscribes to the arm's joint states (refusals counted in `counters`) of a
+    /// simulator stepping `period` (s) per tick, and declares its torque publisher.
     pub async fn connect(
         session: &dyad_bus::Session,
         world: &Id,
         arm: &Id,
         counters: Arc<RejectCounters>,
+        period: f64,
     ) -> Result<SimRobot, AgentError> {
         let states = dyad_bus::subscribe_with(
             session,
             &keys::joint_state(world, arm),
-            SubscribeOptions::new(counters).capacity(64),
+            SubscribeOptions::new(counters.clone())
+                .capacity(64)
+                .check(move |_, m: &JointState| on_the_tick(m, period)),
         )
         .await?;
         let torques = JsonPublisher::declare(session, keys::torque(world, arm)).await?;
         Ok(SimRobot {
             arm: arm.clone(),
             states,
+            counters,
+            last_tick: None,
             torques,
             headers: HeaderSource::new(arm.clone()),
             last_arrival: std::time::Instant::now(),
@@ -82,21 +97,49 @@ impl SimRobot {
     }
 }
 
+/// A joint state's time is its tick's: k·period (s), to rounding of the accumulated
+/// step times.
+fn on_the_tick(m: &JointState, period: f64) -> Result<(), Rejection> {
+    let expected = m.tick as f64 * period;
+    if (m.sim_time - expected).abs() <= 1e-6 + 1e-9 * expected.abs() {
+        Ok(())
+    } else {
+        Err(Rejection::new(
+            RejectReason::OutOfBounds,
+            format!(
+                "sim_time {} s is not that of tick {} ({expected} s at {period} s per tick)",
+                m.sim_time, m.tick
+            ),
+        ))
+    }
+}
+
 impl RobotInterface for SimRobot {
     async fn next_state(&mut self) -> Option<JointSample> {
-        // Behind (real-time mode)? Answer the newest state, not a backlog.
-        let r = match self.states.latest() {
-            Some(r) => r,
-            None => {
-                // Poll only while the states come faster than the spin (lock-step): in
-                // real time it would burn a third of a core per agent for nothing.
-                let spin = if self.last_gap < STATE_SPIN {
-                    STATE_SPIN
-                } else {
-                    std::time::Duration::ZERO
-                };
-                self.states.recv_spinning(spin).await?
+        let r = loop {
+            // Behind (real-time mode)? Answer the newest state, not a backlog.
+            let r = match self.states.latest() {
+                Some(r) => r,
+                None => {
+                    // Poll only while the states come faster than the spin (lock-step):
+                    // in real time it would burn a third of a core per agent for nothing.
+                    let spin = if self.last_gap < STATE_SPIN {
+                        STATE_SPIN
+                    } else {
+                        std::time::Duration::ZERO
+                    };
+                    self.states.recv_spinning(spin).await?
+                }
+            };
+            // Tick 0 is repeated while the simulator waits for its arms; a tick before
+            // the newest answered is not the simulator's current state.
+            if self.last_tick.is_some_and(|t| r.msg.tick < t) {
+                self.counters.record(RejectReason::Stale);
+                tracing::warn!(arm = %self.arm, tick = r.msg.tick, newest = self.last_tick, "refused a joint state older than the newest answered");
+                continue;
             }
+            self.last_tick = Some(r.msg.tick);
+            break r;
         };
         let now = std::time::Instant::now();
         self.last_gap = now - self.last_arrival;
@@ -124,5 +167,34 @@ impl RobotInterface for SimRobot {
             tau: tau.iter().copied().collect(),
         };
         Ok(self.torques.put(&msg).await?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(tick: u64, sim_time: f64) -> JointState {
+        JointState {
+            header: HeaderSource::new(Id::new("sim").unwrap()).next(sim_time),
+            arm: "right".into(),
+            tick,
+            sim_time,
+            q: vec![0.0; 7],
+            v: vec![0.0; 7],
+            tau_ext: vec![0.0; 7],
+        }
+    }
+
+    #[test]
+    fn a_joint_state_is_at_its_ticks_time() {
+        assert!(on_the_tick(&state(0, 0.0), 1e-3).is_ok());
+        assert!(on_the_tick(&state(2161, 2.161), 1e-3).is_ok());
+        // Accumulated step times round a little.
+        assert!(on_the_tick(&state(10_000, 10.0 + 1e-9), 1e-3).is_ok());
+        // One digit of the time changed (a corrupted message), or of the tick.
+        let e = on_the_tick(&state(2161, 9.161), 1e-3).unwrap_err();
+        assert_eq!(e.reason, RejectReason::OutOfBounds);
+        assert!(on_the_tick(&state(9161, 2.161), 1e-3).is_err());
     }
 }
