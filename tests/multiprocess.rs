@@ -239,6 +239,87 @@ fn a_tiring_human_is_compensated_over_the_network() {
     );
 }
 
+/// `dyad scenario run --json` of scenario file `path` (the offline runner).
+fn offline(path: &str) -> Value {
+    let out = dyad()
+        .args(["scenario", "run", "--json", path])
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("dyad scenario run runs");
+    assert!(out.status.success(), "scenario run {path} failed");
+    serde_json::from_slice(&out.stdout).expect("scenario run prints JSON")
+}
+
+/// Offline and networked runs of one scenario decide the same: each phase's deviation
+/// within 0.01 µm, each gain event's largest excursion within 10 % (or 1e-11 m, for an
+/// event the load does not feel). Returns the largest phase difference (m).
+fn agree(name: &str) -> f64 {
+    let net = demo(name, &["--no-trace"]);
+    let off = offline(&scenario(name));
+    let (pn, po) = (
+        net["phases"].as_array().expect("phases"),
+        off["phases"].as_array().expect("phases"),
+    );
+    assert_eq!(pn.len(), po.len(), "{name}: phases");
+    let mut worst = 0.0_f64;
+    for (a, b) in pn.iter().zip(po) {
+        let d = dist(vec3(&a["deviation"]), vec3(&b["deviation"]));
+        worst = worst.max(d);
+        assert!(
+            d < 1e-8,
+            "{name}: the phase from {} s differs by {:.4} µm",
+            a["from"],
+            d * 1e6
+        );
+    }
+    let (en, eo) = (
+        net["events"].as_array().expect("events"),
+        off["events"].as_array().expect("events"),
+    );
+    assert_eq!(en.len(), eo.len(), "{name}: events");
+    for (a, b) in en.iter().zip(eo) {
+        let (x, y) = (
+            a["max_excursion"].as_f64().expect("max_excursion"),
+            b["max_excursion"].as_f64().expect("max_excursion"),
+        );
+        println!(
+            "{name}: event at {} s moves the load {:.4} µm over the network, {:.4} µm offline",
+            a["at"],
+            x * 1e6,
+            y * 1e6
+        );
+        assert!(
+            (x - y).abs() <= 0.1 * x.max(y) + 1e-11,
+            "{name}: the event at {} s: {x:e} m over the network, {y:e} m offline",
+            a["at"]
+        );
+    }
+    println!("{name}: phases agree within {:.5} µm", worst * 1e6);
+    worst
+}
+
+/// One decision engine (issue 9): every shipped scenario, run offline (`dyad scenario
+/// run`) and over the network (`dyad demo --lockstep`), ends each phase at the same
+/// deviation (within 0.01 µm) and moves the load as far at each event (within 10 %):
+/// the runner drives the daemons' own state machines and models the coordinator's
+/// detection and latency. (The six gain pairs are compared in `gain_pairs_…`.)
+#[test]
+fn every_shipped_scenario_is_decided_the_same_offline_and_over_the_network() {
+    let _serial = serial();
+    let dir = format!("{}/config/scenarios", env!("CARGO_MANIFEST_DIR"));
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .expect("the scenarios")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".toml"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 8, "{names:?}");
+    for name in &names {
+        agree(name);
+    }
+}
+
 /// a. The six gain pairs of the reference scenario: the deviation measured over the
 /// network matches the full team model built from what the agents publish, and the
 /// paper's position-only form misses it by more than 0.1 mm.
@@ -248,11 +329,15 @@ fn gain_pairs_measured_vs_predicted() {
     for pair in [
         "500-500", "250-250", "500-250", "250-500", "750-250", "250-750",
     ] {
-        let r = demo(
-            &format!("gain-pairs/two-pandas-{pair}.toml"),
-            &["--no-trace"],
-        );
+        let name = format!("gain-pairs/two-pandas-{pair}.toml");
+        let r = demo(&name, &["--no-trace"]);
+        let off = offline(&scenario(&name));
         let loaded = &r["phases"][1];
+        let d = dist(
+            vec3(&loaded["deviation"]),
+            vec3(&off["phases"][1]["deviation"]),
+        );
+        assert!(d < 1e-8, "{pair}: offline and networked differ by {d:e} m");
         let measured = vec3(&loaded["deviation"]);
         let predicted = vec3(&loaded["predicted"]);
         let paper = vec3(&loaded["predicted_paper"]);

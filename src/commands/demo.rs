@@ -19,7 +19,9 @@ use dyad_proto::keys::{self, Id};
 use dyad_proto::messages::{Event, EventKind, PartnerKind, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::Scenario;
-use dyad_scenario::runner::{EventRecord, event_excursions, phase_boundaries, phase_excursions};
+use dyad_scenario::runner::{
+    EventRecord, event_excursions, phase_boundaries, phase_excursions, phase_means,
+};
 use dyad_sim::trace::{TracePoint, read_trace};
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use serde::Serialize;
@@ -127,6 +129,22 @@ struct Role {
 
 /// A child's `[zenoh]` table: its place in the deployment, over mutual TLS with the
 /// credentials in `certs` when given (the child presents its own id's certificate).
+fn zenoh_settings(
+    deployment: &dyad_bus::Deployment,
+    role: &dyad_certs::Role,
+    certs: Option<&Path>,
+) -> Result<dyad_bus::ZenohSettings, CliError> {
+    let zenoh = deployment
+        .settings(role)
+        .ok_or_else(|| CliError::input(format!("the {} runs no session here", role.kind())))?;
+    // TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
+    Ok(match certs {
+        Some(dir) => zenoh.with_tls(dir, None),
+        None => zenoh,
+    })
+}
+
+/// A `[zenoh]` table for `role`.
 fn zenoh_block(
     deployment: &dyad_bus::Deployment,
     role: &dyad_certs::Role,
@@ -136,13 +154,7 @@ fn zenoh_block(
     struct Block {
         zenoh: dyad_bus::ZenohSettings,
     }
-    let mut zenoh = deployment
-        .settings(role)
-        .ok_or_else(|| CliError::input(format!("the {} runs no session here", role.kind())))?;
-    if let Some(dir) = certs {
-        // TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
-        zenoh = zenoh.with_tls(dir, None);
-    }
+    let zenoh = zenoh_settings(deployment, role, certs)?;
     toml::to_string(&Block { zenoh }).map_err(|e| CliError::input(format!("a zenoh config: {e}")))
 }
 
@@ -444,19 +456,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let certs_dir = certs.as_deref();
     // Plan as soon as every partner is heard (a short grace, not the default 0.5 s: a
     // lockstep run reaches its first announcement within half a second of wall time).
-    let expected: Vec<String> = scenario
-        .file
-        .robots
-        .iter()
-        .map(|r| format!("\"{}\"", r.name))
-        .chain(
-            scenario
-                .file
-                .human
-                .iter()
-                .map(|h| format!("\"{}\"", h.name)),
-        )
-        .collect();
+    // The decision policy is the scenario's, the one `dyad scenario run` decides with.
     let compensate = !args.no_compensation && scenario.file.compensation.enabled;
     let deployment = args.deployment();
     let as_id = |s: &str| Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")));
@@ -467,19 +467,34 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             certs_dir,
         )
     };
+    let policy = scenario
+        .file
+        .compensation
+        .policy()
+        .map_err(|e| CliError::input(e.to_string()))?;
+    let mut coordinator =
+        dyad_coordinator::CoordinatorConfig::new(team.clone()).with_policy(&policy);
+    coordinator.compensate = compensate;
+    // The simulator's clock is the one no partner sets (sim_world).
+    coordinator.sim_world = Some(world.to_string());
+    coordinator.grace = 0.05;
+    coordinator.expected_partners = scenario
+        .file
+        .robots
+        .iter()
+        .map(|r| r.name.clone())
+        .chain(scenario.file.human.iter().map(|h| h.name.clone()))
+        .collect();
+    coordinator.zenoh = zenoh_settings(
+        &deployment,
+        &dyad_certs::Role::Coordinator(as_id("coordinator")?),
+        certs_dir,
+    )?;
     let coordinator = write(
         &dir,
         "coordinator.toml",
-        &format!(
-            // The simulator's clock is the one no partner sets (sim_world).
-            "team = \"{team}\"\nsim_world = \"{world}\"\ncompensate = {compensate}\ngrace = 0.05\nexpected_partners = [{}]\n{}",
-            expected.join(", "),
-            zenoh_block(
-                &deployment,
-                &dyad_certs::Role::Coordinator(as_id("coordinator")?),
-                certs_dir
-            )?
-        ),
+        &toml::to_string(&coordinator)
+            .map_err(|e| CliError::input(format!("the coordinator's config: {e}")))?,
     )?;
     // The simulator's trace in sim time: the excursions are measured from it.
     let trace_path = dir.join("trace.csv");
@@ -731,11 +746,16 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         .unwrap_or_default();
     let samples: Vec<(f64, [f64; 3])> = trace.iter().map(|p| (p.t, p.deviation)).collect();
     let events = event_excursions(&scenario.file.events, &boundaries, &samples);
-    for (p, e) in phases
+    for ((p, e), mean) in phases
         .iter_mut()
         .zip(phase_excursions(&boundaries, &samples))
+        .zip(phase_means(&boundaries, &samples))
     {
         p.max_excursion = e;
+        // From the sim-time trace, as offline (the statuses come at a wall-clock rate).
+        if let Some(m) = mean {
+            p.deviation = m;
+        }
     }
     let sim_time = scenario.file.duration.min(
         last_status

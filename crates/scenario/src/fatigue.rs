@@ -43,6 +43,40 @@ impl Fatigue {
     }
 }
 
+/// The human service's estimate: [`Fatigue`] driven by sampled hand forces, each held
+/// until the next sample (zero-order hold). The offline runner estimates with it too,
+/// from the force at every control tick, as the service hears it from the simulator.
+#[derive(Clone, Debug)]
+pub struct FatigueEstimate {
+    fatigue: Fatigue,
+    /// The last sample's (time, force magnitude) (s, N).
+    last: Option<(f64, f64)>,
+}
+
+impl FatigueEstimate {
+    pub fn new(spec: FatigueSpec) -> Self {
+        Self {
+            fatigue: Fatigue::new(spec),
+            last: None,
+        }
+    }
+
+    /// The fraction at `t` (s), given the force `force` (N) measured at `t`: the model is
+    /// stepped from the last sample to `t` with that sample's force. An older sample
+    /// changes nothing.
+    pub fn at(&mut self, t: f64, force: f64) -> f64 {
+        if let Some((t0, f0)) = self.last
+            && t > t0
+        {
+            self.fatigue.step(t0, t - t0, f0);
+        }
+        if self.last.is_none_or(|(t0, _)| t >= t0) {
+            self.last = Some((t, force));
+        }
+        self.fatigue.fraction()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Matrix6, Vector3};
 use serde::Deserialize;
 
+use dyad_decide::Policy;
+
 use crate::error::{Result, ScenarioError};
 
 /// A gain as written in a file: k (k·I), a diagonal, or a full matrix (list of rows).
@@ -254,9 +256,44 @@ pub struct CompensationSpec {
     /// fraction since the last compensation (dead band).
     #[serde(default = "default_dead_band")]
     pub dead_band: f64,
-    /// Human partners: how often the estimate is looked at (s).
+    /// Human partners: how often the estimate is looked at (s), and the ramp of the
+    /// commands that follow it.
     #[serde(default = "default_human_period")]
     pub human_period: f64,
+    /// Offline: the coordinator's latency, from a partner state to its command arriving
+    /// at an agent (s; the default is the p50 measured over mTLS on loopback, 1.3–1.7
+    /// ms).
+    #[serde(default = "default_latency")]
+    pub latency: f64,
+    /// How far after the state that caused it an unannounced change's compensation
+    /// starts (s, the coordinator's `command_lead`): the compensators switch together at
+    /// an instant set by the plan, offline and over the network alike, when the command
+    /// arrives within it.
+    #[serde(default = "default_command_lead")]
+    pub command_lead: f64,
+    /// Ramp of the commands compensating an unannounced robot change (s).
+    #[serde(default)]
+    pub unannounced_ramp: f64,
+}
+
+impl CompensationSpec {
+    /// The coordinator's decision policy for this scenario: what `dyad scenario run`
+    /// decides with and what `dyad demo` configures its coordinator with.
+    pub fn policy(&self) -> Result<Policy> {
+        Ok(Policy {
+            model: self
+                .model
+                .parse()
+                .map_err(|e: String| ScenarioError::field("compensation.model", e))?,
+            dead_band: self.dead_band,
+            human_ramp: self.human_period,
+            command_lead: self.command_lead,
+            unannounced_ramp: self.unannounced_ramp,
+            reevaluate_after: self.reevaluate_after,
+            compensate: self.enabled,
+            ..Policy::default()
+        })
+    }
 }
 
 impl Default for CompensationSpec {
@@ -267,6 +304,9 @@ impl Default for CompensationSpec {
             reevaluate_after: None,
             dead_band: default_dead_band(),
             human_period: default_human_period(),
+            latency: default_latency(),
+            command_lead: default_command_lead(),
+            unannounced_ramp: 0.0,
         }
     }
 }
@@ -345,6 +385,12 @@ fn default_dead_band() -> f64 {
     0.01
 }
 fn default_human_period() -> f64 {
+    0.01
+}
+fn default_latency() -> f64 {
+    0.0015
+}
+fn default_command_lead() -> f64 {
     0.01
 }
 fn default_control_rate() -> f64 {
@@ -587,6 +633,9 @@ impl Scenario {
         if let Some(r) = c.reevaluate_after {
             non_negative("compensation.reevaluate_after", r)?;
         }
+        non_negative("compensation.latency", c.latency)?;
+        non_negative("compensation.command_lead", c.command_lead)?;
+        non_negative("compensation.unannounced_ramp", c.unannounced_ramp)?;
         Ok(())
     }
 }

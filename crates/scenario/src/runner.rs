@@ -1,28 +1,40 @@
-//! `dyad scenario run`: a scenario in one process, no network. Controllers at the control
-//! rate (zero-order hold), the plant at its substep, gain events, and — where the file
-//! enables it — the coordinator's compensation from `dyad-team`, the same code the
-//! networked coordinator runs.
+//! `dyad scenario run`: a scenario in one process, no network. The plant at its substep;
+//! every arm's agent (`dyad_decide::ArmAgent`: its controller at the control rate, its own
+//! gain events, the commands it admits) and the coordinator (`dyad_decide::Coordinator`)
+//! are the very state machines the daemons run. The runner stands in for the bus: it
+//! hands each agent's partner states to the coordinator when the agent would publish
+//! them, and the coordinator's commands to the agents `[compensation] latency` later, so
+//! the coordinator detects a change only from what the partners publish, as over the
+//! network (docs/decisions.md §One decision engine).
 
 use std::collections::BTreeMap;
 
 use dyad_control::{ArmController, ControllerKind, GainRamp};
+use dyad_decide::{AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, Outputs, human_state};
 use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
-use dyad_team::{HumanPartner, Plan, RobotPartner, TeamModel, TeamState};
+use dyad_proto::{EventKind, GainCommand, HeaderSource, Id};
+use dyad_team::{HumanPartner, RobotPartner, TeamState};
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 use crate::exact::{TeamArm, arm_equilibrium, team_equilibrium};
 use serde::Serialize;
 
 use crate::error::{Result, ScenarioError};
-use crate::fatigue::Fatigue;
+use crate::fatigue::{Fatigue, FatigueEstimate};
 use crate::file::{EventSpec, Scenario, ScenarioFile};
 use crate::world::{ArmSetup, HumanSetup, World};
 
 /// How long the end of a phase is averaged over (s).
 pub const PHASE_AVERAGE: f64 = 0.1;
 /// Ramp used when a settled compensation is re-evaluated (s).
-pub const REEVALUATION_RAMP: f64 = 0.2;
+pub use dyad_decide::coordinator::REEVALUATION_RAMP;
+/// The coordinator's epoch offline (its gain commands carry it; the agents admit it).
+const EPOCH: u64 = 1;
+/// The human service's estimate period (s): its default 100 Hz.
+const HUMAN_ESTIMATE_PERIOD: f64 = 0.01;
+/// The offline coordinator's status period (s): stale partners, deferred plans.
+const STATUS_PERIOD: f64 = 0.1;
 /// Interval of the recorded trace (s).
 pub const TRACE_PERIOD: f64 = 0.005;
 
@@ -188,19 +200,58 @@ pub fn phase_excursions(boundaries: &[f64], samples: &[(f64, [f64; 3])]) -> Vec<
         .collect()
 }
 
+/// Each phase's deviation as reported: the mean of the samples in the last
+/// [`PHASE_AVERAGE`] of the phase (m); `None` for a phase without one. The offline runner
+/// and `dyad demo` both average the trace (every [`TRACE_PERIOD`] of sim time), so the
+/// same motion gives the same figure.
+pub fn phase_means(boundaries: &[f64], samples: &[(f64, [f64; 3])]) -> Vec<Option<[f64; 3]>> {
+    boundaries
+        .iter()
+        .map(|&end| {
+            let window: Vec<&[f64; 3]> = samples
+                .iter()
+                .filter(|(t, _)| {
+                    *t > end - PHASE_AVERAGE - TIME_TOLERANCE && *t <= end + TIME_TOLERANCE
+                })
+                .map(|(_, d)| d)
+                .collect();
+            let n = window.len() as f64;
+            (!window.is_empty())
+                .then(|| [0, 1, 2].map(|k| window.iter().map(|d| d[k]).sum::<f64>() / n))
+        })
+        .collect()
+}
+
+/// How an arm is driven: by its agent (a partner of the coordinator), or — joint control,
+/// which no agent drives — by its controller alone, outside the team.
+enum Drive {
+    Agent(Box<ArmAgent>),
+    Plain(Box<dyn ArmController>),
+}
+
 /// Per-arm runtime state.
 struct ArmRun {
     setup: ArmSetup,
-    controller: Box<dyn ArmController>,
-    /// The gains the robot chose itself (events), 6×6 task-space ones.
-    own_kp: Option<Matrix6<f64>>,
+    drive: Drive,
+}
+
+impl ArmRun {
+    fn controller(&self) -> &dyn ArmController {
+        match &self.drive {
+            Drive::Agent(a) => a.controller(),
+            Drive::Plain(c) => c.as_ref(),
+        }
+    }
 }
 
 struct HumanRun {
     setup: HumanSetup,
     fatigue: Fatigue,
-    /// The fraction the last compensation was planned for.
-    planned_fraction: f64,
+    /// The human service's estimate of it.
+    estimate: FatigueEstimate,
+    next_estimate: f64,
+    id: Id,
+    headers: HeaderSource,
 }
 
 /// A scenario being run.
@@ -213,10 +264,13 @@ pub struct Runner {
     duration: f64,
     period: f64,
     substeps: usize,
-    compensate: bool,
-    model: TeamModel,
-    reevaluate_after: Option<f64>,
-    dead_band: f64,
+    coordinator: Coordinator,
+    /// Which coordinator the agents take commands from (the offline one, alive).
+    watch: CoordinatorWatch,
+    /// From a partner state to its command at the agent (s).
+    latency: f64,
+    /// Commands on their way: (arrival time, command).
+    in_flight: Vec<(f64, GainCommand)>,
     human_period: f64,
     /// [`phase_boundaries`] of the file (s).
     boundaries: Vec<f64>,
@@ -235,12 +289,6 @@ fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
         .collect()
 }
 
-fn rows6(m: &Matrix6<f64>) -> Vec<Vec<f64>> {
-    (0..6)
-        .map(|i| (0..6).map(|j| m[(i, j)]).collect())
-        .collect()
-}
-
 fn to6(m: &DMatrix<f64>) -> Matrix6<f64> {
     Matrix6::from_fn(|i, j| m[(i, j)])
 }
@@ -253,14 +301,25 @@ impl Runner {
     pub fn new(scenario: &Scenario) -> Result<Runner> {
         let World { plant, arms, human } = World::build(scenario)?;
         let f = &scenario.file;
+        let policy = f.compensation.policy()?;
         let arms = arms
             .into_iter()
             .map(|setup| {
-                Ok(ArmRun {
-                    controller: setup.controller()?,
-                    own_kp: setup.kp6(),
-                    setup,
-                })
+                let drive = if setup.kind.is_task_space() {
+                    Drive::Agent(Box::new(setup.agent(
+                        scenario,
+                        AgentTiming::default(),
+                        None,
+                    )?))
+                } else if f.compensation.enabled {
+                    return Err(ScenarioError::field(
+                        &format!("robots.{}.controller", setup.name),
+                        "compensation needs every robot as a partner: a task-space controller (an agent drives K_Px)",
+                    ));
+                } else {
+                    Drive::Plain(setup.controller()?)
+                };
+                Ok(ArmRun { drive, setup })
             })
             .collect::<Result<Vec<_>>>()?;
         for (i, e) in f.events.iter().enumerate() {
@@ -277,31 +336,52 @@ impl Runner {
         let substeps = (period / f.substep).round().max(1.0) as usize;
         let mut events = f.events.clone();
         events.sort_by(|a, b| a.at.total_cmp(&b.at));
-        let model = f
-            .compensation
-            .model
-            .parse()
-            .map_err(|e: String| ScenarioError::field("compensation.model", e))?;
+        let human = human
+            .map(|setup| {
+                let id = Id::new(setup.spec.name.clone())
+                    .map_err(|r| ScenarioError::field("human.name", r.to_string()))?;
+                Ok::<_, ScenarioError>(HumanRun {
+                    fatigue: Fatigue::new(setup.spec.fatigue.clone()),
+                    estimate: FatigueEstimate::new(setup.spec.fatigue.clone()),
+                    next_estimate: 0.0,
+                    headers: HeaderSource::new(id.clone()),
+                    id,
+                    setup,
+                })
+            })
+            .transpose()?;
+        let mut expected: Vec<Id> = arms
+            .iter()
+            .filter_map(|a| match &a.drive {
+                Drive::Agent(agent) => Some(agent.id().clone()),
+                Drive::Plain(_) => None,
+            })
+            .collect();
+        expected.extend(human.iter().map(|h| h.id.clone()));
+        let id = Id::new("coordinator")
+            .map_err(|r| ScenarioError::field("coordinator", r.to_string()))?;
+        let coordinator = Coordinator::new(id, expected, policy, EPOCH);
+        let mut watch = CoordinatorWatch::new(0.0);
+        watch.on_liveliness(true);
+        watch
+            .on_status(EPOCH, EPOCH)
+            .map_err(|r| ScenarioError::field("coordinator", r.to_string()))?;
         Ok(Runner {
             name: f
                 .name
                 .clone()
                 .unwrap_or_else(|| scenario.source.display().to_string()),
             plant,
-            human: human.map(|setup| HumanRun {
-                fatigue: Fatigue::new(setup.spec.fatigue.clone()),
-                setup,
-                planned_fraction: 1.0,
-            }),
+            human,
             arms,
             events,
             duration: f.duration,
             period,
             substeps,
-            compensate: f.compensation.enabled,
-            model,
-            reevaluate_after: f.compensation.reevaluate_after,
-            dead_band: f.compensation.dead_band,
+            coordinator,
+            watch,
+            latency: f.compensation.latency,
+            in_flight: Vec::new(),
             human_period: f.compensation.human_period,
             boundaries: phase_boundaries(f),
             exact: false,
@@ -320,7 +400,7 @@ impl Runner {
         let mut controllers = Vec::with_capacity(self.arms.len());
         for arm in &self.arms {
             let mut c = arm.setup.controller()?;
-            c.set_gain_ramp(GainRamp::new(arm.controller.gains_at(t).kp, 0.0, 0.0))?;
+            c.set_gain_ramp(GainRamp::new(arm.controller().gains_at(t).kp, 0.0, 0.0))?;
             controllers.push(c);
         }
         let mut team: Vec<TeamArm<'_>> = controllers
@@ -381,7 +461,7 @@ impl Runner {
         let terms = state.terms();
         let j = DMatrix::from_column_slice(6, terms.jacobian.ncols(), terms.jacobian.as_slice());
         let t = self.plant.time();
-        let kp = arm.controller.gains_at(t).kp;
+        let kp = arm.controller().gains_at(t).kp;
         Ok(match arm.setup.kind {
             ControllerKind::Cartesian | ControllerKind::CartesianQp => {
                 (to6(&apparent_mass(&j, &terms.mass_matrix)?), to6(&kp))
@@ -416,7 +496,7 @@ impl Runner {
                 apparent_mass: lambda,
                 base_rotation: arm.setup.base.rotation,
                 grasp_point: self.plant.arm(i)?.ee_pose().translation,
-                own_kp: arm.own_kp.unwrap_or(kp_now),
+                own_kp: kp_now,
                 nominal_kp: nominal,
                 bounds: arm.setup.bounds.clone(),
                 weight: arm.setup.weight,
@@ -511,42 +591,81 @@ impl Runner {
         })
     }
 
-    fn apply_plan(
+    /// A partner's state reaches the coordinator at `t`: what it decides goes out (its
+    /// commands on their way to the agents, a compensation recorded).
+    fn publish(
         &mut self,
-        plan: &Plan,
-        trigger: String,
-        start: f64,
-        duration: f64,
+        id: Id,
+        state: dyad_proto::PartnerState,
+        t: f64,
         records: &mut Vec<CompensationRecord>,
-    ) -> Result<()> {
-        let mut commands = BTreeMap::new();
-        for c in &plan.commands {
-            let Some(arm) = self.arms.iter_mut().find(|a| a.setup.name == c.robot) else {
-                continue;
-            };
-            let target = DMatrix::from_column_slice(6, 6, c.kp.as_slice());
-            arm.controller
-                .set_gain_ramp(GainRamp::new(target, start, duration))?;
-            commands.insert(c.robot.clone(), rows6(&c.kp));
+    ) {
+        if let Err(r) = self.coordinator.admit_state(&id, state.header.stamp) {
+            tracing::warn!(partner = %id, reason = %r, "offline coordinator refused a state");
+            return;
         }
-        records.push(CompensationRecord {
-            at: self.plant.time(),
-            trigger,
-            weakened: plan.weakened.clone(),
-            commands,
-            ramp_start: start,
-            ramp_duration: duration,
-            remaining_deficit_norm: plan.remaining_deficit_norm,
-            bound_binds: plan.bound_binds,
-        });
-        Ok(())
+        let out = self.coordinator.on_state(id, state);
+        self.decided(out, t, records);
     }
 
-    fn plan(&self) -> Result<Plan> {
-        let w = self.external_wrench(self.plant.time() + 1e-9);
-        self.team_state()?
-            .plan(self.model, Some(&w))
-            .map_err(|e| ScenarioError::field("compensation", e.to_string()))
+    fn decided(&mut self, out: Outputs, t: f64, records: &mut Vec<CompensationRecord>) {
+        if out.commands.is_empty() {
+            return;
+        }
+        let compensation = self.coordinator.status().compensation;
+        let trigger = out
+            .events
+            .iter()
+            .find(|e| matches!(e.kind, EventKind::Compensation | EventKind::Relaxation))
+            .map_or_else(|| out.commands[0].reason.clone(), |e| e.message.clone());
+        records.push(CompensationRecord {
+            at: t,
+            trigger,
+            weakened: compensation.weakened,
+            commands: out
+                .commands
+                .iter()
+                .map(|c| (c.target.clone(), c.kp.iter().map(|r| r.to_vec()).collect()))
+                .collect(),
+            ramp_start: out.commands[0].ramp_start,
+            ramp_duration: out.commands[0].ramp_duration,
+            remaining_deficit_norm: compensation.remaining_deficit_norm,
+            bound_binds: compensation.bound_binds,
+        });
+        let arrival = t + self.latency;
+        self.in_flight
+            .extend(out.commands.into_iter().map(|c| (arrival, c)));
+    }
+
+    /// The commands that have arrived by `t` go to their agents (checked and applied as
+    /// the agent daemon does); which arms' gains changed.
+    fn deliver(&mut self, t: f64) -> Vec<bool> {
+        let mut changed = vec![false; self.arms.len()];
+        let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight)
+            .into_iter()
+            .partition(|(at, _)| *at <= t + TIME_TOLERANCE);
+        self.in_flight = later;
+        for (_, cmd) in due {
+            let Some(i) = self.arms.iter().position(|a| a.setup.name == cmd.target) else {
+                continue;
+            };
+            let Drive::Agent(agent) = &mut self.arms[i].drive else {
+                continue;
+            };
+            let applied = agent
+                .check_command(&cmd, t, &self.watch, EPOCH)
+                .and_then(|gate| match gate {
+                    Some(gate) => agent.apply(&cmd, gate, t).map(|()| true),
+                    None => Ok(false),
+                });
+            match applied {
+                Ok(a) => changed[i] |= a,
+                Err(r) => {
+                    tracing::warn!(arm = %cmd.target, reason = %r, "offline agent refused a command")
+                }
+            }
+        }
+        changed
     }
 
     /// Runs to the end; `progress` gets the simulated time now and then.
@@ -564,8 +683,9 @@ impl Runner {
             0.0,
             xyz(&self.plant.deviation().fixed_rows::<3>(0).into_owned()),
         )];
-        let mut next_event = 0;
-        let mut reevaluations: Vec<f64> = Vec::new();
+        let mut first_states = std::collections::BTreeSet::new();
+        let mut planning = false;
+        let mut next_status = 0.0;
         let mut trace = Vec::new();
         let mut next_trace = 0.0;
         let mut next_human = 0.0;
@@ -600,7 +720,12 @@ impl Runner {
                 let gains = self
                     .arms
                     .iter()
-                    .map(|a| (a.setup.name.clone(), rows(&a.controller.gains_at(t).kp)))
+                    .map(|a| {
+                        (
+                            a.setup.name.clone(),
+                            rows(&a.controller().gains_at(end - TIME_TOLERANCE).kp),
+                        )
+                    })
                     .collect();
                 phases.push(Phase {
                     from: phase_start,
@@ -623,96 +748,87 @@ impl Runner {
                 break;
             }
 
-            // Gain events (and the compensation they trigger).
-            while next_event < self.events.len() && self.events[next_event].at <= t + 1e-9 {
-                let e = self.events[next_event].clone();
-                next_event += 1;
-                let kp = e.kp.matrix6("events.kp")?;
-                let i = self
-                    .arms
-                    .iter()
-                    .position(|a| a.setup.name == e.robot)
-                    .ok_or_else(|| ScenarioError::field("events.robot", e.robot.clone()))?;
-                let arm = &mut self.arms[i];
-                arm.own_kp = Some(kp);
-                arm.controller.set_gain_ramp(GainRamp::new(
-                    DMatrix::from_column_slice(6, 6, kp.as_slice()),
-                    e.at,
-                    e.duration,
-                ))?;
-                if self.compensate {
-                    let plan = self.plan()?;
-                    // Announced: the compensating ramp has the event's start and duration,
-                    // so K_team stays constant through the transition (docs/decisions.md
-                    // §Ramp timing).
-                    let (start, duration) = if e.announced {
-                        (e.at, e.duration)
-                    } else {
-                        (t, e.duration)
-                    };
-                    self.apply_plan(
-                        &plan,
-                        format!("{} gains → event", e.robot),
-                        start,
-                        duration,
-                        &mut compensations,
-                    )?;
-                    if let Some(after) = self.reevaluate_after {
-                        reevaluations.push(e.at + e.duration + after);
-                    }
-                }
-            }
-            if let Some(pos) = reevaluations.iter().position(|&r| r <= t + 1e-9) {
-                reevaluations.remove(pos);
-                let plan = self.plan()?;
-                self.apply_plan(
-                    &plan,
-                    "re-evaluation at the current configuration".into(),
-                    t,
-                    REEVALUATION_RAMP,
-                    &mut compensations,
-                )?;
-            }
+            // The coordinator's clock is the simulator's (its trusted clock, as in the
+            // demo); the commands that have arrived go to their agents.
+            self.coordinator.on_sim_time(t);
+            let mut changed = self.deliver(t);
 
-            // The human tires or rests; its true impedance follows, and the coordinator
-            // logic re-plans when the estimate left the dead band.
-            if let Some(h) = &self.human
-                && t + 1e-9 >= next_human
-            {
+            // The human tires or rests: its true impedance follows, every human period.
+            // Its estimate follows the hand force at every tick and goes to the
+            // coordinator at the estimate rate, as the human service publishes it.
+            if let Some(mut h) = self.human.take() {
                 let index = h.setup.plant_index;
                 let force = self.plant.human_wrench(index)?.fixed_rows::<3>(0).norm();
-                let mut h = self
-                    .human
-                    .take()
-                    .ok_or_else(|| ScenarioError::field("human", "missing"))?;
-                let fraction = h.fatigue.step(t, self.human_period, force);
-                self.plant.set_human_stiffness(
-                    index,
-                    StiffnessSchedule::Constant(h.setup.stiffness * fraction),
-                )?;
-                let moved = (fraction - h.planned_fraction).abs();
-                if self.compensate && moved > self.dead_band {
-                    h.planned_fraction = fraction;
-                    self.human = Some(h);
-                    let plan = self.plan()?;
-                    self.apply_plan(
-                        &plan,
-                        "human stiffness estimate".into(),
-                        t,
-                        self.human_period,
-                        &mut compensations,
+                let rested = h.setup.stiffness;
+                let estimate = rested * h.estimate.at(t, force);
+                if t + 1e-9 >= next_human {
+                    let fraction = h.fatigue.step(t, self.human_period, force);
+                    self.plant.set_human_stiffness(
+                        index,
+                        StiffnessSchedule::Constant(rested * fraction),
                     )?;
-                } else {
-                    self.human = Some(h);
+                    next_human += self.human_period;
                 }
-                next_human += self.human_period;
+                let due = t + 1e-9 >= h.next_estimate;
+                if due {
+                    h.next_estimate += HUMAN_ESTIMATE_PERIOD;
+                }
+                let grasp = self.human_grasp_point(&h);
+                let state = due.then(|| human_state(h.headers.next(t), &estimate, &rested, &grasp));
+                let id = h.id.clone();
+                self.human = Some(h);
+                if let Some(state) = state {
+                    if first_states.insert(id.clone()) {
+                        self.coordinator.on_liveness(id.clone(), true);
+                    }
+                    self.publish(id, state, t, &mut compensations);
+                }
             }
 
-            // Control at the start of the period, held for its substeps.
+            // Control at the start of the period (each agent's own events first), held
+            // for its substeps; then the states the agents publish at this tick.
             torques.clear();
             for (i, arm) in self.arms.iter_mut().enumerate() {
                 let state = self.plant.arm(i)?;
-                torques.push(arm.controller.torque(t, state.q(), state.qdot())?);
+                let tau = match &mut arm.drive {
+                    Drive::Agent(agent) => {
+                        let (tau, own_change) = agent
+                            .cycle(t, state.q(), state.qdot())
+                            .map_err(|e| ScenarioError::field(&arm.setup.name, e.to_string()))?;
+                        changed[i] |= own_change;
+                        tau
+                    }
+                    Drive::Plain(c) => c.torque(t, state.q(), state.qdot())?,
+                };
+                torques.push(tau);
+            }
+            let no_tau_ext = DVector::zeros(0);
+            for (i, changed) in changed.into_iter().enumerate() {
+                let Drive::Agent(agent) = &mut self.arms[i].drive else {
+                    continue;
+                };
+                let Some(header) = agent.state_due(t, changed) else {
+                    continue;
+                };
+                if let Some(state) = agent.state(header, t, &no_tau_ext) {
+                    let id = agent.id().clone();
+                    if first_states.insert(id.clone()) {
+                        let config = agent.config();
+                        self.coordinator.on_liveness(id.clone(), true);
+                        self.coordinator.on_config(id.clone(), config);
+                    }
+                    self.publish(id, state, t, &mut compensations);
+                }
+            }
+            if !planning && self.coordinator.heard_expected() {
+                planning = true;
+                let out = self.coordinator.enable_planning();
+                self.decided(out, t, &mut compensations);
+            }
+            if t + 1e-9 >= next_status {
+                let out = self.coordinator.tick();
+                self.decided(out, t, &mut compensations);
+                next_status += STATUS_PERIOD;
             }
             for _ in 0..self.substeps {
                 self.plant
@@ -739,6 +855,12 @@ impl Runner {
                 });
                 next_trace += TRACE_PERIOD;
                 progress(t_next);
+            }
+        }
+        let traced: Vec<(f64, [f64; 3])> = trace.iter().map(|s| (s.t, s.deviation)).collect();
+        for (p, mean) in phases.iter_mut().zip(phase_means(&all_boundaries, &traced)) {
+            if let Some(m) = mean {
+                p.deviation = m;
             }
         }
         Ok(Report {

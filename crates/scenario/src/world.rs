@@ -3,12 +3,14 @@
 //! The offline runner and the simulator service build their worlds here.
 
 use dyad_control::{ControllerKind, ControllerOptions, KpSpec, NullSpace, build_controller};
+use dyad_decide::{AgentTiming, ArmAgent, ArmParams, Envelope, OwnEvent};
 use dyad_deviation::GainBounds;
 use dyad_model::{Model, RobotConfig, Se3};
 use dyad_plant::{
     ArmSpec, Attachment, HumanImpedance, ObjectSpec, Plant, PlantConfig, PointLoad,
     StiffnessSchedule, WrenchStep,
 };
+use dyad_proto::Id;
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 use crate::error::{Result, ScenarioError};
@@ -49,6 +51,55 @@ impl ArmSetup {
     pub fn kp6(&self) -> Option<Matrix6<f64>> {
         (self.kp.nrows() == 6 && self.kind.is_task_space())
             .then(|| Matrix6::from_fn(|i, j| self.kp[(i, j)]))
+    }
+}
+
+impl ArmSetup {
+    /// The agent of this arm (the state machine the agent daemon and the offline runner
+    /// both drive): its controller, the scenario's events of this robot as its own gain
+    /// changes, and `envelope` (absent: the robot's `kp_min`, `kp_max`,
+    /// `kp_off_diagonal_max`).
+    pub fn agent(
+        &self,
+        scenario: &Scenario,
+        timing: AgentTiming,
+        envelope: Option<Envelope>,
+    ) -> Result<ArmAgent> {
+        let id = Id::new(self.name.clone())
+            .map_err(|r| ScenarioError::field("robots.name", r.to_string()))?;
+        let spec = scenario.file.robots.iter().find(|r| r.name == self.name);
+        let envelope = envelope.unwrap_or_else(|| {
+            Envelope::from_scenario(
+                spec.and_then(|s| s.kp_min),
+                spec.and_then(|s| s.kp_max),
+                spec.and_then(|s| s.kp_off_diagonal_max),
+            )
+        });
+        let events = scenario
+            .file
+            .events
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.robot == self.name)
+            .map(|(i, e)| {
+                Ok(OwnEvent {
+                    at: e.at,
+                    duration: e.duration,
+                    kp: e.kp.matrix6(&format!("events[{i}].kp"))?,
+                    announced: e.announced,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let params = ArmParams {
+            id,
+            base: self.base,
+            kind: self.kind,
+            dof: self.q0.len(),
+            compensates: self.compensates,
+            weight: self.weight,
+        };
+        ArmAgent::new(params, self.controller()?, events, envelope, timing)
+            .map_err(|e| ScenarioError::field(&format!("robots.{}", self.name), e.to_string()))
     }
 }
 

@@ -163,42 +163,89 @@ fn bad_scenarios_name_the_field() {
     }
 }
 
-/// Two weakenings of different partners, the second of the arm that was compensating
-/// the first: each phase ends within 1 µm of the loaded phase, and the second event,
-/// which used to erase the compensation and leave nobody to compensate, moves the load
-/// at most 5 % of what it moves uncompensated.
-#[test]
-fn a_second_weakening_of_the_compensating_arm_is_compensated() {
-    let r = run("two-pandas-sequential.toml", false);
-    let alone = run_uncompensated("two-pandas-sequential.toml");
-    assert_eq!(r.phases.len(), 4, "before the load, loaded, two events");
+/// Every phase after the loaded one ends within 1 µm of it, and every gain event moves
+/// the load at most 5 % of what it moves uncompensated; the compensated run's report.
+fn every_weakening_is_compensated(name: &str, phases: usize) -> Report {
+    let r = run(name, false);
+    let alone = run_uncompensated(name);
+    assert_eq!(r.phases.len(), phases, "{name}: phases");
     let loaded = r.phases[1].deviation;
     assert!(loaded[2] < -3e-3, "the load sags: {loaded:?}");
     for p in &r.phases[2..] {
         let moved = norm(&loaded, &p.deviation);
         assert!(
             moved < 1e-6,
-            "the phase from {} s ends {moved:e} m off",
+            "{name}: the phase from {} s ends {moved:e} m off",
             p.from
         );
     }
-    assert_eq!(r.events.len(), 2);
+    assert_eq!(r.events.len(), alone.events.len());
     for (with, without) in r.events.iter().zip(&alone.events) {
+        println!(
+            "{name}: the event at {} s moves the load {:.4} µm compensated, {:.1} µm without",
+            with.at,
+            with.max_excursion * 1e6,
+            without.max_excursion * 1e6
+        );
         assert!(
             without.max_excursion > 1e-4,
-            "uncompensated, the event at {} s moved the load {:e} m",
+            "{name}: uncompensated, the event at {} s moved the load {:e} m",
             without.at,
             without.max_excursion
         );
         assert!(
             with.max_excursion < 0.05 * without.max_excursion,
-            "the event at {} s moved the load {:e} m ({:e} m uncompensated)",
+            "{name}: the event at {} s moved the load {:e} m ({:e} m uncompensated)",
             with.at,
             with.max_excursion,
             without.max_excursion
         );
     }
+    r
+}
+
+/// Two weakenings of different partners, the second of the arm that was compensating
+/// the first: each phase ends within 1 µm of the loaded phase, and the second event,
+/// which used to erase the compensation and leave nobody to compensate, moves the load
+/// at most 5 % of what it moves uncompensated.
+#[test]
+fn a_second_weakening_of_the_compensating_arm_is_compensated() {
+    let r = every_weakening_is_compensated("two-pandas-sequential.toml", 4);
     // Both arms are weak at the end; the right one is stiffer than its own 400 (1/s²).
     let right = &r.phases[3].gains["right"];
     assert!(right[0][0] > 400.0, "{right:?}");
+}
+
+/// An unannounced ramp is followed, not stepped over: the coordinator hears of it only
+/// from the left arm's first state after it began (its own gains and the ramp under way),
+/// so the compensation joins the ramp `command_lead` later and ends with it.
+#[test]
+fn an_unannounced_ramp_is_followed_from_the_first_state_that_shows_it() {
+    let name = "two-pandas-unannounced-ramp.toml";
+    let r = every_weakening_is_compensated(name, 3);
+    let event = &r.events[0];
+    let c = r
+        .compensations
+        .iter()
+        .find(|c| c.weakened == ["left"])
+        .expect("a compensation of the left arm");
+    let lead = dyad_scenario::file::CompensationSpec::default().command_lead;
+    assert!(
+        c.at >= event.at - 1e-9,
+        "planned at {} s, before the ramp began at {} s",
+        c.at,
+        event.at
+    );
+    assert!(
+        (c.ramp_start - (c.at + lead)).abs() < 1e-9,
+        "joined at {} s, planned at {} s with a lead of {lead} s",
+        c.ramp_start,
+        c.at
+    );
+    assert!(
+        (c.ramp_start + c.ramp_duration - (event.at + event.duration)).abs() < 1e-9,
+        "ends at {} s, the ramp at {} s",
+        c.ramp_start + c.ramp_duration,
+        event.at + event.duration
+    );
 }

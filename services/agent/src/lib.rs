@@ -8,7 +8,6 @@
 //!
 //! Clock: the robot's (the simulator's `sim_time`); every stamp is on it.
 
-pub mod admission;
 pub mod robot;
 
 use std::collections::BTreeMap;
@@ -21,19 +20,25 @@ use dyad_bus::{
     FloodLog, JsonPublisher, Liveness, Received, RejectCounters, RejectReason, SubscribeOptions,
     TypedSubscriber, ZenohSettings,
 };
-use dyad_control::{ArmController, ControllerKind, GainRamp, Reference, pose_error};
+use dyad_decide::{AgentTiming, ArmAgent};
 use dyad_proto::{
-    CommandGate, CommandRef, Event, EventKind, GainCommand, GainEnvelope, HeaderSource, Id,
-    MAX_MAGNITUDE, Mat6, PartnerConfig, PartnerKind, PartnerState, PlannedRamp, Rejection,
-    SimRunState, SimStatus, TeamStatus, check_fresh, check_target, keys,
+    Event, EventKind, GainCommand, HeaderSource, Id, PartnerConfig, PartnerState, Rejection,
+    SimRunState, SimStatus, TeamStatus, keys,
 };
-use dyad_scenario::{ArmSetup, Scenario, World};
-use nalgebra::{DMatrix, Matrix3, Matrix6};
+use dyad_scenario::{Scenario, World};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tracing::{debug, info, warn};
 
-pub use admission::{Admission, CoordinatorWatch};
+pub use dyad_decide::{Admission, CoordinatorWatch, Envelope};
+
+/// Wall time in UNIX ms (for the coordinator's epoch).
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
+        .unwrap_or(0)
+}
 pub use robot::{JointSample, RobotInterface, SimRobot};
 
 /// What can stop an agent.
@@ -54,53 +59,10 @@ pub enum AgentError {
         id: String,
         available: Vec<String>,
     },
-    #[error("robot {id:?}: {what}")]
-    Unsupported { id: String, what: String },
     #[error("bus: {0}")]
     Bus(#[from] dyad_bus::BusError),
-    #[error("controller at t = {time} s: {source}")]
-    Control {
-        time: f64,
-        source: dyad_control::ControlError,
-    },
-}
-
-/// The gains an agent accepts (base axes): diagonal entries of K_Px within
-/// `[kp_min, kp_max]`, |off-diagonal entries| ≤ `off_diagonal_max`, and no entry changing
-/// faster than `max_rate` (1/s² per s; `None`: any ramp).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Envelope {
-    pub kp_min: [f64; 6],
-    pub kp_max: [f64; 6],
-    pub off_diagonal_max: f64,
-    #[serde(default)]
-    pub max_rate: Option<f64>,
-}
-
-/// Smallest `kp_min` the wire accepts (it must be > 0).
-const WIRE_KP_MIN: f64 = 1e-9;
-
-impl Envelope {
-    /// From a scenario robot's `kp_min`, `kp_max`, `kp_off_diagonal_max`; unset: 0 … 1e6.
-    pub fn from_scenario(kp_min: Option<f64>, kp_max: Option<f64>, off: Option<f64>) -> Envelope {
-        Envelope {
-            kp_min: [kp_min.unwrap_or(0.0); 6],
-            kp_max: [kp_max.unwrap_or(1e6); 6],
-            off_diagonal_max: off.unwrap_or(1e6),
-            max_rate: None,
-        }
-    }
-
-    /// As published (`kp_min` > 0, a finite `max_rate`).
-    pub fn to_wire(&self) -> GainEnvelope {
-        GainEnvelope {
-            kp_min: self.kp_min.map(|k| k.max(WIRE_KP_MIN)),
-            kp_max: self.kp_max.map(|k| k.max(WIRE_KP_MIN)),
-            off_diagonal_max: self.off_diagonal_max.clamp(0.0, MAX_MAGNITUDE),
-            max_rate: self.max_rate.unwrap_or(MAX_MAGNITUDE),
-        }
-    }
+    #[error(transparent)]
+    Arm(#[from] dyad_decide::ArmError),
 }
 
 /// An agent's settings (`config/agents/*.toml`).
@@ -156,13 +118,13 @@ fn default_world() -> String {
     "dyad".into()
 }
 fn default_state_rate() -> f64 {
-    100.0
+    AgentTiming::default().state_rate
 }
 fn default_announce_lead() -> f64 {
-    0.5
+    AgentTiming::default().announce_lead
 }
 fn default_command_max_age() -> f64 {
-    1.0
+    AgentTiming::default().command_max_age
 }
 fn default_idle_timeout() -> f64 {
     3.0
@@ -282,280 +244,7 @@ pub struct AgentSummary {
     pub max_cycle_us: u64,
 }
 
-/// One of the robot's own gain changes (a scenario event).
-#[derive(Clone, Debug)]
-struct OwnEvent {
-    at: f64,
-    duration: f64,
-    kp: Matrix6<f64>,
-    announced: bool,
-    started: bool,
-}
-
-fn mat6(m: &Matrix6<f64>) -> Mat6 {
-    let mut out = [[0.0; 6]; 6];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = m[(i, j)];
-        }
-    }
-    out
-}
-
-fn to6(m: &DMatrix<f64>) -> Option<Matrix6<f64>> {
-    (m.nrows() == 6 && m.ncols() == 6).then(|| Matrix6::from_fn(|i, j| m[(i, j)]))
-}
-
-fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = m[(i, j)];
-        }
-    }
-    out
-}
-
-fn block_rotation(r: &Matrix3<f64>) -> Matrix6<f64> {
-    let mut b = Matrix6::zeros();
-    b.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
-    b.fixed_view_mut::<3, 3>(3, 3).copy_from(r);
-    b
-}
-
-/// The controller's wire name.
-pub fn controller_name(kind: ControllerKind) -> &'static str {
-    match kind {
-        ControllerKind::Joint => "joint_computed_torque",
-        ControllerKind::Cartesian => "cartesian_computed_torque",
-        ControllerKind::CartesianQp => "qp",
-        ControllerKind::QuasiStatic => "quasi_static",
-    }
-}
-
-/// The arm: its setup, controller and the gain bookkeeping.
-struct Arm {
-    id: Id,
-    setup: ArmSetup,
-    controller: Box<dyn ArmController>,
-    nominal_kp: Matrix6<f64>,
-    own_kp: Matrix6<f64>,
-    events: Vec<OwnEvent>,
-    envelope: Envelope,
-    wire_envelope: GainEnvelope,
-    gate: CommandGate,
-    applied: Option<CommandRef>,
-    /// The applied command's K_Px and the own gains it was planned against (the target
-    /// of an own event already announced when it arrived, else the own gains then): an
-    /// own event that starts later composes with it instead of erasing it.
-    compensation: Option<(Matrix6<f64>, Matrix6<f64>)>,
-    command_max_age: f64,
-    announce_lead: f64,
-    /// The simulator's control period (s): it steps this much per tick.
-    control_period: f64,
-}
-
-impl Arm {
-    /// Starts the own events that are due at `now` (as the runner does: the ramp starts at
-    /// the event's time, before the torque of that tick).
-    fn own_events(&mut self, now: f64) -> Result<bool, AgentError> {
-        let mut started = false;
-        for e in self
-            .events
-            .iter_mut()
-            .filter(|e| !e.started && e.at <= now + 1e-9)
-        {
-            e.started = true;
-            self.own_kp = e.kp;
-            // With a compensation applied, the own change moves the gains by its own
-            // amount from the commanded ones: K = K_cmd + (K_own,new − K_own,planned).
-            // A command planned for this very event (its target) already holds it.
-            let target = match self.compensation {
-                Some((_, base)) if (base - e.kp).amax() <= 1e-9 * e.kp.amax().max(1.0) => {
-                    info!(arm = %self.id, at = e.at, "own gain change already in the applied command");
-                    started = true;
-                    continue;
-                }
-                Some((commanded, base)) => commanded + e.kp - base,
-                None => e.kp,
-            };
-            let ramp = |k: &Matrix6<f64>| {
-                GainRamp::new(
-                    DMatrix::from_column_slice(6, 6, k.as_slice()),
-                    e.at,
-                    e.duration,
-                )
-            };
-            if let Err(error) = self.controller.set_gain_ramp(ramp(&target)) {
-                // The composed gains are not a valid K_Px: the own change alone.
-                tracing::warn!(arm = %self.id, %error, "own gain change cannot compose with the compensation; applying it alone");
-                self.compensation = None;
-                self.controller
-                    .set_gain_ramp(ramp(&e.kp))
-                    .map_err(|source| AgentError::Control { time: now, source })?;
-            } else if let Some((commanded, base)) = &mut self.compensation {
-                *commanded = target;
-                *base = e.kp;
-            }
-            info!(arm = %self.id, at = e.at, duration = e.duration, announced = e.announced, "own gain change started");
-            started = true;
-        }
-        Ok(started)
-    }
-
-    /// Every check of a gain command that needs the agent's state; the gate it would
-    /// leave behind if applied.
-    /// `None`: no coordinator seen yet, the command waits for one.
-    fn check_command(
-        &self,
-        cmd: &GainCommand,
-        now: f64,
-        coordinator: &CoordinatorWatch,
-    ) -> Result<Option<CommandGate>, Rejection> {
-        check_target(self.id.as_str(), &cmd.target)?;
-        check_fresh(cmd.header.stamp, now, self.command_max_age)?;
-        if coordinator.admit(cmd.epoch, admission::unix_ms())? == Admission::Wait {
-            return Ok(None);
-        }
-        let mut gate = self.gate;
-        gate.admit(cmd.epoch, cmd.command_id)?;
-        self.wire_envelope.check(&cmd.kp)?;
-        if let Some(rate) = self.envelope.max_rate {
-            let from = self.controller.gains_at(cmd.ramp_start.max(now)).kp;
-            let from = to6(&from).map(|m| mat6(&m)).unwrap_or(cmd.kp);
-            let shortest = self.wire_envelope.min_ramp_duration(&from, &cmd.kp);
-            let shortest = if rate > 0.0 { shortest } else { f64::INFINITY };
-            if cmd.ramp_duration + 1e-9 < shortest {
-                return Err(Rejection::new(
-                    RejectReason::OutOfBounds,
-                    format!(
-                        "ramp of {} s is faster than the envelope's max rate {rate} allows (at least {shortest:.4} s)",
-                        cmd.ramp_duration
-                    ),
-                ));
-            }
-        }
-        Ok(Some(gate))
-    }
-
-    /// Applies a checked command.
-    fn apply(&mut self, cmd: &GainCommand, gate: CommandGate, now: f64) -> Result<(), Rejection> {
-        let target = DMatrix::from_fn(6, 6, |i, j| cmd.kp[i][j]);
-        let scheduled = self
-            .controller
-            .set_gain_ramp(GainRamp::new(target, cmd.ramp_start, cmd.ramp_duration))
-            .map_err(|e| Rejection::new(RejectReason::NotPositive, e.to_string()))?;
-        self.gate = gate;
-        self.applied = Some(CommandRef {
-            epoch: cmd.epoch,
-            command_id: cmd.command_id,
-        });
-        // The coordinator plans against the target of an announced own change (see
-        // `planned_ramps`), else against the own gains the agent reports.
-        let base = self
-            .announced_events(now)
-            .next()
-            .map_or(self.own_kp, |e| e.kp);
-        self.compensation = Some((Matrix6::from_fn(|i, j| cmd.kp[i][j]), base));
-        info!(
-            arm = %self.id, epoch = cmd.epoch, command_id = cmd.command_id,
-            start = scheduled.start, duration = scheduled.duration, reason = %cmd.reason,
-            "applied a gain command"
-        );
-        Ok(())
-    }
-
-    /// The own events announced at `now`: inside their lead, not started yet.
-    fn announced_events(&self, now: f64) -> impl Iterator<Item = &OwnEvent> {
-        self.events.iter().filter(move |e| {
-            e.announced && !e.started && now + 1e-9 >= e.at - self.announce_lead && now < e.at
-        })
-    }
-
-    /// How many events have been announced so far (started or not): a new one is
-    /// published at once.
-    fn announced_count(&self, now: f64) -> usize {
-        self.events
-            .iter()
-            .filter(|e| e.announced && (e.started || now + 1e-9 >= e.at - self.announce_lead))
-            .count()
-    }
-
-    fn planned_ramps(&self, now: f64) -> Vec<PlannedRamp> {
-        self.announced_events(now)
-            .map(|e| PlannedRamp {
-                start: e.at,
-                duration: e.duration,
-                target_kp: mat6(&e.kp),
-                reason: format!(
-                    "scenario: {} gains change at {} s over {} s",
-                    self.id, e.at, e.duration
-                ),
-            })
-            .collect()
-    }
-
-    /// What the arm feels like now; `None` before the controller's first cycle.
-    fn state(
-        &self,
-        header: dyad_proto::Header,
-        now: f64,
-        sample: &JointSample,
-    ) -> Option<PartnerState> {
-        let terms = self.controller.last_terms()?;
-        let lambda = self.controller.last_task_inertia()?;
-        let lambda = (lambda + lambda.transpose()) * 0.5;
-        let gains = self.controller.gains_at(now);
-        let kp = to6(&gains.kp)?;
-        let kd = to6(&gains.kd)?;
-        let r = self.setup.base.rotation;
-        let b = block_rotation(&r);
-        let stiffness = match self.setup.kind {
-            ControllerKind::QuasiStatic => b * kp * b.transpose(),
-            _ => dyad_deviation::robot_world_stiffness(&lambda, &r, &kp),
-        };
-        let grasp_point = self.setup.base.act_point(&terms.pose.translation);
-        let grasp_rotation = r * terms.pose.rotation;
-        let pose_error = match self.controller.reference() {
-            Reference::Pose(p) => Some(pose_error(&p.pose, &terms.pose)),
-            Reference::Joint(_) => None,
-        };
-        // f = (J Jᵀ)⁻¹ J τ_ext (base axes), then world axes.
-        let j = &terms.jacobian;
-        let external_wrench = (sample.tau_ext.len() == j.ncols())
-            .then(|| {
-                (j * j.transpose())
-                    .try_inverse()
-                    .map(|inv| b * (inv * (j * &sample.tau_ext)))
-            })
-            .flatten()
-            .filter(|w| w.iter().all(|x| x.is_finite()));
-        Some(PartnerState {
-            header,
-            kind: PartnerKind::Robot,
-            controller: controller_name(self.setup.kind).into(),
-            base_rotation: rows3(&r),
-            grasp_point: [grasp_point.x, grasp_point.y, grasp_point.z],
-            grasp_rotation: rows3(&grasp_rotation),
-            apparent_mass: Some(mat6(&lambda)),
-            kp: Some(mat6(&kp)),
-            kd: Some(mat6(&kd)),
-            own_kp: Some(mat6(&self.own_kp)),
-            nominal_kp: Some(mat6(&self.nominal_kp)),
-            stiffness: mat6(&stiffness),
-            stiffness_position: None,
-            nominal_stiffness_position: None,
-            external_wrench: external_wrench.map(|w| [w[0], w[1], w[2], w[3], w[4], w[5]]),
-            pose_error: pose_error.map(|e| [e[0], e[1], e[2], e[3], e[4], e[5]]),
-            applied_command: self.applied,
-            envelope: Some(self.wire_envelope.clone()),
-            planned_ramps: self.planned_ramps(now),
-            rejected: Default::default(),
-        })
-    }
-}
-
-fn build_arm(config: &AgentConfig, id: &Id) -> Result<Arm, AgentError> {
+fn build_arm(config: &AgentConfig, id: &Id) -> Result<(ArmAgent, f64), AgentError> {
     let scenario = Scenario::load(&config.scenario).map_err(|source| AgentError::Scenario {
         path: config.scenario.clone(),
         source,
@@ -565,91 +254,26 @@ fn build_arm(config: &AgentConfig, id: &Id) -> Result<Arm, AgentError> {
         source,
     })?;
     let available: Vec<String> = arms.iter().map(|a| a.name.clone()).collect();
-    let unknown = || AgentError::UnknownRobot {
-        path: config.scenario.clone(),
-        id: id.to_string(),
-        available: available.clone(),
-    };
     let setup = arms
         .into_iter()
         .find(|a| a.name == id.as_str())
-        .ok_or_else(unknown)?;
-    let spec = scenario
-        .file
-        .robots
-        .iter()
-        .find(|r| r.name == id.as_str())
-        .ok_or_else(unknown)?;
-    let nominal_kp = setup.kp6().ok_or_else(|| AgentError::Unsupported {
-        id: id.to_string(),
-        what: format!(
-            "controller {} has no 6×6 task gain; agents drive task-space controllers",
-            setup.kind
-        ),
-    })?;
-    let mut events = Vec::new();
-    for (i, e) in scenario.file.events.iter().enumerate() {
-        if e.robot != id.as_str() {
-            continue;
-        }
-        let kp =
-            e.kp.matrix6(&format!("events[{i}].kp"))
-                .map_err(|source| AgentError::Scenario {
-                    path: config.scenario.clone(),
-                    source,
-                })?;
-        events.push(OwnEvent {
-            at: e.at,
-            duration: e.duration,
-            kp,
-            announced: e.announced,
-            started: false,
-        });
-    }
-    events.sort_by(|a, b| a.at.total_cmp(&b.at));
-    let envelope = config.envelope.clone().unwrap_or_else(|| {
-        Envelope::from_scenario(spec.kp_min, spec.kp_max, spec.kp_off_diagonal_max)
-    });
-    let wire_envelope = envelope.to_wire();
-    dyad_proto::Validate::validate(&wire_envelope)
-        .map_err(|r| AgentError::Config(format!("envelope of {id}: {r}")))?;
-    let controller = setup.controller().map_err(|source| AgentError::Scenario {
-        path: config.scenario.clone(),
-        source,
-    })?;
-    Ok(Arm {
-        id: id.clone(),
-        controller,
-        nominal_kp,
-        own_kp: nominal_kp,
-        events,
-        envelope,
-        wire_envelope,
-        gate: CommandGate::new(),
-        applied: None,
-        compensation: None,
-        command_max_age: config.command_max_age,
-        announce_lead: config.announce_lead,
-        control_period: 1.0 / scenario.file.control_rate,
-        setup,
-    })
-}
-
-fn config_reply(arm: &Arm, config: &AgentConfig) -> PartnerConfig {
-    let base = &arm.setup.base;
-    PartnerConfig {
-        header: dyad_proto::Header::new(&arm.id, 0.0, 0),
-        kind: PartnerKind::Robot,
-        controller: controller_name(arm.setup.kind).into(),
-        dof: u32::try_from(arm.setup.q0.len()).ok(),
-        base_position: Some([base.translation.x, base.translation.y, base.translation.z]),
-        base_rotation: rows3(&base.rotation),
+        .ok_or_else(|| AgentError::UnknownRobot {
+            path: config.scenario.clone(),
+            id: id.to_string(),
+            available,
+        })?;
+    let timing = AgentTiming {
         state_rate: config.state_rate,
-        nominal_kp: Some(mat6(&arm.nominal_kp)),
-        envelope: Some(arm.wire_envelope.clone()),
-        compensates: arm.setup.compensates,
-        weight: arm.setup.weight,
-    }
+        announce_lead: config.announce_lead,
+        command_max_age: config.command_max_age,
+    };
+    let arm = setup
+        .agent(&scenario, timing, config.envelope.clone())
+        .map_err(|source| AgentError::Scenario {
+            path: config.scenario.clone(),
+            source,
+        })?;
+    Ok((arm, 1.0 / scenario.file.control_rate))
 }
 
 fn merged(counters: &[&RejectCounters]) -> BTreeMap<String, u64> {
@@ -669,7 +293,7 @@ pub async fn run(
     shutdown: watch::Receiver<bool>,
 ) -> Result<AgentSummary, AgentError> {
     let (id, team, world) = config.check()?;
-    let arm = build_arm(&config, &id)?;
+    let (arm, control_period) = build_arm(&config, &id)?;
     let session = dyad_bus::open_as(&config.zenoh, id.as_str()).await?;
     let state_counters = Arc::new(RejectCounters::new());
     let robot = SimRobot::connect(
@@ -677,7 +301,7 @@ pub async fn run(
         &world,
         &id,
         state_counters.clone(),
-        arm.control_period,
+        control_period,
     )
     .await?;
     let result = run_with(&session, robot, arm, &config, &team, shutdown).await;
@@ -793,18 +417,18 @@ const WAITING_COMMANDS: usize = 8;
 async fn run_with<R: RobotInterface>(
     session: &dyad_bus::Session,
     mut robot: R,
-    mut arm: Arm,
+    mut arm: ArmAgent,
     config: &AgentConfig,
     team: &Id,
     shutdown: watch::Receiver<bool>,
 ) -> Result<AgentSummary, AgentError> {
-    let id = arm.id.clone();
+    let id = arm.id().clone();
     let world = Id::new(config.world.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
     let coordinator_id =
         Id::new(config.coordinator.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
     // The clock (robot time, f64 bits) for the queryable's replies and the watchdog.
     let clock = Arc::new(AtomicU64::new(0.0_f64.to_bits()));
-    let reply = config_reply(&arm, config);
+    let reply = arm.config();
     let mut links =
         Links::declare(session, &id, reply, config, team, &world, clock.clone()).await?;
     let watchdog = dyad_bus::Watchdog::with_events(
@@ -817,17 +441,14 @@ async fn run_with<R: RobotInterface>(
     )
     .map_err(|e| AgentError::Config(format!("cannot start the watchdog thread: {e}")))?;
     let mut coordinator = CoordinatorWatch::new(config.epoch_future_tolerance);
-    let mut state_headers = HeaderSource::new(id.clone());
     let mut outbox = Outbox::new(id.clone());
-    let state_period = 1.0 / config.state_rate;
-    let nq = arm.setup.q0.len();
+    let nq = arm.params().dof;
     info!(
-        arm = %id, team = %team, world = %world, controller = %arm.setup.kind,
-        coordinator = %coordinator_id, own_events = arm.events.len(), envelope = ?arm.envelope,
+        arm = %id, team = %team, world = %world, controller = %arm.params().kind,
+        coordinator = %coordinator_id, own_events = arm.own_event_count(), envelope = ?arm.envelope(),
         "agent starting"
     );
 
-    let mut next_state = f64::NEG_INFINITY;
     let mut cycles = 0_u64;
     let mut max_cycle = Duration::ZERO;
     let mut bus_seen = BTreeMap::new();
@@ -842,7 +463,6 @@ async fn run_with<R: RobotInterface>(
     // once and the new state published from it (the compensation latency is measured
     // up to that state, so it must not wait for the next control cycle).
     let mut last_sample: Option<JointSample> = None;
-    let mut announced = 0_usize;
 
     loop {
         watchdog.beat();
@@ -875,7 +495,7 @@ async fn run_with<R: RobotInterface>(
             }
             Next::Status(Some(epoch)) => {
                 if coordinator.epoch() != Some(epoch) {
-                    match coordinator.on_status(epoch, admission::unix_ms()) {
+                    match coordinator.on_status(epoch, unix_ms()) {
                         Ok(()) => info!(arm = %id, epoch, "coordinator epoch seen"),
                         Err(rej) => outbox.refuse(now, &keys::team_status(team), &rej),
                     }
@@ -915,14 +535,11 @@ async fn run_with<R: RobotInterface>(
                     now = s.time;
                 }
                 clock.store(now.to_bits(), Ordering::Relaxed);
-                gains_changed |= arm.own_events(now)?;
                 if last_sample.is_none() {
                     recheck = true;
                 }
-                let tau = arm
-                    .controller
-                    .torque(now, &s.q, &s.v)
-                    .map_err(|source| AgentError::Control { time: now, source })?;
+                let (tau, own_change) = arm.cycle(now, &s.q, &s.v)?;
+                gains_changed |= own_change;
                 robot.send_torque(s.tick, s.time, &tau).await?;
                 cycles += 1;
                 max_cycle = max_cycle.max(started.elapsed());
@@ -947,19 +564,8 @@ async fn run_with<R: RobotInterface>(
 
         // Off the torque path: the state at its rate, and at once when the gains changed
         // or a new ramp is announced (partners react to it, not to the next period).
-        let planned = arm.announced_count(now);
-        let announce = planned > announced;
-        announced = planned;
-        if gains_changed || announce || now + 1e-9 >= next_state {
-            if now + 1e-9 >= next_state {
-                next_state = if next_state + state_period > now {
-                    next_state + state_period
-                } else {
-                    now + state_period
-                };
-            }
-            let header = state_headers.next(now);
-            if let Some(mut state) = arm.state(header, now, &sample) {
+        if let Some(header) = arm.state_due(now, gains_changed) {
+            if let Some(mut state) = arm.state(header, now, &sample.tau_ext) {
                 state.rejected = merged(&[&links.bus_counters, &outbox.counters]);
                 if let Err(e) = links.state_pub.put(&state).await {
                     warn!(arm = %id, error = %e, "could not publish the partner state");
@@ -1048,7 +654,7 @@ impl Outbox {
     /// True if the gains changed.
     fn commands(
         &mut self,
-        arm: &mut Arm,
+        arm: &mut ArmAgent,
         waiting: &mut std::collections::VecDeque<Received<GainCommand>>,
         now: f64,
         coordinator: &CoordinatorWatch,
@@ -1068,13 +674,13 @@ impl Outbox {
     /// an event (applied, or refused with its reason, counted).
     fn command(
         &mut self,
-        arm: &mut Arm,
+        arm: &mut ArmAgent,
         r: Received<GainCommand>,
         now: f64,
         coordinator: &CoordinatorWatch,
     ) -> Outcome {
         let cmd = &r.msg;
-        let outcome = match arm.check_command(cmd, now, coordinator) {
+        let outcome = match arm.check_command(cmd, now, coordinator, unix_ms()) {
             Ok(None) => return Outcome::Waiting(Box::new(r)),
             Ok(Some(gate)) => arm.apply(cmd, gate, now),
             Err(rej) => Err(rej),

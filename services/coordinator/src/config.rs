@@ -26,13 +26,7 @@ pub enum CoordinatorError {
     Bus(#[from] dyad_bus::BusError),
 }
 
-/// The wrench box of the deviation polytope (world axes at o, `[f; m]`, N and N·m).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WrenchBox {
-    pub lo: [f64; 6],
-    pub hi: [f64; 6],
-}
+pub use dyad_decide::WrenchBox;
 
 /// The coordinator daemon's settings. Times are sim time (the partners' stamp clock)
 /// unless they say wall.
@@ -71,6 +65,14 @@ pub struct CoordinatorConfig {
     pub unannounced_ramp: f64,
     /// Ramp of a command following a human's stiffness estimate (s).
     pub human_ramp: f64,
+    /// How far after the state that caused it a command compensating an unannounced
+    /// change (robot or human) starts its ramp (s): every compensator switches at the same
+    /// instant, fixed by the plan rather than by the network, if the command arrives
+    /// within it (0: at once).
+    pub command_lead: f64,
+    /// Re-plan at the current configuration this long after a compensation's ramp ended
+    /// (s; absent: plans follow changes only).
+    pub reevaluate_after: Option<f64>,
     /// Follow the simulator's clock from `dyad/sim/<world>/status` as well.
     pub sim_world: Option<String>,
     /// How long to wait for a partner's config reply (s, wall).
@@ -119,6 +121,8 @@ impl Default for CoordinatorConfig {
             expected_partners: vec![],
             unannounced_ramp: 0.0,
             human_ramp: 0.01,
+            command_lead: 0.0,
+            reevaluate_after: None,
             sim_world: None,
             config_timeout: 1.0,
             compensate: true,
@@ -168,6 +172,53 @@ impl CoordinatorConfig {
         Ok(config)
     }
 
+    /// The decision policy of the coordinator's state machine (`model` as checked).
+    pub(crate) fn policy(&self, model: TeamModel) -> dyad_decide::Policy {
+        dyad_decide::Policy {
+            model,
+            reference_wrench: self.reference_wrench,
+            wrench_box: self.wrench_box.clone(),
+            stale_after: self.stale_after,
+            dead_band: self.dead_band,
+            gain_tolerance: self.gain_tolerance,
+            unannounced_ramp: self.unannounced_ramp,
+            human_ramp: self.human_ramp,
+            command_lead: self.command_lead,
+            reevaluate_after: self.reevaluate_after,
+            compensate: self.compensate,
+            future_tolerance: self.future_tolerance,
+            min_replan_interval: self.min_replan_interval,
+            max_commands_per_s: self.max_commands_per_s,
+            flap_window: self.flap_window,
+            flap_reversals: self.flap_reversals,
+        }
+    }
+
+    /// These settings with the decision policy `policy` (the inverse of `policy`): how
+    /// `dyad demo` configures its coordinator from a scenario.
+    pub fn with_policy(mut self, policy: &dyad_decide::Policy) -> CoordinatorConfig {
+        self.model = match policy.model {
+            TeamModel::Full => "full".into(),
+            TeamModel::Paper => "paper".into(),
+        };
+        self.reference_wrench = policy.reference_wrench;
+        self.wrench_box = policy.wrench_box.clone();
+        self.stale_after = policy.stale_after;
+        self.dead_band = policy.dead_band;
+        self.gain_tolerance = policy.gain_tolerance;
+        self.unannounced_ramp = policy.unannounced_ramp;
+        self.human_ramp = policy.human_ramp;
+        self.command_lead = policy.command_lead;
+        self.reevaluate_after = policy.reevaluate_after;
+        self.compensate = policy.compensate;
+        self.future_tolerance = policy.future_tolerance;
+        self.min_replan_interval = policy.min_replan_interval;
+        self.max_commands_per_s = policy.max_commands_per_s;
+        self.flap_window = policy.flap_window;
+        self.flap_reversals = policy.flap_reversals;
+        self
+    }
+
     pub(crate) fn check(&self) -> Result<Checked, CoordinatorError> {
         let invalid =
             |field: &'static str, message: String| CoordinatorError::Invalid { field, message };
@@ -194,6 +245,7 @@ impl CoordinatorConfig {
             ("grace", self.grace, false),
             ("unannounced_ramp", self.unannounced_ramp, false),
             ("human_ramp", self.human_ramp, false),
+            ("command_lead", self.command_lead, false),
             ("config_timeout", self.config_timeout, true),
             ("future_tolerance", self.future_tolerance, true),
             ("min_replan_interval", self.min_replan_interval, false),
@@ -205,6 +257,12 @@ impl CoordinatorConfig {
                 let what = if positive { "> 0" } else { "≥ 0" };
                 return Err(invalid(field, format!("{x} must be finite and {what}")));
             }
+        }
+        if self
+            .reevaluate_after
+            .is_some_and(|r| !(r.is_finite() && r >= 0.0))
+        {
+            return Err(invalid("reevaluate_after", "must be finite and ≥ 0".into()));
         }
         if self.max_commands_per_s == 0 {
             return Err(invalid("max_commands_per_s", "must be ≥ 1".into()));

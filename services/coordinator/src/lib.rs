@@ -16,7 +16,6 @@
 //! team status carries every refusal counted by reason.
 
 mod config;
-mod logic;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
@@ -31,7 +30,7 @@ use tokio::time::Instant;
 
 pub use config::{CoordinatorConfig, CoordinatorError, WrenchBox};
 
-use logic::{Logic, Outputs};
+use dyad_decide::{Coordinator, Outputs};
 
 /// What a coordinator run did.
 #[derive(Clone, Debug, PartialEq)]
@@ -196,7 +195,7 @@ impl Wiring {
     async fn publish(
         &self,
         session: &dyad_bus::Session,
-        logic: &mut Logic,
+        logic: &mut Coordinator,
         out: &Outputs,
         status_due: bool,
     ) {
@@ -225,7 +224,7 @@ impl Wiring {
     }
 
     /// `flooding` events for the keys that went over their budget since the last call.
-    fn flood_events(&self, logic: &mut Logic) -> Vec<Event> {
+    fn flood_events(&self, logic: &mut Coordinator) -> Vec<Event> {
         self.floods
             .take_new()
             .into_iter()
@@ -236,7 +235,7 @@ impl Wiring {
 
 /// A partner state as it arrives: refused (counted, logged) or handed to the logic.
 fn on_partner_state(
-    logic: &mut Logic,
+    logic: &mut Coordinator,
     wiring: &mut Wiring,
     session: &dyad_bus::Session,
     r: dyad_bus::Received<PartnerState>,
@@ -265,7 +264,12 @@ async fn serve(
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     let watchdog_limit = Duration::from_secs_f64(config.watchdog).max(status_period * 2);
     let (cfg_tx, mut cfg_rx) = mpsc::unbounded_channel::<(Id, PartnerConfig)>();
-    let mut logic = Logic::new(config.clone(), checked.clone(), epoch);
+    let mut logic = Coordinator::new(
+        checked.id.clone(),
+        checked.expected.clone(),
+        config.policy(checked.model),
+        epoch,
+    );
     let mut w = Wiring::declare(session, &config, &checked, logic.status(), cfg_tx).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let watchdog = dyad_bus::Watchdog::with_events(
@@ -359,7 +363,7 @@ async fn serve(
     Ok(summary(&logic, &w.counters))
 }
 
-fn summary(logic: &Logic, counters: &RejectCounters) -> CoordinatorSummary {
+fn summary(logic: &Coordinator, counters: &RejectCounters) -> CoordinatorSummary {
     CoordinatorSummary {
         epoch: logic.epoch,
         commands_sent: logic.commands_sent,

@@ -24,9 +24,9 @@ use std::time::Duration;
 
 use dyad_bus::{JsonPublisher, RejectCounters};
 use dyad_proto::{
-    HeaderSource, HumanWrench, Mat3, PartnerConfig, PartnerKind, PartnerState, keys, unix_now,
+    HeaderSource, HumanWrench, PartnerConfig, PartnerKind, PartnerState, keys, unix_now,
 };
-use dyad_scenario::fatigue::Fatigue;
+use dyad_scenario::fatigue::FatigueEstimate;
 use nalgebra::Matrix3;
 use tokio::sync::watch;
 
@@ -83,11 +83,7 @@ impl Noise {
 
 /// The estimate's source, stepped by time.
 enum Estimator {
-    Model {
-        fatigue: Fatigue,
-        /// The last wrench's (sim time, |force|), held until the next.
-        last: Option<(f64, f64)>,
-    },
+    Model(FatigueEstimate),
     Csv(StiffnessTable),
 }
 
@@ -95,33 +91,11 @@ impl Estimator {
     /// The stiffness at `t` (after the force `force` measured at `t`).
     fn at(&mut self, t: f64, force: f64, rested: &Matrix3<f64>) -> Matrix3<f64> {
         match self {
-            Estimator::Model { fatigue, last } => {
-                if let Some((t0, f0)) = *last
-                    && t > t0
-                {
-                    fatigue.step(t0, t - t0, f0);
-                }
-                if last.is_none_or(|(t0, _)| t >= t0) {
-                    *last = Some((t, force));
-                }
-                rested * fatigue.fraction()
-            }
+            Estimator::Model(fatigue) => rested * fatigue.at(t, force),
             Estimator::Csv(table) => table.at(t),
         }
     }
 }
-
-fn to_mat3(m: &Matrix3<f64>) -> Mat3 {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = m[(i, j)];
-        }
-    }
-    out
-}
-
-const IDENTITY3: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
 struct Publisher {
     publisher: JsonPublisher<PartnerState>,
@@ -135,36 +109,12 @@ struct Publisher {
 impl Publisher {
     async fn publish(&mut self, stamp: f64, estimate: &Matrix3<f64>, grasp_point: [f64; 3]) {
         let k = estimate * self.noise.factor();
-        // Exactly symmetric, whatever rounding did.
-        let k = (k + k.transpose()) * 0.5;
-        let mut stiffness = [[0.0; 6]; 6];
-        for i in 0..3 {
-            for j in 0..3 {
-                stiffness[i][j] = k[(i, j)];
-            }
-        }
-        let state = PartnerState {
-            header: self.header.next(stamp),
-            kind: PartnerKind::Human,
-            controller: "human".into(),
-            base_rotation: IDENTITY3,
-            grasp_point,
-            grasp_rotation: IDENTITY3,
-            apparent_mass: None,
-            kp: None,
-            kd: None,
-            own_kp: None,
-            nominal_kp: None,
-            stiffness,
-            stiffness_position: Some(to_mat3(&k)),
-            nominal_stiffness_position: Some(to_mat3(&self.rested)),
-            external_wrench: None,
-            pose_error: None,
-            applied_command: None,
-            envelope: None,
-            planned_ramps: vec![],
-            rejected: Default::default(),
-        };
+        let state = dyad_decide::human_state(
+            self.header.next(stamp),
+            &k,
+            &self.rested,
+            &nalgebra::Vector3::from(grasp_point),
+        );
         match self.publisher.put(&state).await {
             Ok(()) => {
                 self.published += 1;
@@ -223,7 +173,7 @@ async fn serve(
                 controller: "human".into(),
                 dof: None,
                 base_position: None,
-                base_rotation: IDENTITY3,
+                base_rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
                 state_rate,
                 nominal_kp: None,
                 envelope: None,
@@ -243,10 +193,7 @@ async fn serve(
     };
     let mut estimator = match r.table {
         Some(table) => Estimator::Csv(table),
-        None => Estimator::Model {
-            fatigue: Fatigue::new(r.fatigue.clone()),
-            last: None,
-        },
+        None => Estimator::Model(FatigueEstimate::new(r.fatigue.clone())),
     };
     let mut wrenches = dyad_bus::subscribe_with::<HumanWrench>(
         session,
@@ -321,8 +268,9 @@ async fn serve(
                 let t = w.sim_time;
                 if next_publish.is_none_or(|n| t + 1e-9 >= n) {
                     publisher.publish(t, &k, w.grasp_point).await;
-                    let n = next_publish.map_or(t, |n| n) + period;
-                    next_publish = Some(if n <= t { t + period } else { n });
+                    // On multiples of the period of sim time, whenever the service joined:
+                    // the estimates' instants are the simulation's, not the start-up's.
+                    next_publish = Some(((t + 1e-9) / period).floor() * period + period);
                 }
             }
             _ = timer.tick(), if unix_clock => {

@@ -1,6 +1,7 @@
 //! The coordinator's state machine, without I/O: it takes partner states, liveliness
 //! changes and clock ticks, and says which gain commands, events and status to publish.
-//! The decisions themselves (who weakened, which gains compensate) are `dyad_team`'s.
+//! The coordinator daemon and the offline runner both drive it. The plans themselves
+//! (who weakened, which gains compensate) are `dyad_team`'s.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -13,11 +14,9 @@ use dyad_proto::{
 use dyad_team::{HumanPartner, RobotPartner, TeamModel, TeamState};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
 
-use crate::config::{Checked, CoordinatorConfig};
-
 /// What the daemon must publish after an input.
 #[derive(Debug, Default)]
-pub(crate) struct Outputs {
+pub struct Outputs {
     pub commands: Vec<GainCommand>,
     pub events: Vec<Event>,
     /// The team status changed: publish it now rather than at the next period.
@@ -63,9 +62,96 @@ impl PartnerRecord {
 /// Start and duration of the ramp the next plan's commands get.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Timing {
-    Announced { start: f64, duration: f64 },
+    Announced {
+        start: f64,
+        duration: f64,
+    },
     Unannounced,
     Human,
+    /// A re-plan at the current configuration once a compensation has settled.
+    Reevaluation,
+}
+
+/// Longest wait for a consistent snapshot before an unhurried plan (s, the partners'
+/// clock): two state periods at 100 Hz.
+const SNAPSHOT_WAIT: f64 = 0.02;
+
+/// Ramp of a re-evaluation's commands (s): slow, since nothing urgent changed.
+pub const REEVALUATION_RAMP: f64 = 0.2;
+
+/// The wrench box of the deviation polytope (world axes at o, `[f; m]`, N and N·m).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WrenchBox {
+    pub lo: [f64; 6],
+    pub hi: [f64; 6],
+}
+
+/// How the coordinator decides: the daemon reads it from its config file
+/// (`dyad_coordinator::CoordinatorConfig::policy`), the offline runner from the
+/// scenario's `[compensation]`. Times are on the partners' clock (sim time when
+/// simulated).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Policy {
+    /// Team model of the plan.
+    pub model: TeamModel,
+    /// Reference wrench W_o at o for predictions (world axes, N and N·m).
+    pub reference_wrench: [f64; 6],
+    /// Wrench box of the deviation polytope in the status (absent: no polytope).
+    pub wrench_box: Option<WrenchBox>,
+    /// A partner whose last stamp lags "now" by more than this is stale (s).
+    pub stale_after: f64,
+    /// Relative change of a partner's stiffness (human estimate, or robot own gains)
+    /// since the last plan that triggers a re-plan.
+    pub dead_band: f64,
+    /// Relative (Frobenius) change of a compensator's gains below which no command is sent.
+    pub gain_tolerance: f64,
+    /// Ramp of a command compensating an unannounced robot change (s).
+    pub unannounced_ramp: f64,
+    /// Ramp of a command following a human's stiffness estimate (s).
+    pub human_ramp: f64,
+    /// How far after the state that caused it a command compensating an unannounced
+    /// change starts its ramp (s): every compensator switches at the same instant, and a
+    /// command that arrives within the lead takes effect at a time fixed by the plan, not
+    /// by the network (0: at once, as soon as it arrives).
+    pub command_lead: f64,
+    /// Send gain commands; `false` is monitor-only.
+    pub compensate: bool,
+    /// How far a state may be stamped ahead of the others' claims and the trusted clock (s).
+    pub future_tolerance: f64,
+    /// Shortest time between two plans (s).
+    pub min_replan_interval: f64,
+    /// Most gain commands to one partner in any second.
+    pub max_commands_per_s: u32,
+    /// Flapping: `flap_reversals` changes of direction within `flap_window` (s).
+    pub flap_window: f64,
+    pub flap_reversals: u32,
+    /// Re-plan at the current configuration (apparent masses, grasp points) this long
+    /// after a compensation's ramp ended (s; `None`: plans follow changes only).
+    pub reevaluate_after: Option<f64>,
+}
+
+impl Default for Policy {
+    fn default() -> Policy {
+        Policy {
+            model: TeamModel::Full,
+            reference_wrench: [0.0, 0.0, -19.62, 0.0, 0.0, 0.0],
+            wrench_box: None,
+            stale_after: 0.1,
+            dead_band: 0.01,
+            gain_tolerance: 1e-3,
+            unannounced_ramp: 0.0,
+            human_ramp: 0.01,
+            command_lead: 0.0,
+            compensate: true,
+            future_tolerance: 1.0,
+            min_replan_interval: 0.001,
+            max_commands_per_s: 50,
+            flap_window: 1.0,
+            flap_reversals: 6,
+            reevaluate_after: None,
+        }
+    }
 }
 
 /// `PartnerConfig.weight` is relative ("larger = changed less"); dyad-team's weight is
@@ -77,8 +163,8 @@ const WEIGHT_SCALE: f64 = 1e-12;
 /// Most partners tracked: a team status lists at most this many (proto's list bound).
 const MAX_PARTNERS: usize = 64;
 
-pub(crate) struct Logic {
-    cfg: CoordinatorConfig,
+pub struct Coordinator {
+    cfg: Policy,
     id: Id,
     model: TeamModel,
     expected: Vec<Id>,
@@ -87,7 +173,7 @@ pub(crate) struct Logic {
     pub epoch: u64,
     partners: BTreeMap<Id, PartnerRecord>,
     /// The coordinator's clock (s, on the partners' clock): the latest of the partners'
-    /// stamps and the trusted clock, capped near the second latest ([`Logic::clock`]).
+    /// stamps and the trusted clock, capped near the second latest ([`Coordinator::clock`]).
     now: f64,
     /// The clock no partner sets: the simulator's time (from its status, which only the
     /// simulator may publish). Without a simulator the partners' stamps are the only
@@ -102,11 +188,17 @@ pub(crate) struct Logic {
     claimed: BTreeMap<Id, f64>,
     /// When the last plan was made (for `min_replan_interval`).
     last_plan: Option<f64>,
+    /// When the next re-evaluation is due (`reevaluate_after`).
+    reevaluate_at: Option<f64>,
     /// Per partner, when its last commands were sent (for `max_commands_per_s`).
     sent_at: BTreeMap<String, std::collections::VecDeque<f64>>,
     planning: bool,
     /// A re-plan is due (something changed); with the ramp timing it calls for.
     pending: Option<Option<Timing>>,
+    /// An unhurried plan (an announced ramp, a human's estimate) waits until every live
+    /// partner's state is at least this new (s), at most [`SNAPSHOT_WAIT`] — so it is made
+    /// from one instant of the whole team, whatever order the states arrived in.
+    snapshot: Option<f64>,
     /// The partner state that made the pending plan due (its sender and `header.seq`):
     /// reported with the compensation, so a listener can time the answer to it.
     cause: Option<(String, u64)>,
@@ -164,8 +256,11 @@ fn diagonal(m: &Matrix6<f64>) -> Vec<f64> {
         .collect()
 }
 
-impl Logic {
-    pub fn new(cfg: CoordinatorConfig, checked: Checked, epoch: u64) -> Logic {
+impl Coordinator {
+    /// The coordinator `id` of a team whose `expected` partners it waits for before the
+    /// first plan, deciding by `policy`; `epoch` goes into its commands and status.
+    pub fn new(id: Id, expected: Vec<Id>, policy: Policy, epoch: u64) -> Coordinator {
+        let cfg = policy;
         let w = cfg.reference_wrench;
         let wrench_box = cfg.wrench_box.as_ref().and_then(|b| {
             BoxBounds::new(
@@ -175,10 +270,9 @@ impl Logic {
             .map_err(|e| tracing::warn!(error = %e, "no polytope: bad wrench box"))
             .ok()
         });
-        let id = checked.id.clone();
-        Logic {
-            model: checked.model,
-            expected: checked.expected,
+        Coordinator {
+            model: cfg.model,
+            expected,
             reference_wrench: Vector6::from_column_slice(&w),
             wrench_box,
             epoch,
@@ -187,9 +281,11 @@ impl Logic {
             trusted: None,
             claimed: BTreeMap::new(),
             last_plan: None,
+            reevaluate_at: None,
             sent_at: BTreeMap::new(),
             planning: false,
             pending: None,
+            snapshot: None,
             cause: None,
             next_command_id: 1,
             last_sent: BTreeMap::new(),
@@ -517,6 +613,13 @@ impl Logic {
             if !first {
                 self.cause = Some((id.to_string(), seq));
             }
+            self.snapshot = match timing {
+                Some(Timing::Announced { .. } | Timing::Human) => {
+                    Some(self.snapshot.map_or(stamp, |s| s.max(stamp)))
+                }
+                // Urgent: from what there is.
+                _ => None,
+            };
             self.request_plan(timing);
         }
         out.merge(self.unflap());
@@ -724,6 +827,10 @@ impl Logic {
         if !self.planning {
             return Outputs::default();
         }
+        if self.reevaluate_at.is_some_and(|t| self.now + 1e-9 >= t) {
+            self.reevaluate_at = None;
+            self.request_plan(Some(Timing::Reevaluation));
+        }
         if self.pending.is_none()
             || self
                 .last_plan
@@ -732,6 +839,15 @@ impl Logic {
             // Too soon after the last plan: the next state or tick plans from the latest.
             return Outputs::default();
         }
+        if let Some(s) = self.snapshot
+            && self.now < s + SNAPSHOT_WAIT
+            && self.partners.values().any(|r| {
+                r.state.is_some() && !self.is_stale(r) && r.last_stamp.is_some_and(|t| t < s - 1e-9)
+            })
+        {
+            return Outputs::default();
+        }
+        self.snapshot = None;
         let Some(timing) = self.pending.take() else {
             return Outputs::default();
         };
@@ -775,11 +891,28 @@ impl Logic {
             }
         }
         let (ramp_start, ramp_duration, why) = match timing {
-            Some(Timing::Announced { start, duration }) => (start, duration, "announced ramp"),
-            Some(Timing::Human) => (self.now, self.cfg.human_ramp, "human stiffness estimate"),
-            Some(Timing::Unannounced) | None => {
-                (self.now, self.cfg.unannounced_ramp, "unannounced change")
+            // A ramp already under way (or about to be) is joined `command_lead` from now
+            // and ends with it.
+            Some(Timing::Announced { start, duration }) => {
+                let joined = start.max(self.now + self.cfg.command_lead);
+                let duration = (start + duration - joined).max(0.0);
+                (joined, duration, "announced ramp")
             }
+            Some(Timing::Human) => (
+                self.now + self.cfg.command_lead,
+                self.cfg.human_ramp,
+                "human stiffness estimate",
+            ),
+            Some(Timing::Unannounced) | None => (
+                self.now + self.cfg.command_lead,
+                self.cfg.unannounced_ramp,
+                "unannounced change",
+            ),
+            Some(Timing::Reevaluation) => (
+                self.now + self.cfg.command_lead,
+                REEVALUATION_RAMP,
+                "re-evaluation at the current configuration",
+            ),
         };
         let ramp_start = ramp_start.max(0.0);
 
@@ -879,6 +1012,11 @@ impl Logic {
             self.request_plan(timing);
         }
         if !out.commands.is_empty() {
+            if let Some(after) = self.cfg.reevaluate_after
+                && timing != Some(Timing::Reevaluation)
+            {
+                self.reevaluate_at = Some(ramp_start + ramp_duration + after);
+            }
             self.compensations += 1;
             self.commands_sent += out.commands.len() as u64;
             let kind = if plan.weakened.is_empty() {
@@ -1128,19 +1266,22 @@ mod tests {
         (id, state)
     }
 
+    fn coordinator(policy: Policy) -> Coordinator {
+        Coordinator::new(Id::new("coordinator").unwrap(), vec![], policy, 1)
+    }
+
     fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
         [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]))
     }
 
     /// Two robots at full strength, planning enabled, then the left one weakens to 250
     /// (unannounced): what the logic publishes for the weakening, and its status after.
-    fn left_weakens(compensate: bool) -> (Logic, Outputs, TeamStatus) {
-        let cfg = CoordinatorConfig {
+    fn left_weakens(compensate: bool) -> (Coordinator, Outputs, TeamStatus) {
+        let cfg = Policy {
             compensate,
-            ..CoordinatorConfig::new("team")
+            ..Policy::default()
         };
-        let checked = cfg.check().unwrap();
-        let mut logic = Logic::new(cfg, checked, 1);
+        let mut logic = coordinator(cfg);
         for (id, s) in [
             robot("left", 500.0, 500.0, 0.0, 0),
             robot("right", 500.0, 500.0, 0.0, 0),
@@ -1213,9 +1354,8 @@ mod tests {
     }
 
     /// A team of two robots at full strength, planning, with the trusted clock at 0.
-    fn planning_pair(cfg: CoordinatorConfig) -> Logic {
-        let checked = cfg.check().unwrap();
-        let mut logic = Logic::new(cfg, checked, 1);
+    fn planning_pair(cfg: Policy) -> Coordinator {
+        let mut logic = coordinator(cfg);
         logic.on_sim_time(0.0);
         for (id, s) in [
             robot("left", 500.0, 500.0, 0.0, 0),
@@ -1230,10 +1370,7 @@ mod tests {
 
     #[test]
     fn one_sender_cannot_push_the_clock_away_from_the_team() {
-        let mut logic = planning_pair(CoordinatorConfig {
-            sim_world: Some("w".into()),
-            ..CoordinatorConfig::new("team")
-        });
+        let mut logic = planning_pair(Policy::default());
         // Far ahead of everybody else: refused outright.
         let left = Id::new("left").unwrap();
         let e = logic.admit_state(&left, 1e11).unwrap_err();
@@ -1272,9 +1409,8 @@ mod tests {
     fn a_team_whose_clock_jumps_together_is_admitted_again() {
         // No trusted clock: the partners' stamps are the only clock (the coordinator
         // stalled for 5 s of their time, say).
-        let checked = CoordinatorConfig::new("team").check().unwrap();
-        let mut logic = Logic::new(CoordinatorConfig::new("team"), checked, 1);
-        let admit = |logic: &mut Logic, name: &str, stamp: f64, seq: u64| {
+        let mut logic = coordinator(Policy::default());
+        let admit = |logic: &mut Coordinator, name: &str, stamp: f64, seq: u64| {
             let (id, s) = robot(name, 500.0, 500.0, stamp, seq);
             let r = logic.admit_state(&id, stamp);
             if r.is_ok() {
@@ -1305,7 +1441,7 @@ mod tests {
 
     #[test]
     fn an_oscillating_partner_is_held_not_followed() {
-        let mut logic = planning_pair(CoordinatorConfig::new("team"));
+        let mut logic = planning_pair(Policy::default());
         let mut commands = 0;
         let mut flapping = 0;
         // Forged and genuine states alternating: 250, 500, 250, 500, … every 10 ms.
@@ -1363,10 +1499,10 @@ mod tests {
 
     #[test]
     fn commands_to_one_partner_are_capped_per_second() {
-        let mut logic = planning_pair(CoordinatorConfig {
+        let mut logic = planning_pair(Policy {
             max_commands_per_s: 5,
             flap_reversals: 1000,
-            ..CoordinatorConfig::new("team")
+            ..Policy::default()
         });
         let mut times = Vec::new();
         // A partner whose gains fall a little every 10 ms for 2 s: 200 re-plans due.
