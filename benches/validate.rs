@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use dyad_model::RobotConfig;
-use dyad_scenario::sweep::{SweepOptions, sweep};
+use dyad_offline::sweep::{SweepOptions, sweep};
 
 fn main() {
     let model = match RobotConfig::builtin("panda").and_then(|r| r.model()) {

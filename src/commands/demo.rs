@@ -5,7 +5,7 @@
 //! The phases' mean deviations come from the simulator's `SimStatus` messages, which
 //! arrive at a wall-clock rate; the excursions (per gain event and per phase) and the
 //! per-sample trace come from the simulator's trace, written every
-//! `dyad_scenario::runner::TRACE_PERIOD` of sim time, so a fast lockstep run is measured
+//! `dyad_scenario::measure::TRACE_PERIOD` of sim time, so a fast lockstep run is measured
 //! as finely as `dyad scenario run`.
 
 use std::collections::BTreeMap;
@@ -19,7 +19,7 @@ use dyad_proto::keys::{self, Id};
 use dyad_proto::messages::{Event, EventKind, PartnerKind, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::Scenario;
-use dyad_scenario::runner::{
+use dyad_scenario::measure::{
     EventRecord, event_excursions, phase_boundaries, phase_excursions, phase_means,
 };
 use dyad_sim::trace::{TracePoint, read_trace};
@@ -512,19 +512,36 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             )?
         ),
     )?;
+    // Each agent is configured with its arm alone (no scenario): what the agent of a real
+    // arm would be given.
     let mut agents = Vec::new();
     for r in &scenario.file.robots {
+        let mut robot = r.clone();
+        robot.robot = scenario.resolve_robot(&r.robot);
+        let arm = dyad_agent::AgentArm {
+            control_rate: scenario.file.control_rate,
+            gravity: scenario.file.gravity,
+            robot,
+            events: scenario
+                .file
+                .events
+                .iter()
+                .filter(|e| e.robot == r.name)
+                .cloned()
+                .collect(),
+        };
+        let mut config = dyad_agent::AgentConfig::with_arm(team.clone(), arm);
+        config.world = world.to_string();
+        config.zenoh = zenoh_settings(
+            &deployment,
+            &dyad_certs::Role::Partner(as_id(&r.name)?),
+            certs_dir,
+        )?;
+        let text = toml::to_string(&config)
+            .map_err(|e| CliError::input(format!("the agent {}'s config: {e}", r.name)))?;
         agents.push((
             r.name.clone(),
-            write(
-                &dir,
-                &format!("agent-{}.toml", r.name),
-                &format!(
-                    "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
-                    r.name,
-                    partner_block(&r.name)?
-                ),
-            )?,
+            write(&dir, &format!("agent-{}.toml", r.name), &text)?,
         ));
     }
     let human = match &scenario.file.human {
@@ -699,7 +716,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
                 }
                 if let Some(d) = st.reference_deviation
                     && next < boundaries.len()
-                    && t > boundaries[next] - dyad_scenario::runner::PHASE_AVERAGE
+                    && t > boundaries[next] - dyad_scenario::measure::PHASE_AVERAGE
                 {
                     window.push([d[0], d[1], d[2]]);
                 }

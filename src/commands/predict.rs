@@ -4,7 +4,7 @@
 use dyad_control::{ControllerKind, ControllerOptions, build_controller};
 use dyad_deviation::{BoxBounds, Controller, Prediction, Space, deviation_polytope};
 use dyad_model::{Data, Model};
-use dyad_scenario::exact::arm_equilibrium;
+use dyad_offline::exact::arm_equilibrium;
 use nalgebra::{DMatrix, DVector, Vector6};
 use serde_json::json;
 

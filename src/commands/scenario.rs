@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use dyad_scenario::{Report, Runner, Scenario};
+use dyad_offline::{Report, Runner, Scenario};
 use plotters::prelude::*;
 
 use crate::error::CliError;
@@ -240,7 +240,7 @@ fn draw(
     let t_end = r.trace.last().map_or(1.0, |s| s.t);
     let panels = root.split_evenly((3, 1));
     for (axis, area) in panels.iter().enumerate() {
-        let series = |f: fn(&dyad_scenario::runner::Sample) -> [f64; 3]| -> Vec<(f64, f64)> {
+        let series = |f: fn(&dyad_offline::runner::Sample) -> [f64; 3]| -> Vec<(f64, f64)> {
             r.trace.iter().map(|s| (s.t, f(s)[axis] * 1e3)).collect()
         };
         let measured = series(|s| s.deviation);

@@ -2,8 +2,8 @@
 //! effector from t = 0; the simulated static deviation next to the model's predictions.
 
 use dyad_control::{ControllerKind, ControllerOptions, KpSpec, build_controller};
-use dyad_scenario::exact::arm_equilibrium;
-use dyad_scenario::single_arm::{SingleArmCase, simulate};
+use dyad_offline::exact::arm_equilibrium;
+use dyad_offline::single_arm::{SingleArmCase, simulate};
 use nalgebra::{DVector, Vector6};
 use serde_json::json;
 

@@ -1,4 +1,4 @@
-//! `dyad validate`: the paper's §IV sweep in simulation (see `dyad_scenario::sweep` for
+//! `dyad validate`: the paper's §IV sweep in simulation (see `dyad_offline::sweep` for
 //! the filters), printed like its results next to its numbers.
 
 use std::io::Write;
@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use dyad_control::ControllerKind;
-use dyad_scenario::sweep::{ErrorTable, SweepOptions, SweepReport, sweep};
+use dyad_offline::sweep::{ErrorTable, SweepOptions, SweepReport, sweep};
 use indicatif::{ProgressBar, ProgressStyle};
 use plotters::prelude::*;
 use serde_json::json;

@@ -6,14 +6,14 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix6, Vector3};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use dyad_decide::Policy;
 
 use crate::error::{Result, ScenarioError};
 
 /// A gain as written in a file: k (k·I), a diagonal, or a full matrix (list of rows).
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(untagged)]
 pub enum GainSpec {
     Scalar(f64),
@@ -72,8 +72,8 @@ impl GainSpec {
     }
 }
 
-/// One arm.
-#[derive(Clone, Debug, Deserialize)]
+/// One arm: a scenario's `[[robots]]` entry, and an agent's `[arm]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RobotSpec {
     /// Unique name, used by events and in reports.
@@ -163,7 +163,7 @@ pub struct WrenchSpec {
 }
 
 /// A partner's gains change.
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct EventSpec {
     /// Start of the change (s).
@@ -393,13 +393,13 @@ fn default_latency() -> f64 {
 fn default_command_lead() -> f64 {
     0.01
 }
-fn default_control_rate() -> f64 {
+pub fn default_control_rate() -> f64 {
     1000.0
 }
 fn default_substep() -> f64 {
     0.0005
 }
-fn default_gravity() -> [f64; 3] {
+pub fn default_gravity() -> [f64; 3] {
     [0.0, 0.0, -9.81]
 }
 
@@ -448,11 +448,7 @@ impl Scenario {
     /// A robot config path resolved as the file says: built-in name, then relative to the
     /// working directory, then relative to the scenario file.
     pub fn resolve_robot(&self, robot: &str) -> String {
-        if dyad_model::config::BUILTIN_ROBOTS.contains(&robot) || Path::new(robot).exists() {
-            return robot.to_string();
-        }
-        let beside = self.source.parent().unwrap_or(Path::new(".")).join(robot);
-        beside.display().to_string()
+        resolve_robot(robot, self.source.parent().unwrap_or(Path::new(".")))
     }
 
     fn validate(&self) -> Result<()> {
@@ -638,6 +634,15 @@ impl Scenario {
         non_negative("compensation.unannounced_ramp", c.unannounced_ramp)?;
         Ok(())
     }
+}
+
+/// A robot config named in a file: a built-in name, an existing path, else a path
+/// relative to `dir` (the file's directory).
+pub fn resolve_robot(robot: &str, dir: &Path) -> String {
+    if dyad_model::config::BUILTIN_ROBOTS.contains(&robot) || Path::new(robot).exists() {
+        return robot.to_string();
+    }
+    dir.join(robot).display().to_string()
 }
 
 /// A 3-vector from a file array.

@@ -14,7 +14,7 @@ use dyad_proto::Id;
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 use crate::error::{Result, ScenarioError};
-use crate::file::{GainSpec, HumanSpec, RobotSpec, Scenario, diag3, vec3};
+use crate::file::{EventSpec, GainSpec, HumanSpec, RobotSpec, Scenario, diag3, vec3};
 
 /// One arm as the scenario sets it up.
 #[derive(Clone, Debug)]
@@ -65,19 +65,25 @@ impl ArmSetup {
         timing: AgentTiming,
         envelope: Option<Envelope>,
     ) -> Result<ArmAgent> {
+        let spec = scenario.file.robots.iter().find(|r| r.name == self.name);
+        let envelope = envelope.unwrap_or_else(|| match spec {
+            Some(s) => envelope_of(s),
+            None => Envelope::from_scenario(None, None, None),
+        });
+        self.agent_with(&scenario.file.events, envelope, timing)
+    }
+
+    /// The agent of this arm with the gain events of `events` that name it as its own
+    /// changes, accepting `envelope`.
+    pub fn agent_with(
+        &self,
+        events: &[EventSpec],
+        envelope: Envelope,
+        timing: AgentTiming,
+    ) -> Result<ArmAgent> {
         let id = Id::new(self.name.clone())
             .map_err(|r| ScenarioError::field("robots.name", r.to_string()))?;
-        let spec = scenario.file.robots.iter().find(|r| r.name == self.name);
-        let envelope = envelope.unwrap_or_else(|| {
-            Envelope::from_scenario(
-                spec.and_then(|s| s.kp_min),
-                spec.and_then(|s| s.kp_max),
-                spec.and_then(|s| s.kp_off_diagonal_max),
-            )
-        });
-        let events = scenario
-            .file
-            .events
+        let events = events
             .iter()
             .enumerate()
             .filter(|(_, e)| e.robot == self.name)
@@ -101,6 +107,11 @@ impl ArmSetup {
         ArmAgent::new(params, self.controller()?, events, envelope, timing)
             .map_err(|e| ScenarioError::field(&format!("robots.{}", self.name), e.to_string()))
     }
+}
+
+/// The gain envelope a robot entry's `kp_min`, `kp_max`, `kp_off_diagonal_max` give.
+pub fn envelope_of(r: &RobotSpec) -> Envelope {
+    Envelope::from_scenario(r.kp_min, r.kp_max, r.kp_off_diagonal_max)
 }
 
 /// A human hand on the object.
@@ -127,67 +138,73 @@ fn gain_of(spec: &Option<GainSpec>, default: f64, dim: usize, field: &str) -> Re
     }
 }
 
-fn arm_setup(
-    scenario: &Scenario,
-    index: usize,
-    r: &RobotSpec,
-    gravity: &Vector3<f64>,
-) -> Result<ArmSetup> {
-    let at = |name: &str| format!("robots[{index}].{name}");
-    let config = RobotConfig::resolve(&scenario.resolve_robot(&r.robot))
-        .map_err(|e| ScenarioError::field(&at("robot"), e.to_string()))?;
-    let mut model = config.model()?;
-    let base = Se3::from_xyz_rpy(r.base_translation, r.base_rpy);
-    // The controller's model must see gravity in its own base frame.
-    model.gravity = base.rotation.transpose() * gravity;
-    let n = model.nq();
-    if r.q0.len() != n {
-        return Err(ScenarioError::field(
-            &at("q0"),
-            format!("{} values, the arm has {n} joints", r.q0.len()),
-        ));
+impl ArmSetup {
+    /// The arm described by `r` (its fields named in errors as `<field>.<name>`), its
+    /// robot file a built-in name or resolved against `dir`, under `gravity` (m/s²,
+    /// world): what the simulator and the offline runner build for every scenario robot,
+    /// and an agent for its `[arm]`.
+    pub fn from_spec(
+        r: &RobotSpec,
+        gravity: &Vector3<f64>,
+        dir: &std::path::Path,
+        field: &str,
+    ) -> Result<ArmSetup> {
+        let at = |name: &str| format!("{field}.{name}");
+        let config = RobotConfig::resolve(&crate::file::resolve_robot(&r.robot, dir))
+            .map_err(|e| ScenarioError::field(&at("robot"), e.to_string()))?;
+        let mut model = config.model()?;
+        let base = Se3::from_xyz_rpy(r.base_translation, r.base_rpy);
+        // The controller's model must see gravity in its own base frame.
+        model.gravity = base.rotation.transpose() * gravity;
+        let n = model.nq();
+        if r.q0.len() != n {
+            return Err(ScenarioError::field(
+                &at("q0"),
+                format!("{} values, the arm has {n} joints", r.q0.len()),
+            ));
+        }
+        let kind: ControllerKind =
+            r.controller
+                .parse()
+                .map_err(|e: dyad_control::ControlError| {
+                    ScenarioError::field(&at("controller"), e.to_string())
+                })?;
+        let dim = if kind.is_task_space() { 6 } else { n };
+        let default_kp = if kind.is_task_space() {
+            config.gains.cartesian_kp
+        } else {
+            config.gains.joint_kp
+        };
+        let kp = gain_of(&r.kp, default_kp, dim, &at("kp"))?;
+        let mut options = ControllerOptions::default();
+        if let Some(kd) = &r.kd {
+            options.kd = Some(KpSpec::Full(kd.matrix(dim, &at("kd"))?));
+        }
+        if let Some(k) = r.null_kp {
+            options.null_space = Some(NullSpace {
+                stiffness: k,
+                damping: 2.0 * k.sqrt(),
+                posture: None,
+            });
+        }
+        let k_min = r.kp_min.unwrap_or(0.0);
+        let k_max = r.kp_max.unwrap_or(f64::INFINITY);
+        let off = r.kp_off_diagonal_max.unwrap_or(f64::INFINITY);
+        let bounds = GainBounds::diagonal(k_min, k_max, off)
+            .map_err(|e| ScenarioError::field(&at("kp_min"), e.to_string()))?;
+        Ok(ArmSetup {
+            name: r.name.clone(),
+            model,
+            base,
+            q0: DVector::from_column_slice(&r.q0),
+            kind,
+            kp,
+            options,
+            bounds,
+            weight: r.compensation_weight,
+            compensates: r.compensates && kind.is_task_space(),
+        })
     }
-    let kind: ControllerKind = r
-        .controller
-        .parse()
-        .map_err(|e: dyad_control::ControlError| {
-            ScenarioError::field(&at("controller"), e.to_string())
-        })?;
-    let dim = if kind.is_task_space() { 6 } else { n };
-    let default_kp = if kind.is_task_space() {
-        config.gains.cartesian_kp
-    } else {
-        config.gains.joint_kp
-    };
-    let kp = gain_of(&r.kp, default_kp, dim, &at("kp"))?;
-    let mut options = ControllerOptions::default();
-    if let Some(kd) = &r.kd {
-        options.kd = Some(KpSpec::Full(kd.matrix(dim, &at("kd"))?));
-    }
-    if let Some(k) = r.null_kp {
-        options.null_space = Some(NullSpace {
-            stiffness: k,
-            damping: 2.0 * k.sqrt(),
-            posture: None,
-        });
-    }
-    let k_min = r.kp_min.unwrap_or(0.0);
-    let k_max = r.kp_max.unwrap_or(f64::INFINITY);
-    let off = r.kp_off_diagonal_max.unwrap_or(f64::INFINITY);
-    let bounds = GainBounds::diagonal(k_min, k_max, off)
-        .map_err(|e| ScenarioError::field(&at("kp_min"), e.to_string()))?;
-    Ok(ArmSetup {
-        name: r.name.clone(),
-        model,
-        base,
-        q0: DVector::from_column_slice(&r.q0),
-        kind,
-        kp,
-        options,
-        bounds,
-        weight: r.compensation_weight,
-        compensates: r.compensates && kind.is_task_space(),
-    })
 }
 
 impl World {
@@ -199,7 +216,13 @@ impl World {
             .robots
             .iter()
             .enumerate()
-            .map(|(i, r)| arm_setup(scenario, i, r, &gravity))
+            .map(|(i, r)| {
+                let dir = scenario
+                    .source
+                    .parent()
+                    .unwrap_or(std::path::Path::new("."));
+                ArmSetup::from_spec(r, &gravity, dir, &format!("robots[{i}]"))
+            })
             .collect::<Result<Vec<_>>>()?;
         let specs = arms
             .iter()

@@ -25,7 +25,8 @@ use dyad_proto::{
     Event, EventKind, GainCommand, HeaderSource, Id, PartnerConfig, PartnerState, Rejection,
     SimRunState, SimStatus, TeamStatus, keys,
 };
-use dyad_scenario::{Scenario, World};
+use dyad_scenario::file::{EventSpec, RobotSpec};
+use dyad_scenario::{ArmSetup, Scenario, ScenarioError, World};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tracing::{debug, info, warn};
@@ -63,6 +64,29 @@ pub enum AgentError {
     Bus(#[from] dyad_bus::BusError),
     #[error(transparent)]
     Arm(#[from] dyad_decide::ArmError),
+    #[error("agent config [arm]: {0}")]
+    ArmConfig(ScenarioError),
+}
+
+/// An arm as its agent's config describes it (`[arm]`), without a scenario.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentArm {
+    /// The robot's control rate (Hz): the robot steps one period per tick.
+    #[serde(default = "dyad_scenario::file::default_control_rate")]
+    pub control_rate: f64,
+    /// Gravity (m/s², world axes).
+    #[serde(default = "dyad_scenario::file::default_gravity")]
+    pub gravity: [f64; 3],
+    /// The arm (`[arm.robot]`): the fields of a scenario's `[[robots]]` entry — `name`
+    /// (= the agent's id), `robot` (a built-in name or a robot file, relative to the
+    /// config file), base pose, `q0` (the start configuration; the controller's reference
+    /// is the pose there), `controller`, `kp`, `kd`, envelope (`kp_min`, `kp_max`,
+    /// `kp_off_diagonal_max`), `compensates`, `compensation_weight`.
+    pub robot: RobotSpec,
+    /// Its own planned gain changes (`[[arm.events]]`, `robot` = its name).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub events: Vec<EventSpec>,
 }
 
 /// An agent's settings (`config/agents/*.toml`).
@@ -75,10 +99,16 @@ pub struct AgentConfig {
     /// The simulator's world.
     #[serde(default = "default_world")]
     pub world: String,
-    /// The scenario (relative to a config file: relative to that file). The arm's base,
-    /// q0, controller, gains and envelope are those of the robot named `id`; the events
-    /// of that robot are its own planned gain changes.
-    pub scenario: PathBuf,
+    /// The arm it drives, described here: robot file, base pose, controller, gains,
+    /// envelope and its own planned gain changes — what the agent of a real arm is
+    /// configured with. Exactly one of `arm` and `scenario`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm: Option<AgentArm>,
+    /// Or a scenario (relative to a config file: relative to that file) whose robot named
+    /// `id` it drives: its base, q0, controller, gains and envelope, and the events of
+    /// that robot as its own planned gain changes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<PathBuf>,
     /// PartnerState rate (Hz, robot clock).
     #[serde(default = "default_state_rate")]
     pub state_rate: f64,
@@ -146,11 +176,25 @@ impl AgentConfig {
         team: impl Into<String>,
         scenario: impl Into<PathBuf>,
     ) -> Self {
+        let mut c = AgentConfig::defaults(id.into(), team.into());
+        c.scenario = Some(scenario.into());
+        c
+    }
+
+    /// Defaults for the arm `arm` (its `robot.name` is the id) in `team`.
+    pub fn with_arm(team: impl Into<String>, arm: AgentArm) -> Self {
+        let mut c = AgentConfig::defaults(arm.robot.name.clone(), team.into());
+        c.arm = Some(arm);
+        c
+    }
+
+    fn defaults(id: String, team: String) -> Self {
         AgentConfig {
-            id: id.into(),
-            team: team.into(),
+            id,
+            team,
             world: default_world(),
-            scenario: scenario.into(),
+            arm: None,
+            scenario: None,
             state_rate: default_state_rate(),
             announce_lead: default_announce_lead(),
             envelope: None,
@@ -176,11 +220,14 @@ impl AgentConfig {
                 path: path.to_path_buf(),
                 message: e.to_string(),
             })?;
-        if config.scenario.is_relative() {
-            config.scenario = path
-                .parent()
-                .unwrap_or(Path::new("."))
-                .join(&config.scenario);
+        let dir = path.parent().unwrap_or(Path::new("."));
+        if let Some(s) = &mut config.scenario
+            && s.is_relative()
+        {
+            *s = dir.join(&*s);
+        }
+        if let Some(arm) = &mut config.arm {
+            arm.robot.robot = dyad_scenario::file::resolve_robot(&arm.robot.robot, dir);
         }
         Ok(config)
     }
@@ -244,35 +291,84 @@ pub struct AgentSummary {
     pub max_cycle_us: u64,
 }
 
+/// The arm's agent and its control period (s), from the config's `[arm]` or scenario.
 fn build_arm(config: &AgentConfig, id: &Id) -> Result<(ArmAgent, f64), AgentError> {
-    let scenario = Scenario::load(&config.scenario).map_err(|source| AgentError::Scenario {
-        path: config.scenario.clone(),
-        source,
-    })?;
-    let World { arms, .. } = World::build(&scenario).map_err(|source| AgentError::Scenario {
-        path: config.scenario.clone(),
-        source,
-    })?;
-    let available: Vec<String> = arms.iter().map(|a| a.name.clone()).collect();
-    let setup = arms
-        .into_iter()
-        .find(|a| a.name == id.as_str())
-        .ok_or_else(|| AgentError::UnknownRobot {
-            path: config.scenario.clone(),
-            id: id.to_string(),
-            available,
-        })?;
     let timing = AgentTiming {
         state_rate: config.state_rate,
         announce_lead: config.announce_lead,
         command_max_age: config.command_max_age,
     };
-    let arm = setup
-        .agent(&scenario, timing, config.envelope.clone())
-        .map_err(|source| AgentError::Scenario {
-            path: config.scenario.clone(),
-            source,
+    match (&config.arm, &config.scenario) {
+        (Some(arm), None) => arm_of(arm, config.envelope.clone(), id, timing),
+        (None, Some(path)) => scenario_arm(path, config.envelope.clone(), id, timing),
+        _ => Err(AgentError::Config(
+            "give exactly one of [arm] (the arm itself) and scenario (a file naming it)".into(),
+        )),
+    }
+}
+
+fn arm_of(
+    arm: &AgentArm,
+    envelope: Option<Envelope>,
+    id: &Id,
+    timing: AgentTiming,
+) -> Result<(ArmAgent, f64), AgentError> {
+    let invalid = AgentError::ArmConfig;
+    if arm.robot.name != id.as_str() {
+        return Err(invalid(ScenarioError::field(
+            "arm.robot.name",
+            format!("{:?} is not the agent's id {id}", arm.robot.name),
+        )));
+    }
+    if let Some((i, e)) = arm
+        .events
+        .iter()
+        .enumerate()
+        .find(|(_, e)| e.robot != id.as_str())
+    {
+        return Err(invalid(ScenarioError::field(
+            &format!("arm.events[{i}].robot"),
+            format!("{:?} is not this arm ({id})", e.robot),
+        )));
+    }
+    if !(arm.control_rate.is_finite() && arm.control_rate > 0.0) {
+        return Err(invalid(ScenarioError::field(
+            "arm.control_rate",
+            format!("{} Hz must be > 0", arm.control_rate),
+        )));
+    }
+    let gravity = nalgebra::Vector3::from(arm.gravity);
+    let setup =
+        ArmSetup::from_spec(&arm.robot, &gravity, Path::new("."), "arm.robot").map_err(invalid)?;
+    let envelope = envelope.unwrap_or_else(|| dyad_scenario::world::envelope_of(&arm.robot));
+    let agent = setup
+        .agent_with(&arm.events, envelope, timing)
+        .map_err(invalid)?;
+    Ok((agent, 1.0 / arm.control_rate))
+}
+
+fn scenario_arm(
+    path: &Path,
+    envelope: Option<Envelope>,
+    id: &Id,
+    timing: AgentTiming,
+) -> Result<(ArmAgent, f64), AgentError> {
+    let at = |source| AgentError::Scenario {
+        path: path.to_path_buf(),
+        source,
+    };
+    let scenario = Scenario::load(path).map_err(at)?;
+    let World { arms, .. } = World::build(&scenario).map_err(at)?;
+    let available: Vec<String> = arms.iter().map(|a| a.name.clone()).collect();
+    let setup = arms
+        .into_iter()
+        .find(|a| a.name == id.as_str())
+        .ok_or_else(|| AgentError::UnknownRobot {
+            path: path.to_path_buf(),
+            id: id.to_string(),
+            available,
         })?;
+    let arm = setup.agent(&scenario, timing, envelope).map_err(at)?;
     Ok((arm, 1.0 / scenario.file.control_rate))
 }
 
@@ -811,5 +907,95 @@ fn rejected_event(
         data: Some(
             serde_json::json!({ "reason": reason.as_str(), "key": key, "detail": detail, "count": count }),
         ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn root() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    }
+
+    /// The shipped agent configs describe their arms on their own (no scenario), exactly
+    /// as the scenario the simulator plays has them, and build the same agent as the
+    /// scenario would.
+    #[test]
+    fn shipped_agent_configs_describe_the_simulated_arms() {
+        let path = root().join("config/scenarios/two-pandas.toml");
+        let scenario = Scenario::load(&path).expect("the scenario");
+        for file in [
+            "config/agents/left.toml",
+            "config/agents/right.toml",
+            "config/compose/agent-left.toml",
+            "config/compose/agent-right.toml",
+        ] {
+            let config = AgentConfig::load(root().join(file)).expect(file);
+            let id = Id::new(config.id.clone()).expect("id");
+            let arm = config.arm.as_ref().expect("an [arm]");
+            assert!(config.scenario.is_none(), "{file}");
+            let robot = scenario
+                .file
+                .robots
+                .iter()
+                .find(|r| r.name == config.id)
+                .expect("the scenario's robot");
+            assert_eq!(&arm.robot, robot, "{file}");
+            let events: Vec<&EventSpec> = scenario
+                .file
+                .events
+                .iter()
+                .filter(|e| e.robot == config.id)
+                .collect();
+            assert_eq!(arm.events.iter().collect::<Vec<_>>(), events, "{file}");
+            assert_eq!(arm.control_rate, scenario.file.control_rate);
+            assert_eq!(arm.gravity, scenario.file.gravity);
+            let (agent, period) = build_arm(&config, &id).expect("the agent");
+            let mut from_scenario = config.clone();
+            from_scenario.arm = None;
+            from_scenario.scenario = Some(path.clone());
+            let (twin, twin_period) = build_arm(&from_scenario, &id).expect("the twin");
+            assert_eq!(agent.config(), twin.config(), "{file}");
+            assert_eq!(agent.own_event_count(), twin.own_event_count());
+            assert_eq!(period, twin_period);
+        }
+    }
+
+    /// A bad `[arm]` is refused naming the field; so is a config with both or neither of
+    /// `[arm]` and `scenario`.
+    #[test]
+    fn bad_arm_configs_name_the_field() {
+        let config = AgentConfig::load(root().join("config/agents/left.toml")).expect("left");
+        let id = Id::new("left").expect("id");
+        let error = |c: &AgentConfig| match build_arm(c, &id) {
+            Ok(_) => String::new(),
+            Err(e) => e.to_string(),
+        };
+        let mut wrong_name = config.clone();
+        if let Some(a) = &mut wrong_name.arm {
+            a.robot.name = "right".into();
+        }
+        assert!(error(&wrong_name).contains("arm.robot.name"));
+        let mut foreign_event = config.clone();
+        if let Some(a) = &mut foreign_event.arm {
+            a.events[0].robot = "right".into();
+        }
+        assert!(error(&foreign_event).contains("arm.events[0].robot"));
+        let mut bad_q0 = config.clone();
+        if let Some(a) = &mut bad_q0.arm {
+            a.robot.q0.pop();
+        }
+        assert!(
+            error(&bad_q0).contains("arm.robot.q0"),
+            "{}",
+            error(&bad_q0)
+        );
+        let mut both = config.clone();
+        both.scenario = Some(root().join("config/scenarios/two-pandas.toml"));
+        assert!(error(&both).contains("exactly one"));
+        let mut neither = config;
+        neither.arm = None;
+        assert!(error(&neither).contains("exactly one"));
     }
 }

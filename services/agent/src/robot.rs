@@ -1,5 +1,33 @@
 //! Where the agent's joint states come from and its torques go: a trait, so that a
 //! real-robot backend can follow the simulator's.
+//!
+//! What the agent needs from an arm is [`RobotInterface`]: the next joint state (its
+//! tick, the robot's clock, q, q̇, τ_ext) and a torque answering it. The robot model and
+//! the control period come from the agent's config (`[arm]`: the robot file and
+//! `control_rate`), the decisions from `dyad_decide::ArmAgent`; the backend only moves
+//! data. [`SimRobot`] is the simulator over Zenoh.
+//!
+//! # A real arm: libfranka's 1 kHz torque interface
+//!
+//! A Franka backend (not in this repository: it needs libfranka, a real-time kernel and
+//! the robot) would implement the trait around `franka::Robot::control` with a torque
+//! callback:
+//!
+//! - `next_state`: the callback's `franka::RobotState` — `q`, `dq`, and `tau_ext_hat_filtered`
+//!   for τ_ext; the tick is a counter of callbacks, the time the sum of the
+//!   `franka::Duration` periods it is given (1 ms), so ticks and times follow the robot's
+//!   clock exactly as the simulator's do. The callback runs on libfranka's real-time
+//!   thread: hand the state to the agent's loop through a lock-free single-slot channel.
+//! - `send_torque`: the callback must return `franka::Torques` within the same 1 ms; the
+//!   torque goes back through the mirror channel. libfranka adds gravity itself, so the
+//!   backend subtracts the model's g(q) from the agent's torque (which includes it).
+//!   Missing the deadline is what the FCI counts (`communication_constraints_violation`
+//!   after repeated misses), and libfranka's rate limiter refuses torques whose rate
+//!   exceeds 1000 N·m/s per joint (`kMaxTorqueRate`): issue 10 makes the agent respect
+//!   both.
+//! - the robot model: the arm's URDF (`config/robots/panda.urdf`, the same file
+//!   libfranka's kinematics match) in `[arm.robot]`, so Λ, J and the gains the agent
+//!   publishes are those the robot runs.
 
 use std::future::Future;
 use std::sync::Arc;

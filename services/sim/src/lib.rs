@@ -31,7 +31,7 @@ use dyad_proto::{
     HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, TorqueCommand, keys,
 };
 use dyad_scenario::fatigue::Fatigue;
-pub use dyad_scenario::runner::TRACE_PERIOD;
+pub use dyad_scenario::measure::TRACE_PERIOD;
 use dyad_scenario::{Scenario, World};
 use nalgebra::{DVector, Matrix3};
 use serde::{Deserialize, Serialize};

@@ -4,7 +4,7 @@
 //! be many times faster than real time, so its statuses are far apart in sim time and miss
 //! transients. The trace is written from the step path instead, every `period` of sim
 //! time, so a run can be measured as finely as the offline runner's trace
-//! (`dyad_scenario::runner::TRACE_PERIOD`).
+//! (`dyad_scenario::measure::TRACE_PERIOD`).
 //!
 //! Format: a header line [`HEADER`], then one row per sample, `t,dx,dy,dz,drx,dry,drz`:
 //! t in s (sim time), `[dx, dy, dz]` the displacement of the reference point o from its

@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use dyad_agent::AgentConfig;
 use dyad_bus::{SubscribeOptions, ZenohSettings, free_local_port};
+use dyad_offline::{Runner, Scenario};
 use dyad_proto::{Header, Id, SimRunState, SimStatus, TorqueCommand, keys};
-use dyad_scenario::{Runner, Scenario};
 use dyad_sim::SimConfig;
 use tokio::sync::watch;
 
@@ -279,10 +279,10 @@ fn shipped_configs_load() {
             (a.team.as_str(), a.world.as_str()),
             (sim.team.as_str(), sim.world.as_str())
         );
-        assert_eq!(
-            a.scenario.canonicalize().unwrap(),
-            sim.scenario.canonicalize().unwrap()
-        );
+        // Each agent describes its arm itself: the simulator's scenario has it so.
+        let scenario = dyad_scenario::Scenario::load(&sim.scenario).unwrap();
+        let arm = a.arm.expect("an [arm]");
+        assert!(scenario.file.robots.contains(&arm.robot), "{name}");
     }
     // Unknown fields are refused, with the file named.
     let dir = temp_dir("cfg");

@@ -21,8 +21,8 @@ use rand_chacha::rand_core::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::error::Result;
 use crate::single_arm::{SingleArmCase, simulate};
+use dyad_scenario::Result;
 
 /// What to sweep.
 #[derive(Clone, Debug)]

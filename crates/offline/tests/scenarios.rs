@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use dyad_scenario::{Report, Runner, Scenario};
+use dyad_offline::{Report, Runner, Scenario};
 
 fn file(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -35,7 +35,7 @@ fn norm(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 }
 
 /// The phases before and after the weakening event (the last two).
-fn before_after(r: &Report) -> (&dyad_scenario::Phase, &dyad_scenario::Phase) {
+fn before_after(r: &Report) -> (&dyad_offline::Phase, &dyad_offline::Phase) {
     let n = r.phases.len();
     (&r.phases[n - 2], &r.phases[n - 1])
 }

@@ -9,7 +9,7 @@ use dyad_control::ArmController;
 use dyad_model::{Data, Model, Se3, log3};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3, Vector6};
 
-use crate::error::{Result, ScenarioError};
+use dyad_scenario::{Result, ScenarioError};
 
 /// Largest Newton iterations before giving up.
 const MAX_ITERATIONS: usize = 50;

@@ -10,7 +10,7 @@ use dyad_plant::{ArmSpec, Attachment, Plant, PlantConfig, WrenchStep};
 use nalgebra::{DMatrix, DVector, Vector3, Vector6};
 use serde::Serialize;
 
-use crate::error::Result;
+use dyad_scenario::Result;
 
 /// What one run is.
 #[derive(Clone, Debug)]
