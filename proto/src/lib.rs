@@ -6,12 +6,14 @@
 //! goes through [`decode`]: parse, then [`Validate`]; a refused message carries a
 //! [`RejectReason`] with a stable name for counters and logs.
 
+pub mod convert;
 pub mod keys;
 pub mod messages;
 pub mod validate;
 
 use serde::de::DeserializeOwned;
 
+pub use convert::{FromWire, ToWire};
 pub use keys::{Id, Topic};
 pub use messages::*;
 pub use validate::{

@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use dyad_deviation::{Partner, Team};
+use dyad_proto::FromWire;
 use dyad_proto::keys::{self, Id};
 use dyad_proto::messages::{Event, EventKind, PartnerKind, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
@@ -281,14 +282,6 @@ async fn stop_all(roles: &mut [Role]) -> Vec<(String, Option<i32>)> {
     out
 }
 
-fn mat6(m: &[[f64; 6]; 6]) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, j| m[i][j])
-}
-
-fn mat3(m: &[[f64; 3]; 3]) -> Matrix3<f64> {
-    Matrix3::from_fn(|i, j| m[i][j])
-}
-
 /// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
 fn predict(
     states: &BTreeMap<String, PartnerState>,
@@ -305,21 +298,25 @@ fn predict(
     let r_start = status
         .reference_rotation
         .as_ref()
-        .map_or_else(Matrix3::identity, mat3);
+        .map_or_else(Matrix3::identity, Matrix3::from_wire);
     let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner() * r_start;
     let mut partners = Vec::new();
     for (name, s) in states {
         let partner = match s.kind {
             PartnerKind::Robot => {
                 let (lambda, kp) = (s.apparent_mass?, s.kp?);
-                let r = mat3(&s.base_rotation);
-                let k = dyad_deviation::robot_world_stiffness(&mat6(&lambda), &r, &mat6(&kp));
+                let r = Matrix3::from_wire(&s.base_rotation);
+                let k = dyad_deviation::robot_world_stiffness(
+                    &Matrix6::from_wire(&lambda),
+                    &r,
+                    &Matrix6::from_wire(&kp),
+                );
                 Partner::robot(name.clone(), Vector3::from(s.grasp_point), k).ok()?
             }
             PartnerKind::Human => Partner::human(
                 name.clone(),
                 Vector3::from(s.grasp_point),
-                mat3(&s.stiffness_position?),
+                Matrix3::from_wire(&s.stiffness_position?),
             )
             .ok()?,
         };
@@ -432,9 +429,352 @@ fn text_report(r: &DemoReport) -> String {
     out.join("\n")
 }
 
+/// Where and as whom the demo's children run.
+struct Setup<'a> {
+    args: &'a Args,
+    scenario: &'a Scenario,
+    /// The scenario file, absolute.
+    path: PathBuf,
+    name: String,
+    team: String,
+    world: &'static str,
+    /// The run's files (configs, trace, fresh credentials).
+    dir: PathBuf,
+    deployment: dyad_bus::Deployment,
+    certs: Option<PathBuf>,
+    compensate: bool,
+}
+
+/// The files the demo's children run from.
+struct Configs {
+    router: Option<PathBuf>,
+    coordinator: PathBuf,
+    sim: PathBuf,
+    /// The simulator's trace in sim time: the phases and excursions are measured from it.
+    trace: PathBuf,
+    agents: Vec<(String, PathBuf)>,
+    human: Option<PathBuf>,
+}
+
+/// What the demo listens to: its own window on the system.
+struct Window {
+    _session: dyad_bus::Session,
+    states: dyad_bus::TypedSubscriber<PartnerState>,
+    statuses: dyad_bus::TypedSubscriber<SimStatus>,
+    events: dyad_bus::TypedSubscriber<Event>,
+}
+
+/// What the demo saw while the run lasted.
+struct Watched {
+    phases: Vec<Phase>,
+    last_status: Option<SimStatus>,
+    latency: LatencyMatcher,
+    /// The stepping's own pace: (wall, sim time) of the first and last running status.
+    stepping: Option<(Instant, f64)>,
+    stepped: Option<(Instant, f64)>,
+    failure: Option<String>,
+}
+
+fn as_id(s: &str) -> Result<Id, CliError> {
+    Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")))
+}
+
+fn toml_of(what: &str, value: &impl Serialize) -> Result<String, CliError> {
+    toml::to_string(value).map_err(|e| CliError::input(format!("{what}'s config: {e}")))
+}
+
+impl Setup<'_> {
+    fn zenoh(&self, role: &dyad_certs::Role) -> Result<dyad_bus::ZenohSettings, CliError> {
+        zenoh_settings(&self.deployment, role, self.certs.as_deref())
+    }
+
+    /// The coordinator decides by the scenario's policy (the one `dyad scenario run`
+    /// decides with), plans as soon as every partner is heard (a short grace, not the
+    /// default 0.5 s: a lockstep run reaches its first announcement within half a second
+    /// of wall time), and follows the simulator's clock (the one no partner sets).
+    fn coordinator(&self) -> Result<String, CliError> {
+        let f = &self.scenario.file;
+        let policy = f
+            .compensation
+            .policy()
+            .map_err(|e| CliError::input(e.to_string()))?;
+        let mut c =
+            dyad_coordinator::CoordinatorConfig::new(self.team.clone()).with_policy(&policy);
+        c.compensate = self.compensate;
+        c.sim_world = Some(self.world.to_string());
+        c.grace = 0.05;
+        c.expected_partners = f
+            .robots
+            .iter()
+            .map(|r| r.name.clone())
+            .chain(f.human.iter().map(|h| h.name.clone()))
+            .collect();
+        c.zenoh = self.zenoh(&dyad_certs::Role::Coordinator(as_id("coordinator")?))?;
+        toml_of("the coordinator", &c)
+    }
+
+    fn sim(&self, trace: &Path) -> Result<String, CliError> {
+        let mut c = dyad_sim::SimConfig::new(self.path.clone())
+            .map_err(|e| CliError::input(e.to_string()))?;
+        c.world = self.world.to_string();
+        c.team = self.team.clone();
+        c.lockstep = self.args.lockstep;
+        c.status_rate = 100.0;
+        c.trace = Some(trace.to_path_buf());
+        c.zenoh = self.zenoh(&dyad_certs::Role::Simulator(as_id(dyad_sim::SIM_ID)?))?;
+        toml_of("the simulator", &c)
+    }
+
+    /// An agent is configured with its arm alone (no scenario): what the agent of a real
+    /// arm would be given.
+    fn agent(&self, r: &dyad_scenario::file::RobotSpec) -> Result<String, CliError> {
+        let f = &self.scenario.file;
+        let mut robot = r.clone();
+        robot.robot = self.scenario.resolve_robot(&r.robot);
+        let arm = dyad_agent::AgentArm {
+            control_rate: f.control_rate,
+            gravity: f.gravity,
+            robot,
+            events: f
+                .events
+                .iter()
+                .filter(|e| e.robot == r.name)
+                .cloned()
+                .collect(),
+        };
+        let mut c = dyad_agent::AgentConfig::with_arm(self.team.clone(), arm);
+        c.world = self.world.to_string();
+        c.zenoh = self.zenoh(&dyad_certs::Role::Partner(as_id(&r.name)?))?;
+        toml_of(&format!("the agent {}", r.name), &c)
+    }
+
+    fn human(&self, name: &str) -> Result<String, CliError> {
+        let c = dyad_human::HumanConfig {
+            id: name.to_string(),
+            team: self.team.clone(),
+            world: self.world.to_string(),
+            scenario: Some(self.path.clone()),
+            zenoh: self.zenoh(&dyad_certs::Role::Partner(as_id(name)?))?,
+            ..dyad_human::HumanConfig::default()
+        };
+        toml_of("the human", &c)
+    }
+
+    /// Writes every child's config, serialised from its typed settings.
+    fn write_configs(&self) -> Result<Configs, CliError> {
+        let dir = &self.dir;
+        let router = if self.args.router {
+            let text = zenoh_block(
+                &self.deployment,
+                &dyad_certs::Role::Router,
+                self.certs.as_deref(),
+            )?;
+            Some(write(dir, "router.toml", &text)?)
+        } else {
+            None
+        };
+        let trace = dir.join("trace.csv");
+        let mut agents = Vec::new();
+        for r in &self.scenario.file.robots {
+            let path = write(dir, &format!("agent-{}.toml", r.name), &self.agent(r)?)?;
+            agents.push((r.name.clone(), path));
+        }
+        let human = match &self.scenario.file.human {
+            Some(h) => Some(write(dir, "human.toml", &self.human(&h.name)?)?),
+            None => None,
+        };
+        Ok(Configs {
+            router,
+            coordinator: write(dir, "coordinator.toml", &self.coordinator()?)?,
+            sim: write(dir, "sim.toml", &self.sim(&trace)?)?,
+            trace,
+            agents,
+            human,
+        })
+    }
+
+    /// Our own window on the system: a peer of the hub, or a client of the router, with
+    /// the observer's credential in the secure mode.
+    async fn window(&self) -> Result<Window, CliError> {
+        let port = self.args.port;
+        let mut settings = if self.args.router {
+            dyad_bus::ZenohSettings::client_of("127.0.0.1", port)
+        } else {
+            dyad_bus::ZenohSettings::connect_to(port)
+        };
+        if let Some(c) = &self.certs {
+            settings = settings.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
+        }
+        let bus = |e: dyad_bus::BusError| CliError::input(e.to_string());
+        let session = dyad_bus::open(&settings).await.map_err(bus)?;
+        let team = Id::team(self.team.clone()).map_err(|e| CliError::input(e.to_string()))?;
+        let world = as_id(self.world)?;
+        let counters = Arc::new(RejectCounters::new());
+        let states =
+            dyad_bus::subscribe(&session, &keys::all_partner_states(&team), counters.clone())
+                .await
+                .map_err(bus)?;
+        let statuses = dyad_bus::subscribe(&session, &keys::sim_status(&world), counters.clone())
+            .await
+            .map_err(bus)?;
+        let events = dyad_bus::subscribe(&session, &keys::events(&team), counters)
+            .await
+            .map_err(bus)?;
+        Ok(Window {
+            _session: session,
+            states,
+            statuses,
+            events,
+        })
+    }
+}
+
+/// Starts the children: the router and the coordinator, our window, then the simulator
+/// — it waits for its arms, announcing itself; once its status reaches us the link is up
+/// and no phase can be missed — then the partners.
+async fn start(setup: &Setup<'_>, configs: &Configs) -> Result<(Vec<Role>, Window), CliError> {
+    let config = |p: &Path| p.display().to_string();
+    let mut roles = Vec::new();
+    if let Some(router) = &configs.router {
+        roles.push(spawn("router", &["router", "--config", &config(router)])?);
+    }
+    roles.push(spawn(
+        "coordinator",
+        &["coordinator", "--config", &config(&configs.coordinator)],
+    )?);
+    let mut window = setup.window().await?;
+    roles.push(spawn(
+        "simulator",
+        &["sim", "--config", &config(&configs.sim)],
+    )?);
+    if !matches!(
+        tokio::time::timeout(Duration::from_secs(20), window.statuses.recv()).await,
+        Ok(Some(_))
+    ) {
+        stop_all(&mut roles).await;
+        return Err(CliError::input(
+            "demo failed: no status from the simulator within 20 s",
+        ));
+    }
+    for (id, path) in &configs.agents {
+        roles.push(spawn(
+            &format!("agent {id}"),
+            &["agent", "--config", &config(path)],
+        )?);
+    }
+    if let Some(h) = &configs.human {
+        roles.push(spawn("human", &["human", "--config", &config(h)])?);
+    }
+    Ok((roles, window))
+}
+
+/// The phase that ends at `end`: predicted from the partners as they were at the last
+/// status before it (a phase is predicted with its own gains, not with those of the
+/// event that ends it). Its deviation is the last status's until the trace gives the
+/// mean of its end.
+fn phase_at(
+    from: f64,
+    end: f64,
+    before: &BTreeMap<String, PartnerState>,
+    last_status: Option<&SimStatus>,
+    scenario: &Scenario,
+) -> Phase {
+    let (predicted, paper) = last_status
+        .and_then(|ls| predict(before, ls, scenario, end - 1e-9))
+        .unwrap_or(([f64::NAN; 3], [f64::NAN; 3]));
+    let deviation = last_status
+        .and_then(|ls| ls.reference_deviation)
+        .map_or([f64::NAN; 3], |d| [d[0], d[1], d[2]]);
+    Phase {
+        from,
+        to: end,
+        deviation,
+        predicted,
+        predicted_paper: paper,
+        gains: before
+            .iter()
+            .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
+            .collect(),
+        max_excursion: 0.0,
+    }
+}
+
+/// Listens until the simulator finished, a child exited early, or Ctrl-C: the partners'
+/// states (for the predictions and the compensation latency), the events, and the
+/// simulator's statuses, which close the phases.
+async fn watch(
+    window: &mut Window,
+    roles: &mut [Role],
+    scenario: &Scenario,
+    boundaries: &[f64],
+) -> Watched {
+    let mut latest: BTreeMap<String, PartnerState> = BTreeMap::new();
+    let mut before_boundary: BTreeMap<String, PartnerState> = BTreeMap::new();
+    let mut w = Watched {
+        phases: Vec::new(),
+        last_status: None,
+        latency: LatencyMatcher::default(),
+        stepping: None,
+        stepped: None,
+        failure: None,
+    };
+    let mut phase_start = 0.0;
+    let ctrl_c = tokio::signal::ctrl_c();
+    tokio::pin!(ctrl_c);
+    loop {
+        tokio::select! {
+            _ = &mut ctrl_c => {
+                w.failure = Some("interrupted".into());
+                break;
+            }
+            Some(s) = window.states.recv() => {
+                let msg = s.msg;
+                let id = msg.header.sender.clone();
+                let applied = msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id));
+                w.latency.on_state(&id, msg.header.seq, applied, s.arrived);
+                latest.insert(id, msg);
+            }
+            Some(e) = window.events.recv() => w.latency.on_event(&e.msg),
+            Some(s) = window.statuses.recv() => {
+                let st = s.msg;
+                let t = st.sim_time;
+                if matches!(st.state, SimRunState::Running | SimRunState::Finished) {
+                    let mark = (Instant::now(), t);
+                    w.stepping.get_or_insert(mark);
+                    w.stepped = Some(mark);
+                }
+                while let Some(&end) = boundaries.get(w.phases.len()).filter(|&&e| t + 1e-9 >= e) {
+                    let p = phase_at(phase_start, end, &before_boundary, w.last_status.as_ref(), scenario);
+                    w.phases.push(p);
+                    phase_start = end;
+                }
+                let finished = st.state == SimRunState::Finished;
+                if boundaries.get(w.phases.len()).is_some_and(|&e| t + 1e-9 < e) {
+                    before_boundary = latest.clone();
+                    w.last_status = Some(st);
+                }
+                if finished {
+                    break;
+                }
+            }
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {
+                for r in roles.iter_mut() {
+                    if let Ok(Some(status)) = r.child.try_wait() {
+                        w.failure = Some(format!("the {} exited early ({status})", r.name));
+                    }
+                }
+                if w.failure.is_some() {
+                    break;
+                }
+            }
+        }
+    }
+    w
+}
+
 async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let scenario = Scenario::load(&args.scenario)?;
-    let scenario_path = std::fs::canonicalize(&args.scenario)
+    let path = std::fs::canonicalize(&args.scenario)
         .map_err(|e| CliError::input(format!("{}: {e}", args.scenario.display())))?;
     let name = scenario.file.name.clone().unwrap_or_else(|| "dyad".into());
     let team = keys::sanitize_id(&name);
@@ -444,8 +784,6 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         path: dir.display().to_string(),
         message: e.to_string(),
     })?;
-    let scen = scenario_path.display().to_string();
-    let port = args.port;
     let certs = credentials(args, &scenario, &team, world, &dir)?;
     if let Some(c) = &certs {
         eprintln!(
@@ -453,300 +791,32 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
             c.join("observer.json5").display()
         );
     }
-    let certs_dir = certs.as_deref();
-    // Plan as soon as every partner is heard (a short grace, not the default 0.5 s: a
-    // lockstep run reaches its first announcement within half a second of wall time).
-    // The decision policy is the scenario's, the one `dyad scenario run` decides with.
-    let compensate = !args.no_compensation && scenario.file.compensation.enabled;
-    let deployment = args.deployment();
-    let as_id = |s: &str| Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")));
-    let partner_block = |name: &str| {
-        zenoh_block(
-            &deployment,
-            &dyad_certs::Role::Partner(as_id(name)?),
-            certs_dir,
-        )
+    let setup = Setup {
+        args,
+        scenario: &scenario,
+        path,
+        compensate: !args.no_compensation && scenario.file.compensation.enabled,
+        name,
+        team,
+        world,
+        dir,
+        deployment: args.deployment(),
+        certs,
     };
-    let policy = scenario
-        .file
-        .compensation
-        .policy()
-        .map_err(|e| CliError::input(e.to_string()))?;
-    let mut coordinator =
-        dyad_coordinator::CoordinatorConfig::new(team.clone()).with_policy(&policy);
-    coordinator.compensate = compensate;
-    // The simulator's clock is the one no partner sets (sim_world).
-    coordinator.sim_world = Some(world.to_string());
-    coordinator.grace = 0.05;
-    coordinator.expected_partners = scenario
-        .file
-        .robots
-        .iter()
-        .map(|r| r.name.clone())
-        .chain(scenario.file.human.iter().map(|h| h.name.clone()))
-        .collect();
-    coordinator.zenoh = zenoh_settings(
-        &deployment,
-        &dyad_certs::Role::Coordinator(as_id("coordinator")?),
-        certs_dir,
-    )?;
-    let coordinator = write(
-        &dir,
-        "coordinator.toml",
-        &toml::to_string(&coordinator)
-            .map_err(|e| CliError::input(format!("the coordinator's config: {e}")))?,
-    )?;
-    // The simulator's trace in sim time: the excursions are measured from it.
-    let trace_path = dir.join("trace.csv");
-    let sim = write(
-        &dir,
-        "sim.toml",
-        &format!(
-            "scenario = \"{scen}\"\nworld = \"{world}\"\nteam = \"{team}\"\nlockstep = {}\nstatus_rate = 100.0\ntrace = \"{}\"\n{}",
-            args.lockstep,
-            trace_path.display(),
-            zenoh_block(
-                &deployment,
-                &dyad_certs::Role::Simulator(as_id(dyad_sim::SIM_ID)?),
-                certs_dir
-            )?
-        ),
-    )?;
-    // Each agent is configured with its arm alone (no scenario): what the agent of a real
-    // arm would be given.
-    let mut agents = Vec::new();
-    for r in &scenario.file.robots {
-        let mut robot = r.clone();
-        robot.robot = scenario.resolve_robot(&r.robot);
-        let arm = dyad_agent::AgentArm {
-            control_rate: scenario.file.control_rate,
-            gravity: scenario.file.gravity,
-            robot,
-            events: scenario
-                .file
-                .events
-                .iter()
-                .filter(|e| e.robot == r.name)
-                .cloned()
-                .collect(),
-        };
-        let mut config = dyad_agent::AgentConfig::with_arm(team.clone(), arm);
-        config.world = world.to_string();
-        config.zenoh = zenoh_settings(
-            &deployment,
-            &dyad_certs::Role::Partner(as_id(&r.name)?),
-            certs_dir,
-        )?;
-        let text = toml::to_string(&config)
-            .map_err(|e| CliError::input(format!("the agent {}'s config: {e}", r.name)))?;
-        agents.push((
-            r.name.clone(),
-            write(&dir, &format!("agent-{}.toml", r.name), &text)?,
-        ));
-    }
-    let human = match &scenario.file.human {
-        Some(h) => Some(write(
-            &dir,
-            "human.toml",
-            &format!(
-                "id = \"{}\"\nteam = \"{team}\"\nworld = \"{world}\"\nscenario = \"{scen}\"\n{}",
-                h.name,
-                partner_block(&h.name)?
-            ),
-        )?),
-        None => None,
-    };
-
+    let configs = setup.write_configs()?;
     let started = Instant::now();
-    let mut roles = Vec::new();
-    if args.router {
-        let router = write(
-            &dir,
-            "router.toml",
-            &zenoh_block(&deployment, &dyad_certs::Role::Router, certs_dir)?,
-        )?;
-        roles.push(spawn(
-            "router",
-            &["router", "--config", &router.display().to_string()],
-        )?);
-    }
-    roles.push(spawn(
-        "coordinator",
-        &[
-            "coordinator",
-            "--config",
-            &coordinator.display().to_string(),
-        ],
-    )?);
-    // Our own window on the system: a peer of the hub, or a client of the router.
-    let mut window = if args.router {
-        dyad_bus::ZenohSettings::client_of("127.0.0.1", port)
-    } else {
-        dyad_bus::ZenohSettings::connect_to(port)
-    };
-    if let Some(c) = certs_dir {
-        window = window.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
-    }
-    let session = dyad_bus::open(&window)
-        .await
-        .map_err(|e| CliError::input(e.to_string()))?;
-    let team_id = Id::team(team.clone()).map_err(|e| CliError::input(e.to_string()))?;
-    let world_id = Id::new(world).map_err(|e| CliError::input(e.to_string()))?;
-    let counters = Arc::new(RejectCounters::new());
-    let mut states = dyad_bus::subscribe::<PartnerState>(
-        &session,
-        &keys::all_partner_states(&team_id),
-        counters.clone(),
-    )
-    .await
-    .map_err(|e| CliError::input(e.to_string()))?;
-    let mut statuses =
-        dyad_bus::subscribe::<SimStatus>(&session, &keys::sim_status(&world_id), counters.clone())
-            .await
-            .map_err(|e| CliError::input(e.to_string()))?;
-    let mut events =
-        dyad_bus::subscribe::<Event>(&session, &keys::events(&team_id), counters.clone())
-            .await
-            .map_err(|e| CliError::input(e.to_string()))?;
-    // The simulator first: it waits for its arms, announcing itself; once its status
-    // reaches us the link is up and no phase can be missed. Then the partners.
-    roles.push(spawn(
-        "simulator",
-        &["sim", "--config", &sim.display().to_string()],
-    )?);
-    match tokio::time::timeout(Duration::from_secs(20), statuses.recv()).await {
-        Ok(Some(_)) => {}
-        _ => {
-            stop_all(&mut roles).await;
-            return Err(CliError::input(
-                "demo failed: no status from the simulator within 20 s",
-            ));
-        }
-    }
-    for (id, config) in &agents {
-        roles.push(spawn(
-            &format!("agent {id}"),
-            &["agent", "--config", &config.display().to_string()],
-        )?);
-    }
-    if let Some(h) = &human {
-        roles.push(spawn(
-            "human",
-            &["human", "--config", &h.display().to_string()],
-        )?);
-    }
-
+    let (mut roles, mut window) = start(&setup, &configs).await?;
     let boundaries = phase_boundaries(&scenario.file);
-
-    let mut latest: BTreeMap<String, PartnerState> = BTreeMap::new();
-    // The partners as they were at the last status before the next phase boundary: a
-    // phase is predicted with its own gains, not with those of the event that ends it.
-    let mut before_boundary: BTreeMap<String, PartnerState> = BTreeMap::new();
-    let mut window: Vec<[f64; 3]> = Vec::new();
-    let mut phases = Vec::new();
-    let mut phase_start = 0.0;
-    let mut next = 0;
-    let mut last_status: Option<SimStatus> = None;
-    let mut latency = LatencyMatcher::default();
-    let mut stepping: Option<(Instant, f64)> = None;
-    let mut stepped: Option<(Instant, f64)> = None;
-    let mut failure: Option<String> = None;
-    let ctrl_c = tokio::signal::ctrl_c();
-    tokio::pin!(ctrl_c);
-    loop {
-        tokio::select! {
-            _ = &mut ctrl_c => {
-                failure = Some("interrupted".into());
-                break;
-            }
-            Some(s) = states.recv() => {
-                let msg = s.msg;
-                let id = msg.header.sender.clone();
-                latency.on_state(
-                    &id,
-                    msg.header.seq,
-                    msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id)),
-                    s.arrived,
-                );
-                latest.insert(id, msg);
-            }
-            Some(e) = events.recv() => latency.on_event(&e.msg),
-            Some(s) = statuses.recv() => {
-                let st = s.msg;
-                let t = st.sim_time;
-                // The stepping's own pace: from the first running status to the last.
-                if matches!(st.state, SimRunState::Running | SimRunState::Finished) {
-                    let mark = (Instant::now(), t);
-                    stepping.get_or_insert(mark);
-                    stepped = Some(mark);
-                }
-                while next < boundaries.len() && t + 1e-9 >= boundaries[next] {
-                    let end = boundaries[next];
-                    next += 1;
-                    let (predicted, paper) = last_status
-                        .as_ref()
-                        .and_then(|ls| predict(&before_boundary, ls, &scenario, end - 1e-9))
-                        .unwrap_or(([f64::NAN; 3], [f64::NAN; 3]));
-                    // The simulator's status period is wall time: in lockstep a short phase
-                    // may end between two statuses; then its last status stands alone.
-                    let last_dev = last_status
-                        .as_ref()
-                        .and_then(|ls| ls.reference_deviation)
-                        .map(|d| [d[0], d[1], d[2]]);
-                    let mean = if window.is_empty() {
-                        last_dev.unwrap_or([f64::NAN; 3])
-                    } else {
-                        let n = window.len() as f64;
-                        [0, 1, 2].map(|k| window.iter().map(|w| w[k]).sum::<f64>() / n)
-                    };
-                    phases.push(Phase {
-                        from: phase_start,
-                        to: end,
-                        deviation: mean,
-                        predicted,
-                        predicted_paper: paper,
-                        gains: before_boundary
-                            .iter()
-                            .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
-                            .collect(),
-                        max_excursion: 0.0,
-                    });
-                    phase_start = end;
-                    window.clear();
-                }
-                if let Some(d) = st.reference_deviation
-                    && next < boundaries.len()
-                    && t > boundaries[next] - dyad_scenario::measure::PHASE_AVERAGE
-                {
-                    window.push([d[0], d[1], d[2]]);
-                }
-                let finished = st.state == SimRunState::Finished;
-                if next < boundaries.len() && t + 1e-9 < boundaries[next] {
-                    before_boundary = latest.clone();
-                    last_status = Some(st);
-                }
-                if finished {
-                    break;
-                }
-            }
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {
-                for r in roles.iter_mut() {
-                    if let Ok(Some(status)) = r.child.try_wait() {
-                        failure = Some(format!("the {} exited early ({status})", r.name));
-                    }
-                }
-                if failure.is_some() {
-                    break;
-                }
-            }
-        }
-    }
+    let watched = watch(&mut window, &mut roles, &scenario, &boundaries).await;
     let wall_time = started.elapsed().as_secs_f64();
     let codes = stop_all(&mut roles).await;
     // The simulator flushed its trace before announcing `finished`, and has exited.
-    let trace = failure.is_none().then(|| read_trace(&trace_path));
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Some(why) = failure {
+    let trace = watched
+        .failure
+        .is_none()
+        .then(|| read_trace(&configs.trace));
+    let _ = std::fs::remove_dir_all(&setup.dir);
+    if let Some(why) = &watched.failure {
         return Err(CliError::input(format!("demo failed: {why}")));
     }
     let bad: Vec<String> = codes
@@ -761,20 +831,39 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         .transpose()
         .map_err(|e| CliError::input(format!("demo failed: {e}")))?
         .unwrap_or_default();
+    Ok(report(&setup, watched, trace, &boundaries, wall_time))
+}
+
+/// The report: each phase's deviation and excursion, and each event's, from the
+/// simulator's sim-time trace (as offline: the statuses come at a wall-clock rate).
+fn report(
+    setup: &Setup<'_>,
+    watched: Watched,
+    trace: Vec<TracePoint>,
+    boundaries: &[f64],
+    wall_time: f64,
+) -> DemoReport {
+    let Watched {
+        mut phases,
+        last_status,
+        latency,
+        stepping,
+        stepped,
+        ..
+    } = watched;
     let samples: Vec<(f64, [f64; 3])> = trace.iter().map(|p| (p.t, p.deviation)).collect();
-    let events = event_excursions(&scenario.file.events, &boundaries, &samples);
+    let events = event_excursions(&setup.scenario.file.events, boundaries, &samples);
     for ((p, e), mean) in phases
         .iter_mut()
-        .zip(phase_excursions(&boundaries, &samples))
-        .zip(phase_means(&boundaries, &samples))
+        .zip(phase_excursions(boundaries, &samples))
+        .zip(phase_means(boundaries, &samples))
     {
         p.max_excursion = e;
-        // From the sim-time trace, as offline (the statuses come at a wall-clock rate).
         if let Some(m) = mean {
             p.deviation = m;
         }
     }
-    let sim_time = scenario.file.duration.min(
+    let sim_time = setup.scenario.file.duration.min(
         last_status
             .as_ref()
             .map_or(0.0, |s| s.sim_time + 1.0 / 100.0),
@@ -785,9 +874,9 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         }
         _ => sim_time / wall_time.max(1e-9),
     };
-    Ok(DemoReport {
-        scenario: name,
-        compensated: compensate,
+    DemoReport {
+        scenario: setup.name.clone(),
+        compensated: setup.compensate,
         phases,
         events,
         compensation_latency_s: latency.latencies,
@@ -795,7 +884,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         wall_time,
         real_time_factor,
         trace,
-    })
+    }
 }
 
 /// Times the coordinator's compensations from what the demo hears, whatever the order the

@@ -9,10 +9,10 @@ use dyad_control::{ArmController, ControlError, ControllerKind, GainRamp, Refere
 use dyad_model::Se3;
 use dyad_proto::{
     CommandGate, CommandRef, GainCommand, GainEnvelope, Header, HeaderSource, Id, MAX_MAGNITUDE,
-    Mat6, PartnerConfig, PartnerKind, PartnerState, PlannedRamp, RejectReason, Rejection,
+    PartnerConfig, PartnerKind, PartnerState, PlannedRamp, RejectReason, Rejection, ToWire,
     check_fresh, check_target,
 };
-use nalgebra::{DMatrix, DVector, Matrix3, Matrix6};
+use nalgebra::{DMatrix, DVector, Matrix6};
 use serde::{Deserialize, Serialize};
 use tracing::info;
 
@@ -44,9 +44,12 @@ impl Envelope {
             max_rate: None,
         }
     }
+}
 
-    /// As published (`kp_min` > 0, a finite `max_rate`).
-    pub fn to_wire(&self) -> GainEnvelope {
+/// As published (`kp_min` > 0, a finite `max_rate`).
+impl ToWire for Envelope {
+    type Wire = GainEnvelope;
+    fn to_wire(&self) -> GainEnvelope {
         GainEnvelope {
             kp_min: self.kp_min.map(|k| k.max(WIRE_KP_MIN)),
             kp_max: self.kp_max.map(|k| k.max(WIRE_KP_MIN)),
@@ -123,23 +126,8 @@ pub fn controller_name(kind: ControllerKind) -> &'static str {
     }
 }
 
-fn mat6(m: &Matrix6<f64>) -> Mat6 {
-    [0, 1, 2, 3, 4, 5].map(|i| [0, 1, 2, 3, 4, 5].map(|j| m[(i, j)]))
-}
-
 fn to6(m: &DMatrix<f64>) -> Option<Matrix6<f64>> {
     (m.nrows() == 6 && m.ncols() == 6).then(|| Matrix6::from_fn(|i, j| m[(i, j)]))
-}
-
-fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
-    [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]))
-}
-
-fn block_rotation(r: &Matrix3<f64>) -> Matrix6<f64> {
-    let mut b = Matrix6::zeros();
-    b.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
-    b.fixed_view_mut::<3, 3>(3, 3).copy_from(r);
-    b
 }
 
 fn ramp(k: &Matrix6<f64>, start: f64, duration: f64) -> GainRamp {
@@ -313,7 +301,7 @@ impl ArmAgent {
         self.wire_envelope.check(&cmd.kp)?;
         if let Some(rate) = self.envelope.max_rate {
             let from = self.controller.gains_at(cmd.ramp_start.max(now)).kp;
-            let from = to6(&from).map(|m| mat6(&m)).unwrap_or(cmd.kp);
+            let from = to6(&from).map(|m| m.to_wire()).unwrap_or(cmd.kp);
             let shortest = self.wire_envelope.min_ramp_duration(&from, &cmd.kp);
             let shortest = if rate > 0.0 { shortest } else { f64::INFINITY };
             if cmd.ramp_duration + 1e-9 < shortest {
@@ -396,7 +384,7 @@ impl ArmAgent {
             .map(|e| PlannedRamp {
                 start: e.at,
                 duration: e.duration,
-                target_kp: mat6(&e.kp),
+                target_kp: e.kp.to_wire(),
                 reason: format!(
                     "scenario: {} gains change at {} s over {} s",
                     self.params.id, e.at, e.duration
@@ -437,7 +425,7 @@ impl ArmAgent {
         let kp = to6(&gains.kp)?;
         let kd = to6(&gains.kd)?;
         let r = self.params.base.rotation;
-        let b = block_rotation(&r);
+        let b = dyad_deviation::block_rotation(&r);
         let stiffness = match self.params.kind {
             ControllerKind::QuasiStatic => b * kp * b.transpose(),
             _ => dyad_deviation::robot_world_stiffness(&lambda, &r, &kp),
@@ -462,19 +450,19 @@ impl ArmAgent {
             header,
             kind: PartnerKind::Robot,
             controller: controller_name(self.params.kind).into(),
-            base_rotation: rows3(&r),
-            grasp_point: [grasp_point.x, grasp_point.y, grasp_point.z],
-            grasp_rotation: rows3(&grasp_rotation),
-            apparent_mass: Some(mat6(&lambda)),
-            kp: Some(mat6(&kp)),
-            kd: Some(mat6(&kd)),
-            own_kp: Some(mat6(&self.own_kp)),
-            nominal_kp: Some(mat6(&self.nominal_kp)),
-            stiffness: mat6(&stiffness),
+            base_rotation: r.to_wire(),
+            grasp_point: grasp_point.to_wire(),
+            grasp_rotation: grasp_rotation.to_wire(),
+            apparent_mass: Some(lambda.to_wire()),
+            kp: Some(kp.to_wire()),
+            kd: Some(kd.to_wire()),
+            own_kp: Some(self.own_kp.to_wire()),
+            nominal_kp: Some(self.nominal_kp.to_wire()),
+            stiffness: stiffness.to_wire(),
             stiffness_position: None,
             nominal_stiffness_position: None,
             external_wrench: external_wrench.map(|w| [w[0], w[1], w[2], w[3], w[4], w[5]]),
-            pose_error: pose_error.map(|e| [e[0], e[1], e[2], e[3], e[4], e[5]]),
+            pose_error: pose_error.map(|e| e.to_wire()),
             applied_command: self.applied,
             envelope: Some(self.wire_envelope.clone()),
             planned_ramps: self.planned_ramps(now),
@@ -492,10 +480,10 @@ impl ArmAgent {
             kind: PartnerKind::Robot,
             controller: controller_name(p.kind).into(),
             dof: u32::try_from(p.dof).ok(),
-            base_position: Some([t.x, t.y, t.z]),
-            base_rotation: rows3(&p.base.rotation),
+            base_position: Some(t.to_wire()),
+            base_rotation: p.base.rotation.to_wire(),
             state_rate: self.timing.state_rate,
-            nominal_kp: Some(mat6(&self.nominal_kp)),
+            nominal_kp: Some(self.nominal_kp.to_wire()),
             envelope: Some(self.wire_envelope.clone()),
             compensates: p.compensates,
             weight: p.weight,

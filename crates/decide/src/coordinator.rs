@@ -7,9 +7,9 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use dyad_deviation::{BoxBounds, GainBounds, Partner, Team};
 use dyad_proto::{
-    Alarm, AlarmKind, CompensationStatus, Event, EventKind, GainCommand, HeaderSource, Id, Mat6,
-    PartnerConfig, PartnerKind, PartnerState, PartnerSummary, PlannedRamp, PolytopeSummary,
-    PredictionModel, TeamStatus,
+    Alarm, AlarmKind, CompensationStatus, Event, EventKind, FromWire, GainCommand, HeaderSource,
+    Id, PartnerConfig, PartnerKind, PartnerState, PartnerSummary, PlannedRamp, PolytopeSummary,
+    PredictionModel, TeamStatus, ToWire,
 };
 use dyad_team::{HumanPartner, RobotPartner, TeamModel, TeamState};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
@@ -215,28 +215,6 @@ pub struct Coordinator {
     pub commands_sent: u64,
     pub compensations: u64,
     pub alarms_raised: u64,
-}
-
-fn mat6(m: &Mat6) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, j| m[i][j])
-}
-
-fn to_mat6(m: &Matrix6<f64>) -> Mat6 {
-    let mut out = [[0.0; 6]; 6];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = m[(i, j)];
-        }
-    }
-    out
-}
-
-fn mat3(m: &[[f64; 3]; 3]) -> Matrix3<f64> {
-    Matrix3::from_fn(|i, j| m[i][j])
-}
-
-fn vec3(v: &[f64; 3]) -> Vector3<f64> {
-    Vector3::new(v[0], v[1], v[2])
 }
 
 /// ‖a − b‖_F > tol · ‖b‖_F (and a non-zero difference when b = 0).
@@ -766,11 +744,15 @@ impl Coordinator {
                         tracing::warn!(partner = %id, "robot state without own_kp or kp: left out of the plan");
                         continue;
                     };
-                    let nominal = st.nominal_kp.as_ref().map(mat6).unwrap_or(own);
+                    let nominal = st
+                        .nominal_kp
+                        .as_ref()
+                        .map(Matrix6::from_wire)
+                        .unwrap_or(own);
                     let bounds = match &st.envelope {
                         Some(env) => {
                             let (lo, hi) = env.entry_bounds();
-                            GainBounds::new(mat6(&lo), mat6(&hi)).unwrap_or_else(|e| {
+                            GainBounds::new(Matrix6::from_wire(&lo), Matrix6::from_wire(&hi)).unwrap_or_else(|e| {
                                 tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
                                 GainBounds::unbounded()
                             })
@@ -785,9 +767,9 @@ impl Coordinator {
                     let weight = weight * WEIGHT_SCALE;
                     robots.push(RobotPartner {
                         name: id.to_string(),
-                        apparent_mass: mat6(lambda),
-                        base_rotation: mat3(&st.base_rotation),
-                        grasp_point: vec3(&st.grasp_point),
+                        apparent_mass: Matrix6::from_wire(lambda),
+                        base_rotation: Matrix3::from_wire(&st.base_rotation),
+                        grasp_point: Vector3::from_wire(&st.grasp_point),
                         own_kp: own,
                         nominal_kp: nominal,
                         bounds,
@@ -799,7 +781,7 @@ impl Coordinator {
                     if let Some((k, nominal)) = human_estimate(rec) {
                         humans.push(HumanPartner {
                             name: id.to_string(),
-                            grasp_point: vec3(&st.grasp_point),
+                            grasp_point: Vector3::from_wire(&st.grasp_point),
                             stiffness: k,
                             nominal_stiffness: nominal,
                         });
@@ -865,6 +847,39 @@ impl Coordinator {
         let Some(team) = self.team_state() else {
             return out;
         };
+        let Some(plan) = self.make_plan(&team) else {
+            return out;
+        };
+        self.remember_planned(&team);
+        let (start, duration, why) = self.ramp_timing(timing);
+        let ramp = (start.max(0.0), duration);
+        out.events.extend(self.weakening_events(&plan, why));
+        let reason = if plan.weakened.is_empty() {
+            format!("relax to nominal ({why})")
+        } else {
+            format!("compensate {} ({why})", plan.weakened.join(", "))
+        };
+        let (commands, compensators, deferred) = self.commands(&plan, &team, ramp, &reason);
+        out.commands = commands;
+        if deferred {
+            self.request_plan(timing);
+        }
+        if !out.commands.is_empty() {
+            if let Some(after) = self.cfg.reevaluate_after
+                && timing != Some(Timing::Reevaluation)
+            {
+                self.reevaluate_at = Some(ramp.0 + ramp.1 + after);
+            }
+            let e = self.compensation_event(&plan, &out.commands, &reason, ramp);
+            out.events.push(e);
+        }
+        out.events.extend(self.record_plan(&plan, compensators));
+        out
+    }
+
+    /// The plan for `team` (monitor-only: one that commands nothing and reports the
+    /// deficit left open); `None`, logged, when there is none.
+    fn make_plan(&self, team: &TeamState) -> Option<dyad_team::Plan> {
         // Monitor-only: the same bookkeeping, events and status, from a plan that commands
         // nothing and reports the deficit left open.
         let planned = if self.cfg.compensate {
@@ -872,14 +887,13 @@ impl Coordinator {
         } else {
             team.monitor(Some(&self.reference_wrench))
         };
-        let plan = match planned {
-            Ok(p) => p,
-            Err(e) => {
-                tracing::warn!(error = %e, "no compensation plan");
-                return out;
-            }
-        };
-        // What the plan was made for, so the dead band is measured from here.
+        planned
+            .map_err(|e| tracing::warn!(error = %e, "no compensation plan"))
+            .ok()
+    }
+
+    /// What the plan was made for, so the dead band is measured from here.
+    fn remember_planned(&mut self, team: &TeamState) {
         for r in &team.robots {
             if let Ok(id) = Id::new(r.name.clone()) {
                 self.planned_own.insert(id, r.own_kp);
@@ -890,7 +904,11 @@ impl Coordinator {
                 self.planned_human.insert(id, h.stiffness);
             }
         }
-        let (ramp_start, ramp_duration, why) = match timing {
+    }
+
+    /// Start (s), duration (s) and cause of the ramp a plan's commands get.
+    fn ramp_timing(&self, timing: Option<Timing>) -> (f64, f64, &'static str) {
+        match timing {
             // A ramp already under way (or about to be) is joined `command_lead` from now
             // and ends with it.
             Some(Timing::Announced { start, duration }) => {
@@ -913,10 +931,12 @@ impl Coordinator {
                 REEVALUATION_RAMP,
                 "re-evaluation at the current configuration",
             ),
-        };
-        let ramp_start = ramp_start.max(0.0);
+        }
+    }
 
-        // Weakening and recovery events.
+    /// `weakening` and `recovery` events for the change in the set of weak partners.
+    fn weakening_events(&mut self, plan: &dyad_team::Plan, why: &str) -> Vec<Event> {
+        let mut events = Vec::new();
         let old: BTreeSet<String> = self.weakened.iter().cloned().collect();
         let new: BTreeSet<String> = plan.weakened.iter().cloned().collect();
         for w in new.difference(&old) {
@@ -925,7 +945,7 @@ impl Coordinator {
                 Some(w),
                 format!("{w} weakened ({why})"),
             );
-            out.events.push(e);
+            events.push(e);
         }
         for r in old.difference(&new) {
             let e = self.event(
@@ -933,15 +953,24 @@ impl Coordinator {
                 Some(r),
                 format!("{r} is back to full strength"),
             );
-            out.events.push(e);
+            events.push(e);
         }
         self.weakened = plan.weakened.clone();
 
-        let reason = if plan.weakened.is_empty() {
-            format!("relax to nominal ({why})")
-        } else {
-            format!("compensate {} ({why})", plan.weakened.join(", "))
-        };
+        events
+    }
+
+    /// The plan's commands that go out now, with `ramp` (start, duration) and `reason`;
+    /// the compensators (commanded away from their own gains); whether one waits for the
+    /// rate cap.
+    fn commands(
+        &mut self,
+        plan: &dyad_team::Plan,
+        team: &TeamState,
+        (ramp_start, ramp_duration): (f64, f64),
+        reason: &str,
+    ) -> (Vec<GainCommand>, Vec<String>, bool) {
+        let mut commands = Vec::new();
         let mut compensators = Vec::new();
         let mut deferred = false;
         for c in &plan.commands {
@@ -962,7 +991,7 @@ impl Coordinator {
                 self.partners
                     .get(&target)
                     .and_then(|r| r.state.as_ref())
-                    .and_then(|s| s.kp.as_ref().map(mat6))
+                    .and_then(|s| s.kp.as_ref().map(Matrix6::from_wire))
             });
             if reference.is_some_and(|k| !differs(&c.kp, &k, self.cfg.gain_tolerance)) {
                 continue;
@@ -990,10 +1019,10 @@ impl Coordinator {
                 target: c.robot.clone(),
                 command_id: self.next_command_id,
                 epoch: self.epoch,
-                kp: to_mat6(&c.kp),
+                kp: c.kp.to_wire(),
                 ramp_start,
                 ramp_duration,
-                reason: reason.clone(),
+                reason: reason.to_string(),
             };
             self.next_command_id += 1;
             tracing::info!(
@@ -1006,45 +1035,51 @@ impl Coordinator {
                 "compensation command"
             );
             self.last_sent.insert(c.robot.clone(), c.kp);
-            out.commands.push(cmd);
+            commands.push(cmd);
         }
-        if deferred {
-            self.request_plan(timing);
-        }
-        if !out.commands.is_empty() {
-            if let Some(after) = self.cfg.reevaluate_after
-                && timing != Some(Timing::Reevaluation)
-            {
-                self.reevaluate_at = Some(ramp_start + ramp_duration + after);
-            }
-            self.compensations += 1;
-            self.commands_sent += out.commands.len() as u64;
-            let kind = if plan.weakened.is_empty() {
-                EventKind::Relaxation
-            } else {
-                EventKind::Compensation
-            };
-            let targets: Vec<&str> = out.commands.iter().map(|c| c.target.as_str()).collect();
-            let mut e = self.event(
-                kind,
-                None,
-                format!("{reason}: commanded {}", targets.join(", ")),
-            );
-            let command_ids: Vec<u64> = out.commands.iter().map(|c| c.command_id).collect();
-            e.data = Some(serde_json::json!({
-                "weakened": plan.weakened,
-                "targets": targets,
-                "epoch": self.epoch,
-                "command_ids": command_ids,
-                "cause": self.cause.as_ref().map(|(partner, seq)| serde_json::json!({
-                    "partner": partner, "seq": seq,
-                })),
-                "ramp_start": ramp_start,
-                "ramp_duration": ramp_duration,
-                "remaining_deficit_norm": plan.remaining_deficit_norm,
-            }));
-            out.events.push(e);
-        }
+        (commands, compensators, deferred)
+    }
+
+    /// The `compensation` (or `relaxation`) event of commands just sent.
+    fn compensation_event(
+        &mut self,
+        plan: &dyad_team::Plan,
+        commands: &[GainCommand],
+        reason: &str,
+        (ramp_start, ramp_duration): (f64, f64),
+    ) -> Event {
+        self.compensations += 1;
+        self.commands_sent += commands.len() as u64;
+        let kind = if plan.weakened.is_empty() {
+            EventKind::Relaxation
+        } else {
+            EventKind::Compensation
+        };
+        let targets: Vec<&str> = commands.iter().map(|c| c.target.as_str()).collect();
+        let mut e = self.event(
+            kind,
+            None,
+            format!("{reason}: commanded {}", targets.join(", ")),
+        );
+        let command_ids: Vec<u64> = commands.iter().map(|c| c.command_id).collect();
+        e.data = Some(serde_json::json!({
+            "weakened": plan.weakened,
+            "targets": targets,
+            "epoch": self.epoch,
+            "command_ids": command_ids,
+            "cause": self.cause.as_ref().map(|(partner, seq)| serde_json::json!({
+                "partner": partner, "seq": seq,
+            })),
+            "ramp_start": ramp_start,
+            "ramp_duration": ramp_duration,
+            "remaining_deficit_norm": plan.remaining_deficit_norm,
+        }));
+        e
+    }
+
+    /// The status's compensation after a plan, and the `bound_binds` alarm raised or
+    /// cleared.
+    fn record_plan(&mut self, plan: &dyad_team::Plan, compensators: Vec<String>) -> Option<Event> {
         self.compensation = CompensationStatus {
             active: !compensators.is_empty(),
             weakened: plan.weakened.clone(),
@@ -1057,7 +1092,7 @@ impl Coordinator {
                 v
             }),
         };
-        let e = if plan.bound_binds {
+        if plan.bound_binds {
             let growth = plan
                 .deviation_growth
                 .map(|g| g.fixed_rows::<3>(0).norm())
@@ -1073,9 +1108,7 @@ impl Coordinator {
             )
         } else {
             self.clear(AlarmKind::BoundBinds, None)
-        };
-        out.events.extend(e);
-        out
+        }
     }
 
     /// The team status now (full-form K_team from the partners' reported stiffness).
@@ -1094,16 +1127,18 @@ impl Coordinator {
                 last_stamp: rec.last_stamp,
             });
             let Some(st) = &rec.state else { continue };
-            let p = vec3(&st.grasp_point);
+            let p = Vector3::from_wire(&st.grasp_point);
             let partner = match kind {
                 PartnerKind::Robot => {
                     robot_points.push(p);
-                    Partner::robot(id.to_string(), p, mat6(&st.stiffness))
+                    Partner::robot(id.to_string(), p, Matrix6::from_wire(&st.stiffness))
                 }
                 PartnerKind::Human => {
-                    let k = human_estimate(rec)
-                        .map(|(k, _)| k)
-                        .unwrap_or_else(|| mat6(&st.stiffness).fixed_view::<3, 3>(0, 0).into());
+                    let k = human_estimate(rec).map(|(k, _)| k).unwrap_or_else(|| {
+                        Matrix6::from_wire(&st.stiffness)
+                            .fixed_view::<3, 3>(0, 0)
+                            .into()
+                    });
                     Partner::human(id.to_string(), p, k)
                 }
             };
@@ -1130,7 +1165,7 @@ impl Coordinator {
         if !partners.is_empty() {
             match Team::with_reference_point(partners, o) {
                 Ok(team) => {
-                    k_team = to_mat6(&team.team_stiffness());
+                    k_team = team.team_stiffness().to_wire();
                     match team.deviation(&self.reference_wrench) {
                         Ok(d) => deviation.copy_from_slice(d.as_slice()),
                         Err(e) => singular = Some(e.to_string()),
@@ -1195,10 +1230,13 @@ fn reversals(triggers: &std::collections::VecDeque<(f64, f64)>) -> usize {
 fn effective_own(rec: &PartnerRecord) -> Option<OwnGains> {
     let st = rec.state.as_ref()?;
     if let Some(r) = &rec.ramp {
-        return Some((mat6(&r.target_kp), Some((r.start, r.duration))));
+        return Some((
+            Matrix6::from_wire(&r.target_kp),
+            Some((r.start, r.duration)),
+        ));
     }
     let own = st.own_kp.as_ref().or(st.kp.as_ref())?;
-    Some((mat6(own), None))
+    Some((Matrix6::from_wire(own), None))
 }
 
 /// A human's (estimate, rested) translational stiffness.
@@ -1207,12 +1245,16 @@ fn human_estimate(rec: &PartnerRecord) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
     let k = st
         .stiffness_position
         .as_ref()
-        .map(mat3)
-        .unwrap_or_else(|| mat6(&st.stiffness).fixed_view::<3, 3>(0, 0).into());
+        .map(Matrix3::from_wire)
+        .unwrap_or_else(|| {
+            Matrix6::from_wire(&st.stiffness)
+                .fixed_view::<3, 3>(0, 0)
+                .into()
+        });
     let nominal = st
         .nominal_stiffness_position
         .as_ref()
-        .map(mat3)
+        .map(Matrix3::from_wire)
         .unwrap_or(k);
     Some((k, nominal))
 }
@@ -1245,15 +1287,15 @@ mod tests {
             header,
             kind: PartnerKind::Robot,
             controller: "cartesian_computed_torque".into(),
-            base_rotation: rows3(&rotation),
+            base_rotation: rotation.to_wire(),
             grasp_point: grasp,
-            grasp_rotation: rows3(&Matrix3::identity()),
-            apparent_mass: Some(to_mat6(&lambda)),
-            kp: Some(to_mat6(&diag6(kp))),
+            grasp_rotation: Matrix3::identity().to_wire(),
+            apparent_mass: Some(lambda.to_wire()),
+            kp: Some(diag6(kp).to_wire()),
             kd: None,
-            own_kp: Some(to_mat6(&diag6(own))),
-            nominal_kp: Some(to_mat6(&diag6(500.0))),
-            stiffness: to_mat6(&robot_world_stiffness(&lambda, &rotation, &diag6(kp))),
+            own_kp: Some(diag6(own).to_wire()),
+            nominal_kp: Some(diag6(500.0).to_wire()),
+            stiffness: robot_world_stiffness(&lambda, &rotation, &diag6(kp)).to_wire(),
             stiffness_position: None,
             nominal_stiffness_position: None,
             external_wrench: None,
@@ -1268,10 +1310,6 @@ mod tests {
 
     fn coordinator(policy: Policy) -> Coordinator {
         Coordinator::new(Id::new("coordinator").unwrap(), vec![], policy, 1)
-    }
-
-    fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
-        [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]))
     }
 
     /// Two robots at full strength, planning enabled, then the left one weakens to 250
@@ -1452,7 +1490,7 @@ mod tests {
             let (id, s) = robot("left", kp, kp, t, k);
             let mut out = logic.on_state(id, s);
             let (rid, mut rs) = robot("right", 500.0, 500.0, t, k);
-            rs.kp = logic.last_sent.get("right").map(to_mat6).or(rs.kp);
+            rs.kp = logic.last_sent.get("right").map(ToWire::to_wire).or(rs.kp);
             out.merge(logic.on_state(rid, rs));
             out.merge(logic.tick());
             commands += out.commands.len();

@@ -1,12 +1,8 @@
 //! A human partner as the coordinator hears it: a stiffness estimate, published by the
 //! human service and by the offline runner alike.
 
-use dyad_proto::{Header, Mat3, PartnerKind, PartnerState};
+use dyad_proto::{Header, PartnerKind, PartnerState, ToWire};
 use nalgebra::{Matrix3, Vector3};
-
-fn rows3(m: &Matrix3<f64>) -> Mat3 {
-    [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]))
-}
 
 /// The state of a person whose translational stiffness is estimated as `estimate` (N/m,
 /// world axes; made exactly symmetric here), rested `rested`, holding the object at
@@ -24,13 +20,13 @@ pub fn human_state(
             *x = k[(i, j)];
         }
     }
-    let identity = rows3(&Matrix3::identity());
+    let identity = Matrix3::identity().to_wire();
     PartnerState {
         header,
         kind: PartnerKind::Human,
         controller: "human".into(),
         base_rotation: identity,
-        grasp_point: [grasp_point.x, grasp_point.y, grasp_point.z],
+        grasp_point: grasp_point.to_wire(),
         grasp_rotation: identity,
         apparent_mass: None,
         kp: None,
@@ -38,8 +34,8 @@ pub fn human_state(
         own_kp: None,
         nominal_kp: None,
         stiffness,
-        stiffness_position: Some(rows3(&k)),
-        nominal_stiffness_position: Some(rows3(rested)),
+        stiffness_position: Some(k.to_wire()),
+        nominal_stiffness_position: Some(rested.to_wire()),
         external_wrench: None,
         pose_error: None,
         applied_command: None,

@@ -13,7 +13,7 @@ use dyad_control::{ArmController, ControllerKind, GainRamp};
 use dyad_decide::{AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, Outputs, human_state};
 use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
-use dyad_proto::{EventKind, GainCommand, HeaderSource, Id};
+use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};
 use dyad_team::{HumanPartner, RobotPartner, TeamState};
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
@@ -155,6 +155,31 @@ pub struct Runner {
     exact: bool,
 }
 
+/// What a run has measured so far.
+struct Tally {
+    phases: Vec<Phase>,
+    phase_start: f64,
+    /// The joint configurations and the team at the current phase's start.
+    phase_start_q: Vec<DVector<f64>>,
+    phase_start_team: TeamState,
+    compensations: Vec<CompensationRecord>,
+    samples: Vec<(f64, [f64; 3])>,
+    trace: Vec<Sample>,
+    next_trace: f64,
+    /// Largest weld error (m, rad).
+    drift: [f64; 2],
+}
+
+/// The runner's stand-in for the bus and the daemons' clocks.
+#[derive(Default)]
+struct Bus {
+    /// Partners heard from (alive, their configs given to the coordinator).
+    heard: std::collections::BTreeSet<Id>,
+    planning: bool,
+    next_status: f64,
+    next_human: f64,
+}
+
 /// δ_o and the paper's δ under the current loads, at the current configuration.
 struct Prediction {
     full: Vector3<f64>,
@@ -169,10 +194,6 @@ fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
 
 fn to6(m: &DMatrix<f64>) -> Matrix6<f64> {
     Matrix6::from_fn(|i, j| m[(i, j)])
-}
-
-fn xyz(v: &Vector3<f64>) -> [f64; 3] {
-    [v.x, v.y, v.z]
 }
 
 impl Runner {
@@ -549,205 +570,218 @@ impl Runner {
     /// Runs to the end; `progress` gets the simulated time now and then.
     pub fn run(mut self, mut progress: impl FnMut(f64)) -> Result<Report> {
         let steps = (self.duration / self.period).round() as usize;
-        let all_boundaries = self.boundaries.clone();
-        let mut boundaries = self.boundaries.clone();
-
-        let mut phases = Vec::new();
-        let mut phase_start = 0.0;
-        let mut window: Vec<Vector3<f64>> = Vec::new();
-        let mut compensations = Vec::new();
-        // δ at the start and after every control period, for the event excursions.
-        let mut samples: Vec<(f64, [f64; 3])> = vec![(
-            0.0,
-            xyz(&self.plant.deviation().fixed_rows::<3>(0).into_owned()),
-        )];
-        let mut first_states = std::collections::BTreeSet::new();
-        let mut planning = false;
-        let mut next_status = 0.0;
-        let mut trace = Vec::new();
-        let mut next_trace = 0.0;
-        let mut next_human = 0.0;
-        let mut drift = [0.0_f64; 2];
-        let mut torques = Vec::with_capacity(self.arms.len());
-        let mut phase_start_q: Vec<DVector<f64>> =
-            self.arms.iter().map(|a| a.setup.q0.clone()).collect();
-        let mut phase_start_team = self.team_state()?;
-
+        let mut tally = Tally {
+            phases: Vec::new(),
+            phase_start: 0.0,
+            phase_start_q: self.arms.iter().map(|a| a.setup.q0.clone()).collect(),
+            phase_start_team: self.team_state()?,
+            compensations: Vec::new(),
+            // δ at the start and after every control period, for the event excursions.
+            samples: vec![(0.0, self.reference_deviation().to_wire())],
+            trace: Vec::new(),
+            next_trace: 0.0,
+            drift: [0.0; 2],
+        };
+        let mut bus = Bus::default();
         for k in 0..=steps {
             let t = k as f64 * self.period;
-            let deviation: Vector3<f64> = self.plant.deviation().fixed_rows::<3>(0).into_owned();
-
             // Phase ends: close the phase before anything at this instant changes it.
-            while let Some(&end) = boundaries.first() {
-                if t + 1e-9 < end {
-                    break;
-                }
-                boundaries.remove(0);
-                let mean = if window.is_empty() {
-                    deviation
-                } else {
-                    window.iter().sum::<Vector3<f64>>() / window.len() as f64
-                };
-                let p = self.predict(end - 1e-9)?;
-                let nominal = self.predict_with(&phase_start_team, end - 1e-9)?;
-                let exact = if self.exact {
-                    Some(xyz(&self.predict_exact(&phase_start_q, end - 1e-9)?))
-                } else {
-                    None
-                };
-                let gains = self
-                    .arms
-                    .iter()
-                    .map(|a| {
-                        (
-                            a.setup.name.clone(),
-                            rows(&a.controller().gains_at(end - TIME_TOLERANCE).kp),
-                        )
-                    })
-                    .collect();
-                phases.push(Phase {
-                    from: phase_start,
-                    to: end,
-                    deviation: xyz(&mean),
-                    predicted: xyz(&p.full),
-                    predicted_nominal: xyz(&nominal.full),
-                    predicted_paper: xyz(&p.paper),
-                    predicted_exact: exact,
-                    gains,
-                });
-                phase_start = end;
-                phase_start_team = self.team_state()?;
-                phase_start_q = (0..self.arms.len())
-                    .map(|i| self.plant.arm(i).map(|a| a.q().clone()))
-                    .collect::<std::result::Result<_, _>>()?;
-                window.clear();
+            while let Some(&end) = self.boundaries.get(tally.phases.len())
+                && t + 1e-9 >= end
+            {
+                self.close_phase(&mut tally, end)?;
             }
             if k == steps {
                 break;
             }
-
-            // The coordinator's clock is the simulator's (its trusted clock, as in the
-            // demo); the commands that have arrived go to their agents.
-            self.coordinator.on_sim_time(t);
-            let mut changed = self.deliver(t);
-
-            // The human tires or rests: its true impedance follows, every human period.
-            // Its estimate follows the hand force at every tick and goes to the
-            // coordinator at the estimate rate, as the human service publishes it.
-            if let Some(mut h) = self.human.take() {
-                let index = h.setup.plant_index;
-                let force = self.plant.human_wrench(index)?.fixed_rows::<3>(0).norm();
-                let rested = h.setup.stiffness;
-                let estimate = rested * h.estimate.at(t, force);
-                if t + 1e-9 >= next_human {
-                    let fraction = h.fatigue.step(t, self.human_period, force);
-                    self.plant.set_human_stiffness(
-                        index,
-                        StiffnessSchedule::Constant(rested * fraction),
-                    )?;
-                    next_human += self.human_period;
-                }
-                let due = t + 1e-9 >= h.next_estimate;
-                if due {
-                    h.next_estimate += HUMAN_ESTIMATE_PERIOD;
-                }
-                let grasp = self.human_grasp_point(&h);
-                let state = due.then(|| human_state(h.headers.next(t), &estimate, &rested, &grasp));
-                let id = h.id.clone();
-                self.human = Some(h);
-                if let Some(state) = state {
-                    if first_states.insert(id.clone()) {
-                        self.coordinator.on_liveness(id.clone(), true);
-                    }
-                    self.publish(id, state, t, &mut compensations);
-                }
-            }
-
-            // Control at the start of the period (each agent's own events first), held
-            // for its substeps; then the states the agents publish at this tick.
-            torques.clear();
-            for (i, arm) in self.arms.iter_mut().enumerate() {
-                let state = self.plant.arm(i)?;
-                let tau = match &mut arm.drive {
-                    Drive::Agent(agent) => {
-                        let (tau, own_change) = agent
-                            .cycle(t, state.q(), state.qdot())
-                            .map_err(|e| ScenarioError::field(&arm.setup.name, e.to_string()))?;
-                        changed[i] |= own_change;
-                        tau
-                    }
-                    Drive::Plain(c) => c.torque(t, state.q(), state.qdot())?,
-                };
-                torques.push(tau);
-            }
-            let no_tau_ext = DVector::zeros(0);
-            for (i, changed) in changed.into_iter().enumerate() {
-                let Drive::Agent(agent) = &mut self.arms[i].drive else {
-                    continue;
-                };
-                let Some(header) = agent.state_due(t, changed) else {
-                    continue;
-                };
-                if let Some(state) = agent.state(header, t, &no_tau_ext) {
-                    let id = agent.id().clone();
-                    if first_states.insert(id.clone()) {
-                        let config = agent.config();
-                        self.coordinator.on_liveness(id.clone(), true);
-                        self.coordinator.on_config(id.clone(), config);
-                    }
-                    self.publish(id, state, t, &mut compensations);
-                }
-            }
-            if !planning && self.coordinator.heard_expected() {
-                planning = true;
-                let out = self.coordinator.enable_planning();
-                self.decided(out, t, &mut compensations);
-            }
-            if t + 1e-9 >= next_status {
-                let out = self.coordinator.tick();
-                self.decided(out, t, &mut compensations);
-                next_status += STATUS_PERIOD;
-            }
+            let torques = self.tick(&mut bus, &mut tally.compensations, t)?;
             for _ in 0..self.substeps {
                 self.plant
                     .step(&torques, self.period / self.substeps as f64)?;
             }
-            let (dp, dr) = self.plant.weld_drift();
-            drift = [drift[0].max(dp), drift[1].max(dr)];
-
-            let deviation: Vector3<f64> = self.plant.deviation().fixed_rows::<3>(0).into_owned();
-            let t_next = (k + 1) as f64 * self.period;
-            if let Some(&end) = boundaries.first()
-                && t_next > end - PHASE_AVERAGE - 1e-9
-            {
-                window.push(deviation);
-            }
-            samples.push((t_next, xyz(&deviation)));
-            if t_next + 1e-9 >= next_trace {
-                let p = self.predict(t_next + 1e-9)?;
-                trace.push(Sample {
-                    t: t_next,
-                    deviation: xyz(&deviation),
-                    predicted: xyz(&p.full),
-                    human_fraction: self.human.as_ref().map(|h| h.fatigue.fraction()),
-                });
-                next_trace += TRACE_PERIOD;
-                progress(t_next);
-            }
+            self.sample(&mut tally, (k + 1) as f64 * self.period, &mut progress)?;
         }
-        let traced: Vec<(f64, [f64; 3])> = trace.iter().map(|s| (s.t, s.deviation)).collect();
-        for (p, mean) in phases.iter_mut().zip(phase_means(&all_boundaries, &traced)) {
+        let boundaries = &self.boundaries;
+        let traced: Vec<(f64, [f64; 3])> = tally.trace.iter().map(|s| (s.t, s.deviation)).collect();
+        for (p, mean) in tally
+            .phases
+            .iter_mut()
+            .zip(phase_means(boundaries, &traced))
+        {
             if let Some(m) = mean {
                 p.deviation = m;
             }
         }
         Ok(Report {
+            events: event_excursions(&self.events, boundaries, &tally.samples),
             scenario: self.name,
-            phases,
-            events: event_excursions(&self.events, &all_boundaries, &samples),
-            compensations,
-            max_weld_drift: drift,
-            trace,
+            phases: tally.phases,
+            compensations: tally.compensations,
+            max_weld_drift: tally.drift,
+            trace: tally.trace,
         })
+    }
+
+    /// δ_o now (m, world).
+    fn reference_deviation(&self) -> Vector3<f64> {
+        self.plant.deviation().fixed_rows::<3>(0).into_owned()
+    }
+
+    /// Closes the phase that ends at `end`: its predictions (and with `--exact` the static
+    /// solve) and gains; its deviation, until the trace gives the mean of its end, is δ
+    /// now.
+    fn close_phase(&self, tally: &mut Tally, end: f64) -> Result<()> {
+        let p = self.predict(end - 1e-9)?;
+        let nominal = self.predict_with(&tally.phase_start_team, end - 1e-9)?;
+        let exact = if self.exact {
+            Some((self.predict_exact(&tally.phase_start_q, end - 1e-9)?).to_wire())
+        } else {
+            None
+        };
+        let gains = self
+            .arms
+            .iter()
+            .map(|a| {
+                let kp = a.controller().gains_at(end - TIME_TOLERANCE).kp;
+                (a.setup.name.clone(), rows(&kp))
+            })
+            .collect();
+        tally.phases.push(Phase {
+            from: tally.phase_start,
+            to: end,
+            deviation: self.reference_deviation().to_wire(),
+            predicted: p.full.to_wire(),
+            predicted_nominal: nominal.full.to_wire(),
+            predicted_paper: p.paper.to_wire(),
+            predicted_exact: exact,
+            gains,
+        });
+        tally.phase_start = end;
+        tally.phase_start_team = self.team_state()?;
+        tally.phase_start_q = (0..self.arms.len())
+            .map(|i| self.plant.arm(i).map(|a| a.q().clone()))
+            .collect::<std::result::Result<_, _>>()?;
+        Ok(())
+    }
+
+    /// One control tick at `t` (s) as the processes would run it: the commands that have
+    /// arrived go to their agents, the person's estimate goes out, every arm's control
+    /// cycle runs (own events first), the agents' due states go to the coordinator, and
+    /// the coordinator's clock and status period advance. The torques to hold.
+    fn tick(
+        &mut self,
+        bus: &mut Bus,
+        records: &mut Vec<CompensationRecord>,
+        t: f64,
+    ) -> Result<Vec<DVector<f64>>> {
+        // The coordinator's clock is the simulator's (its trusted clock, as in the demo).
+        self.coordinator.on_sim_time(t);
+        let mut changed = self.deliver(t);
+        self.human_tick(bus, records, t)?;
+        let mut torques = Vec::with_capacity(self.arms.len());
+        for (i, arm) in self.arms.iter_mut().enumerate() {
+            let state = self.plant.arm(i)?;
+            let tau = match &mut arm.drive {
+                Drive::Agent(agent) => {
+                    let (tau, own_change) = agent
+                        .cycle(t, state.q(), state.qdot())
+                        .map_err(|e| ScenarioError::field(&arm.setup.name, e.to_string()))?;
+                    changed[i] |= own_change;
+                    tau
+                }
+                Drive::Plain(c) => c.torque(t, state.q(), state.qdot())?,
+            };
+            torques.push(tau);
+        }
+        let no_tau_ext = DVector::zeros(0);
+        for (i, changed) in changed.into_iter().enumerate() {
+            let Drive::Agent(agent) = &mut self.arms[i].drive else {
+                continue;
+            };
+            let Some(state) = agent
+                .state_due(t, changed)
+                .and_then(|header| agent.state(header, t, &no_tau_ext))
+            else {
+                continue;
+            };
+            let id = agent.id().clone();
+            if bus.heard.insert(id.clone()) {
+                let config = agent.config();
+                self.coordinator.on_liveness(id.clone(), true);
+                self.coordinator.on_config(id.clone(), config);
+            }
+            self.publish(id, state, t, records);
+        }
+        if !bus.planning && self.coordinator.heard_expected() {
+            bus.planning = true;
+            let out = self.coordinator.enable_planning();
+            self.decided(out, t, records);
+        }
+        if t + 1e-9 >= bus.next_status {
+            let out = self.coordinator.tick();
+            self.decided(out, t, records);
+            bus.next_status += STATUS_PERIOD;
+        }
+        Ok(torques)
+    }
+
+    /// The person tires or rests: the true impedance follows every human period; the
+    /// estimate follows the hand force at every tick and goes to the coordinator at the
+    /// estimate rate, as the human service publishes it.
+    fn human_tick(
+        &mut self,
+        bus: &mut Bus,
+        records: &mut Vec<CompensationRecord>,
+        t: f64,
+    ) -> Result<()> {
+        let Some(mut h) = self.human.take() else {
+            return Ok(());
+        };
+        let index = h.setup.plant_index;
+        let force = self.plant.human_wrench(index)?.fixed_rows::<3>(0).norm();
+        let rested = h.setup.stiffness;
+        let estimate = rested * h.estimate.at(t, force);
+        if t + 1e-9 >= bus.next_human {
+            let fraction = h.fatigue.step(t, self.human_period, force);
+            self.plant
+                .set_human_stiffness(index, StiffnessSchedule::Constant(rested * fraction))?;
+            bus.next_human += self.human_period;
+        }
+        let due = t + 1e-9 >= h.next_estimate;
+        if due {
+            h.next_estimate += HUMAN_ESTIMATE_PERIOD;
+        }
+        let grasp = self.human_grasp_point(&h);
+        let state = due.then(|| human_state(h.headers.next(t), &estimate, &rested, &grasp));
+        let id = h.id.clone();
+        self.human = Some(h);
+        if let Some(state) = state {
+            if bus.heard.insert(id.clone()) {
+                self.coordinator.on_liveness(id.clone(), true);
+            }
+            self.publish(id, state, t, records);
+        }
+        Ok(())
+    }
+
+    /// After the plant reached `t` (s): δ for the excursions, the weld drift, and every
+    /// [`TRACE_PERIOD`] a trace sample with the prediction.
+    fn sample(&self, tally: &mut Tally, t: f64, progress: &mut impl FnMut(f64)) -> Result<()> {
+        let (dp, dr) = self.plant.weld_drift();
+        tally.drift = [tally.drift[0].max(dp), tally.drift[1].max(dr)];
+        let deviation = self.reference_deviation();
+        tally.samples.push((t, deviation.to_wire()));
+        if t + 1e-9 >= tally.next_trace {
+            let p = self.predict(t + 1e-9)?;
+            tally.trace.push(Sample {
+                t,
+                deviation: deviation.to_wire(),
+                predicted: p.full.to_wire(),
+                human_fraction: self.human.as_ref().map(|h| h.fatigue.fraction()),
+            });
+            tally.next_trace += TRACE_PERIOD;
+            progress(t);
+        }
+        Ok(())
     }
 }

@@ -7,6 +7,7 @@ use dyad_control::{ArmController, ControllerKind, ControllerOptions, KpSpec, bui
 use dyad_deviation::{Controller, Space, compliance};
 use dyad_model::{Model, Se3};
 use dyad_plant::{ArmSpec, Attachment, Plant, PlantConfig, WrenchStep};
+use dyad_proto::ToWire;
 use nalgebra::{DMatrix, DVector, Vector3, Vector6};
 use serde::Serialize;
 
@@ -111,10 +112,6 @@ pub fn predicted_translation(
     Ok(Vector3::new(d[0], d[1], d[2]))
 }
 
-fn xyz(v: &Vector3<f64>) -> [f64; 3] {
-    [v.x, v.y, v.z]
-}
-
 /// Runs one case on `model` (its base at the world origin).
 pub fn simulate(
     model: &Model,
@@ -183,8 +180,8 @@ pub fn simulate(
                     predicted_translation(model, &mut data, &q, &model_ctrl, &case.wrench)?;
                 trace.push(TracePoint {
                     t: t_next,
-                    simulated: xyz(&simulated),
-                    predicted_actual: xyz(&actual),
+                    simulated: simulated.to_wire(),
+                    predicted_actual: actual.to_wire(),
                 });
                 next_trace += every;
             }
@@ -195,9 +192,9 @@ pub fn simulate(
     let simulated = arm.ee_pose().translation - start;
     let actual = predicted_translation(model, &mut data, &q_final, &model_ctrl, &case.wrench)?;
     Ok(SingleArmRun {
-        deviation_simulated: xyz(&simulated),
-        deviation_predicted_nominal: xyz(&nominal),
-        deviation_predicted_actual: xyz(&actual),
+        deviation_simulated: simulated.to_wire(),
+        deviation_predicted_nominal: nominal.to_wire(),
+        deviation_predicted_actual: actual.to_wire(),
         final_speed: arm.qdot().amax(),
         q_final: q_final.iter().copied().collect(),
         left_limits,

@@ -203,7 +203,7 @@ pub struct HumanSpec {
 /// First-order fatigue of a human partner's stiffness (fraction s ∈ [floor, 1] of the
 /// rested stiffness): ṡ = −decay·(|F|/reference_force)·s under load, ṡ = recovery·(1 − s)
 /// at rest (|F| below `rest_force`).
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FatigueSpec {
     /// 1/s at the reference force.

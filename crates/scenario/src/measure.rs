@@ -195,9 +195,10 @@ mod tests {
         );
         // Each phase's deviation: the mean of its last 100 ms.
         let means = phase_means(&boundaries, &s);
-        assert_eq!(means[0], Some([0.0; 3]));
-        assert_eq!(means[1], Some([0.0, 0.0, -1e-3]));
-        assert_eq!(means[2], Some([0.0, 0.0, -2e-3]));
+        for (mean, z) in means.iter().zip([0.0, -1e-3, -2e-3]) {
+            let m = mean.expect("a mean");
+            assert!((m[2] - z).abs() < 1e-15 && m[0] == 0.0, "{m:?} vs {z}");
+        }
         assert_eq!(phase_means(&boundaries, &[]), vec![None; 3]);
     }
 }

@@ -271,7 +271,7 @@ impl AgentConfig {
                     "envelope.max_rate = {r} must be > 0"
                 )));
             }
-            dyad_proto::Validate::validate(&env.to_wire())
+            dyad_proto::Validate::validate(&dyad_proto::ToWire::to_wire(env))
                 .map_err(|r| AgentError::Config(format!("envelope: {r}")))?;
         }
         Ok((id, team, world))
@@ -509,11 +509,179 @@ const COMMAND_QUEUE: usize = 16;
 /// Commands held while no coordinator has been seen yet.
 const WAITING_COMMANDS: usize = 8;
 
+/// The agent's loop state on one robot backend: the arm's machine, the coordinator it
+/// admits, what it reports, and the robot clock.
+struct Control<R> {
+    robot: R,
+    arm: ArmAgent,
+    id: Id,
+    coordinator_id: Id,
+    coordinator: CoordinatorWatch,
+    outbox: Outbox,
+    /// Commands before the first joint state (no clock to check them against) or before
+    /// a coordinator was seen: held, re-checked when either arrives.
+    waiting: std::collections::VecDeque<Received<GainCommand>>,
+    /// The last joint state: a gain command arriving between two of them is applied at
+    /// once and the new state published from it (the compensation latency is measured
+    /// up to that state, so it must not wait for the next control cycle).
+    last_sample: Option<JointSample>,
+    /// The robot clock (s), and its bits for the queryable's replies and the watchdog.
+    now: f64,
+    clock: Arc<AtomicU64>,
+    cycles: u64,
+    max_cycle: Duration,
+    last_state_at: Instant,
+}
+
+/// What an input leaves to do: publish from `sample`, after re-checking the held commands
+/// (`recheck`), at once if the gains changed.
+struct Step {
+    sample: JointSample,
+    recheck: bool,
+    gains_changed: bool,
+}
+
+impl<R: RobotInterface> Control<R> {
+    fn new(
+        robot: R,
+        arm: ArmAgent,
+        coordinator_id: Id,
+        config: &AgentConfig,
+        clock: Arc<AtomicU64>,
+    ) -> Self {
+        let id = arm.id().clone();
+        Control {
+            robot,
+            arm,
+            outbox: Outbox::new(id.clone()),
+            id,
+            coordinator_id,
+            coordinator: CoordinatorWatch::new(config.epoch_future_tolerance),
+            waiting: Default::default(),
+            last_sample: None,
+            now: 0.0,
+            clock,
+            cycles: 0,
+            max_cycle: Duration::ZERO,
+            last_state_at: Instant::now(),
+        }
+    }
+
+    fn on_command(&mut self, r: Received<GainCommand>) -> Option<Step> {
+        hold(&mut self.waiting, r, &self.outbox.counters);
+        Some(Step {
+            sample: self.last_sample.clone()?,
+            recheck: true,
+            gains_changed: false,
+        })
+    }
+
+    fn on_status(&mut self, epoch: u64, team: &Id) -> Option<Step> {
+        if self.coordinator.epoch() != Some(epoch) {
+            match self.coordinator.on_status(epoch, unix_ms()) {
+                Ok(()) => info!(arm = %self.id, epoch, "coordinator epoch seen"),
+                Err(rej) => self.outbox.refuse(self.now, &keys::team_status(team), &rej),
+            }
+        }
+        Some(Step {
+            sample: self.last_sample.clone()?,
+            recheck: !self.waiting.is_empty(),
+            gains_changed: false,
+        })
+    }
+
+    fn on_alive(&mut self, change: Liveness) {
+        match change {
+            Liveness::Alive(who) if who == self.coordinator_id => {
+                self.coordinator.on_liveliness(true)
+            }
+            Liveness::Gone(who) if who == self.coordinator_id => {
+                warn!(arm = %self.id, coordinator = %who, "coordinator lost: no gain command is admitted until one is seen again");
+                self.coordinator.on_liveliness(false)
+            }
+            _ => {}
+        }
+    }
+
+    /// A joint state: the control cycle (own events, torque) and the torque sent back for
+    /// the same tick.
+    async fn on_sample(&mut self, s: JointSample) -> Result<Option<Step>, AgentError> {
+        let started = Instant::now();
+        self.last_state_at = started;
+        let nq = self.arm.params().dof;
+        if s.q.len() != nq || s.v.len() != nq {
+            self.outbox.counters.record(RejectReason::Dimension);
+            warn!(arm = %self.id, got = s.q.len(), expected = nq, reason = "dimension", "rejected a joint state");
+            return Ok(None);
+        }
+        self.now = self.now.max(s.time);
+        self.clock.store(self.now.to_bits(), Ordering::Relaxed);
+        let (tau, gains_changed) = self.arm.cycle(self.now, &s.q, &s.v)?;
+        self.robot.send_torque(s.tick, s.time, &tau).await?;
+        self.cycles += 1;
+        self.max_cycle = self.max_cycle.max(started.elapsed());
+        let recheck = self.last_sample.is_none();
+        self.last_sample = Some(s.clone());
+        Ok(Some(Step {
+            sample: s,
+            recheck,
+            gains_changed,
+        }))
+    }
+
+    /// Off the torque path: the held commands re-checked, then the state at its rate (and
+    /// at once when the gains changed or a new ramp is announced: partners react to it,
+    /// not to the next period), and the events.
+    async fn answer(
+        &mut self,
+        step: Step,
+        links: &Links,
+        bus_seen: &mut BTreeMap<&'static str, u64>,
+        team: &Id,
+    ) {
+        let now = self.now;
+        let mut gains_changed = step.gains_changed;
+        if step.recheck {
+            gains_changed |=
+                self.outbox
+                    .commands(&mut self.arm, &mut self.waiting, now, &self.coordinator);
+        }
+        if let Some(header) = self.arm.state_due(now, gains_changed) {
+            if let Some(mut state) = self.arm.state(header, now, &step.sample.tau_ext) {
+                state.rejected = merged(&[&links.bus_counters, &self.outbox.counters]);
+                if let Err(e) = links.state_pub.put(&state).await {
+                    warn!(arm = %self.id, error = %e, "could not publish the partner state");
+                }
+            }
+            self.outbox.bus_refusals(links, bus_seen, now, team);
+        }
+        for e in self.outbox.events.drain(..) {
+            if let Err(err) = links.events_pub.put(&e).await {
+                warn!(arm = %self.id, error = %err, "could not publish an event");
+            }
+        }
+    }
+
+    fn summary(&self, links: &Links) -> AgentSummary {
+        let summary = AgentSummary {
+            cycles: self.cycles,
+            commands_applied: self.outbox.applied,
+            rejected: merged(&[&links.bus_counters, &self.outbox.counters]),
+            max_cycle_us: u64::try_from(self.max_cycle.as_micros()).unwrap_or(u64::MAX),
+        };
+        info!(arm = %self.id, cycles = self.cycles, commands_applied = self.outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
+        if self.cycles == 0 {
+            debug!(arm = %self.id, "no joint state ever arrived");
+        }
+        summary
+    }
+}
+
 /// The agent's loop on any robot backend, in an open session.
 async fn run_with<R: RobotInterface>(
     session: &dyad_bus::Session,
-    mut robot: R,
-    mut arm: ArmAgent,
+    robot: R,
+    arm: ArmAgent,
     config: &AgentConfig,
     team: &Id,
     shutdown: watch::Receiver<bool>,
@@ -522,11 +690,17 @@ async fn run_with<R: RobotInterface>(
     let world = Id::new(config.world.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
     let coordinator_id =
         Id::new(config.coordinator.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
-    // The clock (robot time, f64 bits) for the queryable's replies and the watchdog.
     let clock = Arc::new(AtomicU64::new(0.0_f64.to_bits()));
-    let reply = arm.config();
-    let mut links =
-        Links::declare(session, &id, reply, config, team, &world, clock.clone()).await?;
+    let mut links = Links::declare(
+        session,
+        &id,
+        arm.config(),
+        config,
+        team,
+        &world,
+        clock.clone(),
+    )
+    .await?;
     let watchdog = dyad_bus::Watchdog::with_events(
         "control",
         Duration::from_secs_f64(config.watchdog),
@@ -536,34 +710,19 @@ async fn run_with<R: RobotInterface>(
         clock.clone(),
     )
     .map_err(|e| AgentError::Config(format!("cannot start the watchdog thread: {e}")))?;
-    let mut coordinator = CoordinatorWatch::new(config.epoch_future_tolerance);
-    let mut outbox = Outbox::new(id.clone());
-    let nq = arm.params().dof;
     info!(
         arm = %id, team = %team, world = %world, controller = %arm.params().kind,
         coordinator = %coordinator_id, own_events = arm.own_event_count(), envelope = ?arm.envelope(),
         "agent starting"
     );
-
-    let mut cycles = 0_u64;
-    let mut max_cycle = Duration::ZERO;
+    let mut c = Control::new(robot, arm, coordinator_id, config, clock);
     let mut bus_seen = BTreeMap::new();
-    let mut last_state_at = Instant::now();
     let idle = Duration::from_secs_f64(config.idle_timeout);
     let poll = Duration::from_millis(100);
-    let mut now = 0.0_f64;
-    // Commands before the first joint state (no clock to check them against) or before
-    // a coordinator was seen: held, re-checked when either arrives.
-    let mut waiting: std::collections::VecDeque<Received<GainCommand>> = Default::default();
-    // The last joint state: a gain command arriving between two of them is applied at
-    // once and the new state published from it (the compensation latency is measured
-    // up to that state, so it must not wait for the next control cycle).
-    let mut last_sample: Option<JointSample> = None;
-
     loop {
         watchdog.beat();
         if *shutdown.borrow() {
-            info!(arm = %id, "shutdown requested");
+            info!(arm = %c.id, "shutdown requested");
             break;
         }
         // Commands first: in lockstep the joint states never pause.
@@ -572,121 +731,36 @@ async fn run_with<R: RobotInterface>(
             r = links.commands.recv() => Next::Command(r.map(Box::new)),
             st = links.team_status.recv() => Next::Status(st.map(|r| r.msg.epoch)),
             change = links.alive.recv() => Next::Alive(change),
-            s = tokio::time::timeout(poll, robot.next_state()) => Next::State(s),
+            s = tokio::time::timeout(poll, c.robot.next_state()) => Next::State(s),
         };
-        let mut gains_changed = false;
-        let mut recheck = false;
-        let sample = match next {
-            Next::Command(Some(r)) => {
-                hold(&mut waiting, *r, &outbox.counters);
-                let Some(s) = last_sample.clone() else {
-                    continue;
-                };
-                recheck = true;
-                s
-            }
-            Next::Command(None) => {
-                info!(arm = %id, "the gain command subscription closed");
-                break;
-            }
-            Next::Status(Some(epoch)) => {
-                if coordinator.epoch() != Some(epoch) {
-                    match coordinator.on_status(epoch, unix_ms()) {
-                        Ok(()) => info!(arm = %id, epoch, "coordinator epoch seen"),
-                        Err(rej) => outbox.refuse(now, &keys::team_status(team), &rej),
-                    }
-                }
-                let Some(s) = last_sample.clone() else {
-                    continue;
-                };
-                recheck = !waiting.is_empty();
-                s
-            }
+        let step = match next {
+            Next::Command(Some(r)) => c.on_command(*r),
+            Next::Status(Some(epoch)) => c.on_status(epoch, team),
             Next::Alive(Some(change)) => {
-                match change {
-                    Liveness::Alive(who) if who == coordinator_id => {
-                        coordinator.on_liveliness(true)
-                    }
-                    Liveness::Gone(who) if who == coordinator_id => {
-                        warn!(arm = %id, coordinator = %who, "coordinator lost: no gain command is admitted until one is seen again");
-                        coordinator.on_liveliness(false)
-                    }
-                    _ => {}
-                }
-                continue;
+                c.on_alive(change);
+                None
             }
-            Next::Status(None) | Next::Alive(None) => {
-                info!(arm = %id, "a subscription closed");
-                break;
-            }
-            Next::State(Ok(Some(s))) => {
-                let started = Instant::now();
-                last_state_at = started;
-                if s.q.len() != nq || s.v.len() != nq {
-                    outbox.counters.record(RejectReason::Dimension);
-                    warn!(arm = %id, got = s.q.len(), expected = nq, reason = "dimension", "rejected a joint state");
-                    continue;
-                }
-                if s.time > now {
-                    now = s.time;
-                }
-                clock.store(now.to_bits(), Ordering::Relaxed);
-                if last_sample.is_none() {
-                    recheck = true;
-                }
-                let (tau, own_change) = arm.cycle(now, &s.q, &s.v)?;
-                gains_changed |= own_change;
-                robot.send_torque(s.tick, s.time, &tau).await?;
-                cycles += 1;
-                max_cycle = max_cycle.max(started.elapsed());
-                last_sample = Some(s.clone());
-                s
-            }
-            Next::State(Ok(None)) => {
-                info!(arm = %id, "the joint state stream closed");
-                break;
-            }
+            Next::State(Ok(Some(s))) => c.on_sample(s).await?,
             Next::State(Err(_)) => {
-                if links.finished.load(Ordering::Relaxed) && last_state_at.elapsed() >= idle {
-                    info!(arm = %id, "the simulator finished and the joint states stopped");
+                if links.finished.load(Ordering::Relaxed) && c.last_state_at.elapsed() >= idle {
+                    info!(arm = %c.id, "the simulator finished and the joint states stopped");
                     break;
                 }
-                continue;
+                None
+            }
+            Next::Command(None)
+            | Next::Status(None)
+            | Next::Alive(None)
+            | Next::State(Ok(None)) => {
+                info!(arm = %c.id, "a subscription or the joint state stream closed");
+                break;
             }
         };
-        if recheck {
-            gains_changed |= outbox.commands(&mut arm, &mut waiting, now, &coordinator);
-        }
-
-        // Off the torque path: the state at its rate, and at once when the gains changed
-        // or a new ramp is announced (partners react to it, not to the next period).
-        if let Some(header) = arm.state_due(now, gains_changed) {
-            if let Some(mut state) = arm.state(header, now, &sample.tau_ext) {
-                state.rejected = merged(&[&links.bus_counters, &outbox.counters]);
-                if let Err(e) = links.state_pub.put(&state).await {
-                    warn!(arm = %id, error = %e, "could not publish the partner state");
-                }
-            }
-            outbox.bus_refusals(&links, &mut bus_seen, now, team);
-        }
-        for e in outbox.events.drain(..) {
-            if let Err(err) = links.events_pub.put(&e).await {
-                warn!(arm = %id, error = %err, "could not publish an event");
-            }
+        if let Some(step) = step {
+            c.answer(step, &links, &mut bus_seen, team).await;
         }
     }
-
-    let summary = AgentSummary {
-        cycles,
-        commands_applied: outbox.applied,
-        rejected: merged(&[&links.bus_counters, &outbox.counters]),
-        max_cycle_us: u64::try_from(max_cycle.as_micros()).unwrap_or(u64::MAX),
-    };
-    info!(arm = %id, cycles, commands_applied = outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
-    if cycles == 0 {
-        debug!(arm = %id, "no joint state ever arrived");
-    }
-    Ok(summary)
+    Ok(c.summary(&links))
 }
 
 /// Holds a command until it can be checked; the oldest gives way beyond the bound.

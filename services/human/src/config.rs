@@ -7,7 +7,7 @@ use dyad_proto::Id;
 use dyad_scenario::Scenario;
 use dyad_scenario::file::{FatigueSpec, GainSpec};
 use nalgebra::Matrix3;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::csv::StiffnessTable;
 
@@ -35,7 +35,7 @@ pub enum HumanError {
 }
 
 /// Where the estimate comes from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Source {
     /// The fatigue model driven by the measured hand force.
@@ -46,7 +46,7 @@ pub enum Source {
 }
 
 /// The clock of a CSV replay's times.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Clock {
     /// Sim time, driven by the hand-wrench messages.
@@ -57,7 +57,7 @@ pub enum Clock {
 }
 
 /// The human service's settings.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct HumanConfig {
     /// The partner id (`dyad/<team>/partner/<id>/state`).

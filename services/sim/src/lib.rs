@@ -28,7 +28,7 @@ use dyad_bus::{
 };
 use dyad_plant::{Attachment, Plant, StiffnessSchedule};
 use dyad_proto::{
-    HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, TorqueCommand, keys,
+    HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, ToWire, TorqueCommand, keys,
 };
 use dyad_scenario::fatigue::Fatigue;
 pub use dyad_scenario::measure::TRACE_PERIOD;
@@ -319,24 +319,6 @@ async fn shutdown_requested(rx: &mut watch::Receiver<bool>) {
     }
 }
 
-fn vec_of(v: &DVector<f64>) -> Vec<f64> {
-    v.iter().copied().collect()
-}
-
-fn arr3(v: &nalgebra::Vector3<f64>) -> [f64; 3] {
-    [v.x, v.y, v.z]
-}
-
-fn rows3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = m[(i, j)];
-        }
-    }
-    out
-}
-
 impl Sim {
     fn time(&self) -> f64 {
         self.plant.time()
@@ -392,9 +374,9 @@ impl Sim {
                 arm: slot.id.to_string(),
                 tick: self.tick,
                 sim_time: t,
-                q: vec_of(arm.q()),
-                v: vec_of(arm.qdot()),
-                tau_ext: vec_of(arm.external_joint_torque()),
+                q: arm.q().to_wire(),
+                v: arm.qdot().to_wire(),
+                tau_ext: arm.external_joint_torque().to_wire(),
             };
             slot.state_pub.put(&msg).await?;
         }
@@ -410,8 +392,8 @@ impl Sim {
                 human: h.id.to_string(),
                 sim_time: t,
                 force: [wrench[0], wrench[1], wrench[2]],
-                grasp_point: arr3(&grasp),
-                stiffness_truth: Some(rows3(&(h.stiffness * h.fraction))),
+                grasp_point: grasp.to_wire(),
+                stiffness_truth: Some((h.stiffness * h.fraction).to_wire()),
             };
             h.publisher.put(&msg).await?;
         }
@@ -469,9 +451,9 @@ impl Sim {
             tick: self.tick,
             real_time_factor: if rtf.is_finite() { rtf.max(0.0) } else { 0.0 },
             scenario: self.scenario_name.clone(),
-            reference_point: Some(arr3(&self.plant.reference_start().translation)),
+            reference_point: Some(self.plant.reference_start().translation.to_wire()),
             reference_deviation: Some([d[0], d[1], d[2], d[3], d[4], d[5]]),
-            reference_rotation: Some(rows3(&self.plant.reference_start().rotation)),
+            reference_rotation: Some(self.plant.reference_start().rotation.to_wire()),
         };
         Ok(self.status_pub.put(&msg).await?)
     }
