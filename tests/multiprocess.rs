@@ -239,10 +239,12 @@ fn a_tiring_human_is_compensated_over_the_network() {
     );
 }
 
-/// `dyad scenario run --json` of scenario file `path` (the offline runner).
-fn offline(path: &str) -> Value {
+/// `dyad scenario run --json` of scenario file `path` (the offline runner), with `extra`
+/// arguments.
+fn offline(path: &str, extra: &[&str]) -> Value {
     let out = dyad()
         .args(["scenario", "run", "--json", path])
+        .args(extra)
         .stderr(Stdio::inherit())
         .output()
         .expect("dyad scenario run runs");
@@ -250,12 +252,19 @@ fn offline(path: &str) -> Value {
     serde_json::from_slice(&out.stdout).expect("scenario run prints JSON")
 }
 
+/// The coordinator's command lead of the comparison (s of sim time): a compensation takes
+/// effect this long after its cause, so that a coordinator slowed by a loaded machine
+/// (in lock-step, 50 ms of sim time is 20 ms or more of wall time) still gives the
+/// result the offline runner computes. The scenarios' own lead (3 ms) is what a quiet
+/// machine answers within; the comparison must not depend on the machine's load.
+const LEAD: &str = "0.05";
+
 /// Offline and networked runs of one scenario decide the same: each phase's deviation
 /// within 0.01 µm, each gain event's largest excursion within 10 % (or 1e-11 m, for an
 /// event the load does not feel). Returns the largest phase difference (m).
 fn agree(name: &str) -> f64 {
-    let net = demo(name, &["--no-trace"]);
-    let off = offline(&scenario(name));
+    let net = demo(name, &["--no-trace", "--command-lead", LEAD]);
+    let off = offline(&scenario(name), &["--command-lead", LEAD]);
     let (pn, po) = (
         net["phases"].as_array().expect("phases"),
         off["phases"].as_array().expect("phases"),
@@ -331,7 +340,7 @@ fn gain_pairs_measured_vs_predicted() {
     ] {
         let name = format!("gain-pairs/two-pandas-{pair}.toml");
         let r = demo(&name, &["--no-trace"]);
-        let off = offline(&scenario(&name));
+        let off = offline(&scenario(&name), &[]);
         let loaded = &r["phases"][1];
         let d = dist(
             vec3(&loaded["deviation"]),

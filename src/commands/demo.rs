@@ -69,6 +69,13 @@ pub struct Args {
     /// loopback. In the secure mode the router enforces the access control.
     #[arg(long)]
     router: bool,
+    /// The coordinator's command lead (s; overrides the scenario's `[compensation]
+    /// command_lead`): a compensation of an unannounced change takes effect this long
+    /// after the state that caused it, so a command that arrives within it gives the same
+    /// result however long the network took. `dyad scenario run --command-lead` models it
+    /// offline.
+    #[arg(long, value_name = "S")]
+    command_lead: Option<f64>,
 }
 
 impl Args {
@@ -773,7 +780,8 @@ async fn watch(
 }
 
 async fn demo(args: &Args) -> Result<DemoReport, CliError> {
-    let scenario = Scenario::load(&args.scenario)?;
+    let mut scenario = Scenario::load(&args.scenario)?;
+    super::scenario::override_lead(&mut scenario, args.command_lead)?;
     let path = std::fs::canonicalize(&args.scenario)
         .map_err(|e| CliError::input(format!("{}: {e}", args.scenario.display())))?;
     let name = scenario.file.name.clone().unwrap_or_else(|| "dyad".into());

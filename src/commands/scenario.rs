@@ -13,6 +13,11 @@ use crate::format::{emit, emit_json, millimetres};
 pub enum Command {
     /// Run a scenario file to its end and report each phase: measured deviation of the
     /// reference point, the full team model's prediction, the paper's, the gains.
+    ///
+    /// The agents and the coordinator are the daemons' own state machines: a change is
+    /// compensated only once an agent's state shows it, `[compensation] latency` (1.5 ms)
+    /// later it reaches the agents, and it takes effect `command_lead` (3 ms) after the
+    /// state that caused it — what `dyad demo` would do with the same file.
     Run(RunArgs),
 }
 
@@ -36,6 +41,26 @@ pub struct RunArgs {
     /// Run the scenario a second time without compensation and draw both in --figure.
     #[arg(long)]
     compare: bool,
+    /// The coordinator's command lead (s; overrides `[compensation] command_lead`): how
+    /// long after the state that caused it an unannounced change's compensation starts.
+    #[arg(long, value_name = "S")]
+    command_lead: Option<f64>,
+    /// The coordinator's latency offline (s; overrides `[compensation] latency`).
+    #[arg(long, value_name = "S")]
+    latency: Option<f64>,
+}
+
+/// Sets `[compensation] command_lead` from the command line (s, ≥ 0).
+pub fn override_lead(scenario: &mut Scenario, lead: Option<f64>) -> Result<(), CliError> {
+    if let Some(l) = lead {
+        if !(l.is_finite() && l >= 0.0) {
+            return Err(CliError::input(format!(
+                "--command-lead {l}: must be ≥ 0 s"
+            )));
+        }
+        scenario.file.compensation.command_lead = l;
+    }
+    Ok(())
 }
 
 pub fn run(command: Command) -> Result<(), CliError> {
@@ -45,7 +70,14 @@ pub fn run(command: Command) -> Result<(), CliError> {
 }
 
 fn run_file(args: RunArgs) -> Result<(), CliError> {
-    let scenario = Scenario::load(&args.file)?;
+    let mut scenario = Scenario::load(&args.file)?;
+    override_lead(&mut scenario, args.command_lead)?;
+    if let Some(l) = args.latency {
+        if !(l.is_finite() && l >= 0.0) {
+            return Err(CliError::input(format!("--latency {l}: must be ≥ 0 s")));
+        }
+        scenario.file.compensation.latency = l;
+    }
     let duration = scenario.file.duration;
     let runner = Runner::new(&scenario)?.with_exact(args.exact);
     let started = std::time::Instant::now();

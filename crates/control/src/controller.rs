@@ -4,7 +4,7 @@ use std::fmt;
 use std::str::FromStr;
 
 use dyad_model::{AllTerms, Model};
-use nalgebra::{DVector, Matrix6};
+use nalgebra::{DMatrix, DVector, Matrix6};
 
 use crate::cartesian::CartesianComputedTorque;
 use crate::common::NullSpace;
@@ -98,6 +98,32 @@ impl ControllerKind {
     /// Whether K_P is 6×6 (task space) rather than n×n.
     pub fn is_task_space(self) -> bool {
         self != ControllerKind::Joint
+    }
+
+    /// The name on the wire (`PartnerState.controller`, `PartnerConfig.controller`).
+    pub fn wire_name(self) -> &'static str {
+        match self {
+            ControllerKind::Joint => "joint_computed_torque",
+            ControllerKind::Cartesian => "cartesian_computed_torque",
+            ControllerKind::CartesianQp => "qp",
+            ControllerKind::QuasiStatic => "quasi_static",
+        }
+    }
+
+    /// The deviation model of this law with its current K_P (`kp`: 6×6 K_Px, or n×n K_Pq
+    /// whose diagonal is used): eq. (8), (13) or (18). The QP follows eq. (13) up to its
+    /// regularisation.
+    pub fn deviation_model(self, kp: &DMatrix<f64>) -> dyad_deviation::Controller {
+        use dyad_deviation::Controller;
+        match self {
+            ControllerKind::Joint => Controller::JointComputedTorque {
+                kp_joint: kp.diagonal(),
+            },
+            ControllerKind::Cartesian | ControllerKind::CartesianQp => {
+                Controller::CartesianComputedTorque { kp: kp.clone() }
+            }
+            ControllerKind::QuasiStatic => Controller::QuasiStatic { kp: kp.clone() },
+        }
     }
 }
 

@@ -116,16 +116,6 @@ pub enum ArmError {
     Control { time: f64, source: ControlError },
 }
 
-/// The controller's wire name.
-pub fn controller_name(kind: ControllerKind) -> &'static str {
-    match kind {
-        ControllerKind::Joint => "joint_computed_torque",
-        ControllerKind::Cartesian => "cartesian_computed_torque",
-        ControllerKind::CartesianQp => "qp",
-        ControllerKind::QuasiStatic => "quasi_static",
-    }
-}
-
 fn to6(m: &DMatrix<f64>) -> Option<Matrix6<f64>> {
     (m.nrows() == 6 && m.ncols() == 6).then(|| Matrix6::from_fn(|i, j| m[(i, j)]))
 }
@@ -449,7 +439,7 @@ impl ArmAgent {
         Some(PartnerState {
             header,
             kind: PartnerKind::Robot,
-            controller: controller_name(self.params.kind).into(),
+            controller: self.params.kind.wire_name().into(),
             base_rotation: r.to_wire(),
             grasp_point: grasp_point.to_wire(),
             grasp_rotation: grasp_rotation.to_wire(),
@@ -478,7 +468,7 @@ impl ArmAgent {
         PartnerConfig {
             header: Header::new(&p.id, 0.0, 0),
             kind: PartnerKind::Robot,
-            controller: controller_name(p.kind).into(),
+            controller: p.kind.wire_name().into(),
             dof: u32::try_from(p.dof).ok(),
             base_position: Some(t.to_wire()),
             base_rotation: p.base.rotation.to_wire(),

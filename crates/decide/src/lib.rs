@@ -19,6 +19,6 @@ pub mod coordinator;
 pub mod human;
 
 pub use admission::{Admission, CoordinatorWatch};
-pub use agent::{AgentTiming, ArmAgent, ArmError, ArmParams, Envelope, OwnEvent, controller_name};
+pub use agent::{AgentTiming, ArmAgent, ArmError, ArmParams, Envelope, OwnEvent};
 pub use coordinator::{Coordinator, Outputs, Policy, WrenchBox};
 pub use human::human_state;

@@ -80,20 +80,6 @@ pub struct SingleArmRun {
     pub trace: Vec<TracePoint>,
 }
 
-/// The deviation-model controller matching a control law and its current K_P.
-pub fn model_controller(kind: ControllerKind, kp: &DMatrix<f64>) -> Controller {
-    match kind {
-        ControllerKind::Joint => Controller::JointComputedTorque {
-            kp_joint: kp.diagonal(),
-        },
-        // The QP follows eq. (13) up to ω_reg.
-        ControllerKind::Cartesian | ControllerKind::CartesianQp => {
-            Controller::CartesianComputedTorque { kp: kp.clone() }
-        }
-        ControllerKind::QuasiStatic => Controller::QuasiStatic { kp: kp.clone() },
-    }
-}
-
 /// δ = H(q) f, translational part, for `controller` (eqs. (8), (13), (18)).
 pub fn predicted_translation(
     model: &Model,
@@ -141,7 +127,7 @@ pub fn simulate(
     let mut data = dyad_model::Data::new(model);
     let start = plant.arm(0)?.ee_pose().translation;
     let kp_now = controller.gains_at(0.0).kp;
-    let model_ctrl = model_controller(case.kind, &kp_now);
+    let model_ctrl = case.kind.deviation_model(&kp_now);
     let nominal = predicted_translation(model, &mut data, &case.q0, &model_ctrl, &case.wrench)?;
 
     let period = 1.0 / case.control_rate;

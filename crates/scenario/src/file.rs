@@ -391,7 +391,7 @@ fn default_latency() -> f64 {
     0.0015
 }
 fn default_command_lead() -> f64 {
-    0.01
+    0.003
 }
 pub fn default_control_rate() -> f64 {
     1000.0
