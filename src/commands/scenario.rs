@@ -70,6 +70,8 @@ pub fn run(command: Command) -> Result<(), CliError> {
 }
 
 fn run_file(args: RunArgs) -> Result<(), CliError> {
+    // What the agents and the coordinator refuse or warn of, as the daemons would log it.
+    super::services::init_logs_at("warn");
     let mut scenario = Scenario::load(&args.file)?;
     override_lead(&mut scenario, args.command_lead)?;
     if let Some(l) = args.latency {

@@ -39,13 +39,18 @@ pub struct ConfigArgs {
 }
 
 fn init_logs() {
+    init_logs_at("info");
+}
+
+/// Logs to stderr at `level` unless `RUST_LOG` says otherwise.
+pub(crate) fn init_logs_at(level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         // Zenoh's access control warns of "multiple network interfaces" on every QUIC
         // link; dyad's rules name certificates, never interfaces, so it does not apply.
         .unwrap_or_else(|_| {
-            tracing_subscriber::EnvFilter::new(
-                "info,zenoh::net::routing::interceptor::access_control=error",
-            )
+            tracing_subscriber::EnvFilter::new(format!(
+                "{level},zenoh::net::routing::interceptor::access_control=error"
+            ))
         });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)

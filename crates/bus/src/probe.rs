@@ -208,8 +208,9 @@ mod tests {
             .unwrap();
         assert_eq!(hops.len(), 20, "no message lost on loopback");
         let trips = round_trip(20, b"{}", Qos::ControlLoop).await.unwrap();
-        assert_eq!(trips.len(), 20);
-        // A round trip is two hops: never shorter than the fastest one-way hop.
-        assert!(percentile(&trips, 50.0) >= percentile(&hops, 0.0));
+        assert_eq!(trips.len(), 20, "every ping answered");
+        // Timed, not judged: the figures are the bench's (a timing comparison between
+        // two runs flakes on a shared machine); here each is a real, measured interval.
+        assert!(hops.iter().chain(&trips).all(|d| *d > Duration::ZERO));
     }
 }

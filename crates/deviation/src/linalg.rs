@@ -128,16 +128,20 @@ pub(crate) fn checked_inverse(m: &DMatrix<f64>, what: &'static str) -> Result<DM
 /// Schur iteration does not converge. (nalgebra's `complex_eigenvalues` iterates without
 /// a bound and can hang; this bounds it.)
 pub fn min_eigenvalue_real_part(m: &DMatrix<f64>) -> Option<f64> {
-    // The tolerance is absolute: scale it with the matrix (gains reach 1e4).
-    let eps = f64::EPSILON * m.norm().max(1.0);
-    let schur = nalgebra::Schur::try_new(m.clone(), eps, 10_000)?;
-    Some(
-        schur
-            .complex_eigenvalues()
-            .iter()
-            .map(|l| l.re)
-            .fold(f64::INFINITY, f64::min),
-    )
+    // The tolerance is absolute: scale it with the matrix (gains reach 1e4). At ε·‖m‖ the
+    // iteration can stall on a full gain matrix (K_D = 2·sqrtm(K_Px) after compensation
+    // did, in lock-step runs): then looser, still far below what a sign needs.
+    let scale = m.norm().max(1.0);
+    [1.0, 1e3, 1e6].into_iter().find_map(|k| {
+        let schur = nalgebra::Schur::try_new(m.clone(), k * f64::EPSILON * scale, 10_000)?;
+        Some(
+            schur
+                .complex_eigenvalues()
+                .iter()
+                .map(|l| l.re)
+                .fold(f64::INFINITY, f64::min),
+        )
+    })
 }
 
 /// Checks that a square gain matrix is a positive gain — every eigenvalue has a positive
@@ -223,5 +227,73 @@ pub(crate) fn check_rotation(r: &Matrix3<f64>, what: &'static str) -> Result<()>
             orthogonality_error,
             determinant,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A K_D = 2·sqrtm(K_Px) of a compensated robot (robot + human scenario, the agent's
+    /// state at about 6 s): at the tolerance ε·‖m‖ the Schur iteration stalls on it, and the
+    /// agent refused to publish 17–19 states a run as `not_positive`; the looser retry
+    /// finds its eigenvalues, all with positive real parts.
+    #[test]
+    fn a_compensated_damping_gain_has_its_eigenvalues_found() {
+        let rows: [[f64; 6]; 6] = [
+            [
+                34.77005472906253,
+                -0.0614226878430071,
+                0.3202638919457499,
+                -0.0008735129751458076,
+                -0.09770577930397836,
+                -0.018386820552096714,
+            ],
+            [
+                0.002767231108372315,
+                34.791483661221136,
+                0.0042411859778029954,
+                0.002006898209643367,
+                -0.0013080183797667423,
+                0.04509604583784748,
+            ],
+            [
+                0.052036246121561186,
+                -0.041283614668285486,
+                34.885234661008234,
+                -0.0005919898621099339,
+                -0.07388733857529955,
+                -0.012364056634902656,
+            ],
+            [
+                0.05292454430484214,
+                0.04577334304972318,
+                0.20208641045127487,
+                34.64159282071334,
+                -0.061272069886217494,
+                0.013727333341532479,
+            ],
+            [
+                -1.0646565635263663,
+                0.5256736887184994,
+                -3.8193761500002985,
+                0.007657559986350225,
+                35.79990021290687,
+                0.15736658665913783,
+            ],
+            [
+                -0.22969916093738219,
+                18.20413664265945,
+                -0.6865957940544924,
+                0.24300445705845353,
+                0.20883965068727786,
+                40.09681365280521,
+            ],
+        ];
+        let m = DMatrix::from_fn(6, 6, |i, j| rows[i][j]);
+        let tight = nalgebra::Schur::try_new(m.clone(), f64::EPSILON * m.norm(), 10_000);
+        assert!(tight.is_none(), "the case the retry is for");
+        let min = min_eigenvalue_real_part(&m).expect("converges");
+        assert!(min > 30.0 && min < 40.0, "{min}");
     }
 }

@@ -499,6 +499,11 @@ impl Runner {
         t: f64,
         records: &mut Vec<CompensationRecord>,
     ) {
+        // The bus refuses to send an invalid message (`JsonPublisher::put`): so here.
+        if let Err(r) = dyad_proto::Validate::validate(&state) {
+            tracing::warn!(partner = %id, reason = %r, "refusing to send an invalid PartnerState");
+            return;
+        }
         if let Err(r) = self.coordinator.admit_state(&id, state.header.stamp) {
             tracing::warn!(partner = %id, reason = %r, "offline coordinator refused a state");
             return;
