@@ -1111,6 +1111,11 @@ impl Coordinator {
         }
     }
 
+    /// The compensation as the last plan left it (what the team status reports).
+    pub fn compensation(&self) -> &CompensationStatus {
+        &self.compensation
+    }
+
     /// The team status now (full-form K_team from the partners' reported stiffness).
     pub fn status(&mut self) -> TeamStatus {
         let mut summaries = Vec::new();

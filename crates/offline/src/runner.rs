@@ -516,7 +516,8 @@ impl Runner {
         if out.commands.is_empty() {
             return;
         }
-        let compensation = self.coordinator.status().compensation;
+        // Only the compensation: the whole status (K_team, the prediction) is not needed.
+        let compensation = self.coordinator.compensation().clone();
         let trigger = out
             .events
             .iter()
@@ -545,6 +546,9 @@ impl Runner {
     /// the agent daemon does); which arms' gains changed.
     fn deliver(&mut self, t: f64) -> Vec<bool> {
         let mut changed = vec![false; self.arms.len()];
+        if self.in_flight.is_empty() {
+            return changed;
+        }
         let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight)
             .into_iter()
             .partition(|(at, _)| *at <= t + TIME_TOLERANCE);
@@ -756,8 +760,10 @@ impl Runner {
         if due {
             h.next_estimate += HUMAN_ESTIMATE_PERIOD;
         }
-        let grasp = self.human_grasp_point(&h);
-        let state = due.then(|| human_state(h.headers.next(t), &estimate, &rested, &grasp));
+        let state = due.then(|| {
+            let grasp = self.human_grasp_point(&h);
+            human_state(h.headers.next(t), &estimate, &rested, &grasp)
+        });
         let id = h.id.clone();
         self.human = Some(h);
         if let Some(state) = state {
