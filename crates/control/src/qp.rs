@@ -268,44 +268,58 @@ const RANK_TOL: f64 = 1e-12;
 const ACTIVE_SLACK_TOL: f64 = 1e-6;
 
 impl Problem {
-    /// Active-set polishing (as OSQP polishes): with the constraints the interior point
-    /// found active held as equalities, the least-squares problem is solved exactly, by
-    /// QR of the well-conditioned C (cond C = √cond CᵀC) rather than normal equations.
-    /// A few primal active-set steps then correct a misidentified set (drop the most
-    /// negative multiplier, add the most violated row); the result is kept only when it
-    /// is feasible with non-negative multipliers, i.e. it is the QP's minimiser.
+    /// Active-set polishing (as OSQP polishes): from the interior point's τ (feasible to
+    /// its tolerance), with the constraints it found active as the working set, a primal
+    /// active-set method (Nocedal & Wright, Alg. 16.3) solves the least-squares problem
+    /// exactly: each step goes towards the minimiser with the working set held as
+    /// equalities (by QR of the well-conditioned C, cond C = √cond CᵀC, rather than normal
+    /// equations), stops at the first constraint it would cross and adds it, and drops
+    /// the most negative multiplier at a working set's minimiser. Feasibility is kept at
+    /// every step, so the set cannot cycle between infeasible guesses. The result is kept
+    /// only when it is feasible with non-negative multipliers, i.e. the QP's minimiser.
     ///
     /// Why: the cost is flat to O(ω_reg) along the null space of J M⁻¹, so the interior
     /// point, which stops on the objective value, leaves τ off there by up to ~1 N·m at
     /// ω_reg = 1e-6, and the torque would jitter from cycle to cycle.
     /// Returns τ and the number of active constraints.
-    fn polish(&self, s: &[f64], z: &[f64]) -> Option<(DVector<f64>, usize)> {
+    fn polish(&self, x0: &DVector<f64>, s: &[f64], z: &[f64]) -> Option<(DVector<f64>, usize)> {
         let n = self.c.ncols();
         let m = self.b.len();
+        let tol = |i: usize| POLISH_FEASIBILITY_TOL * (1.0 + self.b[i].abs());
         let mut active: Vec<usize> = (0..m)
             .filter(|&i| z[i] > s[i] || s[i] <= ACTIVE_SLACK_TOL * (1.0 + self.b[i].abs()))
             .collect();
-        for _ in 0..(2 * n + 2) {
+        let mut x = x0.clone();
+        for _ in 0..(4 * m + 4) {
             if active.len() > n {
                 return None;
             }
-            let (tau, lambda) = self.solve_on(&active)?;
-            let scale = 1.0 + lambda.amax();
-            if let Some((k, l)) = lambda.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))
-                && *l < -POLISH_MULTIPLIER_TOL * scale
-            {
-                active.remove(k);
+            let (target, lambda) = self.solve_on(&active)?;
+            let step = &target - &x;
+            let ap = &self.a * &step;
+            let ax = &self.a * &x;
+            // The first inactive constraint the step would cross (α < 1).
+            let blocking = (0..m)
+                .filter(|i| !active.contains(i) && ap[*i] > tol(*i))
+                .map(|i| (i, ((self.b[i] - ax[i]) / ap[i]).max(0.0)))
+                .filter(|(_, alpha)| *alpha < 1.0)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            if let Some((i, alpha)) = blocking {
+                x += step * alpha;
+                active.push(i);
                 continue;
             }
-            let ax = &self.a * &tau;
-            let violated = (0..m)
-                .filter(|i| !active.contains(i))
-                .map(|i| (i, (ax[i] - self.b[i]) / (1.0 + self.b[i].abs())))
-                .filter(|(_, v)| *v > POLISH_FEASIBILITY_TOL)
-                .max_by(|a, b| a.1.total_cmp(&b.1));
-            match violated {
-                Some((i, _)) => active.push(i),
-                None => return Some((tau, active.len())),
+            x = target;
+            let scale = 1.0 + lambda.amax();
+            match lambda.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)) {
+                Some((k, l)) if *l < -POLISH_MULTIPLIER_TOL * scale => {
+                    active.remove(k);
+                }
+                _ => {
+                    let ax = &self.a * &x;
+                    let feasible = (0..m).all(|i| ax[i] - self.b[i] <= tol(i));
+                    return feasible.then_some((x, active.len()));
+                }
             }
         }
         None
@@ -488,7 +502,8 @@ impl ArmController for CartesianQp {
                 a,
                 b,
             };
-            match problem.polish(&solution.s, &solution.z) {
+            let tau_ip = &tau_free + &t_map * DVector::from_column_slice(&solution.x);
+            match problem.polish(&tau_ip, &solution.s, &solution.z) {
                 Some((tau, active)) => {
                     self.stats.last_polished = true;
                     self.stats.last_active_constraints = active;
@@ -503,7 +518,7 @@ impl ArmController for CartesianQp {
                         .zip(&problem.b)
                         .filter(|(s, b)| **s <= ACTIVE_SLACK_TOL * (1.0 + b.abs()))
                         .count();
-                    tau_free + &t_map * DVector::from_column_slice(&solution.x)
+                    tau_ip
                 }
             }
         } else {

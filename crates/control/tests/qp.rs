@@ -521,3 +521,49 @@ proptest! {
         prop_assert!(task_share < 1e-3 * (1.0 + (&a * &v).amax()), "A Δτ = {task_share:e}");
     }
 }
+
+/// A state where the interior point's active set misses a nearly active torque bound
+/// (joint 1 at 0.0008 N·m from its limit, multiplier 5e-4): polishing by jumping to each
+/// guessed set's minimiser cycled between infeasible sets and was rejected; the
+/// feasible active-set steps find the minimiser (found by `torque_limits_hold_at_random_states`).
+#[test]
+fn polishing_finds_a_nearly_active_bound() {
+    let q = DVector::from_vec(vec![
+        -1.7071679523468015,
+        0.5403940472126687,
+        1.2751891700037903,
+        -2.8133637941627825,
+        -1.5597059212143192,
+        1.0250727024022597,
+        0.4781221446451238,
+    ]);
+    let v = DVector::from_vec(vec![
+        0.2270337973343722,
+        0.2887820571222216,
+        -0.32438808489841614,
+        0.0,
+        0.0,
+        0.0,
+        0.12234802899178865,
+    ]);
+    let e0 = Vector6::new(
+        0.0,
+        0.061936430934435585,
+        -0.24725077549305008,
+        0.0,
+        -0.4484902803166207,
+        0.0,
+    );
+    let mut plant = Plant::new();
+    let reference = PoseReference::at_rest(displaced(&plant.pose(&q), &e0));
+    let mut c = qp(&q, 500.0, QpConfig::default());
+    c.set_pose_reference(reference).expect("reference");
+    let tau = c.torque(0.0, &q, &v).expect("QP torque");
+    for (t, l) in tau.iter().zip(&limits()) {
+        assert!(t.abs() <= l.effort, "|τ| = {} > {}", t.abs(), l.effort);
+    }
+    assert!(c.stats().last_polished, "{:?}", c.stats());
+    assert_eq!(c.stats().polish_rejections, 0);
+    // Joint 6's torque bound (12 N·m) binds.
+    assert!((tau[5].abs() - 12.0).abs() < 1e-6, "τ₆ = {}", tau[5]);
+}
