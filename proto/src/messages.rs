@@ -132,7 +132,8 @@ pub enum PartnerKind {
 
 /// The gains an agent will accept (applied gains stay inside it: docs/decisions.md
 /// §Command admission), in its base axes. Entry-wise: diagonal entries within
-/// `[kp_min, kp_max]`, off-diagonal entries within `±off_diagonal_max`.
+/// `[kp_min, kp_max]`, off-diagonal entries within `±off_diagonal_max`. The wire form of
+/// `dyad_deviation::Envelope` (conversions in [`crate::convert`]), which decides.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GainEnvelope {
@@ -145,50 +146,6 @@ pub struct GainEnvelope {
     pub off_diagonal_max: f64,
     /// Fastest change of any entry of K_Px (1/s² per s); > 0. Ramps slower than this.
     pub max_rate: f64,
-}
-
-impl GainEnvelope {
-    /// `OutOfBounds` unless every entry of `kp` is inside the envelope.
-    pub fn check(&self, kp: &Mat6) -> Result<(), Rejection> {
-        for (i, row) in kp.iter().enumerate() {
-            for (j, &k) in row.iter().enumerate() {
-                let (lo, hi) = if i == j {
-                    (self.kp_min[i], self.kp_max[i])
-                } else {
-                    (-self.off_diagonal_max, self.off_diagonal_max)
-                };
-                if !(lo..=hi).contains(&k) {
-                    return Err(Rejection::new(
-                        RejectReason::OutOfBounds,
-                        format!("kp[{i}][{j}] = {k} outside the envelope [{lo}, {hi}]"),
-                    ));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Entry-wise (min, max) matrices, the form a convex program takes as bounds.
-    pub fn entry_bounds(&self) -> (Mat6, Mat6) {
-        let mut lo = [[-self.off_diagonal_max; 6]; 6];
-        let mut hi = [[self.off_diagonal_max; 6]; 6];
-        for i in 0..6 {
-            lo[i][i] = self.kp_min[i];
-            hi[i][i] = self.kp_max[i];
-        }
-        (lo, hi)
-    }
-
-    /// Shortest ramp (s) that goes from `from` to `to` within `max_rate`.
-    pub fn min_ramp_duration(&self, from: &Mat6, to: &Mat6) -> f64 {
-        let mut d = 0.0_f64;
-        for i in 0..6 {
-            for j in 0..6 {
-                d = d.max((to[i][j] - from[i][j]).abs());
-            }
-        }
-        d / self.max_rate
-    }
 }
 
 impl Validate for GainEnvelope {

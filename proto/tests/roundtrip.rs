@@ -67,21 +67,30 @@ fn header_source_numbers_messages() {
     assert_eq!(a.schema, SCHEMA_VERSION);
 }
 
+/// The wire envelope as the agent enforces it and the planner bounds with it.
 #[test]
-fn envelope_helpers() {
-    let env = envelope();
-    assert!(env.check(&diag6(500.0)).is_ok());
-    assert!(env.check(&full_kp()).is_ok());
+fn envelope_from_the_wire_decides() {
+    let wire = envelope();
+    let env = dyad_deviation::Envelope::from_wire(&wire);
+    let m = |k: &Mat6| nalgebra::Matrix6::from_wire(k);
+    assert!(env.contains(&m(&diag6(500.0)), 0.0));
+    assert!(env.contains(&m(&full_kp()), 0.0));
     assert_eq!(
-        env.check(&diag6(2000.0)).unwrap_err().reason,
-        RejectReason::OutOfBounds
+        env.violation(&m(&diag6(2000.0)), 0.0),
+        Some((0, 0, 2000.0, 100.0, 1500.0))
     );
     let mut k = diag6(500.0);
     k[0][3] = -401.0;
-    assert_eq!(env.check(&k).unwrap_err().reason, RejectReason::OutOfBounds);
+    assert_eq!(
+        env.violation(&m(&k), 0.0),
+        Some((0, 3, -401.0, -400.0, 400.0))
+    );
     let (lo, hi) = env.entry_bounds();
-    assert_eq!((lo[2][2], hi[2][2]), (100.0, 1500.0));
-    assert_eq!((lo[0][1], hi[0][1]), (-400.0, 400.0));
+    assert_eq!((lo[(2, 2)], hi[(2, 2)]), (100.0, 1500.0));
+    assert_eq!((lo[(0, 1)], hi[(0, 1)]), (-400.0, 400.0));
     // 500 → 250 at 2000 /s² per s takes 0.125 s.
-    assert!((env.min_ramp_duration(&diag6(500.0), &diag6(250.0)) - 0.125).abs() < 1e-12);
+    let d = env.min_ramp_duration(&m(&diag6(500.0)), &m(&diag6(250.0)));
+    assert!((d - 0.125).abs() < 1e-12);
+    // And back: what an agent publishes.
+    assert_eq!(env.to_wire(), wire);
 }

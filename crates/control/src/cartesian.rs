@@ -4,12 +4,10 @@
 use dyad_model::{AllTerms, Model};
 use nalgebra::{DVector, Matrix6, Vector6};
 
-use crate::common::{
-    NullSpace, Plant, ResolvedNullSpace, check_pose_reference, check_torque, to_matrix6,
-};
+use crate::common::{NullSpace, Plant, ResolvedNullSpace, check_pose_reference, check_torque};
 use crate::controller::{ArmController, ControllerKind};
 use crate::error::ControlError;
-use crate::gains::GainSchedule;
+use crate::gains::TaskSchedule;
 use crate::reference::{PoseReference, Reference};
 use crate::task::{TaskSpace, pose_error};
 
@@ -17,7 +15,7 @@ use crate::task::{TaskSpace, pose_error};
 #[derive(Clone, Debug)]
 pub(crate) struct TaskCore {
     pub plant: Plant,
-    pub schedule: GainSchedule,
+    pub schedule: TaskSchedule,
     pub reference: PoseReference,
     pub max_condition: f64,
     pub last_lambda: Option<Matrix6<f64>>,
@@ -39,18 +37,11 @@ impl TaskCore {
     pub fn new(
         model: Model,
         q0: &DVector<f64>,
-        schedule: GainSchedule,
+        schedule: TaskSchedule,
         max_condition: f64,
     ) -> Result<Self, ControlError> {
         let mut plant = Plant::new(model);
         plant.check_q("start configuration q0", q0)?;
-        if schedule.dim() != 6 {
-            return Err(ControlError::Dimension {
-                what: "task-space K_Px".into(),
-                expected: "6×6".into(),
-                got: format!("{0}×{0}", schedule.dim()),
-            });
-        }
         if !(max_condition.is_finite() && max_condition > 1.0) {
             return Err(ControlError::InvalidParameter {
                 what: "maximum task condition number",
@@ -101,8 +92,8 @@ impl TaskCore {
         let error = pose_error(&self.reference.pose, &terms.pose);
         let twist = &terms.jacobian * v;
         Ok(Cycle {
-            kp: to_matrix6(&gains.kp),
-            kd: to_matrix6(&gains.kd),
+            kp: gains.kp,
+            kd: gains.kd,
             terms,
             task,
             error,
@@ -159,7 +150,7 @@ impl CartesianComputedTorque {
     pub fn new(
         model: Model,
         q0: &DVector<f64>,
-        schedule: GainSchedule,
+        schedule: TaskSchedule,
         null_space: NullSpace,
         max_condition: f64,
     ) -> Result<Self, ControlError> {
@@ -185,7 +176,7 @@ macro_rules! task_space_accessors {
             self.core.set_pose_reference(reference)
         }
 
-        pub fn schedule(&self) -> &$crate::gains::GainSchedule {
+        pub fn schedule(&self) -> &$crate::gains::TaskSchedule {
             &self.core.schedule
         }
     };
@@ -195,19 +186,12 @@ pub(crate) use task_space_accessors;
 /// The trait methods every task-space controller answers from its `core`.
 macro_rules! task_space_delegates {
     ($name:literal) => {
-        fn set_gain_ramp(
-            &mut self,
-            ramp: $crate::gains::GainRamp,
-        ) -> Result<$crate::gains::ScheduledRamp, $crate::error::ControlError> {
-            self.core.schedule.set_ramp(ramp)
+        fn gain_schedule(&self) -> $crate::controller::ScheduleRef<'_> {
+            $crate::controller::ScheduleRef::Task(&self.core.schedule)
         }
 
-        fn gains_at(&self, time: f64) -> $crate::gains::Gains {
-            self.core.schedule.gains_at(time)
-        }
-
-        fn gain_dim(&self) -> usize {
-            6
+        fn gain_schedule_mut(&mut self) -> $crate::controller::ScheduleMut<'_> {
+            $crate::controller::ScheduleMut::Task(&mut self.core.schedule)
         }
 
         fn last_terms(&self) -> Option<&dyad_model::AllTerms> {

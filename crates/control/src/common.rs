@@ -2,7 +2,7 @@
 //! null-space posture term.
 
 use dyad_model::{AllTerms, Data, Model, Se3};
-use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
+use nalgebra::{DVector, Vector6};
 
 use crate::error::ControlError;
 use crate::reference::PoseReference;
@@ -124,11 +124,6 @@ pub(crate) fn check_torque(tau: &DVector<f64>) -> Result<(), ControlError> {
         });
     }
     Ok(())
-}
-
-/// A validated 6×6 gain as a fixed-size matrix (the schedule checked its size).
-pub(crate) fn to_matrix6(m: &DMatrix<f64>) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, j| m[(i, j)])
 }
 
 /// The null-space term τ₀ = M (k_null (q_posture − q) − d_null q̇) of a redundant arm's

@@ -4,12 +4,15 @@ use std::fmt;
 use std::str::FromStr;
 
 use dyad_model::{AllTerms, Model};
-use nalgebra::{DMatrix, DVector, Matrix6};
+use nalgebra::{DVector, Matrix6};
 
 use crate::cartesian::CartesianComputedTorque;
 use crate::common::NullSpace;
 use crate::error::ControlError;
-use crate::gains::{Damping, GainRamp, GainSchedule, Gains, KpSpec, ScheduledRamp};
+use crate::gains::{
+    Damping, GainMatrix, GainRamp, GainSchedule, JointSchedule, KpSpec, ScheduledRamp, TaskGains,
+    TaskSchedule,
+};
 use crate::joint::JointComputedTorque;
 use crate::qp::{CartesianQp, QpConfig, QpStats};
 use crate::quasi_static::QuasiStatic;
@@ -29,15 +32,60 @@ pub trait ArmController: Send {
         v: &DVector<f64>,
     ) -> Result<DVector<f64>, ControlError>;
 
-    /// Schedules a gain ramp; returns when it will actually start and how long it lasts
-    /// (a late start moves to the present, the rate limit can stretch it).
-    fn set_gain_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError>;
+    /// Its gain schedule: 6×6 task gains or n×n joint gains.
+    fn gain_schedule(&self) -> ScheduleRef<'_>;
 
-    /// K_P and K_D in force at `time` (s).
-    fn gains_at(&self, time: f64) -> Gains;
+    fn gain_schedule_mut(&mut self) -> ScheduleMut<'_>;
+
+    /// K_Px and K_Dx in force at `time` (s); `None` for the joint controller.
+    fn task_gains_at(&self, time: f64) -> Option<TaskGains> {
+        match self.gain_schedule() {
+            ScheduleRef::Task(s) => Some(s.gains_at(time)),
+            ScheduleRef::Joint(_) => None,
+        }
+    }
+
+    /// Schedules a ramp of K_Px; returns when it will actually start and how long it
+    /// lasts (a late start moves to the present, the rate limit can stretch it). The
+    /// joint controller has no K_Px and refuses it.
+    fn set_task_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError> {
+        let kind = self.kind();
+        match self.gain_schedule_mut() {
+            ScheduleMut::Task(s) => s.set_ramp(ramp),
+            ScheduleMut::Joint(_) => Err(ControlError::NotTaskSpace { kind: kind.name() }),
+        }
+    }
 
     /// Size of the gain matrices: 6 (task space) or n (joint space).
-    fn gain_dim(&self) -> usize;
+    fn gain_dim(&self) -> usize {
+        self.gain_schedule().dim()
+    }
+
+    /// Holds, from its time 0 on, the K_P that `other` has at `time` (s): a step, for an
+    /// equilibrium solve with another controller's gains. The two must share a space.
+    fn hold_gains_of(&mut self, other: ScheduleRef<'_>, time: f64) -> Result<(), ControlError> {
+        match (self.gain_schedule_mut(), other) {
+            (ScheduleMut::Task(s), ScheduleRef::Task(o)) => {
+                s.set_ramp(GainRamp::new(o.kp_at(time), 0.0, 0.0))?;
+            }
+            (ScheduleMut::Joint(s), ScheduleRef::Joint(o)) => {
+                s.set_ramp(GainRamp::new(o.kp_at(time), 0.0, 0.0))?;
+            }
+            (mine, theirs) => {
+                return Err(ControlError::Dimension {
+                    what: "gains copied from another controller".into(),
+                    expected: format!("{}×{0}", mine.dim()),
+                    got: format!("{}×{0}", theirs.dim()),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Its deviation model with the gains in force at `time` (s): eq. (8), (13) or (18).
+    fn deviation_model(&self, time: f64) -> dyad_deviation::Controller {
+        self.kind().deviation_model(self.gain_schedule(), time)
+    }
 
     /// The model terms of the last cycle (M, h + g, g, pose, J, J̇q̇), so that the agent can
     /// publish what the arm feels like without recomputing them.
@@ -61,6 +109,48 @@ pub trait ArmController: Send {
     /// Solver statistics, for the QP controller.
     fn qp_stats(&self) -> Option<&QpStats> {
         None
+    }
+}
+
+/// A controller's gain schedule, by the space its gains live in.
+#[derive(Clone, Copy, Debug)]
+pub enum ScheduleRef<'a> {
+    Task(&'a TaskSchedule),
+    Joint(&'a JointSchedule),
+}
+
+/// A controller's gain schedule, to set ramps on.
+#[derive(Debug)]
+pub enum ScheduleMut<'a> {
+    Task(&'a mut TaskSchedule),
+    Joint(&'a mut JointSchedule),
+}
+
+impl ScheduleRef<'_> {
+    /// The size of its gains: 6 or n.
+    pub fn dim(&self) -> usize {
+        match self {
+            ScheduleRef::Task(_) => 6,
+            ScheduleRef::Joint(s) => s.dim(),
+        }
+    }
+
+    /// K_P at `time` (s) in either space, as rows (reports).
+    pub fn kp_rows_at(&self, time: f64) -> Vec<Vec<f64>> {
+        let m = match self {
+            ScheduleRef::Task(s) => s.kp_at(time).to_dmatrix(),
+            ScheduleRef::Joint(s) => s.kp_at(time),
+        };
+        m.row_iter().map(|r| r.iter().copied().collect()).collect()
+    }
+}
+
+impl ScheduleMut<'_> {
+    pub fn dim(&self) -> usize {
+        match self {
+            ScheduleMut::Task(_) => 6,
+            ScheduleMut::Joint(s) => s.dim(),
+        }
     }
 }
 
@@ -110,19 +200,38 @@ impl ControllerKind {
         }
     }
 
-    /// The deviation model of this law with its current K_P (`kp`: 6×6 K_Px, or n×n K_Pq
-    /// whose diagonal is used): eq. (8), (13) or (18). The QP follows eq. (13) up to its
-    /// regularisation.
-    pub fn deviation_model(self, kp: &DMatrix<f64>) -> dyad_deviation::Controller {
+    /// The deviation model of this law with the gains of `schedule` at `time` (s):
+    /// eq. (8) for the joint law (the diagonal of K_Pq), eq. (13) for the task-space
+    /// computed-torque laws (the QP follows it up to its regularisation), eq. (18) for the
+    /// quasi-static one.
+    pub fn deviation_model(
+        self,
+        schedule: ScheduleRef<'_>,
+        time: f64,
+    ) -> dyad_deviation::Controller {
         use dyad_deviation::Controller;
-        match self {
-            ControllerKind::Joint => Controller::JointComputedTorque {
-                kp_joint: kp.diagonal(),
+        match (self, schedule) {
+            (_, ScheduleRef::Joint(s)) => Controller::JointComputedTorque {
+                kp_joint: s.kp_at(time).diagonal(),
             },
-            ControllerKind::Cartesian | ControllerKind::CartesianQp => {
-                Controller::CartesianComputedTorque { kp: kp.clone() }
-            }
-            ControllerKind::QuasiStatic => Controller::QuasiStatic { kp: kp.clone() },
+            (ControllerKind::QuasiStatic, ScheduleRef::Task(s)) => Controller::QuasiStatic {
+                kp: s.kp_at(time).to_dmatrix(),
+            },
+            (_, ScheduleRef::Task(s)) => Controller::CartesianComputedTorque {
+                kp: s.kp_at(time).to_dmatrix(),
+            },
+        }
+    }
+
+    /// The mass Λ_eff that makes the grasp stiffness Λ_eff K_Px (base axes) from the
+    /// task-space inertia Λ: Λ itself for the computed-torque laws (eq. (13) inverted), I
+    /// for the quasi-static one, whose K_Px is a stiffness (eq. (18)); `None` for the
+    /// joint law.
+    pub fn stiffness_mass(self, lambda: &Matrix6<f64>) -> Option<Matrix6<f64>> {
+        match self {
+            ControllerKind::Cartesian | ControllerKind::CartesianQp => Some(*lambda),
+            ControllerKind::QuasiStatic => Some(Matrix6::identity()),
+            ControllerKind::Joint => None,
         }
     }
 }
@@ -177,11 +286,15 @@ impl Default for ControllerOptions {
 }
 
 impl ControllerOptions {
-    /// The gain schedule of a controller whose gains are `dim`×`dim`.
-    pub fn schedule(&self, kp: &KpSpec, dim: usize) -> Result<GainSchedule, ControlError> {
-        let kp = kp.to_matrix(dim, "K_P")?;
+    /// The gain schedule of a controller whose gains are `M` (`dim`×`dim`).
+    pub fn schedule<M: GainMatrix>(
+        &self,
+        kp: &KpSpec,
+        dim: usize,
+    ) -> Result<GainSchedule<M>, ControlError> {
+        let kp = M::from_dmatrix(&kp.to_matrix(dim, "K_P")?)?;
         let damping = match &self.kd {
-            Some(kd) => Damping::Fixed(kd.to_matrix(dim, "K_D")?),
+            Some(kd) => Damping::Fixed(M::from_dmatrix(&kd.to_matrix(dim, "K_D")?)?),
             None => Damping::Ratio(self.damping_ratio),
         };
         GainSchedule::new(kp, damping, self.max_gain_rate)
@@ -198,14 +311,17 @@ pub fn build_controller(
     kp: KpSpec,
     options: &ControllerOptions,
 ) -> Result<Box<dyn ArmController>, ControlError> {
-    let dim = if kind.is_task_space() { 6 } else { model.nq() };
-    let schedule = options.schedule(&kp, dim)?;
+    let n = model.nq();
     Ok(match kind {
-        ControllerKind::Joint => Box::new(JointComputedTorque::new(model, q0, schedule)?),
+        ControllerKind::Joint => Box::new(JointComputedTorque::new(
+            model,
+            q0,
+            options.schedule(&kp, n)?,
+        )?),
         ControllerKind::Cartesian => Box::new(CartesianComputedTorque::new(
             model,
             q0,
-            schedule,
+            options.schedule(&kp, 6)?,
             options
                 .null_space
                 .clone()
@@ -215,14 +331,14 @@ pub fn build_controller(
         ControllerKind::CartesianQp => Box::new(CartesianQp::new(
             model,
             q0,
-            schedule,
+            options.schedule(&kp, 6)?,
             options.qp.clone(),
             options.max_task_condition,
         )?),
         ControllerKind::QuasiStatic => Box::new(QuasiStatic::new(
             model,
             q0,
-            schedule,
+            options.schedule(&kp, 6)?,
             options
                 .null_space
                 .clone()

@@ -64,6 +64,9 @@ pub enum ControlError {
         "unknown controller kind '{0}' (accepted: joint, cartesian, cartesian-qp, quasi-static)"
     )]
     UnknownKind(String),
+    /// A task-space gain (K_Px) for a controller whose gains are in joint space.
+    #[error("the {kind} controller has no task-space gain K_Px")]
+    NotTaskSpace { kind: &'static str },
     /// A joint reference given to a Cartesian controller, or the other way round.
     #[error("the {kind} controller takes a {expected} reference")]
     WrongReference {

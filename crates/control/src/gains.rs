@@ -6,11 +6,13 @@
 //! stiffness. K_D follows K_P (2ζ·sqrtm of its symmetric part, critical damping of the
 //! unit-mass error dynamics of eq. (12) for ζ = 1) unless a fixed K_D was configured.
 //!
-//! Matrices are `DMatrix`: 6×6 for the task-space controllers (rows `[v; ω]`, base axes),
-//! n×n for the joint controller.
+//! Gains are fixed-size `Matrix6` for the task-space controllers (rows `[v; ω]`, base
+//! axes: [`TaskSchedule`], [`TaskGains`]) and n×n `DMatrix` for the joint controller
+//! ([`JointSchedule`]); the schedule is one generic type over [`GainMatrix`].
 
-use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use nalgebra::{DMatrix, DVector, Matrix6, SymmetricEigen};
 use std::cell::RefCell;
+use std::fmt::Debug;
 
 use crate::error::ControlError;
 
@@ -52,26 +54,109 @@ impl KpSpec {
         validate_gain(what, &m, dim)?;
         Ok(m)
     }
+
+    /// The gain as a task-space 6×6 matrix, validated.
+    pub fn to_matrix6(&self, what: &str) -> Result<Matrix6<f64>, ControlError> {
+        Matrix6::from_dmatrix(&self.to_matrix(6, what)?)
+    }
+}
+
+/// A gain matrix the schedule can ramp: `Matrix6` (task space) or `DMatrix` (joint space).
+pub trait GainMatrix: Clone + Debug + PartialEq + Send + Sync + 'static {
+    /// Its size (6 for task space, n for joint space).
+    fn dim(&self) -> usize;
+    /// The largest |entry| of `self − other`.
+    fn distance(&self, other: &Self) -> f64;
+    /// `self + (to − self)·s`.
+    fn lerp(&self, to: &Self, s: f64) -> Self;
+    /// `self·s`.
+    fn scaled(&self, s: f64) -> Self;
+    /// Principal square root, [`sqrtm`].
+    fn sqrtm(&self) -> Self;
+    /// As a `DMatrix` (validation, reports).
+    fn to_dmatrix(&self) -> DMatrix<f64>;
+    /// From a `DMatrix` of its size; `Dimension` otherwise.
+    fn from_dmatrix(m: &DMatrix<f64>) -> Result<Self, ControlError>;
+}
+
+impl GainMatrix for Matrix6<f64> {
+    fn dim(&self) -> usize {
+        6
+    }
+    fn distance(&self, other: &Self) -> f64 {
+        (self - other).amax()
+    }
+    fn lerp(&self, to: &Self, s: f64) -> Self {
+        self + (to - self) * s
+    }
+    fn scaled(&self, s: f64) -> Self {
+        self * s
+    }
+    fn sqrtm(&self) -> Self {
+        sqrtm6(self)
+    }
+    fn to_dmatrix(&self) -> DMatrix<f64> {
+        DMatrix::from_column_slice(6, 6, self.as_slice())
+    }
+    fn from_dmatrix(m: &DMatrix<f64>) -> Result<Self, ControlError> {
+        if m.shape() != (6, 6) {
+            return Err(ControlError::Dimension {
+                what: "task-space gain".into(),
+                expected: "6×6".into(),
+                got: format!("{}×{}", m.nrows(), m.ncols()),
+            });
+        }
+        Ok(Matrix6::from_column_slice(m.as_slice()))
+    }
+}
+
+impl GainMatrix for DMatrix<f64> {
+    fn dim(&self) -> usize {
+        self.nrows()
+    }
+    fn distance(&self, other: &Self) -> f64 {
+        (self - other).amax()
+    }
+    fn lerp(&self, to: &Self, s: f64) -> Self {
+        self + (to - self) * s
+    }
+    fn scaled(&self, s: f64) -> Self {
+        self * s
+    }
+    fn sqrtm(&self) -> Self {
+        sqrtm(self)
+    }
+    fn to_dmatrix(&self) -> DMatrix<f64> {
+        self.clone()
+    }
+    fn from_dmatrix(m: &DMatrix<f64>) -> Result<Self, ControlError> {
+        Ok(m.clone())
+    }
 }
 
 /// K_P and K_D at one instant.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Gains {
-    pub kp: DMatrix<f64>,
-    pub kd: DMatrix<f64>,
+pub struct Gains<M = Matrix6<f64>> {
+    pub kp: M,
+    pub kd: M,
 }
+
+/// Task-space gains K_Px, K_Dx (6×6, base axes).
+pub type TaskGains = Gains<Matrix6<f64>>;
+/// Joint-space gains K_Pq, K_Dq (n×n).
+pub type JointGains = Gains<DMatrix<f64>>;
 
 /// How K_D is chosen.
 #[derive(Clone, Debug, PartialEq)]
-pub enum Damping {
+pub enum Damping<M = Matrix6<f64>> {
     /// K_D = 2ζ·sqrtm(K_P), recomputed as K_P ramps; ζ = 1 is critical damping of the
     /// unit-mass error dynamics of eqs. (4) and (12).
     Ratio(f64),
     /// A fixed K_D, kept while K_P ramps.
-    Fixed(DMatrix<f64>),
+    Fixed(M),
 }
 
-impl Default for Damping {
+impl<M> Default for Damping<M> {
     fn default() -> Self {
         Damping::Ratio(1.0)
     }
@@ -80,14 +165,14 @@ impl Default for Damping {
 /// A request to move K_P to `target_kp`, starting at `start` (s, controller time) over
 /// `duration` (s).
 #[derive(Clone, Debug, PartialEq)]
-pub struct GainRamp {
-    pub target_kp: DMatrix<f64>,
+pub struct GainRamp<M = Matrix6<f64>> {
+    pub target_kp: M,
     pub start: f64,
     pub duration: f64,
 }
 
-impl GainRamp {
-    pub fn new(target_kp: DMatrix<f64>, start: f64, duration: f64) -> Self {
+impl<M> GainRamp<M> {
+    pub fn new(target_kp: M, start: f64, duration: f64) -> Self {
         Self {
             target_kp,
             start,
@@ -111,20 +196,20 @@ impl ScheduledRamp {
 }
 
 #[derive(Clone, Debug)]
-struct Segment {
+struct Segment<M> {
     t0: f64,
     t1: f64,
-    k0: DMatrix<f64>,
-    k1: DMatrix<f64>,
+    k0: M,
+    k1: M,
 }
 
-impl Segment {
-    fn eval(&self, t: f64) -> DMatrix<f64> {
+impl<M: GainMatrix> Segment<M> {
+    fn eval(&self, t: f64) -> M {
         if t >= self.t1 {
             return self.k1.clone();
         }
         let s = smoothstep((t - self.t0) / (self.t1 - self.t0));
-        &self.k0 + (&self.k1 - &self.k0) * s
+        self.k0.lerp(&self.k1, s)
     }
 }
 
@@ -137,13 +222,13 @@ pub fn smoothstep(u: f64) -> f64 {
 
 /// K_P as a function of time: piecewise smoothstep ramps, continuous by construction.
 #[derive(Clone, Debug)]
-pub struct GainSchedule {
+pub struct GainSchedule<M = Matrix6<f64>> {
     dim: usize,
     /// K_P before the first kept segment.
-    base: DMatrix<f64>,
+    base: M,
     /// Ramps in increasing start time; each starts from the value the previous ones give.
-    segments: Vec<Segment>,
-    damping: Damping,
+    segments: Vec<Segment<M>>,
+    damping: Damping<M>,
     /// Largest allowed |dK_P,ij/dt| (gain units per second).
     max_rate: Option<f64>,
     /// Latest controller time seen; a ramp never starts before it.
@@ -151,18 +236,19 @@ pub struct GainSchedule {
     /// The last K_P and its K_D = 2ζ·sqrtm(K_P): K_P is constant outside ramps, and the
     /// principal root of a non-symmetric compensated K_P (Denman–Beavers) cost more than
     /// the rest of a control cycle.
-    kd_cache: RefCell<Option<(DMatrix<f64>, DMatrix<f64>)>>,
+    kd_cache: RefCell<Option<(M, M)>>,
 }
 
-impl GainSchedule {
-    /// A constant K_P of size `dim`×`dim` until a ramp is set.
-    pub fn new(
-        kp: DMatrix<f64>,
-        damping: Damping,
-        max_rate: Option<f64>,
-    ) -> Result<Self, ControlError> {
-        let dim = kp.nrows();
-        validate_gain("K_P", &kp, dim)?;
+/// The schedule of a task-space controller (6×6, base axes).
+pub type TaskSchedule = GainSchedule<Matrix6<f64>>;
+/// The schedule of the joint controller (n×n).
+pub type JointSchedule = GainSchedule<DMatrix<f64>>;
+
+impl<M: GainMatrix> GainSchedule<M> {
+    /// A constant K_P until a ramp is set.
+    pub fn new(kp: M, damping: Damping<M>, max_rate: Option<f64>) -> Result<Self, ControlError> {
+        let dim = kp.dim();
+        validate_gain("K_P", &kp.to_dmatrix(), dim)?;
         match &damping {
             Damping::Ratio(z) => {
                 if !(z.is_finite() && *z > 0.0) {
@@ -173,7 +259,7 @@ impl GainSchedule {
                     });
                 }
             }
-            Damping::Fixed(kd) => validate_gain("K_D", kd, dim)?,
+            Damping::Fixed(kd) => validate_gain("K_D", &kd.to_dmatrix(), dim)?,
         }
         if let Some(r) = max_rate
             && !(r.is_finite() && r > 0.0)
@@ -200,7 +286,7 @@ impl GainSchedule {
         self.dim
     }
 
-    pub fn damping(&self) -> &Damping {
+    pub fn damping(&self) -> &Damping<M> {
         &self.damping
     }
 
@@ -209,7 +295,7 @@ impl GainSchedule {
     }
 
     /// K_P at time `t` (s).
-    pub fn kp_at(&self, t: f64) -> DMatrix<f64> {
+    pub fn kp_at(&self, t: f64) -> M {
         match self.segments.iter().rev().find(|s| t >= s.t0) {
             Some(seg) => seg.eval(t),
             None => self.base.clone(),
@@ -217,7 +303,7 @@ impl GainSchedule {
     }
 
     /// K_P and K_D at time `t` (s).
-    pub fn gains_at(&self, t: f64) -> Gains {
+    pub fn gains_at(&self, t: f64) -> Gains<M> {
         let kp = self.kp_at(t);
         let kd = match &self.damping {
             Damping::Ratio(z) => {
@@ -225,7 +311,7 @@ impl GainSchedule {
                 match cache.as_ref() {
                     Some((k, d)) if *k == kp => d.clone(),
                     _ => {
-                        let d = sqrtm(&kp) * (2.0 * z);
+                        let d = kp.sqrtm().scaled(2.0 * z);
                         *cache = Some((kp.clone(), d.clone()));
                         d
                     }
@@ -245,8 +331,8 @@ impl GainSchedule {
     /// unfinished ramp does not jump), never before the latest controller time (a ramp
     /// announced late starts now rather than jumping to where it would be), and lasts at
     /// least long enough to respect the rate limit.
-    pub fn set_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError> {
-        validate_gain("target K_P", &ramp.target_kp, self.dim)?;
+    pub fn set_ramp(&mut self, ramp: GainRamp<M>) -> Result<ScheduledRamp, ControlError> {
+        validate_gain("target K_P", &ramp.target_kp.to_dmatrix(), self.dim)?;
         if !ramp.start.is_finite() {
             return Err(ControlError::NonFinite {
                 what: "ramp start".into(),
@@ -263,7 +349,7 @@ impl GainSchedule {
         let k0 = self.kp_at(start);
         let mut duration = ramp.duration;
         if let Some(rate) = self.max_rate {
-            let step = (&ramp.target_kp - &k0).amax();
+            let step = ramp.target_kp.distance(&k0);
             duration = duration.max(SMOOTHSTEP_PEAK_RATE * step / rate);
         }
         self.segments.retain(|s| s.t0 < start);
@@ -340,6 +426,29 @@ pub fn sqrtm(m: &DMatrix<f64>) -> DMatrix<f64> {
         let y_next = (&y + zi) * 0.5;
         z = (&z + yi) * 0.5;
         let change = (&y_next - &y).amax();
+        y = y_next;
+        if change <= 1e-15 * y.amax() {
+            break;
+        }
+    }
+    y
+}
+
+/// [`sqrtm`] of a task-space gain, on the stack.
+pub fn sqrtm6(m: &Matrix6<f64>) -> Matrix6<f64> {
+    if (m - m.transpose()).amax() <= 1e-12 * m.amax() {
+        let eig = SymmetricEigen::new((m + m.transpose()) * 0.5);
+        let sqrt = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
+        return eig.eigenvectors * Matrix6::from_diagonal(&sqrt) * eig.eigenvectors.transpose();
+    }
+    let (mut y, mut z) = (*m, Matrix6::identity());
+    for _ in 0..100 {
+        let (Some(yi), Some(zi)) = (y.try_inverse(), z.try_inverse()) else {
+            break;
+        };
+        let y_next = (y + zi) * 0.5;
+        z = (z + yi) * 0.5;
+        let change = (y_next - y).amax();
         y = y_next;
         if change <= 1e-15 * y.amax() {
             break;

@@ -5,8 +5,9 @@ use nalgebra::{DVector, Matrix6};
 
 use crate::common::{Plant, check_torque, check_vector};
 use crate::controller::{ArmController, ControllerKind};
+use crate::controller::{ScheduleMut, ScheduleRef};
 use crate::error::ControlError;
-use crate::gains::{GainRamp, GainSchedule, Gains, ScheduledRamp};
+use crate::gains::JointSchedule;
 use crate::reference::{JointReference, Reference};
 
 /// τ = M (q̈* + K_Dq (q̇* − q̇) + K_Pq (q* − q)) + h + g, eqs. (2)–(3).
@@ -18,7 +19,7 @@ use crate::reference::{JointReference, Reference};
 #[derive(Clone, Debug)]
 pub struct JointComputedTorque {
     plant: Plant,
-    schedule: GainSchedule,
+    schedule: JointSchedule,
     reference: JointReference,
 }
 
@@ -27,7 +28,7 @@ impl JointComputedTorque {
     pub fn new(
         model: Model,
         q0: &DVector<f64>,
-        schedule: GainSchedule,
+        schedule: JointSchedule,
     ) -> Result<Self, ControlError> {
         let plant = Plant::new(model);
         plant.check_q("start configuration q0", q0)?;
@@ -59,7 +60,7 @@ impl JointComputedTorque {
         Ok(())
     }
 
-    pub fn schedule(&self) -> &GainSchedule {
+    pub fn schedule(&self) -> &JointSchedule {
         &self.schedule
     }
 }
@@ -84,16 +85,12 @@ impl ArmController for JointComputedTorque {
         Ok(tau)
     }
 
-    fn set_gain_ramp(&mut self, ramp: GainRamp) -> Result<ScheduledRamp, ControlError> {
-        self.schedule.set_ramp(ramp)
+    fn gain_schedule(&self) -> ScheduleRef<'_> {
+        ScheduleRef::Joint(&self.schedule)
     }
 
-    fn gains_at(&self, time: f64) -> Gains {
-        self.schedule.gains_at(time)
-    }
-
-    fn gain_dim(&self) -> usize {
-        self.schedule.dim()
+    fn gain_schedule_mut(&mut self) -> ScheduleMut<'_> {
+        ScheduleMut::Joint(&mut self.schedule)
     }
 
     fn last_terms(&self) -> Option<&AllTerms> {

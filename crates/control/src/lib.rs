@@ -35,11 +35,14 @@ pub mod task;
 
 pub use cartesian::{CartesianComputedTorque, cartesian_torque};
 pub use common::NullSpace;
-pub use controller::{ArmController, ControllerKind, ControllerOptions, build_controller};
+pub use controller::{
+    ArmController, ControllerKind, ControllerOptions, ScheduleMut, ScheduleRef, build_controller,
+};
 pub use error::ControlError;
 pub use gains::{
-    Damping, GainRamp, GainSchedule, Gains, KpSpec, ScheduledRamp, smoothstep, sqrtm, sqrtm_sym,
-    symmetric_part, validate_gain,
+    Damping, GainMatrix, GainRamp, GainSchedule, Gains, JointGains, JointSchedule, KpSpec,
+    ScheduledRamp, TaskGains, TaskSchedule, smoothstep, sqrtm, sqrtm_sym, sqrtm6, symmetric_part,
+    validate_gain,
 };
 pub use joint::JointComputedTorque;
 pub use qp::{CartesianQp, QpConfig, QpFailurePolicy, QpStats};

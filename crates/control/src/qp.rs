@@ -14,7 +14,7 @@ use crate::cartesian::{TaskCore, cartesian_torque, task_space_delegates};
 use crate::common::check_torque;
 use crate::controller::{ArmController, ControllerKind};
 use crate::error::ControlError;
-use crate::gains::GainSchedule;
+use crate::gains::TaskSchedule;
 
 /// What to do when the solver returns no solution (the limits cannot all hold, or
 /// numerical trouble).
@@ -174,7 +174,7 @@ impl CartesianQp {
     pub fn new(
         model: Model,
         q0: &DVector<f64>,
-        schedule: GainSchedule,
+        schedule: TaskSchedule,
         config: QpConfig,
         max_condition: f64,
     ) -> Result<Self, ControlError> {

@@ -7,7 +7,7 @@ use crate::cartesian::{TaskCore, task_space_delegates};
 use crate::common::{NullSpace, ResolvedNullSpace, check_torque};
 use crate::controller::{ArmController, ControllerKind};
 use crate::error::ControlError;
-use crate::gains::GainSchedule;
+use crate::gains::TaskSchedule;
 
 /// τ = Jᵀ (K_Dx (ẋ* − ẋ) + K_Px (x* ⊖ x)) + g + N τ₀, eqs. (14)–(15) (the paper has
 /// ẋ* = 0; ẍ* is not used).
@@ -30,7 +30,7 @@ impl QuasiStatic {
     pub fn new(
         model: Model,
         q0: &DVector<f64>,
-        schedule: GainSchedule,
+        schedule: TaskSchedule,
         null_space: NullSpace,
         max_condition: f64,
     ) -> Result<Self, ControlError> {

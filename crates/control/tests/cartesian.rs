@@ -54,13 +54,15 @@ proptest! {
         c.set_pose_reference(reference.clone()).expect("reference");
         let tau = c.torque(0.0, &q, &v).expect("torque");
 
-        let gains = c.gains_at(0.0);
+        let gains = c.task_gains_at(0.0).expect("task gains");
         let kp6 = Matrix6::from_fn(|i, j| kp[(i, j)]);
-        let kd6 = Matrix6::from_fn(|i, j| gains.kd[(i, j)]);
-        // K_D defaults to 2·sqrtm(K_P), the principal square root.
+        let kd6 = gains.kd;
+        // K_D defaults to 2·sqrtm(K_P), the principal square root (the controller's 6×6
+        // root against the general one).
         let kd_expected = sqrtm(&kp) * 2.0;
         prop_assert!((&kd_expected * &kd_expected - &kp * 4.0).amax() < 1e-9 * kp.amax());
-        prop_assert!((&gains.kd - &kd_expected).amax() < 1e-9 * kd_expected.amax());
+        let kd_expected6 = Matrix6::from_fn(|i, j| kd_expected[(i, j)]);
+        prop_assert!((kd6 - kd_expected6).amax() < 1e-9 * kd_expected.amax());
 
         let eps = plant.error(&reference.pose, &q);
         prop_assert!((eps - e0).amax() < 1e-12, "x* ⊖ x = {eps} ≠ e0 = {e0}");

@@ -5,21 +5,24 @@ mod common;
 
 use common::*;
 use dyad_control::{
-    ControlError, ControllerKind, ControllerOptions, Damping, GainRamp, GainSchedule, KpSpec,
-    build_controller, smoothstep, sqrtm,
+    ArmController, ControlError, ControllerKind, ControllerOptions, Damping, GainRamp,
+    GainSchedule, JointSchedule, KpSpec, ScheduleMut, ScheduleRef, build_controller, smoothstep,
+    sqrtm,
 };
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Matrix6};
 
 fn k6(k: f64) -> DMatrix<f64> {
     DMatrix::identity(6, 6) * k
 }
 
-fn schedule(k: f64, max_rate: Option<f64>) -> GainSchedule {
+/// The schedule is generic over its matrix; these tests run it on n×n ones (the joint
+/// controller's), `ramps_through_a_controller` on the task-space 6×6 ones.
+fn schedule(k: f64, max_rate: Option<f64>) -> JointSchedule {
     GainSchedule::new(k6(k), Damping::Ratio(1.0), max_rate).expect("schedule")
 }
 
 /// Samples K_P[0,0] (and the full matrix) on [t0, t1] every dt.
-fn samples(s: &GainSchedule, t0: f64, t1: f64, dt: f64) -> Vec<(f64, DMatrix<f64>)> {
+fn samples(s: &JointSchedule, t0: f64, t1: f64, dt: f64) -> Vec<(f64, DMatrix<f64>)> {
     let n = ((t1 - t0) / dt).round() as usize;
     (0..=n)
         .map(|k| {
@@ -255,40 +258,53 @@ fn bad_gains_and_ramps_are_rejected() {
     assert!(KpSpec::Scalar(0.0).to_matrix(6, "K_P").is_err());
 }
 
-/// Through the trait: a controller's ramp changes what `gains_at` and the torque see,
-/// the joint controller ramps n×n gains, and a ramp of the wrong size is refused.
+/// Through the trait: a controller's ramp changes what `task_gains_at` and the torque
+/// see, the joint controller ramps n×n gains through its schedule and refuses a task-space
+/// ramp, and another controller's gains can be copied only within one space.
 #[test]
 fn ramps_through_a_controller() {
     let q = q_ref();
     let zero = DVector::zeros(7);
-    let mut c = build_controller(
-        ControllerKind::Cartesian,
-        panda(),
-        &q,
-        KpSpec::Scalar(500.0),
-        &ControllerOptions::default(),
-    )
-    .expect("controller");
-    c.set_gain_ramp(GainRamp::new(k6(250.0), 2.0, 0.5))
+    let build = |kind, kp| {
+        build_controller(kind, panda(), &q, kp, &ControllerOptions::default()).expect("controller")
+    };
+    let k6 = |k: f64| Matrix6::identity() * k;
+    let mut c = build(ControllerKind::Cartesian, KpSpec::Scalar(500.0));
+    c.set_task_ramp(GainRamp::new(k6(250.0), 2.0, 0.5))
         .expect("ramp");
-    assert_eq!(c.gains_at(1.0).kp, k6(500.0));
-    assert_eq!(c.gains_at(3.0).kp, k6(250.0));
-    assert!((c.gains_at(3.0).kd - k6(2.0 * 250f64.sqrt())).amax() < 1e-12);
+    let at = |c: &dyn ArmController, t| c.task_gains_at(t).expect("task gains");
+    assert_eq!(at(c.as_ref(), 1.0).kp, k6(500.0));
+    assert_eq!(at(c.as_ref(), 3.0).kp, k6(250.0));
+    assert!((at(c.as_ref(), 3.0).kd - k6(2.0 * 250f64.sqrt())).amax() < 1e-12);
+    assert_eq!(c.gain_dim(), 6);
     c.torque(0.0, &q, &zero).expect("torque");
-    assert!(
-        c.set_gain_ramp(GainRamp::new(DMatrix::identity(7, 7), 0.0, 1.0))
-            .is_err()
-    );
 
-    let mut j = build_controller(
+    let mut j = build(
         ControllerKind::Joint,
-        panda(),
-        &q,
         KpSpec::Diagonal(DVector::from_element(7, 100.0)),
-        &ControllerOptions::default(),
-    )
-    .expect("controller");
-    j.set_gain_ramp(GainRamp::new(DMatrix::identity(7, 7) * 50.0, 0.0, 1.0))
+    );
+    assert!(j.task_gains_at(0.0).is_none());
+    assert!(matches!(
+        j.set_task_ramp(GainRamp::new(k6(250.0), 0.0, 1.0)),
+        Err(ControlError::NotTaskSpace { .. })
+    ));
+    let ScheduleMut::Joint(s) = j.gain_schedule_mut() else {
+        panic!("the joint controller's gains are n×n");
+    };
+    s.set_ramp(GainRamp::new(DMatrix::identity(7, 7) * 50.0, 0.0, 1.0))
         .expect("ramp");
-    assert_eq!(j.gains_at(1.0).kp, DMatrix::identity(7, 7) * 50.0);
+    let ScheduleRef::Joint(s) = j.gain_schedule() else {
+        panic!("the joint controller's gains are n×n");
+    };
+    assert_eq!(s.kp_at(1.0), DMatrix::identity(7, 7) * 50.0);
+    assert_eq!(j.gain_dim(), 7);
+
+    // Copying gains: within a space, the K_P in force then; across spaces, refused.
+    let mut copy = build(ControllerKind::Cartesian, KpSpec::Scalar(100.0));
+    copy.hold_gains_of(c.gain_schedule(), 3.0).expect("copy");
+    assert_eq!(at(copy.as_ref(), 0.0).kp, k6(250.0));
+    assert!(matches!(
+        copy.hold_gains_of(j.gain_schedule(), 1.0),
+        Err(ControlError::Dimension { .. })
+    ));
 }

@@ -40,7 +40,7 @@ proptest! {
         c.set_reference(Reference::Joint(JointReference { q: qr.clone(), v: vr.clone(), a: ar.clone() }))
             .expect("reference");
         let tau = c.torque(0.0, &q, &v).expect("torque");
-        let kd = c.gains_at(0.0).kd;
+        let kd = c.schedule().gains_at(0.0).kd;
         prop_assert!((&kd - sqrtm_sym(&kp) * 2.0).amax() < 1e-9);
         prop_assert!((kd[(2, 2)] - 2.0 * 150f64.sqrt()).abs() < 1e-9);
 

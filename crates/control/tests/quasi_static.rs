@@ -70,9 +70,8 @@ proptest! {
         let mut c = controller(&q, kp.clone(), NullSpace::damping_only());
         c.set_pose_reference(reference).expect("reference");
         let tau = c.torque(0.0, &q, &v).expect("torque");
-        let kd = c.gains_at(0.0).kd;
+        let kd6 = c.schedule().gains_at(0.0).kd;
         let kp6 = Matrix6::from_fn(|i, j| kp[(i, j)]);
-        let kd6 = Matrix6::from_fn(|i, j| kd[(i, j)]);
         let t = plant.terms(&q, &v);
         let minv = t.mass_matrix.clone().try_inverse().expect("M⁻¹");
         let jt = t.jacobian.transpose();

@@ -6,58 +6,17 @@
 //! both drive it, so an offline run applies what the daemon would.
 
 use dyad_control::{ArmController, ControlError, ControllerKind, GainRamp, Reference, pose_error};
+pub use dyad_deviation::Envelope;
 use dyad_model::Se3;
 use dyad_proto::{
-    CommandGate, CommandRef, GainCommand, GainEnvelope, Header, HeaderSource, Id, MAX_MAGNITUDE,
+    CommandGate, CommandRef, FromWire, GainCommand, GainEnvelope, Header, HeaderSource, Id,
     PartnerConfig, PartnerKind, PartnerState, PlannedRamp, RejectReason, Rejection, ToWire,
     check_fresh, check_target,
 };
-use nalgebra::{DMatrix, DVector, Matrix6};
-use serde::{Deserialize, Serialize};
+use nalgebra::{DVector, Matrix6};
 use tracing::info;
 
 use crate::admission::{Admission, CoordinatorWatch};
-
-/// The gains an agent accepts (base axes): diagonal entries of K_Px within
-/// `[kp_min, kp_max]`, |off-diagonal entries| ≤ `off_diagonal_max`, and no entry changing
-/// faster than `max_rate` (1/s² per s; `None`: any ramp).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Envelope {
-    pub kp_min: [f64; 6],
-    pub kp_max: [f64; 6],
-    pub off_diagonal_max: f64,
-    #[serde(default)]
-    pub max_rate: Option<f64>,
-}
-
-/// Smallest `kp_min` the wire accepts (it must be > 0).
-const WIRE_KP_MIN: f64 = 1e-9;
-
-impl Envelope {
-    /// From a scenario robot's `kp_min`, `kp_max`, `kp_off_diagonal_max`; unset: 0 … 1e6.
-    pub fn from_scenario(kp_min: Option<f64>, kp_max: Option<f64>, off: Option<f64>) -> Envelope {
-        Envelope {
-            kp_min: [kp_min.unwrap_or(0.0); 6],
-            kp_max: [kp_max.unwrap_or(1e6); 6],
-            off_diagonal_max: off.unwrap_or(1e6),
-            max_rate: None,
-        }
-    }
-}
-
-/// As published (`kp_min` > 0, a finite `max_rate`).
-impl ToWire for Envelope {
-    type Wire = GainEnvelope;
-    fn to_wire(&self) -> GainEnvelope {
-        GainEnvelope {
-            kp_min: self.kp_min.map(|k| k.max(WIRE_KP_MIN)),
-            kp_max: self.kp_max.map(|k| k.max(WIRE_KP_MIN)),
-            off_diagonal_max: self.off_diagonal_max.clamp(0.0, MAX_MAGNITUDE),
-            max_rate: self.max_rate.unwrap_or(MAX_MAGNITUDE),
-        }
-    }
-}
 
 /// One of the arm's own gain changes (a scenario event): from `at` (s) over `duration`
 /// (s) to `kp` (K_Px, 1/s², base axes); announced ones appear in `planned_ramps` ahead.
@@ -116,16 +75,8 @@ pub enum ArmError {
     Control { time: f64, source: ControlError },
 }
 
-fn to6(m: &DMatrix<f64>) -> Option<Matrix6<f64>> {
-    (m.nrows() == 6 && m.ncols() == 6).then(|| Matrix6::from_fn(|i, j| m[(i, j)]))
-}
-
 fn ramp(k: &Matrix6<f64>, start: f64, duration: f64) -> GainRamp {
-    GainRamp::new(
-        DMatrix::from_column_slice(6, 6, k.as_slice()),
-        start,
-        duration,
-    )
+    GainRamp::new(*k, start, duration)
 }
 
 /// One arm as a partner: its controller and the gain bookkeeping.
@@ -162,18 +113,22 @@ impl ArmAgent {
         timing: AgentTiming,
     ) -> Result<ArmAgent, ArmError> {
         let id = params.id.to_string();
-        let nominal_kp = to6(&controller.gains_at(0.0).kp)
-            .filter(|_| params.kind.is_task_space())
-            .ok_or_else(|| ArmError::Unsupported {
-                id: id.clone(),
-                what: format!(
-                    "controller {} has no 6×6 task gain; agents drive task-space controllers",
-                    params.kind
-                ),
-            })?;
+        let nominal_kp =
+            controller
+                .task_gains_at(0.0)
+                .map(|g| g.kp)
+                .ok_or_else(|| ArmError::Unsupported {
+                    id: id.clone(),
+                    what: format!(
+                        "controller {} has no 6×6 task gain; agents drive task-space controllers",
+                        params.kind
+                    ),
+                })?;
+        // It enforces what it publishes.
         let wire_envelope = envelope.to_wire();
         dyad_proto::Validate::validate(&wire_envelope)
             .map_err(|rejection| ArmError::Envelope { id, rejection })?;
+        let envelope = Envelope::from_wire(&wire_envelope);
         events.sort_by(|a, b| a.at.total_cmp(&b.at));
         Ok(ArmAgent {
             headers: HeaderSource::new(params.id.clone()),
@@ -254,13 +209,13 @@ impl ArmAgent {
             };
             if let Err(error) = self
                 .controller
-                .set_gain_ramp(ramp(&target, e.at, e.duration))
+                .set_task_ramp(ramp(&target, e.at, e.duration))
             {
                 // The composed gains are not a valid K_Px: the own change alone.
                 tracing::warn!(arm = %self.params.id, %error, "own gain change cannot compose with the compensation; applying it alone");
                 self.compensation = None;
                 self.controller
-                    .set_gain_ramp(ramp(&e.kp, e.at, e.duration))
+                    .set_task_ramp(ramp(&e.kp, e.at, e.duration))
                     .map_err(|source| ArmError::Control { time: now, source })?;
             } else if let Some((commanded, base)) = &mut self.compensation {
                 *commanded = target;
@@ -288,12 +243,16 @@ impl ArmAgent {
         }
         let mut gate = self.gate;
         gate.admit(cmd.epoch, cmd.command_id)?;
-        self.wire_envelope.check(&cmd.kp)?;
+        let kp = Matrix6::from_wire(&cmd.kp);
+        if let Some((i, j, k, lo, hi)) = self.envelope.violation(&kp, 0.0) {
+            return Err(Rejection::new(
+                RejectReason::OutOfBounds,
+                format!("kp[{i}][{j}] = {k} outside the envelope [{lo}, {hi}]"),
+            ));
+        }
         if let Some(rate) = self.envelope.max_rate {
-            let from = self.controller.gains_at(cmd.ramp_start.max(now)).kp;
-            let from = to6(&from).map(|m| m.to_wire()).unwrap_or(cmd.kp);
-            let shortest = self.wire_envelope.min_ramp_duration(&from, &cmd.kp);
-            let shortest = if rate > 0.0 { shortest } else { f64::INFINITY };
+            let from = self.controller.task_gains_at(cmd.ramp_start.max(now));
+            let shortest = from.map_or(0.0, |g| self.envelope.min_ramp_duration(&g.kp, &kp));
             if cmd.ramp_duration + 1e-9 < shortest {
                 return Err(Rejection::new(
                     RejectReason::OutOfBounds,
@@ -314,10 +273,10 @@ impl ArmAgent {
         gate: CommandGate,
         now: f64,
     ) -> Result<(), Rejection> {
-        let target = Matrix6::from_fn(|i, j| cmd.kp[i][j]);
+        let target = Matrix6::from_wire(&cmd.kp);
         let scheduled = self
             .controller
-            .set_gain_ramp(ramp(&target, cmd.ramp_start, cmd.ramp_duration))
+            .set_task_ramp(ramp(&target, cmd.ramp_start, cmd.ramp_duration))
             .map_err(|e| Rejection::new(RejectReason::NotPositive, e.to_string()))?;
         self.gate = gate;
         self.applied = Some(CommandRef {
@@ -411,15 +370,12 @@ impl ArmAgent {
         let terms = self.controller.last_terms()?;
         let lambda = self.controller.last_task_inertia()?;
         let lambda = (lambda + lambda.transpose()) * 0.5;
-        let gains = self.controller.gains_at(now);
-        let kp = to6(&gains.kp)?;
-        let kd = to6(&gains.kd)?;
+        let gains = self.controller.task_gains_at(now)?;
+        let (kp, kd) = (gains.kp, gains.kd);
         let r = self.params.base.rotation;
         let b = dyad_deviation::block_rotation(&r);
-        let stiffness = match self.params.kind {
-            ControllerKind::QuasiStatic => b * kp * b.transpose(),
-            _ => dyad_deviation::robot_world_stiffness(&lambda, &r, &kp),
-        };
+        let mass = self.params.kind.stiffness_mass(&lambda)?;
+        let stiffness = dyad_deviation::robot_world_stiffness(&mass, &r, &kp);
         let grasp_point = self.params.base.act_point(&terms.pose.translation);
         let grasp_rotation = r * terms.pose.rotation;
         let pose_error = match self.controller.reference() {

@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use dyad_deviation::{BoxBounds, GainBounds, Partner, Team};
+use dyad_deviation::{BoxBounds, Envelope, Partner, Team};
 use dyad_proto::{
     Alarm, AlarmKind, CompensationStatus, Event, EventKind, FromWire, GainCommand, HeaderSource,
     Id, PartnerConfig, PartnerKind, PartnerState, PartnerSummary, PlannedRamp, PolytopeSummary,
@@ -751,13 +751,13 @@ impl Coordinator {
                         .unwrap_or(own);
                     let bounds = match &st.envelope {
                         Some(env) => {
-                            let (lo, hi) = env.entry_bounds();
-                            GainBounds::new(Matrix6::from_wire(&lo), Matrix6::from_wire(&hi)).unwrap_or_else(|e| {
+                            let env = Envelope::from_wire(env);
+                            env.validate().map(|_| env).unwrap_or_else(|e| {
                                 tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
-                                GainBounds::unbounded()
+                                Envelope::unbounded()
                             })
                         }
-                        None => GainBounds::unbounded(),
+                        None => Envelope::unbounded(),
                     };
                     let (compensates, weight) = rec
                         .config

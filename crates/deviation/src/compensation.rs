@@ -22,75 +22,128 @@ use crate::linalg::{
 };
 use crate::team::{Partner, twist_transform, twist_transform_inverse};
 
-/// Elementwise bounds min ≤ K_Px ≤ max on a compensator's resulting gain matrix
-/// (1/s²). Infinite entries mean "unbounded"; min = max fixes an entry.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct GainBounds {
-    min: Matrix6<f64>,
-    max: Matrix6<f64>,
+/// The gains a robot accepts — K_Px in its base axes (1/s²): diagonal entries within
+/// `[kp_min, kp_max]` per axis `[x, y, z, rx, ry, rz]`, |off-diagonal entries| ≤
+/// `off_diagonal_max`, no entry changing faster than `max_rate` (1/s² per s; `None`: any
+/// ramp). The one envelope type: an agent admits commands inside it
+/// (docs/decisions.md §Command admission) and publishes it, the planner keeps compensated
+/// gains inside it; infinite bounds are no bounds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Envelope {
+    pub kp_min: [f64; 6],
+    pub kp_max: [f64; 6],
+    pub off_diagonal_max: f64,
+    #[serde(default)]
+    pub max_rate: Option<f64>,
 }
 
-impl GainBounds {
-    /// Validates: no NaN, min ≤ max entry by entry.
-    pub fn new(min: Matrix6<f64>, max: Matrix6<f64>) -> Result<Self> {
-        if min.iter().chain(max.iter()).any(|x| x.is_nan()) {
-            return Err(DeviationError::NonFinite {
-                what: "gain bounds",
-            });
-        }
-        for col in 0..6 {
-            for row in 0..6 {
-                let (lo, hi) = (min[(row, col)], max[(row, col)]);
-                if lo > hi || lo == f64::INFINITY || hi == f64::NEG_INFINITY {
-                    return Err(DeviationError::InvalidGainBounds {
-                        row,
-                        col,
-                        min: lo,
-                        max: hi,
-                    });
-                }
-            }
-        }
-        Ok(Self { min, max })
+impl Envelope {
+    /// Validates: no NaN, `kp_min ≤ kp_max` on every axis, `off_diagonal_max ≥ 0`,
+    /// `max_rate > 0`.
+    pub fn new(
+        kp_min: [f64; 6],
+        kp_max: [f64; 6],
+        off_diagonal_max: f64,
+        max_rate: Option<f64>,
+    ) -> Result<Self> {
+        let e = Self {
+            kp_min,
+            kp_max,
+            off_diagonal_max,
+            max_rate,
+        };
+        e.validate()?;
+        Ok(e)
     }
 
-    /// Diagonal entries in [k_min, k_max], off-diagonal ones in [−limit, limit]
-    /// (limit = 0: the controller accepts diagonal gains only).
+    /// The same bounds on every axis: diagonal entries in [k_min, k_max], off-diagonal
+    /// ones in [−limit, limit] (limit = 0: diagonal gains only), any rate.
     pub fn diagonal(k_min: f64, k_max: f64, off_diagonal_limit: f64) -> Result<Self> {
-        if off_diagonal_limit.is_nan() || off_diagonal_limit < 0.0 {
-            return Err(DeviationError::Negative {
-                what: "off-diagonal gain limit".into(),
-                value: off_diagonal_limit,
-            });
-        }
-        let min = Matrix6::from_fn(|r, c| if r == c { k_min } else { -off_diagonal_limit });
-        let max = Matrix6::from_fn(|r, c| if r == c { k_max } else { off_diagonal_limit });
-        Self::new(min, max)
+        Self::new([k_min; 6], [k_max; 6], off_diagonal_limit, None)
     }
 
     /// No bounds at all.
     pub fn unbounded() -> Self {
         Self {
-            min: Matrix6::from_element(f64::NEG_INFINITY),
-            max: Matrix6::from_element(f64::INFINITY),
+            kp_min: [f64::NEG_INFINITY; 6],
+            kp_max: [f64::INFINITY; 6],
+            off_diagonal_max: f64::INFINITY,
+            max_rate: None,
         }
     }
 
-    /// Lower bounds.
-    pub fn min(&self) -> &Matrix6<f64> {
-        &self.min
+    /// The checks of [`Envelope::new`], for an envelope read from a file.
+    pub fn validate(&self) -> Result<()> {
+        if self.off_diagonal_max.is_nan() || self.off_diagonal_max < 0.0 {
+            return Err(DeviationError::Negative {
+                what: "off-diagonal gain limit".into(),
+                value: self.off_diagonal_max,
+            });
+        }
+        if let Some(r) = self.max_rate
+            && (r.is_nan() || r <= 0.0)
+        {
+            return Err(DeviationError::Negative {
+                what: "gain rate limit (must be > 0)".into(),
+                value: r,
+            });
+        }
+        for (i, (&lo, &hi)) in self.kp_min.iter().zip(&self.kp_max).enumerate() {
+            if lo.is_nan()
+                || hi.is_nan()
+                || lo > hi
+                || lo == f64::INFINITY
+                || hi == f64::NEG_INFINITY
+            {
+                return Err(DeviationError::InvalidEnvelope {
+                    row: i,
+                    col: i,
+                    min: lo,
+                    max: hi,
+                });
+            }
+        }
+        Ok(())
     }
 
-    /// Upper bounds.
-    pub fn max(&self) -> &Matrix6<f64> {
-        &self.max
+    /// The bounds (min, max) of entry (i, j).
+    pub fn entry(&self, i: usize, j: usize) -> (f64, f64) {
+        if i == j {
+            (self.kp_min[i], self.kp_max[i])
+        } else {
+            (-self.off_diagonal_max, self.off_diagonal_max)
+        }
+    }
+
+    /// Entry-wise (min, max) matrices, the form a convex program takes as bounds.
+    pub fn entry_bounds(&self) -> (Matrix6<f64>, Matrix6<f64>) {
+        (
+            Matrix6::from_fn(|i, j| self.entry(i, j).0),
+            Matrix6::from_fn(|i, j| self.entry(i, j).1),
+        )
+    }
+
+    /// The first entry of `k` outside the envelope by more than `tol`: (row, col, value,
+    /// min, max).
+    pub fn violation(&self, k: &Matrix6<f64>, tol: f64) -> Option<(usize, usize, f64, f64, f64)> {
+        (0..6)
+            .flat_map(|i| (0..6).map(move |j| (i, j)))
+            .find_map(|(i, j)| {
+                let (lo, hi) = self.entry(i, j);
+                let v = k[(i, j)];
+                (!(v >= lo - tol && v <= hi + tol)).then_some((i, j, v, lo, hi))
+            })
     }
 
     /// Whether min − tol ≤ k ≤ max + tol entry by entry.
     pub fn contains(&self, k: &Matrix6<f64>, tol: f64) -> bool {
-        k.iter()
-            .zip(self.min.iter().zip(self.max.iter()))
-            .all(|(&v, (&lo, &hi))| v >= lo - tol && v <= hi + tol)
+        self.violation(k, tol).is_none()
+    }
+
+    /// Shortest ramp (s) from `from` to `to` within `max_rate` (0 without one).
+    pub fn min_ramp_duration(&self, from: &Matrix6<f64>, to: &Matrix6<f64>) -> f64 {
+        self.max_rate.map_or(0.0, |r| (to - from).amax() / r)
     }
 }
 
@@ -172,7 +225,7 @@ pub struct Compensator {
     base_rotation: Matrix3<f64>,
     grasp_point: Vector3<f64>,
     kp: Matrix6<f64>,
-    bounds: GainBounds,
+    bounds: Envelope,
     weight: f64,
 }
 
@@ -206,13 +259,13 @@ impl Compensator {
             base_rotation,
             grasp_point,
             kp,
-            bounds: GainBounds::unbounded(),
+            bounds: Envelope::unbounded(),
             weight: 0.0,
         })
     }
 
     /// Sets the envelope the resulting K_Px must stay in.
-    pub fn with_bounds(mut self, bounds: GainBounds) -> Self {
+    pub fn with_bounds(mut self, bounds: Envelope) -> Self {
         self.bounds = bounds;
         self
     }
@@ -256,7 +309,7 @@ impl Compensator {
     }
 
     /// Gain envelope.
-    pub fn bounds(&self) -> &GainBounds {
+    pub fn bounds(&self) -> &Envelope {
         &self.bounds
     }
 
@@ -501,9 +554,10 @@ pub fn compensate(
     let mut lo = DVector::zeros(n);
     let mut hi = DVector::zeros(n);
     for (i, c) in compensators.iter().enumerate() {
+        let (min, max) = c.bounds.entry_bounds();
         for k in 0..36 {
-            lo[36 * i + k] = (c.bounds.min.as_slice()[k] - c.kp.as_slice()[k]) / scale;
-            hi[36 * i + k] = (c.bounds.max.as_slice()[k] - c.kp.as_slice()[k]) / scale;
+            lo[36 * i + k] = (min.as_slice()[k] - c.kp.as_slice()[k]) / scale;
+            hi[36 * i + k] = (max.as_slice()[k] - c.kp.as_slice()[k]) / scale;
         }
     }
 
@@ -566,7 +620,8 @@ pub fn compensate(
     for (i, (c, (l, rr))) in compensators.iter().zip(&maps).enumerate() {
         let g = Matrix6::from_column_slice(x.rows(36 * i, 36).as_slice()) * scale;
         let new_kp = Matrix6::from_fn(|r, col| {
-            (c.kp[(r, col)] + g[(r, col)]).clamp(c.bounds.min[(r, col)], c.bounds.max[(r, col)])
+            let (lo, hi) = c.bounds.entry(r, col);
+            (c.kp[(r, col)] + g[(r, col)]).clamp(lo, hi)
         });
         let g = new_kp - c.kp;
         remaining -= l * g * rr;

@@ -115,9 +115,9 @@ pub enum DeviationError {
         /// Upper bound.
         hi: f64,
     },
-    /// Gain bounds whose minimum exceeds their maximum for some entry.
-    #[error("invalid gain bounds at ({row}, {col}): min = {min} > max = {max}")]
-    InvalidGainBounds {
+    /// An envelope whose minimum exceeds its maximum on some axis.
+    #[error("invalid gain envelope at ({row}, {col}): min = {min} > max = {max}")]
+    InvalidEnvelope {
         /// Row of the entry.
         row: usize,
         /// Column of the entry.

@@ -22,7 +22,7 @@ pub mod polytope;
 pub mod team;
 
 pub use compensation::{
-    BindingBound, BoundSide, CompensationPlan, Compensator, GainBounds, GainChange, PlanMethod,
+    BindingBound, BoundSide, CompensationPlan, Compensator, Envelope, GainChange, PlanMethod,
     StiffnessDrop, compensate, compensate_closed_form, deviation_growth, robot_world_stiffness,
     stiffness_deficit, stiffness_drop_of_robot,
 };

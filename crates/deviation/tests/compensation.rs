@@ -5,7 +5,7 @@ mod common;
 
 use common::{Rng, rel6, rotation, spd6_from};
 use dyad_deviation::{
-    BoundSide, Compensator, DeviationError, GainBounds, Partner, PlanMethod, StiffnessDrop, Team,
+    BoundSide, Compensator, DeviationError, Envelope, Partner, PlanMethod, StiffnessDrop, Team,
     compensate, compensate_closed_form, deviation_growth, embed_translational,
     robot_world_stiffness, stiffness_deficit, stiffness_drop_of_robot, twist_transform,
 };
@@ -136,7 +136,7 @@ fn tight_bound_holds_and_deficit_is_reported() -> R {
     let comp = pr
         .comp
         .clone()
-        .with_bounds(GainBounds::diagonal(100.0, k_max, 80.0)?);
+        .with_bounds(Envelope::diagonal(100.0, k_max, 80.0)?);
     let drop = StiffnessDrop::robot(&pr.lambda_w, &pr.rot_w, pr.p_w, &dk_w)?;
     let plan = compensate(
         std::slice::from_ref(&comp),
@@ -233,7 +233,7 @@ fn diagonal_only_gains_stay_diagonal() -> R {
     let comp = pr
         .comp
         .clone()
-        .with_bounds(GainBounds::diagonal(0.0, 5000.0, 0.0)?);
+        .with_bounds(Envelope::diagonal(0.0, 5000.0, 0.0)?);
     let drop = StiffnessDrop::robot(
         &pr.lambda_w,
         &pr.rot_w,
@@ -359,11 +359,11 @@ fn bad_compensators_are_refused() {
         Err(DeviationError::NotRotation { .. })
     ));
     assert!(matches!(
-        GainBounds::diagonal(600.0, 500.0, 0.0),
-        Err(DeviationError::InvalidGainBounds { row: 0, col: 0, .. })
+        Envelope::diagonal(600.0, 500.0, 0.0),
+        Err(DeviationError::InvalidEnvelope { row: 0, col: 0, .. })
     ));
     assert!(matches!(
-        GainBounds::diagonal(0.0, 500.0, -1.0),
+        Envelope::diagonal(0.0, 500.0, -1.0),
         Err(DeviationError::Negative { .. })
     ));
     let c = Compensator::new("c", lambda, Matrix3::identity(), p, kp);

@@ -9,9 +9,9 @@
 
 use std::collections::BTreeMap;
 
-use dyad_control::{ArmController, ControllerKind, GainRamp};
+use dyad_control::{ArmController, GainMatrix, ScheduleRef};
 use dyad_decide::{AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, Outputs, human_state};
-use dyad_deviation::{Controller, DeviationError, Space, apparent_mass, compliance};
+use dyad_deviation::{DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};
 use dyad_team::{HumanPartner, RobotPartner, TeamState};
@@ -186,14 +186,8 @@ struct Prediction {
     paper: Vector3<f64>,
 }
 
-fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows())
-        .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
-        .collect()
-}
-
-fn to6(m: &DMatrix<f64>) -> Matrix6<f64> {
-    Matrix6::from_fn(|i, j| m[(i, j)])
+fn to6(m: &DMatrix<f64>) -> Result<Matrix6<f64>> {
+    Ok(Matrix6::from_dmatrix(m)?)
 }
 
 impl Runner {
@@ -299,7 +293,7 @@ impl Runner {
         let mut controllers = Vec::with_capacity(self.arms.len());
         for arm in &self.arms {
             let mut c = arm.setup.controller()?;
-            c.set_gain_ramp(GainRamp::new(arm.controller().gains_at(t).kp, 0.0, 0.0))?;
+            c.hold_gains_of(arm.controller().gain_schedule(), t)?;
             controllers.push(c);
         }
         let mut team: Vec<TeamArm<'_>> = controllers
@@ -360,17 +354,16 @@ impl Runner {
         let terms = state.terms();
         let j = DMatrix::from_column_slice(6, terms.jacobian.ncols(), terms.jacobian.as_slice());
         let t = self.plant.time();
-        let kp = arm.controller().gains_at(t).kp;
-        Ok(match arm.setup.kind {
-            ControllerKind::Cartesian | ControllerKind::CartesianQp => {
-                (to6(&apparent_mass(&j, &terms.mass_matrix)?), to6(&kp))
+        let kind = arm.setup.kind;
+        Ok(match arm.controller().gain_schedule() {
+            ScheduleRef::Task(s) => {
+                let lambda = to6(&apparent_mass(&j, &terms.mass_matrix)?)?;
+                let mass = kind.stiffness_mass(&lambda).unwrap_or(lambda);
+                (mass, s.kp_at(t))
             }
-            ControllerKind::QuasiStatic => (Matrix6::identity(), to6(&kp)),
-            ControllerKind::Joint => {
+            ScheduleRef::Joint(_) => {
                 let h = compliance(
-                    &Controller::JointComputedTorque {
-                        kp_joint: kp.diagonal(),
-                    },
+                    &arm.controller().deviation_model(t),
                     &j,
                     &terms.mass_matrix,
                     Space::Full,
@@ -379,7 +372,7 @@ impl Runner {
                     what: "joint-control compliance",
                     reciprocal_condition: 0.0,
                 })?;
-                (to6(&k), Matrix6::identity())
+                (to6(&k)?, Matrix6::identity())
             }
         })
     }
@@ -397,7 +390,7 @@ impl Runner {
                 grasp_point: self.plant.arm(i)?.ee_pose().translation,
                 own_kp: kp_now,
                 nominal_kp: nominal,
-                bounds: arm.setup.bounds.clone(),
+                bounds: arm.setup.envelope.clone(),
                 weight: arm.setup.weight,
                 compensates: arm.setup.compensates,
             });
@@ -651,8 +644,11 @@ impl Runner {
             .arms
             .iter()
             .map(|a| {
-                let kp = a.controller().gains_at(end - TIME_TOLERANCE).kp;
-                (a.setup.name.clone(), rows(&kp))
+                let kp = a
+                    .controller()
+                    .gain_schedule()
+                    .kp_rows_at(end - TIME_TOLERANCE);
+                (a.setup.name.clone(), kp)
             })
             .collect();
         tally.phases.push(Phase {

@@ -126,8 +126,7 @@ pub fn simulate(
     let mut plant = Plant::new(config)?;
     let mut data = dyad_model::Data::new(model);
     let start = plant.arm(0)?.ee_pose().translation;
-    let kp_now = controller.gains_at(0.0).kp;
-    let model_ctrl = case.kind.deviation_model(&kp_now);
+    let model_ctrl = controller.deviation_model(0.0);
     let nominal = predicted_translation(model, &mut data, &case.q0, &model_ctrl, &case.wrench)?;
 
     let period = 1.0 / case.control_rate;

@@ -4,7 +4,6 @@
 
 use dyad_control::{ControllerKind, ControllerOptions, KpSpec, NullSpace, build_controller};
 use dyad_decide::{AgentTiming, ArmAgent, ArmParams, Envelope, OwnEvent};
-use dyad_deviation::GainBounds;
 use dyad_model::{Model, RobotConfig, Se3};
 use dyad_plant::{
     ArmSpec, Attachment, HumanImpedance, ObjectSpec, Plant, PlantConfig, PointLoad,
@@ -29,8 +28,9 @@ pub struct ArmSetup {
     /// K_P at the start: 6×6 for the task-space controllers, n×n for the joint one.
     pub kp: DMatrix<f64>,
     pub options: ControllerOptions,
-    /// Envelope of K_Px for compensation.
-    pub bounds: GainBounds,
+    /// The gains it accepts (K_Px, base axes): what its agent admits and publishes, and
+    /// what the planner keeps compensated gains within.
+    pub envelope: Envelope,
     pub weight: f64,
     pub compensates: bool,
 }
@@ -57,19 +57,14 @@ impl ArmSetup {
 impl ArmSetup {
     /// The agent of this arm (the state machine the agent daemon and the offline runner
     /// both drive): its controller, the scenario's events of this robot as its own gain
-    /// changes, and `envelope` (absent: the robot's `kp_min`, `kp_max`,
-    /// `kp_off_diagonal_max`).
+    /// changes, and `envelope` (absent: its own, [`envelope_of`] its robot entry).
     pub fn agent(
         &self,
         scenario: &Scenario,
         timing: AgentTiming,
         envelope: Option<Envelope>,
     ) -> Result<ArmAgent> {
-        let spec = scenario.file.robots.iter().find(|r| r.name == self.name);
-        let envelope = envelope.unwrap_or_else(|| match spec {
-            Some(s) => envelope_of(s),
-            None => Envelope::from_scenario(None, None, None),
-        });
+        let envelope = envelope.unwrap_or_else(|| self.envelope.clone());
         self.agent_with(&scenario.file.events, envelope, timing)
     }
 
@@ -109,9 +104,21 @@ impl ArmSetup {
     }
 }
 
-/// The gain envelope a robot entry's `kp_min`, `kp_max`, `kp_off_diagonal_max` give.
-pub fn envelope_of(r: &RobotSpec) -> Envelope {
-    Envelope::from_scenario(r.kp_min, r.kp_max, r.kp_off_diagonal_max)
+/// Diagonal bounds of K_Px (1/s²) a robot entry accepts when it sets none.
+pub const DEFAULT_KP_RANGE: (f64, f64) = (0.0, 1e6);
+/// |Off-diagonal| bound of K_Px (1/s²) when a robot entry sets none.
+pub const DEFAULT_OFF_DIAGONAL_MAX: f64 = 1e6;
+
+/// The gain envelope a robot entry's `kp_min`, `kp_max`, `kp_off_diagonal_max` give (unset:
+/// [`DEFAULT_KP_RANGE`], [`DEFAULT_OFF_DIAGONAL_MAX`]), any rate; `field` names the entry
+/// in errors.
+pub fn envelope_of(r: &RobotSpec, field: &str) -> Result<Envelope> {
+    Envelope::diagonal(
+        r.kp_min.unwrap_or(DEFAULT_KP_RANGE.0),
+        r.kp_max.unwrap_or(DEFAULT_KP_RANGE.1),
+        r.kp_off_diagonal_max.unwrap_or(DEFAULT_OFF_DIAGONAL_MAX),
+    )
+    .map_err(|e| ScenarioError::field(&format!("{field}.kp_min"), e.to_string()))
 }
 
 /// A human hand on the object.
@@ -187,11 +194,7 @@ impl ArmSetup {
                 posture: None,
             });
         }
-        let k_min = r.kp_min.unwrap_or(0.0);
-        let k_max = r.kp_max.unwrap_or(f64::INFINITY);
-        let off = r.kp_off_diagonal_max.unwrap_or(f64::INFINITY);
-        let bounds = GainBounds::diagonal(k_min, k_max, off)
-            .map_err(|e| ScenarioError::field(&at("kp_min"), e.to_string()))?;
+        let envelope = envelope_of(r, field)?;
         Ok(ArmSetup {
             name: r.name.clone(),
             model,
@@ -200,7 +203,7 @@ impl ArmSetup {
             kind,
             kp,
             options,
-            bounds,
+            envelope,
             weight: r.compensation_weight,
             compensates: r.compensates && kind.is_task_space(),
         })

@@ -14,7 +14,7 @@
 //! much: never zero for a deficit it did not close.
 
 use dyad_deviation::{
-    CompensationPlan, Compensator, DeviationError, GainBounds, Partner, StiffnessDrop, Team,
+    CompensationPlan, Compensator, DeviationError, Envelope, Partner, StiffnessDrop, Team,
     compensate, deviation_growth, embed_translational, robot_world_stiffness, stiffness_deficit,
 };
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
@@ -65,7 +65,7 @@ pub struct RobotPartner {
     /// K_Px at full strength (1/s², base axes).
     pub nominal_kp: Matrix6<f64>,
     /// Its declared gain envelope.
-    pub bounds: GainBounds,
+    pub bounds: Envelope,
     /// Weight of its gain changes in a multi-compensator program (≥ 0).
     pub weight: f64,
     /// Whether it stiffens for others.
@@ -244,7 +244,7 @@ impl TeamState {
     /// stiffness K_team = Σ X_iᵀ K_i X_i at o is what it was at full strength.
     ///
     /// ```
-    /// use dyad_deviation::GainBounds;
+    /// use dyad_deviation::Envelope;
     /// use dyad_team::{RobotPartner, TeamModel, TeamState};
     /// use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
     ///
@@ -256,7 +256,7 @@ impl TeamState {
     ///     grasp_point: Vector3::new(x, 0.0, 0.5),
     ///     own_kp: Matrix6::identity() * 500.0,
     ///     nominal_kp: Matrix6::identity() * 500.0,
-    ///     bounds: GainBounds::unbounded(),
+    ///     bounds: Envelope::unbounded(),
     ///     weight: 0.0,
     ///     compensates: true,
     /// };
@@ -481,7 +481,7 @@ mod tests {
             grasp_point: p,
             own_kp: Matrix6::identity() * 500.0,
             nominal_kp: Matrix6::identity() * 500.0,
-            bounds: GainBounds::unbounded(),
+            bounds: Envelope::unbounded(),
             weight: 0.0,
             compensates: true,
         }
@@ -604,7 +604,7 @@ mod tests {
         let mut team = two_robots();
         team.robots[0].own_kp = Matrix6::identity() * 300.0;
         // Right may not go past 550 on the diagonal (and 0 off it): not enough alone.
-        team.robots[1].bounds = GainBounds::diagonal(0.0, 550.0, 0.0).unwrap();
+        team.robots[1].bounds = Envelope::diagonal(0.0, 550.0, 0.0).unwrap();
         let nominal = team.nominal_team_stiffness().unwrap();
         let plan = team.plan(TeamModel::Full, None).unwrap();
         let left = plan.commands.iter().find(|c| c.robot == "left").unwrap();
@@ -618,7 +618,7 @@ mod tests {
             plan.remaining_deficit_norm
         );
         // Left bounded at its own gains too: the deficit stays open, and the plan says so.
-        team.robots[0].bounds = GainBounds::diagonal(0.0, 300.0, 0.0).unwrap();
+        team.robots[0].bounds = Envelope::diagonal(0.0, 300.0, 0.0).unwrap();
         let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
         let plan = team.plan(TeamModel::Full, Some(&w)).unwrap();
         let open = (nominal - planned_team(&team, &plan)).norm();
@@ -692,9 +692,9 @@ mod tests {
     fn a_binding_envelope_reports_the_deficit() {
         let mut team = two_robots();
         team.robots[0].own_kp = Matrix6::identity() * 250.0;
-        team.robots[1].bounds = GainBounds::diagonal(100.0, 600.0, 0.0).unwrap();
+        team.robots[1].bounds = Envelope::diagonal(100.0, 600.0, 0.0).unwrap();
         // The weakened left arm may not go above its own gains either.
-        team.robots[0].bounds = GainBounds::diagonal(100.0, 250.0, 0.0).unwrap();
+        team.robots[0].bounds = Envelope::diagonal(100.0, 250.0, 0.0).unwrap();
         let w = Vector6::new(0.0, 0.0, -19.62, 0.0, 0.0, 0.0);
         let plan = team.plan(TeamModel::Full, Some(&w)).unwrap();
         assert!(plan.bound_binds);

@@ -40,7 +40,7 @@ pub fn unix_ms() -> u64 {
         .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
         .unwrap_or(0)
 }
-pub use robot::{JointSample, RobotInterface, SimRobot};
+pub use robot::{JointSample, PlantLog, PlantRobot, PlantSample, RobotInterface, SimRobot};
 
 /// What can stop an agent.
 #[derive(Debug, thiserror::Error)]
@@ -115,7 +115,7 @@ pub struct AgentConfig {
     /// How early an announced event appears in `planned_ramps` (s).
     #[serde(default = "default_announce_lead")]
     pub announce_lead: f64,
-    /// The gains it accepts; `None`: from the scenario robot ([`Envelope::from_scenario`]).
+    /// The gains it accepts; `None`: its robot's (`dyad_scenario::world::envelope_of`).
     #[serde(default)]
     pub envelope: Option<Envelope>,
     /// Oldest gain command accepted (s, robot clock).
@@ -313,6 +313,16 @@ fn arm_of(
     id: &Id,
     timing: AgentTiming,
 ) -> Result<(ArmAgent, f64), AgentError> {
+    let setup = arm_setup(arm, id)?;
+    let envelope = envelope.unwrap_or_else(|| setup.envelope.clone());
+    let agent = setup
+        .agent_with(&arm.events, envelope, timing)
+        .map_err(AgentError::ArmConfig)?;
+    Ok((agent, 1.0 / arm.control_rate))
+}
+
+/// The arm an `[arm]` describes, checked against the agent's id.
+fn arm_setup(arm: &AgentArm, id: &Id) -> Result<ArmSetup, AgentError> {
     let invalid = AgentError::ArmConfig;
     if arm.robot.name != id.as_str() {
         return Err(invalid(ScenarioError::field(
@@ -338,13 +348,28 @@ fn arm_of(
         )));
     }
     let gravity = nalgebra::Vector3::from(arm.gravity);
-    let setup =
-        ArmSetup::from_spec(&arm.robot, &gravity, Path::new("."), "arm.robot").map_err(invalid)?;
-    let envelope = envelope.unwrap_or_else(|| dyad_scenario::world::envelope_of(&arm.robot));
-    let agent = setup
-        .agent_with(&arm.events, envelope, timing)
-        .map_err(invalid)?;
-    Ok((agent, 1.0 / arm.control_rate))
+    ArmSetup::from_spec(&arm.robot, &gravity, Path::new("."), "arm.robot").map_err(invalid)
+}
+
+/// The arm of `config`'s `[arm]` simulated in this process for `duration` (s of robot
+/// clock) under `wrenches` on its end effector (see [`robot::ee_wrench`]).
+pub fn plant_robot(
+    config: &AgentConfig,
+    duration: f64,
+    wrenches: Vec<dyad_plant::WrenchStep>,
+) -> Result<PlantRobot, AgentError> {
+    let (id, ..) = config.check()?;
+    let arm = config.arm.as_ref().ok_or_else(|| {
+        AgentError::Config("an in-process plant needs the arm itself ([arm])".into())
+    })?;
+    let setup = arm_setup(arm, &id)?;
+    PlantRobot::new(
+        &setup,
+        nalgebra::Vector3::from(arm.gravity),
+        1.0 / arm.control_rate,
+        duration,
+        wrenches,
+    )
 }
 
 fn scenario_arm(
@@ -399,16 +424,38 @@ pub async fn run(
         state_counters.clone(),
         control_period,
     )
-    .await?;
-    let result = run_with(&session, robot, arm, &config, &team, shutdown).await;
-    if let Err(e) = session.close().await {
-        warn!(error = %e, "closing the zenoh session");
-    }
+    .await;
+    let result = match robot {
+        Ok(robot) => run_with(&session, robot, arm, &config, &team, shutdown).await,
+        Err(e) => Err(e),
+    };
+    close(session).await;
     let mut summary = result?;
     for (k, v) in merged(&[&state_counters]) {
         *summary.rejected.entry(k).or_insert(0) += v;
     }
     Ok(summary)
+}
+
+/// Runs the agent of `config` on `robot` (any backend: [`PlantRobot`] in-process, a
+/// real arm's) until the robot's states end or `shutdown`.
+pub async fn run_on<R: RobotInterface>(
+    config: AgentConfig,
+    robot: R,
+    shutdown: watch::Receiver<bool>,
+) -> Result<AgentSummary, AgentError> {
+    let (id, team, _) = config.check()?;
+    let (arm, _) = build_arm(&config, &id)?;
+    let session = dyad_bus::open_as(&config.zenoh, id.as_str()).await?;
+    let result = run_with(&session, robot, arm, &config, &team, shutdown).await;
+    close(session).await;
+    result
+}
+
+async fn close(session: dyad_bus::Session) {
+    if let Err(e) = session.close().await {
+        warn!(error = %e, "closing the zenoh session");
+    }
 }
 
 /// What the agent listens to and publishes on, besides its robot.

@@ -5,7 +5,8 @@
 //! tick, the robot's clock, q, q̇, τ_ext) and a torque answering it. The robot model and
 //! the control period come from the agent's config (`[arm]`: the robot file and
 //! `control_rate`), the decisions from `dyad_decide::ArmAgent`; the backend only moves
-//! data. [`SimRobot`] is the simulator over Zenoh.
+//! data. [`SimRobot`] is the simulator over Zenoh; [`PlantRobot`] an arm simulated in
+//! the agent's own process (tests, and runs without a simulator).
 //!
 //! # A real arm: libfranka's 1 kHz torque interface
 //!
@@ -30,11 +31,14 @@
 //!   publishes are those the robot runs.
 
 use std::future::Future;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use dyad_bus::{JsonPublisher, RejectCounters, SubscribeOptions, TypedSubscriber};
+use dyad_model::Se3;
+use dyad_plant::{ArmSpec, Attachment, Plant, PlantConfig, WrenchStep};
 use dyad_proto::{HeaderSource, Id, JointState, RejectReason, Rejection, TorqueCommand, keys};
-use nalgebra::DVector;
+use dyad_scenario::ArmSetup;
+use nalgebra::{DVector, Vector3, Vector6};
 
 use crate::AgentError;
 
@@ -224,5 +228,190 @@ mod tests {
         let e = on_the_tick(&state(2161, 9.161), 1e-3).unwrap_err();
         assert_eq!(e.reason, RejectReason::OutOfBounds);
         assert!(on_the_tick(&state(9161, 2.161), 1e-3).is_err());
+    }
+}
+
+/// An arm simulated in the agent's process: the arm alone on its fixed base (no object,
+/// no partner), the plant's semi-implicit Euler stepping one control period per tick
+/// under the torque answering the tick before — the simulator's physics for one arm,
+/// without a network between the plant and the controller. Wrenches on the end effector
+/// stand in for what a partner or a load would apply.
+///
+/// A tick left unanswered is stepped with the last torque, as the FCI repeats the last
+/// command, and counted ([`PlantRobot::missed`]).
+pub struct PlantRobot {
+    plant: Plant,
+    period: f64,
+    /// The tick of the state handed out last.
+    tick: Option<u64>,
+    ticks: u64,
+    tau: DVector<f64>,
+    answered: bool,
+    missed: u64,
+    log: PlantLog,
+}
+
+/// One tick of a [`PlantRobot`]: the end effector where the tick's state put it, and the
+/// torque that answered the state.
+#[derive(Clone, Debug)]
+pub struct PlantSample {
+    /// Robot clock (s).
+    pub time: f64,
+    /// End-effector pose in the world.
+    pub ee_pose: Se3,
+    /// The torque that answered this tick (N·m, gravity included).
+    pub tau: DVector<f64>,
+}
+
+/// The samples of a [`PlantRobot`], readable while the agent owns the robot.
+#[derive(Clone, Default)]
+pub struct PlantLog(Arc<Mutex<Vec<PlantSample>>>);
+
+impl PlantLog {
+    /// A copy of every sample so far.
+    pub fn samples(&self) -> Vec<PlantSample> {
+        self.0
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    fn push(&self, s: PlantSample) {
+        self.0
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(s);
+    }
+}
+
+/// A wrench (world axes: `[f; m]`, N and N·m) on the end effector's origin, from `start`
+/// to `end` (s, robot clock).
+pub fn ee_wrench(wrench: Vector6<f64>, start: f64, end: f64) -> WrenchStep {
+    WrenchStep {
+        body: Attachment::EndEffector(0),
+        point: Vector3::zeros(),
+        wrench,
+        start,
+        end,
+    }
+}
+
+impl PlantRobot {
+    /// The arm of `setup` under `gravity` (m/s², world) at rest at its q0, stepped `period`
+    /// (s) per tick for `duration` (s of robot clock), `wrenches` acting on it.
+    pub fn new(
+        setup: &ArmSetup,
+        gravity: Vector3<f64>,
+        period: f64,
+        duration: f64,
+        wrenches: Vec<WrenchStep>,
+    ) -> Result<PlantRobot, AgentError> {
+        if !(period.is_finite() && period > 0.0 && duration.is_finite() && duration >= 0.0) {
+            return Err(AgentError::Config(format!(
+                "in-process plant: period {period} s must be > 0 and duration {duration} s ≥ 0"
+            )));
+        }
+        let mut config = PlantConfig::new(
+            vec![ArmSpec::new(
+                setup.name.clone(),
+                setup.model.clone(),
+                setup.base,
+                setup.q0.clone(),
+            )],
+            None,
+        );
+        config.gravity = gravity;
+        config.wrenches = wrenches;
+        // At most half a period per substep, so the plant steps in whole ticks.
+        config.substep = config.substep.min(period / 2.0);
+        let plant = Plant::new(config).map_err(plant_error)?;
+        let n = setup.q0.len();
+        Ok(PlantRobot {
+            plant,
+            period,
+            tick: None,
+            ticks: (duration / period).round() as u64,
+            tau: DVector::zeros(n),
+            answered: false,
+            missed: 0,
+            log: PlantLog::default(),
+        })
+    }
+
+    /// Its samples, readable from another task.
+    pub fn log(&self) -> PlantLog {
+        self.log.clone()
+    }
+
+    /// Ticks stepped with a repeated torque because none answered them.
+    pub fn missed(&self) -> u64 {
+        self.missed
+    }
+
+    fn sample(&self, tick: u64) -> Result<JointSample, AgentError> {
+        let arm = self.plant.arm(0).map_err(plant_error)?;
+        Ok(JointSample {
+            tick,
+            time: tick as f64 * self.period,
+            q: arm.q().clone(),
+            v: arm.qdot().clone(),
+            tau_ext: arm.external_joint_torque().clone(),
+        })
+    }
+}
+
+fn plant_error(e: dyad_plant::PlantError) -> AgentError {
+    AgentError::Config(format!("in-process plant: {e}"))
+}
+
+impl RobotInterface for PlantRobot {
+    async fn next_state(&mut self) -> Option<JointSample> {
+        let tick = match self.tick {
+            None => 0,
+            Some(t) if t >= self.ticks => return None,
+            Some(t) => {
+                if !self.answered {
+                    self.missed += 1;
+                }
+                let step = self
+                    .plant
+                    .step_for(std::slice::from_ref(&self.tau), self.period);
+                if let Err(e) = step {
+                    tracing::error!(error = %e, "in-process plant stopped");
+                    return None;
+                }
+                t + 1
+            }
+        };
+        self.tick = Some(tick);
+        self.answered = false;
+        self.sample(tick)
+            .inspect_err(|e| tracing::error!(error = %e, "in-process plant state"))
+            .ok()
+    }
+
+    async fn send_torque(
+        &mut self,
+        tick: u64,
+        _stamp: f64,
+        tau: &DVector<f64>,
+    ) -> Result<(), AgentError> {
+        if Some(tick) != self.tick || tau.len() != self.tau.len() {
+            return Err(AgentError::Config(format!(
+                "in-process plant: a torque of {} values for tick {tick}, the state is of tick {:?} with {} joints",
+                tau.len(),
+                self.tick,
+                self.tau.len()
+            )));
+        }
+        self.tau.copy_from(tau);
+        self.answered = true;
+        let arm = self.plant.arm(0).map_err(plant_error)?;
+        self.log.push(PlantSample {
+            time: tick as f64 * self.period,
+            ee_pose: *arm.ee_pose(),
+            tau: tau.clone(),
+        });
+        Ok(())
     }
 }

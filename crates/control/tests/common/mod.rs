@@ -2,7 +2,7 @@
 //! configuration, random states inside the joint limits and the closed-loop plant.
 #![allow(dead_code)]
 
-use dyad_control::{Damping, GainSchedule, pose_error};
+use dyad_control::{Damping, GainMatrix, GainSchedule, TaskSchedule, pose_error};
 use dyad_model::{Data, Model, RobotConfig, Se3};
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use proptest::prelude::*;
@@ -76,7 +76,8 @@ pub fn displaced(pose: &Se3, e: &Vector6<f64>) -> Se3 {
     )
 }
 
-pub fn schedule6(kp: DMatrix<f64>) -> GainSchedule {
+pub fn schedule6(kp: DMatrix<f64>) -> TaskSchedule {
+    let kp = Matrix6::from_dmatrix(&kp).expect("6×6 gains");
     GainSchedule::new(kp, Damping::Ratio(1.0), None).expect("valid gains")
 }
 
