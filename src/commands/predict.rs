@@ -2,7 +2,9 @@
 //! §Polytopes; paper eqs. (8), (13), (17)–(20)).
 
 use dyad_control::{ControllerKind, ControllerOptions, build_controller};
-use dyad_deviation::{BoxBounds, Controller, Prediction, Space, deviation_polytope};
+use dyad_deviation::{
+    BoxBounds, Controller, PolytopeSummary, Prediction, Space, deviation_polytope,
+};
 use dyad_model::{Data, Model};
 use dyad_offline::exact::arm_equilibrium;
 use nalgebra::{DMatrix, DVector, Vector6};
@@ -187,8 +189,32 @@ pub fn predict_at(
     Ok(Prediction::new(controller, &jacobian, &mass_matrix, space)?)
 }
 
+/// What `dyad predict` found at one configuration.
+struct Found {
+    /// Task dimension: 3 (position only) or 6.
+    m: usize,
+    prediction: Prediction,
+    wrench_box: BoxBounds,
+    summary: PolytopeSummary,
+    /// H f for `--force`, linear model.
+    deviation: Option<DVector<f64>>,
+    /// `--exact`: the static solve at the box's corners, and at `--force`.
+    exact_vertices: Option<Vec<DVector<f64>>>,
+    exact_force: Option<DVector<f64>>,
+}
+
 pub fn run(args: Args) -> Result<(), CliError> {
     let (_, model) = load_robot(&args.robot)?;
+    let found = find(&args, &model)?;
+    if args.json {
+        emit(&json_report(&args, &found).to_string());
+    } else {
+        emit(&text_report(&args, &model, &found));
+    }
+    Ok(())
+}
+
+fn find(args: &Args, model: &Model) -> Result<Found, CliError> {
     let n = model.nq();
     let q = vector_of(&args.q.0, n, "--q").map_err(CliError::input)?;
     let (controller, space) = controller_of(args.controller, &args.kp.0, args.position_only, n)?;
@@ -197,9 +223,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
         corner(&args.force_min.0, m, "--force-min")?,
         corner(&args.force_max.0, m, "--force-max")?,
     )?;
-    let prediction = predict_at(&model, &q, &controller, space)?;
-    let polytope = deviation_polytope(&prediction.compliance, &wrench_box)?;
-    let summary = polytope.summary();
+    let prediction = predict_at(model, &q, &controller, space)?;
+    let summary = deviation_polytope(&prediction.compliance, &wrench_box)?.summary();
     let force = args
         .force
         .as_ref()
@@ -209,13 +234,26 @@ pub fn run(args: Args) -> Result<(), CliError> {
     let (exact_vertices, exact_force) = if args.exact {
         let mut wrenches = wrench_box.corners();
         wrenches.extend(force.iter().cloned());
-        let mut all = exact_deviations(&model, &q, args.controller, &args.kp.0, m, &wrenches)?;
+        let mut all = exact_deviations(model, &q, args.controller, &args.kp.0, m, &wrenches)?;
         let single = force.as_ref().and_then(|_| all.pop());
         (Some(all), single)
     } else {
         (None, None)
     };
-    let exact_summary = exact_vertices.as_ref().map(|v| {
+    Ok(Found {
+        m,
+        prediction,
+        wrench_box,
+        summary,
+        deviation,
+        exact_vertices,
+        exact_force,
+    })
+}
+
+fn json_report(args: &Args, found: &Found) -> serde_json::Value {
+    let m = found.m;
+    let exact_summary = found.exact_vertices.as_ref().map(|v| {
         let extents: Vec<[f64; 2]> = (0..m)
             .map(|k| {
                 v.iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], d| {
@@ -229,26 +267,32 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "max_norm": v.iter().map(|d| d.norm()).fold(0.0, f64::max),
         })
     });
-    if args.json {
-        let mut out = json!({
-            "controller": format!("{:?}", args.controller).to_lowercase(),
-            "space": if m == 3 { "position" } else { "full" },
-            "compliance": rows(&prediction.compliance),
-            "stiffness": rows(&prediction.stiffness),
-            "polytope": summary,
-        });
-        if let Some(d) = &deviation {
-            out["deviation"] = json!(d.iter().copied().collect::<Vec<f64>>());
-        }
-        if let Some(e) = exact_summary {
-            out["exact"] = e;
-        }
-        if let Some(d) = &exact_force {
-            out["deviation_exact"] = json!(d.iter().copied().collect::<Vec<f64>>());
-        }
-        emit(&out.to_string());
-        return Ok(());
+    let mut out = json!({
+        "controller": format!("{:?}", args.controller).to_lowercase(),
+        "space": if m == 3 { "position" } else { "full" },
+        "compliance": rows(&found.prediction.compliance),
+        "stiffness": rows(&found.prediction.stiffness),
+        "polytope": found.summary,
+    });
+    if let Some(d) = &found.deviation {
+        out["deviation"] = json!(d.iter().copied().collect::<Vec<f64>>());
     }
+    if let Some(e) = exact_summary {
+        out["exact"] = e;
+    }
+    if let Some(d) = &found.exact_force {
+        out["deviation_exact"] = json!(d.iter().copied().collect::<Vec<f64>>());
+    }
+    out
+}
+
+fn text_report(args: &Args, model: &Model, found: &Found) -> String {
+    let (m, prediction, summary, wrench_box) = (
+        found.m,
+        &found.prediction,
+        &found.summary,
+        &found.wrench_box,
+    );
     let axes = ["x", "y", "z", "rx", "ry", "rz"];
     let mut text = vec![
         format!(
@@ -306,7 +350,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
         summary.volume,
         summary.max_norm * 1e3
     ));
-    if let Some(v) = &exact_vertices {
+    if let Some(v) = &found.exact_vertices {
         let worst = v.iter().map(|d| d.norm()).fold(0.0, f64::max);
         text.push(format!(
             "  exact static solve at the {} vertices: worst-case deviation norm {:.4} mm ({:+.3} µm from the linear model)",
@@ -315,7 +359,7 @@ pub fn run(args: Args) -> Result<(), CliError> {
             (worst - summary.max_norm) * 1e6
         ));
     }
-    if let Some(d) = &deviation {
+    if let Some(d) = &found.deviation {
         let show = |v: &DVector<f64>| {
             v.iter()
                 .map(|x| format!("{:.5}", x * 1e3))
@@ -326,13 +370,12 @@ pub fn run(args: Args) -> Result<(), CliError> {
             "deviation under --force: [{}] (mm, mrad), linear model",
             show(d)
         ));
-        if let Some(e) = &exact_force {
+        if let Some(e) = &found.exact_force {
             text.push(format!(
                 "                         [{}] exact static solve",
                 show(e)
             ));
         }
     }
-    emit(&text.join("\n"));
-    Ok(())
+    text.join("\n")
 }

@@ -163,6 +163,54 @@ const WEIGHT_SCALE: f64 = 1e-12;
 /// Most partners tracked: a team status lists at most this many (proto's list bound).
 const MAX_PARTNERS: usize = 64;
 
+/// When a starting coordinator begins to plan: once `grace` (s) has passed and every
+/// expected partner was heard, or `cap` (s) after the grace without the silent ones
+/// (said in the log). Time is an input: the daemon gives its wall time since start.
+#[derive(Clone, Debug)]
+pub struct StartGate {
+    grace: f64,
+    cap: f64,
+    planning: bool,
+    waiting_logged: bool,
+}
+
+impl StartGate {
+    pub fn new(grace: f64, cap: f64) -> Self {
+        Self {
+            grace,
+            cap,
+            planning: false,
+            waiting_logged: false,
+        }
+    }
+
+    /// Whether planning was enabled.
+    pub fn planning(&self) -> bool {
+        self.planning
+    }
+
+    /// At `elapsed` (s) since the start: enables planning on `c` when due, with what that
+    /// plans.
+    pub fn poll(&mut self, elapsed: f64, c: &mut Coordinator) -> Option<Outputs> {
+        if self.planning || elapsed < self.grace {
+            return None;
+        }
+        let all = c.heard_expected();
+        if all || elapsed >= self.grace + self.cap {
+            if !all {
+                tracing::warn!(missing = ?c.missing_expected(), "expected partners still silent: planning without them");
+            }
+            self.planning = true;
+            return Some(c.enable_planning());
+        }
+        if !self.waiting_logged {
+            self.waiting_logged = true;
+            tracing::info!(missing = ?c.missing_expected(), "grace over, waiting for expected partners");
+        }
+        None
+    }
+}
+
 pub struct Coordinator {
     cfg: Policy,
     id: Id,

@@ -20,5 +20,5 @@ pub mod human;
 
 pub use admission::{Admission, CoordinatorWatch};
 pub use agent::{AgentTiming, ArmAgent, ArmError, ArmParams, Envelope, OwnEvent};
-pub use coordinator::{Coordinator, Outputs, Policy, WrenchBox};
-pub use human::human_state;
+pub use coordinator::{Coordinator, Outputs, Policy, StartGate, WrenchBox};
+pub use human::{EstimateSchedule, human_state};

@@ -10,7 +10,9 @@
 use std::collections::BTreeMap;
 
 use dyad_control::{ArmController, GainMatrix, ScheduleRef};
-use dyad_decide::{AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, Outputs, human_state};
+use dyad_decide::{
+    AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, EstimateSchedule, Outputs, human_state,
+};
 use dyad_deviation::{DeviationError, Space, apparent_mass, compliance};
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};
@@ -127,7 +129,8 @@ struct HumanRun {
     fatigue: Fatigue,
     /// The human service's estimate of it.
     estimate: FatigueEstimate,
-    next_estimate: f64,
+    /// When it publishes it (as the human service does).
+    estimates: EstimateSchedule,
     id: Id,
     headers: HeaderSource,
 }
@@ -236,7 +239,7 @@ impl Runner {
                 Ok::<_, ScenarioError>(HumanRun {
                     fatigue: Fatigue::new(setup.spec.fatigue.clone()),
                     estimate: FatigueEstimate::new(setup.spec.fatigue.clone()),
-                    next_estimate: 0.0,
+                    estimates: EstimateSchedule::new(HUMAN_ESTIMATE_PERIOD),
                     headers: HeaderSource::new(id.clone()),
                     id,
                     setup,
@@ -752,10 +755,7 @@ impl Runner {
                 .set_human_stiffness(index, StiffnessSchedule::Constant(rested * fraction))?;
             bus.next_human += self.human_period;
         }
-        let due = t + 1e-9 >= h.next_estimate;
-        if due {
-            h.next_estimate += HUMAN_ESTIMATE_PERIOD;
-        }
+        let due = h.estimates.due(t);
         let state = due.then(|| {
             let grasp = self.human_grasp_point(&h);
             human_state(h.headers.next(t), &estimate, &rested, &grasp)

@@ -30,7 +30,7 @@ use tokio::time::Instant;
 
 pub use config::{CoordinatorConfig, CoordinatorError, WrenchBox};
 
-use dyad_decide::{Coordinator, Outputs};
+use dyad_decide::{Coordinator, Outputs, StartGate};
 
 /// What a coordinator run did.
 #[derive(Clone, Debug, PartialEq)]
@@ -253,6 +253,20 @@ fn on_partner_state(
     logic.on_state(id, r.msg)
 }
 
+fn watchdog(
+    session: &dyad_bus::Session,
+    limit: Duration,
+    team: &Id,
+    id: &Id,
+    clock: Arc<std::sync::atomic::AtomicU64>,
+) -> Result<dyad_bus::Watchdog, CoordinatorError> {
+    dyad_bus::Watchdog::with_events("coordinator", limit, session, keys::events(team), id, clock)
+        .map_err(|e| CoordinatorError::Invalid {
+            field: "watchdog",
+            message: format!("cannot start its thread: {e}"),
+        })
+}
+
 async fn serve(
     session: &dyad_bus::Session,
     config: CoordinatorConfig,
@@ -272,23 +286,11 @@ async fn serve(
     );
     let mut w = Wiring::declare(session, &config, &checked, logic.status(), cfg_tx).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let watchdog = dyad_bus::Watchdog::with_events(
-        "coordinator",
-        watchdog_limit,
-        session,
-        keys::events(&w.team),
-        &checked.id,
-        clock.clone(),
-    )
-    .map_err(|e| CoordinatorError::Invalid {
-        field: "watchdog",
-        message: format!("cannot start its thread: {e}"),
-    })?;
+    let watchdog = watchdog(session, watchdog_limit, &w.team, &checked.id, clock.clone())?;
 
     let started = Instant::now();
-    let mut planning = false;
+    let mut gate = StartGate::new(config.grace, EXPECTED_PARTNERS_CAP.as_secs_f64());
     let mut grace_over = false;
-    let mut waiting_logged = false;
     let mut status_timer = tokio::time::interval(status_period);
     status_timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let grace_timer = tokio::time::sleep_until(started + grace);
@@ -337,25 +339,15 @@ async fn serve(
             },
             // Once: a finished Sleep stays ready, and polling it again would spin the loop
             // until every expected partner is heard (the status timer re-checks meanwhile).
-            () = &mut grace_timer, if !planning && !grace_over => grace_over = true,
+            () = &mut grace_timer, if !gate.planning() && !grace_over => grace_over = true,
             _ = status_timer.tick() => {
                 periodic = true;
                 out = logic.tick();
                 out.events.extend(w.flood_events(&mut logic));
             },
         }
-        if !planning && started.elapsed() >= grace {
-            let all = logic.heard_expected();
-            if all || started.elapsed() >= grace + EXPECTED_PARTNERS_CAP {
-                if !all {
-                    tracing::warn!(missing = ?logic.missing_expected(), "expected partners still silent: planning without them");
-                }
-                planning = true;
-                out.merge_from(logic.enable_planning());
-            } else if !waiting_logged {
-                waiting_logged = true;
-                tracing::info!(missing = ?logic.missing_expected(), "grace over, waiting for expected partners");
-            }
+        if let Some(o) = gate.poll(started.elapsed().as_secs_f64(), &mut logic) {
+            out.merge_from(o);
         }
         clock.store(logic.now().to_bits(), std::sync::atomic::Ordering::Relaxed);
         w.publish(session, &mut logic, &out, periodic).await;

@@ -23,6 +23,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use dyad_bus::{JsonPublisher, RejectCounters};
+use dyad_decide::EstimateSchedule;
 use dyad_proto::{
     HeaderSource, HumanWrench, PartnerConfig, PartnerKind, PartnerState, keys, unix_now,
 };
@@ -151,18 +152,16 @@ pub async fn run(
     result
 }
 
-async fn serve(
+/// Serves the person's `PartnerConfig` (a human: identity axes, no gains, never
+/// compensates).
+async fn serve_config(
     session: &dyad_bus::Session,
-    config: &HumanConfig,
-    r: config::Resolved,
-    shutdown: &mut watch::Receiver<bool>,
-) -> Result<HumanSummary, HumanError> {
-    let counters = Arc::new(RejectCounters::new());
-    let _token = dyad_bus::declare_alive(session, &r.team, &r.id).await?;
-    let state_rate = config.state_rate;
+    r: &config::Resolved,
+    state_rate: f64,
+) -> Result<dyad_bus::Served, HumanError> {
     let me = r.id.clone();
     let config_seq = std::sync::atomic::AtomicU64::new(0);
-    let _queryable = dyad_bus::serve_json(
+    let served = dyad_bus::serve_json(
         session,
         &keys::query_partner_config(&r.team, &r.id),
         move |_| {
@@ -183,6 +182,82 @@ async fn serve(
         },
     )
     .await?;
+    Ok(served)
+}
+
+/// The simulator's hand wrenches as they arrive: one older than the newest is refused,
+/// the newest grasp point kept, and an estimate is due on the multiples of the period
+/// of sim time ([`EstimateSchedule`]).
+struct Hand {
+    received: u64,
+    last_sim_time: Option<f64>,
+    grasp_point: Option<[f64; 3]>,
+    schedule: EstimateSchedule,
+}
+
+impl Hand {
+    fn new(period: f64, grasp_point: Option<[f64; 3]>) -> Self {
+        Self {
+            received: 0,
+            last_sim_time: None,
+            grasp_point,
+            schedule: EstimateSchedule::new(period),
+        }
+    }
+
+    /// The wrench's time (s) and |force| (N), and whether an estimate is due; `None` if
+    /// refused as stale.
+    fn on_wrench(
+        &mut self,
+        w: &HumanWrench,
+        counters: &RejectCounters,
+    ) -> Option<(f64, f64, bool)> {
+        self.received += 1;
+        if self.received == 1 {
+            tracing::info!(sim_time = w.sim_time, "first hand wrench");
+        }
+        if self.last_sim_time.is_some_and(|t0| w.sim_time < t0) {
+            tracing::warn!(sim_time = w.sim_time, previous = ?self.last_sim_time, "hand wrench older than the previous one: ignored");
+            counters.record(dyad_proto::RejectReason::Stale);
+            return None;
+        }
+        self.last_sim_time = Some(w.sim_time);
+        self.grasp_point = Some(w.grasp_point);
+        let force = nalgebra::Vector3::from(w.force).norm();
+        Some((w.sim_time, force, self.schedule.due(w.sim_time)))
+    }
+}
+
+fn watchdog(
+    session: &dyad_bus::Session,
+    config: &HumanConfig,
+    r: &config::Resolved,
+    clock: Arc<std::sync::atomic::AtomicU64>,
+) -> Result<dyad_bus::Watchdog, HumanError> {
+    dyad_bus::Watchdog::with_events(
+        "estimate",
+        Duration::from_secs_f64(config.watchdog)
+            .max(Duration::from_secs_f64(2.0 / config.state_rate)),
+        session,
+        keys::events(&r.team),
+        &r.id,
+        clock,
+    )
+    .map_err(|e| HumanError::Invalid {
+        field: "watchdog",
+        message: format!("cannot start its thread: {e}"),
+    })
+}
+
+async fn serve(
+    session: &dyad_bus::Session,
+    config: &HumanConfig,
+    r: config::Resolved,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<HumanSummary, HumanError> {
+    let counters = Arc::new(RejectCounters::new());
+    let _token = dyad_bus::declare_alive(session, &r.team, &r.id).await?;
+    let _queryable = serve_config(session, &r, config.state_rate).await?;
     let mut publisher = Publisher {
         publisher: JsonPublisher::declare(session, keys::partner_state(&r.team, &r.id)).await?,
         header: HeaderSource::new(r.id.clone()),
@@ -191,7 +266,7 @@ async fn serve(
         published: 0,
         last_fraction: 1.0,
     };
-    let mut estimator = match r.table {
+    let mut estimator = match r.table.clone() {
         Some(table) => Estimator::Csv(table),
         None => Estimator::Model(FatigueEstimate::new(r.fatigue.clone())),
     };
@@ -205,33 +280,18 @@ async fn serve(
     )
     .await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0.0_f64.to_bits()));
-    let watchdog = dyad_bus::Watchdog::with_events(
-        "estimate",
-        Duration::from_secs_f64(config.watchdog).max(Duration::from_secs_f64(2.0 / state_rate)),
-        session,
-        keys::events(&r.team),
-        &r.id,
-        clock.clone(),
-    )
-    .map_err(|e| HumanError::Invalid {
-        field: "watchdog",
-        message: format!("cannot start its thread: {e}"),
-    })?;
-    let period = 1.0 / state_rate;
+    let watchdog = watchdog(session, config, &r, clock.clone())?;
+    let period = 1.0 / config.state_rate;
     let unix_clock = matches!(config.source, Source::Csv) && config.csv_clock == Clock::Unix;
     let mut timer = tokio::time::interval(Duration::from_secs_f64(period));
     timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut grasp_point = config.grasp_point;
-    let mut next_publish: Option<f64> = None;
-    let mut received = 0u64;
-    let mut last_sim_time: Option<f64> = None;
-
+    let mut hand = Hand::new(period, config.grasp_point);
     if *shutdown.borrow() {
-        return Ok(summary(&publisher, received, &counters));
+        return Ok(summary(&publisher, hand.received, &counters));
     }
     loop {
         watchdog.beat();
-        if let Some(t) = last_sim_time {
+        if let Some(t) = hand.last_sim_time {
             clock.store(t.to_bits(), std::sync::atomic::Ordering::Relaxed);
         }
         tokio::select! {
@@ -247,34 +307,19 @@ async fn serve(
                     tracing::warn!("wrench subscription closed: stopping");
                     break;
                 };
-                let w = w.msg;
-                received += 1;
-                if received == 1 {
-                    tracing::info!(sim_time = w.sim_time, "first hand wrench");
-                }
-                if last_sim_time.is_some_and(|t0| w.sim_time < t0) {
-                    tracing::warn!(sim_time = w.sim_time, previous = ?last_sim_time, "hand wrench older than the previous one: ignored");
-                    counters.record(dyad_proto::RejectReason::Stale);
+                let Some((t, force, due)) = hand.on_wrench(&w.msg, &counters) else {
                     continue;
-                }
-                last_sim_time = Some(w.sim_time);
-                grasp_point = Some(w.grasp_point);
+                };
                 if unix_clock {
                     continue;
                 }
-                let f = w.force;
-                let force = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
-                let k = estimator.at(w.sim_time, force, &r.rested);
-                let t = w.sim_time;
-                if next_publish.is_none_or(|n| t + 1e-9 >= n) {
-                    publisher.publish(t, &k, w.grasp_point).await;
-                    // On multiples of the period of sim time, whenever the service joined:
-                    // the estimates' instants are the simulation's, not the start-up's.
-                    next_publish = Some(((t + 1e-9) / period).floor() * period + period);
+                let k = estimator.at(t, force, &r.rested);
+                if due {
+                    publisher.publish(t, &k, w.msg.grasp_point).await;
                 }
             }
             _ = timer.tick(), if unix_clock => {
-                let Some(p) = grasp_point else {
+                let Some(p) = hand.grasp_point else {
                     continue;
                 };
                 let t = unix_now();
@@ -283,7 +328,7 @@ async fn serve(
             }
         }
     }
-    Ok(summary(&publisher, received, &counters))
+    Ok(summary(&publisher, hand.received, &counters))
 }
 
 fn summary(p: &Publisher, received: u64, counters: &RejectCounters) -> HumanSummary {

@@ -32,7 +32,8 @@ use dyad_proto::{
 };
 use dyad_scenario::fatigue::Fatigue;
 pub use dyad_scenario::measure::TRACE_PERIOD;
-use dyad_scenario::{Scenario, World};
+use dyad_scenario::world::HumanSetup;
+use dyad_scenario::{ArmSetup, Scenario, World};
 use nalgebra::{DVector, Matrix3};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
@@ -521,46 +522,11 @@ pub async fn run(
     )
     .map_err(|e| SimError::Config(format!("cannot start the watchdog thread: {e}")))?;
 
-    let mut arms = Vec::with_capacity(setups.len());
-    for (i, s) in setups.iter().enumerate() {
-        let id = Id::new(s.name.clone())
-            .map_err(|r| SimError::Config(format!("robot name {:?}: {r}", s.name)))?;
-        let arm = plant
-            .arm(i)
-            .map_err(|source| SimError::Plant { time: 0.0, source })?;
-        // Before its first torque an arm holds still on gravity compensation.
-        let tau = arm.terms().gravity_torque.clone();
-        arms.push(ArmSlot {
-            nq: arm.q().len(),
-            tau,
-            tick: None,
-            state_pub: JsonPublisher::declare(&session, keys::joint_state(&world_id, &id)).await?,
-            headers: HeaderSource::new(sim_id.clone()),
-            id,
-        });
-    }
-    let mut humans = Vec::new();
-    if let Some(h) = human {
-        let id = Id::new(h.spec.name.clone())
-            .map_err(|r| SimError::Config(format!("human name {:?}: {r}", h.spec.name)))?;
-        let grasp = plant
-            .humans()
-            .nth(h.plant_index)
-            .filter(|s| matches!(s.body, Attachment::Object))
-            .map(|s| s.grasp)
-            .unwrap_or_default();
-        humans.push(HumanSlot {
-            publisher: JsonPublisher::declare(&session, keys::human_wrench(&world_id, &id)).await?,
-            headers: HeaderSource::new(sim_id.clone()),
-            id,
-            plant_index: h.plant_index,
-            grasp,
-            stiffness: h.stiffness,
-            fatigue: Fatigue::new(h.spec.fatigue.clone()),
-            fraction: 1.0,
-            next_update: 0.0,
-        });
-    }
+    let arms = arm_slots(&session, &plant, &setups, &world_id, &sim_id).await?;
+    let humans = match human {
+        Some(h) => vec![human_slot(&session, &plant, h, &world_id, &sim_id).await?],
+        None => Vec::new(),
+    };
     let mut sim = Sim {
         plant,
         arms,
@@ -590,10 +556,76 @@ pub async fn run(
     );
 
     let outcome = simulate(&mut sim, &config, steps, &mut shutdown).await;
+    finish(sim, session, outcome).await
+}
+
+/// One publisher per arm; before its first torque an arm holds still on gravity
+/// compensation.
+async fn arm_slots(
+    session: &dyad_bus::Session,
+    plant: &Plant,
+    setups: &[ArmSetup],
+    world_id: &Id,
+    sim_id: &Id,
+) -> Result<Vec<ArmSlot>, SimError> {
+    let mut arms = Vec::with_capacity(setups.len());
+    for (i, s) in setups.iter().enumerate() {
+        let id = Id::new(s.name.clone())
+            .map_err(|r| SimError::Config(format!("robot name {:?}: {r}", s.name)))?;
+        let arm = plant
+            .arm(i)
+            .map_err(|source| SimError::Plant { time: 0.0, source })?;
+        arms.push(ArmSlot {
+            nq: arm.q().len(),
+            tau: arm.terms().gravity_torque.clone(),
+            tick: None,
+            state_pub: JsonPublisher::declare(session, keys::joint_state(world_id, &id)).await?,
+            headers: HeaderSource::new(sim_id.clone()),
+            id,
+        });
+    }
+    Ok(arms)
+}
+
+/// The person's hand: its wrench publisher and its fatigue.
+async fn human_slot(
+    session: &dyad_bus::Session,
+    plant: &Plant,
+    h: HumanSetup,
+    world_id: &Id,
+    sim_id: &Id,
+) -> Result<HumanSlot, SimError> {
+    let id = Id::new(h.spec.name.clone())
+        .map_err(|r| SimError::Config(format!("human name {:?}: {r}", h.spec.name)))?;
+    let grasp = plant
+        .humans()
+        .nth(h.plant_index)
+        .filter(|s| matches!(s.body, Attachment::Object))
+        .map(|s| s.grasp)
+        .unwrap_or_default();
+    Ok(HumanSlot {
+        publisher: JsonPublisher::declare(session, keys::human_wrench(world_id, &id)).await?,
+        headers: HeaderSource::new(sim_id.clone()),
+        id,
+        plant_index: h.plant_index,
+        grasp,
+        stiffness: h.stiffness,
+        fatigue: Fatigue::new(h.spec.fatigue.clone()),
+        fraction: 1.0,
+        next_update: 0.0,
+    })
+}
+
+/// After the stepping (`outcome`: its wall time): the trace complete on disk, `finished`
+/// told for a while to late subscribers whatever happened, the session closed.
+async fn finish(
+    mut sim: Sim,
+    session: dyad_bus::Session,
+    outcome: Result<Duration, SimError>,
+) -> Result<SimSummary, SimError> {
     // Complete on disk before anyone hears `finished` (kept even after a failed run).
     let traced = sim.finish_trace();
     let (ticks, sim_time) = (sim.tick, sim.time());
-    // Tell late subscribers it is over, whatever happened.
     let linger = Instant::now();
     while linger.elapsed() < FINISH_LINGER {
         if let Err(e) = sim.status(SimRunState::Finished, 0.0).await {
@@ -614,7 +646,7 @@ pub async fn run(
     }
     let wall_time = outcome?.as_secs_f64();
     traced?;
-    let summary = SimSummary {
+    Ok(SimSummary {
         ticks,
         sim_time,
         wall_time,
@@ -624,22 +656,17 @@ pub async fn run(
             0.0
         },
         rejected,
-    };
-    Ok(summary)
+    })
 }
 
-/// Waits for the arms, then steps to `steps` ticks; returns the wall time of the stepping.
-/// On shutdown, returns early (the summary then reports the ticks done).
-async fn simulate(
+/// Repeats tick 0 until every arm answered it (`Ok(false)`: shutdown meanwhile).
+async fn wait_for_arms(
     sim: &mut Sim,
     config: &SimConfig,
-    steps: u64,
     shutdown: &mut watch::Receiver<bool>,
-) -> Result<Duration, SimError> {
-    // Start: repeat tick 0 until every arm answered it.
+) -> Result<bool, SimError> {
     let wait = Duration::from_secs_f64(config.wait_for_arms);
     let deadline = Instant::now() + wait;
-    let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     loop {
         sim.beat();
         sim.status(SimRunState::Starting, 0.0).await?;
@@ -656,12 +683,12 @@ async fn simulate(
                 _ = &mut repeat => break,
                 _ = shutdown_requested(shutdown) => {
                     info!("shutdown requested while waiting for the arms");
-                    return Ok(Duration::ZERO);
+                    return Ok(false);
                 }
             }
         }
         if sim.missing(0).is_empty() {
-            break;
+            return Ok(true);
         }
         if Instant::now() >= deadline {
             return Err(SimError::ArmsMissing {
@@ -669,6 +696,48 @@ async fn simulate(
                 waited: wait,
             });
         }
+    }
+}
+
+/// Lock-step: waits (≤ `tick_wait`) for every arm's torque of tick `k` (`Ok(false)`:
+/// shutdown meanwhile).
+async fn torques_of(
+    sim: &mut Sim,
+    k: u64,
+    tick_wait: Duration,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<bool, SimError> {
+    let deadline = tokio::time::Instant::now() + tick_wait;
+    sim.drain();
+    while !sim.missing(k).is_empty() {
+        tokio::select! {
+            r = sim.torques.recv_spinning(LOCKSTEP_SPIN) => {
+                let r = r.ok_or(SimError::Closed)?;
+                sim.accept(r.msg, &r.key);
+            }
+            _ = tokio::time::sleep_until(deadline) => {
+                return Err(SimError::TickTimeout { tick: k, missing: sim.missing(k), waited: tick_wait });
+            }
+            _ = shutdown_requested(shutdown) => {
+                info!(tick = k, "shutdown requested");
+                return Ok(false);
+            }
+        }
+    }
+    Ok(true)
+}
+
+/// Waits for the arms, then steps to `steps` ticks; returns the wall time of the stepping.
+/// On shutdown, returns early (the summary then reports the ticks done).
+async fn simulate(
+    sim: &mut Sim,
+    config: &SimConfig,
+    steps: u64,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<Duration, SimError> {
+    let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
+    if !wait_for_arms(sim, config, shutdown).await? {
+        return Ok(Duration::ZERO);
     }
     info!("every arm answered; running");
 
@@ -685,23 +754,8 @@ async fn simulate(
         }
         if sim.tick > 0 {
             if config.lockstep {
-                let k = sim.tick;
-                let deadline = tokio::time::Instant::now() + tick_wait;
-                sim.drain();
-                while !sim.missing(k).is_empty() {
-                    tokio::select! {
-                        r = sim.torques.recv_spinning(LOCKSTEP_SPIN) => {
-                            let r = r.ok_or(SimError::Closed)?;
-                            sim.accept(r.msg, &r.key);
-                        }
-                        _ = tokio::time::sleep_until(deadline) => {
-                            return Err(SimError::TickTimeout { tick: k, missing: sim.missing(k), waited: tick_wait });
-                        }
-                        _ = shutdown_requested(shutdown) => {
-                            info!(tick = k, "shutdown requested");
-                            return Ok(start.elapsed());
-                        }
-                    }
+                if !torques_of(sim, sim.tick, tick_wait, shutdown).await? {
+                    return Ok(start.elapsed());
                 }
             } else {
                 interval.tick().await;
