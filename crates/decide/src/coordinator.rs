@@ -960,9 +960,13 @@ impl Coordinator {
             // A ramp already under way (or about to be) is joined `command_lead` from now
             // and ends with it.
             Some(Timing::Announced { start, duration }) => {
-                let joined = start.max(self.now + self.cfg.command_lead);
-                let duration = (start + duration - joined).max(0.0);
-                (joined, duration, "announced ramp")
+                let lead = self.now + self.cfg.command_lead;
+                if start >= lead {
+                    // Not begun: exactly the partner's ramp (no rounding of start + d − start).
+                    return (start, duration, "announced ramp");
+                }
+                let duration = (start + duration - lead).max(0.0);
+                (lead, duration, "announced ramp")
             }
             Some(Timing::Human) => (
                 self.now + self.cfg.command_lead,
