@@ -434,6 +434,97 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
     });
 }
 
+/// f. An agent process stalled (SIGSTOP) for 0.3 s of a real-time run: resumed, it sees
+/// ≥ 20 control ticks gone by unanswered and engages its safe hold — an alarm within
+/// 200 ms of resuming, and its gains held: its own planned step 500 → 250 1/s² at 2 s
+/// never starts.
+#[test]
+fn a_stalled_agent_engages_its_safe_hold() {
+    let _serial = serial();
+    let rig = Rig::new("stall");
+    let scen = scenario("two-pandas.toml");
+    let coord = rig.coordinator();
+    let sim = rig.sim(&scen, false);
+    let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
+    let _coordinator = spawn("coordinator", &coord);
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let (session, team) = rig.session().await;
+        let counters = std::sync::Arc::new(dyad_proto::validate::RejectCounters::new());
+        let mut events = dyad_bus::subscribe::<dyad_proto::messages::Event>(
+            &session,
+            &dyad_proto::keys::events(&team),
+            counters.clone(),
+        )
+        .await
+        .expect("subscribe to events");
+        let left_id = dyad_proto::keys::Id::new("left").expect("id");
+        let mut states = dyad_bus::subscribe_with::<dyad_proto::messages::PartnerState>(
+            &session,
+            &dyad_proto::keys::partner_state(&team, &left_id),
+            dyad_bus::SubscribeOptions::new(counters).capacity(4096),
+        )
+        .await
+        .expect("subscribe to the left arm's states");
+        let _sim = spawn("sim", &sim);
+        let victim = spawn("agent", &left);
+        let _right = spawn("agent", &right);
+        // Stall the left agent well before its own step (2 s of sim time).
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        let pid = victim.0.id().to_string();
+        let signal = |s: &str| {
+            let status = Command::new("kill").args([s, &pid]).status().expect("kill");
+            assert!(status.success(), "kill {s} {pid}");
+        };
+        signal("-STOP");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        signal("-CONT");
+        let resumed = Instant::now();
+        let mut alarm = None;
+        while resumed.elapsed() < Duration::from_secs(5) {
+            match tokio::time::timeout(Duration::from_millis(100), events.recv()).await {
+                Ok(Some(e)) => {
+                    let data = e.msg.data.clone().unwrap_or_default();
+                    if matches!(e.msg.kind, dyad_proto::messages::EventKind::Alarm)
+                        && e.msg.partner.as_deref() == Some("left")
+                        && data["alarm"] == "safe_hold"
+                    {
+                        alarm = Some((resumed.elapsed(), data));
+                        break;
+                    }
+                }
+                Ok(None) => break,
+                Err(_) => {}
+            }
+        }
+        let (after, data) = alarm.expect("a safe-hold alarm from the stalled agent");
+        println!("safe hold after {after:?}: {data}");
+        assert!(
+            after < Duration::from_millis(200),
+            "alarm {after:?} after resuming"
+        );
+        // At least the limit (20 ticks): the first state the resumed agent reads may be
+        // older than the simulator's newest (the backlog of 0.3 s at 1 kHz is still
+        // being delivered).
+        let missed = data["missed_in_a_row"].as_u64().expect("missed_in_a_row");
+        assert!(missed >= 20, "{missed} ticks missed in a row");
+        // Its states after 2.5 s of sim time: still K_Px = 500 (the hold keeps its gains).
+        let end = Instant::now() + Duration::from_secs(6);
+        let mut late = None;
+        while Instant::now() < end && late.is_none() {
+            if let Ok(Some(s)) =
+                tokio::time::timeout(Duration::from_millis(100), states.recv()).await
+                && s.msg.header.stamp >= 2.5
+            {
+                late = Some(s.msg);
+            }
+        }
+        let late = late.expect("a state of the left arm after 2.5 s");
+        let kp = late.kp.expect("its K_Px");
+        assert_eq!(kp[0][0], 500.0, "held at its gains, not stepped to 250");
+    });
+}
+
 /// Configs for a team of processes on one loopback hub.
 struct Rig {
     dir: std::path::PathBuf,

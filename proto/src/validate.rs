@@ -58,11 +58,14 @@ pub enum RejectReason {
     Flooding,
     /// Dropped unread: a newer message on the same latest-wins key had arrived.
     Superseded,
+    /// A gain command to an agent in its safe hold (it missed its control deadlines): it
+    /// applies none until restarted.
+    SafeHold,
 }
 
 impl RejectReason {
     /// Every reason, in a fixed order (the index of counters).
-    pub const ALL: [RejectReason; 19] = [
+    pub const ALL: [RejectReason; 20] = [
         RejectReason::Malformed,
         RejectReason::Schema,
         RejectReason::NonFinite,
@@ -82,6 +85,7 @@ impl RejectReason {
         RejectReason::NoCoordinator,
         RejectReason::Flooding,
         RejectReason::Superseded,
+        RejectReason::SafeHold,
     ];
 
     /// Stable snake-case name, identical to the serde representation.
@@ -106,6 +110,7 @@ impl RejectReason {
             RejectReason::NoCoordinator => "no_coordinator",
             RejectReason::Flooding => "flooding",
             RejectReason::Superseded => "superseded",
+            RejectReason::SafeHold => "safe_hold",
         }
     }
 

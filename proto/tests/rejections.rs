@@ -362,6 +362,9 @@ fn every_reason_can_be_triggered() {
         // crates/bus/src/subscribe.rs (a key over its budget; latest-wins backlog).
         Flooding,
         Superseded,
+        // crates/decide/src/agent.rs (an agent that missed its control deadlines) and
+        // tests/multiprocess.rs.
+        SafeHold,
     ];
     let missing: Vec<_> = RejectReason::ALL
         .iter()

@@ -51,17 +51,36 @@ pub struct AgentTiming {
     pub announce_lead: f64,
     /// Oldest gain command accepted (s, robot clock).
     pub command_max_age: f64,
+    /// Control ticks missed in a row (states never answered with a torque) that engage
+    /// the safe hold: Franka's FCI stops the robot after 20 missed 1 ms deadlines
+    /// (`communication_constraints_violation`).
+    pub max_missed_ticks: u64,
 }
 
+/// The FCI's limit of consecutive missed control deadlines.
+pub const FCI_MAX_MISSED_TICKS: u64 = 20;
+
 impl Default for AgentTiming {
-    /// 100 Hz states, announcements 0.5 s ahead, commands up to 1 s old.
+    /// 100 Hz states, announcements 0.5 s ahead, commands up to 1 s old, the safe hold
+    /// after 20 missed ticks in a row.
     fn default() -> AgentTiming {
         AgentTiming {
             state_rate: 100.0,
             announce_lead: 0.5,
             command_max_age: 1.0,
+            max_missed_ticks: FCI_MAX_MISSED_TICKS,
         }
     }
+}
+
+/// The agent stopped changing its gains: it missed `missed_in_a_row` control ticks in a
+/// row at `since` (s, robot clock). It keeps controlling with the gains it had and its
+/// reference, starts no own gain change and admits no command until it is restarted —
+/// what the FCI's stop asks of a real arm's operator.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SafeHold {
+    pub since: f64,
+    pub missed_in_a_row: u64,
 }
 
 /// What can go wrong in the agent's own decisions.
@@ -100,6 +119,10 @@ pub struct ArmAgent {
     next_state: f64,
     /// Announced events published so far.
     announced: usize,
+    /// The newest tick answered, the ticks missed in all, and the hold once engaged.
+    last_tick: Option<u64>,
+    missed_ticks: u64,
+    hold: Option<SafeHold>,
 }
 
 impl ArmAgent {
@@ -145,6 +168,9 @@ impl ArmAgent {
             timing,
             next_state: f64::NEG_INFINITY,
             announced: 0,
+            last_tick: None,
+            missed_ticks: 0,
+            hold: None,
         })
     }
 
@@ -158,6 +184,44 @@ impl ArmAgent {
 
     pub fn envelope(&self) -> &Envelope {
         &self.envelope
+    }
+
+    /// The safe hold, once engaged.
+    pub fn hold(&self) -> Option<SafeHold> {
+        self.hold
+    }
+
+    /// Control ticks whose state was never answered.
+    pub fn missed_ticks(&self) -> u64 {
+        self.missed_ticks
+    }
+
+    /// The robot's state of `tick` arrived at `now` (s): counts the ticks skipped since the
+    /// last one answered (their torque was the robot's to repeat) and engages the safe
+    /// hold after `max_missed_ticks` of them in a row, freezing the gains at those in
+    /// force. Returns the hold when this tick engaged it.
+    pub fn on_tick(&mut self, tick: u64, now: f64) -> Result<Option<SafeHold>, ArmError> {
+        let gap = self
+            .last_tick
+            .map_or(0, |last| tick.saturating_sub(last).saturating_sub(1));
+        self.last_tick = Some(self.last_tick.map_or(tick, |last| last.max(tick)));
+        self.missed_ticks += gap;
+        if self.hold.is_some() || gap < self.timing.max_missed_ticks {
+            return Ok(None);
+        }
+        let hold = SafeHold {
+            since: now,
+            missed_in_a_row: gap,
+        };
+        self.hold = Some(hold);
+        // Hold the gains in force: no ramp goes on from here.
+        if let Some(g) = self.controller.task_gains_at(now) {
+            self.controller
+                .set_task_ramp(GainRamp::new(g.kp, now, 0.0))
+                .map_err(|source| ArmError::Control { time: now, source })?;
+        }
+        tracing::error!(arm = %self.params.id, missed = gap, limit = self.timing.max_missed_ticks, "safe hold: control ticks missed in a row; gains and posture held, no gain command applied until restarted");
+        Ok(Some(hold))
     }
 
     pub fn own_event_count(&self) -> usize {
@@ -188,6 +252,9 @@ impl ArmAgent {
     /// Starts the own events that are due at `now`.
     fn own_events(&mut self, now: f64) -> Result<bool, ArmError> {
         let mut started = false;
+        if self.hold.is_some() {
+            return Ok(false);
+        }
         for (e, done) in self
             .events
             .iter_mut()
@@ -237,6 +304,15 @@ impl ArmAgent {
         now_ms: u64,
     ) -> Result<Option<CommandGate>, Rejection> {
         check_target(self.params.id.as_str(), &cmd.target)?;
+        if let Some(h) = self.hold {
+            return Err(Rejection::new(
+                RejectReason::SafeHold,
+                format!(
+                    "in the safe hold since t = {} s ({} control ticks missed in a row)",
+                    h.since, h.missed_in_a_row
+                ),
+            ));
+        }
         check_fresh(cmd.header.stamp, now, self.timing.command_max_age)?;
         if coordinator.admit(cmd.epoch, now_ms)? == Admission::Wait {
             return Ok(None);
@@ -434,5 +510,128 @@ impl ArmAgent {
             compensates: p.compensates,
             weight: p.weight,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyad_control::{ControllerOptions, KpSpec, build_controller};
+    use dyad_proto::HeaderSource;
+
+    const Q0: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785];
+
+    /// A Panda's agent at 1 kHz whose own gains step 500 → 250 1/s² at 0.1 s.
+    fn agent() -> ArmAgent {
+        let model = dyad_model::RobotConfig::builtin("panda")
+            .and_then(|c| c.model())
+            .expect("the built-in Panda");
+        let q0 = DVector::from_column_slice(&Q0);
+        let controller = build_controller(
+            ControllerKind::Cartesian,
+            model,
+            &q0,
+            KpSpec::Scalar(500.0),
+            &ControllerOptions::default(),
+        )
+        .expect("controller");
+        let params = ArmParams {
+            id: Id::new("left").expect("id"),
+            base: Se3::default(),
+            kind: ControllerKind::Cartesian,
+            dof: 7,
+            compensates: true,
+            weight: 1.0,
+        };
+        let step = OwnEvent {
+            at: 0.1,
+            duration: 0.0,
+            kp: Matrix6::identity() * 250.0,
+            announced: false,
+        };
+        let envelope = Envelope::diagonal(100.0, 1e4, 1e4).expect("envelope");
+        ArmAgent::new(
+            params,
+            controller,
+            vec![step],
+            envelope,
+            AgentTiming::default(),
+        )
+        .expect("agent")
+    }
+
+    fn command(target: &str, now: f64) -> GainCommand {
+        let coordinator = Id::new("coordinator").expect("id");
+        GainCommand {
+            header: HeaderSource::new(coordinator).next(now),
+            target: target.into(),
+            command_id: 1,
+            epoch: 1,
+            kp: (Matrix6::identity() * 600.0).to_wire(),
+            ramp_start: now,
+            ramp_duration: 0.0,
+            reason: "test".into(),
+        }
+    }
+
+    fn kp_xx(a: &ArmAgent, t: f64) -> f64 {
+        a.controller().task_gains_at(t).expect("task gains").kp[(0, 0)]
+    }
+
+    /// 19 ticks missed in a row are counted and tolerated; 20 engage the hold: commands
+    /// refused as `safe_hold`, the own step due later never starts, the gains stay.
+    #[test]
+    fn twenty_missed_ticks_in_a_row_engage_the_safe_hold() {
+        let mut a = agent();
+        let q = DVector::from_column_slice(&Q0);
+        let v = DVector::zeros(7);
+        let watch = CoordinatorWatch::new(0.0);
+        let run = |a: &mut ArmAgent, tick: u64| {
+            let t = tick as f64 * 1e-3;
+            let hold = a.on_tick(tick, t).expect("tick");
+            a.cycle(t, &q, &v).expect("cycle");
+            hold
+        };
+        for tick in 0..10 {
+            assert_eq!(run(&mut a, tick), None);
+        }
+        // Ticks 10..=28 go by unanswered: 19 in a row.
+        assert_eq!(run(&mut a, 29), None);
+        assert_eq!(a.missed_ticks(), 19);
+        assert!(a.hold().is_none());
+        // Ticks 30..=49: 20 in a row.
+        let hold = run(&mut a, 50).expect("the hold engages");
+        assert_eq!(hold.missed_in_a_row, 20);
+        assert_eq!(a.missed_ticks(), 39);
+        assert_eq!(run(&mut a, 51), None, "engaged once");
+        let refused = a
+            .check_command(&command("left", 0.051), 0.051, &watch, 0)
+            .expect_err("a command to a held agent");
+        assert_eq!(refused.reason, RejectReason::SafeHold);
+        // Past its own step's time: still 500.
+        for tick in 52..200 {
+            run(&mut a, tick);
+        }
+        assert_eq!(kp_xx(&a, 0.2), 500.0);
+        // Its target is checked first: a command for another arm says so.
+        let other = a
+            .check_command(&command("right", 0.2), 0.2, &watch, 0)
+            .expect_err("another arm's command");
+        assert_eq!(other.reason, RejectReason::WrongTarget);
+    }
+
+    /// Without missed ticks the same agent steps its own gains at 0.1 s.
+    #[test]
+    fn an_agent_that_keeps_its_deadlines_changes_its_own_gains() {
+        let mut a = agent();
+        let q = DVector::from_column_slice(&Q0);
+        let v = DVector::zeros(7);
+        for tick in 0..200 {
+            let t = tick as f64 * 1e-3;
+            assert_eq!(a.on_tick(tick, t).expect("tick"), None);
+            a.cycle(t, &q, &v).expect("cycle");
+        }
+        assert_eq!(a.missed_ticks(), 0);
+        assert_eq!(kp_xx(&a, 0.2), 250.0);
     }
 }

@@ -19,6 +19,8 @@ pub mod coordinator;
 pub mod human;
 
 pub use admission::{Admission, CoordinatorWatch};
-pub use agent::{AgentTiming, ArmAgent, ArmError, ArmParams, Envelope, OwnEvent};
+pub use agent::{
+    AgentTiming, ArmAgent, ArmError, ArmParams, Envelope, FCI_MAX_MISSED_TICKS, OwnEvent, SafeHold,
+};
 pub use coordinator::{Coordinator, Outputs, Policy, StartGate, WrenchBox};
 pub use human::{EstimateSchedule, human_state};

@@ -140,6 +140,11 @@ pub struct AgentConfig {
     /// wall).
     #[serde(default = "default_watchdog")]
     pub watchdog: f64,
+    /// Control ticks missed in a row (joint states never answered) that engage the safe
+    /// hold: gains and posture held, no gain command applied until restarted, an alarm
+    /// published. Default 20, as Franka's FCI.
+    #[serde(default = "default_max_missed_ticks")]
+    pub max_missed_ticks: u64,
     #[serde(default)]
     pub zenoh: ZenohSettings,
 }
@@ -167,6 +172,10 @@ fn default_epoch_future_tolerance() -> f64 {
 }
 fn default_watchdog() -> f64 {
     0.25
+}
+
+fn default_max_missed_ticks() -> u64 {
+    dyad_decide::FCI_MAX_MISSED_TICKS
 }
 
 impl AgentConfig {
@@ -204,6 +213,7 @@ impl AgentConfig {
             epoch_future_tolerance: default_epoch_future_tolerance(),
             budgets: dyad_bus::Budgets::default(),
             watchdog: default_watchdog(),
+            max_missed_ticks: default_max_missed_ticks(),
             zenoh: ZenohSettings::default(),
         }
     }
@@ -289,6 +299,10 @@ pub struct AgentSummary {
     pub rejected: BTreeMap<String, u64>,
     /// Longest state → torque path (µs, wall clock).
     pub max_cycle_us: u64,
+    /// Joint states never answered (their ticks went by without this agent's torque).
+    pub missed_ticks: u64,
+    /// When the safe hold engaged (s, robot clock), if it did.
+    pub safe_hold_since: Option<f64>,
 }
 
 /// The arm's agent and its control period (s), from the config's `[arm]` or scenario.
@@ -297,6 +311,7 @@ fn build_arm(config: &AgentConfig, id: &Id) -> Result<(ArmAgent, f64), AgentErro
         state_rate: config.state_rate,
         announce_lead: config.announce_lead,
         command_max_age: config.command_max_age,
+        max_missed_ticks: config.max_missed_ticks,
     };
     match (&config.arm, &config.scenario) {
         (Some(arm), None) => arm_of(arm, config.envelope.clone(), id, timing),
@@ -663,6 +678,10 @@ impl<R: RobotInterface> Control<R> {
         }
         self.now = self.now.max(s.time);
         self.clock.store(self.now.to_bits(), Ordering::Relaxed);
+        if let Some(hold) = self.arm.on_tick(s.tick, self.now)? {
+            self.outbox
+                .safe_hold(self.now, hold, self.arm.missed_ticks());
+        }
         let (tau, gains_changed) = self.arm.cycle(self.now, &s.q, &s.v)?;
         self.robot.send_torque(s.tick, s.time, &tau).await?;
         self.cycles += 1;
@@ -715,8 +734,10 @@ impl<R: RobotInterface> Control<R> {
             commands_applied: self.outbox.applied,
             rejected: merged(&[&links.bus_counters, &self.outbox.counters]),
             max_cycle_us: u64::try_from(self.max_cycle.as_micros()).unwrap_or(u64::MAX),
+            missed_ticks: self.arm.missed_ticks(),
+            safe_hold_since: self.arm.hold().map(|h| h.since),
         };
-        info!(arm = %self.id, cycles = self.cycles, commands_applied = self.outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, "agent stopped");
+        info!(arm = %self.id, cycles = self.cycles, commands_applied = self.outbox.applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, missed_ticks = summary.missed_ticks, safe_hold_since = ?summary.safe_hold_since, "agent stopped");
         if self.cycles == 0 {
             debug!(arm = %self.id, "no joint state ever arrived");
         }
@@ -930,6 +951,24 @@ impl Outbox {
 
     /// Counts a refusal; logs it and announces it as an event while within
     /// [`REFUSAL_EVENTS`] a second.
+    /// The alarm of the safe hold.
+    fn safe_hold(&mut self, now: f64, hold: dyad_decide::SafeHold, missed: u64) {
+        let id = &self.id;
+        self.events.push(Event {
+            header: self.headers.next(now),
+            kind: EventKind::Alarm,
+            partner: Some(id.to_string()),
+            message: format!(
+                "{id} safe hold: {} control ticks missed in a row; gains and posture held, no gain command applied until restarted",
+                hold.missed_in_a_row
+            ),
+            data: Some(serde_json::json!({
+                "alarm": "safe_hold", "missed_in_a_row": hold.missed_in_a_row,
+                "missed_ticks": missed, "since": hold.since,
+            })),
+        });
+    }
+
     fn refuse(&mut self, now: f64, key: &str, rej: &Rejection) {
         self.counters.record(rej.reason);
         let (since, n) = &mut self.refusal_window;

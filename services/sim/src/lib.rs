@@ -251,6 +251,17 @@ pub struct SimSummary {
     pub real_time_factor: f64,
     /// Refused torque commands per reason.
     pub rejected: BTreeMap<String, u64>,
+    /// Per arm, the ticks stepped with a repeated torque because none answered the tick's
+    /// state in time (as Franka's FCI repeats the last command): in all, and the longest
+    /// run in a row. Zero in lock-step, where the simulator waits.
+    pub repeated_torques: BTreeMap<String, RepeatedTorques>,
+}
+
+/// Ticks one arm's torque was repeated.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct RepeatedTorques {
+    pub total: u64,
+    pub longest_run: u64,
 }
 
 struct ArmSlot {
@@ -261,6 +272,8 @@ struct ArmSlot {
     tick: Option<u64>,
     state_pub: JsonPublisher<JointState>,
     headers: HeaderSource,
+    repeated: RepeatedTorques,
+    run: u64,
 }
 
 struct HumanSlot {
@@ -429,6 +442,16 @@ impl Sim {
 
     fn step(&mut self) -> Result<(), SimError> {
         self.update_humans()?;
+        // A torque that does not answer this tick's state is the last one, repeated.
+        for a in &mut self.arms {
+            if a.tick == Some(self.tick) {
+                a.run = 0;
+            } else {
+                a.run += 1;
+                a.repeated.total += 1;
+                a.repeated.longest_run = a.repeated.longest_run.max(a.run);
+            }
+        }
         let torques: Vec<DVector<f64>> = self.arms.iter().map(|a| a.tau.clone()).collect();
         let dt = self.period / self.substeps as f64;
         for _ in 0..self.substeps {
@@ -581,6 +604,8 @@ async fn arm_slots(
             tick: None,
             state_pub: JsonPublisher::declare(session, keys::joint_state(world_id, &id)).await?,
             headers: HeaderSource::new(sim_id.clone()),
+            repeated: RepeatedTorques::default(),
+            run: 0,
             id,
         });
     }
@@ -640,6 +665,17 @@ async fn finish(
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect();
+    let repeated_torques: BTreeMap<String, RepeatedTorques> = sim
+        .arms
+        .iter()
+        .map(|a| (a.id.to_string(), a.repeated))
+        .collect();
+    if repeated_torques.values().any(|r| r.total > 0) {
+        warn!(
+            ?repeated_torques,
+            "ticks stepped with a repeated torque (no answer in time)"
+        );
+    }
     drop(sim);
     if let Err(e) = session.close().await {
         warn!(error = %e, "closing the zenoh session");
@@ -656,6 +692,7 @@ async fn finish(
             0.0
         },
         rejected,
+        repeated_torques,
     })
 }
 
