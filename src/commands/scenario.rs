@@ -261,7 +261,45 @@ fn table(r: &Report) -> String {
         "largest weld drift {:.2e} m, {:.2e} rad",
         r.max_weld_drift[0], r.max_weld_drift[1]
     ));
+    out.extend(r.arms.iter().map(torque_line));
     out.join("\n")
+}
+
+/// An arm's largest commanded torque rate (τ − g, every control tick) against its limit.
+fn torque_line(a: &dyad_offline::runner::ArmTorques) -> String {
+    let e = &a.extremes;
+    let (joint, rate) =
+        e.max_torque_rate
+            .iter()
+            .copied()
+            .enumerate()
+            .fold(
+                (0, 0.0),
+                |best, (j, r)| if r > best.1 { (j, r) } else { best },
+            );
+    let limit = e
+        .torque_rate_limit
+        .get(joint)
+        .copied()
+        .unwrap_or(f64::INFINITY);
+    let verdict = match e.first_over_rate_limit {
+        Some(t) => format!(
+            "over the robot's limit on {} tick{}, first at {t:.3} s — a real arm would refuse it",
+            e.ticks_over_rate_limit,
+            if e.ticks_over_rate_limit == 1 {
+                ""
+            } else {
+                "s"
+            }
+        ),
+        None => "within the robot's limit".into(),
+    };
+    let torque = e.max_torque.iter().copied().fold(0.0, f64::max);
+    format!(
+        "{}: largest torque rate {rate:.0} N·m/s (joint {}, limit {limit:.0}), {verdict}; largest |τ − g| {torque:.2} N·m",
+        a.name,
+        joint + 1
+    )
 }
 
 fn draw(

@@ -79,19 +79,26 @@ pub trait GainMatrix: Clone + Debug + PartialEq + Send + Sync + 'static {
     fn from_dmatrix(m: &DMatrix<f64>) -> Result<Self, ControlError>;
 }
 
+/// The arithmetic both gain matrices share, written once.
+macro_rules! gain_matrix_arithmetic {
+    () => {
+        fn distance(&self, other: &Self) -> f64 {
+            (self - other).amax()
+        }
+        fn lerp(&self, to: &Self, s: f64) -> Self {
+            self + (to - self) * s
+        }
+        fn scaled(&self, s: f64) -> Self {
+            self * s
+        }
+    };
+}
+
 impl GainMatrix for Matrix6<f64> {
     fn dim(&self) -> usize {
         6
     }
-    fn distance(&self, other: &Self) -> f64 {
-        (self - other).amax()
-    }
-    fn lerp(&self, to: &Self, s: f64) -> Self {
-        self + (to - self) * s
-    }
-    fn scaled(&self, s: f64) -> Self {
-        self * s
-    }
+    gain_matrix_arithmetic!();
     fn sqrtm(&self) -> Self {
         sqrtm6(self)
     }
@@ -114,15 +121,7 @@ impl GainMatrix for DMatrix<f64> {
     fn dim(&self) -> usize {
         self.nrows()
     }
-    fn distance(&self, other: &Self) -> f64 {
-        (self - other).amax()
-    }
-    fn lerp(&self, to: &Self, s: f64) -> Self {
-        self + (to - self) * s
-    }
-    fn scaled(&self, s: f64) -> Self {
-        self * s
-    }
+    gain_matrix_arithmetic!();
     fn sqrtm(&self) -> Self {
         sqrtm(self)
     }

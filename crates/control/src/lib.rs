@@ -32,6 +32,7 @@ pub mod qp;
 pub mod quasi_static;
 pub mod reference;
 pub mod task;
+pub mod torque;
 
 pub use cartesian::{CartesianComputedTorque, cartesian_torque};
 pub use common::NullSpace;
@@ -49,3 +50,4 @@ pub use qp::{CartesianQp, QpConfig, QpFailurePolicy, QpStats};
 pub use quasi_static::QuasiStatic;
 pub use reference::{JointReference, PoseReference, Reference};
 pub use task::{DEFAULT_MAX_TASK_CONDITION, TaskSpace, pose_error};
+pub use torque::{TorqueExtremes, TorqueWatch};

@@ -15,7 +15,7 @@ const PANDA_URDF: &str = include_str!("../../../config/robots/panda.urdf");
 /// Names accepted by [`RobotConfig::builtin`].
 pub const BUILTIN_ROBOTS: &[&str] = &["panda"];
 
-/// Optional per-joint limit overrides (rad, rad/s, N·m).
+/// Optional per-joint limit overrides (rad, rad/s, N·m, N·m/s).
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitOverrides {
@@ -23,6 +23,8 @@ pub struct LimitOverrides {
     pub position_upper: Option<Vec<f64>>,
     pub velocity: Option<Vec<f64>>,
     pub torque: Option<Vec<f64>>,
+    /// Fastest change of the commanded torque (N·m/s); none in URDF.
+    pub torque_rate: Option<Vec<f64>>,
 }
 
 /// Default controller gains (1/s²).
@@ -168,7 +170,7 @@ impl RobotConfig {
             },
         )?;
         let n = model.nq();
-        let overrides: [(&str, &Option<Vec<f64>>, SetLimit); 4] = [
+        let overrides: [(&str, &Option<Vec<f64>>, SetLimit); 5] = [
             (
                 "limits.position_lower",
                 &self.limits.position_lower,
@@ -183,6 +185,9 @@ impl RobotConfig {
                 l.velocity = x
             }),
             ("limits.torque", &self.limits.torque, |l, x| l.effort = x),
+            ("limits.torque_rate", &self.limits.torque_rate, |l, x| {
+                l.torque_rate = x
+            }),
         ];
         for (what, values, set) in overrides {
             let Some(values) = values else { continue };

@@ -18,13 +18,17 @@ pub enum JointKind {
     Prismatic,
 }
 
-/// Joint limits (rad or m, rad/s or m/s, N·m or N). Infinite where the URDF has none.
+/// Joint limits (rad or m, rad/s or m/s, N·m or N, N·m/s or N/s). Infinite where the
+/// URDF or the robot file has none.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct JointLimits {
     pub lower: f64,
     pub upper: f64,
     pub velocity: f64,
     pub effort: f64,
+    /// Fastest change of the commanded torque (not in URDF; the robot file's
+    /// `limits.torque_rate`, 1000 N·m/s for a Panda: libfranka's `kMaxTorqueRate`).
+    pub torque_rate: f64,
 }
 
 /// One moving joint of the chain; joint `i` moves body `i`.
@@ -209,6 +213,7 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
                         },
                         velocity: positive_or_infinite(j.limit.velocity),
                         effort: positive_or_infinite(j.limit.effort),
+                        torque_rate: f64::INFINITY,
                     },
                 });
                 (Some(joints.len() - 1), Se3::identity())
@@ -224,6 +229,7 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
                             upper: value,
                             velocity: 0.0,
                             effort: 0.0,
+                            torque_rate: 0.0,
                         },
                     }
                     .joint_transform(value),

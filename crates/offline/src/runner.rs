@@ -9,7 +9,7 @@
 
 use std::collections::BTreeMap;
 
-use dyad_control::{ArmController, GainMatrix, ScheduleRef};
+use dyad_control::{ArmController, GainMatrix, ScheduleRef, TorqueExtremes, TorqueWatch};
 use dyad_decide::{
     AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, EstimateSchedule, Outputs, human_state,
 };
@@ -88,6 +88,18 @@ pub struct Sample {
     /// Human stiffness fraction, when there is a human.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub human_fraction: Option<f64>,
+    /// Each arm's commanded torque τ (N·m, gravity included) of the control tick that
+    /// led to this sample.
+    pub tau: BTreeMap<String, Vec<f64>>,
+}
+
+/// One arm's commanded torques τ − g(q) over every control tick of the run, against its
+/// robot's limits (`limits.torque`, `limits.torque_rate`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ArmTorques {
+    pub name: String,
+    #[serde(flatten)]
+    pub extremes: TorqueExtremes,
 }
 
 /// What a run reports.
@@ -99,6 +111,8 @@ pub struct Report {
     pub compensations: Vec<CompensationRecord>,
     /// Largest weld error over the run (m, rad).
     pub max_weld_drift: [f64; 2],
+    /// Per arm, the largest torque and torque rate it commanded.
+    pub arms: Vec<ArmTorques>,
     pub trace: Vec<Sample>,
 }
 
@@ -113,6 +127,7 @@ enum Drive {
 struct ArmRun {
     setup: ArmSetup,
     drive: Drive,
+    torques: TorqueWatch,
 }
 
 impl ArmRun {
@@ -171,6 +186,8 @@ struct Tally {
     next_trace: f64,
     /// Largest weld error (m, rad).
     drift: [f64; 2],
+    /// The torques of the last control tick.
+    tau: Vec<DVector<f64>>,
 }
 
 /// The runner's stand-in for the bus and the daemons' clocks.
@@ -215,7 +232,12 @@ impl Runner {
                 } else {
                     Drive::Plain(setup.controller()?)
                 };
-                Ok(ArmRun { drive, setup })
+                let limits: Vec<_> = setup.model.joints.iter().map(|j| j.limits).collect();
+                Ok(ArmRun {
+                    drive,
+                    torques: TorqueWatch::new(&limits),
+                    setup,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         for (i, e) in f.events.iter().enumerate() {
@@ -586,6 +608,7 @@ impl Runner {
             trace: Vec::new(),
             next_trace: 0.0,
             drift: [0.0; 2],
+            tau: Vec::new(),
         };
         let mut bus = Bus::default();
         for k in 0..=steps {
@@ -604,6 +627,7 @@ impl Runner {
                 self.plant
                     .step(&torques, self.period / self.substeps as f64)?;
             }
+            tally.tau = torques;
             self.sample(&mut tally, (k + 1) as f64 * self.period, &mut progress)?;
         }
         let boundaries = &self.boundaries;
@@ -617,7 +641,16 @@ impl Runner {
                 p.deviation = m;
             }
         }
+        let arms = self
+            .arms
+            .iter()
+            .map(|a| ArmTorques {
+                name: a.setup.name.clone(),
+                extremes: a.torques.extremes().clone(),
+            })
+            .collect();
         Ok(Report {
+            arms,
             events: event_excursions(&self.events, boundaries, &tally.samples),
             scenario: self.name,
             phases: tally.phases,
@@ -699,6 +732,7 @@ impl Runner {
                 }
                 Drive::Plain(c) => c.torque(t, state.q(), state.qdot())?,
             };
+            arm.torques.observe(t, &tau, &state.terms().gravity_torque);
             torques.push(tau);
         }
         let no_tau_ext = DVector::zeros(0);
@@ -785,6 +819,12 @@ impl Runner {
                 deviation: deviation.to_wire(),
                 predicted: p.full.to_wire(),
                 human_fraction: self.human.as_ref().map(|h| h.fatigue.fraction()),
+                tau: self
+                    .arms
+                    .iter()
+                    .zip(&tally.tau)
+                    .map(|(a, tau)| (a.setup.name.clone(), tau.to_wire()))
+                    .collect(),
             });
             tally.next_trace += TRACE_PERIOD;
             progress(t);

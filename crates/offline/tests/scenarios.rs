@@ -249,3 +249,41 @@ fn an_unannounced_ramp_is_followed_from_the_first_state_that_shows_it() {
         event.at + event.duration
     );
 }
+
+/// The reference step of the left arm's gains (500 → 250 1/s² in one tick at the loaded
+/// equilibrium) changes its commanded torque τ − g by ≈ 2.3 N·m within 1 ms — ≈ 2300
+/// N·m/s, computed independently with Pinocchio from J, Λ and the pose error (issue 10):
+/// reported over a Panda's 1000 N·m/s, at the step's tick. The same weakening as a 0.5 s
+/// ramp stays within the limit. Every trace sample carries each arm's 7 torques.
+#[test]
+fn torque_rates_are_reported_against_the_panda_limit() {
+    let step = run("two-pandas.toml", false);
+    let left = &step
+        .arms
+        .iter()
+        .find(|a| a.name == "left")
+        .expect("the left arm")
+        .extremes;
+    let rate = left.max_torque_rate.iter().copied().fold(0.0, f64::max);
+    assert!((rate - 2300.0).abs() < 230.0, "left arm: {rate} N·m/s");
+    assert_eq!(left.torque_rate_limit, vec![1000.0; 7]);
+    assert_eq!(left.ticks_over_rate_limit, 1);
+    let first = left.first_over_rate_limit.expect("over the limit");
+    assert!(
+        (first - 2.0).abs() < 1e-9,
+        "first over the limit at {first} s"
+    );
+    assert!(
+        step.trace
+            .iter()
+            .all(|s| s.tau.len() == 2 && s.tau.values().all(|t| t.len() == 7))
+    );
+
+    let ramp = run("two-pandas-ramp.toml", false);
+    for a in &ramp.arms {
+        let e = &a.extremes;
+        let rate = e.max_torque_rate.iter().copied().fold(0.0, f64::max);
+        assert_eq!(e.ticks_over_rate_limit, 0, "{}: {rate} N·m/s", a.name);
+        assert!(rate < 1000.0, "{}: {rate} N·m/s", a.name);
+    }
+}
