@@ -518,22 +518,11 @@ pub async fn run(
         }
         None => None,
     };
-
     let session = dyad_bus::open_as(&config.zenoh, SIM_ID).await?;
     let sim_id = Id::new(SIM_ID).map_err(|r| SimError::Config(r.to_string()))?;
     let _token = dyad_bus::declare_token(&session, &keys::sim_alive(&world_id)).await?;
     let counters = Arc::new(RejectCounters::new());
-    let torques = dyad_bus::subscribe_with::<TorqueCommand>(
-        &session,
-        &keys::all_torques(&world_id),
-        SubscribeOptions::new(counters.clone())
-            .capacity(4096)
-            .budget(
-                config.budgets.control(),
-                Arc::new(dyad_bus::FloodLog::new()),
-            ),
-    )
-    .await?;
+    let torques = subscribe_torques(&session, &config, &world_id, counters.clone()).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0.0_f64.to_bits()));
     let watchdog = dyad_bus::Watchdog::with_events(
         "stepping",
@@ -544,7 +533,6 @@ pub async fn run(
         clock.clone(),
     )
     .map_err(|e| SimError::Config(format!("cannot start the watchdog thread: {e}")))?;
-
     let arms = arm_slots(&session, &plant, &setups, &world_id, &sim_id).await?;
     let humans = match human {
         Some(h) => vec![human_slot(&session, &plant, h, &world_id, &sim_id).await?],
@@ -568,18 +556,29 @@ pub async fn run(
         watchdog: Some(watchdog),
         clock,
     };
-    info!(
-        scenario = %config.scenario.display(),
-        world = %world_id,
-        team = %team,
-        arms = ?sim.arms.iter().map(|a| a.id.to_string()).collect::<Vec<_>>(),
-        lockstep = config.lockstep,
-        duration = f.duration,
-        "simulator starting"
-    );
+    let arm_ids: Vec<String> = sim.arms.iter().map(|a| a.id.to_string()).collect();
+    info!(scenario = %config.scenario.display(), world = %world_id, team = %team, arms = ?arm_ids, lockstep = config.lockstep, duration = f.duration, "simulator starting");
 
     let outcome = simulate(&mut sim, &config, steps, &mut shutdown).await;
     finish(sim, session, outcome).await
+}
+
+/// Every arm's torques of this world, within the control budget.
+async fn subscribe_torques(
+    session: &dyad_bus::Session,
+    config: &SimConfig,
+    world_id: &Id,
+    counters: Arc<RejectCounters>,
+) -> Result<TypedSubscriber<TorqueCommand>, SimError> {
+    Ok(dyad_bus::subscribe_with::<TorqueCommand>(
+        session,
+        &keys::all_torques(world_id),
+        SubscribeOptions::new(counters).capacity(4096).budget(
+            config.budgets.control(),
+            Arc::new(dyad_bus::FloodLog::new()),
+        ),
+    )
+    .await?)
 }
 
 /// One publisher per arm; before its first torque an arm holds still on gravity
