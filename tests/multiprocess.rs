@@ -520,6 +520,7 @@ fn a_stalled_agent_engages_its_safe_hold() {
             }
         }
         let late = late.expect("a state of the left arm after 2.5 s");
+        assert!(late.safe_hold, "its states say it is held");
         let kp = late.kp.expect("its K_Px");
         assert_eq!(kp[0][0], 500.0, "held at its gains, not stepped to 250");
     });

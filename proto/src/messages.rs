@@ -285,6 +285,11 @@ pub struct PartnerState {
     /// What this partner's service refused since it started, by reason.
     #[serde(default, skip_serializing_if = "RejectTally::is_empty")]
     pub rejected: RejectTally,
+    /// A robot in its safe hold (it missed its control deadlines): it keeps its gains and
+    /// applies no gain command until restarted, so the coordinator does not plan it as a
+    /// compensator. Absent: false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub safe_hold: bool,
 }
 
 impl PartnerState {

@@ -72,6 +72,7 @@ fn state(seq: u64) -> Result<PartnerState, Error> {
         envelope: None,
         planned_ramps: vec![],
         rejected: Default::default(),
+        safe_hold: false,
     })
 }
 

@@ -105,6 +105,7 @@ fn state(sender: &str, seq: u64) -> PartnerState {
         envelope: None,
         planned_ramps: vec![],
         rejected: Default::default(),
+        safe_hold: false,
     }
 }
 

@@ -489,6 +489,7 @@ impl ArmAgent {
             envelope: Some(self.wire_envelope.clone()),
             planned_ramps: self.planned_ramps(now),
             rejected: Default::default(),
+            safe_hold: self.hold.is_some(),
         })
     }
 

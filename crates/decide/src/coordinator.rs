@@ -812,6 +812,8 @@ impl Coordinator {
                         .as_ref()
                         .map(|c| (c.compensates, c.weight))
                         .unwrap_or((true, 1.0));
+                    // A robot in its safe hold refuses every command: not a compensator.
+                    let compensates = compensates && !st.safe_hold;
                     let weight = weight * WEIGHT_SCALE;
                     robots.push(RobotPartner {
                         name: id.to_string(),
@@ -1361,6 +1363,7 @@ mod tests {
             envelope: None,
             planned_ramps: vec![],
             rejected: Default::default(),
+            safe_hold: false,
         };
         (id, state)
     }
@@ -1446,6 +1449,37 @@ mod tests {
         let c = logic.status().compensation;
         assert!(c.weakened.is_empty());
         assert_eq!(c.remaining_deficit_norm, 0.0);
+    }
+
+    /// The right arm is in its safe hold when the left one weakens: the plan does not
+    /// command it, and the left arm (a weakened partner may compensate within its
+    /// envelope) takes the compensation alone.
+    #[test]
+    fn a_partner_in_its_safe_hold_is_not_commanded() {
+        let mut logic = coordinator(Policy::default());
+        let (left, l) = robot("left", 500.0, 500.0, 0.0, 0);
+        let (right, mut r) = robot("right", 500.0, 500.0, 0.0, 0);
+        r.safe_hold = true;
+        for (id, s) in [(left, l), (right, r.clone())] {
+            logic.on_liveness(id.clone(), true);
+            logic.on_state(id, s);
+        }
+        assert!(logic.enable_planning().commands.is_empty());
+        logic.on_sim_time(0.1);
+        let (right, mut r1) = robot("right", 500.0, 500.0, 0.1, 1);
+        r1.safe_hold = true;
+        logic.on_state(right, r1);
+        let (id, s) = robot("left", 250.0, 250.0, 0.1, 1);
+        let out = logic.on_state(id, s);
+        assert!(
+            out.commands.iter().all(|c| c.target != "right"),
+            "{:?}",
+            out.commands
+        );
+        assert_eq!(
+            logic.status().compensation.compensators,
+            vec!["left".to_string()]
+        );
     }
 
     /// A team of two robots at full strength, planning, with the trusted clock at 0.

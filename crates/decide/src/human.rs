@@ -42,6 +42,7 @@ pub fn human_state(
         envelope: None,
         planned_ramps: vec![],
         rejected: Default::default(),
+        safe_hold: false,
     }
 }
 

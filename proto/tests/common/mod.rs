@@ -96,6 +96,7 @@ pub fn robot_state() -> PartnerState {
             reason: "weakens".into(),
         }],
         rejected: Default::default(),
+        safe_hold: false,
     }
 }
 
@@ -132,6 +133,7 @@ pub fn human_state() -> PartnerState {
         envelope: None,
         planned_ramps: vec![],
         rejected: Default::default(),
+        safe_hold: false,
     }
 }
 

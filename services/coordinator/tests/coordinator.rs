@@ -144,6 +144,7 @@ fn state(arm: &Arm, g: &Gains, hdr: &mut HeaderSource, stamp: f64) -> PartnerSta
         }),
         planned_ramps: g.ramps.clone(),
         rejected: Default::default(),
+        safe_hold: false,
     }
 }
 
