@@ -261,7 +261,8 @@ const LEAD: &str = "0.05";
 
 /// Offline and networked runs of one scenario decide the same: each phase's deviation
 /// within 0.01 µm, each gain event's largest excursion within 10 % (or 1e-11 m, for an
-/// event the load does not feel). Returns the largest phase difference (m).
+/// event the load does not feel), and each arm's steepest torque rate within 5 % (and no
+/// tick over a Panda's limit). Returns the largest phase difference (m).
 fn agree(name: &str) -> f64 {
     let net = demo(name, &["--no-trace", "--command-lead", LEAD]);
     let off = offline(&scenario(name), &["--command-lead", LEAD]);
@@ -301,6 +302,36 @@ fn agree(name: &str) -> f64 {
             (x - y).abs() <= 0.1 * x.max(y) + 1e-11,
             "{name}: the event at {} s: {x:e} m over the network, {y:e} m offline",
             a["at"]
+        );
+    }
+    // The torques the simulator stepped each arm with are the runner's: within a real
+    // Panda's rate limit, and as steep.
+    let (an, ao) = (
+        net["arms"].as_array().expect("the demo's arms"),
+        off["arms"].as_array().expect("arms"),
+    );
+    assert_eq!(an.len(), ao.len(), "{name}: arms");
+    let largest = |a: &Value| {
+        a["max_torque_rate"]
+            .as_array()
+            .expect("max_torque_rate")
+            .iter()
+            .map(|x| x.as_f64().expect("a rate"))
+            .fold(0.0, f64::max)
+    };
+    for (a, b) in an.iter().zip(ao) {
+        let (x, y) = (largest(a), largest(b));
+        println!(
+            "{name}: {} stepped at up to {x:.1} N·m/s over the network, {y:.1} N·m/s offline",
+            a["name"]
+        );
+        assert_eq!(a["name"], b["name"]);
+        assert_eq!(a["ticks_over_rate_limit"], 0, "{name}: {a}");
+        assert_eq!(b["ticks_over_rate_limit"], 0, "{name}: {b}");
+        assert!(
+            (x - y).abs() <= 0.05 * x.max(y) + 1.0,
+            "{name}: {} at {x} N·m/s over the network, {y} offline",
+            a["name"]
         );
     }
     println!("{name}: phases agree within {:.5} µm", worst * 1e6);
@@ -445,7 +476,10 @@ fn a_stalled_agent_engages_its_safe_hold() {
     let scen = scenario("two-pandas.toml");
     let coord = rig.coordinator();
     let sim = rig.sim(&scen, false);
-    let (left, right) = (rig.agent("left", &scen, ""), rig.agent("right", &scen, ""));
+    let (left, right) = (
+        rig.agent("left", &scen, "safe_hold = true"),
+        rig.agent("right", &scen, ""),
+    );
     let _coordinator = spawn("coordinator", &coord);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     rt.block_on(async {
@@ -590,11 +624,19 @@ impl Rig {
     }
 
     /// An agent's config for the scenario robot `id`, with `extra` TOML (an envelope).
+    /// Its safe hold is off unless `extra` sets it: the simulator steps in wall-clock time
+    /// on a shared host, which misses ticks a real-time control PC would not
+    /// (docs/decisions.md §Deadlines and the safe hold).
     fn agent(&self, id: &str, scen: &str, extra: &str) -> String {
         let n = &self.name;
+        let hold = if extra.contains("safe_hold") {
+            ""
+        } else {
+            "safe_hold = false\n"
+        };
         self.write(
             &format!("{id}.toml"),
-            format!("id = \"{id}\"\nteam = \"{n}\"\nworld = \"{n}\"\nscenario = \"{scen}\"\n{extra}\n{}", self.zenoh(false)),
+            format!("id = \"{id}\"\nteam = \"{n}\"\nworld = \"{n}\"\nscenario = \"{scen}\"\n{hold}{extra}\n{}", self.zenoh(false)),
         )
     }
 

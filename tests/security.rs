@@ -738,6 +738,7 @@ fn mutated_messages_on_every_key_crash_nothing() {
                 q: vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
                 v: vec![0.0; 7],
                 tau_ext: vec![0.0; 7],
+                repeated_in_a_row: 0,
             };
             let torque = dyad_proto::messages::TorqueCommand {
                 header: dyad_proto::messages::Header::new(&id("right"), right.header.stamp, 1),

@@ -103,6 +103,7 @@ impl ToWire for dyad_deviation::Envelope {
             kp_max: self.kp_max.map(bound),
             off_diagonal_max: self.off_diagonal_max.clamp(0.0, crate::MAX_MAGNITUDE),
             max_rate: self.max_rate.map_or(crate::MAX_MAGNITUDE, bound),
+            omega_max: self.omega_max,
         }
     }
 }
@@ -116,6 +117,7 @@ impl FromWire for dyad_deviation::Envelope {
             kp_max: w.kp_max,
             off_diagonal_max: w.off_diagonal_max,
             max_rate: (w.max_rate < crate::MAX_MAGNITUDE).then_some(w.max_rate),
+            omega_max: w.omega_max,
         }
     }
 }

@@ -146,6 +146,11 @@ pub struct GainEnvelope {
     pub off_diagonal_max: f64,
     /// Fastest change of any entry of K_Px (1/s² per s); > 0. Ramps slower than this.
     pub max_rate: f64,
+    /// Highest closed-loop natural frequency (rad/s), > 0: with S = Λ K_Px (Λ the
+    /// published `apparent_mass`), sym(S) ≼ ω_max² Λ — every eigenvalue of K_Px at most
+    /// ω_max² when S is symmetric. Absent: unbounded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub omega_max: Option<f64>,
 }
 
 impl Validate for GainEnvelope {
@@ -176,6 +181,15 @@ impl Validate for GainEnvelope {
                 RejectReason::OutOfBounds,
                 format!("envelope.max_rate = {} must be > 0", self.max_rate),
             ));
+        }
+        if let Some(w) = self.omega_max {
+            finite("envelope.omega_max", w)?;
+            if w <= 0.0 {
+                return Err(Rejection::new(
+                    RejectReason::OutOfBounds,
+                    format!("envelope.omega_max = {w} must be > 0 (rad/s)"),
+                ));
+            }
         }
         Ok(())
     }
@@ -290,6 +304,16 @@ pub struct PartnerState {
     /// compensator. Absent: false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub safe_hold: bool,
+    /// Robots: the frame Jacobian J of the grasp frame at the current configuration,
+    /// LOCAL_WORLD_ALIGNED (base axes, at the grasp point), one `[v; ω]` column per joint
+    /// (m/rad, 1). With `apparent_mass` and `pose_error` it says how fast a K_Px ramp moves
+    /// the joint torques: Δτ = Jᵀ Λ ΔK_Px (x* ⊖ x).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jacobian: Option<Vec<Vec6>>,
+    /// Robots: the largest rate of the commanded torque τ − g per joint (N·m/s, > 0; a
+    /// Panda: 1000); absent: unlimited. The coordinator plans its ramps within it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub torque_rate_limit: Option<Vec<f64>>,
 }
 
 impl PartnerState {
@@ -326,6 +350,42 @@ impl PartnerState {
     }
 }
 
+impl PartnerState {
+    /// `jacobian` and `torque_rate_limit`: at most MAX_JOINTS, finite, positive rates, one
+    /// per Jacobian column.
+    fn validate_torque_map(&self) -> Result<(), Rejection> {
+        if let Some(j) = &self.jacobian {
+            count("jacobian", j.len(), MAX_JOINTS)?;
+            for (i, c) in j.iter().enumerate() {
+                finite_slice(&format!("jacobian[{i}]"), c)?;
+            }
+        }
+        if let Some(r) = &self.torque_rate_limit {
+            count("torque_rate_limit", r.len(), MAX_JOINTS)?;
+            finite_slice("torque_rate_limit", r)?;
+            if let Some((i, x)) = r.iter().enumerate().find(|(_, x)| **x <= 0.0) {
+                return Err(Rejection::new(
+                    RejectReason::OutOfBounds,
+                    format!("torque_rate_limit[{i}] = {x} must be > 0 (N·m/s)"),
+                ));
+            }
+            if let Some(j) = &self.jacobian
+                && j.len() != r.len()
+            {
+                return Err(Rejection::new(
+                    RejectReason::Dimension,
+                    format!(
+                        "torque_rate_limit has {} joints, jacobian {}",
+                        r.len(),
+                        j.len()
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Validate for PartnerState {
     fn validate_cheap(&self) -> Result<(), Rejection> {
         self.header.validate_cheap()?;
@@ -349,7 +409,7 @@ impl Validate for PartnerState {
             r.validate_cheap()
                 .map_err(|e| e.context(format!("planned_ramps[{i}]")))?;
         }
-        Ok(())
+        self.validate_torque_map()
     }
 
     fn validate_costly(&self) -> Result<(), Rejection> {
@@ -838,6 +898,16 @@ pub struct JointState {
     /// External torque on each joint, τ_ext = Jᵀ f for the wrench the outside applies
     /// (N·m, or N for prismatic joints). Same length as `q`.
     pub tau_ext: Vec<f64>,
+    /// Ticks in a row, up to this one, that the robot stepped with a repeated torque
+    /// because none answered in time (as Franka's FCI reports its command success rate):
+    /// deadlines the agent missed even when it answers a backlog of states in order.
+    /// Absent: 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub repeated_in_a_row: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl Validate for JointState {

@@ -40,6 +40,12 @@ pub struct Args {
     /// arm's torque) instead of in real time.
     #[arg(long)]
     lockstep: bool,
+    /// Arm each agent's safe hold (20 control ticks missed in a row, as Franka's FCI). Off
+    /// by default here: the simulator steps in wall-clock time on a shared host, which
+    /// misses ticks that an arm's real-time control PC would not (a lock-step run misses
+    /// none).
+    #[arg(long)]
+    safe_hold: bool,
     /// Loopback port the coordinator listens on (the hub every process connects to).
     #[arg(long, default_value_t = dyad_bus::DEFAULT_PORT)]
     port: u16,
@@ -127,6 +133,13 @@ struct DemoReport {
     /// The reference point's deviation every `TRACE_PERIOD` of sim time (s; m and rad,
     /// world axes), from the simulator; empty with `--no-trace`.
     trace: Vec<TracePoint>,
+    /// Per arm, the torques the simulator stepped it with (τ − g over every tick: the
+    /// largest torque and torque rate per joint against the robot file's limits, ticks
+    /// over the rate limit), as `dyad scenario run` reports them: what a real arm would
+    /// have received. Empty if the simulator wrote no summary.
+    arms: Vec<serde_json::Value>,
+    /// Per arm, ticks stepped with a repeated torque (none answered in time).
+    repeated_torques: serde_json::Value,
 }
 
 /// A child process with its role name.
@@ -433,7 +446,31 @@ fn text_report(r: &DemoReport) -> String {
             l * 1e3
         ));
     }
+    out.extend(r.arms.iter().map(arm_torque_line));
     out.join("\n")
+}
+
+/// One arm's torques as the simulator stepped it, from its summary.
+fn arm_torque_line(a: &serde_json::Value) -> String {
+    let largest = |field: &str| {
+        a[field]
+            .as_array()
+            .map(|v| v.iter().filter_map(|x| x.as_f64()).fold(0.0, f64::max))
+            .unwrap_or(f64::NAN)
+    };
+    let limit = a["torque_rate_limit"]
+        .as_array()
+        .and_then(|v| v.iter().filter_map(|x| x.as_f64()).reduce(f64::min));
+    let over = a["ticks_over_rate_limit"].as_u64().unwrap_or(0);
+    format!(
+        "{}: stepped with torque rates up to {:.0} N·m/s (limit {}), {} tick{} over it; largest |τ − g| {:.2} N·m",
+        a["name"].as_str().unwrap_or("?"),
+        largest("max_torque_rate"),
+        limit.map_or("none".to_string(), |l| format!("{l:.0} N·m/s")),
+        over,
+        if over == 1 { "" } else { "s" },
+        largest("max_torque"),
+    )
 }
 
 /// Where and as whom the demo's children run.
@@ -459,6 +496,8 @@ struct Configs {
     sim: PathBuf,
     /// The simulator's trace in sim time: the phases and excursions are measured from it.
     trace: PathBuf,
+    /// The simulator's summary at its end: the torques the arms were stepped with.
+    summary: PathBuf,
     agents: Vec<(String, PathBuf)>,
     human: Option<PathBuf>,
 }
@@ -520,7 +559,7 @@ impl Setup<'_> {
         toml_of("the coordinator", &c)
     }
 
-    fn sim(&self, trace: &Path) -> Result<String, CliError> {
+    fn sim(&self, trace: &Path, summary: &Path) -> Result<String, CliError> {
         let mut c = dyad_sim::SimConfig::new(self.path.clone())
             .map_err(|e| CliError::input(e.to_string()))?;
         c.world = self.world.to_string();
@@ -528,6 +567,7 @@ impl Setup<'_> {
         c.lockstep = self.args.lockstep;
         c.status_rate = 100.0;
         c.trace = Some(trace.to_path_buf());
+        c.summary = Some(summary.to_path_buf());
         c.zenoh = self.zenoh(&dyad_certs::Role::Simulator(as_id(dyad_sim::SIM_ID)?))?;
         toml_of("the simulator", &c)
     }
@@ -551,6 +591,7 @@ impl Setup<'_> {
         };
         let mut c = dyad_agent::AgentConfig::with_arm(self.team.clone(), arm);
         c.world = self.world.to_string();
+        c.safe_hold = self.args.safe_hold;
         c.zenoh = self.zenoh(&dyad_certs::Role::Partner(as_id(&r.name)?))?;
         toml_of(&format!("the agent {}", r.name), &c)
     }
@@ -581,6 +622,7 @@ impl Setup<'_> {
             None
         };
         let trace = dir.join("trace.csv");
+        let summary = dir.join("sim-summary.json");
         let mut agents = Vec::new();
         for r in &self.scenario.file.robots {
             let path = write(dir, &format!("agent-{}.toml", r.name), &self.agent(r)?)?;
@@ -593,8 +635,9 @@ impl Setup<'_> {
         Ok(Configs {
             router,
             coordinator: write(dir, "coordinator.toml", &self.coordinator()?)?,
-            sim: write(dir, "sim.toml", &self.sim(&trace)?)?,
+            sim: write(dir, "sim.toml", &self.sim(&trace, &summary)?)?,
             trace,
+            summary,
             agents,
             human,
         })
@@ -823,6 +866,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         .failure
         .is_none()
         .then(|| read_trace(&configs.trace));
+    let summary = sim_summary(&configs.summary);
     let _ = std::fs::remove_dir_all(&setup.dir);
     if let Some(why) = &watched.failure {
         return Err(CliError::input(format!("demo failed: {why}")));
@@ -839,7 +883,24 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         .transpose()
         .map_err(|e| CliError::input(format!("demo failed: {e}")))?
         .unwrap_or_default();
-    Ok(report(&setup, watched, trace, &boundaries, wall_time))
+    let mut r = report(&setup, watched, trace, &boundaries, wall_time);
+    if let Some(s) = summary {
+        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
+        r.repeated_torques = s["repeated_torques"].clone();
+    }
+    Ok(r)
+}
+
+/// The simulator's summary file, when it wrote one.
+fn sim_summary(path: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| tracing::warn!(file = %path.display(), error = %e, "no simulator summary"))
+        .ok()?;
+    serde_json::from_str(&text)
+        .map_err(
+            |e| tracing::warn!(file = %path.display(), error = %e, "unreadable simulator summary"),
+        )
+        .ok()
 }
 
 /// The report: each phase's deviation and excursion, and each event's, from the
@@ -891,6 +952,8 @@ fn report(
         sim_time,
         wall_time,
         real_time_factor,
+        arms: Vec::new(),
+        repeated_torques: serde_json::Value::Null,
         trace,
     }
 }

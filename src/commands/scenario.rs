@@ -295,8 +295,19 @@ fn torque_line(a: &dyad_offline::runner::ArmTorques) -> String {
         None => "within the robot's limit".into(),
     };
     let torque = e.max_torque.iter().copied().fold(0.0, f64::max);
+    let limiter = match a.limiter {
+        Some(l) if l.limited_ticks > 0 => format!(
+            "; its torque limiter bound on {} tick{} (first at {:.3} s, largest correction {:.3} N·m)",
+            l.limited_ticks,
+            if l.limited_ticks == 1 { "" } else { "s" },
+            l.first_limited.unwrap_or(f64::NAN),
+            l.max_correction
+        ),
+        Some(_) => "; its torque limiter never bound".into(),
+        None => String::new(),
+    };
     format!(
-        "{}: largest torque rate {rate:.0} N·m/s (joint {}, limit {limit:.0}), {verdict}; largest |τ − g| {torque:.2} N·m",
+        "{}: largest torque rate {rate:.0} N·m/s (joint {}, limit {limit:.0}), {verdict}; largest |τ − g| {torque:.2} N·m{limiter}",
         a.name,
         joint + 1
     )

@@ -73,6 +73,8 @@ fn state(seq: u64) -> Result<PartnerState, Error> {
         planned_ramps: vec![],
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     })
 }
 

@@ -106,6 +106,8 @@ fn state(sender: &str, seq: u64) -> PartnerState {
         planned_ramps: vec![],
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     }
 }
 

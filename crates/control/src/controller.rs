@@ -14,10 +14,12 @@ use crate::gains::{
     TaskSchedule,
 };
 use crate::joint::JointComputedTorque;
+use crate::limited::Limited;
 use crate::qp::{CartesianQp, QpConfig, QpStats};
 use crate::quasi_static::QuasiStatic;
 use crate::reference::Reference;
 use crate::task::DEFAULT_MAX_TASK_CONDITION;
+use crate::torque::{LimiterStats, TorqueLimiter};
 
 /// A torque controller: state in, torque out, once per control period.
 ///
@@ -110,6 +112,11 @@ pub trait ArmController: Send {
     fn qp_stats(&self) -> Option<&QpStats> {
         None
     }
+
+    /// What its torque limiter did (`None`: it has none).
+    fn limiter_stats(&self) -> Option<LimiterStats> {
+        None
+    }
 }
 
 /// A controller's gain schedule, by the space its gains live in.
@@ -200,6 +207,13 @@ impl ControllerKind {
         }
     }
 
+    /// The kind named `name` on the wire ([`ControllerKind::wire_name`]).
+    pub fn from_wire_name(name: &str) -> Option<ControllerKind> {
+        ControllerKind::ALL
+            .into_iter()
+            .find(|k| k.wire_name() == name)
+    }
+
     /// The deviation model of this law with the gains of `schedule` at `time` (s):
     /// eq. (8) for the joint law (the diagonal of K_Pq), eq. (13) for the task-space
     /// computed-torque laws (the QP follows it up to its regularisation), eq. (18) for the
@@ -270,6 +284,9 @@ pub struct ControllerOptions {
     pub qp: QpConfig,
     /// Condition number of J M⁻¹ Jᵀ beyond which the task-space laws report a singularity.
     pub max_task_condition: f64,
+    /// The control period (s) of a [`TorqueLimiter`] on the output, holding the model's
+    /// joint torque-rate and effort limits; `None`: the law's torque as it is.
+    pub torque_limiter_period: Option<f64>,
 }
 
 impl Default for ControllerOptions {
@@ -281,6 +298,7 @@ impl Default for ControllerOptions {
             null_space: None,
             qp: QpConfig::default(),
             max_task_condition: DEFAULT_MAX_TASK_CONDITION,
+            torque_limiter_period: None,
         }
     }
 }
@@ -303,8 +321,27 @@ impl ControllerOptions {
 
 /// A controller of `kind` for `model`, holding the start state: the reference is the end
 /// effector's pose at `q0` (task space) or `q0` itself (joint), at rest. K_P is 6×6 for
-/// the task-space kinds, n×n for the joint one.
+/// the task-space kinds, n×n for the joint one. With `torque_limiter_period` its torques
+/// pass through a [`TorqueLimiter`] of the model's limits.
 pub fn build_controller(
+    kind: ControllerKind,
+    model: Model,
+    q0: &DVector<f64>,
+    kp: KpSpec,
+    options: &ControllerOptions,
+) -> Result<Box<dyn ArmController>, ControlError> {
+    let limiter = options
+        .torque_limiter_period
+        .map(|period| TorqueLimiter::new(&model.joint_limits(), period))
+        .transpose()?;
+    let law = build_law(kind, model, q0, kp, options)?;
+    Ok(match limiter {
+        Some(l) => Box::new(Limited::new(law, l)),
+        None => law,
+    })
+}
+
+fn build_law(
     kind: ControllerKind,
     model: Model,
     q0: &DVector<f64>,

@@ -18,7 +18,7 @@ use crate::error::ControlError;
 
 /// Peak of the quintic smoothstep's derivative, s'(½) = 15/8: the ramp's fastest rate is
 /// this times the average rate.
-const SMOOTHSTEP_PEAK_RATE: f64 = 1.875;
+pub const SMOOTHSTEP_PEAK_RATE: f64 = 1.875;
 
 /// Segments kept behind the current time, so that looking slightly into the past works.
 const KEPT_PAST_SEGMENTS: usize = 1;

@@ -28,6 +28,7 @@ pub mod controller;
 pub mod error;
 pub mod gains;
 pub mod joint;
+pub mod limited;
 pub mod qp;
 pub mod quasi_static;
 pub mod reference;
@@ -42,12 +43,13 @@ pub use controller::{
 pub use error::ControlError;
 pub use gains::{
     Damping, GainMatrix, GainRamp, GainSchedule, Gains, JointGains, JointSchedule, KpSpec,
-    ScheduledRamp, TaskGains, TaskSchedule, smoothstep, sqrtm, sqrtm_sym, sqrtm6, symmetric_part,
-    validate_gain,
+    SMOOTHSTEP_PEAK_RATE, ScheduledRamp, TaskGains, TaskSchedule, smoothstep, sqrtm, sqrtm_sym,
+    sqrtm6, symmetric_part, validate_gain,
 };
 pub use joint::JointComputedTorque;
+pub use limited::Limited;
 pub use qp::{CartesianQp, QpConfig, QpFailurePolicy, QpStats};
 pub use quasi_static::QuasiStatic;
 pub use reference::{JointReference, PoseReference, Reference};
 pub use task::{DEFAULT_MAX_TASK_CONDITION, TaskSpace, pose_error};
-pub use torque::{TorqueExtremes, TorqueWatch};
+pub use torque::{ArmTorques, LimiterStats, TorqueExtremes, TorqueLimiter, TorqueWatch};

@@ -434,14 +434,7 @@ impl ArmController for CartesianQp {
         let q_lin = DVector::<f64>::zeros(n);
 
         // Rows of A τ ≤ b: torque box, then the merged acceleration bounds on M⁻¹ (τ − h − g).
-        let limits: Vec<_> = self
-            .core
-            .plant
-            .model
-            .joints
-            .iter()
-            .map(|j| j.limits)
-            .collect();
+        let limits = self.core.plant.model.joint_limits();
         let mut rows: Vec<(DVector<f64>, f64)> = Vec::with_capacity(4 * n);
         for (i, l) in limits.iter().enumerate() {
             if l.effort.is_finite() {

@@ -2,11 +2,129 @@
 //! torque and torque rate per joint over every control tick, and the ticks over the
 //! robot's rate limit. Franka's control interface refuses a commanded torque changing
 //! faster than 1000 N·m/s on any joint (libfranka `kMaxTorqueRate`); what it receives
-//! is τ − g(q) (it adds gravity itself), so that is what is watched.
+//! is τ − g(q) (it adds gravity itself), so that is what is watched, and what
+//! [`TorqueLimiter`] keeps within the limits at every controller's output.
 
 use dyad_model::JointLimits;
 use nalgebra::DVector;
 use serde::Serialize;
+
+use crate::error::ControlError;
+
+/// The output stage of a controller, so that every torque it sends is one a real arm
+/// accepts: the commanded torque τ − g changes by at most `torque_rate · period` per
+/// tick on each joint (the clamp libfranka's own `limitRate` applies, 1000 N·m/s on a
+/// Panda), and τ stays within the joints' effort limits. Its state (the last command)
+/// is part of the control law: the agents and the offline runner run the same limiter,
+/// so a prediction and the plant see the same torque.
+#[derive(Clone, Debug)]
+pub struct TorqueLimiter {
+    period: f64,
+    /// Largest change of τ − g per tick (N·m), per joint.
+    step: DVector<f64>,
+    /// |τ| ≤ effort (N·m).
+    effort: DVector<f64>,
+    /// τ − g of the last tick (N·m).
+    last: Option<DVector<f64>>,
+    stats: LimiterStats,
+}
+
+/// What the limiter did over a run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct LimiterStats {
+    /// Ticks whose torque it changed (a rate or an effort limit bound), and the first (s).
+    pub limited_ticks: u64,
+    pub first_limited: Option<f64>,
+    /// The largest correction it made on any joint (N·m).
+    pub max_correction: f64,
+}
+
+/// Relative excess of a measured rate over its limit that is rounding, not a breach.
+const RATE_TOLERANCE: f64 = 1e-9;
+
+/// Corrections below this are rounding, not a binding limit (N·m).
+const LIMITER_TOLERANCE: f64 = 1e-9;
+
+impl TorqueLimiter {
+    /// For an arm with joint `limits`, commanded every `period` (s). Infinite limits do
+    /// not bind.
+    pub fn new(limits: &[JointLimits], period: f64) -> Result<Self, ControlError> {
+        if !(period.is_finite() && period > 0.0) {
+            return Err(ControlError::InvalidParameter {
+                what: "torque limiter period",
+                value: period,
+                reason: "must be finite and > 0 (s)",
+            });
+        }
+        for l in limits {
+            for (what, v) in [("torque_rate", l.torque_rate), ("effort", l.effort)] {
+                if v.is_nan() || v <= 0.0 {
+                    return Err(ControlError::InvalidParameter {
+                        what: if what == "effort" {
+                            "joint effort limit"
+                        } else {
+                            "joint torque-rate limit"
+                        },
+                        value: v,
+                        reason: "must be > 0 (N·m, N·m/s; infinite: none)",
+                    });
+                }
+            }
+        }
+        Ok(Self {
+            period,
+            step: DVector::from_iterator(
+                limits.len(),
+                limits.iter().map(|l| l.torque_rate * period),
+            ),
+            effort: DVector::from_iterator(limits.len(), limits.iter().map(|l| l.effort)),
+            last: None,
+            stats: LimiterStats::default(),
+        })
+    }
+
+    /// Whether any limit is finite (otherwise it never binds).
+    pub fn binds_at_all(&self) -> bool {
+        self.step
+            .iter()
+            .chain(self.effort.iter())
+            .any(|x| x.is_finite())
+    }
+
+    pub fn period(&self) -> f64 {
+        self.period
+    }
+
+    /// The torque to send at `time` (s) for the law's `tau` (N·m, gravity included) with
+    /// gravity torque `gravity` (N·m): within the rate limits from the last tick's, then
+    /// within the effort limits.
+    pub fn apply(&mut self, time: f64, tau: &DVector<f64>, gravity: &DVector<f64>) -> DVector<f64> {
+        let mut out = tau.clone();
+        if tau.len() != self.step.len() || gravity.len() != tau.len() {
+            // A model of another size: nothing to limit against (the law reports it).
+            return out;
+        }
+        for i in 0..out.len() {
+            let mut cmd = tau[i] - gravity[i];
+            if let Some(last) = &self.last {
+                cmd = cmd.clamp(last[i] - self.step[i], last[i] + self.step[i]);
+            }
+            out[i] = (cmd + gravity[i]).clamp(-self.effort[i], self.effort[i]);
+        }
+        let correction = (&out - tau).amax();
+        if correction > LIMITER_TOLERANCE {
+            self.stats.limited_ticks += 1;
+            self.stats.first_limited.get_or_insert(time);
+        }
+        self.stats.max_correction = self.stats.max_correction.max(correction);
+        self.last = Some(&out - gravity);
+        out
+    }
+
+    pub fn stats(&self) -> LimiterStats {
+        self.stats
+    }
+}
 
 /// Extremes of one arm's commanded torque τ − g(q) over a run.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -21,6 +139,18 @@ pub struct TorqueExtremes {
     /// Ticks on which some joint's rate exceeded its limit, and the first (s).
     pub ticks_over_rate_limit: u64,
     pub first_over_rate_limit: Option<f64>,
+}
+
+/// One arm's torque figures in a run's report: the extremes of what it commanded and,
+/// where the reporter ran its controller, what its limiter changed.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ArmTorques {
+    pub name: String,
+    #[serde(flatten)]
+    pub extremes: TorqueExtremes,
+    /// What its torque limiter changed (the extremes are of the limited torques).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub limiter: Option<LimiterStats>,
 }
 
 /// Watches one arm's torques tick by tick.
@@ -68,7 +198,8 @@ impl TorqueWatch {
             {
                 let rate = (x - x0).abs() / dt;
                 *m = m.max(rate);
-                over |= rate > *limit;
+                // A limiter's output at the limit is not over it: rounding of Δ/Δt.
+                over |= rate > *limit * (1.0 + RATE_TOLERANCE);
             }
             if over {
                 e.ticks_over_rate_limit += 1;
@@ -86,6 +217,46 @@ impl TorqueWatch {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A step of the law's torque reaches the arm as a ramp at the rate limit, and the
+    /// limiter's output never breaks a limit the watch measures; gravity moving is not
+    /// limited.
+    #[test]
+    fn a_torque_step_leaves_the_limiter_as_a_ramp() {
+        let period = 0.001;
+        let mut l = TorqueLimiter::new(&limits(1000.0), period).expect("limiter");
+        let mut w = TorqueWatch::new(&limits(1000.0));
+        let g = DVector::from_vec(vec![10.0, -5.0]);
+        let mut sent = Vec::new();
+        for k in 0..6 {
+            let t = k as f64 * period;
+            // 2.3 N·m more on joint 0 from tick 1 on: 2300 N·m/s as a step.
+            let tau = DVector::from_vec(vec![if k == 0 { 10.0 } else { 12.3 }, -5.0]);
+            let out = l.apply(t, &tau, &g);
+            w.observe(t, &out, &g);
+            sent.push(out[0]);
+        }
+        for (got, want) in sent.iter().zip([10.0, 11.0, 12.0, 12.3, 12.3, 12.3]) {
+            assert!((got - want).abs() < 1e-12, "{sent:?}");
+        }
+        let s = l.stats();
+        assert_eq!(s.limited_ticks, 2);
+        assert_eq!(s.first_limited, Some(0.001));
+        assert!((s.max_correction - 1.3).abs() < 1e-12);
+        assert_eq!(w.extremes().ticks_over_rate_limit, 0);
+        assert!(w.extremes().max_torque_rate[0] <= 1000.0 + 1e-9);
+        // Gravity doubling in one tick is the arm's, not the command's.
+        let mut l = TorqueLimiter::new(&limits(1000.0), period).expect("limiter");
+        l.apply(0.0, &g, &g);
+        let g2 = &g * 2.0;
+        assert_eq!(l.apply(0.001, &g2, &g2), g2);
+        // The effort limit (87 N·m) holds whatever the law asks.
+        let big = DVector::from_vec(vec![200.0, -200.0]);
+        let mut l = TorqueLimiter::new(&limits(f64::INFINITY), period).expect("limiter");
+        assert_eq!(l.apply(0.0, &big, &g), DVector::from_vec(vec![87.0, -87.0]));
+        assert!(TorqueLimiter::new(&limits(0.0), period).is_err());
+        assert!(TorqueLimiter::new(&limits(1000.0), 0.0).is_err());
+    }
 
     fn limits(rate: f64) -> Vec<JointLimits> {
         vec![

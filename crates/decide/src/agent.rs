@@ -53,9 +53,14 @@ pub struct AgentTiming {
     pub command_max_age: f64,
     /// Control ticks missed in a row (states never answered with a torque) that engage
     /// the safe hold: Franka's FCI stops the robot after 20 missed 1 ms deadlines
-    /// (`communication_constraints_violation`).
-    pub max_missed_ticks: u64,
+    /// (`communication_constraints_violation`). `None`: no hold (a simulation in wall-clock
+    /// time on a shared host misses ticks that no real-time host would).
+    pub max_missed_ticks: Option<u64>,
 }
+
+/// Relative tolerance on ω_max when admitting a command: the planner aims 1e-7 inside it,
+/// and the agent's Λ has moved by a tick or more since the coordinator's.
+const FREQUENCY_TOLERANCE: f64 = 1e-3;
 
 /// The FCI's limit of consecutive missed control deadlines.
 pub const FCI_MAX_MISSED_TICKS: u64 = 20;
@@ -68,7 +73,7 @@ impl Default for AgentTiming {
             state_rate: 100.0,
             announce_lead: 0.5,
             command_max_age: 1.0,
-            max_missed_ticks: FCI_MAX_MISSED_TICKS,
+            max_missed_ticks: Some(FCI_MAX_MISSED_TICKS),
         }
     }
 }
@@ -196,17 +201,29 @@ impl ArmAgent {
         self.missed_ticks
     }
 
-    /// The robot's state of `tick` arrived at `now` (s): counts the ticks skipped since the
-    /// last one answered (their torque was the robot's to repeat) and engages the safe
-    /// hold after `max_missed_ticks` of them in a row, freezing the gains at those in
-    /// force. Returns the hold when this tick engaged it.
-    pub fn on_tick(&mut self, tick: u64, now: f64) -> Result<Option<SafeHold>, ArmError> {
-        let gap = self
+    /// The robot's state of `tick` arrived at `now` (s), the robot having stepped the
+    /// `repeated_in_a_row` ticks before it with a repeated torque: counts the ticks
+    /// skipped since the last one answered (their torque was the robot's to repeat) and
+    /// engages the safe hold after `max_missed_ticks` missed in a row — skipped, or
+    /// repeated as the robot reports (an agent that answers a backlog of states in order
+    /// skips none, yet every answer was late) — freezing the gains at those in force.
+    /// Returns the hold when this tick engaged it.
+    pub fn on_tick(
+        &mut self,
+        tick: u64,
+        repeated_in_a_row: u64,
+        now: f64,
+    ) -> Result<Option<SafeHold>, ArmError> {
+        let skipped = self
             .last_tick
             .map_or(0, |last| tick.saturating_sub(last).saturating_sub(1));
         self.last_tick = Some(self.last_tick.map_or(tick, |last| last.max(tick)));
-        self.missed_ticks += gap;
-        if self.hold.is_some() || gap < self.timing.max_missed_ticks {
+        self.missed_ticks += skipped;
+        let gap = skipped.max(repeated_in_a_row);
+        let Some(limit) = self.timing.max_missed_ticks else {
+            return Ok(None);
+        };
+        if self.hold.is_some() || gap < limit {
             return Ok(None);
         }
         let hold = SafeHold {
@@ -220,7 +237,7 @@ impl ArmAgent {
                 .set_task_ramp(GainRamp::new(g.kp, now, 0.0))
                 .map_err(|source| ArmError::Control { time: now, source })?;
         }
-        tracing::error!(arm = %self.params.id, missed = gap, limit = self.timing.max_missed_ticks, "safe hold: control ticks missed in a row; gains and posture held, no gain command applied until restarted");
+        tracing::error!(arm = %self.params.id, missed = gap, limit, "safe hold: control ticks missed in a row; gains and posture held, no gain command applied until restarted");
         Ok(Some(hold))
     }
 
@@ -325,6 +342,31 @@ impl ArmAgent {
                 RejectReason::OutOfBounds,
                 format!("kp[{i}][{j}] = {k} outside the envelope [{lo}, {hi}]"),
             ));
+        }
+        if let Some(w) = self.envelope.omega_max {
+            // At the stiffness mass of the last cycle: what the loop would have to hold.
+            let mass = self.controller.last_task_inertia().and_then(|l| {
+                self.params
+                    .kind
+                    .stiffness_mass(&((l + l.transpose()) * 0.5))
+            });
+            let Some(mass) = mass else {
+                return Err(Rejection::new(
+                    RejectReason::OutOfBounds,
+                    format!("no apparent mass yet to check omega_max = {w} rad/s against"),
+                ));
+            };
+            if let Some(f) = self
+                .envelope
+                .frequency_violation(&mass, &kp, FREQUENCY_TOLERANCE)
+            {
+                return Err(Rejection::new(
+                    RejectReason::OutOfBounds,
+                    format!(
+                        "natural frequency {f:.2} rad/s above the envelope's omega_max = {w} rad/s"
+                    ),
+                ));
+            }
         }
         if let Some(rate) = self.envelope.max_rate {
             let from = self.controller.task_gains_at(cmd.ramp_start.max(now));
@@ -490,7 +532,25 @@ impl ArmAgent {
             planned_ramps: self.planned_ramps(now),
             rejected: Default::default(),
             safe_hold: self.hold.is_some(),
+            jacobian: Some(
+                j.column_iter()
+                    .map(|c| [c[0], c[1], c[2], c[3], c[4], c[5]])
+                    .collect(),
+            ),
+            torque_rate_limit: self.torque_rate_limit(),
         })
+    }
+
+    /// Its joints' torque-rate limits (N·m/s), when every one is finite.
+    fn torque_rate_limit(&self) -> Option<Vec<f64>> {
+        let rates: Vec<f64> = self
+            .controller
+            .model()
+            .joint_limits()
+            .iter()
+            .map(|l| l.torque_rate)
+            .collect();
+        rates.iter().all(|r| r.is_finite()).then_some(rates)
     }
 
     /// Its configuration as the coordinator asks for it (header stamp 0: the caller
@@ -589,7 +649,7 @@ mod tests {
         let watch = CoordinatorWatch::new(0.0);
         let run = |a: &mut ArmAgent, tick: u64| {
             let t = tick as f64 * 1e-3;
-            let hold = a.on_tick(tick, t).expect("tick");
+            let hold = a.on_tick(tick, 0, t).expect("tick");
             a.cycle(t, &q, &v).expect("cycle");
             hold
         };
@@ -621,6 +681,28 @@ mod tests {
         assert_eq!(other.reason, RejectReason::WrongTarget);
     }
 
+    /// An agent that answers a backlog of states in order skips no tick, yet the robot
+    /// repeated its torque meanwhile and says so with each state: 20 repeats in a row
+    /// engage the hold as 20 skipped ticks do.
+    #[test]
+    fn repeated_torques_the_robot_reports_engage_the_safe_hold() {
+        let mut a = agent();
+        let q = DVector::from_column_slice(&Q0);
+        let v = DVector::zeros(7);
+        for tick in 0..10 {
+            let t = tick as f64 * 1e-3;
+            assert_eq!(a.on_tick(tick, 0, t).expect("tick"), None);
+            a.cycle(t, &q, &v).expect("cycle");
+        }
+        assert_eq!(a.on_tick(10, 19, 0.3).expect("tick"), None);
+        let hold = a
+            .on_tick(11, 20, 0.3)
+            .expect("tick")
+            .expect("the hold engages");
+        assert_eq!(hold.missed_in_a_row, 20);
+        assert_eq!(a.missed_ticks(), 0, "no tick was skipped");
+    }
+
     /// Without missed ticks the same agent steps its own gains at 0.1 s.
     #[test]
     fn an_agent_that_keeps_its_deadlines_changes_its_own_gains() {
@@ -629,7 +711,7 @@ mod tests {
         let v = DVector::zeros(7);
         for tick in 0..200 {
             let t = tick as f64 * 1e-3;
-            assert_eq!(a.on_tick(tick, t).expect("tick"), None);
+            assert_eq!(a.on_tick(tick, 0, t).expect("tick"), None);
             a.cycle(t, &q, &v).expect("cycle");
         }
         assert_eq!(a.missed_ticks(), 0);

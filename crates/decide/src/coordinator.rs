@@ -12,6 +12,8 @@ use dyad_proto::{
     PredictionModel, TeamStatus, ToWire,
 };
 use dyad_team::{HumanPartner, RobotPartner, TeamModel, TeamState};
+
+use crate::torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 /// What the daemon must publish after an input.
@@ -902,6 +904,14 @@ impl Coordinator {
         };
         self.remember_planned(&team);
         let (start, duration, why) = self.ramp_timing(timing);
+        // Long enough for every commanded partner's torque-rate limit at its load.
+        let torque_rate = self.torque_rate_ramp(&plan);
+        let duration = torque_rate.as_ref().map_or(duration, |(robot, r)| {
+            if r.duration > duration {
+                tracing::info!(robot = %robot, joint = r.joint + 1, torque_change = r.torque_change, from = duration, to = r.duration, "ramp lengthened for the torque-rate limit");
+            }
+            duration.max(r.duration)
+        });
         let ramp = (start.max(0.0), duration);
         out.events.extend(self.weakening_events(&plan, why));
         let reason = if plan.weakened.is_empty() {
@@ -920,7 +930,15 @@ impl Coordinator {
             {
                 self.reevaluate_at = Some(ramp.0 + ramp.1 + after);
             }
-            let e = self.compensation_event(&plan, &out.commands, &reason, ramp);
+            let mut e = self.compensation_event(&plan, &out.commands, &reason, ramp);
+            if let (Some(data), Some((robot, r))) = (e.data.as_mut(), torque_rate) {
+                data["torque_rate_ramp"] = serde_json::json!({
+                    "robot": robot,
+                    "joint": r.joint + 1,
+                    "torque_change": r.torque_change,
+                    "min_duration": r.duration,
+                });
+            }
             out.events.push(e);
         }
         out.events.extend(self.record_plan(&plan, compensators));
@@ -954,6 +972,20 @@ impl Coordinator {
                 self.planned_human.insert(id, h.stiffness);
             }
         }
+    }
+
+    /// The partner whose torque-rate limit needs the longest ramp to its planned gains
+    /// (at [`TORQUE_RATE_SHARE`] of the limit, at its present load), and that ramp.
+    fn torque_rate_ramp(&self, plan: &dyad_team::Plan) -> Option<(String, TorqueRateRamp)> {
+        plan.commands
+            .iter()
+            .filter_map(|c| {
+                let id = Id::new(c.robot.clone()).ok()?;
+                let state = self.partners.get(&id)?.state.as_ref()?;
+                let r = crate::torque_rate::min_ramp(state, &c.kp, TORQUE_RATE_SHARE)?;
+                Some((c.robot.clone(), r))
+            })
+            .max_by(|a, b| a.1.duration.total_cmp(&b.1.duration))
     }
 
     /// Start (s), duration (s) and cause of the ramp a plan's commands get.
@@ -1364,6 +1396,8 @@ mod tests {
             planned_ramps: vec![],
             rejected: Default::default(),
             safe_hold: false,
+            jacobian: None,
+            torque_rate_limit: None,
         };
         (id, state)
     }

@@ -43,6 +43,8 @@ pub fn human_state(
         planned_ramps: vec![],
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     }
 }
 

@@ -17,6 +17,7 @@ pub mod admission;
 pub mod agent;
 pub mod coordinator;
 pub mod human;
+pub mod torque_rate;
 
 pub use admission::{Admission, CoordinatorWatch};
 pub use agent::{
@@ -24,3 +25,4 @@ pub use agent::{
 };
 pub use coordinator::{Coordinator, Outputs, Policy, StartGate, WrenchBox};
 pub use human::{EstimateSchedule, human_state};
+pub use torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};

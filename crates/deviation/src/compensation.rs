@@ -28,6 +28,12 @@ use crate::team::{Partner, twist_transform, twist_transform_inverse};
 /// ramp). The one envelope type: an agent admits commands inside it
 /// (docs/decisions.md §Command admission) and publishes it, the planner keeps compensated
 /// gains inside it; infinite bounds are no bounds.
+///
+/// `omega_max` (rad/s) bounds the closed-loop natural frequency a sampled loop can hold:
+/// with the grasp stiffness S = Λ K_Px (Λ the stiffness mass, base axes), sym(S) ≼
+/// ω_max² Λ — every eigenvalue of K_Px at most ω_max² when S is symmetric. A linear
+/// matrix inequality on the gains, checked by the agent on every command and kept by the
+/// planner (docs/decisions.md §Natural frequency).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Envelope {
@@ -36,6 +42,47 @@ pub struct Envelope {
     pub off_diagonal_max: f64,
     #[serde(default)]
     pub max_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub omega_max: Option<f64>,
+}
+
+/// The least eigenvalue real part (1/s²) planned gains keep under a natural-frequency
+/// bound, so they stay positive (ω ≥ 1 rad/s).
+pub const EIGENVALUE_FLOOR: f64 = 1.0;
+
+/// The largest generalised eigenvalue μ of (sym(Λ K), Λ) — the square of the highest
+/// closed-loop natural frequency of gains `kp` on stiffness mass `mass` (1/s²) — and its
+/// eigenvector v (vᵀ sym(Λ K) v = μ vᵀ Λ v); `None` if `mass` is not positive definite.
+pub fn top_natural_frequency_sq(
+    mass: &Matrix6<f64>,
+    kp: &Matrix6<f64>,
+) -> Option<(f64, Vector6<f64>)> {
+    natural_frequencies_sq(mass, kp)?
+        .into_iter()
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+}
+
+/// Every generalised eigenpair (μ, v) of (sym(Λ K), Λ), v normalised to vᵀ Λ v = 1.
+fn natural_frequencies_sq(
+    mass: &Matrix6<f64>,
+    kp: &Matrix6<f64>,
+) -> Option<Vec<(f64, Vector6<f64>)>> {
+    let s = mass * kp;
+    let sym = (s + s.transpose()) * 0.5;
+    let l = mass.cholesky()?.l();
+    let l_inv = l.try_inverse()?;
+    let c = l_inv * sym * l_inv.transpose();
+    let eig = ((c + c.transpose()) * 0.5).symmetric_eigen();
+    Some(
+        (0..6)
+            .map(|i| {
+                (
+                    eig.eigenvalues[i],
+                    l_inv.transpose() * eig.eigenvectors.column(i),
+                )
+            })
+            .collect(),
+    )
 }
 
 impl Envelope {
@@ -52,9 +99,42 @@ impl Envelope {
             kp_max,
             off_diagonal_max,
             max_rate,
+            omega_max: None,
         };
         e.validate()?;
         Ok(e)
+    }
+
+    /// The same envelope with its natural frequency bounded by `omega_max` (rad/s).
+    pub fn with_omega_max(mut self, omega_max: Option<f64>) -> Result<Self> {
+        self.omega_max = omega_max;
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// The least generalised eigenvalue of (sym(Λ K), Λ) the planner keeps with an
+    /// `omega_max` (1/s²): the smallest `kp_min`, at least [`EIGENVALUE_FLOOR`].
+    pub fn eigenvalue_floor(&self) -> f64 {
+        self.kp_min
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .max(EIGENVALUE_FLOOR)
+    }
+
+    /// How far gains `kp` on stiffness mass `mass` exceed `omega_max`: their highest
+    /// natural frequency (rad/s) when it is above ω_max·(1 + tol), else `None`.
+    pub fn frequency_violation(
+        &self,
+        mass: &Matrix6<f64>,
+        kp: &Matrix6<f64>,
+        tol: f64,
+    ) -> Option<f64> {
+        let w = self.omega_max?;
+        match top_natural_frequency_sq(mass, kp) {
+            Some((mu, _)) => (mu > (w * (1.0 + tol)).powi(2)).then(|| mu.max(0.0).sqrt()),
+            None => Some(f64::NAN),
+        }
     }
 
     /// The same bounds on every axis: diagonal entries in [k_min, k_max], off-diagonal
@@ -70,6 +150,7 @@ impl Envelope {
             kp_max: [f64::INFINITY; 6],
             off_diagonal_max: f64::INFINITY,
             max_rate: None,
+            omega_max: None,
         }
     }
 
@@ -87,6 +168,14 @@ impl Envelope {
             return Err(DeviationError::Negative {
                 what: "gain rate limit (must be > 0)".into(),
                 value: r,
+            });
+        }
+        if let Some(w) = self.omega_max
+            && !(w.is_finite() && w > 0.0)
+        {
+            return Err(DeviationError::Negative {
+                what: "natural-frequency limit omega_max (rad/s, must be finite and > 0)".into(),
+                value: w,
             });
         }
         for (i, (&lo, &hi)) in self.kp_min.iter().zip(&self.kp_max).enumerate() {
@@ -496,9 +585,17 @@ pub struct CompensationPlan {
     pub bound_binds: bool,
     /// The binding entries.
     pub binding: Vec<BindingBound>,
+    /// The compensators held at their envelope's `omega_max`, which wanted more.
+    pub frequency_binding: Vec<String>,
     /// Least squares or clarabel.
     pub method: PlanMethod,
 }
+
+/// Rounds of cutting planes for the natural-frequency bounds before the fallback.
+const MAX_CUT_ROUNDS: usize = 60;
+/// Cuts aim this far inside ω_max² (relative), so that an agent's admission check
+/// (relative tolerance 1e-6 on ω) passes.
+const CUT_MARGIN: f64 = 1e-7;
 
 /// clarabel's gap and feasibility tolerances on the normalised problem.
 const QP_TOL: f64 = 1e-10;
@@ -520,6 +617,19 @@ pub fn compensate(
     compensators: &[Compensator],
     reference_point: &Vector3<f64>,
     drops: &[StiffnessDrop],
+) -> Result<CompensationPlan> {
+    compensate_for_load(compensators, reference_point, drops, None)
+}
+
+/// [`compensate`], and when a bound leaves a deficit and `load` is known, the plan that
+/// minimises the predicted change of the load's deviation first (its first-order change
+/// weighted [`DEVIATION_WEIGHT`] times the deficit's Frobenius norm, both relative to
+/// their size without compensation), within the same bounds.
+pub fn compensate_for_load(
+    compensators: &[Compensator],
+    reference_point: &Vector3<f64>,
+    drops: &[StiffnessDrop],
+    load: Option<Load<'_>>,
 ) -> Result<CompensationPlan> {
     if compensators.is_empty() {
         return Err(DeviationError::Empty {
@@ -569,19 +679,48 @@ pub fn compensate(
         x >= lo[i] - 1e-12 * lo[i].abs().max(1.0) && x <= hi[i] + 1e-12 * hi[i].abs().max(1.0)
     });
 
-    let p = 2.0 * stacked.transpose() * &stacked;
-    let q = -2.0 * stacked.rows(0, 36).transpose() * &d_hat;
-    let (mut x, method) = if feasible {
+    let mut p = 2.0 * stacked.transpose() * &stacked;
+    let mut q = -2.0 * stacked.rows(0, 36).transpose() * &d_hat;
+    let (mut x, mut method) = if feasible {
         (unconstrained, PlanMethod::LeastSquares)
     } else {
-        (solve_qp(&p, &q, &lo, &hi)?, PlanMethod::Clarabel)
+        (solve_qp(&p, &q, &lo, &hi, &[])?, PlanMethod::Clarabel)
     };
     for i in 0..n {
         x[i] = x[i].clamp(lo[i], hi[i]);
     }
+    let mut cuts = Cuts {
+        rows: Vec::new(),
+        of: vec![false; compensators.len()],
+    };
+    if cuts.run(compensators, &p, &q, (&lo, &hi), scale, &mut x)? {
+        method = PlanMethod::Clarabel;
+    }
+    // A bound left a deficit: with the load known, minimise the deviation it causes.
+    if method == PlanMethod::Clarabel
+        && let Some(load) = load
+        && let Some((e, rhs)) = deviation_rows(load, &stacked.rows(0, 36).into_owned(), &d_hat)?
+    {
+        p += 2.0 * e.transpose() * &e;
+        q -= 2.0 * e.transpose() * rhs;
+        x = solve_qp(&p, &q, &lo, &hi, &cuts.rows)?;
+        for i in 0..n {
+            x[i] = x[i].clamp(lo[i], hi[i]);
+        }
+        cuts.run(compensators, &p, &q, (&lo, &hi), scale, &mut x)?;
+    }
+    // Whatever the cuts left over the bound, shrink towards the nominal gains.
+    pull_inside_frequency_bounds(compensators, &mut x, scale);
+    let cut_of = cuts.of;
 
     // Binding: at a bound (within 1e-7, scaled) with the objective's gradient pushing
     // outwards (more than 1e-6 of its size at G = 0).
+    let frequency_binding: Vec<String> = compensators
+        .iter()
+        .zip(&cut_of)
+        .filter(|(_, cut)| **cut)
+        .map(|(c, _)| c.name.clone())
+        .collect();
     let grad = &p * &x + &q;
     let grad_tol = 1e-6 * q.amax().max(f64::MIN_POSITIVE);
     let mut binding = Vec::new();
@@ -636,10 +775,161 @@ pub fn compensate(
         gain_changes,
         remaining_deficit_norm: remaining.norm(),
         remaining_deficit: remaining,
-        bound_binds: !binding.is_empty(),
+        bound_binds: !binding.is_empty() || !frequency_binding.is_empty(),
         binding,
+        frequency_binding,
         method,
     })
+}
+
+/// The cuts of compensators whose gains `K + scale·x_c` break their `omega_max` — or,
+/// with one, fall below the floor that keeps every eigenvalue of K_Px in the right
+/// half-plane: one (a, b) with a·x ≤ b per generalised eigenvector outside
+/// [μ_floor, ω_max²]. (For an eigenpair K v = λ v, Re λ = v* sym(Λ K) v / v* Λ v: the
+/// two LMIs bound the real parts of K_Px's eigenvalues, full matrices too.)
+fn frequency_cuts(
+    compensators: &[Compensator],
+    x: &DVector<f64>,
+    scale: f64,
+) -> Vec<(usize, (DVector<f64>, f64))> {
+    let mut cuts = Vec::new();
+    for (i, c) in compensators.iter().enumerate() {
+        let Some(w) = c.bounds.omega_max else {
+            continue;
+        };
+        let floor = c.bounds.eigenvalue_floor();
+        let kp = c.kp + Matrix6::from_column_slice(x.rows(36 * i, 36).as_slice()) * scale;
+        let Some(pairs) = natural_frequencies_sq(&c.apparent_mass, &kp) else {
+            continue;
+        };
+        for (mu, v) in pairs {
+            // vᵀ Λ G v = Σ_ab (Λ v)_a G_ab v_b, G = scale·x (column-major), vᵀ Λ v = 1.
+            let lv = c.apparent_mass * v;
+            let row = |sign: f64| {
+                let mut a = DVector::zeros(x.len());
+                for col in 0..6 {
+                    for r in 0..6 {
+                        a[36 * i + r + 6 * col] = sign * lv[r] * v[col] * scale;
+                    }
+                }
+                a
+            };
+            let now = lv.dot(&(c.kp * v));
+            if mu > w * w * (1.0 + 1e-9) {
+                cuts.push((i, (row(1.0), w * w * (1.0 - CUT_MARGIN) - now)));
+            } else if mu < floor * (1.0 - 1e-9) {
+                cuts.push((i, (row(-1.0), now - floor * (1.0 + CUT_MARGIN))));
+            }
+        }
+    }
+    cuts
+}
+
+/// The natural-frequency bounds sym(Λ K) ≼ ω_max² Λ, a linear matrix inequality on each
+/// compensator's gains, by cutting planes (Kelley): each eigenvector v over the bound
+/// adds the half-space vᵀ Λ (K + G) v ≤ ω_max² vᵀ Λ v, linear in G, and the program is
+/// solved again; the LMI is the intersection of all such half-spaces.
+struct Cuts {
+    rows: Vec<(DVector<f64>, f64)>,
+    /// Per compensator, whether it has a cut.
+    of: Vec<bool>,
+}
+
+impl Cuts {
+    /// Cuts and solves until `x` is within every bound (or the rounds run out); whether
+    /// it solved at all.
+    fn run(
+        &mut self,
+        compensators: &[Compensator],
+        p: &DMatrix<f64>,
+        q: &DVector<f64>,
+        (lo, hi): (&DVector<f64>, &DVector<f64>),
+        scale: f64,
+        x: &mut DVector<f64>,
+    ) -> Result<bool> {
+        let mut solved = false;
+        for _ in 0..MAX_CUT_ROUNDS {
+            let new = frequency_cuts(compensators, x, scale);
+            if new.is_empty() {
+                break;
+            }
+            for (i, cut) in new {
+                self.of[i] = true;
+                self.rows.push(cut);
+            }
+            *x = solve_qp(p, q, lo, hi, &self.rows)?;
+            for i in 0..x.len() {
+                x[i] = x[i].clamp(lo[i], hi[i]);
+            }
+            solved = true;
+        }
+        Ok(solved)
+    }
+}
+
+/// The team's load, for a plan that must leave a deficit: the nominal team stiffness
+/// (before the drops) and the wrench on the object at the reference point.
+#[derive(Clone, Copy, Debug)]
+pub struct Load<'a> {
+    pub team_stiffness: &'a Matrix6<f64>,
+    pub wrench: &'a Vector6<f64>,
+}
+
+/// Weight of the predicted deviation change against the stiffness deficit, both at their
+/// size without compensation.
+const DEVIATION_WEIGHT: f64 = 1e2;
+
+/// Rows (E, e) of ‖e − E x‖², the predicted deviation change under `load` — δ_after −
+/// δ_before ≈ K⁻¹ R δ₀ to first order, with R = D − Σ_c A_c(G_c) the deficit left
+/// and δ₀ = K⁻¹ W — weighted to dominate the deficit's Frobenius norm; `None` when the
+/// load moves nothing.
+fn deviation_rows(
+    load: Load<'_>,
+    maps: &DMatrix<f64>,
+    d_hat: &DVector<f64>,
+) -> Result<Option<(DMatrix<f64>, DVector<f64>)>> {
+    let k_inv = inverse6(load.team_stiffness, "team stiffness")?;
+    let delta0 = k_inv * load.wrench;
+    // (R δ₀)_a = Σ_b R_ab δ₀_b, with vec(R)[a + 6b] = R_ab (column-major).
+    let t = DMatrix::from_fn(6, 36, |a, k| if k % 6 == a { delta0[k / 6] } else { 0.0 });
+    let map = dyn6(&k_inv) * t;
+    let rhs = &map * d_hat;
+    let size = rhs.norm();
+    if !(size > 0.0 && size.is_finite()) {
+        return Ok(None);
+    }
+    let w = DEVIATION_WEIGHT.sqrt() / size;
+    Ok(Some((map * maps * w, rhs * w)))
+}
+
+/// Scales each compensator's change back (bisection on t in K + t·G) until its gains
+/// are within its `omega_max`; the nominal gains (t = 0) are taken as within it.
+fn pull_inside_frequency_bounds(compensators: &[Compensator], x: &mut DVector<f64>, scale: f64) {
+    for (i, c) in compensators.iter().enumerate() {
+        let Some(w) = c.bounds.omega_max else {
+            continue;
+        };
+        let g = Matrix6::from_column_slice(x.rows(36 * i, 36).as_slice()) * scale;
+        let floor = c.bounds.eigenvalue_floor();
+        let over = |t: f64| {
+            natural_frequencies_sq(&c.apparent_mass, &(c.kp + g * t))
+                .is_none_or(|pairs| pairs.iter().any(|(mu, _)| *mu > w * w || *mu < floor))
+        };
+        if !over(1.0) {
+            continue;
+        }
+        let (mut inside, mut outside) = (0.0, 1.0);
+        for _ in 0..60 {
+            let mid = 0.5 * (inside + outside);
+            if over(mid) {
+                outside = mid;
+            } else {
+                inside = mid;
+            }
+        }
+        let mut xs = x.rows_mut(36 * i, 36);
+        xs *= inside;
+    }
 }
 
 /// Minimiser of ‖B x − rhs‖² with B = [M; W½] (the stacked matrix, M = [M_1 … M_n]).
@@ -688,12 +978,13 @@ fn unconstrained_optimum(
 }
 
 /// clarabel on ½xᵀPx + qᵀx subject to lo ≤ x ≤ hi (infinite sides dropped,
-/// lo = hi as an equality).
+/// lo = hi as an equality) and a·x ≤ b for every cut (a, b).
 fn solve_qp(
     p: &DMatrix<f64>,
     q: &DVector<f64>,
     lo: &DVector<f64>,
     hi: &DVector<f64>,
+    cuts: &[(DVector<f64>, f64)],
 ) -> Result<DVector<f64>> {
     let n = q.len();
     // Upper triangle of P in CSC.
@@ -741,6 +1032,17 @@ fn solve_qp(
             b.push(-lo[j]);
         }
     }
+    for (a, rhs) in cuts {
+        let row = b.len();
+        for (j, &v) in a.iter().enumerate() {
+            if v != 0.0 {
+                rows.push(row);
+                cols.push(j);
+                vals.push(v);
+            }
+        }
+        b.push(*rhs);
+    }
     let m = b.len();
     let a_csc = CscMatrix::new_from_triplets(m, n, rows, cols, vals);
     let mut cones = Vec::new();
@@ -771,7 +1073,9 @@ fn solve_qp(
             })?;
         solver.solve();
         status = solver.solution.status;
-        if status == SolverStatus::Solved {
+        // AlmostSolved (reduced tolerances met) is accepted: the caller clamps to the
+        // boxes and pulls the gains inside the natural-frequency bounds itself.
+        if matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
             let x = DVector::from_column_slice(&solver.solution.x);
             check_finite_slice(x.as_slice(), "QP solution")?;
             return Ok(x);
@@ -841,7 +1145,7 @@ mod tests {
         let q = -2.0 * m.transpose() * &d_hat;
         let lo = DVector::from_element(36, -1e3);
         let hi = DVector::from_element(36, 1e3);
-        let x = solve_qp(&p, &q, &lo, &hi)?;
+        let x = solve_qp(&p, &q, &lo, &hi, &[])?;
         let g_qp = Matrix6::from_column_slice(x.as_slice()) * scale;
         let rel = (g_qp - g).amax() / g.amax();
         assert!(rel < 1e-8, "relative difference {rel:e}");

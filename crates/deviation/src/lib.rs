@@ -22,9 +22,9 @@ pub mod polytope;
 pub mod team;
 
 pub use compensation::{
-    BindingBound, BoundSide, CompensationPlan, Compensator, Envelope, GainChange, PlanMethod,
-    StiffnessDrop, compensate, compensate_closed_form, deviation_growth, robot_world_stiffness,
-    stiffness_deficit, stiffness_drop_of_robot,
+    BindingBound, BoundSide, CompensationPlan, Compensator, Envelope, GainChange, Load, PlanMethod,
+    StiffnessDrop, compensate, compensate_closed_form, compensate_for_load, deviation_growth,
+    robot_world_stiffness, stiffness_deficit, stiffness_drop_of_robot, top_natural_frequency_sq,
 };
 pub use compliance::{
     Controller, Prediction, Space, apparent_mass, cartesian_stiffness, compliance, stiffness,

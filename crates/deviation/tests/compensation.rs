@@ -7,7 +7,8 @@ use common::{Rng, rel6, rotation, spd6_from};
 use dyad_deviation::{
     BoundSide, Compensator, DeviationError, Envelope, Partner, PlanMethod, StiffnessDrop, Team,
     compensate, compensate_closed_form, deviation_growth, embed_translational,
-    robot_world_stiffness, stiffness_deficit, stiffness_drop_of_robot, twist_transform,
+    robot_world_stiffness, stiffness_deficit, stiffness_drop_of_robot, top_natural_frequency_sq,
+    twist_transform,
 };
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use proptest::prelude::*;
@@ -222,6 +223,87 @@ fn tight_bound_holds_and_deficit_is_reported() -> R {
         deviation_growth(&before, &Matrix6::zeros(), &w)?,
         Vector6::zeros()
     );
+    Ok(())
+}
+
+fn comp_kp(pr: &Pair) -> &Matrix6<f64> {
+    pr.comp.kp()
+}
+
+/// A natural-frequency bound (sym(Λ K) ≼ ω_max² Λ) at 60 % of the frequency the
+/// unbounded plan of this pair needs; bounded, the plan's gains have every
+/// generalised eigenvalue of (sym(Λ K), Λ) within ω_max² (to 1e-6), the bound is
+/// reported as binding, the deficit left is larger than the unbounded plan's and equals
+/// K_team,before − K_team,after, and it is the least such deficit: no convex combination
+/// of the plan with a feasible competitor (the unbounded plan scaled into the bound)
+/// does better.
+#[test]
+fn a_natural_frequency_bound_holds_and_leaves_a_reported_deficit() -> R {
+    let pr = pair(3)?;
+    let dk_w = Matrix6::identity() * 250.0;
+    let drop = StiffnessDrop::robot(&pr.lambda_w, &pr.rot_w, pr.p_w, &dk_w)?;
+    let free = compensate(
+        std::slice::from_ref(&pr.comp),
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    let lambda = *pr.comp.apparent_mass();
+    let top = |k: &Matrix6<f64>| {
+        top_natural_frequency_sq(&lambda, k)
+            .map(|(mu, _)| mu)
+            .expect("Λ is SPD")
+    };
+    let free_kp = free.gain_changes[0].new_kp;
+    // Bound at 60 % of the unbounded plan's frequency, above the nominal gains' one.
+    let w = 0.6 * top(&free_kp).sqrt();
+    assert!(w > 1.2 * top(comp_kp(&pr)).sqrt(), "ω_max {w} rad/s");
+    let comp = pr
+        .comp
+        .clone()
+        .with_bounds(Envelope::unbounded().with_omega_max(Some(w))?);
+    let plan = compensate(
+        std::slice::from_ref(&comp),
+        &pr.o,
+        std::slice::from_ref(&drop),
+    )?;
+    let new_kp = plan.gain_changes[0].new_kp;
+    assert!(
+        top(&new_kp) <= w * w * (1.0 + 1e-6),
+        "ω = {}",
+        top(&new_kp).sqrt()
+    );
+    assert!(
+        top(&new_kp) >= w * w * (1.0 - 1e-4),
+        "the bound is used: ω = {}",
+        top(&new_kp).sqrt()
+    );
+    assert!(plan.bound_binds);
+    assert_eq!(plan.frequency_binding, vec!["c".to_string()]);
+    assert!(plan.remaining_deficit_norm > free.remaining_deficit_norm + 1.0);
+    let before = team_stiffness(&pr, &pr.kp_w, comp.kp())?;
+    let after = team_stiffness(&pr, &(pr.kp_w - dk_w), &new_kp)?;
+    assert!(rel6(&plan.remaining_deficit, &(before - after)) < 1e-9);
+    // A feasible competitor: the unbounded change scaled until it fits.
+    let g = free_kp - comp.kp();
+    let (mut inside, mut outside) = (0.0, 1.0);
+    for _ in 0..60 {
+        let mid = 0.5 * (inside + outside);
+        if top(&(comp.kp() + g * mid)) > w * w {
+            outside = mid;
+        } else {
+            inside = mid;
+        }
+    }
+    let scaled = comp.kp() + g * inside;
+    for t in [0.0, 0.25, 0.5, 0.75, 1.0] {
+        let mix = new_kp * (1.0 - t) + scaled * t;
+        let deficit = (before - team_stiffness(&pr, &(pr.kp_w - dk_w), &mix)?).norm();
+        assert!(
+            deficit >= plan.remaining_deficit_norm * (1.0 - 1e-6),
+            "t = {t}: {deficit} < {}",
+            plan.remaining_deficit_norm
+        );
+    }
     Ok(())
 }
 

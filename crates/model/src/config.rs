@@ -35,6 +35,11 @@ pub struct DefaultGains {
     pub cartesian_kp: f64,
     #[serde(default = "default_joint_kp")]
     pub joint_kp: f64,
+    /// The highest closed-loop natural frequency its control loop holds (rad/s): the
+    /// default gain envelope bounds every eigenvalue of K_Px by its square. Absent:
+    /// unbounded.
+    #[serde(default)]
+    pub omega_max: Option<f64>,
 }
 
 fn default_cartesian_kp() -> f64 {
@@ -48,6 +53,7 @@ impl Default for DefaultGains {
     fn default() -> Self {
         Self {
             cartesian_kp: default_cartesian_kp(),
+            omega_max: None,
             joint_kp: default_joint_kp(),
         }
     }

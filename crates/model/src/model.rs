@@ -100,6 +100,11 @@ impl Model {
         self.joints.len()
     }
 
+    /// Each joint's limits, in joint order.
+    pub fn joint_limits(&self) -> Vec<JointLimits> {
+        self.joints.iter().map(|j| j.limits).collect()
+    }
+
     pub fn frame_index(&self, name: &str) -> Result<usize> {
         self.frames
             .iter()

@@ -9,7 +9,7 @@
 
 use std::collections::BTreeMap;
 
-use dyad_control::{ArmController, GainMatrix, ScheduleRef, TorqueExtremes, TorqueWatch};
+use dyad_control::{ArmController, GainMatrix, ScheduleRef, TorqueWatch};
 use dyad_decide::{
     AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, EstimateSchedule, Outputs, human_state,
 };
@@ -95,12 +95,7 @@ pub struct Sample {
 
 /// One arm's commanded torques τ − g(q) over every control tick of the run, against its
 /// robot's limits (`limits.torque`, `limits.torque_rate`).
-#[derive(Clone, Debug, Serialize)]
-pub struct ArmTorques {
-    pub name: String,
-    #[serde(flatten)]
-    pub extremes: TorqueExtremes,
-}
+pub use dyad_control::ArmTorques;
 
 /// What a run reports.
 #[derive(Clone, Debug, Serialize)]
@@ -232,10 +227,9 @@ impl Runner {
                 } else {
                     Drive::Plain(setup.controller()?)
                 };
-                let limits: Vec<_> = setup.model.joints.iter().map(|j| j.limits).collect();
                 Ok(ArmRun {
                     drive,
-                    torques: TorqueWatch::new(&limits),
+                    torques: TorqueWatch::new(&setup.model.joint_limits()),
                     setup,
                 })
             })
@@ -647,6 +641,7 @@ impl Runner {
             .map(|a| ArmTorques {
                 name: a.setup.name.clone(),
                 extremes: a.torques.extremes().clone(),
+                limiter: a.controller().limiter_stats(),
             })
             .collect();
         Ok(Report {

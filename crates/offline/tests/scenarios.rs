@@ -251,28 +251,54 @@ fn an_unannounced_ramp_is_followed_from_the_first_state_that_shows_it() {
 }
 
 /// The reference step of the left arm's gains (500 → 250 1/s² in one tick at the loaded
-/// equilibrium) changes its commanded torque τ − g by ≈ 2.3 N·m within 1 ms — ≈ 2300
-/// N·m/s, computed independently with Pinocchio from J, Λ and the pose error (issue 10):
-/// reported over a Panda's 1000 N·m/s, at the step's tick. The same weakening as a 0.5 s
-/// ramp stays within the limit. Every trace sample carries each arm's 7 torques.
+/// equilibrium) asks for a change of its commanded torque τ − g by ≈ 2.3 N·m within 1 ms
+/// — ≈ 2300 N·m/s, computed independently with Pinocchio from J, Λ and the pose error
+/// (issue 10), over a Panda's 1000 N·m/s. Uncompensated, the torque limiter at the arm's
+/// output sends it as a ramp at 1 N·m per tick: the reported rates stay within the
+/// limit, and the limiter's first correction, at the step's tick, is the 1.3 N·m the step
+/// asked beyond it. Compensated, the coordinator plans one ramp for both arms long
+/// enough for half of every joint's limit (the smoothstep's steepest slope included), so
+/// the limiter never binds and the load stays within 0.01 µm. Every trace sample carries
+/// each arm's 7 torques.
 #[test]
-fn torque_rates_are_reported_against_the_panda_limit() {
-    let step = run("two-pandas.toml", false);
-    let left = &step
+fn torque_rates_are_held_at_the_panda_limit() {
+    let alone = run_uncompensated("two-pandas.toml");
+    let left = alone
         .arms
         .iter()
         .find(|a| a.name == "left")
-        .expect("the left arm")
-        .extremes;
-    let rate = left.max_torque_rate.iter().copied().fold(0.0, f64::max);
-    assert!((rate - 2300.0).abs() < 230.0, "left arm: {rate} N·m/s");
-    assert_eq!(left.torque_rate_limit, vec![1000.0; 7]);
-    assert_eq!(left.ticks_over_rate_limit, 1);
-    let first = left.first_over_rate_limit.expect("over the limit");
+        .expect("the left arm");
+    let e = &left.extremes;
+    let rate = e.max_torque_rate.iter().copied().fold(0.0, f64::max);
+    assert!(rate <= 1000.0 * (1.0 + 1e-9), "left arm: {rate} N·m/s");
     assert!(
-        (first - 2.0).abs() < 1e-9,
-        "first over the limit at {first} s"
+        rate > 990.0,
+        "the limiter held the step at the limit: {rate} N·m/s"
     );
+    assert_eq!(e.torque_rate_limit, vec![1000.0; 7]);
+    assert_eq!(e.ticks_over_rate_limit, 0);
+    let l = left.limiter.expect("a limiter");
+    let first = l.first_limited.expect("the step made it bind");
+    assert!((first - 2.0).abs() < 1e-9, "first bound at {first} s");
+    assert!(
+        (l.max_correction - 1.3).abs() < 0.23,
+        "correction {} N·m",
+        l.max_correction
+    );
+
+    let step = run("two-pandas.toml", false);
+    for a in &step.arms {
+        let rate = a
+            .extremes
+            .max_torque_rate
+            .iter()
+            .copied()
+            .fold(0.0, f64::max);
+        assert!(rate <= 1000.0 * 0.5 * 1.05, "{}: {rate} N·m/s", a.name);
+        assert_eq!(a.limiter.map(|l| l.limited_ticks), Some(0), "{}", a.name);
+    }
+    let moved = step.events[0].max_excursion;
+    assert!(moved < 1e-8, "the load moved {moved} m");
     assert!(
         step.trace
             .iter()
@@ -285,5 +311,6 @@ fn torque_rates_are_reported_against_the_panda_limit() {
         let rate = e.max_torque_rate.iter().copied().fold(0.0, f64::max);
         assert_eq!(e.ticks_over_rate_limit, 0, "{}: {rate} N·m/s", a.name);
         assert!(rate < 1000.0, "{}: {rate} N·m/s", a.name);
+        assert_eq!(a.limiter.map(|l| l.limited_ticks), Some(0), "{}", a.name);
     }
 }

@@ -72,6 +72,21 @@ impl GainSpec {
     }
 }
 
+/// A robot's natural-frequency bound in a scenario: a number (rad/s) or `"unbounded"`.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(untagged)]
+pub enum OmegaMax {
+    Limit(f64),
+    Unbounded(Unbounded),
+}
+
+/// The word `"unbounded"`.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(rename_all = "lowercase")]
+pub enum Unbounded {
+    Unbounded,
+}
+
 /// One arm: a scenario's `[[robots]]` entry, and an agent's `[arm]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -105,6 +120,10 @@ pub struct RobotSpec {
     pub kp_max: Option<f64>,
     /// Largest |off-diagonal| entry a compensation may put in K_Px (1/s²).
     pub kp_off_diagonal_max: Option<f64>,
+    /// Highest closed-loop natural frequency of its gains (rad/s; every eigenvalue of
+    /// K_Px at most its square), or `"unbounded"`; absent: the robot file's
+    /// `gains.omega_max`.
+    pub omega_max: Option<OmegaMax>,
     /// Weight of this arm's gain changes in a multi-compensator program (kg², ≥ 0).
     #[serde(default)]
     pub compensation_weight: f64,

@@ -13,7 +13,7 @@ use dyad_proto::Id;
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 use crate::error::{Result, ScenarioError};
-use crate::file::{EventSpec, GainSpec, HumanSpec, RobotSpec, Scenario, diag3, vec3};
+use crate::file::{EventSpec, GainSpec, HumanSpec, OmegaMax, RobotSpec, Scenario, diag3, vec3};
 
 /// One arm as the scenario sets it up.
 #[derive(Clone, Debug)]
@@ -112,13 +112,20 @@ pub const DEFAULT_OFF_DIAGONAL_MAX: f64 = 1e6;
 /// The gain envelope a robot entry's `kp_min`, `kp_max`, `kp_off_diagonal_max` give (unset:
 /// [`DEFAULT_KP_RANGE`], [`DEFAULT_OFF_DIAGONAL_MAX`]), any rate; `field` names the entry
 /// in errors.
-pub fn envelope_of(r: &RobotSpec, field: &str) -> Result<Envelope> {
+pub fn envelope_of(r: &RobotSpec, robot: &RobotConfig, field: &str) -> Result<Envelope> {
+    let omega_max = match r.omega_max {
+        Some(OmegaMax::Unbounded(_)) => None,
+        Some(OmegaMax::Limit(w)) => Some(w),
+        None => robot.gains.omega_max,
+    };
     Envelope::diagonal(
         r.kp_min.unwrap_or(DEFAULT_KP_RANGE.0),
         r.kp_max.unwrap_or(DEFAULT_KP_RANGE.1),
         r.kp_off_diagonal_max.unwrap_or(DEFAULT_OFF_DIAGONAL_MAX),
     )
-    .map_err(|e| ScenarioError::field(&format!("{field}.kp_min"), e.to_string()))
+    .map_err(|e| ScenarioError::field(&format!("{field}.kp_min"), e.to_string()))?
+    .with_omega_max(omega_max)
+    .map_err(|e| ScenarioError::field(&format!("{field}.omega_max"), e.to_string()))
 }
 
 /// A human hand on the object.
@@ -153,6 +160,7 @@ impl ArmSetup {
     pub fn from_spec(
         r: &RobotSpec,
         gravity: &Vector3<f64>,
+        control_rate: f64,
         dir: &std::path::Path,
         field: &str,
     ) -> Result<ArmSetup> {
@@ -183,7 +191,12 @@ impl ArmSetup {
             config.gains.joint_kp
         };
         let kp = gain_of(&r.kp, default_kp, dim, &at("kp"))?;
-        let mut options = ControllerOptions::default();
+        let mut options = ControllerOptions {
+            // What a real arm accepts (its robot file's torque-rate and effort limits), at
+            // the output of every controller of this arm, the agent's and the runner's.
+            torque_limiter_period: Some(1.0 / control_rate),
+            ..ControllerOptions::default()
+        };
         if let Some(kd) = &r.kd {
             options.kd = Some(KpSpec::Full(kd.matrix(dim, &at("kd"))?));
         }
@@ -194,7 +207,7 @@ impl ArmSetup {
                 posture: None,
             });
         }
-        let envelope = envelope_of(r, field)?;
+        let envelope = envelope_of(r, &config, field)?;
         Ok(ArmSetup {
             name: r.name.clone(),
             model,
@@ -224,7 +237,7 @@ impl World {
                     .source
                     .parent()
                     .unwrap_or(std::path::Path::new("."));
-                ArmSetup::from_spec(r, &gravity, dir, &format!("robots[{i}]"))
+                ArmSetup::from_spec(r, &gravity, f.control_rate, dir, &format!("robots[{i}]"))
             })
             .collect::<Result<Vec<_>>>()?;
         let specs = arms

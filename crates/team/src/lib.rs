@@ -14,8 +14,9 @@
 //! much: never zero for a deficit it did not close.
 
 use dyad_deviation::{
-    CompensationPlan, Compensator, DeviationError, Envelope, Partner, StiffnessDrop, Team,
-    compensate, deviation_growth, embed_translational, robot_world_stiffness, stiffness_deficit,
+    CompensationPlan, Compensator, DeviationError, Envelope, Load, Partner, StiffnessDrop, Team,
+    compensate_for_load, deviation_growth, embed_translational, robot_world_stiffness,
+    stiffness_deficit,
 };
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use serde::Serialize;
@@ -355,6 +356,16 @@ impl TeamState {
         let mut remaining = deficit;
         let mut bound_binds = false;
         let mut commands = Vec::new();
+        // With the load known, a deficit a bound leaves is placed where it moves the
+        // load least.
+        let nominal = match reference_wrench {
+            Some(_) => Some(self.nominal_team_stiffness()?),
+            None => None,
+        };
+        let load = nominal.as_ref().zip(reference_wrench).map(|(k, w)| Load {
+            team_stiffness: k,
+            wrench: w,
+        });
         for stage in [strong, weak] {
             if stage.is_empty() {
                 continue;
@@ -388,7 +399,7 @@ impl TeamState {
                 remaining_deficit,
                 bound_binds: binds,
                 ..
-            } = compensate(&comps, &self.reference_point, &to_close)?;
+            } = compensate_for_load(&comps, &self.reference_point, &to_close, load)?;
             commands.extend(gain_changes.into_iter().map(|g| GainCommand {
                 robot: g.name,
                 kp: g.new_kp,

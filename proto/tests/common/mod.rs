@@ -63,6 +63,7 @@ pub fn envelope() -> GainEnvelope {
         kp_max: [1500.0; 6],
         off_diagonal_max: 400.0,
         max_rate: 2000.0,
+        omega_max: None,
     }
 }
 
@@ -97,6 +98,8 @@ pub fn robot_state() -> PartnerState {
         }],
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     }
 }
 
@@ -134,6 +137,8 @@ pub fn human_state() -> PartnerState {
         planned_ramps: vec![],
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     }
 }
 
@@ -234,6 +239,7 @@ pub fn joint_state() -> JointState {
         q: vec![0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
         v: vec![0.0; 7],
         tau_ext: vec![0.0, -4.1, 0.0, 3.2, 0.0, 0.9, 0.0],
+        repeated_in_a_row: 0,
     }
 }
 

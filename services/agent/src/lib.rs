@@ -145,6 +145,11 @@ pub struct AgentConfig {
     /// published. Default 20, as Franka's FCI.
     #[serde(default = "default_max_missed_ticks")]
     pub max_missed_ticks: u64,
+    /// Whether missed ticks engage the safe hold at all (default true). `dyad demo` turns
+    /// it off unless asked (`--safe-hold`): its simulator steps in wall-clock time on a
+    /// shared host, which misses ticks that an arm's real-time control PC would not.
+    #[serde(default = "default_safe_hold")]
+    pub safe_hold: bool,
     #[serde(default)]
     pub zenoh: ZenohSettings,
 }
@@ -176,6 +181,9 @@ fn default_watchdog() -> f64 {
 
 fn default_max_missed_ticks() -> u64 {
     dyad_decide::FCI_MAX_MISSED_TICKS
+}
+fn default_safe_hold() -> bool {
+    true
 }
 
 impl AgentConfig {
@@ -214,6 +222,7 @@ impl AgentConfig {
             budgets: dyad_bus::Budgets::default(),
             watchdog: default_watchdog(),
             max_missed_ticks: default_max_missed_ticks(),
+            safe_hold: default_safe_hold(),
             zenoh: ZenohSettings::default(),
         }
     }
@@ -311,7 +320,7 @@ fn build_arm(config: &AgentConfig, id: &Id) -> Result<(ArmAgent, f64), AgentErro
         state_rate: config.state_rate,
         announce_lead: config.announce_lead,
         command_max_age: config.command_max_age,
-        max_missed_ticks: config.max_missed_ticks,
+        max_missed_ticks: config.safe_hold.then_some(config.max_missed_ticks),
     };
     match (&config.arm, &config.scenario) {
         (Some(arm), None) => arm_of(arm, config.envelope.clone(), id, timing),
@@ -363,7 +372,14 @@ fn arm_setup(arm: &AgentArm, id: &Id) -> Result<ArmSetup, AgentError> {
         )));
     }
     let gravity = nalgebra::Vector3::from(arm.gravity);
-    ArmSetup::from_spec(&arm.robot, &gravity, Path::new("."), "arm.robot").map_err(invalid)
+    ArmSetup::from_spec(
+        &arm.robot,
+        &gravity,
+        arm.control_rate,
+        Path::new("."),
+        "arm.robot",
+    )
+    .map_err(invalid)
 }
 
 /// The arm of `config`'s `[arm]` simulated in this process for `duration` (s of robot
@@ -678,7 +694,7 @@ impl<R: RobotInterface> Control<R> {
         }
         self.now = self.now.max(s.time);
         self.clock.store(self.now.to_bits(), Ordering::Relaxed);
-        if let Some(hold) = self.arm.on_tick(s.tick, self.now)? {
+        if let Some(hold) = self.arm.on_tick(s.tick, s.repeated_in_a_row, self.now)? {
             self.outbox
                 .safe_hold(self.now, hold, self.arm.missed_ticks());
         }

@@ -53,6 +53,8 @@ pub struct JointSample {
     pub v: DVector<f64>,
     /// External joint torques τ_ext = Jᵀ f (N·m).
     pub tau_ext: DVector<f64>,
+    /// Ticks in a row, up to this one, the robot stepped with a repeated torque.
+    pub repeated_in_a_row: u64,
 }
 
 /// The arm the agent drives.
@@ -183,6 +185,7 @@ impl RobotInterface for SimRobot {
             q: DVector::from_vec(m.q),
             v: DVector::from_vec(m.v),
             tau_ext: DVector::from_vec(m.tau_ext),
+            repeated_in_a_row: m.repeated_in_a_row,
         })
     }
 
@@ -215,6 +218,7 @@ mod tests {
             q: vec![0.0; 7],
             v: vec![0.0; 7],
             tau_ext: vec![0.0; 7],
+            repeated_in_a_row: 0,
         }
     }
 
@@ -356,6 +360,8 @@ impl PlantRobot {
             q: arm.q().clone(),
             v: arm.qdot().clone(),
             tau_ext: arm.external_joint_torque().clone(),
+            // Stepped here, after its torque: never repeated.
+            repeated_in_a_row: 0,
         })
     }
 }

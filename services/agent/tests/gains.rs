@@ -118,6 +118,7 @@ fn fake_sim(session: Arc<Session>, world: Id, arm: Id, stop: Arc<AtomicBool>) {
                 q: Q0.to_vec(),
                 v: vec![0.0; 7],
                 tau_ext: vec![0.0; 7],
+                repeated_in_a_row: 0,
             };
             if publisher.put(&msg).await.is_err() {
                 break;
@@ -222,6 +223,7 @@ async fn agent_refuses_bad_gain_commands_and_applies_a_valid_one() {
             kp_max: [1500.0; 6],
             off_diagonal_max: 400.0,
             max_rate: Some(1000.0),
+            omega_max: None,
         });
     })
     .await;

@@ -141,10 +141,13 @@ fn state(arm: &Arm, g: &Gains, hdr: &mut HeaderSource, stamp: f64) -> PartnerSta
             kp_max: [1e6; 6],
             off_diagonal_max: 1e6,
             max_rate: 1e6,
+            omega_max: None,
         }),
         planned_ramps: g.ramps.clone(),
         rejected: Default::default(),
         safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
     }
 }
 

@@ -26,6 +26,7 @@ use std::time::{Duration, Instant};
 use dyad_bus::{
     JsonPublisher, RejectCounters, RejectReason, SubscribeOptions, TypedSubscriber, ZenohSettings,
 };
+use dyad_control::{ArmTorques, TorqueWatch};
 use dyad_plant::{Attachment, Plant, StiffnessSchedule};
 use dyad_proto::{
     HeaderSource, HumanWrench, Id, JointState, SimRunState, SimStatus, ToWire, TorqueCommand, keys,
@@ -135,6 +136,10 @@ pub struct SimConfig {
     /// in a fast lockstep run. Relative paths in a config file are relative to that file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trace: Option<PathBuf>,
+    /// Write the run's summary ([`SimSummary`], JSON) to this file when it ends (relative:
+    /// to the config file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub summary: Option<PathBuf>,
 }
 
 fn default_world() -> String {
@@ -189,6 +194,7 @@ impl SimConfig {
             budgets: dyad_bus::Budgets::default(),
             watchdog: default_watchdog(),
             trace: None,
+            summary: None,
         })
     }
 
@@ -207,10 +213,13 @@ impl SimConfig {
             let dir = path.parent().unwrap_or(Path::new("."));
             config.scenario = dir.join(&config.scenario);
         }
-        if let Some(trace) = config.trace.as_mut()
-            && trace.is_relative()
+        for file in [config.trace.as_mut(), config.summary.as_mut()]
+            .into_iter()
+            .flatten()
         {
-            *trace = path.parent().unwrap_or(Path::new(".")).join(&*trace);
+            if file.is_relative() {
+                *file = path.parent().unwrap_or(Path::new(".")).join(&*file);
+            }
         }
         if config.team.is_empty() {
             config.team = scenario_team(&load_scenario(&config.scenario)?);
@@ -255,6 +264,9 @@ pub struct SimSummary {
     /// state in time (as Franka's FCI repeats the last command): in all, and the longest
     /// run in a row. Zero in lock-step, where the simulator waits.
     pub repeated_torques: BTreeMap<String, RepeatedTorques>,
+    /// Per arm, the largest torque and torque rate it was stepped with (τ − g, every
+    /// tick) against its robot's limits: what a real arm would have received.
+    pub arms: Vec<ArmTorques>,
 }
 
 /// Ticks one arm's torque was repeated.
@@ -274,6 +286,8 @@ struct ArmSlot {
     headers: HeaderSource,
     repeated: RepeatedTorques,
     run: u64,
+    /// The torques it stepped with (τ − g over every tick, against the robot's limits).
+    torques: TorqueWatch,
 }
 
 struct HumanSlot {
@@ -391,6 +405,7 @@ impl Sim {
                 q: arm.q().to_wire(),
                 v: arm.qdot().to_wire(),
                 tau_ext: arm.external_joint_torque().to_wire(),
+                repeated_in_a_row: slot.run,
             };
             slot.state_pub.put(&msg).await?;
         }
@@ -443,7 +458,8 @@ impl Sim {
     fn step(&mut self) -> Result<(), SimError> {
         self.update_humans()?;
         // A torque that does not answer this tick's state is the last one, repeated.
-        for a in &mut self.arms {
+        let t = self.time();
+        for (a, state) in self.arms.iter_mut().zip(self.plant.arms()) {
             if a.tick == Some(self.tick) {
                 a.run = 0;
             } else {
@@ -451,6 +467,7 @@ impl Sim {
                 a.repeated.total += 1;
                 a.repeated.longest_run = a.repeated.longest_run.max(a.run);
             }
+            a.torques.observe(t, &a.tau, &state.terms().gravity_torque);
         }
         let torques: Vec<DVector<f64>> = self.arms.iter().map(|a| a.tau.clone()).collect();
         let dt = self.period / self.substeps as f64;
@@ -560,7 +577,14 @@ pub async fn run(
     info!(scenario = %config.scenario.display(), world = %world_id, team = %team, arms = ?arm_ids, lockstep = config.lockstep, duration = f.duration, "simulator starting");
 
     let outcome = simulate(&mut sim, &config, steps, &mut shutdown).await;
-    finish(sim, session, outcome).await
+    finish(sim, session, outcome, config.summary.as_deref()).await
+}
+
+fn write_summary(path: &Path, summary: &SimSummary) -> Result<(), SimError> {
+    let text = serde_json::to_string_pretty(summary)
+        .map_err(|e| SimError::Config(format!("the run's summary: {e}")))?;
+    std::fs::write(path, text)
+        .map_err(|e| SimError::Config(format!("writing the summary to {}: {e}", path.display())))
 }
 
 /// Every arm's torques of this world, within the control budget.
@@ -605,6 +629,7 @@ async fn arm_slots(
             headers: HeaderSource::new(sim_id.clone()),
             repeated: RepeatedTorques::default(),
             run: 0,
+            torques: TorqueWatch::new(&arm.model().joint_limits()),
             id,
         });
     }
@@ -646,10 +671,16 @@ async fn finish(
     mut sim: Sim,
     session: dyad_bus::Session,
     outcome: Result<Duration, SimError>,
+    summary_file: Option<&Path>,
 ) -> Result<SimSummary, SimError> {
-    // Complete on disk before anyone hears `finished` (kept even after a failed run).
+    // Complete on disk before anyone hears `finished` (kept even after a failed run), as
+    // the summary of a run that ended well: a listener may stop us once it hears.
     let traced = sim.finish_trace();
-    let (ticks, sim_time) = (sim.tick, sim.time());
+    let summary = sim.summary(outcome.as_ref().map_or(0.0, |d| d.as_secs_f64()));
+    let written = match (&outcome, summary_file) {
+        (Ok(_), Some(path)) => write_summary(path, &summary),
+        _ => Ok(()),
+    };
     let linger = Instant::now();
     while linger.elapsed() < FINISH_LINGER {
         if let Err(e) = sim.status(SimRunState::Finished, 0.0).await {
@@ -658,41 +689,60 @@ async fn finish(
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let rejected: BTreeMap<String, u64> = sim
-        .counters
-        .snapshot()
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
-    let repeated_torques: BTreeMap<String, RepeatedTorques> = sim
-        .arms
-        .iter()
-        .map(|a| (a.id.to_string(), a.repeated))
-        .collect();
-    if repeated_torques.values().any(|r| r.total > 0) {
-        warn!(
-            ?repeated_torques,
-            "ticks stepped with a repeated torque (no answer in time)"
-        );
-    }
     drop(sim);
     if let Err(e) = session.close().await {
         warn!(error = %e, "closing the zenoh session");
     }
-    let wall_time = outcome?.as_secs_f64();
+    outcome?;
     traced?;
-    Ok(SimSummary {
-        ticks,
-        sim_time,
-        wall_time,
-        real_time_factor: if wall_time > 0.0 {
-            sim_time / wall_time
-        } else {
-            0.0
-        },
-        rejected,
-        repeated_torques,
-    })
+    written?;
+    Ok(summary)
+}
+
+impl Sim {
+    /// What the run did, `wall_time` (s) from its first step to its end.
+    fn summary(&self, wall_time: f64) -> SimSummary {
+        let rejected: BTreeMap<String, u64> = self
+            .counters
+            .snapshot()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        let repeated_torques: BTreeMap<String, RepeatedTorques> = self
+            .arms
+            .iter()
+            .map(|a| (a.id.to_string(), a.repeated))
+            .collect();
+        let arms: Vec<ArmTorques> = self
+            .arms
+            .iter()
+            .map(|a| ArmTorques {
+                name: a.id.to_string(),
+                extremes: a.torques.extremes().clone(),
+                limiter: None,
+            })
+            .collect();
+        if repeated_torques.values().any(|r| r.total > 0) {
+            warn!(
+                ?repeated_torques,
+                "ticks stepped with a repeated torque (no answer in time)"
+            );
+        }
+        let sim_time = self.time();
+        SimSummary {
+            ticks: self.tick,
+            sim_time,
+            wall_time,
+            real_time_factor: if wall_time > 0.0 {
+                sim_time / wall_time
+            } else {
+                0.0
+            },
+            rejected,
+            repeated_torques,
+            arms,
+        }
+    }
 }
 
 /// Repeats tick 0 until every arm answered it (`Ok(false)`: shutdown meanwhile).

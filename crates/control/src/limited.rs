@@ -1,0 +1,78 @@
+//! A controller whose torques pass through a [`TorqueLimiter`]: what every agent runs on
+//! an arm with torque-rate limits, and the offline runner with it.
+
+use dyad_model::{AllTerms, Model};
+use nalgebra::{DVector, Matrix6};
+
+use crate::controller::{ArmController, ControllerKind, ScheduleMut, ScheduleRef};
+use crate::error::ControlError;
+use crate::qp::QpStats;
+use crate::reference::Reference;
+use crate::torque::{LimiterStats, TorqueLimiter};
+
+/// `inner`'s law, then the limiter on its output.
+pub struct Limited {
+    inner: Box<dyn ArmController>,
+    limiter: TorqueLimiter,
+}
+
+impl Limited {
+    pub fn new(inner: Box<dyn ArmController>, limiter: TorqueLimiter) -> Self {
+        Self { inner, limiter }
+    }
+}
+
+impl ArmController for Limited {
+    fn torque(
+        &mut self,
+        time: f64,
+        q: &DVector<f64>,
+        v: &DVector<f64>,
+    ) -> Result<DVector<f64>, ControlError> {
+        let tau = self.inner.torque(time, q, v)?;
+        let Some(terms) = self.inner.last_terms() else {
+            return Ok(tau);
+        };
+        Ok(self.limiter.apply(time, &tau, &terms.gravity_torque))
+    }
+
+    fn gain_schedule(&self) -> ScheduleRef<'_> {
+        self.inner.gain_schedule()
+    }
+
+    fn gain_schedule_mut(&mut self) -> ScheduleMut<'_> {
+        self.inner.gain_schedule_mut()
+    }
+
+    fn last_terms(&self) -> Option<&AllTerms> {
+        self.inner.last_terms()
+    }
+
+    fn last_task_inertia(&self) -> Option<&Matrix6<f64>> {
+        self.inner.last_task_inertia()
+    }
+
+    fn kind(&self) -> ControllerKind {
+        self.inner.kind()
+    }
+
+    fn model(&self) -> &Model {
+        self.inner.model()
+    }
+
+    fn reference(&self) -> Reference {
+        self.inner.reference()
+    }
+
+    fn set_reference(&mut self, reference: Reference) -> Result<(), ControlError> {
+        self.inner.set_reference(reference)
+    }
+
+    fn qp_stats(&self) -> Option<&QpStats> {
+        self.inner.qp_stats()
+    }
+
+    fn limiter_stats(&self) -> Option<LimiterStats> {
+        Some(self.limiter.stats())
+    }
+}
