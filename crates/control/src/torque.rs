@@ -19,7 +19,6 @@ use crate::error::ControlError;
 /// so a prediction and the plant see the same torque.
 #[derive(Clone, Debug)]
 pub struct TorqueLimiter {
-    period: f64,
     /// Largest change of τ − g per tick (N·m), per joint.
     step: DVector<f64>,
     /// |τ| ≤ effort (N·m).
@@ -57,14 +56,13 @@ impl TorqueLimiter {
             });
         }
         for l in limits {
-            for (what, v) in [("torque_rate", l.torque_rate), ("effort", l.effort)] {
+            for (what, v) in [
+                ("joint torque-rate limit", l.torque_rate),
+                ("joint effort limit", l.effort),
+            ] {
                 if v.is_nan() || v <= 0.0 {
                     return Err(ControlError::InvalidParameter {
-                        what: if what == "effort" {
-                            "joint effort limit"
-                        } else {
-                            "joint torque-rate limit"
-                        },
+                        what,
                         value: v,
                         reason: "must be > 0 (N·m, N·m/s; infinite: none)",
                     });
@@ -72,7 +70,6 @@ impl TorqueLimiter {
             }
         }
         Ok(Self {
-            period,
             step: DVector::from_iterator(
                 limits.len(),
                 limits.iter().map(|l| l.torque_rate * period),
@@ -81,18 +78,6 @@ impl TorqueLimiter {
             last: None,
             stats: LimiterStats::default(),
         })
-    }
-
-    /// Whether any limit is finite (otherwise it never binds).
-    pub fn binds_at_all(&self) -> bool {
-        self.step
-            .iter()
-            .chain(self.effort.iter())
-            .any(|x| x.is_finite())
-    }
-
-    pub fn period(&self) -> f64 {
-        self.period
     }
 
     /// The torque to send at `time` (s) for the law's `tau` (N·m, gravity included) with

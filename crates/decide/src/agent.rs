@@ -345,12 +345,7 @@ impl ArmAgent {
         }
         if let Some(w) = self.envelope.omega_max {
             // At the stiffness mass of the last cycle: what the loop would have to hold.
-            let mass = self.controller.last_task_inertia().and_then(|l| {
-                self.params
-                    .kind
-                    .stiffness_mass(&((l + l.transpose()) * 0.5))
-            });
-            let Some(mass) = mass else {
+            let Some(mass) = self.stiffness_mass() else {
                 return Err(Rejection::new(
                     RejectReason::OutOfBounds,
                     format!("no apparent mass yet to check omega_max = {w} rad/s against"),
@@ -486,8 +481,7 @@ impl ArmAgent {
     /// empty vector: unknown); `None` before the controller's first cycle.
     pub fn state(&self, header: Header, now: f64, tau_ext: &DVector<f64>) -> Option<PartnerState> {
         let terms = self.controller.last_terms()?;
-        let lambda = self.controller.last_task_inertia()?;
-        let lambda = (lambda + lambda.transpose()) * 0.5;
+        let lambda = self.task_inertia()?;
         let gains = self.controller.task_gains_at(now)?;
         let (kp, kd) = (gains.kp, gains.kd);
         let r = self.params.base.rotation;
@@ -539,6 +533,17 @@ impl ArmAgent {
             ),
             torque_rate_limit: self.torque_rate_limit(),
         })
+    }
+
+    /// Λ of the last cycle, symmetrised (base axes).
+    fn task_inertia(&self) -> Option<Matrix6<f64>> {
+        let l = self.controller.last_task_inertia()?;
+        Some((l + l.transpose()) * 0.5)
+    }
+
+    /// The stiffness mass of the last cycle: what makes the grasp stiffness of K_Px.
+    fn stiffness_mass(&self) -> Option<Matrix6<f64>> {
+        self.params.kind.stiffness_mass(&self.task_inertia()?)
     }
 
     /// Its joints' torque-rate limits (N·m/s), when every one is finite.
