@@ -10,4 +10,4 @@ pub mod single_arm;
 pub mod sweep;
 
 pub use dyad_scenario::{Result, Scenario, ScenarioError};
-pub use runner::{InternalWrenchRecord, Phase, Report, Runner};
+pub use runner::{EnvelopeUse, InternalWrenchRecord, Phase, Report, Runner};

@@ -13,7 +13,9 @@ use dyad_control::{ArmController, GainMatrix, ScheduleRef, TorqueWatch};
 use dyad_decide::{
     AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, EstimateSchedule, Outputs, human_state,
 };
-use dyad_deviation::{DeviationError, InternalDecomposition, Space, apparent_mass, compliance};
+use dyad_deviation::{
+    DeviationError, InternalDecomposition, Space, apparent_mass, compliance, min_eigenvalue_real_part,
+};
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};
 use dyad_team::{HumanPartner, RobotPartner, TeamState};
@@ -61,10 +63,23 @@ pub struct Phase {
     pub predicted_exact: Option<[f64; 3]>,
     /// K_Px of every robot at the phase's end (1/s², base axes; n×n for joint control).
     pub gains: BTreeMap<String, Vec<Vec<f64>>>,
+    /// What each task-space robot's applied gains use of its envelope at the phase's end.
+    pub envelope: BTreeMap<String, EnvelopeUse>,
     /// Each partner's internal wrench (docs/team-model.md §Internal wrench), robots then
     /// humans: predicted by the team model at the phase's end configuration, measured from
     /// the plant's constraint (and hand) wrenches averaged over the last 100 ms.
     pub internal_wrench: Vec<InternalWrenchRecord>,
+}
+
+/// What a task-space robot's applied gains use of its envelope (docs/decisions.md §Natural
+/// frequency, §Grasp stiffness).
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct EnvelopeUse {
+    /// The largest real part of K_Px's eigenvalues (1/s²): ω_max² bounds it.
+    pub kp_eigenvalue_max: f64,
+    /// The largest eigenvalues of the translational and rotational blocks of sym(S),
+    /// S = Λ K_Px the grasp stiffness (N/m, N·m/rad): `grasp_stiffness_max` bounds them.
+    pub grasp_stiffness_max: [f64; 2],
 }
 
 /// One partner's internal wrench h_int,i = h_i − S_i X_i S_team⁻¹ G h (S the nominal
@@ -757,24 +772,38 @@ impl Runner {
         } else {
             None
         };
-        let gains = self
-            .arms
-            .iter()
-            .map(|a| {
-                let c = a.controller();
-                let t = end - TIME_TOLERANCE;
-                // The gains applied (an energy tank may hold them short of the schedule).
-                let kp = match c.task_gains_at(t) {
-                    Some(g) => {
-                        g.kp.row_iter()
-                            .map(|r| r.iter().copied().collect())
-                            .collect()
-                    }
-                    None => c.gain_schedule().kp_rows_at(t),
-                };
-                (a.setup.name.clone(), kp)
-            })
-            .collect();
+        let t = end - TIME_TOLERANCE;
+        let mut gains = BTreeMap::new();
+        let mut envelope = BTreeMap::new();
+        for (i, a) in self.arms.iter().enumerate() {
+            let c = a.controller();
+            // The gains applied (an energy tank may hold them short of the schedule).
+            let kp = match c.task_gains_at(t) {
+                Some(g) => {
+                    let (mass, _) = self.stiffness_model(i)?;
+                    let s = mass * g.kp;
+                    let s = (s + s.transpose()) / 2.0;
+                    let largest = |m: Matrix3<f64>| m.symmetric_eigenvalues().max();
+                    let negated = -g.kp.to_dmatrix();
+                    envelope.insert(
+                        a.setup.name.clone(),
+                        EnvelopeUse {
+                            kp_eigenvalue_max: -min_eigenvalue_real_part(&negated)
+                                .unwrap_or(f64::NAN),
+                            grasp_stiffness_max: [
+                                largest(s.fixed_view::<3, 3>(0, 0).into_owned()),
+                                largest(s.fixed_view::<3, 3>(3, 3).into_owned()),
+                            ],
+                        },
+                    );
+                    g.kp.row_iter()
+                        .map(|r| r.iter().copied().collect())
+                        .collect()
+                }
+                None => c.gain_schedule().kp_rows_at(t),
+            };
+            gains.insert(a.setup.name.clone(), kp);
+        }
         tally.phases.push(Phase {
             from: tally.phase_start,
             to: end,
@@ -784,6 +813,7 @@ impl Runner {
             predicted_paper: p.paper.to_wire(),
             predicted_exact: exact,
             gains,
+            envelope,
             internal_wrench: self.internal_wrench(tally, end)?,
         });
         tally.phase_start = end;

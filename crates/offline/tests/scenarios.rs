@@ -442,4 +442,31 @@ fn the_binding_bound_is_named() {
     let c = &free.compensations[0];
     assert!(!c.bound_binds, "{:?}", c.binding_bounds);
     assert!(c.binding_bounds.is_empty());
+
+    // The applied gains of every phase: within ω_max² = 10⁴ 1/s² and the Panda's S_max
+    // (10⁴ N/m, 10³ N·m/rad) under the default envelope; the unbounded plan goes past
+    // ω_max² (the right arm's 22 658 1/s² of docs/decisions.md §Natural frequency).
+    let most = |r: &Report, arm: &str| {
+        r.phases
+            .iter()
+            .map(|p| p.envelope[arm])
+            .fold((0.0f64, [0.0f64; 2]), |(e, s), u| {
+                (
+                    e.max(u.kp_eigenvalue_max),
+                    [
+                        s[0].max(u.grasp_stiffness_max[0]),
+                        s[1].max(u.grasp_stiffness_max[1]),
+                    ],
+                )
+            })
+    };
+    for arm in ["left", "right"] {
+        let (eig, grasp) = most(&r, arm);
+        assert!(eig <= 1e4 * (1.0 + 1e-6), "{arm}: {eig}");
+        assert!(grasp[0] <= 1e4 && grasp[1] <= 1e3, "{arm}: {grasp:?}");
+    }
+    let (eig, _) = most(&r, "right");
+    assert!(eig > 0.99e4, "the bound is reached: {eig}");
+    let (eig, _) = most(&free, "right");
+    assert!(eig > 2e4, "unbounded, past ω_max²: {eig}");
 }
