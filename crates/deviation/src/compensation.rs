@@ -155,12 +155,8 @@ fn pencil_eigenpairs(
     kp: &Matrix6<f64>,
     b: &Matrix6<f64>,
 ) -> Option<Vec<(f64, Vector6<f64>)>> {
-    let s = mass * kp;
-    let sym = (s + s.transpose()) * 0.5;
-    let l = b.cholesky()?.l();
-    let l_inv = l.try_inverse()?;
-    let c = l_inv * sym * l_inv.transpose();
-    let eig = ((c + c.transpose()) * 0.5).symmetric_eigen();
+    let (c, l_inv) = pencil_standard_form(mass, kp, b)?;
+    let eig = c.symmetric_eigen();
     Some(
         (0..6)
             .map(|i| {
@@ -171,6 +167,31 @@ fn pencil_eigenpairs(
             })
             .collect(),
     )
+}
+
+/// The eigenvalues alone of [`pencil_eigenpairs`] (no eigenvectors: cheaper, for a
+/// check).
+fn pencil_eigenvalues(
+    mass: &Matrix6<f64>,
+    kp: &Matrix6<f64>,
+    b: &Matrix6<f64>,
+) -> Option<Vector6<f64>> {
+    Some(pencil_standard_form(mass, kp, b)?.0.symmetric_eigenvalues())
+}
+
+/// C = L⁻¹ sym(Λ K) L⁻ᵀ with B = L Lᵀ (Cholesky): the pencil (sym(Λ K), B) as a
+/// symmetric eigenproblem, C u = μ u with v = L⁻ᵀ u; and L⁻¹.
+fn pencil_standard_form(
+    mass: &Matrix6<f64>,
+    kp: &Matrix6<f64>,
+    b: &Matrix6<f64>,
+) -> Option<(Matrix6<f64>, Matrix6<f64>)> {
+    let s = mass * kp;
+    let sym = (s + s.transpose()) * 0.5;
+    let l = b.cholesky()?.l();
+    let l_inv = l.try_inverse()?;
+    let c = l_inv * sym * l_inv.transpose();
+    Some(((c + c.transpose()) * 0.5, l_inv))
 }
 
 impl Envelope {
@@ -830,6 +851,10 @@ const MAX_CUT_ROUNDS: usize = 60;
 /// (relative tolerance 1e-6 on ω) passes.
 const CUT_MARGIN: f64 = 1e-7;
 
+/// A deficit closed to this fraction of its size leaves nothing for the load's
+/// deviation rows to place (dyad-team's tolerance for a closed deficit).
+const CLOSED: f64 = 1e-9;
+
 /// clarabel's gap and feasibility tolerances on the normalised problem.
 const QP_TOL: f64 = 1e-10;
 
@@ -876,22 +901,18 @@ pub fn compensate_for_load(
     let scale = if d_norm > 0.0 { d_norm } else { 1.0 };
     let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
 
-    // vec(L G Rr) = (Rrᵀ ⊗ L) vec(G), column-major vec.
+    // vec(L G Rr) = (Rrᵀ ⊗ L) vec(G), column-major vec: the scaled change of K_team is
+    // y = M x, M = [M_1 … M_c] (eq. (23)).
     let maps: Vec<(Matrix6<f64>, Matrix6<f64>)> = compensators
         .iter()
         .map(|c| c.team_map(reference_point))
         .collect();
-    let mut stacked = DMatrix::zeros(36 + n, n);
-    for (i, ((l, rr), c)) in maps.iter().zip(compensators).enumerate() {
-        let block = dyn6(&rr.transpose()).kronecker(&dyn6(l));
-        stacked.view_mut((0, 36 * i), (36, 36)).copy_from(&block);
-        let sw = c.weight.sqrt();
-        for k in 0..36 {
-            stacked[(36 + 36 * i + k, 36 * i + k)] = sw;
-        }
+    let mut team_map = DMatrix::zeros(36, n);
+    for (i, (l, rr)) in maps.iter().enumerate() {
+        team_map
+            .view_mut((0, 36 * i), (36, 36))
+            .copy_from(&dyn6(&rr.transpose()).kronecker(&dyn6(l)));
     }
-    let mut rhs = DVector::zeros(36 + n);
-    rhs.rows_mut(0, 36).copy_from(&d_hat);
 
     // Bounds on the scaled increase x = G / ‖D‖.
     let mut lo = DVector::zeros(n);
@@ -904,10 +925,7 @@ pub fn compensate_for_load(
         }
     }
 
-    let blocks: Vec<DMatrix<f64>> = (0..compensators.len())
-        .map(|i| stacked.view((0, 36 * i), (36, 36)).into_owned())
-        .collect();
-    let unconstrained = unconstrained_optimum(&stacked, &rhs, &blocks, compensators, &d_hat)?;
+    let unconstrained = unconstrained_optimum(&team_map, &maps, compensators, &d_hat)?;
     // Energy budgets: one row each, kept in every solve (feasible at G = 0).
     let energy = energy_rows(compensators, scale, n);
     let feasible = unconstrained.iter().enumerate().all(|(i, &x)| {
@@ -919,9 +937,7 @@ pub fn compensate_for_load(
         .map(|(_, (a, _))| a.dot(&unconstrained))
         .collect();
 
-    let mut p = 2.0 * stacked.transpose() * &stacked;
-    let mut q = -2.0 * stacked.rows(0, 36).transpose() * &d_hat;
-    let clamp = |x: DVector<f64>| x.zip_zip_map(&lo, &hi, |v, l, h| v.clamp(l, h));
+    let mut program = Program::new(team_map, compensators, &d_hat, lo, hi);
     let mut cuts = Cuts {
         rows: Vec::new(),
         of: vec![Vec::new(); compensators.len()],
@@ -932,12 +948,9 @@ pub fn compensate_for_load(
     let (mut x, mut method) = if feasible {
         (unconstrained, PlanMethod::LeastSquares)
     } else {
-        (
-            clamp(solve_qp(&p, &q, &lo, &hi, &cuts.rows)?),
-            PlanMethod::Clarabel,
-        )
+        (program.solve(&cuts.rows)?, PlanMethod::Clarabel)
     };
-    if cuts.run(compensators, &p, &q, (&lo, &hi), scale, &mut x)? {
+    if cuts.run(compensators, &program, scale, &mut x)? {
         method = PlanMethod::Clarabel;
     }
     // The internal-wrench bound: first-order rows kept with the cuts (internal.rs).
@@ -945,26 +958,26 @@ pub fn compensate_for_load(
     let mut internal_binds = false;
     if let Some(limit) = internal
         && limit.enforce(compensators, scale, &mut x, &mut cuts.rows, |rows| {
-            solve_qp(&p, &q, &lo, &hi, rows).map(clamp)
+            program.solve(rows)
         })?
     {
         internal_binds = true;
         method = PlanMethod::Clarabel;
-        cuts.run(compensators, &p, &q, (&lo, &hi), scale, &mut x)?;
+        cuts.run(compensators, &program, scale, &mut x)?;
     }
     // A bound left a deficit: with the load known, minimise the deviation it causes.
     if method == PlanMethod::Clarabel
+        && (&d_hat - program.team_map() * &x).norm() > CLOSED
         && let Some(load) = load
-        && let Some((e, rhs)) = deviation_rows(load, &stacked.rows(0, 36).into_owned(), &d_hat)?
+        && let Some((e, rhs)) = deviation_rows(load, &d_hat)?
     {
-        p += 2.0 * e.transpose() * &e;
-        q -= 2.0 * e.transpose() * rhs;
-        x = clamp(solve_qp(&p, &q, &lo, &hi, &cuts.rows)?);
-        cuts.run(compensators, &p, &q, (&lo, &hi), scale, &mut x)?;
+        program.add_rows(&e, &rhs);
+        x = program.solve(&cuts.rows)?;
+        cuts.run(compensators, &program, scale, &mut x)?;
         if let Some(limit) = internal {
             internal_binds |=
                 limit.enforce(compensators, scale, &mut x, &mut cuts.rows, |rows| {
-                    solve_qp(&p, &q, &lo, &hi, rows).map(clamp)
+                    program.solve(rows)
                 })?;
         }
     }
@@ -987,8 +1000,9 @@ pub fn compensate_for_load(
     }
     // Binding: at a bound (within 1e-7, scaled) with the objective's gradient pushing
     // outwards (more than 1e-6 of its size at G = 0).
-    let grad = &p * &x + &q;
-    let grad_tol = 1e-6 * q.amax().max(f64::MIN_POSITIVE);
+    let grad = program.gradient(&x);
+    let grad_tol = 1e-6 * program.gradient_at_zero().amax().max(f64::MIN_POSITIVE);
+    let (lo, hi) = (&program.lo, &program.hi);
     for ((i, (a, b)), wanted) in cuts.energy.iter().zip(&energy_wanted) {
         let slack = b - a.dot(&x);
         // Over it unconstrained, or at it with the objective pushing across (rows have
@@ -1090,8 +1104,8 @@ impl Lmi {
     /// Whether some eigenvalue at gains `kp` is on the wrong side of the limit (or the
     /// pencil cannot be formed).
     fn violated(&self, mass: &Matrix6<f64>, kp: &Matrix6<f64>) -> bool {
-        self.pairs(mass, kp).is_none_or(|pairs| {
-            pairs.iter().any(|(mu, _)| {
+        pencil_eigenvalues(mass, kp, &self.b).is_none_or(|mus| {
+            mus.iter().any(|mu| {
                 if self.upper {
                     *mu > self.limit
                 } else {
@@ -1154,6 +1168,10 @@ fn lmi_cuts(
         }
         let kp = c.kp + Matrix6::from_column_slice(x.rows(36 * i, 36).as_slice()) * scale;
         for lmi in &lmis {
+            // Eigenvectors only for an LMI the gains break (most are within theirs).
+            if !lmi.violated(&c.apparent_mass, &kp) {
+                continue;
+            }
             let Some(pairs) = lmi.pairs(&c.apparent_mass, &kp) else {
                 continue;
             };
@@ -1244,9 +1262,7 @@ impl Cuts {
     fn run(
         &mut self,
         compensators: &[Compensator],
-        p: &DMatrix<f64>,
-        q: &DVector<f64>,
-        (lo, hi): (&DVector<f64>, &DVector<f64>),
+        program: &Program,
         scale: f64,
         x: &mut DVector<f64>,
     ) -> Result<bool> {
@@ -1263,7 +1279,7 @@ impl Cuts {
                 }
                 self.rows.push(cut);
             }
-            *x = solve_qp(p, q, lo, hi, &self.rows)?.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h));
+            *x = program.solve(&self.rows)?;
             solved = true;
         }
         Ok(solved)
@@ -1285,13 +1301,12 @@ pub struct Load<'a> {
 /// size without compensation.
 const DEVIATION_WEIGHT: f64 = 1e2;
 
-/// Rows (E, e) of ‖e − E x‖², the predicted deviation change under `load` — δ_after −
+/// Rows (E, e) of ‖e − E y‖², the predicted deviation change under `load` — δ_after −
 /// δ_before ≈ K⁻¹ R δ₀ to first order, with R = D − Σ_c A_c(G_c) the deficit left
 /// and δ₀ = K⁻¹ W — weighted to dominate the deficit's Frobenius norm; `None` when the
-/// load moves nothing.
+/// load moves nothing. They act on the lifted y = M x alone (vec(R) = ‖D‖ (d − y)).
 fn deviation_rows(
     load: Load<'_>,
-    maps: &DMatrix<f64>,
     d_hat: &DVector<f64>,
 ) -> Result<Option<(DMatrix<f64>, DVector<f64>)>> {
     let k_inv = inverse6(load.team_stiffness, "team stiffness")?;
@@ -1305,7 +1320,7 @@ fn deviation_rows(
         return Ok(None);
     }
     let w = DEVIATION_WEIGHT.sqrt() / size;
-    Ok(Some((map * maps * w, rhs * w)))
+    Ok(Some((map * w, rhs * w)))
 }
 
 /// Scales each compensator's change back (K + t·G, t ∈ [0, 1]) until its gains are
@@ -1346,31 +1361,33 @@ fn pull_inside_bounds(compensators: &[Compensator], x: &mut DVector<f64>, scale:
     }
 }
 
-/// Minimiser of ‖B x − rhs‖² with B = [M; W½] (the stacked matrix, M = [M_1 … M_n]).
+/// Minimiser of ‖M x − d‖² + Σ_c w_c ‖x_c‖² (M = [M_1 … M_c], eq. (23) unbounded).
 ///
-/// Each M_c is invertible, so with at most one zero weight B has full column rank and
-/// Householder QR solves it. With two or more zero weights the residual can be made
-/// zero by those compensators alone, so the weighted ones take nothing (any share
-/// would add penalty) and the zero-weight ones take the minimum-norm solution of
-/// M_Z x_Z = d (QR of M_Zᵀ).
+/// Each M_c is invertible. With a zero weight the residual can be made zero by the
+/// zero-weight compensators alone, so the weighted ones take nothing (any share would
+/// add penalty) and the zero-weight ones take the minimum-norm solution of M_Z x_Z = d
+/// (QR of M_Zᵀ; one of them: M_z⁻¹ d). With every weight positive the normal equations
+/// (MᵀM + W) x = Mᵀ d give x_c = M_cᵀ λ / w_c with (I + Σ_c M_c M_cᵀ / w_c) λ = d (the
+/// push-through identity: a 36×36 Cholesky for any number of compensators instead of
+/// a QR of the (36 + 36c)×36c stack). `maps` are the factors (L, Rr) of each M_c.
 fn unconstrained_optimum(
-    stacked: &DMatrix<f64>,
-    rhs: &DVector<f64>,
-    blocks: &[DMatrix<f64>],
+    team_map: &DMatrix<f64>,
+    maps: &[(Matrix6<f64>, Matrix6<f64>)],
     compensators: &[Compensator],
     d_hat: &DVector<f64>,
 ) -> Result<DVector<f64>> {
     let singular = || DeviationError::Solver {
         status: "rank-deficient least-squares system".into(),
     };
+    let block = |i: usize| team_map.columns(36 * i, 36);
     let zero: Vec<usize> = (0..compensators.len())
         .filter(|&i| compensators[i].weight == 0.0)
         .collect();
-    let mut x = DVector::zeros(stacked.ncols());
-    if zero.len() >= 2 {
+    let mut x = DVector::zeros(team_map.ncols());
+    if !zero.is_empty() {
         let mut mz = DMatrix::zeros(36, 36 * zero.len());
         for (k, &i) in zero.iter().enumerate() {
-            mz.view_mut((0, 36 * k), (36, 36)).copy_from(&blocks[i]);
+            mz.view_mut((0, 36 * k), (36, 36)).copy_from(&block(i));
         }
         let qr = mz.transpose().qr();
         let y = qr
@@ -1383,121 +1400,257 @@ fn unconstrained_optimum(
             x.rows_mut(36 * i, 36).copy_from(&xz.rows(36 * k, 36));
         }
     } else {
-        let qr = stacked.clone().qr();
-        let qtb = qr.q().transpose() * rhs;
-        x = qr.r().solve_upper_triangular(&qtb).ok_or_else(singular)?;
+        // Times the least weight w₀, so that tiny weights keep the system well scaled:
+        // (w₀ I + Σ_c (w₀/w_c) M_c M_cᵀ) λ = d, x_c = (w₀/w_c) M_cᵀ λ.
+        let w0 = compensators
+            .iter()
+            .map(|c| c.weight)
+            .fold(f64::INFINITY, f64::min);
+        // M_c M_cᵀ = (Rrᵀ ⊗ L)(Rr ⊗ Lᵀ) = (Rrᵀ Rr) ⊗ (L Lᵀ).
+        let mut normal = DMatrix::identity(36, 36) * w0;
+        for ((l, rr), c) in maps.iter().zip(compensators) {
+            let mm = dyn6(&(rr.transpose() * rr)).kronecker(&dyn6(&(l * l.transpose())));
+            normal += mm * (w0 / c.weight);
+        }
+        let lambda = normal.cholesky().ok_or_else(singular)?.solve(d_hat);
+        for (i, c) in compensators.iter().enumerate() {
+            x.rows_mut(36 * i, 36)
+                .gemv_tr(w0 / c.weight, &block(i), &lambda, 0.0);
+        }
     }
     check_finite_slice(x.as_slice(), "least-squares solution")?;
     Ok(x)
 }
 
-/// clarabel on ½xᵀPx + qᵀx subject to lo ≤ x ≤ hi (infinite sides dropped,
-/// lo = hi as an equality) and a·x ≤ b for every cut (a, b).
-fn solve_qp(
-    p: &DMatrix<f64>,
-    q: &DVector<f64>,
-    lo: &DVector<f64>,
-    hi: &DVector<f64>,
-    cuts: &[(DVector<f64>, f64)],
-) -> Result<DVector<f64>> {
-    let n = q.len();
-    // Upper triangle of P in CSC.
-    let mut colptr = Vec::with_capacity(n + 1);
-    let mut rowval = Vec::new();
-    let mut nzval = Vec::new();
-    colptr.push(0);
-    for j in 0..n {
-        for i in 0..=j {
-            let v = p[(i, j)];
-            if v != 0.0 {
-                rowval.push(i);
-                nzval.push(v);
-            }
-        }
-        colptr.push(rowval.len());
-    }
-    let p_csc = CscMatrix::new(n, n, colptr, rowval, nzval);
+/// The convex program of [`compensate_for_load`], lifted to (x, y) with y = M x the
+/// scaled change of K_team (eq. (23)):
+///
+/// minimise ½ xᵀ P_x x + ½ yᵀ P_y y + q_yᵀ y subject to y − M x = 0, lo ≤ x ≤ hi and the
+/// rows a·x ≤ b (cuts, budgets, internal wrench),
+///
+/// with P_x = diag(2 w_c), P_y = 2 (I + Eᵀ E), q_y = −2 (d + Eᵀ e) (E, e the load's
+/// deviation rows, which depend on x only through y). It is the program in x with
+/// P = 2 (MᵀM + W + MᵀEᵀEM), but P is block-diagonal and every row but the 36 of
+/// y = M x touches one compensator, so clarabel's sparse KKT factor no longer fills a
+/// dense (36c)² block (a stage of three compensators: 2–10 ms a solve instead of 20–30).
+struct Program {
+    /// M = [M_1 … M_c] (36 × 36c).
+    team_map: DMatrix<f64>,
+    /// diag(P_x) = 2 w_c on compensator c's 36 entries.
+    p_x: DVector<f64>,
+    p_y: DMatrix<f64>,
+    q_y: DVector<f64>,
+    /// Bounds on the scaled increase x = G / ‖D‖.
+    lo: DVector<f64>,
+    hi: DVector<f64>,
+}
 
-    // Equalities first (zero cone), then inequalities a x ≤ b (nonnegative cone).
-    let (mut rows, mut cols, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for j in 0..n {
-        if lo[j] == hi[j] {
-            rows.push(b.len());
-            cols.push(j);
-            vals.push(1.0);
-            b.push(lo[j]);
+impl Program {
+    /// ‖d − y‖² + Σ_c w_c ‖x_c‖² within the entry bounds.
+    fn new(
+        team_map: DMatrix<f64>,
+        compensators: &[Compensator],
+        d_hat: &DVector<f64>,
+        lo: DVector<f64>,
+        hi: DVector<f64>,
+    ) -> Self {
+        let p_x = DVector::from_fn(team_map.ncols(), |j, _| 2.0 * compensators[j / 36].weight);
+        Self {
+            team_map,
+            p_x,
+            p_y: DMatrix::identity(36, 36) * 2.0,
+            q_y: d_hat * -2.0,
+            lo,
+            hi,
         }
     }
-    let n_eq = b.len();
-    for j in 0..n {
-        if lo[j] == hi[j] {
-            continue;
-        }
-        if hi[j].is_finite() {
-            rows.push(b.len());
-            cols.push(j);
-            vals.push(1.0);
-            b.push(hi[j]);
-        }
-        if lo[j].is_finite() {
-            rows.push(b.len());
-            cols.push(j);
-            vals.push(-1.0);
-            b.push(-lo[j]);
-        }
+
+    /// M.
+    fn team_map(&self) -> &DMatrix<f64> {
+        &self.team_map
     }
-    for (a, rhs) in cuts {
-        let row = b.len();
-        for (j, &v) in a.iter().enumerate() {
-            if v != 0.0 {
-                rows.push(row);
-                cols.push(j);
-                vals.push(v);
+
+    /// Adds ‖e − E y‖² to the objective.
+    fn add_rows(&mut self, e: &DMatrix<f64>, rhs: &DVector<f64>) {
+        self.p_y += 2.0 * e.transpose() * e;
+        self.q_y -= 2.0 * e.transpose() * rhs;
+    }
+
+    /// The objective's gradient in x alone (y = M x): P_x x + Mᵀ (P_y M x + q_y).
+    fn gradient(&self, x: &DVector<f64>) -> DVector<f64> {
+        let y = &self.team_map * x;
+        let mut g = self.p_x.component_mul(x);
+        g.gemv_tr(1.0, &self.team_map, &(&self.p_y * y + &self.q_y), 1.0);
+        g
+    }
+
+    /// The gradient at G = 0, Mᵀ q_y.
+    fn gradient_at_zero(&self) -> DVector<f64> {
+        self.team_map.tr_mul(&self.q_y)
+    }
+
+    /// clarabel on the program with `rows` (a·x ≤ b; infinite entry bounds dropped,
+    /// lo = hi as an equality); x clamped to the entry bounds. Lifted from two
+    /// compensators on (one: y = M x adds as many variables as it has); should clarabel
+    /// fail on the lifted form, the same program in x alone.
+    fn solve(&self, rows: &[(DVector<f64>, f64)]) -> Result<DVector<f64>> {
+        if self.lo.len() > 36 {
+            match self.solve_in(rows, true) {
+                Ok(x) => return Ok(x),
+                Err(DeviationError::Solver { .. }) => {}
+                Err(e) => return Err(e),
             }
         }
-        b.push(*rhs);
+        self.solve_in(rows, false)
     }
-    let m = b.len();
-    let a_csc = CscMatrix::new_from_triplets(m, n, rows, cols, vals);
-    let mut cones = Vec::new();
-    if n_eq > 0 {
-        cones.push(SupportedConeT::ZeroConeT(n_eq));
-    }
-    if m > n_eq {
-        cones.push(SupportedConeT::NonnegativeConeT(m - n_eq));
-    }
-    // Tight tolerances first; if clarabel cannot reach them, its defaults (1e-8).
-    let tight = DefaultSettings::<f64> {
-        verbose: false,
-        tol_gap_abs: QP_TOL,
-        tol_gap_rel: QP_TOL,
-        tol_feas: QP_TOL,
-        max_iter: 500,
-        ..DefaultSettings::default()
-    };
-    let default = DefaultSettings::<f64> {
-        verbose: false,
-        ..DefaultSettings::default()
-    };
-    let mut status = SolverStatus::Unsolved;
-    for settings in [tight, default] {
-        let mut solver = DefaultSolver::new(&p_csc, q.as_slice(), &a_csc, &b, &cones, settings)
-            .map_err(|e| DeviationError::Solver {
-                status: e.to_string(),
-            })?;
-        solver.solve();
-        status = solver.solution.status;
-        // AlmostSolved (reduced tolerances met) is accepted: the caller clamps to the
-        // boxes and pulls the gains inside the natural-frequency bounds itself.
-        if matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
-            let x = DVector::from_column_slice(&solver.solution.x);
-            check_finite_slice(x.as_slice(), "QP solution")?;
-            return Ok(x);
+
+    /// [`Program::solve`] in (x, y) (`lifted`) or in x with the dense
+    /// P = diag(P_x) + Mᵀ P_y M, q = Mᵀ q_y.
+    fn solve_in(&self, rows: &[(DVector<f64>, f64)], lifted: bool) -> Result<DVector<f64>> {
+        let (lo, hi) = (&self.lo, &self.hi);
+        let n = lo.len();
+        let nv = if lifted { n + 36 } else { n };
+        // Upper triangle of P in CSC.
+        let mut colptr = Vec::with_capacity(nv + 1);
+        let (mut rowval, mut nzval) = (Vec::new(), Vec::new());
+        colptr.push(0);
+        let mut q = vec![0.0; nv];
+        if lifted {
+            for j in 0..n {
+                if self.p_x[j] != 0.0 {
+                    rowval.push(j);
+                    nzval.push(self.p_x[j]);
+                }
+                colptr.push(rowval.len());
+            }
+            for j in 0..36 {
+                for i in 0..=j {
+                    let v = self.p_y[(i, j)];
+                    if v != 0.0 {
+                        rowval.push(n + i);
+                        nzval.push(v);
+                    }
+                }
+                colptr.push(rowval.len());
+            }
+            q[n..].copy_from_slice(self.q_y.as_slice());
+        } else {
+            let mut p = self.team_map.tr_mul(&(&self.p_y * &self.team_map));
+            p.set_diagonal(&(p.diagonal() + &self.p_x));
+            for j in 0..n {
+                for i in 0..=j {
+                    let v = p[(i, j)];
+                    if v != 0.0 {
+                        rowval.push(i);
+                        nzval.push(v);
+                    }
+                }
+                colptr.push(rowval.len());
+            }
+            q.copy_from_slice(self.gradient_at_zero().as_slice());
         }
+        let p_csc = CscMatrix::new(nv, nv, colptr, rowval, nzval);
+
+        // Equalities first (zero cone): y − M x = 0 when lifted, then the fixed
+        // entries; then the inequalities a x ≤ b (nonnegative cone).
+        let (mut r, mut c, mut v, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        if lifted {
+            for k in 0..36 {
+                for j in 0..n {
+                    let m = self.team_map[(k, j)];
+                    if m != 0.0 {
+                        r.push(k);
+                        c.push(j);
+                        v.push(-m);
+                    }
+                }
+                r.push(k);
+                c.push(n + k);
+                v.push(1.0);
+                b.push(0.0);
+            }
+        }
+        for j in 0..n {
+            if lo[j] == hi[j] {
+                r.push(b.len());
+                c.push(j);
+                v.push(1.0);
+                b.push(lo[j]);
+            }
+        }
+        let n_eq = b.len();
+        for j in 0..n {
+            if lo[j] == hi[j] {
+                continue;
+            }
+            if hi[j].is_finite() {
+                r.push(b.len());
+                c.push(j);
+                v.push(1.0);
+                b.push(hi[j]);
+            }
+            if lo[j].is_finite() {
+                r.push(b.len());
+                c.push(j);
+                v.push(-1.0);
+                b.push(-lo[j]);
+            }
+        }
+        for (a, rhs) in rows {
+            let row = b.len();
+            for (j, &aj) in a.iter().enumerate() {
+                if aj != 0.0 {
+                    r.push(row);
+                    c.push(j);
+                    v.push(aj);
+                }
+            }
+            b.push(*rhs);
+        }
+        let m = b.len();
+        let a_csc = CscMatrix::new_from_triplets(m, nv, r, c, v);
+        let mut cones = Vec::new();
+        if n_eq > 0 {
+            cones.push(SupportedConeT::ZeroConeT(n_eq));
+        }
+        if m > n_eq {
+            cones.push(SupportedConeT::NonnegativeConeT(m - n_eq));
+        }
+        // Tight tolerances first; if clarabel cannot reach them, its defaults (1e-8).
+        let tight = DefaultSettings::<f64> {
+            verbose: false,
+            tol_gap_abs: QP_TOL,
+            tol_gap_rel: QP_TOL,
+            tol_feas: QP_TOL,
+            max_iter: 500,
+            ..DefaultSettings::default()
+        };
+        let default = DefaultSettings::<f64> {
+            verbose: false,
+            ..DefaultSettings::default()
+        };
+        let mut status = SolverStatus::Unsolved;
+        for settings in [tight, default] {
+            let mut solver =
+                DefaultSolver::new(&p_csc, &q, &a_csc, &b, &cones, settings).map_err(|e| {
+                    DeviationError::Solver {
+                        status: e.to_string(),
+                    }
+                })?;
+            solver.solve();
+            status = solver.solution.status;
+            // AlmostSolved (reduced tolerances met) is accepted: the caller pulls the
+            // gains inside the LMIs and budgets itself.
+            if matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+                let x = DVector::from_column_slice(&solver.solution.x[..n]);
+                check_finite_slice(x.as_slice(), "QP solution")?;
+                return Ok(x.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h)));
+            }
+        }
+        Err(DeviationError::Solver {
+            status: format!("{status:?}"),
+        })
     }
-    Err(DeviationError::Solver {
-        status: format!("{status:?}"),
-    })
 }
 
 /// Extra deviation caused by a remaining deficit: δ with K_team − deficit minus δ with
@@ -1519,6 +1672,66 @@ pub fn deviation_growth(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The lifted program (two compensators, positive weights, loose bounds) and the same
+    /// program in x alone both reach the unconstrained optimum of the push-through
+    /// identity: y = M x, P and q are right.
+    #[test]
+    fn lifted_program_matches_unconstrained_optimum_when_bounds_are_loose() -> Result<()> {
+        let lambda = |s: f64| {
+            Matrix6::from_fn(|r, c| {
+                if r == c {
+                    s * (3.0 + r as f64)
+                } else {
+                    0.2 / (1.0 + (r + c) as f64)
+                }
+            })
+        };
+        let rot = *nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).matrix();
+        let comps = [
+            Compensator::new(
+                "a",
+                lambda(1.0),
+                rot,
+                Vector3::new(0.4, 0.1, 0.3),
+                Matrix6::identity() * 300.0,
+            )?
+            .with_weight(0.5)?,
+            Compensator::new(
+                "b",
+                lambda(2.0),
+                Matrix3::identity(),
+                Vector3::new(0.0, 0.3, 0.2),
+                Matrix6::identity() * 400.0,
+            )?
+            .with_weight(2.0)?,
+        ];
+        let o = Vector3::new(0.2, 0.0, 0.3);
+        let drop = StiffnessDrop::new(
+            Vector3::new(0.0, -0.1, 0.3),
+            Matrix6::from_fn(|r, c| if r == c { 200.0 } else { 5.0 }),
+        )?;
+        let deficit = stiffness_deficit(&o, std::slice::from_ref(&drop));
+        let d_hat = DVector::from_column_slice(deficit.as_slice()) / deficit.norm();
+        let maps: Vec<_> = comps.iter().map(|c| c.team_map(&o)).collect();
+        let mut m = DMatrix::zeros(36, 72);
+        for (i, (l, rr)) in maps.iter().enumerate() {
+            m.view_mut((0, 36 * i), (36, 36))
+                .copy_from(&dyn6(&rr.transpose()).kronecker(&dyn6(l)));
+        }
+        let exact = unconstrained_optimum(&m, &maps, &comps, &d_hat)?;
+        let bound = DVector::from_element(72, 1e3);
+        let program = Program::new(m, &comps, &d_hat, -bound.clone(), bound);
+        for lifted in [true, false] {
+            let x = program.solve_in(&[], lifted)?;
+            let rel = (&x - &exact).amax() / exact.amax();
+            assert!(rel < 1e-6, "lifted {lifted}: relative difference {rel:e}");
+        }
+        // The normal equations hold at the push-through solution: zero gradient.
+        let g = program.gradient(&exact);
+        assert!(g.amax() < 1e-9 * program.gradient_at_zero().amax(), "{g}");
+        Ok(())
+    }
 
     /// The clarabel path, forced with wide bounds, agrees with the closed form: the QP
     /// formulation (P, q, vec/Kronecker) is right, not just the least-squares shortcut.
@@ -1555,11 +1768,10 @@ mod tests {
         let (l, rr) = comp.team_map(&o);
         let m = dyn6(&rr.transpose()).kronecker(&dyn6(&l));
         let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
-        let p = 2.0 * m.transpose() * &m;
-        let q = -2.0 * m.transpose() * &d_hat;
         let lo = DVector::from_element(36, -1e3);
         let hi = DVector::from_element(36, 1e3);
-        let x = solve_qp(&p, &q, &lo, &hi, &[])?;
+        let program = Program::new(m, std::slice::from_ref(&comp), &d_hat, lo, hi);
+        let x = program.solve(&[])?;
         let g_qp = Matrix6::from_column_slice(x.as_slice()) * scale;
         let rel = (g_qp - g).amax() / g.amax();
         assert!(rel < 1e-8, "relative difference {rel:e}");
