@@ -9,6 +9,7 @@
 # `quic/router:7447` resolves through each namespace's /etc/hosts (/etc/netns/<ns>/hosts).
 #
 #   sudo scripts/hosts.sh [--dyad PATH] [--duration S] [--dir DIR] [--lockstep]
+#                         [--repeat-after S] [--compensate-lost]
 #
 #   --dyad PATH     the dyad binary (default: target/release/dyad; build it first with
 #                   `cargo build --release -p dyad`)
@@ -20,6 +21,12 @@
 #                   sim config runs in real time; on a small shared machine the agents
 #                   cannot answer a 1 kHz simulator through the router in time, and their
 #                   safe hold engages — docs/deployment.md)
+#   --repeat-after S  with --lockstep: an arm whose torque has not come within S s is
+#                   stepped with its last torque repeated (the simulator's
+#                   `tick_timeout = S`, `on_tick_timeout = "repeat"`), so that an arm's
+#                   host can be cut without failing the run (tests/hosts.rs uses 0.02)
+#   --compensate-lost  the coordinator's `lost_robot = "compensate"`: a silent arm is
+#                   counted as holding nothing and the other stiffened for it
 #
 # While it runs, cut a host's link at the switch and bring it back, e.g.
 #   ip -n dyad-sw-<pid> link set v-coordinator down; sleep 2; ip -n dyad-sw-<pid> link set v-coordinator up
@@ -32,13 +39,17 @@ dyad="$here/target/release/dyad"
 duration=30
 dir=""
 lockstep=false
+repeat_after=""
+compensate_lost=false
 while [ $# -gt 0 ]; do
     case "$1" in
         --dyad) dyad="$2"; shift 2 ;;
         --duration) duration="$2"; shift 2 ;;
         --dir) dir="$2"; shift 2 ;;
         --lockstep) lockstep=true; shift ;;
-        -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+        --repeat-after) repeat_after="$2"; shift 2 ;;
+        --compensate-lost) compensate_lost=true; shift ;;
+        -h|--help) sed -n '2,34p' "$0"; exit 0 ;;
         *) echo "hosts.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -100,6 +111,12 @@ sed "s/^duration = 4.0 /duration = $duration /" "$here/config/scenarios/two-pand
 sed -e "s|$mount_point|$certs|g" -e "s|\"../scenarios/two-pandas.toml\"|\"$dir/two-pandas.toml\"|" \
     -e "s/^lockstep = false/lockstep = $lockstep/" \
     "$here/config/compose/sim.toml" > "$dir/sim.toml"
+if [ -n "$repeat_after" ]; then
+    sed -i "s/^lockstep = true\$/lockstep = true\ntick_timeout = $repeat_after\non_tick_timeout = \"repeat\"/" "$dir/sim.toml"
+fi
+if $compensate_lost; then
+    sed -i 's/^sim_world = "dyad"$/sim_world = "dyad"\nlost_robot = "compensate"/' "$dir/coordinator.toml"
+fi
 
 # The switch and the hosts.
 ip netns add "$switch"

@@ -9,20 +9,25 @@
 //! namespace's own `/etc/hosts` (`ip netns exec` binds `/etc/netns/<ns>/hosts` over it),
 //! so the router's certificate is checked against the name "router" as compose has it.
 //!
-//! Two runs. A, the two-Panda reference lengthened to 10 s with the simulator in
-//! lock-step (the one setting changed, asserted): the weakening at 2 s compensated (the
+//! Three runs and a hop. A, the two-Panda reference lengthened to 10 s with the simulator
+//! in lock-step (the one setting changed, asserted): the weakening at 2 s compensated (the
 //! load back within 1 µm, the compensation latency across hosts measured), then at 5 s
 //! the coordinator's link cut for 2 s (`ip link set … down` at the switch): the agents
 //! keep their gains and control, each raises the coordinator-lost alarm (within 200 ms),
-//! and the coordinator resumes with its epoch without a gain jump. B, the reference as
-//! shipped, in real time: at 2.5 s the left arm's host cut for 0.5 s: the coordinator
-//! sees the partner silent, the left agent is in its safe hold when its link returns.
-//! The delays and the load's largest excursions are printed. (Why two: in real time on a
-//! shared 2-core machine the agents, five services and TLS through the router cannot
-//! answer a 1 kHz simulator within its tick — the simulator repeats nearly every torque
-//! and the agents' safe hold engages within the first 0.3 s, so no weakening happens;
-//! lock-step waits for the torques, and an arm cut off in lock-step only pauses the
-//! world, so the missed deadlines are shown in real time.)
+//! and the coordinator resumes with its epoch without a gain jump. B, the reference in
+//! lock-step with a silent arm's torque repeated after 20 ms (the simulator's
+//! `on_tick_timeout = "repeat"`) and the coordinator compensating for a lost robot
+//! (`lost_robot = "compensate"`), the settings declared: at 2.5 s the left arm's host cut
+//! for 4 s. No tick is missed before the cut, so what follows is its effect: the
+//! coordinator's partner-silent alarm and the left agent's coordinator-lost alarm before
+//! the link returns, the right arm commanded and applying stiffer gains while the left is
+//! silent, the left agent's safe hold engaged at a sim time after the cut, the right
+//! relaxed once the left is heard again. C, real time with every config as shipped, 1 s,
+//! no cut: a smoke check (in real time this shared 2-core machine cannot answer a 1 kHz
+//! simulator through the router within its tick: the torques it repeats and the safe
+//! holds are printed, not judged). Then the raw hop (`dyad_bus::probe`) across hosts,
+//! through the router with mTLS as deployed, against loopback: p50/p90/p99 printed. The
+//! delays and the load's largest excursions are printed; no timing is asserted.
 //!
 //! Needs root and `ip netns` (CI runs as root); without them it says why and passes.
 //! Namespace names carry the test's pid and are removed on every exit, panics included,
@@ -63,10 +68,22 @@ const LONG: f64 = 10.0;
 const COORDINATOR_CUT_AT: f64 = 5.0;
 const ARM_CUT_AT: f64 = 2.5;
 const COORDINATOR_CUT: Duration = Duration::from_secs(2);
-/// Short: the simulator repeats a silent arm's last torque (as the FCI does for up to
-/// 20 ticks, then brakes), and a 7-joint arm under a frozen torque drifts in its null
-/// space — after 1.5 s it had moved the load 0.5 mm and then diverged.
-const ARM_CUT: Duration = Duration::from_millis(500);
+/// Run B's simulator (lock-step) waits this long (s, wall) for a tick's torques, then
+/// steps a silent arm with its last torque (`on_tick_timeout = "repeat"`): while the left
+/// arm is cut off the world runs at one tick per `ARM_TICK_TIMEOUT`. Long enough that no
+/// scheduling hiccup of an agent makes 20 in a row (400 ms), short enough that the cut
+/// lets the coordinator's `stale_after` (0.1 s of sim time, 100 ticks) pass.
+const ARM_TICK_TIMEOUT: &str = "0.02";
+/// About 150–200 ticks at `ARM_TICK_TIMEOUT` (and the rest of a tick's work): the left
+/// arm silent for 0.15–0.2 s of sim time, the last 0.05–0.1 s of it compensated for. Not much longer: a 7-joint arm under a frozen torque drifts
+/// in its null space (in real time, after 1.5 s, it had moved the load 0.5 mm and then
+/// diverged).
+const ARM_CUT: Duration = Duration::from_secs(4);
+/// Run C (real time, the configs as shipped): the reference's first this many seconds.
+const SMOKE: f64 = 1.0;
+/// Hops timed across hosts and on loopback, one every `HOP_PERIOD` (the control rate).
+const HOPS: usize = 2000;
+const HOP_PERIOD: Duration = Duration::from_millis(1);
 
 fn ip(args: &[&str]) -> Result<String, String> {
     let out = Command::new("ip")
@@ -284,8 +301,10 @@ impl Drop for Hosts {
     }
 }
 
-/// A shipped config with only `from → to` paths rewritten: checked line by line, every
-/// other line identical. Written to `dir/<name>`.
+/// A shipped config with only the declared `from → to` swaps made (paths, and the
+/// settings a run changes; a `to` of several lines adds settings after the line it keeps
+/// or changes): checked line by line, every other line identical. Written to
+/// `dir/<name>`.
 fn rewrite(shipped: &Path, dir: &Path, name: &str, swaps: &[(&str, &str)]) -> PathBuf {
     let text = std::fs::read_to_string(shipped).expect("a shipped config");
     let mut new = text.clone();
@@ -293,15 +312,27 @@ fn rewrite(shipped: &Path, dir: &Path, name: &str, swaps: &[(&str, &str)]) -> Pa
         assert!(text.contains(from), "{} names no {from}", shipped.display());
         new = new.replace(from, to);
     }
-    let (a, b): (Vec<&str>, Vec<&str>) = (text.lines().collect(), new.lines().collect());
-    assert_eq!(a.len(), b.len());
-    for (x, y) in a.iter().zip(&b) {
-        assert!(
-            x == y || swaps.iter().any(|(from, _)| x.contains(from)),
-            "{}: {x:?} became {y:?}",
-            shipped.display()
-        );
+    // Walk both: a line naming no `from` is copied as it is; one that does becomes the
+    // lines its swaps make of it, and nothing else.
+    let mut b = new.lines();
+    for x in text.lines() {
+        let mut want = x.to_string();
+        if swaps.iter().any(|(from, _)| x.contains(from)) {
+            for (from, to) in swaps {
+                want = want.replace(from, to);
+            }
+        }
+        for w in want.split('\n') {
+            let y = b.next();
+            assert_eq!(
+                y,
+                Some(w),
+                "{}: {x:?} became {y:?}, not the declared {w:?}",
+                shipped.display()
+            );
+        }
     }
+    assert_eq!(b.next(), None, "{}: lines added", shipped.display());
     let path = dir.join(name);
     std::fs::write(&path, new).expect("write the config");
     path
@@ -377,6 +408,7 @@ struct Heard {
     events: Vec<Value>,
     states: Vec<Value>,
     statuses: Vec<Value>,
+    gains: Vec<Value>,
 }
 
 impl Heard {
@@ -387,6 +419,7 @@ impl Heard {
             events: of("event"),
             states: of("state"),
             statuses: of("status"),
+            gains: of("gains"),
         }
     }
 
@@ -410,6 +443,34 @@ impl Heard {
             .filter(|s| s["sender"] == sender)
             .filter(|s| s["t"].as_f64().is_some_and(|t| t >= from && t < to))
             .filter_map(|s| s["kp"][i].as_f64())
+            .collect()
+    }
+
+    /// `sender`'s K_Px diagonal in each state heard in [from, to) (UNIX s).
+    fn kp(&self, sender: &str, from: f64, to: f64) -> Vec<Vec<f64>> {
+        self.states
+            .iter()
+            .filter(|s| s["sender"] == sender)
+            .filter(|s| s["t"].as_f64().is_some_and(|t| t >= from && t < to))
+            .filter_map(|s| {
+                s["kp"]
+                    .as_array()
+                    .map(|k| k.iter().filter_map(Value::as_f64).collect())
+            })
+            .collect()
+    }
+
+    /// The K_Px diagonals commanded to `target` heard in [from, to) (UNIX s).
+    fn commands(&self, target: &str, from: f64, to: f64) -> Vec<Vec<f64>> {
+        self.gains
+            .iter()
+            .filter(|g| g["target"] == target)
+            .filter(|g| g["t"].as_f64().is_some_and(|t| t >= from && t < to))
+            .filter_map(|g| {
+                g["kp"]
+                    .as_array()
+                    .map(|k| k.iter().filter_map(Value::as_f64).collect())
+            })
             .collect()
     }
 
@@ -465,10 +526,18 @@ impl Heard {
 struct Run {
     heard: Heard,
     samples: Vec<(f64, [f64; 3])>,
-    /// Per host cut: (link down, link up), UNIX s.
-    cuts: BTreeMap<&'static str, (f64, f64)>,
+    /// Per host cut: (link down, link up), UNIX s, and the sim time heard at the cut.
+    cuts: BTreeMap<&'static str, Cut>,
     /// The services' summary lines.
     summaries: BTreeMap<&'static str, String>,
+}
+
+/// A link cut: down and up (UNIX s), and the latest sim time heard when it went down (s).
+#[derive(Clone, Copy)]
+struct Cut {
+    down: f64,
+    up: f64,
+    sim: f64,
 }
 
 /// The configs of a run, in `dir`: the shipped ones with the paths rewritten (and the
@@ -598,7 +667,14 @@ fn run(
             "{tag}: {host}'s link down at sim time {sim_time:.3} s for {:.3} s",
             restored - cut
         );
-        cuts.insert(host, (cut, restored));
+        cuts.insert(
+            host,
+            Cut {
+                down: cut,
+                up: restored,
+                sim: sim_time,
+            },
+        );
     }
     let status = hosts
         .service(&name("sim"))
@@ -670,24 +746,33 @@ fn hosts_as_namespaces_compensate_and_survive_partitions() {
     let mount = [(MOUNT, certs_s.as_str())];
     let compose = root().join("config/compose");
     let shipped = |n: &str| compose.join(format!("{n}.toml"));
-    let configs = |tag: &str, sim_swaps: &[(&str, &str)]| Configs {
-        router: rewrite(
-            &root().join("config/zenoh/router.json5"),
-            &dir,
-            "router.json5",
-            &mount,
-        ),
-        // The read-only identity compose leaves in the credentials.
-        observer: rewrite(
-            &certs.join("observer.json5"),
-            &dir,
-            "observer.json5",
-            &mount,
-        ),
-        coordinator: rewrite(&shipped("coordinator"), &dir, "coordinator.toml", &mount),
-        left: rewrite(&shipped("agent-left"), &dir, "agent-left.toml", &mount),
-        right: rewrite(&shipped("agent-right"), &dir, "agent-right.toml", &mount),
-        sim: rewrite(&shipped("sim"), &dir, &format!("{tag}-sim.toml"), sim_swaps),
+    let configs = |tag: &str, sim_swaps: &[(&str, &str)], coordinator_swaps: &[(&str, &str)]| {
+        let mut coordinator = vec![(MOUNT, certs_s.as_str())];
+        coordinator.extend_from_slice(coordinator_swaps);
+        Configs {
+            router: rewrite(
+                &root().join("config/zenoh/router.json5"),
+                &dir,
+                "router.json5",
+                &mount,
+            ),
+            // The read-only identity compose leaves in the credentials.
+            observer: rewrite(
+                &certs.join("observer.json5"),
+                &dir,
+                "observer.json5",
+                &mount,
+            ),
+            coordinator: rewrite(
+                &shipped("coordinator"),
+                &dir,
+                &format!("{tag}-coordinator.toml"),
+                &coordinator,
+            ),
+            left: rewrite(&shipped("agent-left"), &dir, "agent-left.toml", &mount),
+            right: rewrite(&shipped("agent-right"), &dir, "agent-right.toml", &mount),
+            sim: rewrite(&shipped("sim"), &dir, &format!("{tag}-sim.toml"), sim_swaps),
+        }
     };
 
     let mut hosts = Hosts::new(dir.clone());
@@ -729,14 +814,19 @@ fn hosts_as_namespaces_compensate_and_survive_partitions() {
                 ("../scenarios/two-pandas.toml", &long_s),
                 ("lockstep = false", "lockstep = true"),
             ],
+            &[],
         ),
         "a",
         &[("coordinator", COORDINATOR_CUT_AT, COORDINATOR_CUT)],
     );
     coordinator_cut(&a);
 
-    // Run B, real time as shipped: the reference, the left arm's host cut at 2.5 s.
+    // Run B, lock-step with missing torques repeated (the simulator's settings), the
+    // coordinator compensating for a lost robot (its one setting): the reference, the
+    // left arm's host cut at 2.5 s.
     let shipped_scenario = path(&root().join("config/scenarios/two-pandas.toml"));
+    let repeat =
+        format!("lockstep = true\ntick_timeout = {ARM_TICK_TIMEOUT}\non_tick_timeout = \"repeat\"");
     let b = run(
         &mut hosts,
         &configs(
@@ -744,12 +834,43 @@ fn hosts_as_namespaces_compensate_and_survive_partitions() {
             &[
                 (MOUNT, &certs_s),
                 ("../scenarios/two-pandas.toml", &shipped_scenario),
+                ("lockstep = false", &repeat),
             ],
+            &[(
+                "sim_world = \"dyad\"",
+                "sim_world = \"dyad\"\nlost_robot = \"compensate\"",
+            )],
         ),
         "b",
         &[("left", ARM_CUT_AT, ARM_CUT)],
     );
     arm_cut(&b);
+
+    // Run C, real time, every config as shipped (the paths aside): the reference's first
+    // second, no cut — a smoke check of the real-time path across hosts.
+    let smoke = dir.join("two-pandas-smoke.toml");
+    std::fs::write(
+        &smoke,
+        reference.replacen("duration = 4.0 ", &format!("duration = {SMOKE:.1} "), 1),
+    )
+    .expect("the scenario");
+    let c = run(
+        &mut hosts,
+        &configs(
+            "c",
+            &[
+                (MOUNT, &certs_s),
+                ("../scenarios/two-pandas.toml", &path(&smoke)),
+            ],
+            &[],
+        ),
+        "c",
+        &[],
+    );
+    real_time(&c);
+
+    // The raw hop, across hosts and on loopback.
+    hops(&mut hosts, &certs, &mount);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -780,7 +901,11 @@ fn coordinator_cut(a: &Run) {
             .collect::<Vec<_>>()
     );
     assert!(loaded[2] < -3e-3, "the load sags: {loaded:?}");
-    let (cut, restored) = a.cuts["coordinator"];
+    let Cut {
+        down: cut,
+        up: restored,
+        ..
+    } = a.cuts["coordinator"];
     let right = heard.gains("right", 5, 0.0, cut);
     let compensated_kp = *right.last().expect("the right arm's states");
     assert!(
@@ -881,70 +1006,455 @@ fn coordinator_cut(a: &Run) {
     );
 }
 
-/// Run B: the left arm's host cut off in real time. The coordinator must tell the partner
-/// silent and the left agent its coordinator lost, both before the link returns; the left
-/// agent must be in its safe hold once back (the ticks it missed). When the hold engaged
-/// is printed: on a machine that cannot answer the 1 kHz simulator through the router in
-/// time, it engages from missed deadlines before the cut (the run says so).
+/// Run B: the left arm's host cut off, in lock-step with a silent arm's torque repeated
+/// after `ARM_TICK_TIMEOUT`, the coordinator compensating for a lost robot. Cause, then
+/// effect: no safe hold before the cut; the coordinator's partner-silent alarm and the
+/// left agent's coordinator-lost alarm before the link returns; the right arm commanded
+/// and applying stiffer gains while the left is silent; back, the left agent in its safe
+/// hold from the ticks it missed (engaged at a sim time after the cut) and the
+/// coordinator re-planning with it, the right relaxed; the load's largest excursion
+/// printed and bounded.
 fn arm_cut(b: &Run) {
     let heard = &b.heard;
-    let (cut, restored) = b.cuts["left"];
+    let Cut {
+        down: cut,
+        up: restored,
+        sim: cut_sim,
+    } = b.cuts["left"];
     let silent = heard
         .alarm("alarm", "partner_silent", "left", cut, f64::INFINITY)
         .expect("the coordinator's partner-silent alarm for the left arm");
-    let silent_after = silent["t"].as_f64().expect("t") - cut;
-    let hold = heard
-        .alarm("alarm", "safe_hold", "left", 0.0, f64::INFINITY)
-        .expect("the left agent's safe-hold alarm");
-    let since = hold["data"]["since"].as_f64().expect("since");
+    let silent_at = silent["t"].as_f64().expect("t");
+    let silent_sim = silent["stamp"].as_f64().expect("its stamp (sim time)");
     let lost = heard
         .alarm("alarm", "coordinator_lost", "left", cut, f64::INFINITY)
         .and_then(|l| l["data"]["unix_s"].as_f64())
         .expect("the left agent's coordinator-lost alarm");
-    let boundaries = [ARM_CUT_AT, 4.0];
-    let excursion = dyad_scenario::measure::phase_excursions(&boundaries, &b.samples)[1];
-    println!(
-        "left arm cut (real time): the coordinator's partner-silent alarm heard {:.1} ms after the cut; left's coordinator-lost raised {:.1} ms after it; left's safe hold engaged at t = {since} s of sim time ({} ticks missed in a row){}; the load's largest excursion {:.3} µm ({ARM_CUT_AT} → 4 s)",
-        silent_after * 1e3,
-        (lost - cut) * 1e3,
-        hold["data"]["missed_in_a_row"],
-        if since < ARM_CUT_AT {
-            " — before the cut: this machine missed the 1 kHz deadlines through the router from the start"
-        } else {
-            " — from the cut"
-        },
-        excursion * 1e6
-    );
+    let hold = heard
+        .alarm("alarm", "safe_hold", "left", 0.0, f64::INFINITY)
+        .expect("the left agent's safe-hold alarm");
+    let since = hold["data"]["since"].as_f64().expect("since");
+    let hold_heard = hold["t"].as_f64().expect("t");
     let repeated = b.summaries["sim"]
         .split("repeated_torques: ")
         .nth(1)
         .and_then(|r| r.split(", arms:").next())
         .unwrap_or("?");
-    println!("real time: the simulator's repeated torques {repeated}");
+    println!(
+        "left arm cut (lock-step, torques repeated after {ARM_TICK_TIMEOUT} s): cut at sim time {cut_sim:.3} s; the coordinator's partner-silent alarm heard {:.1} ms after the cut (stamped {:.1} ms of sim time after it); left's coordinator-lost raised {:.1} ms after the cut; left's safe hold engaged at sim time {since:.3} s ({} ticks missed in a row), heard {:.1} ms after the link returned; the simulator's repeated torques {repeated}",
+        (silent_at - cut) * 1e3,
+        (silent_sim - cut_sim) * 1e3,
+        (lost - cut) * 1e3,
+        hold["data"]["missed_in_a_row"],
+        (hold_heard - restored) * 1e3,
+    );
+    // Cause, then effect.
     assert!(
-        silent_after < ARM_CUT.as_secs_f64(),
-        "partner silent {silent_after:.3} s after the cut, after the link returned"
+        since >= cut_sim,
+        "the safe hold engaged at sim time {since} s, before the cut at {cut_sim} s"
+    );
+    assert!(
+        heard
+            .states
+            .iter()
+            .filter(|s| s["sender"] == "left" && s["t"].as_f64().is_some_and(|t| t < cut))
+            .all(|s| s["safe_hold"] == false),
+        "the left arm was held before the cut"
+    );
+    assert!(
+        silent_at < restored,
+        "partner silent {:.3} s after the cut, after the link returned",
+        silent_at - cut
     );
     assert!(
         lost < restored,
         "left's coordinator-lost {:.3} s after the cut, after the link returned",
         lost - cut
     );
+
+    // The right arm stiffened for the silent left: commanded, and applied.
+    let trace = |kp: &[f64]| kp.iter().sum::<f64>();
+    let right_before = heard
+        .kp("right", 0.0, cut)
+        .last()
+        .cloned()
+        .expect("the right arm's states before the cut");
+    // From the cut: the command the silence causes may be heard before the alarm event.
+    let commands_during = heard.commands("right", cut, restored);
+    let commanded = commands_during
+        .iter()
+        .map(|k| trace(k))
+        .fold(f64::NAN, f64::max);
+    let applied_during = heard
+        .kp("right", cut, restored)
+        .into_iter()
+        .max_by(|x, y| trace(x).total_cmp(&trace(y)))
+        .expect("the right arm's states while the left was silent");
+    let compensations: Vec<&Value> = heard
+        .events
+        .iter()
+        .filter(|e| e["kind"] == "compensation" || e["kind"] == "relaxation")
+        .filter(|e| {
+            e["data"]["targets"]
+                .as_array()
+                .is_some_and(|t| t.iter().any(|x| x == "right"))
+        })
+        .collect();
+    let during_silence = compensations
+        .iter()
+        .filter(|e| e["t"].as_f64().is_some_and(|t| t >= cut && t < restored))
+        .count();
+    let back = compensations
+        .iter()
+        .find(|e| e["t"].as_f64().is_some_and(|t| t >= restored))
+        .expect("the coordinator re-planned when the left was heard again");
+    let right_after = heard
+        .kp("right", restored, f64::INFINITY)
+        .last()
+        .cloned()
+        .expect("the right arm's states after the cut");
+    let fmt = |k: &[f64]| {
+        k.iter()
+            .map(|x| format!("{x:.1}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    println!(
+        "left arm cut: right's K_Px diagonal before the cut [{}], applied while the left was silent (stiffest) [{}], after [{}]; commanded while silent: {} command(s), trace up to {commanded:.1} (before {:.1}); {during_silence} compensation event(s) while silent; back: a {} event {:.1} ms after the link returned ({})",
+        fmt(&right_before),
+        fmt(&applied_during),
+        fmt(&right_after),
+        commands_during.len(),
+        trace(&right_before),
+        back["kind"].as_str().unwrap_or("?"),
+        (back["t"].as_f64().unwrap_or(f64::NAN) - restored) * 1e3,
+        back["message"].as_str().unwrap_or(""),
+    );
+    assert!(
+        during_silence > 0,
+        "no compensation while the left was silent"
+    );
+    assert!(
+        commanded > trace(&right_before) * 1.01,
+        "the right arm was not commanded stiffer while the left was silent"
+    );
+    assert!(
+        trace(&applied_during) > trace(&right_before) * 1.01,
+        "the right arm did not stiffen while the left was silent"
+    );
+    assert!(
+        trace(&right_after) < trace(&applied_during) * 0.99,
+        "the right arm was not relaxed once the left was heard again"
+    );
+
+    // Back, the left is held: its states say so from the tick the hold engaged (those
+    // of the ticks before it, answered late from the backlog, do not).
     let held: Vec<&Value> = heard
         .states
         .iter()
-        .filter(|s| s["sender"] == "left" && s["t"].as_f64().is_some_and(|t| t > restored + 0.2))
+        .filter(|s| s["sender"] == "left" && s["t"].as_f64().is_some_and(|t| t > restored))
+        .filter(|s| s["stamp"].as_f64().is_some_and(|t| t > since))
         .collect();
     assert!(!held.is_empty(), "the left arm publishes again");
     assert!(
         held.iter().all(|s| s["safe_hold"] == true),
-        "its states say it is held"
+        "its states after sim time {since} s say it is held"
+    );
+
+    // The load around the cut, from where it was at the cut: a repeated torque holds the
+    // cut arm where it was (the world is at rest), so what moves it is the right arm
+    // stiffened for a partner that in fact still holds — bounded by the sag it stiffens
+    // against — and the left's late answers when it is back.
+    let at_cut = b
+        .samples
+        .iter()
+        .find(|(t, _)| *t >= cut_sim)
+        .map(|(_, d)| *d)
+        .expect("the trace at the cut");
+    let (peak_at, peak) = b
+        .samples
+        .iter()
+        .filter(|(t, _)| *t >= cut_sim)
+        .map(|(t, d)| (*t, dist(*d, at_cut)))
+        .fold((cut_sim, 0.0), |m, x| if x.1 > m.1 { x } else { m });
+    let (end_t, end_d) = *b.samples.last().expect("the trace");
+    let sag = at_cut[2].abs();
+    println!(
+        "left arm cut: the load's largest excursion from where it was at the cut {:.1} µm (at sim time {peak_at:.3} s; the loaded sag {:.1} µm), {:.1} µm from it at the end ({end_t:.3} s)",
+        peak * 1e6,
+        sag * 1e6,
+        dist(end_d, at_cut) * 1e6
     );
     assert!(
-        excursion < 1e-3,
-        "the load moved {:.1} µm around the left arm's cut",
-        excursion * 1e6
+        peak < sag,
+        "the load moved {:.1} µm around the left arm's cut, more than the sag ({:.1} µm)",
+        peak * 1e6,
+        sag * 1e6
     );
+}
+
+/// Run C: real time with every config as shipped (paths aside), no cut. It must run to
+/// its end with the agents and the coordinator heard; how many torques the simulator had
+/// to repeat (the round trip through the router against a 1 ms tick) and whether the
+/// agents' safe hold engaged are printed, not judged.
+fn real_time(c: &Run) {
+    let heard = &c.heard;
+    for arm in ["left", "right"] {
+        assert!(
+            heard.states.iter().any(|s| s["sender"] == arm),
+            "{arm}'s states heard"
+        );
+    }
+    assert!(!heard.statuses.is_empty(), "the coordinator's status heard");
+    let repeated = c.summaries["sim"]
+        .split("repeated_torques: ")
+        .nth(1)
+        .and_then(|r| r.split(", arms:").next())
+        .unwrap_or("?");
+    let holds: Vec<String> = heard
+        .events
+        .iter()
+        .filter(|e| e["kind"] == "alarm" && e["data"]["alarm"] == "safe_hold")
+        .map(|e| {
+            format!(
+                "{} at sim time {}",
+                e["partner"].as_str().unwrap_or("?"),
+                e["data"]["since"]
+            )
+        })
+        .collect();
+    println!(
+        "real time, as shipped ({SMOKE} s): the simulator's repeated torques {repeated} of {} ticks per arm; safe holds: {}",
+        (SMOKE * 1000.0).round(),
+        if holds.is_empty() {
+            "none".to_string()
+        } else {
+            holds.join(", ")
+        }
+    );
+}
+
+/// The raw hop ([`dyad_bus::probe`]), a joint state's size, one every `HOP_PERIOD` with
+/// the control loop's QoS: across hosts (the simulator's host to the left arm's, each a
+/// client of the router with its own credential, mTLS over QUIC, the access control
+/// enforced), the same deployment on loopback (both clients in the router's own host), and
+/// the probe's in-process loopback pair (peer TCP, no TLS: the network bench's
+/// figure). p50/p90/p99 printed, not judged.
+fn hops(hosts: &mut Hosts, certs: &Path, mount: &[(&str, &str)]) {
+    let dir = hosts.dir.clone();
+    let router = rewrite(
+        &root().join("config/zenoh/router.json5"),
+        &dir,
+        "router.json5",
+        mount,
+    );
+    let sim = rewrite(&certs.join("sim.json5"), &dir, "sim.json5", mount);
+    let left = rewrite(&certs.join("left.json5"), &dir, "left.json5", mount);
+    let dyad = env!("CARGO_BIN_EXE_dyad");
+    hosts.start(
+        "router",
+        "hop-router",
+        &[dyad, "router", "--config", &path(&router)],
+        &[],
+    );
+    let up = Instant::now();
+    while !hosts.log("hop-router").contains("router up") {
+        assert!(
+            up.elapsed() < Duration::from_secs(20),
+            "the router did not start:\n{}",
+            hosts.log("hop-router")
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let exe = std::env::current_exe().expect("this test's binary");
+    let exe = exe.to_str().expect("UTF-8");
+    let mut measure = |tag: &str, from: &str, to: &str| -> Vec<Duration> {
+        let out = dir.join(format!("hop-{tag}.json"));
+        let n = HOPS.to_string();
+        for (host, role, id, config) in
+            [(to, "receive", "left", &left), (from, "send", "sim", &sim)]
+        {
+            let name = format!("hop-{tag}-{role}");
+            hosts.start(
+                host,
+                &name,
+                &[
+                    exe,
+                    "hop_on_its_host",
+                    "--exact",
+                    "--ignored",
+                    "--nocapture",
+                ],
+                &[
+                    ("DYAD_HOP_ROLE", role),
+                    ("DYAD_HOP_ID", id),
+                    ("DYAD_HOP_CONFIG", &path(config)),
+                    ("DYAD_HOP_N", &n),
+                    ("DYAD_HOP_OUT", &path(&out)),
+                ],
+            );
+            if role == "receive" {
+                // Subscribed before the sender starts (it also waits for a match).
+                let ready = Instant::now();
+                while !std::fs::read_to_string(dir.join(format!("{name}.out")))
+                    .unwrap_or_default()
+                    .contains("subscribed")
+                {
+                    assert!(
+                        ready.elapsed() < Duration::from_secs(20),
+                        "{name} never subscribed:\n{}",
+                        hosts.log(&name)
+                    );
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            }
+        }
+        for role in ["send", "receive"] {
+            let name = format!("hop-{tag}-{role}");
+            let status = hosts
+                .service(&name)
+                .wait(Duration::from_secs(60))
+                .unwrap_or_else(|| panic!("{name} did not end"));
+            assert!(status.success(), "{name} failed:\n{}", hosts.log(&name));
+        }
+        let text = std::fs::read_to_string(&out).expect("the receiver's hops");
+        let us: Vec<f64> = serde_json::from_str(&text).expect("hops as JSON");
+        us.iter()
+            .map(|u| Duration::from_secs_f64(u * 1e-6))
+            .collect()
+    };
+    let across = measure("across", "sim", "left");
+    let local = measure("loopback", "router", "router");
+    for s in hosts.services.iter_mut().rev() {
+        s.stop(Duration::from_secs(3));
+    }
+    hosts.services.clear();
+    let payload = hop_payload();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let pair = rt
+        .block_on(dyad_bus::probe::hop(
+            HOPS,
+            HOP_PERIOD,
+            &payload,
+            dyad_bus::Qos::ControlLoop,
+        ))
+        .expect("the probe's loopback hops");
+    let line = |what: &str, d: &[Duration]| {
+        let p =
+            |q: f64| dyad_bus::probe::percentile(d, q).map_or(f64::NAN, |x| x.as_secs_f64() * 1e6);
+        println!(
+            "hop {what}: n = {} of {HOPS}, p50 {:.1} µs, p90 {:.1} µs, p99 {:.1} µs",
+            d.len(),
+            p(50.0),
+            p(90.0),
+            p(99.0)
+        );
+    };
+    println!(
+        "raw hop, {} B (a joint state), one every {:?}, control-loop QoS:",
+        payload.len(),
+        HOP_PERIOD
+    );
+    line(
+        "across hosts (sim → router → left, mTLS/QUIC, ACL)",
+        &across,
+    );
+    line(
+        "same deployment on loopback (both in the router's host)",
+        &local,
+    );
+    line("in-process loopback pair (peer TCP, no TLS)", &pair);
+    for (what, d) in [("across hosts", &across), ("loopback", &local)] {
+        assert!(
+            d.len() * 10 >= HOPS * 9,
+            "{what}: only {} of {HOPS} hops arrived",
+            d.len()
+        );
+    }
+}
+
+/// A joint state of a Panda as the simulator sends it, encoded.
+fn hop_payload() -> Vec<u8> {
+    let arm = dyad_proto::Id::new("left").expect("id");
+    let msg = dyad_proto::JointState {
+        header: dyad_proto::Header::new(&arm, 1.234, 1234),
+        arm: "left".into(),
+        tick: 1234,
+        sim_time: 1.234,
+        q: vec![
+            0.0123456, -0.3012345, 0.0012345, -2.2012345, 0.0001234, 2.0012345, 0.7851234,
+        ],
+        v: vec![1.2345e-4; 7],
+        tau_ext: vec![0.123456; 7],
+        repeated_in_a_row: 0,
+    };
+    dyad_proto::encode(&msg)
+}
+
+/// One end of [`hops`], run by it in a host's namespace (`--ignored`): `DYAD_HOP_ROLE`
+/// `send` or `receive`, as `DYAD_HOP_ID` with the Zenoh config `DYAD_HOP_CONFIG`, on the
+/// left arm's joint-state key (the simulator may put it, every role read it);
+/// `DYAD_HOP_N` timed hops after the probe's warm-up; the receiver writes them (µs, JSON)
+/// to `DYAD_HOP_OUT`.
+#[test]
+#[ignore = "run by hosts_as_namespaces_compensate_and_survive_partitions on a host"]
+fn hop_on_its_host() {
+    let (Ok(role), Ok(id), Ok(config), Ok(n), Ok(out)) = (
+        std::env::var("DYAD_HOP_ROLE"),
+        std::env::var("DYAD_HOP_ID"),
+        std::env::var("DYAD_HOP_CONFIG"),
+        std::env::var("DYAD_HOP_N"),
+        std::env::var("DYAD_HOP_OUT"),
+    ) else {
+        println!("a helper of hosts_as_namespaces_compensate_and_survive_partitions: no hops");
+        return;
+    };
+    let n: usize = n.parse().expect("DYAD_HOP_N");
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let settings = dyad_bus::ZenohSettings {
+            config_file: Some(PathBuf::from(config)),
+            ..dyad_bus::ZenohSettings::default()
+        };
+        let session = dyad_bus::open_as(&settings, &id).await.expect("a session");
+        let world = dyad_proto::keys::Id::new("dyad").expect("world");
+        let arm = dyad_proto::keys::Id::new("left").expect("arm");
+        let key = dyad_proto::keys::joint_state(&world, &arm);
+        if role == "receive" {
+            let sink = dyad_bus::probe::receive_hops(&session, &key, n)
+                .await
+                .expect("the receiver");
+            println!("subscribed");
+            // Until all arrived, or none for 3 s once they started (60 s at most).
+            let total = dyad_bus::probe::WARMUP + n;
+            let end = Instant::now() + Duration::from_secs(60);
+            let (mut last, mut since) = (0, Instant::now());
+            while sink.received() < total && Instant::now() < end {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                let got = sink.received();
+                if got != last {
+                    (last, since) = (got, Instant::now());
+                } else if got > 0 && since.elapsed() > Duration::from_secs(3) {
+                    break;
+                }
+            }
+            let us: Vec<f64> = sink.hops().iter().map(|d| d.as_secs_f64() * 1e6).collect();
+            std::fs::write(&out, serde_json::to_string(&us).expect("JSON")).expect("write");
+            println!("received {} of {total}", sink.received());
+        } else {
+            dyad_bus::probe::send_hops(
+                &session,
+                &key,
+                n,
+                HOP_PERIOD,
+                &hop_payload(),
+                dyad_bus::Qos::ControlLoop,
+            )
+            .await
+            .expect("the sender");
+        }
+        let _ = session.close().await;
+    });
 }
 
 /// The observer host of [`hosts_as_namespaces_compensate_and_survive_partitions`], run by
@@ -955,7 +1465,7 @@ fn arm_cut(b: &Run) {
 #[test]
 #[ignore = "run by hosts_as_namespaces_compensate_and_survive_partitions on its observer host"]
 fn observer_on_its_host() {
-    use dyad_proto::messages::{Event, PartnerState, TeamStatus};
+    use dyad_proto::messages::{Event, GainCommand, PartnerState, TeamStatus};
     use std::io::Write;
     let (Ok(config), Ok(out)) = (
         std::env::var("DYAD_HOSTS_OBSERVER"),
@@ -997,6 +1507,13 @@ fn observer_on_its_host() {
         )
         .await
         .expect("statuses");
+        let mut gains = dyad_bus::subscribe_with::<GainCommand>(
+            &session,
+            &dyad_proto::keys::all_partner_gains(&team),
+            dyad_bus::SubscribeOptions::new(counters.clone()).capacity(8192),
+        )
+        .await
+        .expect("gain commands");
         let mut write = |v: Value| {
             writeln!(out, "{v}").expect("write");
         };
@@ -1019,6 +1536,15 @@ fn observer_on_its_host() {
                         "seq": s.header.seq, "stamp": s.header.stamp, "kp": kp,
                         "safe_hold": s.safe_hold,
                         "applied": s.applied_command.map(|c| [c.epoch, c.command_id]),
+                    }));
+                }
+                Some(g) = gains.recv() => {
+                    let g = g.msg;
+                    let kp: Vec<f64> = (0..6).map(|i| g.kp[i][i]).collect();
+                    write(json!({
+                        "k": "gains", "t": dyad_proto::unix_now(), "target": g.target,
+                        "epoch": g.epoch, "command_id": g.command_id, "kp": kp,
+                        "ramp_start": g.ramp_start, "ramp_duration": g.ramp_duration,
                     }));
                 }
                 Some(s) = statuses.recv() => {

@@ -5,9 +5,16 @@
 //! Two sessions, one listening on a free `tcp/127.0.0.1` port and one connecting to it,
 //! so the bytes cross a real TCP loopback connection; both in this process, so one clock
 //! times both ends. Payloads are raw bytes: zenoh alone, no encoding or validation.
+//!
+//! A hop is timed by its two halves, [`send_hops`] and [`receive_hops`]: each put carries
+//! its index and the UNIX time just before it (ns, attachment), and the subscriber's
+//! callback subtracts that from its own arrival time. [`hop`] runs both on a loopback
+//! pair; two processes of one machine (one clock, whatever their network namespaces) run
+//! one each on sessions of their own, e.g. across hosts through a router
+//! (`tests/hosts.rs`).
 
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -29,21 +36,22 @@ pub async fn pair() -> Result<(Session, Session), BusError> {
     Ok((hub, spoke))
 }
 
-fn declare_err(key: &str) -> impl Fn(zenoh::Error) -> BusError + '_ {
+fn declare_err(key: &str) -> impl Fn(zenoh::Error) -> BusError + use<> {
+    let key = key.to_string();
     move |source| BusError::Declare {
         what: "probe publisher or subscriber",
-        key: key.to_string(),
+        key: key.clone(),
         source,
     }
 }
 
 async fn publisher(
     session: &Session,
-    key: &'static str,
+    key: &str,
     qos: Qos,
 ) -> Result<zenoh::pubsub::Publisher<'static>, BusError> {
     let p = session
-        .declare_publisher(key)
+        .declare_publisher(key.to_string())
         .encoding(Encoding::APPLICATION_JSON)
         .congestion_control(qos.congestion_control())
         .priority(qos.priority())
@@ -82,51 +90,110 @@ pub async fn hop(
 ) -> Result<Vec<Duration>, BusError> {
     let (a, b) = pair().await?;
     let key = "dyad/probe/hop";
-    let total = WARMUP + n;
-    let arrivals = Arc::new(Mutex::new(vec![None::<Instant>; total]));
-    let sink = arrivals.clone();
-    let _sub = a
-        .declare_subscriber(key)
-        .callback(move |sample| {
-            let now = Instant::now();
-            let idx = sample
-                .attachment()
-                .and_then(|z| <[u8; 8]>::try_from(z.to_bytes().as_ref()).ok())
-                .map(|b| u64::from_le_bytes(b) as usize);
-            if let (Some(i), Ok(mut v)) = (idx, sink.lock())
-                && i < v.len()
-            {
-                v[i] = Some(now);
-            }
-        })
-        .await
-        .map_err(declare_err(key))?;
-    let p = publisher(&b, key, qos).await?;
-    let mut sent = Vec::with_capacity(total);
+    let sink = receive_hops(&a, key, n).await?;
+    send_hops(&b, key, n, period, payload, qos).await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let hops = sink.hops();
+    drop(sink);
+    let _ = a.close().await;
+    let _ = b.close().await;
+    Ok(hops)
+}
+
+fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The sending half of a hop: once a subscriber of `key` matches (at most 5 s), puts
+/// [`WARMUP`] + `n` messages of `payload`, one every `period`, each with its index and
+/// the UNIX time (ns) just before the put as its attachment.
+pub async fn send_hops(
+    session: &Session,
+    key: &str,
+    n: usize,
+    period: Duration,
+    payload: &[u8],
+    qos: Qos,
+) -> Result<(), BusError> {
+    let p = publisher(session, key, qos).await?;
     let mut next = Instant::now();
-    for i in 0..total {
+    for i in 0..WARMUP + n {
         next += period;
-        let t0 = Instant::now();
+        let mut attachment = (i as u64).to_le_bytes().to_vec();
+        attachment.extend_from_slice(&unix_ns().to_le_bytes());
         p.put(payload.to_vec())
-            .attachment((i as u64).to_le_bytes().to_vec())
+            .attachment(attachment)
             .wait()
             .map_err(|source| BusError::Put {
                 key: key.to_string(),
                 source,
             })?;
-        sent.push(t0);
         tokio::time::sleep_until(next.into()).await;
     }
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let arrivals = arrivals.lock().map(|v| v.clone()).unwrap_or_default();
-    let _ = a.close().await;
-    let _ = b.close().await;
-    Ok(sent
-        .iter()
-        .zip(&arrivals)
-        .skip(WARMUP)
-        .filter_map(|(s, a)| a.map(|a| a - *s))
-        .collect())
+    Ok(())
+}
+
+/// The receiving half of a hop ([`receive_hops`]): subscribed while it lives.
+pub struct HopSink {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    arrivals: Arc<Mutex<Vec<Option<Duration>>>>,
+}
+
+impl HopSink {
+    /// The hops timed so far, in the order sent, the warm-up left out.
+    pub fn hops(&self) -> Vec<Duration> {
+        let v = self.arrivals.lock().map(|v| v.clone()).unwrap_or_default();
+        v.into_iter().skip(WARMUP).flatten().collect()
+    }
+
+    /// How many of the [`WARMUP`] + n messages arrived (the warm-up included).
+    pub fn received(&self) -> usize {
+        self.arrivals
+            .lock()
+            .map(|v| v.iter().flatten().count())
+            .unwrap_or(0)
+    }
+}
+
+/// Subscribes to `key` for the [`WARMUP`] + `n` messages of [`send_hops`]: each timed from
+/// the UNIX time its attachment carries to its arrival in the callback (a clock behind
+/// the sender's counts as zero).
+pub async fn receive_hops(session: &Session, key: &str, n: usize) -> Result<HopSink, BusError> {
+    let arrivals = Arc::new(Mutex::new(vec![None::<Duration>; WARMUP + n]));
+    let sink = arrivals.clone();
+    let subscriber = session
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let now = unix_ns();
+            let Some(bytes) = sample.attachment().map(|z| z.to_bytes()) else {
+                return;
+            };
+            let (Some(i), Some(sent)) = (
+                bytes
+                    .get(..8)
+                    .and_then(|b| <[u8; 8]>::try_from(b).ok())
+                    .map(u64::from_le_bytes),
+                bytes
+                    .get(8..16)
+                    .and_then(|b| <[u8; 8]>::try_from(b).ok())
+                    .map(u64::from_le_bytes),
+            ) else {
+                return;
+            };
+            if let Ok(mut v) = sink.lock()
+                && let Some(slot) = v.get_mut(i as usize)
+            {
+                *slot = Some(Duration::from_nanos(now.saturating_sub(sent)));
+            }
+        })
+        .await
+        .map_err(declare_err(key))?;
+    Ok(HopSink {
+        _subscriber: subscriber,
+        arrivals,
+    })
 }
 
 /// Round trips: `n` pings of `payload` (after [`WARMUP`]), each answered from the other

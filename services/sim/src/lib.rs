@@ -11,7 +11,9 @@
 //!
 //! Two pacing modes: **lockstep** (tick k is stepped only once every arm has answered
 //! tick k: deterministic, as fast as the processes allow) and **real time** (a wall-clock
-//! interval, each arm's latest torque held).
+//! interval, each arm's latest torque held). A lock-step tick an arm has not answered
+//! within `tick_timeout` fails the run, or with `on_tick_timeout = "repeat"` is stepped
+//! with that arm's last torque repeated, as real time does ([`OnTickTimeout`]).
 //!
 //! With `trace` set, the reference point's deviation is also written to a CSV file every
 //! [`TRACE_PERIOD`] of sim time (module [`trace`]).
@@ -125,6 +127,11 @@ pub struct SimConfig {
     /// Lockstep: longest wait for the torques of one tick (s).
     #[serde(default = "default_tick_timeout")]
     pub tick_timeout: f64,
+    /// Lockstep: what a tick does whose torques did not all come within `tick_timeout`:
+    /// `"fail"` (the default) ends the run with an error; `"repeat"` steps the silent
+    /// arms with their last torque, counted as in real time ([`OnTickTimeout`]).
+    #[serde(default)]
+    pub on_tick_timeout: OnTickTimeout,
     /// Message budgets per key (messages/s): torques beyond theirs are dropped unread and
     /// counted as `flooding`.
     #[serde(default)]
@@ -147,6 +154,23 @@ pub struct SimConfig {
     /// config file). Absent, the default: no recording.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<PathBuf>,
+}
+
+/// Lock-step: what a tick does when an arm's torque has not come within `tick_timeout`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnTickTimeout {
+    /// The run ends with [`SimError::TickTimeout`]: a lock-step run is exact or fails.
+    #[default]
+    Fail,
+    /// The arm is stepped with its last torque repeated, as Franka's FCI repeats a
+    /// missing command and as real-time mode does: counted in the summary's
+    /// `repeated_torques` and in the next joint state's `repeated_in_a_row`, so that its
+    /// agent sees the missed deadlines (its safe hold engages after `max_missed_ticks`).
+    /// The simulator keeps stepping however many are missed (a real FCI stops the arm
+    /// after 20 in a row) and waits up to `tick_timeout` for every tick anew, so an arm
+    /// cut off slows the world to one tick per `tick_timeout` without stopping it.
+    Repeat,
 }
 
 fn default_world() -> String {
@@ -198,6 +222,7 @@ impl SimConfig {
             wait_for_arms: default_wait_for_arms(),
             status_rate: default_status_rate(),
             tick_timeout: default_tick_timeout(),
+            on_tick_timeout: OnTickTimeout::Fail,
             budgets: dyad_bus::Budgets::default(),
             watchdog: default_watchdog(),
             trace: None,
@@ -274,7 +299,8 @@ pub struct SimSummary {
     pub rejected: BTreeMap<String, u64>,
     /// Per arm, the ticks stepped with a repeated torque because none answered the tick's
     /// state in time (as Franka's FCI repeats the last command): in all, and the longest
-    /// run in a row. Zero in lock-step, where the simulator waits.
+    /// run in a row. Zero in lock-step, where the simulator waits, unless
+    /// `on_tick_timeout = "repeat"` and an arm did not answer within `tick_timeout`.
     pub repeated_torques: BTreeMap<String, RepeatedTorques>,
     /// Per arm, the largest torque and torque rate it was stepped with (τ − g, every
     /// tick) against its robot's limits: what a real arm would have received.
@@ -820,11 +846,13 @@ async fn wait_for_arms(
 }
 
 /// Lock-step: waits (≤ `tick_wait`) for every arm's torque of tick `k` (`Ok(false)`:
-/// shutdown meanwhile).
+/// shutdown meanwhile). Past `tick_wait`, fails or (`OnTickTimeout::Repeat`) returns to
+/// step the arms still missing with their last torque, which [`Sim::step`] counts.
 async fn torques_of(
     sim: &mut Sim,
     k: u64,
     tick_wait: Duration,
+    on_timeout: OnTickTimeout,
     shutdown: &mut watch::Receiver<bool>,
 ) -> Result<bool, SimError> {
     let deadline = tokio::time::Instant::now() + tick_wait;
@@ -836,7 +864,14 @@ async fn torques_of(
                 sim.accept(r.msg, &r.key);
             }
             _ = tokio::time::sleep_until(deadline) => {
-                return Err(SimError::TickTimeout { tick: k, missing: sim.missing(k), waited: tick_wait });
+                if on_timeout == OnTickTimeout::Fail {
+                    return Err(SimError::TickTimeout { tick: k, missing: sim.missing(k), waited: tick_wait });
+                }
+                // Once per run of misses; the summary counts them all.
+                for a in sim.arms.iter().filter(|a| a.tick != Some(k) && a.run == 0) {
+                    warn!(arm = %a.id, tick = k, waited = ?tick_wait, "lockstep: no torque in time (tick_timeout), repeating its last one");
+                }
+                return Ok(true);
             }
             _ = shutdown_requested(shutdown) => {
                 info!(tick = k, "shutdown requested");
@@ -874,7 +909,7 @@ async fn simulate(
         }
         if sim.tick > 0 {
             if config.lockstep {
-                if !torques_of(sim, sim.tick, tick_wait, shutdown).await? {
+                if !torques_of(sim, sim.tick, tick_wait, config.on_tick_timeout, shutdown).await? {
                     return Ok(start.elapsed());
                 }
             } else {

@@ -342,3 +342,101 @@ async fn real_time_one_arm_runs_at_wall_clock_pace() {
     assert!(agent_summary.cycles > 100);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Lock-step with an arm that stops answering (its agent stopped after tick 50): by
+/// default the run fails at the first tick not answered within `tick_timeout`; with
+/// `on_tick_timeout = "repeat"` it runs to its end, stepping the arm with its last torque
+/// repeated, counted in the summary and in the joint states' `repeated_in_a_row`.
+#[tokio::test(flavor = "multi_thread")]
+async fn lockstep_repeats_a_silent_arms_torque_only_when_told() {
+    use dyad_sim::{OnTickTimeout, SimError};
+    init_tracing();
+    let dir = temp_dir("repeat");
+    let scenario = dir.join("one-panda-repeat.toml");
+    std::fs::write(
+        &scenario,
+        ONE_PANDA.replace("duration = 1.0", "duration = 0.12"),
+    )
+    .unwrap();
+    let run = |on_tick_timeout: OnTickTimeout, world: &'static str| {
+        let scenario = scenario.clone();
+        async move {
+            let port = free_local_port().unwrap();
+            let mut sim_config = SimConfig::new(&scenario).unwrap();
+            sim_config.world = world.into();
+            sim_config.lockstep = true;
+            sim_config.tick_timeout = 0.05;
+            sim_config.on_tick_timeout = on_tick_timeout;
+            sim_config.zenoh = ZenohSettings::listen_on(port);
+            let mut agent_config = AgentConfig::new("arm", sim_config.team.clone(), &scenario);
+            agent_config.world = world.into();
+            agent_config.idle_timeout = 0.5;
+            agent_config.zenoh = spoke(port);
+            let (_stop_tx, stop_rx) = watch::channel(false);
+            let (agent_stop, agent_rx) = watch::channel(false);
+            let sim = tokio::spawn(dyad_sim::run(sim_config, stop_rx));
+            let test = dyad_bus::open(&ZenohSettings {
+                listen: vec![],
+                ..spoke(port)
+            })
+            .await
+            .unwrap();
+            let (w, arm) = (Id::new(world).unwrap(), Id::new("arm").unwrap());
+            let mut states = dyad_bus::subscribe_with::<dyad_proto::JointState>(
+                &test,
+                &keys::joint_state(&w, &arm),
+                SubscribeOptions::default().capacity(4096),
+            )
+            .await
+            .unwrap();
+            // Tick 0 is repeated until the arm answers: heard, this session misses nothing.
+            let first = bounded("tick 0", Duration::from_secs(20), states.recv())
+                .await
+                .unwrap();
+            let agent = tokio::spawn(dyad_agent::run(agent_config, agent_rx));
+            // The agent answers up to tick 50 (or until the run failed), then is gone.
+            let mut heard = vec![(first.msg.tick, first.msg.repeated_in_a_row)];
+            bounded("tick 50", Duration::from_secs(30), async {
+                while !sim.is_finished() && heard.last().is_none_or(|(t, _)| *t < 50) {
+                    let next = tokio::time::timeout(Duration::from_millis(100), states.recv());
+                    if let Ok(Some(s)) = next.await {
+                        heard.push((s.msg.tick, s.msg.repeated_in_a_row));
+                    }
+                }
+            })
+            .await;
+            println!("{world}: the agent stopped at tick {:?}", heard.last());
+            let _ = agent_stop.send(true);
+            let _ = bounded("the agent", Duration::from_secs(20), agent).await;
+            let summary = bounded("the simulator", DEADLINE, sim).await.unwrap();
+            while let Some(s) = states.try_recv() {
+                heard.push((s.msg.tick, s.msg.repeated_in_a_row));
+            }
+            (summary, heard)
+        }
+    };
+
+    let (failed, _) = run(OnTickTimeout::Fail, "w4").await;
+    let e = failed.expect_err("the default fails a tick not answered in time");
+    assert!(matches!(e, SimError::TickTimeout { .. }), "{e}");
+
+    let (summary, heard) = run(OnTickTimeout::Repeat, "w5").await;
+    let summary = summary.expect("repeat: the run goes on to its end");
+    println!("sim: {summary:?}");
+    assert_eq!(summary.ticks, 120);
+    let repeated = summary.repeated_torques["arm"];
+    // Every tick from the agent's end to the run's is stepped with its last torque, in
+    // one run: nothing was repeated while it answered.
+    assert!(repeated.total >= 60, "{repeated:?}");
+    assert_eq!(repeated.longest_run, repeated.total, "{repeated:?}");
+    // The joint states tell the arm's agent how many in a row (the last state published
+    // is that of tick 119, stepped after the repeats of ticks up to 118).
+    let last = heard.iter().max_by_key(|(tick, _)| *tick).copied().unwrap();
+    assert_eq!(last.0, 119, "{heard:?}");
+    assert_eq!(last.1, repeated.total - 1, "{heard:?}");
+    assert!(
+        heard.iter().filter(|(t, _)| *t <= 50).all(|(_, r)| *r == 0),
+        "no repeat while the agent answered: {heard:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
