@@ -7,7 +7,11 @@
 //!    unannounced weakenings (a generated variant of the reference scenario);
 //! 3. the lock-step real-time factor of the two-Panda demo (the reference scenario).
 //!
-//! Goals (issue 4): latency p99 ≤ 1 ms and ≤ 3× the raw hop's p99; real-time factor ≥ 10.
+//! The compensation latency is split into the coordinator's and the agent's stages, each
+//! timed in its own process (their events' `data.stages_us`), and the network's rest.
+//!
+//! Goals (issues 4, 11): latency p99 ≤ 1 ms and ≤ 3× the raw hop's p99, p50 ≤ 2× the
+//! hop's p50; real-time factor ≥ 10.
 //! Run: `cargo bench --bench network` (`-- --weakenings N --lockstep-runs M` to change
 //! the sample sizes; `-- --json` for machine-readable figures).
 
@@ -207,6 +211,34 @@ async fn run() -> Result<(), Error> {
         .collect();
     let latency = summary("compensation latency", &latencies);
     say(&line(&latency));
+    // Where it went: the coordinator's and the agent's stages, timed in their processes
+    // (data.stages_us of their events), and the rest, the two hops between them.
+    let rows = report["compensation_stages_us"]
+        .as_array()
+        .ok_or("the demo report has no compensation_stages_us")?;
+    say(&format!(
+        "  stages of the {} compensations both processes reported:",
+        rows.len()
+    ));
+    let mut stages = Vec::new();
+    for stage in [
+        "coordinator_queued",
+        "coordinator_decided",
+        "coordinator_published",
+        "agent_queued",
+        "agent_applied",
+        "agent_state_published",
+        "network",
+    ] {
+        let samples: Vec<Duration> = rows
+            .iter()
+            .filter_map(|r| r[stage].as_f64())
+            .map(|us| Duration::from_secs_f64(us.max(0.0) * 1e-6))
+            .collect();
+        let s = summary(stage, &samples);
+        say(&format!("  {}", line(&s)));
+        stages.push(s);
+    }
     if latencies.len() < o.weakenings {
         say(&format!(
             "  ({} of {} weakenings were answered)",
@@ -236,10 +268,13 @@ async fn run() -> Result<(), Error> {
     let rtf_median = rtf[rtf.len() / 2];
 
     let p99 = latency["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let p50 = latency["p50_us"].as_f64().unwrap_or(f64::NAN);
     let hop99 = hop["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let hop50 = hop["p50_us"].as_f64().unwrap_or(f64::NAN);
     let goals = json!({
         "latency_p99_le_1ms": p99 <= 1000.0,
         "latency_p99_le_3x_hop_p99": p99 <= 3.0 * hop99,
+        "latency_p50_le_2x_hop_p50": p50 <= 2.0 * hop50,
         "real_time_factor_ge_10": rtf_median >= 10.0,
     });
     if o.json {
@@ -247,6 +282,7 @@ async fn run() -> Result<(), Error> {
             "{}",
             json!({
                 "raw_hop": hop, "raw_round_trip": trip, "compensation_latency": latency,
+                "compensation_stages": stages,
                 "lockstep_real_time_factor": rtf, "lockstep_real_time_factor_median": rtf_median,
                 "goals": goals,
             })
@@ -254,11 +290,14 @@ async fn run() -> Result<(), Error> {
     } else {
         let mark = |b: bool| if b { "met" } else { "NOT met" };
         println!(
-            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {}",
+            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; p50 {:.0} µs ≤ 2× hop p50 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {}",
             p99,
             mark(goals["latency_p99_le_1ms"] == true),
             3.0 * hop99,
             mark(goals["latency_p99_le_3x_hop_p99"] == true),
+            p50,
+            2.0 * hop50,
+            mark(goals["latency_p50_le_2x_hop_p50"] == true),
             mark(goals["real_time_factor_ge_10"] == true),
         );
     }

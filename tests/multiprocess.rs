@@ -95,6 +95,33 @@ fn weakening_is_compensated_over_the_network() {
     );
     let latency = r["compensation_latency_s"].as_array().expect("latencies");
     assert!(!latency.is_empty());
+    // Each timed compensation is split into the stages its coordinator and agent timed:
+    // all there and none negative. (Their sum is not held to the latency the demo heard:
+    // a busy listener that hears the cause late measures less than the chain took.)
+    let stages = r["compensation_stages_us"].as_array().expect("stages");
+    assert_eq!(stages.len(), latency.len(), "{stages:?}");
+    for (s, l) in stages.iter().zip(latency) {
+        for k in [
+            "coordinator_queued",
+            "coordinator_decided",
+            "coordinator_published",
+            "agent_queued",
+            "agent_applied",
+            "agent_state_published",
+        ] {
+            let v = s[k].as_f64().unwrap_or(-1.0);
+            assert!(v >= 0.0, "{k} in {s}");
+        }
+        assert!(
+            s["coordinator_decided"].as_f64().unwrap_or(0.0) > 0.0,
+            "{s}"
+        );
+        let total = l.as_f64().unwrap_or(0.0) * 1e6;
+        assert!(
+            (s["total"].as_f64().unwrap_or(0.0) - total).abs() < 1e-3,
+            "{s}"
+        );
+    }
     assert_eq!(r["compensated"], Value::Bool(true));
     assert!(
         trace(&r).len() > 700,

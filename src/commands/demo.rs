@@ -134,6 +134,9 @@ struct DemoReport {
     /// that caused it to the arrival of a compensator's state reporting the command
     /// applied (s), both as the demo hears them ([`Latencies`](super::latency::Latencies)).
     compensation_latency_s: Vec<f64>,
+    /// Where each timed compensation's latency went, when its coordinator and agent
+    /// reported their stages (µs; [`Stages`](super::latency::Stages)).
+    compensation_stages_us: Vec<super::latency::Stages>,
     sim_time: f64,
     /// From starting the first process to the simulator's end (s).
     wall_time: f64,
@@ -1002,6 +1005,7 @@ fn report(
         compensated: setup.compensate,
         phases,
         events,
+        compensation_stages_us: latency.stages(),
         compensation_latency_s: latency.latencies,
         sim_time,
         wall_time,

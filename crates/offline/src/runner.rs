@@ -14,7 +14,8 @@ use dyad_decide::{
     AgentTiming, ArmAgent, Coordinator, CoordinatorWatch, EstimateSchedule, Outputs, human_state,
 };
 use dyad_deviation::{
-    DeviationError, InternalDecomposition, Space, apparent_mass, compliance, min_eigenvalue_real_part,
+    DeviationError, InternalDecomposition, Space, apparent_mass, compliance,
+    min_eigenvalue_real_part,
 };
 use dyad_plant::{Plant, StiffnessSchedule};
 use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};

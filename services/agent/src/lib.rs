@@ -781,12 +781,14 @@ impl<R: RobotInterface> Control<R> {
                 self.outbox
                     .commands(&mut self.arm, &mut self.waiting, now, &self.coordinator);
         }
+        let applied = Instant::now();
         if let Some(header) = self.arm.state_due(now, gains_changed) {
             if let Some(mut state) = self.arm.state(header, now, &step.sample.tau_ext) {
                 state.rejected = merged(&[&links.bus_counters, &self.outbox.counters]);
                 if let Err(e) = links.state_pub.put(&state).await {
                     warn!(arm = %self.id, error = %e, "could not publish the partner state");
                 }
+                self.outbox.state_published(applied.elapsed());
             }
             self.outbox.bus_refusals(links, bus_seen, now, team);
         }
@@ -909,6 +911,11 @@ async fn run_with<R: RobotInterface>(
     Ok(c.summary(&links))
 }
 
+/// A duration in µs, as the events' `stages_us` give it.
+fn micros(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e6
+}
+
 /// Holds a command until it can be checked; the oldest gives way beyond the bound.
 fn hold(
     waiting: &mut std::collections::VecDeque<Received<GainCommand>>,
@@ -996,6 +1003,7 @@ impl Outbox {
         coordinator: &CoordinatorWatch,
     ) -> Outcome {
         let cmd = &r.msg;
+        let picked = Instant::now();
         let outcome = match arm.check_command(cmd, now, coordinator, unix_ms()) {
             Ok(None) => return Outcome::Waiting(Box::new(r)),
             Ok(Some(gate)) => arm.apply(cmd, gate, now),
@@ -1013,9 +1021,15 @@ impl Outbox {
                         "{id} applied command (epoch {}, id {}): {}",
                         cmd.epoch, cmd.command_id, cmd.reason
                     ),
+                    // Its stages (µs): callback → check, check and apply; the state's
+                    // put is added once it is done (`answer`).
                     data: Some(serde_json::json!({
                         "epoch": cmd.epoch, "command_id": cmd.command_id,
                         "ramp_start": cmd.ramp_start, "ramp_duration": cmd.ramp_duration,
+                        "stages_us": {
+                            "queued": micros(picked.saturating_duration_since(r.arrived)),
+                            "applied": micros(picked.elapsed()),
+                        },
                     })),
                 });
                 Outcome::Applied
@@ -1023,6 +1037,25 @@ impl Outbox {
             Err(rej) => {
                 self.refuse(now, &r.key, &rej);
                 Outcome::Refused
+            }
+        }
+    }
+
+    /// The state that reports the commands just applied went out `took` after they were:
+    /// their events' `stages_us.state_published` (µs).
+    fn state_published(&mut self, took: Duration) {
+        for e in &mut self.events {
+            if e.kind != EventKind::CommandApplied {
+                continue;
+            }
+            if let Some(stages) = e
+                .data
+                .as_mut()
+                .and_then(|d| d.get_mut("stages_us"))
+                .and_then(serde_json::Value::as_object_mut)
+                && !stages.contains_key("state_published")
+            {
+                stages.insert("state_published".into(), micros(took).into());
             }
         }
     }

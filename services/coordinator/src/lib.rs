@@ -23,7 +23,8 @@ use std::time::Duration;
 
 use dyad_bus::{JsonPublisher, Liveness, RejectCounters, SubscribeOptions, TypedSubscriber};
 use dyad_proto::{
-    Event, Id, PartnerConfig, PartnerState, SimStatus, TeamStatus, Topic, keys, new_epoch,
+    Event, EventKind, Id, PartnerConfig, PartnerState, SimStatus, TeamStatus, Topic, keys,
+    new_epoch,
 };
 use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
@@ -206,13 +207,15 @@ impl Wiring {
         });
     }
 
-    /// Publishes what the logic decided: commands, events, and the status when due.
+    /// Publishes what the logic decided: commands, events, and the status when due. The
+    /// events of commands a state caused carry their `stages_us` (proto/README.md, Event).
     async fn publish(
         &self,
         session: &dyad_bus::Session,
         logic: &mut Coordinator,
-        out: &Outputs,
+        out: &mut Outputs,
         status_due: bool,
+        caused: Option<Caused>,
     ) {
         for cmd in &out.commands {
             let Ok(target) = Id::new(cmd.target.clone()) else {
@@ -222,6 +225,11 @@ impl Wiring {
             if let Err(e) = dyad_bus::put_json(session, &key, cmd).await {
                 tracing::warn!(error = %e, "could not send a gain command");
             }
+        }
+        if let Some(c) = caused
+            && !out.commands.is_empty()
+        {
+            c.stamp(&mut out.events, std::time::Instant::now());
         }
         for e in &out.events {
             if let Err(err) = self.events.put(e).await {
@@ -245,6 +253,40 @@ impl Wiring {
             .into_iter()
             .map(|f| logic.flooding(&f.key, f.dropped, f.budget.rate))
             .collect()
+    }
+}
+
+/// When a partner state that the logic answered reached the coordinator, was picked up
+/// from its queue and was decided on (this process's monotonic clock).
+struct Caused {
+    arrived: std::time::Instant,
+    picked: std::time::Instant,
+    decided: std::time::Instant,
+}
+
+impl Caused {
+    /// Adds `data.stages_us` to the `compensation` and `relaxation` events: the state's
+    /// wait in the queue (callback → loop), the decision (admission and plan), and the
+    /// commands' puts, ending `published` (µs).
+    fn stamp(&self, events: &mut [Event], published: std::time::Instant) {
+        let us = |a: std::time::Instant, b: std::time::Instant| {
+            b.saturating_duration_since(a).as_secs_f64() * 1e6
+        };
+        for e in events {
+            if !matches!(e.kind, EventKind::Compensation | EventKind::Relaxation) {
+                continue;
+            }
+            if let Some(serde_json::Value::Object(data)) = &mut e.data {
+                data.insert(
+                    "stages_us".into(),
+                    serde_json::json!({
+                        "queued": us(self.arrived, self.picked),
+                        "decided": us(self.picked, self.decided),
+                        "published": us(self.decided, published),
+                    }),
+                );
+            }
+        }
     }
 }
 
@@ -319,6 +361,7 @@ async fn serve(
         watchdog.beat();
         let mut out = Outputs::default();
         let mut periodic = false;
+        let mut caused = None;
         tokio::select! {
             biased;
             changed = shutdown.changed() => {
@@ -340,7 +383,9 @@ async fn serve(
                     tracing::warn!("state subscription closed: stopping");
                     break;
                 };
+                let (arrived, picked) = (r.arrived, std::time::Instant::now());
                 out = on_partner_state(&mut logic, &mut w, session, r);
+                caused = Some(Caused { arrived, picked, decided: std::time::Instant::now() });
             },
             s = recv_opt(&mut w.sim) => {
                 if let Some(s) = s {
@@ -365,7 +410,8 @@ async fn serve(
             out.merge_from(o);
         }
         clock.store(logic.now().to_bits(), std::sync::atomic::Ordering::Relaxed);
-        w.publish(session, &mut logic, &out, periodic).await;
+        w.publish(session, &mut logic, &mut out, periodic, caused)
+            .await;
     }
     Ok(summary(&logic, &w.counters))
 }
