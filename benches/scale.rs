@@ -16,9 +16,16 @@
 //!    received, and the coordinator's CPU use (its /proc utime + stime over the run's
 //!    wall time; 100 % = one core).
 //!
-//! Goals: plan ≤ 1 ms and latency p99 ≤ 2 ms at 16 partners. The growth law is fitted
+//! 3. **Teams on one bus**: t = 1, 2, 4, 8 teams of two Pandas, each with its own
+//!    `dyad coordinator` and synthetic pair, all clients of one `dyad router` on loopback;
+//!    every team weakens and recovers as in part 2, the teams' cycles spread over a
+//!    second. Per t: the first team's latency and every team's, and the coordinators' CPU.
+//!
+//! Goals: plan ≤ 1 ms and latency p99 ≤ 2 ms at 16 partners; one team's latency unchanged
+//! within noise up to 8 teams. The growth law is fitted
 //! from the figures (the exponent of plan time against n between 8 and 32).
-//! Run: `cargo bench --bench scale` (`-- --sizes 2,4,8 --plans N --weakenings N --json`).
+//! Run: `cargo bench --bench scale` (`-- --sizes 2,4,8|none --teams 1,8|none --plans N
+//! --weakenings N --json`).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -41,6 +48,8 @@ struct Options {
     plans: usize,
     weakenings: usize,
     json: bool,
+    /// Part 3's team counts (empty: part 3 not run).
+    teams: Vec<usize>,
 }
 
 fn options() -> Result<Options, Error> {
@@ -49,17 +58,26 @@ fn options() -> Result<Options, Error> {
         plans: 200,
         weakenings: 20,
         json: false,
+        teams: vec![1, 2, 4, 8],
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
             "--sizes" => {
-                o.sizes = args
-                    .next()
-                    .ok_or("--sizes N,N,…")?
-                    .split(',')
-                    .map(str::parse)
-                    .collect::<Result<_, _>>()?
+                let list = args.next().ok_or("--sizes N,N,… (or none)")?;
+                o.sizes = if list == "none" {
+                    vec![]
+                } else {
+                    list.split(',').map(str::parse).collect::<Result<_, _>>()?
+                }
+            }
+            "--teams" => {
+                let list = args.next().ok_or("--teams N,N,… (or none)")?;
+                o.teams = if list == "none" {
+                    vec![]
+                } else {
+                    list.split(',').map(str::parse).collect::<Result<_, _>>()?
+                }
             }
             "--plans" => o.plans = args.next().ok_or("--plans N")?.parse()?,
             "--weakenings" => o.weakenings = args.next().ok_or("--weakenings N")?.parse()?,
@@ -70,6 +88,9 @@ fn options() -> Result<Options, Error> {
     }
     if o.sizes.iter().any(|&n| !(2..=64).contains(&n)) {
         return Err("--sizes: each between 2 and 64 (a team status lists at most 64)".into());
+    }
+    if o.teams.iter().any(|&t| !(1..=16).contains(&t)) {
+        return Err("--teams: each between 1 and 16".into());
     }
     if o.plans < 2 || o.weakenings < 2 {
         return Err("--plans and --weakenings: at least 2".into());
@@ -240,8 +261,14 @@ fn us(d: &[Duration], p: f64) -> f64 {
 }
 
 /// Part 2's coordinator config: the reference coordinator's, for team `team` with no sim
-/// (UNIX time), listening on `port`.
-fn coordinator_config(dir: &Path, team: &str, port: u16) -> Result<PathBuf, Error> {
+/// (UNIX time), listening on `port` — or, with `via_router`, a client of the router on
+/// that port (part 3).
+fn coordinator_config(
+    dir: &Path,
+    team: &str,
+    port: u16,
+    via_router: bool,
+) -> Result<PathBuf, Error> {
     let root = env!("CARGO_MANIFEST_DIR");
     let text = std::fs::read_to_string(format!("{root}/config/coordinator/two-pandas.toml"))?;
     let mut c: toml::Table = toml::from_str(&text)?;
@@ -249,10 +276,14 @@ fn coordinator_config(dir: &Path, team: &str, port: u16) -> Result<PathBuf, Erro
     c.insert("expected_partners".into(), toml::Value::Array(vec![]));
     c.remove("sim_world");
     if let Some(z) = c.get_mut("zenoh").and_then(|z| z.as_table_mut()) {
-        z.insert(
-            "listen".into(),
-            toml::Value::Array(vec![format!("tcp/127.0.0.1:{port}").into()]),
-        );
+        let endpoint = toml::Value::Array(vec![format!("tcp/127.0.0.1:{port}").into()]);
+        if via_router {
+            z.insert("mode".into(), "client".into());
+            z.insert("listen".into(), toml::Value::Array(vec![]));
+            z.insert("connect".into(), endpoint);
+        } else {
+            z.insert("listen".into(), endpoint);
+        }
     }
     let path = dir.join(format!("{team}.toml"));
     std::fs::write(&path, toml::to_string(&c)?)?;
@@ -299,7 +330,7 @@ async fn network_figures(
     std::fs::create_dir_all(&dir)?;
     let name = format!("scale-{}", team.len());
     let port = dyad_bus::free_local_port()?;
-    let config = coordinator_config(&dir, &name, port)?;
+    let config = coordinator_config(&dir, &name, port, false)?;
     let mut child = Command::new(env!("CARGO_BIN_EXE_dyad"))
         .args(["coordinator", "--config"])
         .arg(&config)
@@ -310,7 +341,17 @@ async fn network_figures(
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .spawn()?;
-    let result = drive(team, weakenings, answer_within, &name, port, child.id()).await;
+    let result = drive(
+        team,
+        weakenings,
+        answer_within,
+        &name,
+        port,
+        child.id(),
+        Duration::ZERO,
+        false,
+    )
+    .await;
     let _ = child.kill();
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&dir);
@@ -324,8 +365,17 @@ async fn drive(
     name: &str,
     port: u16,
     pid: u32,
+    offset: Duration,
+    via_router: bool,
 ) -> Result<NetFigures, Error> {
-    let session = dyad_bus::open(&dyad_bus::ZenohSettings::connect_to(port)).await?;
+    // Part 2 a peer of the daemon; part 3 (an offset) a client of the router, as the
+    // daemons are.
+    let settings = if via_router {
+        dyad_bus::ZenohSettings::client_of("127.0.0.1", port)
+    } else {
+        dyad_bus::ZenohSettings::connect_to(port)
+    };
+    let session = dyad_bus::open(&settings).await?;
     let t = Id::team(name.to_string())?;
     let mut commands = dyad_bus::subscribe::<GainCommand>(
         &session,
@@ -353,7 +403,7 @@ async fn drive(
         }
         Ok(())
     };
-    let warm = Instant::now() + Duration::from_secs(3);
+    let warm = Instant::now() + Duration::from_secs(3) + offset;
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     while Instant::now() < warm {
         tick.tick().await;
@@ -400,6 +450,98 @@ async fn drive(
         latencies,
         cpu_percent: 100.0 * cpu / wall0.elapsed().as_secs_f64(),
     })
+}
+
+/// Part 3: `teams` teams of `pair` on one bus (see the module's comment); each team's
+/// figures, the first team's first.
+async fn teams_figures(
+    pair: &[(Id, PartnerState)],
+    teams: usize,
+    weakenings: usize,
+    answer_within: Duration,
+) -> Result<Vec<NetFigures>, Error> {
+    let dir = std::env::temp_dir().join(format!("dyad-scale-{}-teams-{teams}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let port = dyad_bus::free_local_port()?;
+    let router = dir.join("router.toml");
+    std::fs::write(
+        &router,
+        format!("[zenoh]\nmode = \"router\"\nlisten = [\"tcp/127.0.0.1:{port}\"]\nconnect = []\n"),
+    )?;
+    let log = || std::env::var("DYAD_SCALE_LOG").unwrap_or_else(|_| "error".into());
+    let spawn = |args: &[&std::ffi::OsStr]| {
+        Command::new(env!("CARGO_BIN_EXE_dyad"))
+            .args(args)
+            .env("RUST_LOG", log())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .spawn()
+    };
+    let mut children = vec![spawn(&[
+        "router".as_ref(),
+        "--config".as_ref(),
+        router.as_os_str(),
+    ])?];
+    // The router is up once a session can connect to it.
+    let up = Instant::now();
+    loop {
+        let client = dyad_bus::ZenohSettings::client_of("127.0.0.1", port);
+        if dyad_bus::open(&client).await.is_ok() {
+            break;
+        }
+        if up.elapsed() > Duration::from_secs(10) {
+            return Err("the router did not come up".into());
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut drivers = tokio::task::JoinSet::new();
+    for k in 0..teams {
+        let name = format!("scale-team-{k}");
+        let config = coordinator_config(&dir, &name, port, true)?;
+        let child = spawn(&[
+            "coordinator".as_ref(),
+            "--config".as_ref(),
+            config.as_os_str(),
+        ])?;
+        let pid = child.id();
+        children.push(child);
+        let pair = pair.to_vec();
+        // The teams' weaken/recover cycles (≥ 1 s each) spread over a second.
+        let offset = Duration::from_secs_f64(k as f64 / teams as f64);
+        drivers.spawn(async move {
+            let figures = drive(
+                &pair,
+                weakenings,
+                answer_within,
+                &name,
+                port,
+                pid,
+                offset,
+                true,
+            )
+            .await;
+            (k, figures)
+        });
+    }
+    let mut figures: Vec<(usize, NetFigures)> = Vec::new();
+    let mut failure = None;
+    while let Some(joined) = drivers.join_next().await {
+        match joined {
+            Ok((k, Ok(f))) => figures.push((k, f)),
+            Ok((k, Err(e))) => failure = Some(format!("team {k}: {e}")),
+            Err(e) => failure = Some(format!("a team's driver: {e}")),
+        }
+    }
+    for c in &mut children {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    if let Some(f) = failure {
+        return Err(f.into());
+    }
+    figures.sort_by_key(|(k, _)| *k);
+    Ok(figures.into_iter().map(|(_, f)| f).collect())
 }
 
 fn main() -> Result<(), Error> {
@@ -463,6 +605,42 @@ fn main() -> Result<(), Error> {
         ));
         rows.push(row);
     }
+    let mut team_rows = Vec::new();
+    if !o.teams.is_empty() {
+        say(
+            "teams on one bus: t teams of two Pandas, one dyad router, each team's coordinator its client",
+        );
+        say(&format!(
+            "{:>3} | {:>26} | {:>26} | {:>16}",
+            "t", "first team p50/p99 (µs)", "all teams p50/p99 (µs)", "CPU % (max)"
+        ));
+        let pair = states(&team_scenario(2)?)?;
+        for &t in &o.teams {
+            let teams = rt.block_on(teams_figures(
+                &pair,
+                t,
+                o.weakenings,
+                Duration::from_secs(2),
+            ))?;
+            let first = &teams[0].latencies;
+            let all: Vec<Duration> = teams.iter().flat_map(|f| f.latencies.clone()).collect();
+            let cpu = teams.iter().map(|f| f.cpu_percent).fold(0.0, f64::max);
+            let row = json!({
+                "teams": t,
+                "first_team_latency_us": {"p50": us(first, 50.0), "p99": us(first, 99.0), "samples": first.len()},
+                "all_teams_latency_us": {"p50": us(&all, 50.0), "p99": us(&all, 99.0), "samples": all.len()},
+                "coordinator_cpu_percent_max": cpu,
+            });
+            say(&format!(
+                "{t:>3} | {:>12.0} / {:>11.0} | {:>12.0} / {:>11.0} | {cpu:>16.1}",
+                us(first, 50.0),
+                us(first, 99.0),
+                us(&all, 50.0),
+                us(&all, 99.0),
+            ));
+            team_rows.push(row);
+        }
+    }
     // The growth law: plan time ∝ n^a, a from the log-log slope over n ≥ 8.
     let fit: Vec<(f64, f64)> = rows
         .iter()
@@ -480,7 +658,7 @@ fn main() -> Result<(), Error> {
     if o.json {
         println!(
             "{}",
-            json!({"sizes": rows, "plan_time_exponent": exponent, "goals": goals})
+            json!({"sizes": rows, "teams": team_rows, "plan_time_exponent": exponent, "goals": goals})
         );
     } else {
         if let Some(a) = exponent {
