@@ -341,33 +341,41 @@ async fn network_figures(
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .spawn()?;
-    let result = drive(
-        team,
-        weakenings,
-        answer_within,
-        &name,
+    let daemon = Daemon {
+        name: &name,
         port,
-        child.id(),
-        Duration::ZERO,
-        false,
-    )
-    .await;
+        via_router: false,
+        pid: child.id(),
+    };
+    let result = drive(team, weakenings, answer_within, daemon, Duration::ZERO).await;
     let _ = child.kill();
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&dir);
     result
 }
 
+/// Where a driver finds its team's daemon: the team's name, the port of the daemon (part
+/// 2) or of the router it is a client of (part 3), and the daemon's pid (for its CPU).
+struct Daemon<'a> {
+    name: &'a str,
+    port: u16,
+    via_router: bool,
+    pid: u32,
+}
+
 async fn drive(
     team: &[(Id, PartnerState)],
     weakenings: usize,
     answer_within: Duration,
-    name: &str,
-    port: u16,
-    pid: u32,
+    daemon: Daemon<'_>,
     offset: Duration,
-    via_router: bool,
 ) -> Result<NetFigures, Error> {
+    let Daemon {
+        name,
+        port,
+        via_router,
+        pid,
+    } = daemon;
     // Part 2 a peer of the daemon; part 3 (an offset) a client of the router, as the
     // daemons are.
     let settings = if via_router {
@@ -509,17 +517,13 @@ async fn teams_figures(
         // The teams' weaken/recover cycles (≥ 1 s each) spread over a second.
         let offset = Duration::from_secs_f64(k as f64 / teams as f64);
         drivers.spawn(async move {
-            let figures = drive(
-                &pair,
-                weakenings,
-                answer_within,
-                &name,
+            let daemon = Daemon {
+                name: &name,
                 port,
+                via_router: true,
                 pid,
-                offset,
-                true,
-            )
-            .await;
+            };
+            let figures = drive(&pair, weakenings, answer_within, daemon, offset).await;
             (k, figures)
         });
     }
