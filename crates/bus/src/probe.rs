@@ -7,14 +7,14 @@
 //! times both ends. Payloads are raw bytes: zenoh alone, no encoding or validation.
 //!
 //! A hop is timed by its two halves, [`send_hops`] and [`receive_hops`]: each put carries
-//! its index and the UNIX time just before it (ns, attachment), and the subscriber's
+//! its index and the UNIX time just before it (s, attachment), and the subscriber's
 //! callback subtracts that from its own arrival time. [`hop`] runs both on a loopback
 //! pair; two processes of one machine (one clock, whatever their network namespaces) run
 //! one each on sessions of their own, e.g. across hosts through a router
 //! (`tests/hosts.rs`).
 
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -100,15 +100,10 @@ pub async fn hop(
     Ok(hops)
 }
 
-fn unix_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
-}
-
 /// The sending half of a hop: once a subscriber of `key` matches (at most 5 s), puts
 /// [`WARMUP`] + `n` messages of `payload`, one every `period`, each with its index and
-/// the UNIX time (ns) just before the put as its attachment.
+/// the UNIX time just before the put ([`dyad_proto::unix_now`], s, as f64 bits) as its
+/// attachment.
 pub async fn send_hops(
     session: &Session,
     key: &str,
@@ -122,7 +117,7 @@ pub async fn send_hops(
     for i in 0..WARMUP + n {
         next += period;
         let mut attachment = (i as u64).to_le_bytes().to_vec();
-        attachment.extend_from_slice(&unix_ns().to_le_bytes());
+        attachment.extend_from_slice(&dyad_proto::unix_now().to_bits().to_le_bytes());
         p.put(payload.to_vec())
             .attachment(attachment)
             .wait()
@@ -166,7 +161,7 @@ pub async fn receive_hops(session: &Session, key: &str, n: usize) -> Result<HopS
     let subscriber = session
         .declare_subscriber(key.to_string())
         .callback(move |sample| {
-            let now = unix_ns();
+            let now = dyad_proto::unix_now();
             let Some(bytes) = sample.attachment().map(|z| z.to_bytes()) else {
                 return;
             };
@@ -178,14 +173,14 @@ pub async fn receive_hops(session: &Session, key: &str, n: usize) -> Result<HopS
                 bytes
                     .get(8..16)
                     .and_then(|b| <[u8; 8]>::try_from(b).ok())
-                    .map(u64::from_le_bytes),
+                    .map(|b| f64::from_bits(u64::from_le_bytes(b))),
             ) else {
                 return;
             };
             if let Ok(mut v) = sink.lock()
                 && let Some(slot) = v.get_mut(i as usize)
             {
-                *slot = Some(Duration::from_nanos(now.saturating_sub(sent)));
+                *slot = Some(Duration::from_secs_f64((now - sent).max(0.0)));
             }
         })
         .await
