@@ -1462,6 +1462,9 @@ struct Program {
 /// variables) failed its check in a third of the solves and took ≈ 0.5 ms when it held.
 struct Dense {
     t: DMatrix<f64>,
+    /// T's rows normalised, and their norms: the entry bounds' rows in ξ.
+    t_unit: DMatrix<f64>,
+    t_norm: DVector<f64>,
     x_free: DVector<f64>,
     /// ξ of the nominal gains (x = 0).
     xi_nominal: DVector<f64>,
@@ -1486,10 +1489,21 @@ impl Dense {
             .l()
             .transpose()
             .solve_upper_triangular(&DMatrix::identity(36, 36))?;
+        let x_free = &m_inv * &y_free;
+        let t = m_inv * l_inv_t;
+        let t_norm = DVector::from_fn(36, |j, _| t.row(j).norm());
+        let mut t_unit = t.clone();
+        for (j, mut row) in t_unit.row_iter_mut().enumerate() {
+            if t_norm[j] > 0.0 {
+                row /= t_norm[j];
+            }
+        }
         let dense = Self {
-            x_free: &m_inv * &y_free,
-            t: m_inv * l_inv_t,
+            x_free,
             xi_nominal: -l.l().tr_mul(&y_free),
+            t,
+            t_unit,
+            t_norm,
         };
         (dense
             .t
@@ -1509,31 +1523,42 @@ impl Dense {
         rows: &[(DVector<f64>, f64)],
     ) -> Option<DVector<f64>> {
         let n = self.x_free.len();
-        let mut g: Vec<DVector<f64>> = Vec::with_capacity(2 * n + rows.len());
-        let mut h = Vec::with_capacity(2 * n + rows.len());
         // Each row normalised (a positive scaling: the same half-space), so that NNLS
-        // compares like with like.
-        let mut push = |a: DVector<f64>, b: f64| -> Option<()> {
-            let norm = a.norm();
-            if norm > 0.0 {
-                g.push(a / norm);
-                h.push(b / norm);
-                Some(())
-            } else {
-                (b >= 0.0).then_some(())
-            }
-        };
+        // compares like with like: entry j's upper or lower bound (±T's row j), or a cut.
+        enum Row {
+            Upper(usize),
+            Lower(usize),
+            Cut(DVector<f64>),
+        }
+        let mut g: Vec<Row> = Vec::with_capacity(2 * n + rows.len());
+        let mut h = Vec::with_capacity(2 * n + rows.len());
         for j in 0..n {
-            let tj = self.t.row(j).transpose();
-            if hi[j].is_finite() {
-                push(tj.clone(), hi[j] - self.x_free[j])?;
-            }
-            if lo[j].is_finite() {
-                push(-tj, self.x_free[j] - lo[j])?;
+            let norm = self.t_norm[j];
+            for (finite, row, b) in [
+                (hi[j].is_finite(), Row::Upper(j), hi[j] - self.x_free[j]),
+                (lo[j].is_finite(), Row::Lower(j), self.x_free[j] - lo[j]),
+            ] {
+                if !finite {
+                    continue;
+                }
+                if norm > 0.0 {
+                    g.push(row);
+                    h.push(b / norm);
+                } else if b < 0.0 {
+                    return None;
+                }
             }
         }
         for (a, b) in rows {
-            push(self.t.tr_mul(a), b - a.dot(&self.x_free))?;
+            let ta = self.t.tr_mul(a);
+            let norm = ta.norm();
+            let b = b - a.dot(&self.x_free);
+            if norm > 0.0 {
+                g.push(Row::Cut(ta / norm));
+                h.push(b / norm);
+            } else if b < 0.0 {
+                return None;
+            }
         }
         // ξ = 0 (x_free) within every row: the optimum. Else in units of R ≥ ‖ξ*‖, the
         // distance to the nominal gains ξ₀ = −Lᵀ y_free when they are within the rows
@@ -1543,20 +1568,33 @@ impl Dense {
         if h.iter().all(|v| *v >= 0.0) {
             return Some(self.x_free.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h)));
         }
+        let row = |r: &Row| match r {
+            Row::Upper(j) => self.t_unit.row(*j).transpose(),
+            Row::Lower(j) => -self.t_unit.row(*j).transpose(),
+            Row::Cut(v) => v.clone(),
+        };
+        let dot_nominal = |r: &Row| match r {
+            Row::Upper(j) => self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
+            Row::Lower(j) => -self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
+            Row::Cut(v) => v.dot(&self.xi_nominal),
+        };
         let r = self.xi_nominal.norm();
         let nominal_inside = g
             .iter()
             .zip(&h)
-            .all(|(gi, hi)| gi.dot(&self.xi_nominal) <= hi + 1e-9 * hi.abs().max(r));
+            .all(|(gi, hi)| dot_nominal(gi) <= hi + 1e-9 * hi.abs().max(r));
         let (unit, reach) = if nominal_inside && r > 0.0 {
             (r, r * (1.0 + 1e-6))
         } else {
             (h.iter().fold(0.0_f64, |m, v| m.max(v.abs())), f64::INFINITY)
         };
         let keep: Vec<usize> = (0..h.len()).filter(|&i| h[i] <= reach).collect();
-        let g = DMatrix::from_fn(keep.len(), n, |i, k| g[keep[i]][k]);
+        let mut gm = DMatrix::zeros(keep.len(), n);
+        for (i, &k) in keep.iter().enumerate() {
+            gm.row_mut(i).tr_copy_from(&row(&g[k]));
+        }
         let h: Vec<f64> = keep.iter().map(|&i| h[i] / unit).collect();
-        let (xi, _) = least_distance(&g, &h)?;
+        let (xi, _) = least_distance(&gm, &h)?;
         let xi = xi * unit;
         let x = &self.x_free + &self.t * xi;
         let tol = |b: f64| 1e-9 * b.abs().max(1.0);
