@@ -221,15 +221,7 @@ async fn run() -> Result<(), Error> {
         rows.len()
     ));
     let mut stages = Vec::new();
-    for stage in [
-        "coordinator_queued",
-        "coordinator_decided",
-        "coordinator_published",
-        "agent_queued",
-        "agent_applied",
-        "agent_state_published",
-        "network",
-    ] {
+    for stage in dyad_record::Stages::NAMES {
         let samples: Vec<Duration> = rows
             .iter()
             .filter_map(|r| r[stage].as_f64())

@@ -101,14 +101,11 @@ fn weakening_is_compensated_over_the_network() {
     let stages = r["compensation_stages_us"].as_array().expect("stages");
     assert_eq!(stages.len(), latency.len(), "{stages:?}");
     for (s, l) in stages.iter().zip(latency) {
-        for k in [
-            "coordinator_queued",
-            "coordinator_decided",
-            "coordinator_published",
-            "agent_queued",
-            "agent_applied",
-            "agent_state_published",
-        ] {
+        // Every stage a process timed (`network` is what they leave, and may be < 0).
+        for k in dyad_record::Stages::NAMES
+            .into_iter()
+            .filter(|k| *k != "network")
+        {
             let v = s[k].as_f64().unwrap_or(-1.0);
             assert!(v >= 0.0, "{k} in {s}");
         }

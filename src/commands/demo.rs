@@ -135,8 +135,8 @@ struct DemoReport {
     /// applied (s), both as the demo hears them ([`Latencies`](super::latency::Latencies)).
     compensation_latency_s: Vec<f64>,
     /// Where each timed compensation's latency went, when its coordinator and agent
-    /// reported their stages (µs; [`Stages`](super::latency::Stages)).
-    compensation_stages_us: Vec<super::latency::Stages>,
+    /// reported their stages (µs; [`dyad_record::Stages`]).
+    compensation_stages_us: Vec<dyad_record::Stages>,
     sim_time: f64,
     /// From starting the first process to the simulator's end (s).
     wall_time: f64,

@@ -8,31 +8,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use dyad_proto::messages::{Event, EventKind};
-use serde::Serialize;
-
-/// Where one compensation's time went (µs). The coordinator's and the agent's stages are
-/// timed in their own processes; `network` is what the listener's latency leaves: the
-/// command's hop to the agent and the applied state's hop to the listener (the causing
-/// state reaches the coordinator and the listener at about the same time).
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct Stages {
-    /// The listener's latency: causing state heard → applied state heard.
-    pub total: f64,
-    /// The causing state in the coordinator's queue (callback → its loop).
-    pub coordinator_queued: f64,
-    /// Admission and plan.
-    pub coordinator_decided: f64,
-    /// The gain commands' puts.
-    pub coordinator_published: f64,
-    /// The command in the agent's queue (callback → its check).
-    pub agent_queued: f64,
-    /// The command checked and applied.
-    pub agent_applied: f64,
-    /// The state that reports it, made and put.
-    pub agent_state_published: f64,
-    /// `total` minus the six above.
-    pub network: f64,
-}
+use dyad_record::Stages;
 
 /// The matcher with arrival times counted from when this listener started.
 pub struct Latencies {

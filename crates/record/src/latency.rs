@@ -26,6 +26,47 @@ pub struct CompensationLatency {
     pub applied_by: String,
 }
 
+/// Where one compensation's time went (µs; the demo report's
+/// `compensation_stages_us`). The coordinator's and the agent's stages are timed in their
+/// own processes (their events' `data.stages_us`, proto/README.md, Event); `network` is
+/// what the listener's latency leaves: the command's hop to the agent and the applied
+/// state's hop to the listener (the causing state reaches the coordinator and the
+/// listener at about the same time).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stages {
+    /// The listener's latency: causing state heard → applied state heard.
+    pub total: f64,
+    /// The causing state in the coordinator's queue (callback → its loop).
+    pub coordinator_queued: f64,
+    /// Admission and plan.
+    pub coordinator_decided: f64,
+    /// The gain commands' puts.
+    pub coordinator_published: f64,
+    /// The command in the agent's queue (callback → its check).
+    pub agent_queued: f64,
+    /// The command checked and applied.
+    pub agent_applied: f64,
+    /// The state that reports it, made and put.
+    pub agent_state_published: f64,
+    /// `total` minus the six above.
+    pub network: f64,
+}
+
+impl Stages {
+    /// The stages in the order a compensation passes them (every field but `total`), as
+    /// the report names them.
+    pub const NAMES: [&'static str; 7] = [
+        "coordinator_queued",
+        "coordinator_decided",
+        "coordinator_published",
+        "agent_queued",
+        "agent_applied",
+        "agent_state_published",
+        "network",
+    ];
+}
+
 /// What the matcher reads of a partner state.
 #[derive(Deserialize)]
 struct StateView {
@@ -194,6 +235,23 @@ impl LatencyMatcher {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `Stages::NAMES` are the report's keys, every one but `total`, in field order.
+    #[test]
+    fn stage_names_are_the_report_keys() -> Result<(), serde_json::Error> {
+        let value = serde_json::to_value(Stages::default())?;
+        let keys: Vec<&str> = value
+            .as_object()
+            .map(|o| o.keys().map(String::as_str).collect())
+            .unwrap_or_default();
+        let mut expected = vec!["total"];
+        expected.extend(Stages::NAMES);
+        let (mut sorted_keys, mut sorted_expected) = (keys.clone(), expected.clone());
+        sorted_keys.sort_unstable();
+        sorted_expected.sort_unstable();
+        assert_eq!(sorted_keys, sorted_expected);
+        Ok(())
+    }
 
     fn state(sender: &str, seq: u64, applied: Option<(u64, u64)>) -> Vec<u8> {
         let mut s = serde_json::json!({ "header": { "schema": 1, "sender": sender, "stamp": 0.0, "seq": seq } });

@@ -39,7 +39,7 @@ use std::time::{Duration, Instant};
 use dyad_proto::keys::{self, Id, Topic};
 use serde::{Deserialize, Serialize};
 
-pub use latency::{CompensationLatency, LatencyMatcher};
+pub use latency::{CompensationLatency, LatencyMatcher, Stages};
 
 /// The longest a received message stays in an unfinished chunk.
 pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
