@@ -1447,7 +1447,8 @@ struct Program {
     /// Bounds on the scaled increase x = G / ‖D‖.
     lo: DVector<f64>,
     hi: DVector<f64>,
-    /// One compensator and no fixed entry: the exact least-distance form.
+    /// One compensator: what its exact form keeps; and that form, without fixed entries.
+    y_form: Option<YForm>,
     dense: Option<Dense>,
 }
 
@@ -1470,27 +1471,40 @@ struct Dense {
     xi_nominal: DVector<f64>,
 }
 
-impl Dense {
-    fn new(
-        team_map: &DMatrix<f64>,
-        p_x: &DVector<f64>,
-        p_y: &DMatrix<f64>,
-        q_y: &DVector<f64>,
-    ) -> Option<Self> {
+/// What the exact form of one compensator keeps across changes of P_y: M⁻¹, M⁻ᵀ and
+/// M⁻ᵀ P_x M⁻¹ (P_x is fixed).
+struct YForm {
+    m_inv: DMatrix<f64>,
+    m_inv_t: DMatrix<f64>,
+    h_x: DMatrix<f64>,
+}
+
+impl YForm {
+    /// `None` unless one compensator (M square) with M invertible.
+    fn new(team_map: &DMatrix<f64>, p_x: &DVector<f64>) -> Option<Self> {
         if team_map.ncols() != 36 {
             return None;
         }
         let m_inv = team_map.clone().try_inverse()?;
-        let mut h = m_inv.tr_mul(&DMatrix::from_diagonal(p_x)) * &m_inv;
-        h += p_y;
-        let l = h.cholesky()?;
+        let m_inv_t = m_inv.transpose();
+        let mut scaled = m_inv.clone();
+        for (mut row, p) in scaled.row_iter_mut().zip(p_x.iter()) {
+            row *= *p;
+        }
+        Some(Self {
+            h_x: &m_inv_t * scaled,
+            m_inv,
+            m_inv_t,
+        })
+    }
+}
+
+impl Dense {
+    fn new(form: &YForm, p_y: &DMatrix<f64>, q_y: &DVector<f64>) -> Option<Self> {
+        let l = (&form.h_x + p_y).cholesky()?;
         let y_free = -l.solve(q_y);
-        let l_inv_t = l
-            .l()
-            .transpose()
-            .solve_upper_triangular(&DMatrix::identity(36, 36))?;
-        let x_free = &m_inv * &y_free;
-        let t = m_inv * l_inv_t;
+        // Tᵀ = L⁻¹ M⁻ᵀ: one triangular solve.
+        let t = l.l().solve_lower_triangular(&form.m_inv_t)?.transpose();
         let t_norm = DVector::from_fn(36, |j, _| t.row(j).norm());
         let mut t_unit = t.clone();
         for (j, mut row) in t_unit.row_iter_mut().enumerate() {
@@ -1499,7 +1513,7 @@ impl Dense {
             }
         }
         let dense = Self {
-            x_free,
+            x_free: &form.m_inv * &y_free,
             xi_nominal: -l.l().tr_mul(&y_free),
             t,
             t_unit,
@@ -1620,10 +1634,12 @@ impl Program {
             p_x,
             p_y: DMatrix::identity(36, 36) * 2.0,
             q_y: d_hat * -2.0,
+            y_form: None,
             lo,
             hi,
             dense: None,
         };
+        program.y_form = YForm::new(&program.team_map, &program.p_x);
         program.refactor();
         program
     }
@@ -1631,10 +1647,12 @@ impl Program {
     /// The exact form, for one compensator without fixed entries (after every change of
     /// the objective).
     fn refactor(&mut self) {
-        let one = self.team_map.ncols() == 36 && self.lo.iter().zip(&self.hi).all(|(l, h)| l < h);
-        self.dense = one
-            .then(|| Dense::new(&self.team_map, &self.p_x, &self.p_y, &self.q_y))
-            .flatten();
+        let free = self.lo.iter().zip(&self.hi).all(|(l, h)| l < h);
+        self.dense = self
+            .y_form
+            .as_ref()
+            .filter(|_| free)
+            .and_then(|f| Dense::new(f, &self.p_y, &self.q_y));
     }
 
     /// M.
