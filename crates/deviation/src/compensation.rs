@@ -1449,7 +1449,7 @@ struct Program {
     hi: DVector<f64>,
     /// One compensator: what its exact form keeps; and that form, without fixed entries.
     y_form: Option<YForm>,
-    dense: Option<Dense>,
+    exact: Option<ExactForm>,
 }
 
 /// The program of one compensator in the variables ξ = Lᵀ (y − y_free) of the scaled
@@ -1461,7 +1461,7 @@ struct Program {
 /// the Hessian in x, Mᵀ P_y M, has cond(M)². Two compensators and more stay with
 /// clarabel: M is not square there, and the same form in x (measured at n = 4, 108
 /// variables) failed its check in a third of the solves and took ≈ 0.5 ms when it held.
-struct Dense {
+struct ExactForm {
     t: DMatrix<f64>,
     /// T's rows normalised, and their norms: the entry bounds' rows in ξ.
     t_unit: DMatrix<f64>,
@@ -1499,7 +1499,7 @@ impl YForm {
     }
 }
 
-impl Dense {
+impl ExactForm {
     fn new(form: &YForm, p_y: &DMatrix<f64>, q_y: &DVector<f64>) -> Option<Self> {
         let l = (&form.h_x + p_y).cholesky()?;
         let y_free = -l.solve(q_y);
@@ -1629,17 +1629,17 @@ impl Program {
         hi: DVector<f64>,
     ) -> Self {
         let p_x = DVector::from_fn(team_map.ncols(), |j, _| 2.0 * compensators[j / 36].weight);
+        let y_form = YForm::new(&team_map, &p_x);
         let mut program = Self {
             team_map,
             p_x,
             p_y: DMatrix::identity(36, 36) * 2.0,
             q_y: d_hat * -2.0,
-            y_form: None,
+            y_form,
             lo,
             hi,
-            dense: None,
+            exact: None,
         };
-        program.y_form = YForm::new(&program.team_map, &program.p_x);
         program.refactor();
         program
     }
@@ -1648,11 +1648,11 @@ impl Program {
     /// the objective).
     fn refactor(&mut self) {
         let free = self.lo.iter().zip(&self.hi).all(|(l, h)| l < h);
-        self.dense = self
+        self.exact = self
             .y_form
             .as_ref()
             .filter(|_| free)
-            .and_then(|f| Dense::new(f, &self.p_y, &self.q_y));
+            .and_then(|f| ExactForm::new(f, &self.p_y, &self.q_y));
     }
 
     /// M.
@@ -1681,13 +1681,13 @@ impl Program {
     }
 
     /// The program with `rows` (a·x ≤ b); x clamped to the entry bounds. The exact
-    /// least-distance form ([`Dense`]) first; else clarabel (infinite entry bounds
+    /// least-distance form ([`ExactForm`]) first; else clarabel (infinite entry bounds
     /// dropped, lo = hi as an equality), lifted from two compensators on (one: y = M x
     /// adds as many variables as it has); should clarabel fail on the lifted form, the
     /// same program in x alone.
     fn solve(&self, rows: &[(DVector<f64>, f64)]) -> Result<DVector<f64>> {
         if let Some(x) = self
-            .dense
+            .exact
             .as_ref()
             .and_then(|d| d.solve(&self.lo, &self.hi, rows))
         {
@@ -1971,7 +1971,7 @@ mod tests {
         let hi = DVector::from_element(36, 1e3);
         let program = Program::new(m, std::slice::from_ref(&comp), &d_hat, lo, hi);
         assert!(
-            program.dense.is_some(),
+            program.exact.is_some(),
             "one compensator takes the exact form"
         );
         // The exact least-distance form (what `solve` takes) and clarabel in x alone.
@@ -2025,12 +2025,12 @@ mod tests {
         );
         // The unbounded optimum, then a box at a third of its entries and a cut through it.
         let free = program.solve_in(&[], false)?;
-        let half = free.amax() / 3.0;
-        program.lo = DVector::from_element(36, -half);
-        program.hi = DVector::from_element(36, half);
+        let bound = free.amax() / 3.0;
+        program.lo = DVector::from_element(36, -bound);
+        program.hi = DVector::from_element(36, bound);
         program.refactor();
         let normal = free.normalize();
-        let clamped = free.map(|v| v.clamp(-half, half));
+        let clamped = free.map(|v| v.clamp(-bound, bound));
         let cut = (normal.clone(), 0.5 * normal.dot(&clamped));
         let rows = [cut];
         for stage in ["cost", "deviation"] {
@@ -2039,30 +2039,30 @@ mod tests {
                 let rhs = DVector::from_fn(6, |r, _| 0.2 * r as f64 - 0.5);
                 program.add_rows(&e, &rhs);
             }
-            let dense = program
-                .dense
+            let exact = program
+                .exact
                 .as_ref()
                 .and_then(|d| d.solve(&program.lo, &program.hi, &rows))
                 .expect("the exact form solves a feasible program");
             let clarabel = program.solve_in(&rows, false)?;
-            let bound_active = dense
+            let bound_active = exact
                 .iter()
-                .filter(|v| (v.abs() - half).abs() < 1e-9 * half)
+                .filter(|v| (v.abs() - bound).abs() < 1e-9 * bound)
                 .count();
             assert!(bound_active > 0, "{stage}: the box binds");
             assert!(
-                dense.amax() <= half * (1.0 + 1e-12),
+                exact.amax() <= bound * (1.0 + 1e-12),
                 "{stage}: within the box"
             );
             assert!(
-                rows[0].0.dot(&dense) <= rows[0].1 * (1.0 + 1e-9),
+                rows[0].0.dot(&exact) <= rows[0].1 * (1.0 + 1e-9),
                 "{stage}: within the cut"
             );
             assert!(
-                (rows[0].0.dot(&dense) - rows[0].1).abs() <= 1e-6 * rows[0].1.abs(),
+                (rows[0].0.dot(&exact) - rows[0].1).abs() <= 1e-6 * rows[0].1.abs(),
                 "{stage}: the cut binds"
             );
-            let (fd, fc) = (objective(&program, &dense), objective(&program, &clarabel));
+            let (fd, fc) = (objective(&program, &exact), objective(&program, &clarabel));
             assert!(
                 fd <= fc + 1e-7 * fc.abs().max(1.0),
                 "{stage}: exact {fd} vs clarabel {fc}"
