@@ -513,9 +513,11 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
 }
 
 /// f. An agent process stalled (SIGSTOP) for 0.3 s of a real-time run: resumed, it sees
-/// ≥ 20 control ticks gone by unanswered and engages its safe hold — an alarm within
-/// 200 ms of resuming, and its gains held: its own planned step 500 → 250 1/s² at 2 s
-/// never starts.
+/// ≥ `max_missed_ticks` control ticks gone by unanswered and engages its safe hold — an
+/// alarm within 200 ms of resuming, for a hold engaged after the stall began, and its
+/// gains held: its own planned step 500 → 250 1/s² at 2 s never starts. The limit is
+/// 150 ticks here, not the FCI's 20: on this 2-core host the start-up of four processes
+/// leaves the agent 20–35 ms gaps, which engaged the hold before the stall.
 #[test]
 fn a_stalled_agent_engages_its_safe_hold() {
     let _serial = serial();
@@ -524,7 +526,7 @@ fn a_stalled_agent_engages_its_safe_hold() {
     let coord = rig.coordinator();
     let sim = rig.sim(&scen, false);
     let (left, right) = (
-        rig.agent("left", &scen, "safe_hold = true"),
+        rig.agent("left", &scen, "safe_hold = true\nmax_missed_ticks = 150"),
         rig.agent("right", &scen, ""),
     );
     let _coordinator = spawn("coordinator", &coord);
@@ -557,6 +559,16 @@ fn a_stalled_agent_engages_its_safe_hold() {
             let status = Command::new("kill").args([s, &pid]).status().expect("kill");
             assert!(status.success(), "kill {s} {pid}");
         };
+        // The newest state the agent sent before it stops (sim time, s).
+        let mut before_stop = f64::NEG_INFINITY;
+        while let Ok(Some(s)) = tokio::time::timeout(Duration::from_millis(2), states.recv()).await
+        {
+            before_stop = before_stop.max(s.msg.header.stamp);
+        }
+        assert!(
+            before_stop.is_finite(),
+            "no state from the left agent before the stall"
+        );
         signal("-STOP");
         tokio::time::sleep(Duration::from_millis(300)).await;
         signal("-CONT");
@@ -584,11 +596,17 @@ fn a_stalled_agent_engages_its_safe_hold() {
             after < Duration::from_millis(200),
             "alarm {after:?} after resuming"
         );
-        // At least the limit (20 ticks): the first state the resumed agent reads may be
+        // Engaged by the stall, not before it.
+        let since = data["since"].as_f64().expect("since");
+        assert!(
+            since >= before_stop,
+            "hold since {since} s, before the stall ({before_stop} s)"
+        );
+        // At least the limit (150 ticks): the first state the resumed agent reads may be
         // older than the simulator's newest (the backlog of 0.3 s at 1 kHz is still
         // being delivered).
         let missed = data["missed_in_a_row"].as_u64().expect("missed_in_a_row");
-        assert!(missed >= 20, "{missed} ticks missed in a row");
+        assert!(missed >= 150, "{missed} ticks missed in a row");
         // Its states after 2.5 s of sim time: still K_Px = 500 (the hold keeps its gains).
         let end = Instant::now() + Duration::from_secs(6);
         let mut late = None;
