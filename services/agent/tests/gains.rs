@@ -165,6 +165,10 @@ async fn rig(team: &str, world: &str, tweak: impl FnOnce(&mut AgentConfig)) -> R
     let mut config = AgentConfig::new("arm", team, &scenario);
     config.world = world.into();
     config.zenoh = ZenohSettings::connect_to(port);
+    // Not about the safe hold: the fake simulator keeps wall-clock time, and on a shared
+    // 2-core host the agent misses the FCI's 20 ticks in a row now and then (seen: the
+    // hold engaged, and refused the valid command these tests wait for).
+    config.safe_hold = false;
     tweak(&mut config);
     let (stop, stop_rx) = watch::channel(false);
     let agent = tokio::spawn(dyad_agent::run(config, stop_rx));
