@@ -236,20 +236,20 @@ impl LatencyMatcher {
 mod tests {
     use super::*;
 
-    /// `Stages::NAMES` are the report's keys, every one but `total`, in field order.
+    /// `Stages::NAMES` and `total` are exactly the report's keys (as a set: serde_json's
+    /// map does not keep field order).
     #[test]
     fn stage_names_are_the_report_keys() -> Result<(), serde_json::Error> {
         let value = serde_json::to_value(Stages::default())?;
-        let keys: Vec<&str> = value
+        let mut keys: Vec<&str> = value
             .as_object()
             .map(|o| o.keys().map(String::as_str).collect())
             .unwrap_or_default();
         let mut expected = vec!["total"];
         expected.extend(Stages::NAMES);
-        let (mut sorted_keys, mut sorted_expected) = (keys.clone(), expected.clone());
-        sorted_keys.sort_unstable();
-        sorted_expected.sort_unstable();
-        assert_eq!(sorted_keys, sorted_expected);
+        keys.sort_unstable();
+        expected.sort_unstable();
+        assert_eq!(keys, expected);
         Ok(())
     }
 
