@@ -16,6 +16,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{DeviationError, Result};
+use crate::least_squares::least_distance;
 use crate::linalg::{
     block_rotation, check_finite_slice, check_rotation, check_symmetric, dyn6, embed_translational,
     inverse6,
@@ -751,8 +752,10 @@ pub struct GainChange {
 pub enum PlanMethod {
     /// The unconstrained optimum (least squares) already satisfied every bound.
     LeastSquares,
-    /// A bound was violated by the unconstrained optimum: the QP was solved by clarabel.
-    Clarabel,
+    /// A bound was violated by the unconstrained optimum: the bounded QP was solved —
+    /// exactly, as a least-distance program (NNLS), for one compensator; by clarabel for
+    /// several, or should the exact form fail its check.
+    BoundedQp,
 }
 
 /// Result of [`compensate`].
@@ -774,7 +777,7 @@ pub struct CompensationPlan {
     pub binding_limits: Vec<BindingLimit>,
     /// Whether the internal-wrench bound ([`Load::internal`]) held the plan back.
     pub internal_wrench_binds: bool,
-    /// Least squares or clarabel.
+    /// Least squares or the bounded QP.
     pub method: PlanMethod,
 }
 
@@ -866,7 +869,8 @@ const QP_TOL: f64 = 1e-10;
 ///
 /// with D = Σ_w X_wᵀ ΔS_w X_w, A_c(G) = X_cᵀ R̄_c Λ_c G R̄_cᵀ X_c and G_c = −ΔK_c. The
 /// unconstrained optimum is computed first by least squares (Householder QR, exact to
-/// rounding); clarabel is called only if it violates a bound, so an unbounded single
+/// rounding); the bounded QP is solved only if it violates a bound (one compensator:
+/// exactly, as a least-distance program; several: clarabel), so an unbounded single
 /// compensator with w = 0 reproduces [`compensate_closed_form`] to rounding. With
 /// zero weight on several compensators the optimum is not unique: the minimum-norm
 /// one is taken (identical compensators share equally). The problem is normalised by
@@ -948,10 +952,10 @@ pub fn compensate_for_load(
     let (mut x, mut method) = if feasible {
         (unconstrained, PlanMethod::LeastSquares)
     } else {
-        (program.solve(&cuts.rows)?, PlanMethod::Clarabel)
+        (program.solve(&cuts.rows)?, PlanMethod::BoundedQp)
     };
     if cuts.run(compensators, &program, scale, &mut x)? {
-        method = PlanMethod::Clarabel;
+        method = PlanMethod::BoundedQp;
     }
     // The internal-wrench bound: first-order rows kept with the cuts (internal.rs).
     let internal = load.and_then(|l| l.internal);
@@ -962,11 +966,11 @@ pub fn compensate_for_load(
         })?
     {
         internal_binds = true;
-        method = PlanMethod::Clarabel;
+        method = PlanMethod::BoundedQp;
         cuts.run(compensators, &program, scale, &mut x)?;
     }
     // A bound left a deficit: with the load known, minimise the deviation it causes.
-    if method == PlanMethod::Clarabel
+    if method == PlanMethod::BoundedQp
         && (&d_hat - program.team_map() * &x).norm() > CLOSED
         && let Some(load) = load
         && let Some((e, rhs)) = deviation_rows(load, &d_hat)?
@@ -1443,6 +1447,176 @@ struct Program {
     /// Bounds on the scaled increase x = G / ‖D‖.
     lo: DVector<f64>,
     hi: DVector<f64>,
+    /// One compensator: what its exact form keeps; and that form, without fixed entries.
+    y_form: Option<YForm>,
+    exact: Option<ExactForm>,
+}
+
+/// The program of one compensator in the variables ξ = Lᵀ (y − y_free) of the scaled
+/// K_team change y = M x (M invertible): with H = P_y + M⁻ᵀ P_x M⁻¹ = L Lᵀ the objective
+/// is ½‖ξ‖² + const, x = x_free + T ξ with T = M⁻¹ L⁻ᵀ, and every row a·x ≤ b becomes
+/// (aᵀT) ξ ≤ b − a·x_free: a least-distance program, which Lawson & Hanson's NNLS
+/// solves exactly in tens of microseconds (clarabel: 1–3 ms for each of a plan's
+/// cutting-plane rounds). In y, not x: H is within a small factor of P_y ≽ 2 I, where
+/// the Hessian in x, Mᵀ P_y M, has cond(M)². Two compensators and more stay with
+/// clarabel: M is not square there, and the same form in x (measured at n = 4, 108
+/// variables) failed its check in a third of the solves and took ≈ 0.5 ms when it held.
+struct ExactForm {
+    t: DMatrix<f64>,
+    /// T's rows normalised, and their norms: the entry bounds' rows in ξ.
+    t_unit: DMatrix<f64>,
+    t_norm: DVector<f64>,
+    x_free: DVector<f64>,
+    /// ξ of the nominal gains (x = 0).
+    xi_nominal: DVector<f64>,
+}
+
+/// What the exact form of one compensator keeps across changes of P_y: M⁻¹, M⁻ᵀ and
+/// M⁻ᵀ P_x M⁻¹ (P_x is fixed).
+struct YForm {
+    m_inv: DMatrix<f64>,
+    m_inv_t: DMatrix<f64>,
+    h_x: DMatrix<f64>,
+}
+
+impl YForm {
+    /// `None` unless one compensator (M square) with M invertible.
+    fn new(team_map: &DMatrix<f64>, p_x: &DVector<f64>) -> Option<Self> {
+        if team_map.ncols() != 36 {
+            return None;
+        }
+        let m_inv = team_map.clone().try_inverse()?;
+        let m_inv_t = m_inv.transpose();
+        let mut scaled = m_inv.clone();
+        for (mut row, p) in scaled.row_iter_mut().zip(p_x.iter()) {
+            row *= *p;
+        }
+        Some(Self {
+            h_x: &m_inv_t * scaled,
+            m_inv,
+            m_inv_t,
+        })
+    }
+}
+
+impl ExactForm {
+    fn new(form: &YForm, p_y: &DMatrix<f64>, q_y: &DVector<f64>) -> Option<Self> {
+        let l = (&form.h_x + p_y).cholesky()?;
+        let y_free = -l.solve(q_y);
+        // Tᵀ = L⁻¹ M⁻ᵀ: one triangular solve.
+        let t = l.l().solve_lower_triangular(&form.m_inv_t)?.transpose();
+        let t_norm = DVector::from_fn(36, |j, _| t.row(j).norm());
+        let mut t_unit = t.clone();
+        for (j, mut row) in t_unit.row_iter_mut().enumerate() {
+            if t_norm[j] > 0.0 {
+                row /= t_norm[j];
+            }
+        }
+        let dense = Self {
+            x_free: &form.m_inv * &y_free,
+            xi_nominal: -l.l().tr_mul(&y_free),
+            t,
+            t_unit,
+            t_norm,
+        };
+        (dense
+            .t
+            .iter()
+            .chain(dense.x_free.iter())
+            .all(|v| v.is_finite()))
+        .then_some(dense)
+    }
+
+    /// The exact minimiser within the entry bounds `lo`, `hi` and `rows`; `None` when the
+    /// least-distance program is infeasible or numerically doubtful, or its solution
+    /// breaks a row by more than rounding.
+    fn solve(
+        &self,
+        lo: &DVector<f64>,
+        hi: &DVector<f64>,
+        rows: &[(DVector<f64>, f64)],
+    ) -> Option<DVector<f64>> {
+        let n = self.x_free.len();
+        // Each row normalised (a positive scaling: the same half-space), so that NNLS
+        // compares like with like: entry j's upper or lower bound (±T's row j), or a cut.
+        enum Row {
+            Upper(usize),
+            Lower(usize),
+            Cut(DVector<f64>),
+        }
+        let mut g: Vec<Row> = Vec::with_capacity(2 * n + rows.len());
+        let mut h = Vec::with_capacity(2 * n + rows.len());
+        for j in 0..n {
+            let norm = self.t_norm[j];
+            for (finite, row, b) in [
+                (hi[j].is_finite(), Row::Upper(j), hi[j] - self.x_free[j]),
+                (lo[j].is_finite(), Row::Lower(j), self.x_free[j] - lo[j]),
+            ] {
+                if !finite {
+                    continue;
+                }
+                if norm > 0.0 {
+                    g.push(row);
+                    h.push(b / norm);
+                } else if b < 0.0 {
+                    return None;
+                }
+            }
+        }
+        for (a, b) in rows {
+            let ta = self.t.tr_mul(a);
+            let norm = ta.norm();
+            let b = b - a.dot(&self.x_free);
+            if norm > 0.0 {
+                g.push(Row::Cut(ta / norm));
+                h.push(b / norm);
+            } else if b < 0.0 {
+                return None;
+            }
+        }
+        // ξ = 0 (x_free) within every row: the optimum. Else in units of R ≥ ‖ξ*‖, the
+        // distance to the nominal gains ξ₀ = −Lᵀ y_free when they are within the rows
+        // (cuts and budgets hold there), so that ξ/R is of order one — NNLS's
+        // ξ = −r / r_{n+1} loses 1/r_{n+1} ≈ 1 + ‖ξ‖² of its digits — and a row with
+        // h > R, which no ‖ξ‖ ≤ R reaches (rows are normalised), is left out.
+        if h.iter().all(|v| *v >= 0.0) {
+            return Some(self.x_free.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h)));
+        }
+        let row = |r: &Row| match r {
+            Row::Upper(j) => self.t_unit.row(*j).transpose(),
+            Row::Lower(j) => -self.t_unit.row(*j).transpose(),
+            Row::Cut(v) => v.clone(),
+        };
+        let dot_nominal = |r: &Row| match r {
+            Row::Upper(j) => self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
+            Row::Lower(j) => -self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
+            Row::Cut(v) => v.dot(&self.xi_nominal),
+        };
+        let r = self.xi_nominal.norm();
+        let nominal_inside = g
+            .iter()
+            .zip(&h)
+            .all(|(gi, hi)| dot_nominal(gi) <= hi + 1e-9 * hi.abs().max(r));
+        let (unit, reach) = if nominal_inside && r > 0.0 {
+            (r, r * (1.0 + 1e-6))
+        } else {
+            (h.iter().fold(0.0_f64, |m, v| m.max(v.abs())), f64::INFINITY)
+        };
+        let keep: Vec<usize> = (0..h.len()).filter(|&i| h[i] <= reach).collect();
+        let mut gm = DMatrix::zeros(keep.len(), n);
+        for (i, &k) in keep.iter().enumerate() {
+            gm.row_mut(i).tr_copy_from(&row(&g[k]));
+        }
+        let h: Vec<f64> = keep.iter().map(|&i| h[i] / unit).collect();
+        let (xi, _) = least_distance(&gm, &h)?;
+        let xi = xi * unit;
+        let x = &self.x_free + &self.t * xi;
+        let tol = |b: f64| 1e-9 * b.abs().max(1.0);
+        let inside = (0..n).all(|j| x[j] <= hi[j] + tol(hi[j]) && x[j] >= lo[j] - tol(lo[j]))
+            && rows.iter().all(|(a, b)| a.dot(&x) <= b + tol(*b));
+        (inside && x.iter().all(|v| v.is_finite()))
+            .then(|| x.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h)))
+    }
 }
 
 impl Program {
@@ -1455,14 +1629,30 @@ impl Program {
         hi: DVector<f64>,
     ) -> Self {
         let p_x = DVector::from_fn(team_map.ncols(), |j, _| 2.0 * compensators[j / 36].weight);
-        Self {
+        let y_form = YForm::new(&team_map, &p_x);
+        let mut program = Self {
             team_map,
             p_x,
             p_y: DMatrix::identity(36, 36) * 2.0,
             q_y: d_hat * -2.0,
+            y_form,
             lo,
             hi,
-        }
+            exact: None,
+        };
+        program.refactor();
+        program
+    }
+
+    /// The exact form, for one compensator without fixed entries (after every change of
+    /// the objective).
+    fn refactor(&mut self) {
+        let free = self.lo.iter().zip(&self.hi).all(|(l, h)| l < h);
+        self.exact = self
+            .y_form
+            .as_ref()
+            .filter(|_| free)
+            .and_then(|f| ExactForm::new(f, &self.p_y, &self.q_y));
     }
 
     /// M.
@@ -1474,6 +1664,7 @@ impl Program {
     fn add_rows(&mut self, e: &DMatrix<f64>, rhs: &DVector<f64>) {
         self.p_y += 2.0 * e.transpose() * e;
         self.q_y -= 2.0 * e.transpose() * rhs;
+        self.refactor();
     }
 
     /// The objective's gradient in x alone (y = M x): P_x x + Mᵀ (P_y M x + q_y).
@@ -1489,11 +1680,19 @@ impl Program {
         self.team_map.tr_mul(&self.q_y)
     }
 
-    /// clarabel on the program with `rows` (a·x ≤ b; infinite entry bounds dropped,
-    /// lo = hi as an equality); x clamped to the entry bounds. Lifted from two
-    /// compensators on (one: y = M x adds as many variables as it has); should clarabel
-    /// fail on the lifted form, the same program in x alone.
+    /// The program with `rows` (a·x ≤ b); x clamped to the entry bounds. The exact
+    /// least-distance form ([`ExactForm`]) first; else clarabel (infinite entry bounds
+    /// dropped, lo = hi as an equality), lifted from two compensators on (one: y = M x
+    /// adds as many variables as it has); should clarabel fail on the lifted form, the
+    /// same program in x alone.
     fn solve(&self, rows: &[(DVector<f64>, f64)]) -> Result<DVector<f64>> {
+        if let Some(x) = self
+            .exact
+            .as_ref()
+            .and_then(|d| d.solve(&self.lo, &self.hi, rows))
+        {
+            return Ok(x);
+        }
         if self.lo.len() > 36 {
             match self.solve_in(rows, true) {
                 Ok(x) => return Ok(x),
@@ -1771,10 +1970,108 @@ mod tests {
         let lo = DVector::from_element(36, -1e3);
         let hi = DVector::from_element(36, 1e3);
         let program = Program::new(m, std::slice::from_ref(&comp), &d_hat, lo, hi);
-        let x = program.solve(&[])?;
-        let g_qp = Matrix6::from_column_slice(x.as_slice()) * scale;
-        let rel = (g_qp - g).amax() / g.amax();
-        assert!(rel < 1e-8, "relative difference {rel:e}");
+        assert!(
+            program.exact.is_some(),
+            "one compensator takes the exact form"
+        );
+        // The exact least-distance form (what `solve` takes) and clarabel in x alone.
+        for x in [program.solve(&[])?, program.solve_in(&[], false)?] {
+            let g_qp = Matrix6::from_column_slice(x.as_slice()) * scale;
+            let rel = (g_qp - g).amax() / g.amax();
+            assert!(rel < 1e-8, "relative difference {rel:e}");
+        }
+        Ok(())
+    }
+
+    /// ½ xᵀ P_x x + ½ yᵀ P_y y + q_yᵀ y, y = M x.
+    fn objective(program: &Program, x: &DVector<f64>) -> f64 {
+        let y = program.team_map() * x;
+        0.5 * x.dot(&program.p_x.component_mul(x))
+            + 0.5 * y.dot(&(&program.p_y * &y))
+            + program.q_y.dot(&y)
+    }
+
+    /// With binding entry bounds and a cut, the exact form is feasible and no worse than
+    /// clarabel, before and after deviation rows change the objective.
+    #[test]
+    fn exact_form_matches_clarabel_when_bounds_bind() -> Result<()> {
+        let lambda = Matrix6::from_fn(|r, c| if r == c { 2.5 + r as f64 } else { 0.15 });
+        let rot = *nalgebra::Rotation3::from_euler_angles(-0.4, 0.25, 0.7).matrix();
+        let comp = Compensator::new(
+            "c",
+            lambda,
+            rot,
+            Vector3::new(0.3, -0.2, 0.35),
+            Matrix6::identity() * 250.0,
+        )?;
+        let o = Vector3::new(0.1, 0.05, 0.3);
+        let drop = stiffness_drop_of_robot(
+            &Matrix6::from_fn(|r, c| if r == c { 1.5 + 0.4 * r as f64 } else { 0.05 }),
+            &Matrix3::identity(),
+            &(Matrix6::identity() * 120.0),
+        );
+        let deficit = stiffness_deficit(&o, &[StiffnessDrop::new(Vector3::zeros(), drop)?]);
+        let scale = deficit.norm();
+        let (l, rr) = comp.team_map(&o);
+        let m = dyn6(&rr.transpose()).kronecker(&dyn6(&l));
+        let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
+        let loose = DVector::from_element(36, 1e3);
+        let mut program = Program::new(
+            m,
+            std::slice::from_ref(&comp),
+            &d_hat,
+            -loose.clone(),
+            loose,
+        );
+        // The unbounded optimum, then a box at a third of its entries and a cut through it.
+        let free = program.solve_in(&[], false)?;
+        let bound = free.amax() / 3.0;
+        program.lo = DVector::from_element(36, -bound);
+        program.hi = DVector::from_element(36, bound);
+        program.refactor();
+        let normal = free.normalize();
+        let clamped = free.map(|v| v.clamp(-bound, bound));
+        let cut = (normal.clone(), 0.5 * normal.dot(&clamped));
+        let rows = [cut];
+        for stage in ["cost", "deviation"] {
+            if stage == "deviation" {
+                let e = DMatrix::from_fn(6, 36, |r, c| ((r * 36 + c) as f64 * 0.37).sin());
+                let rhs = DVector::from_fn(6, |r, _| 0.2 * r as f64 - 0.5);
+                program.add_rows(&e, &rhs);
+            }
+            let exact = program
+                .exact
+                .as_ref()
+                .and_then(|d| d.solve(&program.lo, &program.hi, &rows))
+                .expect("the exact form solves a feasible program");
+            let clarabel = program.solve_in(&rows, false)?;
+            let bound_active = exact
+                .iter()
+                .filter(|v| (v.abs() - bound).abs() < 1e-9 * bound)
+                .count();
+            assert!(bound_active > 0, "{stage}: the box binds");
+            assert!(
+                exact.amax() <= bound * (1.0 + 1e-12),
+                "{stage}: within the box"
+            );
+            assert!(
+                rows[0].0.dot(&exact) <= rows[0].1 * (1.0 + 1e-9),
+                "{stage}: within the cut"
+            );
+            assert!(
+                (rows[0].0.dot(&exact) - rows[0].1).abs() <= 1e-6 * rows[0].1.abs(),
+                "{stage}: the cut binds"
+            );
+            let (fd, fc) = (objective(&program, &exact), objective(&program, &clarabel));
+            assert!(
+                fd <= fc + 1e-7 * fc.abs().max(1.0),
+                "{stage}: exact {fd} vs clarabel {fc}"
+            );
+            assert!(
+                (fd - fc).abs() <= 1e-4 * fc.abs().max(1.0),
+                "{stage}: exact {fd} vs clarabel {fc}"
+            );
+        }
         Ok(())
     }
 }

@@ -13,12 +13,14 @@
 //! - [`polytope`]: deviation and acceptable-wrench polytopes, eq. (19) and eq. (20);
 //! - [`team`]: K_team = Σ X_iᵀ K_i X_i, eq. (21) and eq. (22) in full 6D form;
 //! - [`compensation`]: gain changes that keep K_team, eq. (23) and eq. (24) and a QP;
-//! - [`internal`](mod@internal): load shares and the internal wrench between the grasps.
+//! - [`internal`](mod@internal): load shares and the internal wrench between the grasps;
+//! - [`least_squares`](mod@least_squares): NNLS and the least-distance program, exact dense solvers.
 
 pub mod compensation;
 pub mod compliance;
 pub mod error;
 pub mod internal;
+pub mod least_squares;
 mod linalg;
 pub mod polytope;
 pub mod team;

@@ -145,7 +145,7 @@ fn tight_bound_holds_and_deficit_is_reported() -> R {
         &pr.o,
         std::slice::from_ref(&drop),
     )?;
-    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert_eq!(plan.method, PlanMethod::BoundedQp);
     assert!(plan.bound_binds);
     assert!(
         plan.binding
@@ -405,7 +405,7 @@ fn a_grasp_stiffness_bound_holds_and_leaves_a_reported_deficit() -> R {
     let r = ratio(&new_kp, &limit);
     assert!(r <= 1.0 + 1e-6, "S/S_max = {r}");
     assert!(r >= 1.0 - 1e-4, "the bound is used: S/S_max = {r}");
-    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert_eq!(plan.method, PlanMethod::BoundedQp);
     assert!(plan.bound_binds);
     assert_eq!(
         plan.binding_limits,
@@ -514,7 +514,7 @@ fn an_energy_budget_holds_and_a_large_one_changes_nothing() -> R {
         used >= budget * (1.0 - 1e-6),
         "the budget is used: {used} J of {budget} J"
     );
-    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert_eq!(plan.method, PlanMethod::BoundedQp);
     assert!(plan.bound_binds);
     assert_eq!(
         plan.binding_limits,
@@ -574,7 +574,7 @@ fn diagonal_only_gains_stay_diagonal() -> R {
             }
         }
     }
-    assert_eq!(plan.method, PlanMethod::Clarabel);
+    assert_eq!(plan.method, PlanMethod::BoundedQp);
     assert!(plan.bound_binds && !plan.binding.is_empty());
     assert!(
         plan.binding
