@@ -18,7 +18,10 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 
 fn dyad() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_dyad"));
-    c.stdin(Stdio::null()).env("RUST_LOG", "warn");
+    // The services' log filter: warnings, unless DYAD_TEST_LOG asks for more (a failure
+    // to look into).
+    let log = std::env::var("DYAD_TEST_LOG").unwrap_or_else(|_| "warn".to_string());
+    c.stdin(Stdio::null()).env("RUST_LOG", log);
     c
 }
 
@@ -669,10 +672,18 @@ impl Rig {
     }
 
     /// The coordinator's config; it is the hub.
+    /// The coordinator's config: like the shipped config/coordinator/two-pandas.toml, it
+    /// names the partners to hear before its first plan. Without them, a restarted
+    /// coordinator whose grace ends before one arm's link is up (seen here: 2.2 s under
+    /// load) plans for the arms it has heard and relaxes the other's compensation.
     fn coordinator(&self) -> String {
         self.write(
             "coordinator.toml",
-            format!("team = \"{}\"\n{}", self.name, self.zenoh(true)),
+            format!(
+                "team = \"{}\"\nexpected_partners = [\"left\", \"right\"]\n{}",
+                self.name,
+                self.zenoh(true)
+            ),
         )
     }
 

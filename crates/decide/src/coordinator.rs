@@ -361,6 +361,31 @@ impl Coordinator {
             .all(|p| self.partners.get(p).is_some_and(|r| r.state.is_some()))
     }
 
+    /// Robots that run a gain command of another epoch away from their own gains (what a
+    /// restarted coordinator inherits).
+    pub fn inherited_compensation(&self) -> Vec<String> {
+        self.partners
+            .iter()
+            .filter(|(_, r)| {
+                let Some(st) = &r.state else { return false };
+                let other_epoch = st
+                    .applied_command
+                    .as_ref()
+                    .is_some_and(|c| c.epoch != self.epoch);
+                let away = match (&st.kp, &st.own_kp) {
+                    (Some(kp), Some(own)) => differs(
+                        &Matrix6::from_wire(kp),
+                        &Matrix6::from_wire(own),
+                        self.cfg.gain_tolerance,
+                    ),
+                    _ => false,
+                };
+                other_epoch && away
+            })
+            .map(|(id, _)| id.to_string())
+            .collect()
+    }
+
     /// Missing expected partners (for logs).
     pub fn missing_expected(&self) -> Vec<String> {
         self.expected
@@ -759,6 +784,15 @@ impl Coordinator {
                 partners = self.partners.len(),
                 "grace over: planning from the partners' current states"
             );
+            let inherited = self.inherited_compensation();
+            if self.expected.is_empty() && !inherited.is_empty() {
+                // A restart: the plan they run was made for a team this coordinator may
+                // not have heard whole yet, and a plan for part of it relaxes them.
+                tracing::warn!(
+                    partners = ?inherited,
+                    "partners run an earlier coordinator's compensation and no expected_partners are configured: planning for the partners heard so far"
+                );
+            }
             self.request_plan(None);
         }
         self.maybe_plan()
@@ -1494,6 +1528,80 @@ mod tests {
         let out = logic.on_state(id, s);
         let status = logic.status();
         (logic, out, status)
+    }
+
+    /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
+    /// (running epoch 1's command) waits for the expected left arm instead of planning for
+    /// the right alone — which relaxes it to nominal — and then keeps its gains.
+    #[test]
+    fn a_restart_waits_for_the_expected_partners_before_it_plans() {
+        let expected = vec![Id::new("left").unwrap(), Id::new("right").unwrap()];
+        let mut logic = Coordinator::new(
+            Id::new("coordinator").unwrap(),
+            expected,
+            Policy::default(),
+            2,
+        );
+        let mut gate = StartGate::new(0.5, 10.0);
+        let (id, mut right) = robot("right", 500.0, 500.0, 3.0, 0);
+        // What the first coordinator's plan gave it (epoch 1), in the same team.
+        let (_, first, _) = left_weakens(true);
+        let kp = first.commands[0].kp;
+        right.kp = Some(kp);
+        right.applied_command = Some(dyad_proto::messages::CommandRef {
+            epoch: 1,
+            command_id: 1,
+        });
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, right);
+        assert_eq!(logic.inherited_compensation(), vec!["right".to_string()]);
+        assert!(
+            gate.poll(0.6, &mut logic).is_none(),
+            "left not heard: no plan yet"
+        );
+        assert!(!gate.planning());
+        let (id, left) = robot("left", 250.0, 250.0, 3.0, 0);
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, left);
+        let out = gate
+            .poll(0.7, &mut logic)
+            .expect("every expected partner heard: planning");
+        assert!(
+            out.commands
+                .iter()
+                .all(|c| c.target != "right" || c.kp == kp),
+            "the right arm keeps its compensation: {:?}",
+            out.commands
+        );
+    }
+
+    /// Without expected partners the gate plans at the end of the grace from what it has
+    /// heard: for the right arm alone, nobody is weak, and it is relaxed (the jolt the
+    /// expected list prevents; the coordinator warns of it).
+    #[test]
+    fn without_expected_partners_a_restart_plans_for_the_partners_heard() {
+        let mut logic = Coordinator::new(
+            Id::new("coordinator").unwrap(),
+            vec![],
+            Policy::default(),
+            2,
+        );
+        let mut gate = StartGate::new(0.5, 10.0);
+        let (id, mut right) = robot("right", 500.0, 500.0, 3.0, 0);
+        right.kp = Some(diag6(900.0).to_wire());
+        right.applied_command = Some(dyad_proto::messages::CommandRef {
+            epoch: 1,
+            command_id: 1,
+        });
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, right);
+        let out = gate.poll(0.6, &mut logic).expect("grace over: planning");
+        assert_eq!(out.commands.len(), 1, "{:?}", out.commands);
+        assert_eq!(
+            out.commands[0].kp,
+            diag6(500.0).to_wire(),
+            "relaxed to nominal"
+        );
     }
 
     #[test]
