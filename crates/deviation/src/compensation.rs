@@ -905,18 +905,11 @@ pub fn compensate_for_load(
     let scale = if d_norm > 0.0 { d_norm } else { 1.0 };
     let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
 
-    // vec(L G Rr) = (Rrᵀ ⊗ L) vec(G), column-major vec: the scaled change of K_team is
-    // y = M x, M = [M_1 … M_c] (eq. (23)).
+    // Each compensator's factors of its block of M (eq. (23), [`Program::new`]).
     let maps: Vec<(Matrix6<f64>, Matrix6<f64>)> = compensators
         .iter()
         .map(|c| c.team_map(reference_point))
         .collect();
-    let mut team_map = DMatrix::zeros(36, n);
-    for (i, (l, rr)) in maps.iter().enumerate() {
-        team_map
-            .view_mut((0, 36 * i), (36, 36))
-            .copy_from(&dyn6(&rr.transpose()).kronecker(&dyn6(l)));
-    }
 
     // Bounds on the scaled increase x = G / ‖D‖.
     let mut lo = DVector::zeros(n);
@@ -929,9 +922,11 @@ pub fn compensate_for_load(
         }
     }
 
-    let unconstrained = unconstrained_optimum(&team_map, &maps, compensators, &d_hat)?;
+    let mut program = Program::new(&maps, compensators, &d_hat, lo, hi);
+    let unconstrained = unconstrained_optimum(program.team_map(), &maps, compensators, &d_hat)?;
     // Energy budgets: one row each, kept in every solve (feasible at G = 0).
     let energy = energy_rows(compensators, scale, n);
+    let (lo, hi) = (&program.lo, &program.hi);
     let feasible = unconstrained.iter().enumerate().all(|(i, &x)| {
         x >= lo[i] - 1e-12 * lo[i].abs().max(1.0) && x <= hi[i] + 1e-12 * hi[i].abs().max(1.0)
     }) && energy.iter().all(|(_, (a, b))| a.dot(&unconstrained) <= *b);
@@ -941,7 +936,6 @@ pub fn compensate_for_load(
         .map(|(_, (a, _))| a.dot(&unconstrained))
         .collect();
 
-    let mut program = Program::new(team_map, compensators, &d_hat, lo, hi);
     let mut cuts = Cuts {
         rows: Vec::new(),
         of: vec![Vec::new(); compensators.len()],
@@ -1480,21 +1474,22 @@ struct YForm {
 }
 
 impl YForm {
-    /// `None` unless one compensator (M square) with M invertible.
-    fn new(team_map: &DMatrix<f64>, p_x: &DVector<f64>) -> Option<Self> {
-        if team_map.ncols() != 36 {
-            return None;
-        }
-        let m_inv = team_map.clone().try_inverse()?;
-        let m_inv_t = m_inv.transpose();
-        let mut scaled = m_inv.clone();
-        for (mut row, p) in scaled.row_iter_mut().zip(p_x.iter()) {
-            row *= *p;
-        }
+    /// `None` unless one compensator, with M = Rrᵀ ⊗ L invertible; `p_x` = 2 w, its
+    /// weight's diagonal.
+    fn new(maps: &[(Matrix6<f64>, Matrix6<f64>)], p_x: f64) -> Option<Self> {
+        let [(l, rr)] = maps else { return None };
+        // (A ⊗ B)⁻¹ = A⁻¹ ⊗ B⁻¹: two 6×6 inverses, not one of 36×36.
+        let l_inv = l.try_inverse()?;
+        let rr_inv_t = rr.try_inverse()?.transpose();
+        let m_inv = dyn6(&rr_inv_t).kronecker(&dyn6(&l_inv));
+        // M⁻ᵀ P_x M⁻¹ = p_x (Rr⁻¹ Rr⁻ᵀ) ⊗ (L⁻ᵀ L⁻¹): P_x is p_x I for one compensator.
+        let h_x = dyn6(&(rr_inv_t.transpose() * rr_inv_t))
+            .kronecker(&dyn6(&(l_inv.transpose() * l_inv)))
+            * p_x;
         Some(Self {
-            h_x: &m_inv_t * scaled,
+            m_inv_t: m_inv.transpose(),
             m_inv,
-            m_inv_t,
+            h_x,
         })
     }
 }
@@ -1621,15 +1616,24 @@ impl ExactForm {
 
 impl Program {
     /// ‖d − y‖² + Σ_c w_c ‖x_c‖² within the entry bounds.
+    /// `maps`: each compensator's factors (L, Rr) of M_c = Rrᵀ ⊗ L.
     fn new(
-        team_map: DMatrix<f64>,
+        maps: &[(Matrix6<f64>, Matrix6<f64>)],
         compensators: &[Compensator],
         d_hat: &DVector<f64>,
         lo: DVector<f64>,
         hi: DVector<f64>,
     ) -> Self {
+        // vec(L G Rr) = (Rrᵀ ⊗ L) vec(G), column-major vec: the scaled change of K_team
+        // is y = M x, M = [M_1 … M_c] (eq. (23)).
+        let mut team_map = DMatrix::zeros(36, 36 * maps.len());
+        for (i, (l, rr)) in maps.iter().enumerate() {
+            team_map
+                .view_mut((0, 36 * i), (36, 36))
+                .copy_from(&dyn6(&rr.transpose()).kronecker(&dyn6(l)));
+        }
         let p_x = DVector::from_fn(team_map.ncols(), |j, _| 2.0 * compensators[j / 36].weight);
-        let y_form = YForm::new(&team_map, &p_x);
+        let y_form = YForm::new(maps, p_x.iter().next().copied().unwrap_or(0.0));
         let mut program = Self {
             team_map,
             p_x,
@@ -1920,7 +1924,7 @@ mod tests {
         }
         let exact = unconstrained_optimum(&m, &maps, &comps, &d_hat)?;
         let bound = DVector::from_element(72, 1e3);
-        let program = Program::new(m, &comps, &d_hat, -bound.clone(), bound);
+        let program = Program::new(&maps, &comps, &d_hat, -bound.clone(), bound);
         for lifted in [true, false] {
             let x = program.solve_in(&[], lifted)?;
             let rel = (&x - &exact).amax() / exact.amax();
@@ -1965,11 +1969,10 @@ mod tests {
         let deficit = stiffness_deficit(&o, &[StiffnessDrop::new(pw, drop)?]);
         let scale = deficit.norm();
         let (l, rr) = comp.team_map(&o);
-        let m = dyn6(&rr.transpose()).kronecker(&dyn6(&l));
         let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
         let lo = DVector::from_element(36, -1e3);
         let hi = DVector::from_element(36, 1e3);
-        let program = Program::new(m, std::slice::from_ref(&comp), &d_hat, lo, hi);
+        let program = Program::new(&[(l, rr)], std::slice::from_ref(&comp), &d_hat, lo, hi);
         assert!(
             program.exact.is_some(),
             "one compensator takes the exact form"
@@ -1980,6 +1983,43 @@ mod tests {
             let rel = (g_qp - g).amax() / g.amax();
             assert!(rel < 1e-8, "relative difference {rel:e}");
         }
+        Ok(())
+    }
+
+    /// The exact form's M⁻¹ and M⁻ᵀ P_x M⁻¹ from M's 6×6 factors are those of the
+    /// 36×36 M: M⁻¹ M = I and the weighted product, to rounding.
+    #[test]
+    fn exact_form_inverse_from_the_kronecker_factors() -> Result<()> {
+        let comp = Compensator::new(
+            "c",
+            Matrix6::from_fn(|r, c| if r == c { 2.0 + r as f64 } else { 0.1 }),
+            *nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).matrix(),
+            Vector3::new(0.3, 0.1, 0.4),
+            Matrix6::identity() * 300.0,
+        )?
+        .with_weight(0.7)?;
+        let maps = [comp.team_map(&Vector3::new(0.2, 0.0, 0.3))];
+        let d_hat = DVector::from_element(36, 1.0 / 6.0);
+        let wide = DVector::from_element(36, 1e3);
+        let program = Program::new(
+            &maps,
+            std::slice::from_ref(&comp),
+            &d_hat,
+            -wide.clone(),
+            wide,
+        );
+        let form = program
+            .y_form
+            .as_ref()
+            .expect("one compensator: its exact form");
+        let m = program.team_map();
+        let identity = &form.m_inv * m - DMatrix::identity(36, 36);
+        assert!(identity.amax() < 1e-10, "M⁻¹ M − I: {:e}", identity.amax());
+        let m_inv = m.clone().try_inverse().expect("M invertible");
+        let dense = m_inv.transpose() * DMatrix::from_diagonal(&program.p_x) * &m_inv;
+        let gap = (&form.h_x - &dense).amax() / dense.amax();
+        assert!(gap < 1e-10, "M⁻ᵀ P_x M⁻¹: relative gap {gap:e}");
+        assert!((&form.m_inv_t - m_inv.transpose()).amax() < 1e-10 * m_inv.amax());
         Ok(())
     }
 
@@ -2013,11 +2053,10 @@ mod tests {
         let deficit = stiffness_deficit(&o, &[StiffnessDrop::new(Vector3::zeros(), drop)?]);
         let scale = deficit.norm();
         let (l, rr) = comp.team_map(&o);
-        let m = dyn6(&rr.transpose()).kronecker(&dyn6(&l));
         let d_hat = DVector::from_column_slice(deficit.as_slice()) / scale;
         let loose = DVector::from_element(36, 1e3);
         let mut program = Program::new(
-            m,
+            &[(l, rr)],
             std::slice::from_ref(&comp),
             &d_hat,
             -loose.clone(),
