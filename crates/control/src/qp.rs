@@ -392,14 +392,7 @@ impl ArmController for CartesianQp {
         let terms = &c.terms;
         let n = q.len();
         let xdd_d = self.core.desired_acceleration(&c);
-        let minv = terms
-            .mass_matrix
-            .clone()
-            .cholesky()
-            .ok_or_else(|| ControlError::MassMatrix {
-                q: q.iter().copied().collect(),
-            })?
-            .inverse();
+        let minv = c.task.mass_cholesky.inverse();
         let nle = &terms.nonlinear_effects;
         let minv_nle = &minv * nle;
 
@@ -425,32 +418,44 @@ impl ArmController for CartesianQp {
         // too, and the active set it reports is reliable.
         let qr = c_ls.clone().qr();
         let r_factor = qr.r();
+        // Qᵀ d from the Householder reflectors, without forming Q.
+        let mut qt_d = d_ls.clone();
+        qr.q_tr_mul(&mut qt_d);
         let tau_free = r_factor
-            .solve_upper_triangular(&(qr.q().transpose() * &d_ls))
+            .solve_upper_triangular(&qt_d.rows(0, n).into_owned())
             .filter(|t| t.iter().all(|x| x.is_finite()))
             .ok_or_else(|| ControlError::QpSetup("singular R in the QR of the cost".into()))?;
 
         // Rows of A τ ≤ b: torque box, then the merged acceleration bounds on M⁻¹ (τ − h − g).
         let limits = self.core.plant.model.joint_limits();
-        let mut rows: Vec<(DVector<f64>, f64)> = Vec::with_capacity(4 * n);
+        // Each row as (joint, sign, of M⁻¹ or of the identity), then A and b at once: no
+        // vector per row on the 1 kHz path.
+        let mut rows: Vec<(usize, f64, bool, f64)> = Vec::with_capacity(4 * n);
         for (i, l) in limits.iter().enumerate() {
             if l.effort.is_finite() {
-                let e = DVector::from_fn(n, |k, _| if k == i { 1.0 } else { 0.0 });
-                rows.push((-&e, l.effort));
-                rows.push((e, l.effort));
+                rows.push((i, -1.0, false, l.effort));
+                rows.push((i, 1.0, false, l.effort));
             }
             let (lo, hi) = acceleration_bounds(l, q[i], v[i], &self.config);
-            let row = minv.row(i).transpose();
             if hi.is_finite() {
-                rows.push((row.clone(), hi + minv_nle[i]));
+                rows.push((i, 1.0, true, hi + minv_nle[i]));
             }
             if lo.is_finite() {
-                rows.push((-row, -lo - minv_nle[i]));
+                rows.push((i, -1.0, true, -lo - minv_nle[i]));
             }
         }
         let m = rows.len();
-        let a = DMatrix::from_fn(m, n, |r, k| rows[r].0[k]);
-        let b: Vec<f64> = rows.iter().map(|r| r.1).collect();
+        let a = DMatrix::from_fn(m, n, |r, k| {
+            let (i, sign, of_minv, _) = rows[r];
+            sign * if of_minv {
+                minv[(i, k)]
+            } else if k == i {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        let b: Vec<f64> = rows.iter().map(|r| r.3).collect();
         let a_free = &a * &tau_free;
         let b_shifted: Vec<f64> = b.iter().zip(a_free.iter()).map(|(b, a)| b - a).collect();
         if b_shifted.iter().all(|s| *s >= 0.0) {

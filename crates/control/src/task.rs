@@ -5,7 +5,7 @@
 //! origin, base axes (docs/conventions.md §Frames).
 
 use dyad_model::{AllTerms, Se3, log3};
-use nalgebra::{DMatrix, DVector, Dyn, Matrix6, OMatrix, SymmetricEigen, U6, Vector6};
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix6, OMatrix, U6, Vector6};
 
 use crate::error::ControlError;
 
@@ -31,8 +31,11 @@ pub struct TaskSpace {
     pub lambda_inv: Matrix6<f64>,
     /// M⁻¹ Jᵀ (n×6).
     pub minv_jt: OMatrix<f64, Dyn, U6>,
-    /// Condition number of Λ⁻¹.
+    /// The condition number of Λ⁻¹, or an upper bound on it within a factor 36
+    /// (tr Λ⁻¹ · tr Λ) when that bound is already within the limit.
     pub condition: f64,
+    /// The Cholesky factor of M, for laws that need M⁻¹ itself (the QP's limits).
+    pub mass_cholesky: Cholesky<f64, Dyn>,
 }
 
 impl TaskSpace {
@@ -54,28 +57,44 @@ impl TaskSpace {
         let minv_jt = chol.solve(&terms.jacobian.transpose());
         let raw = &terms.jacobian * &minv_jt;
         let lambda_inv = (raw + raw.transpose()) * 0.5;
-        let eig = SymmetricEigen::new(lambda_inv);
-        let min_eigenvalue = eig.eigenvalues.min();
-        let max_eigenvalue = eig.eigenvalues.max();
-        let condition = max_eigenvalue / min_eigenvalue;
-        if !(min_eigenvalue > 0.0 && condition.is_finite() && condition <= max_condition) {
-            return Err(ControlError::Singular {
-                condition: if min_eigenvalue > 0.0 {
-                    condition
-                } else {
-                    f64::INFINITY
-                },
-                limit: max_condition,
-                min_eigenvalue,
-            });
-        }
-        let inv = eig.eigenvalues.map(|l| 1.0 / l);
-        let lambda = eig.eigenvectors * Matrix6::from_diagonal(&inv) * eig.eigenvectors.transpose();
+        // For PD A, λ_max(A) ≤ tr A: cond(Λ⁻¹) ≤ tr Λ⁻¹ · tr Λ ≤ 36 cond(Λ⁻¹). The
+        // eigenvalues (2–3 µs, a tenth of a QP cycle) only when that bound is over the limit.
+        let lambda = lambda_inv.cholesky().map(|c| c.inverse());
+        let bound = lambda.map(|l| lambda_inv.trace() * l.trace());
+        let (lambda, condition) = match (lambda, bound) {
+            (Some(l), Some(b)) if b.is_finite() && b > 0.0 && b <= max_condition => (l, b),
+            (lambda, _) => {
+                let eigenvalues = lambda_inv.symmetric_eigenvalues();
+                let (min_eigenvalue, max_eigenvalue) = (eigenvalues.min(), eigenvalues.max());
+                let condition = max_eigenvalue / min_eigenvalue;
+                match lambda {
+                    Some(l)
+                        if min_eigenvalue > 0.0
+                            && condition.is_finite()
+                            && condition <= max_condition =>
+                    {
+                        (l, condition)
+                    }
+                    _ => {
+                        return Err(ControlError::Singular {
+                            condition: if min_eigenvalue > 0.0 {
+                                condition
+                            } else {
+                                f64::INFINITY
+                            },
+                            limit: max_condition,
+                            min_eigenvalue,
+                        });
+                    }
+                }
+            }
+        };
         Ok(Self {
             lambda,
             lambda_inv,
             minv_jt,
             condition,
+            mass_cholesky: chol,
         })
     }
 

@@ -115,6 +115,27 @@ proptest! {
         );
     }
 
+    /// Λ (from a Cholesky factor) inverts J M⁻¹ Jᵀ, the reported condition is within
+    /// [cond, 36 cond] of Λ⁻¹'s, and a limit under the bound but over the exact condition
+    /// still passes (the eigenvalues decide), one under the exact condition fails.
+    #[test]
+    fn task_space_condition_bound_and_apparent_mass(q in arb_q(), v in arb_vec(7, 1.0)) {
+        prop_assume!(well_conditioned(&q));
+        let mut plant = Plant::new();
+        let terms = plant.terms(&q, &v);
+        let task = TaskSpace::new(&terms, &q, DEFAULT_MAX_TASK_CONDITION).expect("Λ");
+        let eye = (task.lambda * task.lambda_inv - Matrix6::identity()).amax();
+        prop_assert!(eye < 1e-9, "Λ Λ⁻¹ − I: {eye:e}");
+        let e = task.lambda_inv.symmetric_eigenvalues();
+        let exact = e.max() / e.min();
+        prop_assert!(task.condition >= exact * (1.0 - 1e-9), "{} < {exact}", task.condition);
+        prop_assert!(task.condition <= 36.0 * exact * (1.0 + 1e-9), "{} > 36 × {exact}", task.condition);
+        let between = TaskSpace::new(&terms, &q, exact * 1.001).expect("within the exact limit");
+        // The bound itself when it is that tight, else the exact condition.
+        prop_assert!(between.condition >= exact * (1.0 - 1e-9) && between.condition <= exact * 1.001);
+        prop_assert!(TaskSpace::new(&terms, &q, exact * 0.999).is_err());
+    }
+
     /// The null-space projector is dynamically consistent: J M⁻¹ N = 0, so any N τ₀ leaves
     /// the task acceleration (hence the static deviation) unchanged; and swapping the
     /// null-space term changes the torque but not ẍ.
