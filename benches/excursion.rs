@@ -5,7 +5,9 @@
 //! command lead of the scenario's `[compensation]`, the torque-rate limits and envelopes
 //! of its robots) and not (`enabled = false`) — and each event's largest excursion of the
 //! reference point (`EventRecord.max_excursion`, m) compensated is printed as a
-//! percentage of the uncompensated one. Goal ≤ 0.5 %.
+//! percentage of the uncompensated one. Goal ≤ 0.5 %. A third run, compensated with zero
+//! latency and zero command lead, gives what the rest — the torque-rate-limited ramp, the
+//! envelopes, the control period — lets through by itself: the floor latency cannot beat.
 //! Run: `cargo bench --bench excursion` (`-- --json` for figures).
 
 use std::path::{Path, PathBuf};
@@ -16,13 +18,28 @@ use serde_json::json;
 
 type Error = Box<dyn std::error::Error + Send + Sync>;
 
-/// The scenario at `path` with its events unannounced and compensation on or off.
-fn variant(path: &Path, compensate: bool) -> Result<Scenario, Error> {
+/// How a variant compensates.
+#[derive(Clone, Copy, PartialEq)]
+enum Compensation {
+    Off,
+    /// With the scenario's latency and command lead.
+    Configured,
+    /// With zero latency and zero command lead.
+    Instant,
+}
+
+/// The scenario at `path` with its events unannounced and compensated as `how`.
+fn variant(path: &Path, how: Compensation) -> Result<Scenario, Error> {
     let mut scenario = Scenario::load(path)?;
     for e in &mut scenario.file.events {
         e.announced = false;
     }
-    scenario.file.compensation.enabled = compensate;
+    let c = &mut scenario.file.compensation;
+    c.enabled = how != Compensation::Off;
+    if how == Compensation::Instant {
+        c.latency = 0.0;
+        c.command_lead = 0.0;
+    }
     Ok(scenario)
 }
 
@@ -45,51 +62,68 @@ fn main() -> Result<(), Error> {
             "unannounced weakenings, offline: the largest excursion compensated vs not (goal ≤ 0.5 %)"
         );
         println!(
-            "{:<34} {:>7} {:>16} {:>18} {:>9}",
-            "scenario", "event", "compensated (µm)", "uncompensated (µm)", "ratio"
+            "{:<34} {:>7} {:>16} {:>18} {:>9} {:>22}",
+            "scenario",
+            "event",
+            "compensated (µm)",
+            "uncompensated (µm)",
+            "ratio",
+            "at zero latency (ratio)"
         );
     }
     let mut rows = Vec::new();
-    let mut worst: f64 = 0.0;
+    let (mut worst, mut worst_floor): (f64, f64) = (0.0, 0.0);
     for path in &files {
         let name = path
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let with = variant(path, true)?;
+        let with = variant(path, Compensation::Configured)?;
         if with.file.events.is_empty() {
             continue;
         }
         let compensated = excursions(&with)?;
-        let uncompensated = excursions(&variant(path, false)?)?;
-        for (i, (c, u)) in compensated.iter().zip(&uncompensated).enumerate() {
-            let ratio = if *u > 0.0 { c / u } else { f64::NAN };
+        let uncompensated = excursions(&variant(path, Compensation::Off)?)?;
+        let instant = excursions(&variant(path, Compensation::Instant)?)?;
+        for (i, ((c, u), z)) in compensated
+            .iter()
+            .zip(&uncompensated)
+            .zip(&instant)
+            .enumerate()
+        {
+            let of = |x: f64| if *u > 0.0 { x / u } else { f64::NAN };
+            let (ratio, floor) = (of(*c), of(*z));
             worst = worst.max(ratio);
+            worst_floor = worst_floor.max(floor);
             if !json {
                 println!(
-                    "{name:<34} {:>7} {:>16.3} {:>18.1} {:>8.3} %",
+                    "{name:<34} {:>7} {:>16.3} {:>18.1} {:>8.3} % {:>20.3} %",
                     i + 1,
                     c * 1e6,
                     u * 1e6,
-                    ratio * 100.0
+                    ratio * 100.0,
+                    floor * 100.0
                 );
             }
             rows.push(json!({
                 "scenario": name, "event": i + 1,
                 "compensated_m": c, "uncompensated_m": u, "percent": ratio * 100.0,
+                "zero_latency_m": z, "zero_latency_percent": floor * 100.0,
             }));
         }
     }
     if json {
         println!(
             "{}",
-            json!({"events": rows, "worst_percent": worst * 100.0})
+            json!({"events": rows, "worst_percent": worst * 100.0,
+                   "worst_zero_latency_percent": worst_floor * 100.0})
         );
     } else {
         println!(
-            "worst: {:.3} % — goal ≤ 0.5 %: {}",
+            "worst: {:.3} % — goal ≤ 0.5 %: {}; at zero latency and lead: {:.3} %",
             worst * 100.0,
-            if worst <= 0.005 { "met" } else { "NOT met" }
+            if worst <= 0.005 { "met" } else { "NOT met" },
+            worst_floor * 100.0
         );
     }
     Ok(())
