@@ -74,14 +74,18 @@ fn distribution() {
     let mut t = 0.0;
     for (phase, steps) in [("tracking", 2000), ("saturated step", 500)] {
         let mut times = Vec::with_capacity(steps);
-        let (mut active_set, mut clarabel) = (0, 0);
+        let (mut active_set, mut clarabel, mut unpolished) = (0, 0, 0);
         for _ in 0..steps {
             let reference = PoseReference::at_rest(displaced(&start.pose, &offset(phase, t)));
             c.set_reference(Reference::Pose(reference))
                 .expect("reference");
             let counts = |c: &dyn ArmController| {
-                c.qp_stats().map_or((0, 0), |s| {
-                    (s.active_set, s.solves - s.unconstrained - s.active_set)
+                c.qp_stats().map_or((0, 0, 0), |s| {
+                    (
+                        s.active_set,
+                        s.solves - s.unconstrained - s.active_set,
+                        s.unpolished,
+                    )
                 })
             };
             let before = counts(c.as_ref());
@@ -91,6 +95,7 @@ fn distribution() {
             let after = counts(c.as_ref());
             active_set += after.0 - before.0;
             clarabel += after.1 - before.1;
+            unpolished += after.2 - before.2;
             let qdd = model
                 .forward_dynamics(&mut data, &q, &v, &tau)
                 .expect("forward dynamics");
@@ -101,7 +106,7 @@ fn distribution() {
         times.sort();
         let mean = times.iter().sum::<Duration>() / steps as u32;
         println!(
-            "{phase}: {steps} cycles ({active_set} with a binding limit solved by NNLS, clarabel called on {clarabel}): per cycle p50 {:?}, p90 {:?}, p99 {:?}, max {:?}, mean {mean:?}",
+            "{phase}: {steps} cycles ({active_set} with a binding limit solved by NNLS, {unpolished} of them optimal without polishing; clarabel called on {clarabel}): per cycle p50 {:?}, p90 {:?}, p99 {:?}, max {:?}, mean {mean:?}",
             percentile(&times, 0.5),
             percentile(&times, 0.9),
             percentile(&times, 0.99),

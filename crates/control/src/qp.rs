@@ -92,6 +92,9 @@ pub struct QpStats {
     /// Cycles with a binding limit solved exactly by the least-distance active set (NNLS),
     /// clarabel not called.
     pub active_set: u64,
+    /// Of those, the ones whose least-distance answer met the optimality conditions as it
+    /// came (no polishing).
+    pub unpolished: u64,
     /// Solves that returned no solution.
     pub failures: u64,
     /// Failures answered by the clamped analytic law.
@@ -341,6 +344,31 @@ impl Problem {
         None
     }
 
+    /// The number of active rows when a point with row slacks `slack` (b − A τ) and
+    /// multipliers `z` is the minimiser: feasible to the polish's tolerance, z ≥ 0, and z
+    /// non-zero only on rows at their bound. Stationarity is not checked: the
+    /// least-distance solution is built to meet it (ξ = −Gᵀ z). `None`: polish instead.
+    fn verified(&self, slack: &[f64], z: &[f64]) -> Option<usize> {
+        let bound = |i: usize| 1.0 + self.b[i].abs();
+        let scale = 1.0 + z.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        let mut active = 0;
+        for (i, (&s, &zi)) in slack.iter().zip(z).enumerate() {
+            if s < -POLISH_FEASIBILITY_TOL * bound(i)
+                || zi < 0.0
+                || !(s.is_finite() && zi.is_finite())
+            {
+                return None;
+            }
+            if zi > POLISH_MULTIPLIER_TOL * scale {
+                if s > ACTIVE_SLACK_TOL * bound(i) {
+                    return None;
+                }
+                active += 1;
+            }
+        }
+        (active > 0).then_some(active)
+    }
+
     /// min ½‖C τ − d‖² s.t. A_i τ = b_i for i in `active`: τ and the multipliers λ
     /// (Cᵀ (C τ − d) + A_actᵀ λ = 0), by the null-space method with Householder QR least
     /// squares (backward stable; nalgebra's SVD is not accurate enough here).
@@ -490,17 +518,22 @@ impl ArmController for CartesianQp {
             b,
         };
         // A limit binds: in ξ the QP is a least-distance program, which Lawson & Hanson's
-        // NNLS solves exactly in microseconds for these 7 unknowns; polished on its active
-        // set and checked, else clarabel.
-        if let Some((xi, multipliers)) = least_distance(&at, &b_shifted) {
+        // NNLS solves exactly in microseconds for these 7 unknowns; checked against the
+        // optimality conditions, else polished on its active set, else clarabel.
+        if let Some((xi, multipliers)) = scaled_least_distance(&at, &b_shifted) {
             let tau_ls = &tau_free + &t_map * xi;
             let slack: Vec<f64> = (&problem.a * &tau_ls)
                 .iter()
                 .zip(&problem.b)
-                .map(|(ax, b)| (b - ax).max(0.0))
+                .map(|(ax, b)| b - ax)
                 .collect();
-            if let Some((mut tau, active)) = problem.polish(&tau_ls, &slack, multipliers.as_slice())
-            {
+            let verified = problem.verified(&slack, multipliers.as_slice());
+            self.stats.unpolished += u64::from(verified.is_some());
+            let answer = verified.map(|active| (tau_ls.clone(), active)).or_else(|| {
+                let slack: Vec<f64> = slack.iter().map(|s| s.max(0.0)).collect();
+                problem.polish(&tau_ls, &slack, multipliers.as_slice())
+            });
+            if let Some((mut tau, active)) = answer {
                 self.stats.solves += 1;
                 self.stats.active_set += 1;
                 self.stats.last_status = "ActiveSet".into();
@@ -612,6 +645,33 @@ impl ArmController for CartesianQp {
 
 /// The solvers stop within their tolerance of the torque box: clamp, so the limit is
 /// never exceeded (a change of the order of that tolerance).
+/// [`least_distance`] of G ξ ≤ h with each row normalised and ξ in units of the farthest
+/// single row's violation σ (a lower bound on ‖ξ*‖): NNLS's ξ = −r / r_{n+1} loses the
+/// digits of 1/r_{n+1} ≈ 1 + ‖ξ‖², and unscaled (torques in N·m against accelerations)
+/// it returned points over a torque limit by 2 N·m. The multipliers are the unscaled
+/// rows' (z = σ D⁻¹ μ, D the row norms).
+fn scaled_least_distance(g: &DMatrix<f64>, h: &[f64]) -> Option<(DVector<f64>, DVector<f64>)> {
+    let norms: Vec<f64> = g.row_iter().map(|r| r.norm()).collect();
+    if norms.iter().any(|n| !(*n > 0.0 && n.is_finite())) {
+        return least_distance(g, h);
+    }
+    let sigma = h
+        .iter()
+        .zip(&norms)
+        .fold(0.0_f64, |m, (h, n)| m.max(-h / n));
+    if !(sigma > 0.0 && sigma.is_finite()) {
+        return least_distance(g, h);
+    }
+    let mut unit = g.clone();
+    for (mut row, n) in unit.row_iter_mut().zip(&norms) {
+        row /= *n;
+    }
+    let h_unit: Vec<f64> = h.iter().zip(&norms).map(|(h, n)| h / (n * sigma)).collect();
+    let (eta, mu) = least_distance(&unit, &h_unit)?;
+    let z = DVector::from_iterator(mu.len(), mu.iter().zip(&norms).map(|(m, n)| m * sigma / n));
+    Some((eta * sigma, z))
+}
+
 fn clamp_to_torque_box(tau: &mut DVector<f64>, limits: &[dyad_model::JointLimits]) {
     for (t, l) in tau.iter_mut().zip(limits) {
         if l.effort.is_finite() {
