@@ -450,40 +450,31 @@ impl ArmController for CartesianQp {
         let mut qt_d = d_ls.clone();
         qr.q_tr_mul(&mut qt_d);
         let tau_free = r_factor
-            .solve_upper_triangular(&qt_d.rows(0, n).into_owned())
+            .solve_upper_triangular(&qt_d.rows(0, n))
             .filter(|t| t.iter().all(|x| x.is_finite()))
             .ok_or_else(|| ControlError::QpSetup("singular R in the QR of the cost".into()))?;
 
         // Rows of A τ ≤ b: torque box, then the merged acceleration bounds on M⁻¹ (τ − h − g).
         let limits = self.core.plant.model.joint_limits();
-        // Each row as (joint, sign, of M⁻¹ or of the identity), then A and b at once: no
-        // vector per row on the 1 kHz path.
-        let mut rows: Vec<(usize, f64, bool, f64)> = Vec::with_capacity(4 * n);
+        // Each row named (its bound, joint and sign), then A and b at once: no vector per
+        // row on the 1 kHz path.
+        let mut rows: Vec<LimitRow> = Vec::with_capacity(4 * n);
         for (i, l) in limits.iter().enumerate() {
             if l.effort.is_finite() {
-                rows.push((i, -1.0, false, l.effort));
-                rows.push((i, 1.0, false, l.effort));
+                rows.push(LimitRow::torque(i, -1.0, l.effort));
+                rows.push(LimitRow::torque(i, 1.0, l.effort));
             }
             let (lo, hi) = acceleration_bounds(l, q[i], v[i], &self.config);
             if hi.is_finite() {
-                rows.push((i, 1.0, true, hi + minv_nle[i]));
+                rows.push(LimitRow::acceleration(i, 1.0, hi + minv_nle[i]));
             }
             if lo.is_finite() {
-                rows.push((i, -1.0, true, -lo - minv_nle[i]));
+                rows.push(LimitRow::acceleration(i, -1.0, -lo - minv_nle[i]));
             }
         }
         let m = rows.len();
-        let a = DMatrix::from_fn(m, n, |r, k| {
-            let (i, sign, of_minv, _) = rows[r];
-            sign * if of_minv {
-                minv[(i, k)]
-            } else if k == i {
-                1.0
-            } else {
-                0.0
-            }
-        });
-        let b: Vec<f64> = rows.iter().map(|r| r.3).collect();
+        let a = DMatrix::from_fn(m, n, |r, k| rows[r].coefficient(&minv, k));
+        let b: Vec<f64> = rows.iter().map(|r| r.bound).collect();
         let a_free = &a * &tau_free;
         let b_shifted: Vec<f64> = b.iter().zip(a_free.iter()).map(|(b, a)| b - a).collect();
         if b_shifted.iter().all(|s| *s >= 0.0) {
@@ -645,6 +636,47 @@ impl ArmController for CartesianQp {
 
 /// The solvers stop within their tolerance of the torque box: clamp, so the limit is
 /// never exceeded (a change of the order of that tolerance).
+/// One row `sign · a_i · τ ≤ bound` of the QP's limits on joint `joint`: a_i is eᵢ for its
+/// torque, (M⁻¹)ᵢ for its acceleration (q̈ = M⁻¹ (τ − h − g)).
+struct LimitRow {
+    joint: usize,
+    sign: f64,
+    of_acceleration: bool,
+    bound: f64,
+}
+
+impl LimitRow {
+    fn torque(joint: usize, sign: f64, bound: f64) -> Self {
+        Self {
+            joint,
+            sign,
+            of_acceleration: false,
+            bound,
+        }
+    }
+
+    fn acceleration(joint: usize, sign: f64, bound: f64) -> Self {
+        Self {
+            joint,
+            sign,
+            of_acceleration: true,
+            bound,
+        }
+    }
+
+    /// The row's coefficient of τ_k.
+    fn coefficient(&self, minv: &DMatrix<f64>, k: usize) -> f64 {
+        let a = if self.of_acceleration {
+            minv[(self.joint, k)]
+        } else if k == self.joint {
+            1.0
+        } else {
+            0.0
+        };
+        self.sign * a
+    }
+}
+
 /// [`least_distance`] of G ξ ≤ h with each row normalised and ξ in units of the farthest
 /// single row's violation σ (a lower bound on ‖ξ*‖): NNLS's ξ = −r / r_{n+1} loses the
 /// digits of 1/r_{n+1} ≈ 1 + ‖ξ‖², and unscaled (torques in N·m against accelerations)

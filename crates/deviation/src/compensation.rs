@@ -1917,14 +1917,9 @@ mod tests {
         let deficit = stiffness_deficit(&o, std::slice::from_ref(&drop));
         let d_hat = DVector::from_column_slice(deficit.as_slice()) / deficit.norm();
         let maps: Vec<_> = comps.iter().map(|c| c.team_map(&o)).collect();
-        let mut m = DMatrix::zeros(36, 72);
-        for (i, (l, rr)) in maps.iter().enumerate() {
-            m.view_mut((0, 36 * i), (36, 36))
-                .copy_from(&dyn6(&rr.transpose()).kronecker(&dyn6(l)));
-        }
-        let exact = unconstrained_optimum(&m, &maps, &comps, &d_hat)?;
         let bound = DVector::from_element(72, 1e3);
         let program = Program::new(&maps, &comps, &d_hat, -bound.clone(), bound);
+        let exact = unconstrained_optimum(program.team_map(), &maps, &comps, &d_hat)?;
         for lifted in [true, false] {
             let x = program.solve_in(&[], lifted)?;
             let rel = (&x - &exact).amax() / exact.amax();

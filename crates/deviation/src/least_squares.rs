@@ -106,7 +106,7 @@ pub fn least_squares(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<DVector<f64>>
     // Qᵀ b from the Householder reflectors, without forming Q.
     let mut qtb = b.clone();
     qr.q_tr_mul(&mut qtb);
-    r.solve_upper_triangular(&qtb.rows(0, r.nrows()).into_owned())
+    r.solve_upper_triangular(&qtb.rows(0, r.nrows()))
 }
 
 #[cfg(test)]
