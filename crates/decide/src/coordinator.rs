@@ -956,17 +956,19 @@ impl Coordinator {
         {
             return Outputs::default();
         }
-        self.snapshot = None;
+        let snapshot = self.snapshot.take();
         let Some(timing) = self.pending.take() else {
             return Outputs::default();
         };
         self.last_plan = Some(self.now);
-        let out = self.plan(timing);
+        let out = self.plan(timing, snapshot);
         self.cause = None;
         out
     }
 
-    fn plan(&mut self, timing: Option<Timing>) -> Outputs {
+    /// Plans for the team as it is; `snapshot`: the stamp of the newest state that asked
+    /// for an unhurried plan.
+    fn plan(&mut self, timing: Option<Timing>, snapshot: Option<f64>) -> Outputs {
         let mut out = Outputs {
             status_changed: true,
             ..Outputs::default()
@@ -978,7 +980,7 @@ impl Coordinator {
             return out;
         };
         self.remember_planned(&team);
-        let (start, duration, why) = self.ramp_timing(timing);
+        let (start, duration, why) = self.ramp_timing(timing, snapshot);
         // Long enough for every commanded partner's torque-rate limit at its load.
         let torque_rate = self.torque_rate_ramp(&plan);
         let duration = torque_rate.as_ref().map_or(duration, |(robot, r)| {
@@ -1068,7 +1070,11 @@ impl Coordinator {
     }
 
     /// Start (s), duration (s) and cause of the ramp a plan's commands get.
-    fn ramp_timing(&self, timing: Option<Timing>) -> (f64, f64, &'static str) {
+    fn ramp_timing(
+        &self,
+        timing: Option<Timing>,
+        snapshot: Option<f64>,
+    ) -> (f64, f64, &'static str) {
         match timing {
             // A ramp already under way (or about to be) is joined `command_lead` from now
             // and ends with it.
@@ -1081,8 +1087,16 @@ impl Coordinator {
                 let duration = (start + duration - lead).max(0.0);
                 (lead, duration, "announced ramp")
             }
+            // `command_lead` from the estimate's stamp, not from when it was planned for:
+            // the estimate comes from a process outside the control loop, and in
+            // lock-step the arms' clock runs ahead of it by however long it took to
+            // arrive, so the plan's "now" is a time the machine's load decides. From the
+            // plan's now only when the stamp's lead has passed already (real time).
             Some(Timing::Human) => (
-                self.now + self.cfg.command_lead,
+                snapshot
+                    .map(|s| s + self.cfg.command_lead)
+                    .filter(|start| *start >= self.now)
+                    .unwrap_or(self.now + self.cfg.command_lead),
                 self.cfg.human_ramp,
                 "human stiffness estimate",
             ),
@@ -1528,6 +1542,51 @@ mod tests {
         let out = logic.on_state(id, s);
         let status = logic.status();
         (logic, out, status)
+    }
+
+    /// A person's estimate and a robot, planning enabled; then the estimate falls to 60 %
+    /// stamped `stamp` and is heard when the robot's clock is at `heard`: the ramp start
+    /// of the compensating command, with `lead` (s).
+    fn human_ramp_start(lead: f64, stamp: f64, heard: f64) -> f64 {
+        let mut logic = coordinator(Policy {
+            command_lead: lead,
+            ..Policy::default()
+        });
+        let rested = Matrix3::identity() * 400.0;
+        let grasp = Vector3::new(0.6, 0.0, 0.5);
+        let human = |k: f64, t: f64, seq: u64| {
+            let mut header = HeaderSource::new(Id::new("human").unwrap()).next(t);
+            header.seq = seq;
+            crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp)
+        };
+        let hid = Id::new("human").unwrap();
+        let (rid, r0) = robot("left", 500.0, 500.0, 0.0, 0);
+        for id in [&rid, &hid] {
+            logic.on_liveness(id.clone(), true);
+        }
+        logic.on_state(rid.clone(), r0);
+        logic.on_state(hid.clone(), human(400.0, 0.0, 0));
+        assert!(logic.enable_planning().commands.is_empty());
+        // The robot runs ahead (lock-step: the person's process is not in the loop).
+        logic.on_sim_time(heard);
+        let (_, r1) = robot("left", 500.0, 500.0, heard, 1);
+        logic.on_state(rid, r1);
+        let out = logic.on_state(hid, human(240.0, stamp, 1));
+        assert_eq!(out.commands.len(), 1, "the robot stiffens for the person");
+        out.commands[0].ramp_start
+    }
+
+    /// A human estimate's compensation starts `command_lead` after the estimate's stamp,
+    /// however late it was heard within the lead (what the offline runner decides, which
+    /// hears it at its stamp); once the lead has passed, `command_lead` after now.
+    #[test]
+    fn a_human_estimate_ramps_from_its_stamp_not_from_when_it_was_heard() {
+        let on_time = human_ramp_start(0.2, 1.0, 1.0);
+        let late = human_ramp_start(0.2, 1.0, 1.05);
+        assert!((on_time - 1.2).abs() < 1e-12, "{on_time}");
+        assert_eq!(late, on_time, "heard 50 ms later, within the 0.2 s lead");
+        let past = human_ramp_start(0.01, 1.0, 1.05);
+        assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
     }
 
     /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
