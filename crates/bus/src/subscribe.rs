@@ -680,9 +680,7 @@ impl CallbackSubscriber {
 }
 
 /// Subscribes to `key` and calls `f` with each valid message, on zenoh's receiving
-/// thread: while `f` runs, the next samples of that link wait, so `f` must not wait for
-/// anything but a short lock (synchronous puts are fine; awaiting the async runtime is
-/// not). Work longer than a message period belongs in a channel or task.
+/// thread: `f` must be quick and must not block (hand work to a channel or task).
 pub async fn subscribe_callback<T: Message>(
     session: &zenoh::Session,
     key: &str,

@@ -11,9 +11,9 @@
 //! far ahead.
 //! Liveliness, the status period and the watchdog are wall-clock.
 //!
-//! Intake: partner states are decided on in zenoh's callback as they arrive, within a
-//! message budget per key; what is over it is dropped unread, counted, and reported as a
-//! `flooding` event. The team status carries every refusal counted by reason.
+//! Intake: partner states are latest-wins per partner, within a message budget per key;
+//! what is over it is dropped unread, counted, and reported as a `flooding` event. The
+//! team status carries every refusal counted by reason.
 
 mod config;
 
