@@ -190,17 +190,6 @@ impl<T: Message> JsonPublisher<T> {
             })
     }
 
-    /// [`put`](Self::put) from a zenoh callback or a thread outside the async runtime:
-    /// it returns once the sample is queued for sending (under `CongestionControl::Block`
-    /// after waiting for room in the queue), never for a reply.
-    pub fn put_wait(&self, msg: &T) -> Result<(), BusError> {
-        let bytes = payload(&self.key, msg)?;
-        zenoh::Wait::wait(self.publisher.put(bytes)).map_err(|source| BusError::Put {
-            key: self.key.clone(),
-            source,
-        })
-    }
-
     pub fn key(&self) -> &str {
         &self.key
     }

@@ -12,8 +12,8 @@ pub mod robot;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use dyad_bus::{
@@ -502,21 +502,17 @@ async fn close(session: dyad_bus::Session) {
     }
 }
 
-/// What the agent publishes on, and the bus's refusals: shared by its loop and the
-/// gain commands' callback.
+/// What the agent listens to and publishes on, besides its robot.
 struct Links {
-    state_pub: JsonPublisher<PartnerState>,
-    events_pub: JsonPublisher<Event>,
-    /// Refusals on the bus (decoding, budgets) of the agent's subscriptions.
-    bus_counters: Arc<RejectCounters>,
-    floods: Arc<FloodLog>,
-}
-
-/// What the agent's loop listens to, besides its robot and the gain commands.
-struct Inputs {
+    commands: TypedSubscriber<GainCommand>,
     team_status: TypedSubscriber<TeamStatus>,
     alive: dyad_bus::AliveWatcher,
     finished: Arc<AtomicBool>,
+    state_pub: JsonPublisher<PartnerState>,
+    events_pub: JsonPublisher<Event>,
+    /// Refusals on the bus (decoding, budgets) of the subscriptions above.
+    bus_counters: Arc<RejectCounters>,
+    floods: Arc<FloodLog>,
     _token: dyad_bus::LivelinessToken,
     _served: dyad_bus::Served,
     _status: dyad_bus::CallbackSubscriber,
@@ -531,7 +527,7 @@ impl Links {
         team: &Id,
         world: &Id,
         clock: Arc<AtomicU64>,
-    ) -> Result<(Links, Inputs), AgentError> {
+    ) -> Result<Links, AgentError> {
         let _token = dyad_bus::declare_alive(session, team, id).await?;
         // The config queryable answers with the robot clock of the moment.
         let reply_seq = AtomicU64::new(0);
@@ -549,6 +545,17 @@ impl Links {
             .await?;
         let bus_counters = Arc::new(RejectCounters::new());
         let floods = Arc::new(FloodLog::new());
+        // Gain commands: decoded and validated on zenoh's thread, within their budget;
+        // checked here. The target is checked here (`wrong_target`), not as a key mismatch.
+        let commands = dyad_bus::subscribe_with(
+            session,
+            &keys::partner_gains(team, id),
+            SubscribeOptions::new(bus_counters.clone())
+                .check_key(false)
+                .capacity(COMMAND_QUEUE)
+                .budget(config.budgets.command(), floods.clone()),
+        )
+        .await?;
         let team_status = dyad_bus::subscribe_with(
             session,
             &keys::team_status(team),
@@ -572,74 +579,31 @@ impl Links {
             },
         )
         .await?;
-        let links = Links {
+        Ok(Links {
+            commands,
+            team_status,
+            alive,
+            finished,
             state_pub: JsonPublisher::declare(session, keys::partner_state(team, id)).await?,
             events_pub: JsonPublisher::declare(session, keys::events(team)).await?,
             bus_counters,
             floods,
-        };
-        let inputs = Inputs {
-            team_status,
-            alive,
-            finished,
             _token,
             _served,
             _status,
-        };
-        Ok((links, inputs))
+        })
     }
 }
 
-/// The agent's state and its links, shared by its loop and zenoh's callback for gain
-/// commands: a command is checked, applied and its state put on zenoh's receiving thread,
-/// without waking the loop (issue 11); the lock serialises it with the control cycles.
-struct Shared {
-    control: Mutex<Control>,
-    links: Links,
-    team: Id,
-}
-
-impl Shared {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Control> {
-        self.control.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// A gain command as zenoh hands it over: held, then checked against the last joint
-    /// state's time and applied at once, with the state that reports it.
-    fn on_command(&self, r: Received<GainCommand>) {
-        let mut c = self.lock();
-        if let Some(step) = c.on_command(r) {
-            c.answer(step, &self.links, &self.team);
-        }
-    }
-
-    /// Gain commands, decoded and validated on zenoh's thread within their budget, then
-    /// [`Shared::on_command`]. The target is checked there (`wrong_target`), not as a key
-    /// mismatch.
-    async fn subscribe_commands(
-        self: &Arc<Self>,
-        session: &dyad_bus::Session,
-        id: &Id,
-        config: &AgentConfig,
-    ) -> Result<dyad_bus::CallbackSubscriber, AgentError> {
-        let shared = self.clone();
-        Ok(dyad_bus::subscribe_callback(
-            session,
-            &keys::partner_gains(&self.team, id),
-            SubscribeOptions::new(self.links.bus_counters.clone())
-                .check_key(false)
-                .budget(config.budgets.command(), self.links.floods.clone()),
-            move |r| shared.on_command(r),
-        )
-        .await?)
-    }
-}
+/// Gain commands held for a slow loop (the newest supersede the oldest).
+const COMMAND_QUEUE: usize = 16;
 /// Commands held while no coordinator has been seen yet.
 const WAITING_COMMANDS: usize = 8;
 
 /// The agent's loop state on one robot backend: the arm's machine, the coordinator it
 /// admits, what it reports, and the robot clock.
-struct Control {
+struct Control<R> {
+    robot: R,
     arm: ArmAgent,
     id: Id,
     coordinator_id: Id,
@@ -663,8 +627,6 @@ struct Control {
     cycles: u64,
     max_cycle: Duration,
     last_state_at: Instant,
-    /// Bus refusals already announced, by reason.
-    bus_seen: BTreeMap<&'static str, u64>,
 }
 
 /// What an input leaves to do: publish from `sample`, after re-checking the held commands
@@ -675,17 +637,17 @@ struct Step {
     gains_changed: bool,
 }
 
-/// A control cycle's torque, to be sent before the rest of its step.
-struct Cycled {
-    tau: nalgebra::DVector<f64>,
-    gains_changed: bool,
-    started: Instant,
-}
-
-impl Control {
-    fn new(arm: ArmAgent, coordinator_id: Id, config: &AgentConfig, clock: Arc<AtomicU64>) -> Self {
+impl<R: RobotInterface> Control<R> {
+    fn new(
+        robot: R,
+        arm: ArmAgent,
+        coordinator_id: Id,
+        config: &AgentConfig,
+        clock: Arc<AtomicU64>,
+    ) -> Self {
         let id = arm.id().clone();
         Control {
+            robot,
             arm,
             outbox: Outbox::new(id.clone()),
             id,
@@ -701,7 +663,6 @@ impl Control {
             cycles: 0,
             max_cycle: Duration::ZERO,
             last_state_at: Instant::now(),
-            bus_seen: BTreeMap::new(),
         }
     }
 
@@ -770,9 +731,9 @@ impl Control {
         }
     }
 
-    /// A joint state: the control cycle (own events, torque); the torque to send back for
-    /// the same tick, or none for a refused state.
-    fn cycle(&mut self, s: &JointSample) -> Result<Option<Cycled>, AgentError> {
+    /// A joint state: the control cycle (own events, torque) and the torque sent back for
+    /// the same tick.
+    async fn on_sample(&mut self, s: JointSample) -> Result<Option<Step>, AgentError> {
         let started = Instant::now();
         self.last_state_at = started;
         let nq = self.arm.params().dof;
@@ -788,33 +749,31 @@ impl Control {
                 .safe_hold(self.now, hold, self.arm.missed_ticks());
         }
         let (tau, gains_changed) = self.arm.cycle(self.now, &s.q, &s.v)?;
-        Ok(Some(Cycled {
-            tau,
-            gains_changed,
-            started,
-        }))
-    }
-
-    /// After the cycle's torque was sent: its own events and the step left to do.
-    fn cycled(&mut self, s: JointSample, c: &Cycled) -> Step {
+        self.robot.send_torque(s.tick, s.time, &tau).await?;
         if let Some(slowed) = self.arm.take_stiffening_slowed() {
             self.outbox.stiffening_slowed(self.now, slowed);
         }
         self.cycles += 1;
-        self.max_cycle = self.max_cycle.max(c.started.elapsed());
+        self.max_cycle = self.max_cycle.max(started.elapsed());
         let recheck = self.last_sample.is_none();
         self.last_sample = Some(s.clone());
-        Step {
+        Ok(Some(Step {
             sample: s,
             recheck,
-            gains_changed: c.gains_changed,
-        }
+            gains_changed,
+        }))
     }
 
     /// Off the torque path: the held commands re-checked, then the state at its rate (and
     /// at once when the gains changed or a new ramp is announced: partners react to it,
     /// not to the next period), and the events.
-    fn answer(&mut self, step: Step, links: &Links, team: &Id) {
+    async fn answer(
+        &mut self,
+        step: Step,
+        links: &Links,
+        bus_seen: &mut BTreeMap<&'static str, u64>,
+        team: &Id,
+    ) {
         let now = self.now;
         let mut gains_changed = step.gains_changed;
         if step.recheck {
@@ -826,22 +785,19 @@ impl Control {
         if let Some(header) = self.arm.state_due(now, gains_changed) {
             if let Some(mut state) = self.arm.state(header, now, &step.sample.tau_ext) {
                 state.rejected = merged(&[&links.bus_counters, &self.outbox.counters]);
-                if let Err(e) = links.state_pub.put_wait(&state) {
+                if let Err(e) = links.state_pub.put(&state).await {
                     warn!(arm = %self.id, error = %e, "could not publish the partner state");
                 }
                 self.outbox.state_published(applied.elapsed());
             }
-            self.outbox
-                .bus_refusals(links, &mut self.bus_seen, now, team);
+            self.outbox.bus_refusals(links, bus_seen, now, team);
         }
-        self.flush_events(links);
+        self.flush_events(links).await;
     }
 
-    /// The events waiting, published. Synchronous like every put here: a put only queues
-    /// the sample, and the commands' callback must not wait for the async runtime.
-    fn flush_events(&mut self, links: &Links) {
+    async fn flush_events(&mut self, links: &Links) {
         for e in self.outbox.events.drain(..) {
-            if let Err(err) = links.events_pub.put_wait(&e) {
+            if let Err(err) = links.events_pub.put(&e).await {
                 warn!(arm = %self.id, error = %err, "could not publish an event");
             }
         }
@@ -879,7 +835,7 @@ async fn run_with<R: RobotInterface>(
     let coordinator_id =
         Id::new(config.coordinator.clone()).map_err(|r| AgentError::Config(r.to_string()))?;
     let clock = Arc::new(AtomicU64::new(0.0_f64.to_bits()));
-    let (links, mut inputs) = Links::declare(
+    let mut links = Links::declare(
         session,
         &id,
         arm.config(),
@@ -903,69 +859,56 @@ async fn run_with<R: RobotInterface>(
         coordinator = %coordinator_id, own_events = arm.own_event_count(), envelope = ?arm.envelope(),
         "agent starting"
     );
-    let shared = Arc::new(Shared {
-        control: Mutex::new(Control::new(arm, coordinator_id, config, clock)),
-        links,
-        team: team.clone(),
-    });
-    let _commands = shared.subscribe_commands(session, &id, config).await?;
-    let mut robot = robot;
+    let mut c = Control::new(robot, arm, coordinator_id, config, clock);
+    let mut bus_seen = BTreeMap::new();
     let idle = Duration::from_secs_f64(config.idle_timeout);
     // Often enough to tell a silent coordinator when no joint state wakes the loop.
     let poll = Duration::from_secs_f64((config.coordinator_timeout / 2.0).min(0.1));
     loop {
         watchdog.beat();
         if *shutdown.borrow() {
-            info!(arm = %id, "shutdown requested");
+            info!(arm = %c.id, "shutdown requested");
             break;
         }
+        // Commands first: in lockstep the joint states never pause.
         let next = tokio::select! {
             biased;
-            st = inputs.team_status.recv() => Next::Status(st.map(|r| r.msg.epoch)),
-            change = inputs.alive.recv() => Next::Alive(change),
-            s = tokio::time::timeout(poll, robot.next_state()) => Next::State(s),
+            r = links.commands.recv() => Next::Command(r.map(Box::new)),
+            st = links.team_status.recv() => Next::Status(st.map(|r| r.msg.epoch)),
+            change = links.alive.recv() => Next::Alive(change),
+            s = tokio::time::timeout(poll, c.robot.next_state()) => Next::State(s),
         };
         let step = match next {
-            Next::Status(Some(epoch)) => shared.lock().on_status(epoch, team),
+            Next::Command(Some(r)) => c.on_command(*r),
+            Next::Status(Some(epoch)) => c.on_status(epoch, team),
             Next::Alive(Some(change)) => {
-                shared.lock().on_alive(change);
+                c.on_alive(change);
                 None
             }
-            Next::State(Ok(Some(s))) => {
-                // The lock is not held while the torque goes out: a command may be applied
-                // between the cycle and its step, as it could between two cycles.
-                let cycled = shared.lock().cycle(&s)?;
-                match cycled {
-                    Some(c) => {
-                        robot.send_torque(s.tick, s.time, &c.tau).await?;
-                        Some(shared.lock().cycled(s, &c))
-                    }
-                    None => None,
-                }
-            }
+            Next::State(Ok(Some(s))) => c.on_sample(s).await?,
             Next::State(Err(_)) => {
-                let quiet = shared.lock().last_state_at.elapsed() >= idle;
-                if inputs.finished.load(Ordering::Relaxed) && quiet {
-                    info!(arm = %id, "the simulator finished and the joint states stopped");
+                if links.finished.load(Ordering::Relaxed) && c.last_state_at.elapsed() >= idle {
+                    info!(arm = %c.id, "the simulator finished and the joint states stopped");
                     break;
                 }
                 None
             }
-            Next::Status(None) | Next::Alive(None) | Next::State(Ok(None)) => {
-                info!(arm = %id, "a subscription or the joint state stream closed");
+            Next::Command(None)
+            | Next::Status(None)
+            | Next::Alive(None)
+            | Next::State(Ok(None)) => {
+                info!(arm = %c.id, "a subscription or the joint state stream closed");
                 break;
             }
         };
-        let mut c = shared.lock();
         c.poll_contact();
         if let Some(step) = step {
-            c.answer(step, &shared.links, team);
+            c.answer(step, &links, &mut bus_seen, team).await;
         } else if !c.outbox.events.is_empty() {
-            c.flush_events(&shared.links);
+            c.flush_events(&links).await;
         }
     }
-    let summary = shared.lock().summary(&shared.links);
-    Ok(summary)
+    Ok(c.summary(&links))
 }
 
 /// A duration in µs, as the events' `stages_us` give it.
@@ -986,8 +929,9 @@ fn hold(
     waiting.push_back(r);
 }
 
-/// What woke the agent's loop (gain commands are handled in zenoh's callback, [`Shared`]).
+/// What woke the agent's loop.
 enum Next {
+    Command(Option<Box<Received<GainCommand>>>),
     /// A team status: the coordinator's epoch.
     Status(Option<u64>),
     Alive(Option<Liveness>),

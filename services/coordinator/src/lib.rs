@@ -99,145 +99,32 @@ async fn recv_opt<T: dyad_proto::Message>(
     }
 }
 
-/// The logic and what gates it: one per coordinator, behind [`Shared::core`].
-struct Core {
-    logic: Coordinator,
-    gate: StartGate,
-    /// Partners whose config was asked for (the loop asks, in the background).
-    asked: BTreeSet<Id>,
-}
-
-/// What the loop and zenoh's callback for partner states share. A partner state is
-/// decided on and its commands are put on zenoh's receiving thread, under the lock:
-/// no task wake-up between a weakening heard and the commands sent (issue 11), and the
-/// loop's inputs (liveliness, configs, the status period) are serialised with it.
-struct Shared {
-    core: Mutex<Core>,
-    session: dyad_bus::Session,
+/// The coordinator's subscriptions and publishers.
+struct Wiring {
     team: Id,
+    alive: dyad_bus::AliveWatcher,
+    states: TypedSubscriber<PartnerState>,
+    sim: Option<TypedSubscriber<SimStatus>>,
     events: JsonPublisher<Event>,
     status_pub: JsonPublisher<TeamStatus>,
     /// The status the queryable answers with.
     latest: Arc<Mutex<TeamStatus>>,
     counters: Arc<RejectCounters>,
-    /// The coordinator's "now" for the watchdog's events (bits of an f64, s).
-    clock: Arc<std::sync::atomic::AtomicU64>,
-    /// Wall-clock start, for the start gate.
-    started: std::time::Instant,
-    /// Partners heard for the first time, for the loop to ask for their config.
-    ask_tx: mpsc::UnboundedSender<Id>,
-}
-
-impl Shared {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Core> {
-        self.core.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// After an input: the start gate polled, the clock shared, and what the logic
-    /// decided published.
-    fn settle(&self, core: &mut Core, mut out: Outputs, status_due: bool, caused: Option<Caused>) {
-        let elapsed = self.started.elapsed().as_secs_f64();
-        if let Some(o) = core.gate.poll(elapsed, &mut core.logic) {
-            out.merge_from(o);
-        }
-        self.clock.store(
-            core.logic.now().to_bits(),
-            std::sync::atomic::Ordering::Relaxed,
-        );
-        self.publish(&mut core.logic, &mut out, status_due, caused);
-    }
-
-    /// Publishes what the logic decided: commands, events, and the status when due. The
-    /// events of commands a state caused carry their `stages_us` (proto/README.md, Event).
-    /// Synchronous: a put only queues the sample, and the callback that calls this must
-    /// not wait for the async runtime.
-    fn publish(
-        &self,
-        logic: &mut Coordinator,
-        out: &mut Outputs,
-        status_due: bool,
-        caused: Option<Caused>,
-    ) {
-        for cmd in &out.commands {
-            let Ok(target) = Id::new(cmd.target.clone()) else {
-                continue;
-            };
-            let key = keys::partner_gains(&self.team, &target);
-            if let Err(e) = dyad_bus::put_json_wait(&self.session, &key, cmd) {
-                tracing::warn!(error = %e, "could not send a gain command");
-            }
-        }
-        if let Some(c) = caused
-            && !out.commands.is_empty()
-        {
-            c.stamp(&mut out.events, std::time::Instant::now());
-        }
-        for e in &out.events {
-            if let Err(err) = self.events.put_wait(e) {
-                tracing::warn!(error = %err, "could not publish an event");
-            }
-        }
-        if status_due || out.status_changed {
-            let mut status = logic.status();
-            status.rejected = self.counters.tally();
-            if let Err(e) = self.status_pub.put_wait(&status) {
-                tracing::warn!(error = %e, "could not publish the team status");
-            }
-            *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = status;
-        }
-    }
-
-    /// A partner state as zenoh hands it over: refused (counted, logged) or decided on,
-    /// and what that decided published, before the callback returns.
-    fn on_partner_state(&self, r: dyad_bus::Received<PartnerState>) {
-        let id = match Topic::parse(&r.key) {
-            Ok(Topic::PartnerState { id, .. }) => id,
-            _ => return,
-        };
-        let mut core = self.lock();
-        let picked = std::time::Instant::now();
-        if let Err(rej) = core.logic.admit_state(&id, r.msg.header.stamp) {
-            self.counters.record(rej.reason);
-            tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
-            return;
-        }
-        if core.asked.insert(id.clone()) {
-            let _ = self.ask_tx.send(id.clone());
-        }
-        let out = core.logic.on_state(id, r.msg);
-        let caused = Caused {
-            arrived: r.arrived,
-            picked,
-            decided: std::time::Instant::now(),
-        };
-        self.settle(&mut core, out, false, Some(caused));
-    }
-}
-
-/// The coordinator's subscriptions, and what it shares with their callbacks.
-struct Wiring {
-    shared: Arc<Shared>,
-    alive: dyad_bus::AliveWatcher,
-    sim: Option<TypedSubscriber<SimStatus>>,
     floods: Arc<dyad_bus::FloodLog>,
     cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
+    asked_config: BTreeSet<Id>,
     config_timeout: Duration,
-    _states: dyad_bus::CallbackSubscriber,
     _token: dyad_bus::LivelinessToken,
     _queryable: dyad_bus::Served,
 }
 
 impl Wiring {
-    #[allow(clippy::too_many_arguments)]
     async fn declare(
         session: &dyad_bus::Session,
         config: &CoordinatorConfig,
         checked: &config::Checked,
-        logic: Coordinator,
-        gate: StartGate,
-        clock: Arc<std::sync::atomic::AtomicU64>,
+        status: TeamStatus,
         cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
-        ask_tx: mpsc::UnboundedSender<Id>,
     ) -> Result<Wiring, CoordinatorError> {
         let team = checked.team.clone();
         let counters = Arc::new(RejectCounters::new());
@@ -245,6 +132,20 @@ impl Wiring {
         let budgets = config.budgets;
         let _token = dyad_bus::declare_alive(session, &team, &checked.id).await?;
         let alive = dyad_bus::watch_alive(session, &team).await?;
+        let team_for_check = team.clone();
+        // Latest-wins per partner: a burst on one partner's key neither delays another's
+        // states nor queues up behind itself.
+        let states = dyad_bus::subscribe_with(
+            session,
+            &keys::all_partner_states(&team),
+            SubscribeOptions::new(counters.clone())
+                .capacity(1)
+                .budget(budgets.state(), floods.clone())
+                .check(move |key, _m: &PartnerState| {
+                    Topic::parse_in_team(key, &team_for_check).map(|_| ())
+                }),
+        )
+        .await?;
         let sim = match &checked.sim_world {
             Some(w) => Some(
                 dyad_bus::subscribe_with(
@@ -258,71 +159,91 @@ impl Wiring {
             ),
             None => None,
         };
-        let mut logic = logic;
-        let latest = Arc::new(Mutex::new(logic.status()));
+        let events = JsonPublisher::declare(session, keys::events(&team)).await?;
+        let status_pub = JsonPublisher::declare(session, keys::team_status(&team)).await?;
+        let latest = Arc::new(Mutex::new(status));
         let for_query = latest.clone();
         let _queryable = dyad_bus::serve_json(session, &keys::query_team(&team), move |_| {
             Ok(for_query.lock().unwrap_or_else(|e| e.into_inner()).clone())
         })
         .await?;
-        let shared = Arc::new(Shared {
-            core: Mutex::new(Core {
-                logic,
-                gate,
-                asked: BTreeSet::new(),
-            }),
-            session: session.clone(),
-            events: JsonPublisher::declare(session, keys::events(&team)).await?,
-            status_pub: JsonPublisher::declare(session, keys::team_status(&team)).await?,
-            latest,
-            counters: counters.clone(),
-            clock,
-            started: std::time::Instant::now(),
-            ask_tx,
-            team: team.clone(),
-        });
-        // Each state within its key's budget is decided on at once, on zenoh's thread; a
-        // burst on one key is cut by the budget before it is decoded, and the lock keeps
-        // one partner's states from overtaking each other.
-        let for_states = shared.clone();
-        let _states = dyad_bus::subscribe_callback(
-            session,
-            &keys::all_partner_states(&team),
-            SubscribeOptions::new(counters)
-                .budget(budgets.state(), floods.clone())
-                .check(move |key, _m: &PartnerState| Topic::parse_in_team(key, &team).map(|_| ())),
-            move |r| for_states.on_partner_state(r),
-        )
-        .await?;
         Ok(Wiring {
-            shared,
+            team,
             alive,
+            states,
             sim,
+            events,
+            status_pub,
+            latest,
+            counters,
             floods,
             cfg_tx,
+            asked_config: BTreeSet::new(),
             config_timeout: Duration::from_secs_f64(config.config_timeout),
-            _states,
             _token,
             _queryable,
         })
     }
 
     /// Asks a partner heard for the first time for its config (in the background).
-    fn ask_config(&self, id: Id) {
-        let session = self.shared.session.clone();
-        let key = keys::query_partner_config(&self.shared.team, &id);
+    fn ask_config(&mut self, session: &dyad_bus::Session, id: &Id) {
+        if !self.asked_config.insert(id.clone()) {
+            return;
+        }
+        let session = session.clone();
+        let key = keys::query_partner_config(&self.team, id);
         let tx = self.cfg_tx.clone();
+        let pid = id.clone();
         let timeout = self.config_timeout;
         tokio::spawn(async move {
             match dyad_bus::get_json::<PartnerConfig>(&session, &key, timeout).await {
                 Ok(c) => {
-                    let _ = tx.send((id, c.msg));
+                    let _ = tx.send((pid, c.msg));
                 }
                 Err(e) => {
-                    tracing::info!(partner = %id, error = %e, "no partner config: robots compensate with weight 1")
+                    tracing::info!(partner = %pid, error = %e, "no partner config: robots compensate with weight 1")
                 }
             }
         });
+    }
+
+    /// Publishes what the logic decided: commands, events, and the status when due. The
+    /// events of commands a state caused carry their `stages_us` (proto/README.md, Event).
+    async fn publish(
+        &self,
+        session: &dyad_bus::Session,
+        logic: &mut Coordinator,
+        out: &mut Outputs,
+        status_due: bool,
+        caused: Option<Caused>,
+    ) {
+        for cmd in &out.commands {
+            let Ok(target) = Id::new(cmd.target.clone()) else {
+                continue;
+            };
+            let key = keys::partner_gains(&self.team, &target);
+            if let Err(e) = dyad_bus::put_json(session, &key, cmd).await {
+                tracing::warn!(error = %e, "could not send a gain command");
+            }
+        }
+        if let Some(c) = caused
+            && !out.commands.is_empty()
+        {
+            c.stamp(&mut out.events, std::time::Instant::now());
+        }
+        for e in &out.events {
+            if let Err(err) = self.events.put(e).await {
+                tracing::warn!(error = %err, "could not publish an event");
+            }
+        }
+        if status_due || out.status_changed {
+            let mut status = logic.status();
+            status.rejected = self.counters.tally();
+            if let Err(e) = self.status_pub.put(&status).await {
+                tracing::warn!(error = %e, "could not publish the team status");
+            }
+            *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = status;
+        }
     }
 
     /// `flooding` events for the keys that went over their budget since the last call.
@@ -335,8 +256,8 @@ impl Wiring {
     }
 }
 
-/// When a partner state that the logic answered reached the coordinator, got the logic's
-/// lock and was decided on (this process's monotonic clock).
+/// When a partner state that the logic answered reached the coordinator, was picked up
+/// from its queue and was decided on (this process's monotonic clock).
 struct Caused {
     arrived: std::time::Instant,
     picked: std::time::Instant,
@@ -345,8 +266,8 @@ struct Caused {
 
 impl Caused {
     /// Adds `data.stages_us` to the `compensation` and `relaxation` events: the state's
-    /// wait for the logic (zenoh's callback → the lock), the decision (admission and
-    /// plan), and the commands' puts, ending `published` (µs).
+    /// wait in the queue (callback → loop), the decision (admission and plan), and the
+    /// commands' puts, ending `published` (µs).
     fn stamp(&self, events: &mut [Event], published: std::time::Instant) {
         let us = |a: std::time::Instant, b: std::time::Instant| {
             b.saturating_duration_since(a).as_secs_f64() * 1e6
@@ -369,6 +290,26 @@ impl Caused {
     }
 }
 
+/// A partner state as it arrives: refused (counted, logged) or handed to the logic.
+fn on_partner_state(
+    logic: &mut Coordinator,
+    wiring: &mut Wiring,
+    session: &dyad_bus::Session,
+    r: dyad_bus::Received<PartnerState>,
+) -> Outputs {
+    let id = match Topic::parse(&r.key) {
+        Ok(Topic::PartnerState { id, .. }) => id,
+        _ => return Outputs::default(),
+    };
+    if let Err(rej) = logic.admit_state(&id, r.msg.header.stamp) {
+        wiring.counters.record(rej.reason);
+        tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
+        return Outputs::default();
+    }
+    wiring.ask_config(session, &id);
+    logic.on_state(id, r.msg)
+}
+
 fn watchdog(
     session: &dyad_bus::Session,
     limit: Duration,
@@ -383,18 +324,6 @@ fn watchdog(
         })
 }
 
-/// What woke the loop (partner states are handled in zenoh's callback, [`Shared`]).
-enum Input {
-    Stop,
-    Alive(Id, bool),
-    Sim(f64),
-    Config(Box<(Id, PartnerConfig)>),
-    Ask(Id),
-    GraceOver,
-    Period,
-    None,
-}
-
 async fn serve(
     session: &dyad_bus::Session,
     config: CoordinatorConfig,
@@ -406,94 +335,85 @@ async fn serve(
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     let watchdog_limit = Duration::from_secs_f64(config.watchdog).max(status_period * 2);
     let (cfg_tx, mut cfg_rx) = mpsc::unbounded_channel::<(Id, PartnerConfig)>();
-    let (ask_tx, mut ask_rx) = mpsc::unbounded_channel::<Id>();
-    let logic = Coordinator::new(
+    let mut logic = Coordinator::new(
         checked.id.clone(),
         checked.expected.clone(),
         config.policy(checked.model),
         epoch,
     );
-    let gate = StartGate::new(config.grace, EXPECTED_PARTNERS_CAP.as_secs_f64());
+    let mut w = Wiring::declare(session, &config, &checked, logic.status(), cfg_tx).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let team = checked.team.clone();
-    let watchdog = watchdog(session, watchdog_limit, &team, &checked.id, clock.clone())?;
-    let mut w = Wiring::declare(
-        session, &config, &checked, logic, gate, clock, cfg_tx, ask_tx,
-    )
-    .await?;
+    let watchdog = watchdog(session, watchdog_limit, &w.team, &checked.id, clock.clone())?;
 
     let started = Instant::now();
+    let mut gate = StartGate::new(config.grace, EXPECTED_PARTNERS_CAP.as_secs_f64());
     let mut grace_over = false;
     let mut status_timer = tokio::time::interval(status_period);
     status_timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let grace_timer = tokio::time::sleep_until(started + grace);
     tokio::pin!(grace_timer);
 
-    tracing::info!(team = %team, epoch, "coordinator running");
+    tracing::info!(team = %w.team, epoch, "coordinator running");
     if *shutdown.borrow() {
-        return Ok(summary(&w.shared.lock().logic, &w.shared.counters));
+        return Ok(summary(&logic, &w.counters));
     }
     loop {
         watchdog.beat();
-        let planning = w.shared.lock().gate.planning();
-        let input = tokio::select! {
+        let mut out = Outputs::default();
+        let mut periodic = false;
+        let mut caused = None;
+        tokio::select! {
             biased;
             changed = shutdown.changed() => {
                 if changed.is_err() || *shutdown.borrow() {
                     tracing::info!("shutdown requested");
-                    Input::Stop
-                } else {
-                    Input::None
+                    break;
                 }
             }
             change = w.alive.recv() => match change {
-                Some(Liveness::Alive(id)) => Input::Alive(id, true),
-                Some(Liveness::Gone(id)) => Input::Alive(id, false),
+                Some(Liveness::Alive(id)) => out = logic.on_liveness(id, true),
+                Some(Liveness::Gone(id)) => out = logic.on_liveness(id, false),
                 None => {
                     tracing::warn!("liveliness watch closed: stopping");
-                    Input::Stop
+                    break;
                 }
             },
-            s = recv_opt(&mut w.sim) => s.map_or(Input::None, |s| Input::Sim(s.msg.sim_time)),
-            c = cfg_rx.recv() => c.map_or(Input::None, |c| Input::Config(Box::new(c))),
-            id = ask_rx.recv() => id.map_or(Input::None, Input::Ask),
+            received = w.states.recv() => {
+                let Some(r) = received else {
+                    tracing::warn!("state subscription closed: stopping");
+                    break;
+                };
+                let (arrived, picked) = (r.arrived, std::time::Instant::now());
+                out = on_partner_state(&mut logic, &mut w, session, r);
+                caused = Some(Caused { arrived, picked, decided: std::time::Instant::now() });
+            },
+            s = recv_opt(&mut w.sim) => {
+                if let Some(s) = s {
+                    logic.on_sim_time(s.msg.sim_time);
+                }
+            },
+            c = cfg_rx.recv() => {
+                if let Some((id, c)) = c {
+                    out = logic.on_config(id, c);
+                }
+            },
             // Once: a finished Sleep stays ready, and polling it again would spin the loop
             // until every expected partner is heard (the status timer re-checks meanwhile).
-            () = &mut grace_timer, if !planning && !grace_over => Input::GraceOver,
-            _ = status_timer.tick() => Input::Period,
-        };
-        let periodic = matches!(input, Input::Period);
-        let mut core = w.shared.lock();
-        let out = match input {
-            Input::Stop => break,
-            Input::Alive(id, alive) => core.logic.on_liveness(id, alive),
-            Input::Sim(t) => {
-                core.logic.on_sim_time(t);
-                Outputs::default()
-            }
-            Input::Config(c) => {
-                let (id, c) = *c;
-                core.logic.on_config(id, c)
-            }
-            Input::Ask(id) => {
-                w.ask_config(id);
-                Outputs::default()
-            }
-            Input::GraceOver => {
-                grace_over = true;
-                Outputs::default()
-            }
-            Input::Period => {
-                let mut out = core.logic.tick();
-                out.events.extend(w.flood_events(&mut core.logic));
-                out
-            }
-            Input::None => Outputs::default(),
-        };
-        w.shared.settle(&mut core, out, periodic, None);
+            () = &mut grace_timer, if !gate.planning() && !grace_over => grace_over = true,
+            _ = status_timer.tick() => {
+                periodic = true;
+                out = logic.tick();
+                out.events.extend(w.flood_events(&mut logic));
+            },
+        }
+        if let Some(o) = gate.poll(started.elapsed().as_secs_f64(), &mut logic) {
+            out.merge_from(o);
+        }
+        clock.store(logic.now().to_bits(), std::sync::atomic::Ordering::Relaxed);
+        w.publish(session, &mut logic, &mut out, periodic, caused)
+            .await;
     }
-    let core = w.shared.lock();
-    Ok(summary(&core.logic, &w.shared.counters))
+    Ok(summary(&logic, &w.counters))
 }
 
 fn summary(logic: &Coordinator, counters: &RejectCounters) -> CoordinatorSummary {
