@@ -536,17 +536,36 @@ pub async fn open_config(config: zenoh::Config) -> Result<zenoh::Session, BusErr
     zenoh::open(config).await.map_err(BusError::Open)
 }
 
-/// A free TCP port on 127.0.0.1 (bound, read, released): for tests and the demo, which
-/// pick the hub's port at run time. Another process could take it in between; on
-/// loopback in a test that is rare enough.
+/// A port on 127.0.0.1 free for both TCP and UDP (bound, read, released): for tests and
+/// the demo, which pick the hub's port at run time. Both, because the secure transport is
+/// QUIC (UDP) and the insecure one TCP: a port free for TCP alone was once still held
+/// for UDP, and the coordinator's QUIC listener failed with "address in use". Another
+/// process could take it in between; on loopback in a test that is rare enough.
 pub fn free_local_port() -> Result<u16, BusError> {
-    let listener = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(BusError::Io)?;
-    Ok(listener.local_addr().map_err(BusError::Io)?.port())
+    let mut last = None;
+    for _ in 0..32 {
+        let tcp = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(BusError::Io)?;
+        let port = tcp.local_addr().map_err(BusError::Io)?.port();
+        match std::net::UdpSocket::bind(("127.0.0.1", port)) {
+            Ok(_) => return Ok(port),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(BusError::Io(last.unwrap_or_else(|| {
+        std::io::Error::other("no port free for both TCP and UDP")
+    })))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_free_local_port_is_free_for_tcp_and_udp() {
+        let port = free_local_port().unwrap();
+        std::net::TcpListener::bind(("127.0.0.1", port)).expect("free for TCP");
+        std::net::UdpSocket::bind(("127.0.0.1", port)).expect("free for UDP");
+    }
 
     #[test]
     fn defaults_are_loopback_peer_without_multicast() {
