@@ -634,8 +634,6 @@ impl ArmController for CartesianQp {
     task_space_delegates!("cartesian-qp");
 }
 
-/// The solvers stop within their tolerance of the torque box: clamp, so the limit is
-/// never exceeded (a change of the order of that tolerance).
 /// One row `sign · a_i · τ ≤ bound` of the QP's limits on joint `joint`: a_i is eᵢ for its
 /// torque, (M⁻¹)ᵢ for its acceleration (q̈ = M⁻¹ (τ − h − g)).
 struct LimitRow {
@@ -704,6 +702,8 @@ fn scaled_least_distance(g: &DMatrix<f64>, h: &[f64]) -> Option<(DVector<f64>, D
     Some((eta * sigma, z))
 }
 
+/// The solvers stop within their tolerance of the torque box: clamp, so the limit is
+/// never exceeded (a change of the order of that tolerance).
 fn clamp_to_torque_box(tau: &mut DVector<f64>, limits: &[dyad_model::JointLimits]) {
     for (t, l) in tau.iter_mut().zip(limits) {
         if l.effort.is_finite() {
