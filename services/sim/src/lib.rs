@@ -10,14 +10,15 @@
 //! never applied.
 //!
 //! Two pacing modes: **lockstep** (tick k is stepped only once every arm has answered
-//! tick k: deterministic, as fast as the processes allow) and **real time** (a wall-clock
-//! interval, each arm's latest torque held). A lock-step tick an arm has not answered
-//! within `tick_timeout` fails the run, or with `on_tick_timeout = "repeat"` is stepped
+//! tick k: deterministic, as fast as the processes allow) and **real time** (tick k at
+//! wall time k · period, [`metronome`], each arm's latest torque held). A lock-step tick
+//! an arm has not answered within `tick_timeout` fails the run, or with `on_tick_timeout = "repeat"` is stepped
 //! with that arm's last torque repeated, as real time does ([`OnTickTimeout`]).
 //!
 //! With `trace` set, the reference point's deviation is also written to a CSV file every
 //! [`TRACE_PERIOD`] of sim time (module [`trace`]).
 
+pub mod metronome;
 pub mod trace;
 
 use std::collections::BTreeMap;
@@ -86,6 +87,8 @@ pub enum SimError {
     },
     #[error("the torque subscription closed (session gone)")]
     Closed,
+    #[error("cannot start the real-time clock's thread: {0}")]
+    Clock(std::io::Error),
     #[error("trace {}: {source}", path.display())]
     Trace {
         path: PathBuf,
@@ -898,8 +901,11 @@ async fn simulate(
 
     let start = Instant::now();
     let mut last_status = (start, 0.0_f64);
-    let mut interval = tokio::time::interval(Duration::from_secs_f64(sim.period));
-    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    // Real time: ticks on wall-clock instants (module metronome), late ones caught up.
+    let mut clock = (!config.lockstep)
+        .then(|| metronome::Metronome::start(Duration::from_secs_f64(sim.period)))
+        .transpose()
+        .map_err(SimError::Clock)?;
     let tick_wait = Duration::from_secs_f64(config.tick_timeout);
     while sim.tick < steps {
         sim.beat();
@@ -912,8 +918,8 @@ async fn simulate(
                 if !torques_of(sim, sim.tick, tick_wait, config.on_tick_timeout, shutdown).await? {
                     return Ok(start.elapsed());
                 }
-            } else {
-                interval.tick().await;
+            } else if let Some(clock) = clock.as_mut() {
+                clock.tick().await;
                 sim.drain();
             }
         }
