@@ -24,8 +24,8 @@ pub use settings::{
     open_as, open_config, write_role_configs,
 };
 pub use subscribe::{
-    Budget, Budgets, CallbackSubscriber, Check, Flood, FloodLog, Received, SubscribeOptions,
-    TypedSubscriber, subscribe, subscribe_callback, subscribe_with,
+    Budget, Budgets, CallbackSubscriber, Check, Flood, FloodLog, LogLimit, Received,
+    SubscribeOptions, TypedSubscriber, subscribe, subscribe_callback, subscribe_with,
 };
 
 pub use watchdog::{Stall, Watchdog};

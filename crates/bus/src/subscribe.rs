@@ -335,16 +335,29 @@ struct Intake<T> {
 /// Refusals logged per second by one subscription before it only counts them.
 const LOG_BURST: u32 = 10;
 
+/// At most [`LOG_BURST`] refusal lines a second, then one line with how many were not
+/// logged: for any loop that logs what it refuses from the bus (a subscription's intake,
+/// a service's own checks), so that a flood is counted, not written out line by line.
 #[derive(Debug)]
-struct LogLimit {
+pub struct LogLimit {
     window: Instant,
     logged: u32,
     suppressed: u64,
 }
 
+impl Default for LogLimit {
+    fn default() -> LogLimit {
+        LogLimit {
+            window: Instant::now(),
+            logged: 0,
+            suppressed: 0,
+        }
+    }
+}
+
 impl LogLimit {
     /// Whether to log one more line now; reports what was suppressed in the last window.
-    fn allow(&mut self, now: Instant, key: &str) -> bool {
+    pub fn allow(&mut self, now: Instant, key: &str) -> bool {
         if now.duration_since(self.window) >= Duration::from_secs(1) {
             if self.suppressed > 0 {
                 tracing::warn!(
@@ -387,11 +400,7 @@ impl<T: Message> Intake<T> {
                     floods.unwrap_or_else(|| Arc::new(FloodLog::new())),
                 )
             }),
-            log: Mutex::new(LogLimit {
-                window: Instant::now(),
-                logged: 0,
-                suppressed: 0,
-            }),
+            log: Mutex::new(LogLimit::default()),
         }
     }
 
@@ -712,6 +721,22 @@ pub async fn subscribe_callback<T: Message>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A burst of refusals logs LOG_BURST lines, then only counts, until the next second.
+    #[test]
+    fn a_log_limit_lets_a_burst_through_then_counts_until_the_next_second() {
+        let t0 = Instant::now();
+        let mut limit = LogLimit {
+            window: t0,
+            ..LogLimit::default()
+        };
+        let logged = (0..100).filter(|_| limit.allow(t0, "k")).count();
+        assert_eq!(logged, LOG_BURST as usize);
+        assert_eq!(limit.suppressed, 100 - u64::from(LOG_BURST));
+        assert!(!limit.allow(t0 + Duration::from_millis(999), "k"));
+        assert!(limit.allow(t0 + Duration::from_secs(1), "k"));
+        assert_eq!(limit.suppressed, 0);
+    }
 
     #[tokio::test]
     async fn queue_drops_oldest_and_closes() {

@@ -111,6 +111,8 @@ struct Wiring {
     latest: Arc<Mutex<TeamStatus>>,
     counters: Arc<RejectCounters>,
     floods: Arc<dyad_bus::FloodLog>,
+    /// The refused partner states this loop logs (the rest are counted only).
+    refusal_log: dyad_bus::LogLimit,
     cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
     asked_config: BTreeSet<Id>,
     config_timeout: Duration,
@@ -177,6 +179,7 @@ impl Wiring {
             latest,
             counters,
             floods,
+            refusal_log: dyad_bus::LogLimit::default(),
             cfg_tx,
             asked_config: BTreeSet::new(),
             config_timeout: Duration::from_secs_f64(config.config_timeout),
@@ -303,7 +306,12 @@ fn on_partner_state(
     };
     if let Err(rej) = logic.admit_state(&id, r.msg.header.stamp) {
         wiring.counters.record(rej.reason);
-        tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
+        if wiring
+            .refusal_log
+            .allow(r.arrived, &keys::all_partner_states(&wiring.team))
+        {
+            tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
+        }
         return Outputs::default();
     }
     wiring.ask_config(session, &id);
