@@ -383,6 +383,11 @@ async fn drive(
     } else {
         dyad_bus::ZenohSettings::connect_to(port)
     };
+    // Stand-ins for partners: linked as partners are (low_latency).
+    let settings = dyad_bus::ZenohSettings {
+        low_latency: true,
+        ..settings
+    };
     let session = dyad_bus::open(&settings).await?;
     let t = Id::team(name.to_string())?;
     let mut commands = dyad_bus::subscribe::<GainCommand>(

@@ -844,3 +844,66 @@ fn mutated_messages_on_every_key_crash_nothing() {
         "the run completed"
     );
 }
+
+/// An observer that stops reading cannot stall the team: `dyad status`, watching with the
+/// observer's certificate, is stopped (SIGSTOP, as Ctrl-Z would) for 4 s mid-run. The
+/// agents keep answering the simulator — no run of repeated torques near the 2.3 s one
+/// seen while observers asked for the low-latency transport, on which a reader that
+/// stops blocks every put to it — and the weakening after it is compensated.
+#[test]
+fn a_stopped_observer_does_not_stall_the_arms() {
+    let setup = Setup::new("stopped");
+    let demo = setup.demo();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let observer = setup.member("observer").await;
+        let Watch {
+            mut states,
+            mut status,
+            ..
+        } = watch(&observer).await;
+        let _ = running(&mut states, &mut status).await;
+    });
+    let mut watcher = Command::new(env!("CARGO_BIN_EXE_dyad"))
+        .args(["status", "--interval", "0.1", "--certs"])
+        .arg(&setup.certs)
+        .arg("--port")
+        .arg(setup.port.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("dyad status starts");
+    let pid = watcher.id().to_string();
+    // Linked and subscribed, then stopped while the arms publish to it.
+    std::thread::sleep(Duration::from_millis(1500));
+    let signal = |s: &str| {
+        let ok = Command::new("kill")
+            .args([s, &pid])
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill {s} {pid}");
+    };
+    signal("-STOP");
+    std::thread::sleep(Duration::from_secs(4));
+    signal("-CONT");
+    let r = report(demo);
+    let _ = watcher.kill();
+    let _ = watcher.wait();
+    println!("repeated torques: {}", r["repeated_torques"]);
+    for arm in ["left", "right"] {
+        let longest = r["repeated_torques"][arm]["longest_run"]
+            .as_u64()
+            .expect("the simulator's count");
+        // 1 s of ticks: far above a loaded host's longest runs here (≤ 400), far below
+        // the stall (2310).
+        assert!(
+            longest < 1000,
+            "{arm} went {longest} ticks without a torque while the observer was stopped"
+        );
+    }
+    let moved = r["events"][0]["max_excursion"]
+        .as_f64()
+        .expect("max_excursion");
+    compensated(&r, moved);
+}

@@ -24,12 +24,18 @@ use crate::{BusError, Qos, Session, ZenohSettings, free_local_port, open};
 /// Messages sent before timing starts (connection warm-up, allocator, caches).
 pub const WARMUP: usize = 200;
 
-/// A hub session and a spoke connected to it, with dyad's default settings.
+/// A hub session and a spoke connected to it, linked as two of a team's services are
+/// (the low-latency transport, [`ZenohSettings::low_latency`]).
 pub async fn pair() -> Result<(Session, Session), BusError> {
     let port = free_local_port()?;
-    let hub = open(&ZenohSettings::listen_on(port)).await?;
+    let hub = open(&ZenohSettings {
+        low_latency: true,
+        ..ZenohSettings::listen_on(port)
+    })
+    .await?;
     let spoke = open(&ZenohSettings {
         listen: vec![],
+        low_latency: true,
         ..ZenohSettings::connect_to(port)
     })
     .await?;

@@ -63,6 +63,16 @@ pub struct ZenohSettings {
     /// ~105 µs instead of ~145 µs on a 2-core machine). It replaces QoS priorities, so it
     /// turns QoS off; a link is low-latency only if both ends ask for it (others still
     /// connect, with the normal transport). Messages must fit one batch (64 kB).
+    ///
+    /// Off by default, and on for the services of a team (simulator, partners,
+    /// coordinator, router: [`Deployment::settings`], the shipped service configs), never
+    /// for an observer (`dyad status`, recordings, tests): on a low-latency link a peer
+    /// that stops reading blocks every put to it in the caller, whatever its congestion
+    /// control — a `dyad status` stopped with SIGSTOP froze both agents' control loops for
+    /// 2.4 s (2310 ticks with a repeated torque) while it asked for low latency too; as a
+    /// normal-transport peer, stopped the same way, it moved the longest run to 79 ticks.
+    /// (The coordinator keeps it: with the coordinator on the normal transport, its
+    /// partners' states stopped reaching it after a 3 s stop.)
     pub low_latency: bool,
     /// A full zenoh JSON5 configuration. When set it is the whole configuration, and
     /// the fields above must keep their defaults (one source of truth).
@@ -93,7 +103,7 @@ impl Default for ZenohSettings {
             connect: vec![loopback_endpoint(DEFAULT_PORT)],
             multicast_scouting: false,
             gossip: true,
-            low_latency: true,
+            low_latency: false,
             config_file: None,
             tls: None,
         }
@@ -393,7 +403,7 @@ impl Deployment {
     pub fn settings(&self, role: &dyad_certs::Role) -> Option<ZenohSettings> {
         let listen = vec![format!("tcp/{}:{}", self.listen, self.port)];
         let client = |host: &str| ZenohSettings::client_of(host, self.port);
-        Some(match (&self.router, role) {
+        let settings = match (&self.router, role) {
             (None, dyad_certs::Role::Router) => return None,
             (None, dyad_certs::Role::Coordinator(_)) => ZenohSettings {
                 listen,
@@ -409,6 +419,13 @@ impl Deployment {
                 ..ZenohSettings::default()
             },
             (Some(host), _) => client(host),
+        };
+        // Every role that publishes for the team; an observer only reads, and on the
+        // normal transport it cannot block their puts by not reading (low_latency).
+        let low_latency = *role != dyad_certs::Role::Observer;
+        Some(ZenohSettings {
+            low_latency,
+            ..settings
         })
     }
 }
@@ -664,11 +681,38 @@ mod tests {
     }
 
     #[test]
-    fn low_latency_can_be_turned_off() {
-        let s: ZenohSettings = serde_json::from_str(r#"{"low_latency": false}"#).unwrap();
-        let c = s.to_config().unwrap();
+    fn low_latency_is_off_unless_asked_for() {
+        let c = ZenohSettings::default().to_config().unwrap();
         assert_eq!(c.get_json("transport/unicast/lowlatency").unwrap(), "false");
         assert_eq!(c.get_json("transport/unicast/qos/enabled").unwrap(), "true");
+        let s: ZenohSettings = serde_json::from_str(r#"{"low_latency": true}"#).unwrap();
+        let c = s.to_config().unwrap();
+        assert_eq!(c.get_json("transport/unicast/lowlatency").unwrap(), "true");
+        assert_eq!(
+            c.get_json("transport/unicast/qos/enabled").unwrap(),
+            "false"
+        );
+    }
+
+    /// Every team service asks for low-latency links, in both deployments, and the
+    /// observer does not: an observer that stops reading must not block their puts.
+    #[test]
+    fn the_observer_alone_keeps_the_normal_transport() {
+        use dyad_certs::Role;
+        let id = |s: &str| dyad_proto::Id::new(s).unwrap();
+        for deployment in [Deployment::mesh(7447), Deployment::loopback_router(7447)] {
+            for (role, wanted) in [
+                (Role::Simulator(id("sim")), true),
+                (Role::Partner(id("left")), true),
+                (Role::Router, true),
+                (Role::Coordinator(id("coordinator")), true),
+                (Role::Observer, false),
+            ] {
+                if let Some(s) = deployment.settings(&role) {
+                    assert_eq!(s.low_latency, wanted, "{role:?} in {deployment:?}");
+                }
+            }
+        }
     }
 
     #[test]
