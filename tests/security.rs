@@ -219,6 +219,15 @@ async fn running(
     (epoch, right.expect("right"), left.expect("left"))
 }
 
+/// The observer's session (as [`Setup::member`]) and its watch, once the team runs: the
+/// coordinator's epoch and fresh states of the right and the left arm ([`running`]).
+async fn observing(setup: &Setup) -> (Session, Watch, u64, PartnerState, PartnerState) {
+    let observer = setup.member("observer").await;
+    let mut w = watch(&observer).await;
+    let (epoch, right, left) = running(&mut w.states, &mut w.status).await;
+    (observer, w, epoch, right, left)
+}
+
 /// How late each state of `sender` arrives, relative to the earliest one: arrival (wall,
 /// s since `t0`) minus its stamp (sim time, real time), minus the smallest such offset
 /// seen. Collected for `span`.
@@ -691,13 +700,17 @@ fn mutated_messages_on_every_key_crash_nothing() {
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let (before, after, agent_rejected, coordinator_rejected, took, clock_lag) =
         rt.block_on(async {
-            let observer = setup.member("observer").await;
-            let Watch {
-                mut states,
-                mut status,
-                ..
-            } = watch(&observer).await;
-            let (epoch, right, left) = running(&mut states, &mut status).await;
+            let (
+                _observer,
+                Watch {
+                    mut states,
+                    mut status,
+                    ..
+                },
+                epoch,
+                right,
+                left,
+            ) = observing(&setup).await;
             let rss = || {
                 ["coordinator", "agent-right", "agent-left", "sim"]
                     .map(|r| rss_kb(pid, r).unwrap_or(0))
@@ -855,15 +868,8 @@ fn a_stopped_observer_does_not_stall_the_arms() {
     let setup = Setup::new("stopped");
     let demo = setup.demo();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
-    rt.block_on(async {
-        let observer = setup.member("observer").await;
-        let Watch {
-            mut states,
-            mut status,
-            ..
-        } = watch(&observer).await;
-        let _ = running(&mut states, &mut status).await;
-    });
+    // The team runs (its states reach an observer) before the watcher starts.
+    rt.block_on(observing(&setup));
     let mut watcher = Command::new(env!("CARGO_BIN_EXE_dyad"))
         .args(["status", "--interval", "0.1", "--certs"])
         .arg(&setup.certs)
