@@ -69,8 +69,8 @@ pub struct ZenohSettings {
     /// for an observer (`dyad status`, recordings, tests): on a low-latency link a peer
     /// that stops reading blocks every put to it in the caller, whatever its congestion
     /// control — a `dyad status` stopped with SIGSTOP froze both agents' control loops for
-    /// 2.4 s (2310 ticks with a repeated torque) while it asked for low latency too; as a
-    /// normal-transport peer, stopped the same way, it moved the longest run to 79 ticks.
+    /// 2.3 s (2310 ticks with a repeated torque) while it asked for low latency too; as a
+    /// normal-transport peer, stopped the same way, the longest run was 79–137 ticks.
     /// (The coordinator keeps it: with the coordinator on the normal transport, its
     /// partners' states stopped reaching it after a 3 s stop.)
     pub low_latency: bool,

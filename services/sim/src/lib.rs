@@ -12,8 +12,9 @@
 //! Two pacing modes: **lockstep** (tick k is stepped only once every arm has answered
 //! tick k: deterministic, as fast as the processes allow) and **real time** (tick k at
 //! wall time k · period, [`metronome`], each arm's latest torque held). A lock-step tick
-//! an arm has not answered within `tick_timeout` fails the run, or with `on_tick_timeout = "repeat"` is stepped
-//! with that arm's last torque repeated, as real time does ([`OnTickTimeout`]).
+//! an arm has not answered within `tick_timeout` fails the run, or with
+//! `on_tick_timeout = "repeat"` is stepped with that arm's last torque repeated, as real
+//! time does ([`OnTickTimeout`]).
 //!
 //! With `trace` set, the reference point's deviation is also written to a CSV file every
 //! [`TRACE_PERIOD`] of sim time (module [`trace`]).

@@ -60,8 +60,9 @@ impl Metronome {
         let _ = self.ticks.wait_for(|&k| k >= due).await;
     }
 
-    /// Ticks the clock has struck that were not yet taken: how far the simulator is behind.
-    pub fn behind(&self) -> u64 {
+    /// Ticks the clock has struck that were not yet taken: how far the taker is behind.
+    #[cfg(test)]
+    fn behind(&self) -> u64 {
         self.ticks.borrow().saturating_sub(self.taken)
     }
 }
