@@ -111,8 +111,9 @@ struct Wiring {
     latest: Arc<Mutex<TeamStatus>>,
     counters: Arc<RejectCounters>,
     floods: Arc<dyad_bus::FloodLog>,
-    /// The refused partner states this loop logs (the rest are counted only).
-    refusal_log: dyad_bus::LogLimit,
+    /// The refused partner states this loop logs (the rest are counted only), under the
+    /// states' key expression.
+    refusal_log: (dyad_bus::LogLimit, String),
     cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
     asked_config: BTreeSet<Id>,
     config_timeout: Duration,
@@ -137,9 +138,10 @@ impl Wiring {
         let team_for_check = team.clone();
         // Latest-wins per partner: a burst on one partner's key neither delays another's
         // states nor queues up behind itself.
+        let states_key = keys::all_partner_states(&team);
         let states = dyad_bus::subscribe_with(
             session,
-            &keys::all_partner_states(&team),
+            &states_key,
             SubscribeOptions::new(counters.clone())
                 .capacity(1)
                 .budget(budgets.state(), floods.clone())
@@ -179,7 +181,7 @@ impl Wiring {
             latest,
             counters,
             floods,
-            refusal_log: dyad_bus::LogLimit::default(),
+            refusal_log: (dyad_bus::LogLimit::default(), states_key),
             cfg_tx,
             asked_config: BTreeSet::new(),
             config_timeout: Duration::from_secs_f64(config.config_timeout),
@@ -306,10 +308,8 @@ fn on_partner_state(
     };
     if let Err(rej) = logic.admit_state(&id, r.msg.header.stamp) {
         wiring.counters.record(rej.reason);
-        if wiring
-            .refusal_log
-            .allow(r.arrived, &keys::all_partner_states(&wiring.team))
-        {
+        let (log, states_key) = &mut wiring.refusal_log;
+        if log.allow(r.arrived, states_key) {
             tracing::warn!(key = %r.key, reason = rej.reason.as_str(), detail = %rej.detail, "rejected a partner state");
         }
         return Outputs::default();
