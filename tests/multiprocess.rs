@@ -557,11 +557,7 @@ fn a_stalled_agent_engages_its_safe_hold() {
         let _right = spawn("agent", &right);
         // Stall the left agent well before its own step (2 s of sim time).
         tokio::time::sleep(Duration::from_millis(800)).await;
-        let pid = victim.0.id().to_string();
-        let signal = |s: &str| {
-            let status = Command::new("kill").args([s, &pid]).status().expect("kill");
-            assert!(status.success(), "kill {s} {pid}");
-        };
+        let signal = |s: &str| dyad_testkit::signal(victim.0.id(), s);
         // The newest state the agent sent before it stops (sim time, s).
         let mut before_stop = f64::NEG_INFINITY;
         while let Ok(Some(s)) = tokio::time::timeout(Duration::from_millis(2), states.recv()).await

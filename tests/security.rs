@@ -880,19 +880,11 @@ fn a_stopped_observer_does_not_stall_the_arms() {
         .stderr(Stdio::null())
         .spawn()
         .expect("dyad status starts");
-    let pid = watcher.id().to_string();
     // Linked and subscribed, then stopped while the arms publish to it.
     std::thread::sleep(Duration::from_millis(1500));
-    let signal = |s: &str| {
-        let ok = Command::new("kill")
-            .args([s, &pid])
-            .status()
-            .is_ok_and(|s| s.success());
-        assert!(ok, "kill {s} {pid}");
-    };
-    signal("-STOP");
+    dyad_testkit::signal(watcher.id(), "-STOP");
     std::thread::sleep(Duration::from_secs(4));
-    signal("-CONT");
+    dyad_testkit::signal(watcher.id(), "-CONT");
     let r = report(demo);
     let _ = watcher.kill();
     let _ = watcher.wait();

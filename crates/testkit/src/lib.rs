@@ -61,6 +61,17 @@ pub async fn coordinator_presence(
     token
 }
 
+/// Sends `signal` (`-STOP`, `-CONT`, `-TERM`, …) to process `pid` with `kill(1)`; panics
+/// if it cannot: a test that stops a process to see what the others do.
+pub fn signal(pid: u32, signal: &str) {
+    let pid = pid.to_string();
+    let status = std::process::Command::new("kill")
+        .args([signal, &pid])
+        .status()
+        .unwrap_or_else(|e| panic!("kill {signal} {pid}: {e}"));
+    assert!(status.success(), "kill {signal} {pid}: {status}");
+}
+
 /// Now in UNIX ms: an epoch as a coordinator starting now picks it.
 pub fn epoch_now() -> u64 {
     std::time::SystemTime::now()
