@@ -107,6 +107,13 @@ impl Setup {
             ZenohSettings::connect_to(self.port)
         }
         .with_tls(&self.certs, Some(identity.to_string()));
+        // A member speaking as a team service links as one (low_latency): on the normal
+        // transport its own queue dropped most of a flood before it left (245 refusals
+        // counted of 23 994 sent, none over budget).
+        let settings = ZenohSettings {
+            low_latency: identity != "observer",
+            ..settings
+        };
         let session = dyad_bus::open(&settings)
             .await
             .unwrap_or_else(|e| panic!("a session as {identity}: {e}"));
