@@ -13,7 +13,8 @@
 //! Goals (issues 4, 11): latency p99 ≤ 1 ms and ≤ 3× the raw hop's p99, p50 ≤ 2× the
 //! hop's p50; real-time factor ≥ 10.
 //! Run: `cargo bench --bench network` (`-- --weakenings N --lockstep-runs M` to change
-//! the sample sizes; `-- --json` for machine-readable figures).
+//! the sample sizes; `-- --json` for machine-readable figures; `-- --insecure`,
+//! `-- --router`, `-- --realtime-priority P` for the demos' other modes).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -37,6 +38,9 @@ struct Options {
     /// Every service a client of a Zenoh router (`dyad demo --router`) instead of a peer
     /// of the coordinator.
     router: bool,
+    /// The demos' team services under SCHED_FIFO at this priority (`dyad demo
+    /// --realtime-priority`).
+    realtime_priority: Option<u8>,
 }
 
 fn options() -> Result<Options, Error> {
@@ -46,6 +50,7 @@ fn options() -> Result<Options, Error> {
         json: false,
         insecure: false,
         router: false,
+        realtime_priority: None,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -57,6 +62,10 @@ fn options() -> Result<Options, Error> {
             "--json" => o.json = true,
             "--insecure" => o.insecure = true,
             "--router" => o.router = true,
+            "--realtime-priority" => {
+                o.realtime_priority =
+                    Some(args.next().ok_or("--realtime-priority PRIORITY")?.parse()?)
+            }
             // cargo bench passes --bench; other harness flags are not ours.
             _ => {}
         }
@@ -110,10 +119,14 @@ fn weakening_scenario(n: usize, dir: &Path) -> Result<PathBuf, Error> {
 fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
     let port = dyad_bus::free_local_port()?.to_string();
     let security: &[&str] = if o.insecure { &["--insecure"] } else { &[] };
+    let realtime = o
+        .realtime_priority
+        .map(|p| ["--realtime-priority".to_string(), p.to_string()]);
     let out = Command::new(env!("CARGO_BIN_EXE_dyad"))
         .args(["demo", "--json", "--port", &port])
         .args(security)
         .args(o.router.then_some("--router"))
+        .args(realtime.iter().flatten())
         .args(extra)
         .current_dir(root())
         .env("RUST_LOG", "warn")
@@ -198,6 +211,11 @@ async fn run() -> Result<(), Error> {
             "  (secure --router: mutual TLS over QUIC, every service a client of a router that enforces access control)"
         }
     });
+    if let Some(p) = o.realtime_priority {
+        say(&format!(
+            "  (team services under SCHED_FIFO at priority {p}: --realtime-priority)"
+        ));
+    }
     let report = demo(
         &o,
         &["--no-trace", "--scenario", &scenario.display().to_string()],
@@ -276,7 +294,7 @@ async fn run() -> Result<(), Error> {
                 "raw_hop": hop, "raw_round_trip": trip, "compensation_latency": latency,
                 "compensation_stages": stages,
                 "lockstep_real_time_factor": rtf, "lockstep_real_time_factor_median": rtf_median,
-                "goals": goals,
+                "realtime_priority": o.realtime_priority, "goals": goals,
             })
         );
     } else {

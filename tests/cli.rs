@@ -323,3 +323,95 @@ fn scenario_run_reports_phases() {
     let bad = dyad(&["scenario", "run", "no/such/file.toml"]);
     assert_eq!(bad.status.code(), Some(2));
 }
+
+/// Whether this process may ask for SCHED_FIFO at `priority`: CAP_SYS_NICE (bit 23 of
+/// the effective capabilities) or an RLIMIT_RTPRIO that high (sched(7)).
+fn may_run_realtime(priority: u64) -> bool {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit(2) fills the rlimit we own.
+    let rc = unsafe { libc::getrlimit(libc::RLIMIT_RTPRIO, &mut limit) };
+    if rc == 0 && limit.rlim_cur >= priority {
+        return true;
+    }
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("CapEff:"))
+                .and_then(|v| u64::from_str_radix(v.trim(), 16).ok())
+        })
+        .is_some_and(|caps| caps & (1 << 23) != 0)
+}
+
+/// (policy, rt_priority) of every thread of `pid`: fields 41 and 40 of
+/// /proc/PID/task/TID/stat (proc(5)), counted after the command name's ')'.
+fn thread_scheduling(pid: u32) -> Vec<(u32, u32)> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("the process's threads");
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("stat")).ok())
+        .filter_map(|stat| {
+            let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+            Some((fields.get(38)?.parse().ok()?, fields.get(37)?.parse().ok()?))
+        })
+        .collect()
+}
+
+/// `--realtime-priority` puts every thread of a service under SCHED_FIFO at that
+/// priority — the runtime's, Zenoh's, the logger's — or, where the user may not, the
+/// service refuses to start and says what it needs; 0 and 100 are refused before
+/// anything starts.
+#[test]
+fn a_service_at_realtime_priority_runs_every_thread_under_sched_fifo() {
+    use std::io::{BufRead, BufReader};
+    let dir = std::env::temp_dir().join(format!("dyad-realtime-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary directory");
+    let config = dir.join("router.toml");
+    std::fs::write(
+        &config,
+        "[zenoh]\nmode = \"router\"\nlisten = [\"tcp/127.0.0.1:0\"]\n",
+    )
+    .expect("the router's config");
+    let config = config.to_str().expect("UTF-8");
+
+    for bad in ["0", "100"] {
+        let out = dyad(&["router", "--config", config, "--realtime-priority", bad]);
+        assert_eq!(out.status.code(), Some(2), "priority {bad} accepted");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--realtime-priority"));
+    }
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dyad"))
+        .args(["router", "--config", config, "--realtime-priority", "7"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the router starts");
+    let stderr = child.stderr.take().expect("its stderr");
+    let mut lines = BufReader::new(stderr).lines();
+    if !may_run_realtime(7) {
+        let status = child.wait().expect("the router ends");
+        let log: Vec<String> = lines.map_while(Result::ok).collect();
+        assert_eq!(status.code(), Some(2));
+        assert!(
+            log.iter()
+                .any(|l| l.contains("cannot run at real-time priority 7")),
+            "{log:?}"
+        );
+        return;
+    }
+    let up = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l.contains("router up"));
+    let threads = thread_scheduling(child.id());
+    let _ = child.kill();
+    let _ = child.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(up, "the router did not come up");
+    // The runtime's two workers, Zenoh's own runtimes and the main thread at least.
+    assert!(threads.len() > 3, "{threads:?}");
+    // SCHED_FIFO is policy 1 (sched.h).
+    assert!(threads.iter().all(|&t| t == (1, 7)), "{threads:?}");
+}

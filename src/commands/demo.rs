@@ -29,6 +29,7 @@ use serde::Serialize;
 use tokio::process::{Child, Command};
 
 use super::latency::Latencies;
+use super::services::Realtime;
 use crate::error::CliError;
 use crate::format::{emit, emit_json, millimetres};
 
@@ -92,9 +93,22 @@ pub struct Args {
     /// credential (read-only, every team key) or, with --insecure, a plain session.
     #[arg(long, value_name = "FILE.mcap")]
     record: Option<PathBuf>,
+    /// Run every team service (router, coordinator, simulator, agents, person) with
+    /// `--realtime-priority PRIORITY`: its threads under SCHED_FIFO at PRIORITY (1–99;
+    /// needs CAP_SYS_NICE, see `dyad sim --help`); the demo too, whose window times the
+    /// compensations by when their messages arrive (an ordinary process among real-time
+    /// ones hears a weakened state late, and its latencies come out short).
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    realtime_priority: Option<u8>,
 }
 
 impl Args {
+    fn realtime(&self) -> Realtime {
+        Realtime {
+            realtime_priority: self.realtime_priority,
+        }
+    }
+
     /// How the demo's services reach each other: peers of the coordinator, or clients of
     /// a router (`--router`), on loopback at `--port`.
     fn deployment(&self) -> dyad_bus::Deployment {
@@ -270,11 +284,12 @@ fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
     Ok(path)
 }
 
-fn spawn(name: &str, args: &[&str]) -> Result<Role, CliError> {
+fn spawn(name: &str, args: &[&str], realtime: Realtime) -> Result<Role, CliError> {
     let exe = std::env::current_exe()
         .map_err(|e| CliError::input(format!("cannot find this executable: {e}")))?;
     let child = Command::new(exe)
         .args(args)
+        .args(realtime.args())
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -375,6 +390,7 @@ fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
 }
 
 pub fn run(args: Args) -> Result<(), CliError> {
+    args.realtime().enter()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -713,18 +729,25 @@ impl Setup<'_> {
 /// and no phase can be missed — then the partners.
 async fn start(setup: &Setup<'_>, configs: &Configs) -> Result<(Vec<Role>, Window), CliError> {
     let config = |p: &Path| p.display().to_string();
+    let rt = setup.args.realtime();
     let mut roles = Vec::new();
     if let Some(router) = &configs.router {
-        roles.push(spawn("router", &["router", "--config", &config(router)])?);
+        roles.push(spawn(
+            "router",
+            &["router", "--config", &config(router)],
+            rt,
+        )?);
     }
     roles.push(spawn(
         "coordinator",
         &["coordinator", "--config", &config(&configs.coordinator)],
+        rt,
     )?);
     let mut window = setup.window().await?;
     roles.push(spawn(
         "simulator",
         &["sim", "--config", &config(&configs.sim)],
+        rt,
     )?);
     if !matches!(
         tokio::time::timeout(Duration::from_secs(20), window.statuses.recv()).await,
@@ -739,10 +762,11 @@ async fn start(setup: &Setup<'_>, configs: &Configs) -> Result<(Vec<Role>, Windo
         roles.push(spawn(
             &format!("agent {id}"),
             &["agent", "--config", &config(path)],
+            rt,
         )?);
     }
     if let Some(h) = &configs.human {
-        roles.push(spawn("human", &["human", "--config", &config(h)])?);
+        roles.push(spawn("human", &["human", "--config", &config(h)], rt)?);
     }
     Ok((roles, window))
 }

@@ -20,6 +20,8 @@ pub struct Args {
     /// "router"`, and `[zenoh.tls] certs = "DIR"` for the secure mode).
     #[arg(long)]
     config: PathBuf,
+    #[command(flatten)]
+    realtime: super::services::Realtime,
 }
 
 /// A TOML router config: only its zenoh settings.
@@ -59,7 +61,7 @@ fn settings(path: &Path) -> Result<ZenohSettings, CliError> {
 
 pub fn run(args: Args) -> Result<(), CliError> {
     let settings = settings(&args.config)?;
-    super::services::serve("router", |rx| serve(settings, rx))
+    super::services::serve("router", args.realtime, |rx| serve(settings, rx))
 }
 
 async fn serve(

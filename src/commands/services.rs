@@ -11,6 +11,53 @@ use tokio::sync::watch;
 use crate::error::CliError;
 use crate::format::emit;
 
+/// The scheduling a service's threads run under.
+#[derive(clap::Args, Debug, Clone, Copy, Default)]
+pub struct Realtime {
+    /// Run every thread of the service (its control loop, Zenoh's and tokio's) under
+    /// SCHED_FIFO at this priority (1–99), as an arm's real-time control PC runs its
+    /// loop, so that ordinary processes on the host do not delay its ticks and messages.
+    /// Needs CAP_SYS_NICE (root has it) or an RLIMIT_RTPRIO of at least PRIORITY;
+    /// without either the service refuses to start. For real-time runs: a lock-step run at this priority
+    /// can take both cores from every ordinary process.
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub realtime_priority: Option<u8>,
+}
+
+impl Realtime {
+    /// The flag as the command line gives it, for a child started with the same.
+    pub(crate) fn args(self) -> Vec<String> {
+        self.realtime_priority
+            .map(|p| vec!["--realtime-priority".into(), p.to_string()])
+            .unwrap_or_default()
+    }
+
+    /// Puts the calling thread under SCHED_FIFO at the priority, if one is given; the
+    /// threads it starts afterwards inherit it (sched(7)), so this runs before the
+    /// runtime and the Zenoh session exist.
+    pub(crate) fn enter(self) -> Result<(), CliError> {
+        let Some(priority) = self.realtime_priority else {
+            return Ok(());
+        };
+        let param = libc::sched_param {
+            sched_priority: i32::from(priority),
+        };
+        // SAFETY: sched_setscheduler(2) on the calling thread (pid 0) with a valid,
+        // initialised sched_param; no memory is retained.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc != 0 {
+            let e = std::io::Error::last_os_error();
+            return Err(CliError::input(format!(
+                "cannot run at real-time priority {priority} (SCHED_FIFO): {e}; it needs \
+                 CAP_SYS_NICE (root has it) or an RLIMIT_RTPRIO of at least {priority} \
+                 (ulimit -r); or leave out --realtime-priority"
+            )));
+        }
+        tracing::info!(priority, "every thread under SCHED_FIFO");
+        Ok(())
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct SimArgs {
     /// Scenario to simulate (the defaults: world "dyad", team from the scenario's name,
@@ -37,6 +84,8 @@ pub struct SimArgs {
     /// control hides nothing from it. Overrides the config's `record`.
     #[arg(long, value_name = "FILE.mcap")]
     record: Option<PathBuf>,
+    #[command(flatten)]
+    realtime: Realtime,
 }
 
 #[derive(clap::Args, Debug)]
@@ -53,6 +102,8 @@ pub struct CoordinatorArgs {
     /// it. Overrides the config's `record`.
     #[arg(long, value_name = "FILE.mcap")]
     record: Option<PathBuf>,
+    #[command(flatten)]
+    realtime: Realtime,
 }
 
 #[derive(clap::Args, Debug)]
@@ -61,6 +112,8 @@ pub struct ConfigArgs {
     /// config/human/*.toml).
     #[arg(long)]
     config: PathBuf,
+    #[command(flatten)]
+    realtime: Realtime,
 }
 
 fn init_logs() {
@@ -99,9 +152,11 @@ pub(crate) async fn stop_requested() {
     }
 }
 
-/// Runs a service future on a small runtime, with SIGINT/SIGTERM turned into its shutdown.
+/// Runs a service future on a small runtime, with SIGINT/SIGTERM turned into its shutdown,
+/// its threads under `realtime`'s scheduling.
 pub(crate) fn serve<F, S, E>(
     name: &str,
+    realtime: Realtime,
     body: impl FnOnce(watch::Receiver<bool>) -> F,
 ) -> Result<(), CliError>
 where
@@ -110,6 +165,7 @@ where
     E: std::fmt::Display,
 {
     init_logs();
+    realtime.enter()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -152,13 +208,13 @@ pub fn sim(args: SimArgs) -> Result<(), CliError> {
     if let Some(path) = args.record {
         config.record = Some(absolute(path));
     }
-    serve("sim", |rx| dyad_sim::run(config, rx))
+    serve("sim", args.realtime, |rx| dyad_sim::run(config, rx))
 }
 
 pub fn agent(args: ConfigArgs) -> Result<(), CliError> {
     let config =
         dyad_agent::AgentConfig::load(&args.config).map_err(|e| CliError::input(e.to_string()))?;
-    serve("agent", |rx| dyad_agent::run(config, rx))
+    serve("agent", args.realtime, |rx| dyad_agent::run(config, rx))
 }
 
 pub fn coordinator(args: CoordinatorArgs) -> Result<(), CliError> {
@@ -167,7 +223,9 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<(), CliError> {
     if let Some(path) = args.record {
         config.record = Some(absolute(path));
     }
-    serve("coordinator", |rx| dyad_coordinator::run(config, rx))
+    serve("coordinator", args.realtime, |rx| {
+        dyad_coordinator::run(config, rx)
+    })
 }
 
 /// `path` against the working directory (a service may change directory later).
@@ -178,5 +236,5 @@ fn absolute(path: PathBuf) -> PathBuf {
 pub fn human(args: ConfigArgs) -> Result<(), CliError> {
     let config =
         dyad_human::HumanConfig::load(&args.config).map_err(|e| CliError::input(e.to_string()))?;
-    serve("human", |rx| dyad_human::run(config, rx))
+    serve("human", args.realtime, |rx| dyad_human::run(config, rx))
 }
