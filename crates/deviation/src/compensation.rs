@@ -170,16 +170,6 @@ fn pencil_eigenpairs(
     )
 }
 
-/// The eigenvalues alone of [`pencil_eigenpairs`] (no eigenvectors: cheaper, for a
-/// check).
-fn pencil_eigenvalues(
-    mass: &Matrix6<f64>,
-    kp: &Matrix6<f64>,
-    b: &Matrix6<f64>,
-) -> Option<Vector6<f64>> {
-    Some(pencil_standard_form(mass, kp, b)?.0.symmetric_eigenvalues())
-}
-
 /// C = L⁻¹ sym(Λ K) L⁻ᵀ with B = L Lᵀ (Cholesky): the pencil (sym(Λ K), B) as a
 /// symmetric eigenproblem, C u = μ u with v = L⁻ᵀ u; and L⁻¹.
 fn pencil_standard_form(
@@ -1099,18 +1089,22 @@ impl Lmi {
         pencil_eigenpairs(mass, kp, &self.b)
     }
 
-    /// Whether some eigenvalue at gains `kp` is on the wrong side of the limit (or the
-    /// pencil cannot be formed).
+    /// Whether some eigenvalue at gains `kp` is on the wrong side of the limit (or B is
+    /// not positive definite): whether ±(limit·B − sym(Λ K)) is not positive definite, by
+    /// Cholesky, cheaper than the eigenvalues (the check runs for every LMI of every
+    /// compensator in every cut round).
     fn violated(&self, mass: &Matrix6<f64>, kp: &Matrix6<f64>) -> bool {
-        pencil_eigenvalues(mass, kp, &self.b).is_none_or(|mus| {
-            mus.iter().any(|mu| {
-                if self.upper {
-                    *mu > self.limit
-                } else {
-                    *mu < self.limit
-                }
-            })
-        })
+        if self.b.cholesky().is_none() {
+            return true;
+        }
+        let s = mass * kp;
+        let sym = (s + s.transpose()) * 0.5;
+        let gap = if self.upper {
+            self.b * self.limit - sym
+        } else {
+            sym - self.b * self.limit
+        };
+        gap.cholesky().is_none()
     }
 }
 
@@ -1461,8 +1455,10 @@ struct ExactForm {
     t_unit: DMatrix<f64>,
     t_norm: DVector<f64>,
     x_free: DVector<f64>,
-    /// ξ of the nominal gains (x = 0).
+    /// ξ of the nominal gains (x = 0), and T's unit rows times it (the entry bounds'
+    /// rows at the nominal gains, for every solve).
     xi_nominal: DVector<f64>,
+    t_unit_nominal: DVector<f64>,
 }
 
 /// What the exact form of one compensator keeps across changes of P_y: M⁻¹, M⁻ᵀ and
@@ -1507,9 +1503,11 @@ impl ExactForm {
                 row /= t_norm[j];
             }
         }
+        let xi_nominal = -l.l().tr_mul(&y_free);
         let dense = Self {
             x_free: &form.m_inv * &y_free,
-            xi_nominal: -l.l().tr_mul(&y_free),
+            t_unit_nominal: &t_unit * &xi_nominal,
+            xi_nominal,
             t,
             t_unit,
             t_norm,
@@ -1583,8 +1581,8 @@ impl ExactForm {
             Row::Cut(v) => v.clone(),
         };
         let dot_nominal = |r: &Row| match r {
-            Row::Upper(j) => self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
-            Row::Lower(j) => -self.t_unit.row(*j).dot(&self.xi_nominal.transpose()),
+            Row::Upper(j) => self.t_unit_nominal[*j],
+            Row::Lower(j) => -self.t_unit_nominal[*j],
             Row::Cut(v) => v.dot(&self.xi_nominal),
         };
         let r = self.xi_nominal.norm();
