@@ -18,8 +18,8 @@ pub struct Realtime {
     /// SCHED_FIFO at this priority (1–99), as an arm's real-time control PC runs its
     /// loop, so that ordinary processes on the host do not delay its ticks and messages.
     /// Needs CAP_SYS_NICE (root has it) or an RLIMIT_RTPRIO of at least PRIORITY;
-    /// without either the service refuses to start. For real-time runs: a lock-step run at this priority
-    /// can take both cores from every ordinary process.
+    /// without either the service refuses to start. For real-time runs: a lock-step run
+    /// at this priority can take both cores from every ordinary process.
     #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
     pub realtime_priority: Option<u8>,
 }
