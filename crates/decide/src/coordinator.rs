@@ -273,6 +273,10 @@ pub struct Coordinator {
     /// The partner state that made the pending plan due (its sender and `header.seq`):
     /// reported with the compensation, so a listener can time the answer to it.
     cause: Option<(String, u64)>,
+    /// The stamp of the newest partner state that made the pending plan due (s): an
+    /// unannounced change is answered `command_lead` from it, as offline, not from a
+    /// clock the simulator's status may have moved past it meanwhile.
+    trigger_stamp: Option<f64>,
     next_command_id: u64,
     last_sent: BTreeMap<String, Matrix6<f64>>,
     planned_own: BTreeMap<Id, Matrix6<f64>>,
@@ -336,6 +340,7 @@ impl Coordinator {
             pending: None,
             snapshot: None,
             cause: None,
+            trigger_stamp: None,
             next_command_id: 1,
             last_sent: BTreeMap::new(),
             planned_own: BTreeMap::new(),
@@ -690,6 +695,7 @@ impl Coordinator {
         if trigger && !held {
             if !first {
                 self.cause = Some((id.to_string(), seq));
+                self.trigger_stamp = Some(self.trigger_stamp.map_or(stamp, |s| s.max(stamp)));
             }
             self.snapshot = match timing {
                 Some(Timing::Announced { .. } | Timing::Human) => {
@@ -961,14 +967,20 @@ impl Coordinator {
             return Outputs::default();
         };
         self.last_plan = Some(self.now);
-        let out = self.plan(timing, snapshot);
+        let trigger = self.trigger_stamp.take();
+        let out = self.plan(timing, snapshot, trigger);
         self.cause = None;
         out
     }
 
     /// Plans for the team as it is; `snapshot`: the stamp of the newest state that asked
-    /// for an unhurried plan.
-    fn plan(&mut self, timing: Option<Timing>, snapshot: Option<f64>) -> Outputs {
+    /// for an unhurried plan; `trigger`: of the newest that asked for any.
+    fn plan(
+        &mut self,
+        timing: Option<Timing>,
+        snapshot: Option<f64>,
+        trigger: Option<f64>,
+    ) -> Outputs {
         let mut out = Outputs {
             status_changed: true,
             ..Outputs::default()
@@ -980,7 +992,7 @@ impl Coordinator {
             return out;
         };
         self.remember_planned(&team);
-        let (start, duration, why) = self.ramp_timing(timing, snapshot);
+        let (start, duration, why) = self.ramp_timing(timing, snapshot, trigger);
         // Long enough for every commanded partner's torque-rate limit at its load.
         let torque_rate = self.torque_rate_ramp(&plan);
         let duration = torque_rate.as_ref().map_or(duration, |(robot, r)| {
@@ -1074,7 +1086,15 @@ impl Coordinator {
         &self,
         timing: Option<Timing>,
         snapshot: Option<f64>,
+        trigger: Option<f64>,
     ) -> (f64, f64, &'static str) {
+        // `command_lead` from a state's stamp, or from now when that time has passed.
+        let lead_from = |stamp: Option<f64>| {
+            stamp
+                .map(|s| s + self.cfg.command_lead)
+                .filter(|start| *start >= self.now)
+                .unwrap_or(self.now + self.cfg.command_lead)
+        };
         match timing {
             // A ramp already under way (or about to be) is joined `command_lead` from now
             // and ends with it.
@@ -1093,15 +1113,13 @@ impl Coordinator {
             // arrive, so the plan's "now" is a time the machine's load decides. From the
             // plan's now only when the stamp's lead has passed already (real time).
             Some(Timing::Human) => (
-                snapshot
-                    .map(|s| s + self.cfg.command_lead)
-                    .filter(|start| *start >= self.now)
-                    .unwrap_or(self.now + self.cfg.command_lead),
+                lead_from(snapshot),
                 self.cfg.human_ramp,
                 "human stiffness estimate",
             ),
+            // From the causing state's stamp, for the same reason.
             Some(Timing::Unannounced) | None => (
-                self.now + self.cfg.command_lead,
+                lead_from(trigger),
                 self.cfg.unannounced_ramp,
                 "unannounced change",
             ),
@@ -1590,6 +1608,45 @@ mod tests {
         assert_eq!(late, on_time, "heard 50 ms later, within the 0.2 s lead");
         let past = human_ramp_start(0.01, 1.0, 1.05);
         assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
+    }
+
+    /// Two robots, planning enabled, `lead` (s); the simulator's status says `heard`
+    /// before the left arm's unannounced weakening stamped 1 s arrives: the ramp start of
+    /// the compensating command.
+    fn unannounced_ramp_start(lead: f64, heard: f64) -> f64 {
+        let mut logic = coordinator(Policy {
+            command_lead: lead,
+            ..Policy::default()
+        });
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.0, 0),
+            robot("right", 500.0, 500.0, 0.0, 0),
+        ] {
+            logic.on_liveness(id.clone(), true);
+            logic.on_state(id, s);
+        }
+        assert!(logic.enable_planning().commands.is_empty());
+        logic.on_sim_time(heard);
+        let (id, s) = robot("left", 250.0, 250.0, 1.0, 1);
+        let out = logic.on_state(id, s);
+        assert_eq!(out.commands.len(), 1, "the right arm stiffens");
+        out.commands[0].ramp_start
+    }
+
+    /// An unannounced weakening is answered `command_lead` after the causing state's
+    /// stamp, however far the simulator's clock ran ahead within the lead (the offline
+    /// runner hears it at its stamp); once the lead has passed, `command_lead` after now.
+    #[test]
+    fn an_unannounced_change_ramps_from_its_stamp_not_from_the_simulators_clock() {
+        let on_time = unannounced_ramp_start(0.003, 1.0);
+        assert!((on_time - 1.003).abs() < 1e-12, "{on_time}");
+        let ahead = unannounced_ramp_start(0.003, 1.002);
+        assert_eq!(ahead, on_time, "the clock 2 ms ahead, within the 3 ms lead");
+        let past = unannounced_ramp_start(0.003, 1.01);
+        assert!(
+            (past - 1.013).abs() < 1e-12,
+            "lead passed: from now, {past}"
+        );
     }
 
     /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
