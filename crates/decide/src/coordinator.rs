@@ -1096,10 +1096,10 @@ impl Coordinator {
                 .unwrap_or(self.now + self.cfg.command_lead)
         };
         match timing {
-            // A ramp already under way (or about to be) is joined `command_lead` from now
-            // and ends with it.
+            // A ramp already under way (or about to be) is joined `command_lead` from the
+            // causing state's stamp (from now once that has passed) and ends with it.
             Some(Timing::Announced { start, duration }) => {
-                let lead = self.now + self.cfg.command_lead;
+                let lead = lead_from(trigger);
                 if start >= lead {
                     // Not begun: exactly the partner's ramp (no rounding of start + d − start).
                     return (start, duration, "announced ramp");
@@ -1647,6 +1647,60 @@ mod tests {
             (past - 1.013).abs() < 1e-12,
             "lead passed: from now, {past}"
         );
+    }
+
+    /// Two robots, planning enabled, a 3 ms lead; the simulator's status says `heard`
+    /// before both arms' states stamped 1 s arrive (the right's first), the left's announcing the ramp to 250
+    /// 1/s² it began at 0.9 s (0.5 s long): the compensating commands' ramp (start, end).
+    fn joined_ramp(heard: f64) -> (f64, f64) {
+        let mut logic = coordinator(Policy {
+            command_lead: 0.003,
+            ..Policy::default()
+        });
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.0, 0),
+            robot("right", 500.0, 500.0, 0.0, 0),
+        ] {
+            logic.on_liveness(id.clone(), true);
+            logic.on_state(id, s);
+        }
+        assert!(logic.enable_planning().commands.is_empty());
+        logic.on_sim_time(heard);
+        let (right, s) = robot("right", 500.0, 500.0, 1.0, 1);
+        assert!(logic.on_state(right, s).commands.is_empty());
+        let (left, mut s) = robot("left", 400.0, 400.0, 1.0, 1);
+        s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
+            start: 0.9,
+            duration: 0.5,
+            target_kp: diag6(250.0).to_wire(),
+            reason: "test".into(),
+        }];
+        let out = logic.on_state(left, s);
+        assert!(!out.commands.is_empty(), "the team is compensated");
+        // Every command joins the ramp alike.
+        let ramps: Vec<(f64, f64)> = out
+            .commands
+            .iter()
+            .map(|c| (c.ramp_start, c.ramp_start + c.ramp_duration))
+            .collect();
+        assert!(ramps.iter().all(|r| *r == ramps[0]), "{ramps:?}");
+        ramps[0]
+    }
+
+    /// A ramp under way is joined `command_lead` after the announcing state's stamp,
+    /// however far the simulator's clock ran ahead within the lead, and ends with it.
+    #[test]
+    fn an_announced_ramp_under_way_is_joined_from_its_stamp() {
+        let (start, end) = joined_ramp(1.0);
+        assert!((start - 1.003).abs() < 1e-12, "{start}");
+        assert!((end - 1.4).abs() < 1e-12, "{end}");
+        assert_eq!(joined_ramp(1.002), (start, end), "the clock 2 ms ahead");
+        let (late, end) = joined_ramp(1.01);
+        assert!(
+            (late - 1.013).abs() < 1e-12,
+            "lead passed: from now, {late}"
+        );
+        assert!((end - 1.4).abs() < 1e-12, "{end}");
     }
 
     /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
