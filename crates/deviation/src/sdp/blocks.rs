@@ -74,8 +74,11 @@ pub(crate) struct BlockProgram {
     linear: DVector<f64>,
     cones_of: Vec<Vec<usize>>,
     rows_of: Vec<Vec<usize>>,
-    /// Each block's Cholesky factor of H_c and the Schur complement's.
+    /// Each block's Cholesky factor of H_c and the Schur complement's; with one block,
+    /// the factor of the whole Newton matrix H_1 + N_1ᵀ Q N_1 and no Schur complement.
     factors: Vec<SvecMatrix>,
+    /// N_1ᵀ Q N_1 when there is one block (no Woodbury: one factor, one solve).
+    single: Option<SvecMatrix>,
     schur: SvecMatrix,
     /// Scratch of the factorisation.
     inverse: SvecMatrix,
@@ -131,6 +134,13 @@ impl BlockProgram {
             rows_of[r.block].push(i);
         }
         let factors = vec![SvecMatrix::zeros(); blocks.len()];
+        let single = match blocks.as_slice() {
+            [b] => Some(match &b.null {
+                Some(n) => n.transpose() * coupling * n,
+                None => coupling,
+            }),
+            _ => None,
+        };
         Some(Self {
             blocks,
             cones,
@@ -141,6 +151,7 @@ impl BlockProgram {
             cones_of,
             rows_of,
             factors,
+            single,
             schur: SvecMatrix::zeros(),
             inverse: SvecMatrix::zeros(),
             scratch: SvecMatrix::zeros(),
@@ -323,7 +334,9 @@ impl Program for BlockProgram {
     fn factor(&mut self, cone_hessians: &[SvecMatrix], row_weights: &[f64]) -> bool {
         // H_c = P_c + Nᵀ(Σ_j H_j)N + Σ_i w_i g_i g_iᵀ, built in its factor's storage; M =
         // Σ_c N_c H_c⁻¹ N_cᵀ in the Schur complement's.
-        self.schur.copy_from(&self.coupling_inverse);
+        if self.single.is_none() {
+            self.schur.copy_from(&self.coupling_inverse);
+        }
         for (c, b) in self.blocks.iter().enumerate() {
             let h = &mut self.factors[c];
             match &b.null {
@@ -344,6 +357,11 @@ impl Program for BlockProgram {
             for &i in &self.rows_of[c] {
                 rank_one_lower(h, row_weights[i], &self.rows[i].gradient);
             }
+            if let Some(coupled) = &self.single {
+                // One block: the Newton matrix itself, no inverse to lose digits in.
+                *h += coupled;
+                return regularised_cholesky(h);
+            }
             if !regularised_cholesky(h) {
                 return false;
             }
@@ -360,6 +378,11 @@ impl Program for BlockProgram {
         // (H + Uᵀ Q U)⁻¹ r = H⁻¹ r − H⁻¹ Uᵀ (Q⁻¹ + U H⁻¹ Uᵀ)⁻¹ U H⁻¹ r, by the blocks'
         // factors (backward stable: their explicit inverses lose the digits tiny
         // weights leave).
+        if self.single.is_some() {
+            let u = cholesky_solve(&self.factors[0], &part(rhs, 0));
+            out.fixed_rows_mut::<SVEC>(0).copy_from(&u);
+            return;
+        }
         let mut t = Svec::zeros();
         for (c, b) in self.blocks.iter().enumerate() {
             let u = cholesky_solve(&self.factors[c], &part(rhs, c));

@@ -100,6 +100,10 @@ pub(crate) struct Solution {
 /// iterations stop as diverged.
 const DIVERGED: f64 = 1e3;
 
+/// Iterations without halving the best measure after which an acceptable one is
+/// returned.
+const STALL: usize = 3;
+
 /// Step to the boundary kept (fraction-to-boundary rule).
 const STEP_FRACTION: f64 = 0.99;
 
@@ -239,7 +243,9 @@ pub(crate) fn solve<P: Program>(
     // their accuracy, and one step can throw the dual residual from 1e-11 to 1e-3 (seen in
     // two-pandas-asymmetric-b's second stage, at a gap of 1e-7) before the steps stall; the
     // best iterate is returned, not the last, so the plan does not hang on rounding.
-    let mut best: Option<(f64, Iterate)> = None;
+    // (measure, iterate); the iterate's storage is reused, not reallocated per iteration.
+    let mut best: (f64, Iterate) = (f64::INFINITY, it.clone());
+    let mut stalled = 0;
     loop {
         let objective = residuals(program, &it, &mut w);
         let gap = it.gap();
@@ -257,14 +263,23 @@ pub(crate) fn solve<P: Program>(
             converged = true;
             break;
         }
-        match &best {
-            Some((b, _)) if *b <= worst => {
-                // Diverging from a good point: the rest is rounding.
-                if worst > DIVERGED * b && *b <= settings.acceptable.sqrt() {
-                    break;
-                }
+        // Iterations since the best measure last halved.
+        let b = best.0;
+        if b <= worst {
+            // Diverging from a good point: the rest is rounding.
+            if worst > DIVERGED * b && b <= settings.acceptable.sqrt() {
+                break;
             }
-            _ => best = Some((worst, it.clone())),
+            stalled += 1;
+        } else {
+            stalled = if worst > 0.5 * b { stalled + 1 } else { 0 };
+            best.0 = worst;
+            best.1.copy_from(&it);
+        }
+        // Acceptable and no longer improving: the Newton solves' rounding floor
+        // (two-pandas' binding stage spent 16 of its 30 iterations between 1e-11 and 5e-11).
+        if stalled >= STALL && best.0 <= settings.acceptable {
+            break;
         }
         if iterations >= settings.max_iterations || !scale(program, &it, &mut w) {
             break;
@@ -301,11 +316,9 @@ pub(crate) fn solve<P: Program>(
         }
         it.advance(&combined, alpha);
     }
-    if let Some((b, kept)) = best
-        && b < worst
-    {
-        worst = b;
-        it = kept;
+    if best.0 < worst {
+        worst = best.0;
+        it = best.1;
     }
     converged |= worst <= settings.acceptable;
     Some(Solution {
@@ -329,6 +342,15 @@ struct Iterate {
 }
 
 impl Iterate {
+    /// `other`'s values into this iterate's storage (same sizes).
+    fn copy_from(&mut self, other: &Iterate) {
+        self.x.copy_from(&other.x);
+        self.s_cones.copy_from_slice(&other.s_cones);
+        self.z_cones.copy_from_slice(&other.z_cones);
+        self.s_rows.copy_from_slice(&other.s_rows);
+        self.z_rows.copy_from_slice(&other.z_rows);
+    }
+
     fn gap(&self) -> f64 {
         let cones: f64 = self
             .s_cones
