@@ -298,10 +298,12 @@ fn matrix(v: &Value) -> Matrix6<f64> {
 }
 
 #[test]
-#[ignore = "issue 27, open: on 240 teams (every interior point converged since the planner keeps \
-            its best iterate) 22 deficits differ by 1.0e-6 to 1.3e-5 ‖D‖ (cvxpy/Clarabel ends \
-            optimal_inaccurate in 106 teams), 11 binding sets differ (most at multipliers within \
-            1.5× of the threshold, 7 of them fixed entries); run with --ignored"]
+#[ignore = "issue 27, open: on 240 teams (every interior point converged) 21 deficits differ by \
+            1.0e-6 to 1.4e-5 ‖D‖; in 19 of them dyad's objective is the lower (by 3e-10 to 9e-8 \
+            relative: cvxpy/Clarabel stops short, optimal_inaccurate in 106 teams), in 2 \
+            Clarabel's (by 2.5e-10 and 1.8e-9, within dyad's own certified gap there, 3.5e-10 and \
+            1.8e-9); 11 binding sets differ (most at multipliers within 1.5× of the threshold, 7 \
+            of them fixed entries); run with --ignored"]
 fn plans_agree_with_an_independent_solver_and_their_certificates_check_out() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut rng = Rng(0x5eed_2027);
@@ -357,6 +359,8 @@ struct Tally {
     sdp: usize,
     unplanned: usize,
     inaccurate: usize,
+    /// Teams whose deficits differ where dyad's objective is the lower one.
+    reference_short: usize,
     /// The weakest multiplier counted binding and the strongest not, over the threshold.
     margins: (f64, f64),
     failures: Vec<String>,
@@ -400,8 +404,29 @@ fn check(deficit: &Matrix6<f64>, plan: &CompensationPlan, r: &Value, t: &mut Tal
     let gap = (plan.remaining_deficit - matrix(&r["remaining_deficit"])).norm()
         / deficit.norm().max(1e-300);
     if gap.is_nan() || gap > DEFICIT_AGREEMENT {
+        // Whose objective is lower (both evaluated from the problem data by the script):
+        // dyad's plan is strictly feasible, so a lower objective there means the
+        // reference stopped short of the optimum.
+        let (ours, theirs) = (
+            r["certificate"]["objective"].as_f64(),
+            r["objective"].as_f64(),
+        );
+        let lower = match (ours, theirs) {
+            (Some(a), Some(b)) if a < b => {
+                t.reference_short += 1;
+                format!(
+                    "dyad's objective lower by {:.1e} (relative)",
+                    (b - a) / (1.0 + b.abs())
+                )
+            }
+            (Some(a), Some(b)) => format!(
+                "cvxpy's objective lower by {:.1e} (relative)",
+                (a - b) / (1.0 + a.abs())
+            ),
+            _ => "objectives not compared".into(),
+        };
         t.failures.push(format!(
-            "team {id}: remaining deficits differ by {gap:.2e} ‖D‖"
+            "team {id}: remaining deficits differ by {gap:.2e} ‖D‖; {lower}"
         ));
     }
     t.deficit = t.deficit.max(gap);
@@ -459,7 +484,8 @@ fn compare(plans: &[(Matrix6<f64>, CompensationPlan)], results: &[Value]) {
     }
     println!(
         "{} teams: {} solved by the interior point, bounds binding in {}, {} compensators unplannable, \
-         cvxpy inaccurate in {}; worst remaining-deficit difference {:.2e} ‖D‖; binding sets differ in {} \
+         cvxpy inaccurate in {}; worst remaining-deficit difference {:.2e} ‖D‖ (of the deficits beyond \
+         {DEFICIT_AGREEMENT:.0e} ‖D‖, dyad's objective is the lower in {}); binding sets differ in {} \
          (weakest binding multiplier {:.1e}, strongest non-binding {:.1e} times the threshold); \
          certificate: primal {:.1e}, dual {:.1e}, stationarity {:.1e}, gap {:.1e}",
         plans.len(),
@@ -468,6 +494,7 @@ fn compare(plans: &[(Matrix6<f64>, CompensationPlan)], results: &[Value]) {
         t.unplanned,
         t.inaccurate,
         t.deficit,
+        t.reference_short,
         t.mismatches.len(),
         t.margins.0,
         t.margins.1,
