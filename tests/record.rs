@@ -1,4 +1,4 @@
-//! Recordings (README §Recording a run), over real processes on loopback: `dyad demo
+//! Recordings (docs/usage.md §Recording a run), over real processes on loopback: `dyad demo
 //! --record` in the secure mode (the observer's credential records), read back with the
 //! `mcap` crate and with Python's `mcap` reader (schemas checked by `jsonschema`); the
 //! recording replayed by `dyad replay` onto a fresh bus whose hub is a `dyad coordinator

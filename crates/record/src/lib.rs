@@ -1,5 +1,5 @@
 //! Recordings of a team's bus as MCAP files that Foxglove opens as they are
-//! (README §Recording a run).
+//! (docs/usage.md §Recording a run).
 //!
 //! A [`Recording`] subscribes a zenoh session to key expressions (by default
 //! [`team_keys`]: every key of the team, `dyad/<team>/**`, and the simulator's status,
