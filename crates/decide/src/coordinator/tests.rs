@@ -1,0 +1,601 @@
+use super::*;
+use dyad_deviation::robot_world_stiffness;
+
+fn diag6(k: f64) -> Matrix6<f64> {
+    Matrix6::identity() * k
+}
+
+/// A robot partner's state: a symmetric positive definite Λ (not a Panda's: the logic
+/// does not care), nominal K_Px 500·I, own gains `own`·I, applied `kp`·I.
+fn robot(name: &str, own: f64, kp: f64, stamp: f64, seq: u64) -> (Id, PartnerState) {
+    let id = Id::new(name).unwrap();
+    let (rotation, grasp) = match name {
+        "left" => (Matrix3::identity(), [0.5, 0.0, 0.5]),
+        _ => (
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+                .matrix(),
+            [0.8, 0.0, 0.5],
+        ),
+    };
+    let lambda = Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 });
+    let mut header = HeaderSource::new(id.clone()).next(stamp);
+    header.seq = seq;
+    let state = PartnerState {
+        header,
+        kind: PartnerKind::Robot,
+        controller: "cartesian_computed_torque".into(),
+        base_rotation: rotation.to_wire(),
+        grasp_point: grasp,
+        grasp_rotation: Matrix3::identity().to_wire(),
+        apparent_mass: Some(lambda.to_wire()),
+        kp: Some(diag6(kp).to_wire()),
+        kd: None,
+        own_kp: Some(diag6(own).to_wire()),
+        nominal_kp: Some(diag6(500.0).to_wire()),
+        stiffness: robot_world_stiffness(&lambda, &rotation, &diag6(kp)).to_wire(),
+        stiffness_position: None,
+        nominal_stiffness_position: None,
+        external_wrench: None,
+        pose_error: None,
+        applied_command: None,
+        envelope: None,
+        planned_ramps: vec![],
+        rejected: Default::default(),
+        safe_hold: false,
+        jacobian: None,
+        torque_rate_limit: None,
+        tank: None,
+    };
+    (id, state)
+}
+
+fn coordinator(policy: Policy) -> Coordinator {
+    Coordinator::new(Id::new("coordinator").unwrap(), vec![], policy, 1)
+}
+
+/// Two robots at full strength, planning enabled, then the left one weakens to 250
+/// (unannounced): what the logic publishes for the weakening, and its status after.
+fn left_weakens(compensate: bool) -> (Coordinator, Outputs, TeamStatus) {
+    let cfg = Policy {
+        compensate,
+        ..Policy::default()
+    };
+    let mut logic = coordinator(cfg);
+    for (id, s) in [
+        robot("left", 500.0, 500.0, 0.0, 0),
+        robot("right", 500.0, 500.0, 0.0, 0),
+    ] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    let out = logic.enable_planning();
+    assert!(
+        out.commands.is_empty(),
+        "nothing to compensate at full strength"
+    );
+    // The trusted clock (the simulator's) runs on with the partners.
+    logic.on_sim_time(0.1);
+    let (id, s) = robot("left", 250.0, 250.0, 0.1, 1);
+    let out = logic.on_state(id, s);
+    let status = logic.status();
+    (logic, out, status)
+}
+
+/// A person's estimate and a robot, planning enabled; then the estimate falls to 60 %
+/// stamped `stamp` and is heard when the robot's clock is at `heard`: the ramp start
+/// of the compensating command, with `lead` (s).
+fn human_ramp_start(lead: f64, stamp: f64, heard: f64) -> f64 {
+    let mut logic = coordinator(Policy {
+        command_lead: lead,
+        ..Policy::default()
+    });
+    let rested = Matrix3::identity() * 400.0;
+    let grasp = Vector3::new(0.6, 0.0, 0.5);
+    let human = |k: f64, t: f64, seq: u64| {
+        let mut header = HeaderSource::new(Id::new("human").unwrap()).next(t);
+        header.seq = seq;
+        crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp)
+    };
+    let hid = Id::new("human").unwrap();
+    let (rid, r0) = robot("left", 500.0, 500.0, 0.0, 0);
+    for id in [&rid, &hid] {
+        logic.on_liveness(id.clone(), true);
+    }
+    logic.on_state(rid.clone(), r0);
+    logic.on_state(hid.clone(), human(400.0, 0.0, 0));
+    assert!(logic.enable_planning().commands.is_empty());
+    // The robot runs ahead (lock-step: the person's process is not in the loop).
+    logic.on_sim_time(heard);
+    let (_, r1) = robot("left", 500.0, 500.0, heard, 1);
+    logic.on_state(rid, r1);
+    let out = logic.on_state(hid, human(240.0, stamp, 1));
+    assert_eq!(out.commands.len(), 1, "the robot stiffens for the person");
+    out.commands[0].ramp_start
+}
+
+/// A human estimate's compensation starts `command_lead` after the estimate's stamp,
+/// however late it was heard within the lead (what the offline runner decides, which
+/// hears it at its stamp); once the lead has passed, `command_lead` after now.
+#[test]
+fn a_human_estimate_ramps_from_its_stamp_not_from_when_it_was_heard() {
+    let on_time = human_ramp_start(0.2, 1.0, 1.0);
+    let late = human_ramp_start(0.2, 1.0, 1.05);
+    assert!((on_time - 1.2).abs() < 1e-12, "{on_time}");
+    assert_eq!(late, on_time, "heard 50 ms later, within the 0.2 s lead");
+    let past = human_ramp_start(0.01, 1.0, 1.05);
+    assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
+}
+
+/// Two robots, planning enabled, `lead` (s); the simulator's status says `heard`
+/// before the left arm's unannounced weakening stamped 1 s arrives: the ramp start of
+/// the compensating command.
+fn unannounced_ramp_start(lead: f64, heard: f64) -> f64 {
+    let mut logic = coordinator(Policy {
+        command_lead: lead,
+        ..Policy::default()
+    });
+    for (id, s) in [
+        robot("left", 500.0, 500.0, 0.0, 0),
+        robot("right", 500.0, 500.0, 0.0, 0),
+    ] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    assert!(logic.enable_planning().commands.is_empty());
+    logic.on_sim_time(heard);
+    let (id, s) = robot("left", 250.0, 250.0, 1.0, 1);
+    let out = logic.on_state(id, s);
+    assert_eq!(out.commands.len(), 1, "the right arm stiffens");
+    out.commands[0].ramp_start
+}
+
+/// An unannounced weakening is answered `command_lead` after the causing state's
+/// stamp, however far the simulator's clock ran ahead within the lead (the offline
+/// runner hears it at its stamp); once the lead has passed, `command_lead` after now.
+#[test]
+fn an_unannounced_change_ramps_from_its_stamp_not_from_the_simulators_clock() {
+    let on_time = unannounced_ramp_start(0.003, 1.0);
+    assert!((on_time - 1.003).abs() < 1e-12, "{on_time}");
+    let ahead = unannounced_ramp_start(0.003, 1.002);
+    assert_eq!(ahead, on_time, "the clock 2 ms ahead, within the 3 ms lead");
+    let past = unannounced_ramp_start(0.003, 1.01);
+    assert!(
+        (past - 1.013).abs() < 1e-12,
+        "lead passed: from now, {past}"
+    );
+}
+
+/// A restarted coordinator (epoch 2) that has heard only the compensated right arm
+/// (running epoch 1's command) waits for the expected left arm instead of planning for
+/// the right alone — which relaxes it to nominal — and then keeps its gains.
+#[test]
+fn a_restart_waits_for_the_expected_partners_before_it_plans() {
+    let expected = vec![Id::new("left").unwrap(), Id::new("right").unwrap()];
+    let mut logic = Coordinator::new(
+        Id::new("coordinator").unwrap(),
+        expected,
+        Policy::default(),
+        2,
+    );
+    let mut gate = StartGate::new(0.5, 10.0);
+    let (id, mut right) = robot("right", 500.0, 500.0, 3.0, 0);
+    // What the first coordinator's plan gave it (epoch 1), in the same team.
+    let (_, first, _) = left_weakens(true);
+    let kp = first.commands[0].kp;
+    right.kp = Some(kp);
+    right.applied_command = Some(dyad_proto::messages::CommandRef {
+        epoch: 1,
+        command_id: 1,
+    });
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, right);
+    assert_eq!(logic.inherited_compensation(), vec!["right".to_string()]);
+    assert!(
+        gate.poll(0.6, &mut logic).is_none(),
+        "left not heard: no plan yet"
+    );
+    assert!(!gate.planning());
+    let (id, left) = robot("left", 250.0, 250.0, 3.0, 0);
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, left);
+    let out = gate
+        .poll(0.7, &mut logic)
+        .expect("every expected partner heard: planning");
+    assert!(
+        out.commands
+            .iter()
+            .all(|c| c.target != "right" || c.kp == kp),
+        "the right arm keeps its compensation: {:?}",
+        out.commands
+    );
+}
+
+/// Without expected partners the gate plans at the end of the grace from what it has
+/// heard: for the right arm alone, nobody is weak, and it is relaxed (the jolt the
+/// expected list prevents; the coordinator warns of it).
+#[test]
+fn without_expected_partners_a_restart_plans_for_the_partners_heard() {
+    let mut logic = Coordinator::new(
+        Id::new("coordinator").unwrap(),
+        vec![],
+        Policy::default(),
+        2,
+    );
+    let mut gate = StartGate::new(0.5, 10.0);
+    let (id, mut right) = robot("right", 500.0, 500.0, 3.0, 0);
+    right.kp = Some(diag6(900.0).to_wire());
+    right.applied_command = Some(dyad_proto::messages::CommandRef {
+        epoch: 1,
+        command_id: 1,
+    });
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, right);
+    let out = gate.poll(0.6, &mut logic).expect("grace over: planning");
+    assert_eq!(out.commands.len(), 1, "{:?}", out.commands);
+    assert_eq!(
+        out.commands[0].kp,
+        diag6(500.0).to_wire(),
+        "relaxed to nominal"
+    );
+}
+
+#[test]
+fn a_compensating_coordinator_commands_the_partner() {
+    let (logic, out, status) = left_weakens(true);
+    assert_eq!(out.commands.len(), 1);
+    assert_eq!(out.commands[0].target, "right");
+    assert!(out.commands[0].kp[2][2] > 500.0, "the right arm stiffens");
+    assert_eq!(logic.commands_sent, 1);
+    assert!(status.compensation.active);
+    assert_eq!(status.compensation.compensators, vec!["right".to_string()]);
+    assert!(status.compensation.remaining_deficit_norm < 1e-6);
+}
+
+#[test]
+fn a_monitor_only_coordinator_reports_the_weakening_and_commands_nothing() {
+    let (mut logic, out, status) = left_weakens(false);
+    assert!(out.commands.is_empty(), "{:?}", out.commands);
+    assert_eq!(logic.commands_sent, 0);
+    assert_eq!(logic.compensations, 0);
+    assert!(
+        out.events
+            .iter()
+            .any(|e| e.kind == EventKind::Weakening && e.partner.as_deref() == Some("left")),
+        "{:?}",
+        out.events
+    );
+    assert!(out.events.iter().all(|e| e.kind != EventKind::Compensation));
+    let c = &status.compensation;
+    assert_eq!(c.weakened, vec!["left".to_string()]);
+    assert!(!c.active);
+    assert!(c.compensators.is_empty());
+    // The deficit stays open, and the load sags further under the reference wrench.
+    assert!(
+        c.remaining_deficit_norm > 100.0,
+        "{}",
+        c.remaining_deficit_norm
+    );
+    let growth = c.deviation_growth.expect("deviation growth");
+    assert!(growth[2] < 0.0, "{growth:?}");
+    assert!(status.predicted_deviation[2] < 0.0);
+    assert!(status.alarms.is_empty(), "{:?}", status.alarms);
+    // The left arm recovers: a recovery, still no command, nothing left open.
+    logic.on_sim_time(0.2);
+    let (id, s) = robot("left", 500.0, 500.0, 0.2, 2);
+    let out = logic.on_state(id, s);
+    assert!(out.commands.is_empty());
+    assert!(out.events.iter().any(|e| e.kind == EventKind::Recovery));
+    let c = logic.status().compensation;
+    assert!(c.weakened.is_empty());
+    assert_eq!(c.remaining_deficit_norm, 0.0);
+}
+
+/// The right arm is in its safe hold when the left one weakens: the plan does not
+/// command it, and the left arm (a weakened partner may compensate within its
+/// envelope) takes the compensation alone.
+#[test]
+fn a_partner_in_its_safe_hold_is_not_commanded() {
+    let mut logic = coordinator(Policy::default());
+    let (left, l) = robot("left", 500.0, 500.0, 0.0, 0);
+    let (right, mut r) = robot("right", 500.0, 500.0, 0.0, 0);
+    r.safe_hold = true;
+    for (id, s) in [(left, l), (right, r.clone())] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    assert!(logic.enable_planning().commands.is_empty());
+    logic.on_sim_time(0.1);
+    let (right, mut r1) = robot("right", 500.0, 500.0, 0.1, 1);
+    r1.safe_hold = true;
+    logic.on_state(right, r1);
+    let (id, s) = robot("left", 250.0, 250.0, 0.1, 1);
+    let out = logic.on_state(id, s);
+    assert!(
+        out.commands.iter().all(|c| c.target != "right"),
+        "{:?}",
+        out.commands
+    );
+    assert_eq!(
+        logic.status().compensation.compensators,
+        vec!["left".to_string()]
+    );
+}
+
+/// The left arm falls silent (its states stop; the right's go on). Held in the plan
+/// by default: nothing is commanded. With `lost_robot = compensate` the right arm
+/// stiffens for it, the left is never commanded, the status names it weakened; once
+/// the left is heard again the right returns to its own gains.
+#[test]
+fn a_silent_robot_is_held_or_compensated_for_as_the_policy_says() {
+    let silence = |lost_robot: LostRobot| {
+        let mut logic = planning_pair(Policy {
+            lost_robot,
+            ..Policy::default()
+        });
+        // Past stale_after (0.1 s) the left's last state, at 0, is old.
+        let commands = right_alone(&mut logic, 1..=3);
+        (logic, commands)
+    };
+    let (_, held) = silence(LostRobot::Hold);
+    assert!(held.is_empty(), "held in the plan: {held:?}");
+
+    let (mut logic, sent) = silence(LostRobot::Compensate);
+    assert!(!sent.is_empty(), "the right arm compensates");
+    assert!(sent.iter().all(|c| c.target == "right"), "{sent:?}");
+    let stiffer = Matrix6::from_wire(&sent[sent.len() - 1].kp);
+    assert!(stiffer.trace() > 6.0 * 500.0 * 1.5, "{stiffer}");
+    let status = logic.status();
+    assert_eq!(status.compensation.weakened, vec!["left".to_string()]);
+    assert_eq!(status.compensation.compensators, vec!["right".to_string()]);
+
+    // The left is heard again, at full strength: the right relaxes to its own gains.
+    logic.on_sim_time(0.2);
+    let (left, l) = robot("left", 500.0, 500.0, 0.2, 1);
+    let mut back = logic.on_state(left, l).commands;
+    back.extend(logic.tick().commands);
+    let relaxed = back
+        .iter()
+        .rev()
+        .find(|c| c.target == "right")
+        .map(|c| Matrix6::from_wire(&c.kp))
+        .expect("a command back to the right's own gains");
+    assert!((relaxed - diag6(500.0)).norm() < 1e-6 * 500.0, "{relaxed}");
+    assert!(logic.status().compensation.weakened.is_empty());
+}
+
+/// tests/hosts.rs run B's case: the left arm weakened and compensated, then silent
+/// (compensated for whole), then heard again, still weakened: the right arm returns
+/// to the compensation of the weakening, not to its gains for a silent partner.
+#[test]
+fn a_weakened_robot_heard_again_gets_its_compensation_back() {
+    let mut logic = planning_pair(Policy {
+        lost_robot: LostRobot::Compensate,
+        ..Policy::default()
+    });
+    let last_right = |commands: &[GainCommand]| {
+        commands
+            .iter()
+            .rev()
+            .find(|c| c.target == "right")
+            .map(|c| Matrix6::from_wire(&c.kp))
+    };
+    // The left weakens to 250 (unannounced) at 0.05.
+    logic.on_sim_time(0.05);
+    let (right, r) = robot("right", 500.0, 500.0, 0.05, 1);
+    logic.on_state(right, r);
+    let (left, l) = robot("left", 250.0, 250.0, 0.05, 1);
+    let mut out = logic.on_state(left, l).commands;
+    out.extend(logic.tick().commands);
+    let for_weakening = last_right(&out).expect("the right compensates the weakening");
+    // The left's team link is cut: its token vanishes, its states stop; the right's go
+    // on.
+    let mut silent = logic.on_liveness(Id::new("left").unwrap(), false).commands;
+    silent.extend(right_alone(&mut logic, 2..=6));
+    let for_silence = last_right(&silent).expect("the right compensates the silence");
+    assert!(
+        for_silence.trace() > for_weakening.trace() * 1.05,
+        "{for_silence} vs {for_weakening}"
+    );
+    // The link is back: the left is heard again, still at 250, its state before its
+    // token.
+    let mut back = Vec::new();
+    for k in 7..=9u64 {
+        let t = 0.05 * k as f64;
+        logic.on_sim_time(t);
+        let (left, l) = robot("left", 250.0, 250.0, t, k);
+        back.extend(logic.on_state(left.clone(), l).commands);
+        if k == 7 {
+            back.extend(logic.on_liveness(left, true).commands);
+        }
+        let (right, r) = robot("right", 500.0, 500.0, t, k);
+        back.extend(logic.on_state(right, r).commands);
+        back.extend(logic.tick().commands);
+    }
+    let returned = last_right(&back).expect("a command back to the weakening's compensation");
+    assert!(
+        (returned - for_weakening).norm() < 1e-6 * for_weakening.norm(),
+        "{returned} vs {for_weakening}"
+    );
+}
+
+/// Only the right arm is heard, at full strength, at t = 0.05 k s for each k of
+/// `ticks` (the clock and a status tick with each): the commands that go out.
+fn right_alone(logic: &mut Coordinator, ticks: std::ops::RangeInclusive<u64>) -> Vec<GainCommand> {
+    let mut commands = Vec::new();
+    for k in ticks {
+        let t = 0.05 * k as f64;
+        logic.on_sim_time(t);
+        let (right, r) = robot("right", 500.0, 500.0, t, k);
+        commands.extend(logic.on_state(right, r).commands);
+        commands.extend(logic.tick().commands);
+    }
+    commands
+}
+
+/// A team of two robots at full strength, planning, with the trusted clock at 0.
+fn planning_pair(cfg: Policy) -> Coordinator {
+    let mut logic = coordinator(cfg);
+    logic.on_sim_time(0.0);
+    for (id, s) in [
+        robot("left", 500.0, 500.0, 0.0, 0),
+        robot("right", 500.0, 500.0, 0.0, 0),
+    ] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    assert!(logic.enable_planning().commands.is_empty());
+    logic
+}
+
+#[test]
+fn one_sender_cannot_push_the_clock_away_from_the_team() {
+    let mut logic = planning_pair(Policy::default());
+    // Far ahead of everybody else: refused outright.
+    let left = Id::new("left").unwrap();
+    let e = logic.admit_state(&left, 1e11).unwrap_err();
+    assert_eq!(e.reason, dyad_proto::RejectReason::FromFuture);
+    // Just inside the tolerance, again and again: the clock stays within half a
+    // stale_after of the others, so the right arm's genuine states stay fresh.
+    for k in 0..100 {
+        let stamp = 0.01 * k as f64;
+        logic.on_sim_time(stamp);
+        let (id, s) = robot("right", 500.0, 500.0, stamp, k);
+        logic.admit_state(&id, stamp).unwrap();
+        logic.on_state(id, s);
+        let forged = stamp + 0.99;
+        logic.admit_state(&left, forged).unwrap();
+        let (id, s) = robot("left", 500.0, 500.0, forged, 1000 + k);
+        logic.on_state(id, s);
+        assert!(
+            logic.now() <= stamp + 0.05 + 1e-12,
+            "{} at {stamp}",
+            logic.now()
+        );
+        let right = Id::new("right").unwrap();
+        assert!(logic.admit_state(&right, stamp).is_ok());
+    }
+    let out = logic.tick();
+    assert!(
+        !out.events
+            .iter()
+            .any(|e| e.kind == EventKind::Alarm && e.partner.as_deref() == Some("right")),
+        "{:?}",
+        out.events
+    );
+}
+
+#[test]
+fn a_team_whose_clock_jumps_together_is_admitted_again() {
+    // No trusted clock: the partners' stamps are the only clock (the coordinator
+    // stalled for 5 s of their time, say).
+    let mut logic = coordinator(Policy::default());
+    let admit = |logic: &mut Coordinator, name: &str, stamp: f64, seq: u64| {
+        let (id, s) = robot(name, 500.0, 500.0, stamp, seq);
+        let r = logic.admit_state(&id, stamp);
+        if r.is_ok() {
+            logic.on_state(id, s);
+        }
+        r.map_err(|e| e.reason)
+    };
+    assert_eq!(admit(&mut logic, "left", 1.0, 0), Ok(()));
+    assert_eq!(admit(&mut logic, "right", 1.0, 0), Ok(()));
+    // The first jumped state is ahead of everybody else's: refused, but claimed.
+    assert_eq!(
+        admit(&mut logic, "left", 6.0, 1),
+        Err(dyad_proto::RejectReason::FromFuture)
+    );
+    // The other partner agrees with that claim: admitted, and then the first too.
+    assert_eq!(admit(&mut logic, "right", 6.0, 1), Ok(()));
+    assert_eq!(admit(&mut logic, "left", 6.01, 2), Ok(()));
+    assert!((logic.now() - 6.01).abs() < 1e-12, "{}", logic.now());
+    // One sender alone still cannot vouch for itself, however often it claims.
+    for k in 0..10 {
+        assert_eq!(
+            admit(&mut logic, "left", 100.0 + k as f64, 3 + k),
+            Err(dyad_proto::RejectReason::FromFuture)
+        );
+    }
+    assert_eq!(admit(&mut logic, "right", 6.02, 2), Ok(()));
+}
+
+#[test]
+fn an_oscillating_partner_is_held_not_followed() {
+    let mut logic = planning_pair(Policy::default());
+    let mut commands = 0;
+    let mut flapping = 0;
+    // Forged and genuine states alternating: 250, 500, 250, 500, … every 10 ms.
+    for k in 1..=100_u64 {
+        let t = 0.01 * k as f64;
+        logic.on_sim_time(t);
+        let kp = if k % 2 == 1 { 250.0 } else { 500.0 };
+        let (id, s) = robot("left", kp, kp, t, k);
+        let mut out = logic.on_state(id, s);
+        let (rid, mut rs) = robot("right", 500.0, 500.0, t, k);
+        rs.kp = logic.last_sent.get("right").map(ToWire::to_wire).or(rs.kp);
+        out.merge(logic.on_state(rid, rs));
+        out.merge(logic.tick());
+        commands += out.commands.len();
+        for e in &out.events {
+            if e.kind == EventKind::Flapping
+                || (e.kind == EventKind::Alarm
+                    && e.data.as_ref().is_some_and(|d| d["alarm"] == "flapping"))
+            {
+                flapping += 1;
+            }
+        }
+    }
+    // Six reversals make it flapping: a handful of commands, then none.
+    assert_eq!(flapping, 1, "one flapping report");
+    assert!(
+        commands <= 8,
+        "{commands} commands for 100 alternating states"
+    );
+    let status = logic.status();
+    assert!(
+        status.alarms.iter().any(|a| a.kind == AlarmKind::Flapping),
+        "{:?}",
+        status.alarms
+    );
+    // Steady again (a genuine weakening that stays): followed once the window passed.
+    let mut sent = 0;
+    for k in 101..=300_u64 {
+        let t = 0.01 * k as f64;
+        logic.on_sim_time(t);
+        let (id, s) = robot("left", 250.0, 250.0, t, k);
+        sent += logic.on_state(id, s).commands.len();
+        sent += logic.tick().commands.len();
+    }
+    assert!(sent >= 1, "the steady weakening is compensated");
+    assert!(
+        !logic
+            .status()
+            .alarms
+            .iter()
+            .any(|a| a.kind == AlarmKind::Flapping),
+        "the flapping alarm cleared"
+    );
+}
+
+#[test]
+fn commands_to_one_partner_are_capped_per_second() {
+    let mut logic = planning_pair(Policy {
+        max_commands_per_s: 5,
+        flap_reversals: 1000,
+        ..Policy::default()
+    });
+    let mut times = Vec::new();
+    // A partner whose gains fall a little every 10 ms for 2 s: 200 re-plans due.
+    for k in 1..=200_u64 {
+        let t = 0.01 * k as f64;
+        logic.on_sim_time(t);
+        let kp = 500.0 - k as f64;
+        let (id, s) = robot("left", kp, kp, t, k);
+        let mut out = logic.on_state(id, s);
+        out.merge(logic.tick());
+        times.extend(out.commands.iter().map(|c| c.header.stamp));
+    }
+    for w in times.windows(6) {
+        assert!(w[5] - w[0] >= 1.0 - 1e-9, "6 commands within 1 s: {w:?}");
+    }
+    assert!(times.len() >= 10, "{} commands", times.len());
+}
