@@ -1,0 +1,263 @@
+//! What the demo reports: the predictions from the partners' states, the phases and
+//! their excursions from the simulator's trace, and the text form.
+
+use super::*;
+
+/// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
+pub(super) fn predict(
+    states: &BTreeMap<String, PartnerState>,
+    status: &SimStatus,
+    scenario: &Scenario,
+    t: f64,
+) -> Option<([f64; 3], [f64; 3])> {
+    // The team model at the current configuration (as `dyad scenario run`): o where it
+    // is now, its start plus the measured displacement.
+    let dev = status.reference_deviation?;
+    let o = Vector3::from(status.reference_point?) + Vector3::new(dev[0], dev[1], dev[2]);
+    // The frame now: the measured rotation after the start orientation (identity when an
+    // older simulator does not send it).
+    let r_start = status
+        .reference_rotation
+        .as_ref()
+        .map_or_else(Matrix3::identity, Matrix3::from_wire);
+    let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner() * r_start;
+    let mut partners = Vec::new();
+    for (name, s) in states {
+        let partner = match s.kind {
+            PartnerKind::Robot => {
+                let (lambda, kp) = (s.apparent_mass?, s.kp?);
+                let r = Matrix3::from_wire(&s.base_rotation);
+                let k = dyad_deviation::robot_world_stiffness(
+                    &Matrix6::from_wire(&lambda),
+                    &r,
+                    &Matrix6::from_wire(&kp),
+                );
+                Partner::robot(name.clone(), Vector3::from(s.grasp_point), k).ok()?
+            }
+            PartnerKind::Human => Partner::human(
+                name.clone(),
+                Vector3::from(s.grasp_point),
+                Matrix3::from_wire(&s.stiffness_position?),
+            )
+            .ok()?,
+        };
+        partners.push(partner);
+    }
+    let team = Team::with_reference_point(partners, o).ok()?;
+    let g = Vector3::from(scenario.file.gravity);
+    let mut w = Vector6::zeros();
+    for l in scenario.file.loads.iter().filter(|l| l.at < t) {
+        let f = g * l.mass;
+        let m = (r_o * Vector3::from(l.offset)).cross(&f);
+        w += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
+    }
+    let full = team.deviation(&w).ok()?;
+    let paper = team
+        .deviation_paper(&w.fixed_rows::<3>(0).into_owned())
+        .ok()?;
+    Some(([full[0], full[1], full[2]], [paper.x, paper.y, paper.z]))
+}
+
+pub(super) fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
+    m.iter().map(|r| r.to_vec()).collect()
+}
+
+pub(super) fn text_report(r: &DemoReport) -> String {
+    let dist = |a: &[f64; 3], b: &[f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let mut out = vec![format!(
+        "demo {}: {:.1} s simulated in {:.1} s (real-time factor {:.1}), every role a process on loopback, {}",
+        r.scenario,
+        r.sim_time,
+        r.wall_time,
+        r.real_time_factor,
+        if r.compensated {
+            "compensated"
+        } else {
+            "without compensation (monitor-only coordinator)"
+        }
+    )];
+    if r.interrupted {
+        out.push(format!(
+            "interrupted (Ctrl-C or SIGTERM) at sim time {:.2} s: what was measured until then",
+            r.sim_time
+        ));
+    }
+    out.push(format!(
+        "{:>13}  {:^29}  {:^29}  {:>9} {:>10} {:>13}",
+        "phase (s)",
+        "measured δ_o (mm)",
+        "predicted, full 6D (mm)",
+        "err (µm)",
+        "paper (µm)",
+        "max exc. (µm)"
+    ));
+    for p in &r.phases {
+        out.push(format!(
+            "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2} {:>13.3}",
+            p.from,
+            p.to,
+            millimetres(&p.deviation),
+            millimetres(&p.predicted),
+            dist(&p.predicted, &p.deviation) * 1e6,
+            dist(&p.predicted_paper, &p.deviation) * 1e6,
+            p.max_excursion * 1e6
+        ));
+    }
+    for e in &r.events {
+        out.push(format!(
+            "event at {:.2} s ({} gains, {}): the load moved at most {:.3} µm from where it was just before, until its phase ended",
+            e.at,
+            e.robot,
+            if e.duration > 0.0 {
+                format!("{:.2} s ramp", e.duration)
+            } else {
+                "step".to_string()
+            },
+            e.max_excursion * 1e6
+        ));
+    }
+    for w in r.phases.windows(2) {
+        out.push(format!(
+            "the phase {:.2}–{:.2} s ends {:.3} µm from where the phase {:.2}–{:.2} s ended",
+            w[1].from,
+            w[1].to,
+            dist(&w[0].deviation, &w[1].deviation) * 1e6,
+            w[0].from,
+            w[0].to
+        ));
+    }
+    for (i, l) in r.compensation_latency_s.iter().enumerate() {
+        out.push(format!(
+            "compensation {}: {:.2} ms from the weakening to the applied gains",
+            i + 1,
+            l * 1e3
+        ));
+    }
+    out.extend(r.arms.iter().map(arm_torque_line));
+    out.join("\n")
+}
+
+/// One arm's torques as the simulator stepped it, from its summary.
+pub(super) fn arm_torque_line(a: &serde_json::Value) -> String {
+    let largest = |field: &str| {
+        a[field]
+            .as_array()
+            .map(|v| v.iter().filter_map(|x| x.as_f64()).fold(0.0, f64::max))
+            .unwrap_or(f64::NAN)
+    };
+    let limit = a["torque_rate_limit"]
+        .as_array()
+        .and_then(|v| v.iter().filter_map(|x| x.as_f64()).reduce(f64::min));
+    let over = a["ticks_over_rate_limit"].as_u64().unwrap_or(0);
+    format!(
+        "{}: stepped with torque rates up to {:.0} N·m/s (limit {}), {} tick{} over it; largest |τ − g| {:.2} N·m",
+        a["name"].as_str().unwrap_or("?"),
+        largest("max_torque_rate"),
+        limit.map_or("none".to_string(), |l| format!("{l:.0} N·m/s")),
+        over,
+        if over == 1 { "" } else { "s" },
+        largest("max_torque"),
+    )
+}
+
+/// The phase that ends at `end`: predicted from the partners as they were at the last
+/// status before it (a phase is predicted with its own gains, not with those of the
+/// event that ends it). Its deviation is the last status's until the trace gives the
+/// mean of its end.
+pub(super) fn phase_at(
+    from: f64,
+    end: f64,
+    before: &BTreeMap<String, PartnerState>,
+    last_status: Option<&SimStatus>,
+    scenario: &Scenario,
+) -> Phase {
+    let (predicted, paper) = last_status
+        .and_then(|ls| predict(before, ls, scenario, end - 1e-9))
+        .unwrap_or(([f64::NAN; 3], [f64::NAN; 3]));
+    let deviation = last_status
+        .and_then(|ls| ls.reference_deviation)
+        .map_or([f64::NAN; 3], |d| [d[0], d[1], d[2]]);
+    Phase {
+        from,
+        to: end,
+        deviation,
+        predicted,
+        predicted_paper: paper,
+        gains: before
+            .iter()
+            .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
+            .collect(),
+        max_excursion: 0.0,
+    }
+}
+
+/// The simulator's summary file, when it wrote one.
+pub(super) fn sim_summary(path: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| tracing::warn!(file = %path.display(), error = %e, "no simulator summary"))
+        .ok()?;
+    serde_json::from_str(&text)
+        .map_err(
+            |e| tracing::warn!(file = %path.display(), error = %e, "unreadable simulator summary"),
+        )
+        .ok()
+}
+
+/// The report: each phase's deviation and excursion, and each event's, from the
+/// simulator's sim-time trace (as offline: the statuses come at a wall-clock rate).
+pub(super) fn report(
+    setup: &Setup<'_>,
+    watched: Watched,
+    trace: Vec<TracePoint>,
+    boundaries: &[f64],
+    wall_time: f64,
+) -> DemoReport {
+    let Watched {
+        mut phases,
+        last_status,
+        latency,
+        stepping,
+        stepped,
+        ..
+    } = watched;
+    let samples: Vec<(f64, [f64; 3])> = trace.iter().map(|p| (p.t, p.deviation)).collect();
+    let events = event_excursions(&setup.scenario.file.events, boundaries, &samples);
+    for ((p, e), mean) in phases
+        .iter_mut()
+        .zip(phase_excursions(boundaries, &samples))
+        .zip(phase_means(boundaries, &samples))
+    {
+        p.max_excursion = e;
+        if let Some(m) = mean {
+            p.deviation = m;
+        }
+    }
+    let sim_time = setup.scenario.file.duration.min(
+        last_status
+            .as_ref()
+            .map_or(0.0, |s| s.sim_time + 1.0 / 100.0),
+    );
+    let real_time_factor = match (stepping, stepped) {
+        (Some((w0, t0)), Some((w1, t1))) if w1 > w0 && t1 > t0 => {
+            (t1 - t0) / (w1 - w0).as_secs_f64()
+        }
+        _ => sim_time / wall_time.max(1e-9),
+    };
+    DemoReport {
+        scenario: setup.name.clone(),
+        compensated: setup.compensate,
+        phases,
+        events,
+        compensation_stages_us: latency.stages(),
+        compensation_latency_s: latency.latencies,
+        sim_time,
+        wall_time,
+        real_time_factor,
+        arms: Vec::new(),
+        repeated_torques: serde_json::Value::Null,
+        interrupted: false,
+        trace,
+    }
+}
