@@ -5,7 +5,7 @@ use super::*;
 
 /// A child's `[zenoh]` table: its place in the deployment, over mutual TLS with the
 /// credentials in `certs` when given (the child presents its own id's certificate).
-pub(super) fn zenoh_settings(
+fn zenoh_settings(
     deployment: &dyad_bus::Deployment,
     role: &dyad_certs::Role,
     certs: Option<&Path>,
@@ -21,7 +21,7 @@ pub(super) fn zenoh_settings(
 }
 
 /// A `[zenoh]` table for `role`.
-pub(super) fn zenoh_block(
+fn zenoh_block(
     deployment: &dyad_bus::Deployment,
     role: &dyad_certs::Role,
     certs: Option<&Path>,
@@ -103,7 +103,7 @@ pub(super) fn credentials(
     Ok(Some(certs))
 }
 
-pub(super) fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
+fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
     let path = dir.join(name);
     std::fs::write(&path, text).map_err(|e| CliError::Write {
         path: path.display().to_string(),
@@ -112,7 +112,7 @@ pub(super) fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliEr
     Ok(path)
 }
 
-pub(super) fn spawn(name: &str, args: &[&str], realtime: Realtime) -> Result<Role, CliError> {
+fn spawn(name: &str, args: &[&str], realtime: Realtime) -> Result<Role, CliError> {
     let exe = std::env::current_exe()
         .map_err(|e| CliError::input(format!("cannot find this executable: {e}")))?;
     let child = Command::new(exe)
@@ -131,7 +131,7 @@ pub(super) fn spawn(name: &str, args: &[&str], realtime: Realtime) -> Result<Rol
 }
 
 /// Asks a child to stop (SIGTERM), the way Ctrl-C would.
-pub(super) fn terminate(role: &Role) {
+fn terminate(role: &Role) {
     if let Some(pid) = role.child.id() {
         // SAFETY: kill(2) on a pid we spawned and still own; no memory is touched.
         unsafe {
@@ -179,11 +179,11 @@ pub(super) fn arm_addresses(
         .collect()
 }
 
-pub(super) fn as_id(s: &str) -> Result<Id, CliError> {
+fn as_id(s: &str) -> Result<Id, CliError> {
     Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")))
 }
 
-pub(super) fn toml_of(what: &str, value: &impl Serialize) -> Result<String, CliError> {
+fn toml_of(what: &str, value: &impl Serialize) -> Result<String, CliError> {
     toml::to_string(value).map_err(|e| CliError::input(format!("{what}'s config: {e}")))
 }
 

@@ -4,7 +4,7 @@
 use super::*;
 
 /// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
-pub(super) fn predict(
+fn predict(
     states: &BTreeMap<String, PartnerState>,
     status: &SimStatus,
     scenario: &Scenario,
@@ -58,7 +58,7 @@ pub(super) fn predict(
     Some(([full[0], full[1], full[2]], [paper.x, paper.y, paper.z]))
 }
 
-pub(super) fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
+fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
     m.iter().map(|r| r.to_vec()).collect()
 }
 
@@ -140,7 +140,7 @@ pub(super) fn text_report(r: &DemoReport) -> String {
 }
 
 /// One arm's torques as the simulator stepped it, from its summary.
-pub(super) fn arm_torque_line(a: &serde_json::Value) -> String {
+fn arm_torque_line(a: &serde_json::Value) -> String {
     let largest = |field: &str| {
         a[field]
             .as_array()

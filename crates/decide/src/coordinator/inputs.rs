@@ -177,7 +177,7 @@ impl Coordinator {
 
     /// Records a trigger of `id` going `direction`; raises the flapping alarm when its
     /// input reversed `flap_reversals` times within `flap_window`.
-    pub(super) fn note_trigger(&mut self, id: &Id, now: f64, direction: f64) -> Option<Event> {
+    fn note_trigger(&mut self, id: &Id, now: f64, direction: f64) -> Option<Event> {
         let window = self.cfg.flap_window;
         let limit = self.cfg.flap_reversals as usize;
         let rec = self.partners.get_mut(id)?;
@@ -216,7 +216,7 @@ impl Coordinator {
 
     /// Releases partners that kept one direction for `flap_window`: their current state
     /// is planned for.
-    pub(super) fn unflap(&mut self) -> Outputs {
+    fn unflap(&mut self) -> Outputs {
         let now = self.now;
         let window = self.cfg.flap_window;
         let calm: Vec<Id> = self

@@ -6,7 +6,7 @@ use super::*;
 impl Coordinator {
     /// The team as dyad-team sees it, with the robots' own gains as they will be once
     /// their announced ramps end.
-    pub(super) fn team_state(&self) -> Option<TeamState> {
+    fn team_state(&self) -> Option<TeamState> {
         let mut robots = Vec::new();
         let mut humans = Vec::new();
         for (id, rec) in &self.partners {
@@ -188,7 +188,7 @@ impl Coordinator {
 
     /// The plan for `team` (monitor-only: one that commands nothing and reports the
     /// deficit left open); `None`, logged, when there is none.
-    pub(super) fn make_plan(&self, team: &TeamState) -> Option<dyad_team::Plan> {
+    fn make_plan(&self, team: &TeamState) -> Option<dyad_team::Plan> {
         // Monitor-only: the same bookkeeping, events and status, from a plan that commands
         // nothing and reports the deficit left open.
         let planned = if self.cfg.compensate {
@@ -206,7 +206,7 @@ impl Coordinator {
     }
 
     /// What the plan was made for, so the dead band is measured from here.
-    pub(super) fn remember_planned(&mut self, team: &TeamState) {
+    fn remember_planned(&mut self, team: &TeamState) {
         for r in &team.robots {
             if let Ok(id) = Id::new(r.name.clone()) {
                 self.planned_own.insert(id, r.own_kp);
@@ -221,10 +221,7 @@ impl Coordinator {
 
     /// The partner whose torque-rate limit needs the longest ramp to its planned gains
     /// (at [`TORQUE_RATE_SHARE`] of the limit, at its present load), and that ramp.
-    pub(super) fn torque_rate_ramp(
-        &self,
-        plan: &dyad_team::Plan,
-    ) -> Option<(String, TorqueRateRamp)> {
+    fn torque_rate_ramp(&self, plan: &dyad_team::Plan) -> Option<(String, TorqueRateRamp)> {
         plan.commands
             .iter()
             .filter_map(|c| {
@@ -237,7 +234,7 @@ impl Coordinator {
     }
 
     /// Start (s), duration (s) and cause of the ramp a plan's commands get.
-    pub(super) fn ramp_timing(
+    fn ramp_timing(
         &self,
         timing: Option<Timing>,
         snapshot: Option<f64>,
@@ -287,7 +284,7 @@ impl Coordinator {
     }
 
     /// `weakening` and `recovery` events for the change in the set of weak partners.
-    pub(super) fn weakening_events(&mut self, plan: &dyad_team::Plan, why: &str) -> Vec<Event> {
+    fn weakening_events(&mut self, plan: &dyad_team::Plan, why: &str) -> Vec<Event> {
         let mut events = Vec::new();
         let old: BTreeSet<String> = self.weakened.iter().cloned().collect();
         let new: BTreeSet<String> = plan.weakened.iter().cloned().collect();
@@ -393,7 +390,7 @@ impl Coordinator {
     }
 
     /// The `compensation` (or `relaxation`) event of commands just sent.
-    pub(super) fn compensation_event(
+    fn compensation_event(
         &mut self,
         plan: &dyad_team::Plan,
         commands: &[GainCommand],
@@ -434,11 +431,7 @@ impl Coordinator {
 
     /// The status's compensation after a plan, and the `bound_binds` alarm raised or
     /// cleared.
-    pub(super) fn record_plan(
-        &mut self,
-        plan: &dyad_team::Plan,
-        compensators: Vec<String>,
-    ) -> Option<Event> {
+    fn record_plan(&mut self, plan: &dyad_team::Plan, compensators: Vec<String>) -> Option<Event> {
         self.compensation = CompensationStatus {
             active: !compensators.is_empty(),
             weakened: plan.weakened.clone(),

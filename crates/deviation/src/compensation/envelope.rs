@@ -108,7 +108,7 @@ pub fn top_natural_frequency_sq(
 }
 
 /// Every generalised eigenpair (μ, v) of (sym(Λ K), Λ), v normalised to vᵀ Λ v = 1.
-pub(super) fn natural_frequencies_sq(
+fn natural_frequencies_sq(
     mass: &Matrix6<f64>,
     kp: &Matrix6<f64>,
 ) -> Option<Vec<(f64, Vector6<f64>)>> {
@@ -131,7 +131,7 @@ pub fn top_grasp_stiffness_ratio(
 
 /// Every generalised eigenpair (μ, v) of the pencil (sym(Λ K), B), B symmetric positive
 /// definite, v normalised to vᵀ B v = 1: vᵀ sym(Λ K) v = μ.
-pub(super) fn pencil_eigenpairs(
+fn pencil_eigenpairs(
     mass: &Matrix6<f64>,
     kp: &Matrix6<f64>,
     b: &Matrix6<f64>,
@@ -152,7 +152,7 @@ pub(super) fn pencil_eigenpairs(
 
 /// C = L⁻¹ sym(Λ K) L⁻ᵀ with B = L Lᵀ (Cholesky): the pencil (sym(Λ K), B) as a
 /// symmetric eigenproblem, C u = μ u with v = L⁻ᵀ u; and L⁻¹.
-pub(super) fn pencil_standard_form(
+fn pencil_standard_form(
     mass: &Matrix6<f64>,
     kp: &Matrix6<f64>,
     b: &Matrix6<f64>,

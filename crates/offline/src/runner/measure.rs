@@ -7,7 +7,7 @@ impl Runner {
     /// The load shares h_i now: the wrench the object applies to each partner at its
     /// grasp point (world axes) — λ_i for an arm, minus the hand's wrench for a human
     /// (docs/team-model.md §Internal wrench). Robots then humans, as in [`TeamState::team`].
-    pub(super) fn load_shares(&self) -> Result<Vec<Vector6<f64>>> {
+    fn load_shares(&self) -> Result<Vec<Vector6<f64>>> {
         let mut shares: Vec<Vector6<f64>> = self
             .plant
             .arms()

@@ -44,7 +44,7 @@ impl Runner {
 
     /// What pushes on the object at rest at (R_o, o) for the exact solve: the loads and,
     /// unlike the team model (where the human is a partner), the human's spring.
-    pub(super) fn object_load(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
+    fn object_load(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
         let mut w = self.loads_at(r_o, o, t);
         if let Some(h) = &self.human {
             let offset = dyad_scenario::file::vec3(&h.setup.spec.grasp_offset);
@@ -140,7 +140,7 @@ impl Runner {
     /// Weights and wrench steps active just before `t` on the object at (R_o, o) — R_o
     /// its rotation from the start (object axes are world axes at the start) — referred
     /// to o, world axes.
-    pub(super) fn loads_at(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
+    fn loads_at(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
         let g = *self.plant.gravity();
         let mut w = Vector6::zeros();
         let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {

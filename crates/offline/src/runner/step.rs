@@ -26,7 +26,7 @@ impl Runner {
         self.decided(out, t, records);
     }
 
-    pub(super) fn decided(&mut self, out: Outputs, t: f64, records: &mut Vec<CompensationRecord>) {
+    fn decided(&mut self, out: Outputs, t: f64, records: &mut Vec<CompensationRecord>) {
         if out.commands.is_empty() {
             return;
         }
@@ -60,7 +60,7 @@ impl Runner {
     /// The commands that have arrived by `t` go to their agents, which hold them and
     /// decide them from their loops' latest snapshots as the agent daemon does; the loops
     /// apply the admitted ones at this tick boundary. Which arms' gains changed.
-    pub(super) fn deliver(&mut self, t: f64) -> Vec<bool> {
+    fn deliver(&mut self, t: f64) -> Vec<bool> {
         let mut changed = vec![false; self.arms.len()];
         let (due, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.in_flight)
             .into_iter()
@@ -194,7 +194,7 @@ impl Runner {
     /// The person tires or rests: the true impedance follows every human period; the
     /// estimate follows the hand force at every tick and goes to the coordinator at the
     /// estimate rate, as the human service publishes it.
-    pub(super) fn human_tick(
+    fn human_tick(
         &mut self,
         bus: &mut Bus,
         records: &mut Vec<CompensationRecord>,

@@ -41,7 +41,7 @@ impl Plant {
         result
     }
 
-    pub(super) fn project_velocities(
+    fn project_velocities(
         &mut self,
         qdots: &[DVector<f64>],
         object_twist: Option<Vector6<f64>>,
@@ -111,7 +111,7 @@ impl Plant {
     }
 
     /// The Schur-complement path; `Ok(false)` if an arm is singular.
-    pub(super) fn solve_schur(&mut self) -> bool {
+    fn solve_schur(&mut self) -> bool {
         let Some(o) = &mut self.object else {
             return false;
         };
@@ -164,7 +164,7 @@ impl Plant {
     }
 
     /// The whole KKT matrix by LU with partial pivoting (fallback and cross-check).
-    pub(super) fn solve_dense_lu(&mut self) -> Result<()> {
+    fn solve_dense_lu(&mut self) -> Result<()> {
         let time = self.time;
         let Some(o) = &mut self.object else {
             return Ok(());

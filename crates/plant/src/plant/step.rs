@@ -96,7 +96,7 @@ impl Plant {
         Ok(())
     }
 
-    pub(super) fn evaluate(&mut self, torques: &[DVector<f64>], dt: f64) -> Result<()> {
+    fn evaluate(&mut self, torques: &[DVector<f64>], dt: f64) -> Result<()> {
         self.check_per_arm("torques", torques)?;
         let t = self.time;
         self.prepare_object(t);
@@ -196,7 +196,7 @@ impl Plant {
     }
 
     /// The wrench steps and human impedances active at t, on the EEs and the object.
-    pub(super) fn apply_external(&mut self, t: f64) -> Result<()> {
+    fn apply_external(&mut self, t: f64) -> Result<()> {
         for arm in &mut self.arms {
             arm.applied = Vector6::zeros();
         }
@@ -241,7 +241,7 @@ impl Plant {
 
     /// Adds a wrench referred to a body's reference point (o, or the EE origin). The body
     /// exists: attachments are checked when wrenches and humans are added.
-    pub(super) fn add_to_body(&mut self, body: Attachment, wrench: Vector6<f64>) {
+    fn add_to_body(&mut self, body: Attachment, wrench: Vector6<f64>) {
         match body {
             Attachment::Object => {
                 if let Some(o) = &mut self.object {
