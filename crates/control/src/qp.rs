@@ -21,6 +21,11 @@ use crate::gains::TaskSchedule;
 use crate::least_distance::{Householder, LeastDistance, Verdict};
 use crate::task::TaskSpace;
 
+mod polish;
+mod work;
+
+use work::LimitRow;
+
 /// What to do when the solver returns no solution (the limits cannot all hold, or
 /// numerical trouble).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -301,128 +306,6 @@ const POLISH_MULTIPLIER_TOL: f64 = 1e-8;
 /// A slack this small relative to its bound marks a constraint active.
 const ACTIVE_SLACK_TOL: f64 = 1e-6;
 
-impl Problem<'_> {
-    /// Active-set polishing (as OSQP polishes): from the interior point's τ (feasible to
-    /// its tolerance), with the constraints it found active as the working set, a primal
-    /// active-set method (Nocedal & Wright, Alg. 16.3) solves the least-squares problem
-    /// exactly: each step goes towards the minimiser with the working set held as
-    /// equalities (by QR of the well-conditioned C, cond C = √cond CᵀC, rather than normal
-    /// equations), stops at the first constraint it would cross and adds it, and drops
-    /// the most negative multiplier at a working set's minimiser. Feasibility is kept at
-    /// every step, so the set cannot cycle between infeasible guesses. The result is kept
-    /// only when it is feasible with non-negative multipliers, i.e. the QP's minimiser.
-    ///
-    /// Why: the cost is flat to O(ω_reg) along the null space of J M⁻¹, so the interior
-    /// point, which stops on the objective value, leaves τ off there by up to ~1 N·m at
-    /// ω_reg = 1e-6, and the torque would jitter from cycle to cycle.
-    /// Returns τ and the number of active constraints.
-    fn polish(&self, x0: &DVector<f64>, s: &[f64], z: &[f64]) -> Option<(DVector<f64>, usize)> {
-        let n = self.c.ncols();
-        let m = self.b.len();
-        let tol = |i: usize| POLISH_FEASIBILITY_TOL * (1.0 + self.b[i].abs());
-        let mut active: Vec<usize> = (0..m)
-            .filter(|&i| z[i] > s[i] || s[i] <= ACTIVE_SLACK_TOL * (1.0 + self.b[i].abs()))
-            .collect();
-        let mut x = x0.clone();
-        for _ in 0..(4 * m + 4) {
-            if active.len() > n {
-                return None;
-            }
-            let (target, lambda) = self.solve_on(&active)?;
-            let step = &target - &x;
-            let ap = self.a * &step;
-            let ax = self.a * &x;
-            // The first inactive constraint the step would cross (α < 1).
-            let blocking = (0..m)
-                .filter(|i| !active.contains(i) && ap[*i] > tol(*i))
-                .map(|i| (i, ((self.b[i] - ax[i]) / ap[i]).max(0.0)))
-                .filter(|(_, alpha)| *alpha < 1.0)
-                .min_by(|a, b| a.1.total_cmp(&b.1));
-            if let Some((i, alpha)) = blocking {
-                x += step * alpha;
-                active.push(i);
-                continue;
-            }
-            x = target;
-            let scale = 1.0 + lambda.amax();
-            match lambda.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)) {
-                Some((k, l)) if *l < -POLISH_MULTIPLIER_TOL * scale => {
-                    active.remove(k);
-                }
-                _ => {
-                    let ax = self.a * &x;
-                    let feasible = (0..m).all(|i| ax[i] - self.b[i] <= tol(i));
-                    return feasible.then_some((x, active.len()));
-                }
-            }
-        }
-        None
-    }
-
-    /// The number of active rows when a point with row slacks `slack` (b − A τ) and
-    /// multipliers `z` is the minimiser: feasible to the polish's tolerance, z ≥ 0, and z
-    /// non-zero only on rows at their bound. Stationarity is not checked: the
-    /// least-distance solution is built to meet it (ξ = −Gᵀ z). `None`: polish instead.
-    fn verified(&self, slack: &[f64], z: &[f64]) -> Option<usize> {
-        let bound = |i: usize| 1.0 + self.b[i].abs();
-        let scale = 1.0 + z.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-        let mut active = 0;
-        for (i, (&s, &zi)) in slack.iter().zip(z).enumerate() {
-            if s < -POLISH_FEASIBILITY_TOL * bound(i)
-                || zi < 0.0
-                || !(s.is_finite() && zi.is_finite())
-            {
-                return None;
-            }
-            if zi > POLISH_MULTIPLIER_TOL * scale {
-                if s > ACTIVE_SLACK_TOL * bound(i) {
-                    return None;
-                }
-                active += 1;
-            }
-        }
-        (active > 0).then_some(active)
-    }
-
-    /// min ½‖C τ − d‖² s.t. A_i τ = b_i for i in `active`: τ and the multipliers λ
-    /// (Cᵀ (C τ − d) + A_actᵀ λ = 0), by the null-space method with Householder QR least
-    /// squares (backward stable; nalgebra's SVD is not accurate enough here).
-    fn solve_on(&self, active: &[usize]) -> Option<(DVector<f64>, DVector<f64>)> {
-        let n = self.c.ncols();
-        if active.is_empty() {
-            return Some((least_squares(self.c, self.d)?, DVector::zeros(0)));
-        }
-        let k = active.len();
-        let a_act = DMatrix::from_fn(k, n, |r, j| self.a[(active[r], j)]);
-        let b_act = DVector::from_iterator(k, active.iter().map(|&i| self.b[i]));
-        // τ = τ_p + Z y: τ_p = A_actᵀ (A_act A_actᵀ)⁻¹ b_act meets the active rows (which
-        // must be independent), Z spans their null space.
-        let gram = (&a_act * a_act.transpose()).cholesky()?;
-        let tau_p = a_act.transpose() * gram.solve(&b_act);
-        let eig = nalgebra::SymmetricEigen::new(a_act.transpose() * &a_act);
-        let largest = eig.eigenvalues.amax().max(f64::MIN_POSITIVE);
-        let free: Vec<usize> = (0..n)
-            .filter(|&j| eig.eigenvalues[j] <= 1e-9 * largest)
-            .collect();
-        if free.len() != n - k {
-            return None;
-        }
-        let tau = if free.is_empty() {
-            tau_p
-        } else {
-            let zb = DMatrix::from_fn(n, free.len(), |r, j| eig.eigenvectors[(r, free[j])]);
-            let y = least_squares(&(self.c * &zb), &(self.d - self.c * &tau_p))?;
-            tau_p + zb * y
-        };
-        if tau.iter().any(|x| !x.is_finite()) {
-            return None;
-        }
-        let g = self.c.transpose() * (self.c * &tau - self.d);
-        let lambda = least_squares(&a_act.transpose(), &(-g))?;
-        Some((tau, lambda))
-    }
-}
-
 /// The QP's storage, sized at construction from the joints n and the limit rows m ≤ 4n,
 /// so that a tick whose minimiser is unconstrained or found by the least-distance
 /// program allocates nothing.
@@ -452,196 +335,12 @@ struct QpWork {
     slack: Vec<f64>,
 }
 
-impl QpWork {
-    fn new(n: usize) -> Self {
-        let m = 4 * n;
-        Self {
-            minv: DMatrix::zeros(n, n),
-            minv_nle: DVector::zeros(n),
-            tau_reg: DVector::zeros(n),
-            a0: DVector::zeros(n),
-            c_ls: DMatrix::zeros(6 + n, n),
-            d_ls: DVector::zeros(6 + n),
-            qr: Householder::new(6 + n, n),
-            qt_d: vec![0.0; 6 + n],
-            tau_free: DVector::zeros(n),
-            rows: Vec::with_capacity(m),
-            a: DMatrix::zeros(m, n),
-            b: Vec::with_capacity(m),
-            b_shifted: Vec::with_capacity(m),
-            t_map: DMatrix::zeros(n, n),
-            at: DMatrix::zeros(m, n),
-            least_distance: LeastDistance::new(n, m),
-            tau_ls: DVector::zeros(n),
-            slack: Vec::with_capacity(m),
-        }
-    }
-
-    /// The cost of eq. (25) as ½‖C τ − d‖² and its unconstrained minimiser τ_free, from
-    /// the cycle's terms and Λ.
-    fn cost(
-        &mut self,
-        terms: &AllTerms,
-        task: &TaskSpace,
-        xdd_d: &Vector6<f64>,
-        v: &DVector<f64>,
-        config: &QpConfig,
-    ) -> Result<(), ControlError> {
-        let n = v.len();
-        self.minv.fill_with_identity();
-        task.mass_cholesky.solve_mut(&mut self.minv);
-        let nle = &terms.nonlinear_effects;
-        self.minv_nle.gemv(1.0, &self.minv, nle, 0.0);
-        // Task term ‖A_x τ − b_x‖² with A_x = J M⁻¹, b_x = ẍ_d − J̇q̇ + J M⁻¹ (h + g).
-        let a_x_nle = task.minv_jt.tr_mul(nle);
-        let b_x = xdd_d - terms.bias_acceleration + a_x_nle;
-        for i in 0..n {
-            self.tau_reg[i] = terms.gravity_torque[i] - v[i] * config.k_d;
-        }
-        let sqrt_omega = config.omega_reg.sqrt();
-        // Half the cost of eq. (25) as ½‖C τ − d‖², C = [A_x; √ω I], d = [b_x; √ω τ_reg].
-        self.c_ls.fill(0.0);
-        self.c_ls.rows_mut(0, 6).tr_copy_from(&task.minv_jt);
-        self.c_ls.rows_mut(6, n).fill_diagonal(sqrt_omega);
-        self.d_ls.rows_mut(0, 6).copy_from(&b_x);
-        for i in 0..n {
-            self.d_ls[6 + i] = self.tau_reg[i] * sqrt_omega;
-        }
-        // The QR factorisation C = Q R gives τ_free = R⁻¹ Qᵀ d, the unconstrained
-        // minimiser, and the variables ξ = R (τ − τ_free) of the constrained program
-        // (see `CartesianQp`).
-        let c_ls = &self.c_ls;
-        self.qr.factor(6 + n, n, |i, j| c_ls[(i, j)]);
-        self.qt_d.copy_from_slice(self.d_ls.as_slice());
-        self.qr.q_tr_mul(&mut self.qt_d);
-        self.qr.solve_r(&mut self.qt_d);
-        self.tau_free.copy_from_slice(&self.qt_d[..n]);
-        if self.tau_free.iter().all(|x| x.is_finite()) {
-            Ok(())
-        } else {
-            Err(ControlError::QpSetup(
-                "singular R in the QR of the cost".into(),
-            ))
-        }
-    }
-
-    /// Rows of A τ ≤ b: torque box, then the merged acceleration bounds on M⁻¹ (τ − h − g);
-    /// and b − A τ_free. Returns whether τ_free meets them all.
-    fn limits(
-        &mut self,
-        joints: &[dyad_model::Joint],
-        q: &DVector<f64>,
-        v: &DVector<f64>,
-        config: &QpConfig,
-    ) -> bool {
-        let n = q.len();
-        self.rows.clear();
-        for (i, joint) in joints.iter().enumerate() {
-            let l = &joint.limits;
-            if l.effort.is_finite() {
-                self.rows.push(LimitRow::torque(i, -1.0, l.effort));
-                self.rows.push(LimitRow::torque(i, 1.0, l.effort));
-            }
-            let (lo, hi) = acceleration_bounds(l, q[i], v[i], config);
-            if hi.is_finite() {
-                self.rows
-                    .push(LimitRow::acceleration(i, 1.0, hi + self.minv_nle[i]));
-            }
-            if lo.is_finite() {
-                self.rows
-                    .push(LimitRow::acceleration(i, -1.0, -lo - self.minv_nle[i]));
-            }
-        }
-        let m = self.rows.len();
-        if self.a.shape() != (m, n) {
-            self.a = DMatrix::zeros(m, n);
-            self.at = DMatrix::zeros(m, n);
-        }
-        self.b.clear();
-        self.b_shifted.clear();
-        for (r, row) in self.rows.iter().enumerate() {
-            for k in 0..n {
-                self.a[(r, k)] = row.coefficient(&self.minv, k);
-            }
-            let a_free = row_dot(&self.a, r, &self.tau_free);
-            self.b.push(row.bound);
-            self.b_shifted.push(row.bound - a_free);
-        }
-        self.b_shifted.iter().all(|s| *s >= 0.0)
-    }
-
-    /// T = R⁻¹ and A T; `QpSetup` if R is singular.
-    fn map_to_xi(&mut self) -> Result<(), ControlError> {
-        let n = self.t_map.nrows();
-        self.t_map.fill_with_identity();
-        for c in 0..n {
-            self.qr
-                .solve_r(&mut self.t_map.as_mut_slice()[c * n..(c + 1) * n]);
-        }
-        if !self.t_map.iter().all(|x| x.is_finite()) {
-            return Err(ControlError::QpSetup(
-                "singular R in the QR of the cost".into(),
-            ));
-        }
-        for r in 0..self.a.nrows() {
-            for c in 0..n {
-                self.at[(r, c)] = (0..n).map(|k| self.a[(r, k)] * self.t_map[(k, c)]).sum();
-            }
-        }
-        Ok(())
-    }
-
-    /// The QP's minimiser when a limit binds, by the least-distance program in ξ, into
-    /// `tau_ls`: checked against the optimality conditions (no allocation), else polished
-    /// on its active set (which allocates); or NNLS's certificate that no τ meets the
-    /// limits. `None`: clarabel's turn.
-    fn active_set(&mut self) -> Option<ActiveSet> {
-        match self.least_distance.solve_scaled(&self.at, &self.b_shifted) {
-            Verdict::Solved => {}
-            Verdict::Infeasible => return Some(ActiveSet::Infeasible),
-            Verdict::Failed => return None,
-        }
-        self.tau_ls.copy_from(&self.tau_free);
-        self.tau_ls
-            .gemv(1.0, &self.t_map, &self.least_distance.xi, 1.0);
-        self.slack.clear();
-        for (r, b) in self.b.iter().enumerate() {
-            self.slack.push(b - row_dot(&self.a, r, &self.tau_ls));
-        }
-        let problem = Problem {
-            c: &self.c_ls,
-            d: &self.d_ls,
-            a: &self.a,
-            b: &self.b,
-        };
-        let multipliers = self.least_distance.multipliers.as_slice();
-        if let Some(active) = problem.verified(&self.slack, multipliers) {
-            return Some(ActiveSet::Solved {
-                active,
-                polished: false,
-            });
-        }
-        let slack: Vec<f64> = self.slack.iter().map(|s| s.max(0.0)).collect();
-        let (tau, active) = problem.polish(&self.tau_ls, &slack, multipliers)?;
-        self.tau_ls = tau;
-        Some(ActiveSet::Solved {
-            active,
-            polished: true,
-        })
-    }
-}
-
 /// What the least-distance program made of a tick with a binding limit.
 enum ActiveSet {
     /// τ in `tau_ls`, with `active` rows at their bound.
     Solved { active: usize, polished: bool },
     /// No τ meets every limit.
     Infeasible,
-}
-
-/// Row `r` of `a` times `x`.
-fn row_dot(a: &DMatrix<f64>, r: usize, x: &DVector<f64>) -> f64 {
-    x.iter().enumerate().map(|(k, xk)| a[(r, k)] * xk).sum()
 }
 
 impl ArmController for CartesianQp {
@@ -834,48 +533,6 @@ impl CartesianQp {
                 tau.copy_from(&tau_ip);
             }
         }
-    }
-}
-
-/// One row `sign · a_i · τ ≤ bound` of the QP's limits on joint `joint`: a_i is eᵢ for its
-/// torque, (M⁻¹)ᵢ for its acceleration (q̈ = M⁻¹ (τ − h − g)).
-#[derive(Clone, Copy, Debug)]
-struct LimitRow {
-    joint: usize,
-    sign: f64,
-    of_acceleration: bool,
-    bound: f64,
-}
-
-impl LimitRow {
-    fn torque(joint: usize, sign: f64, bound: f64) -> Self {
-        Self {
-            joint,
-            sign,
-            of_acceleration: false,
-            bound,
-        }
-    }
-
-    fn acceleration(joint: usize, sign: f64, bound: f64) -> Self {
-        Self {
-            joint,
-            sign,
-            of_acceleration: true,
-            bound,
-        }
-    }
-
-    /// The row's coefficient of τ_k.
-    fn coefficient(&self, minv: &DMatrix<f64>, k: usize) -> f64 {
-        let a = if self.of_acceleration {
-            minv[(self.joint, k)]
-        } else if k == self.joint {
-            1.0
-        } else {
-            0.0
-        };
-        self.sign * a
     }
 }
 
