@@ -24,7 +24,7 @@
 #   --repeat-after S  with --lockstep: an arm whose torque has not come within S s is
 #                   stepped with its last torque repeated (the simulator's
 #                   `tick_timeout = S`, `on_tick_timeout = "repeat"`), so that an arm's
-#                   host can be cut without failing the run (tests/hosts.rs uses 0.02)
+#                   host can be cut without failing the run (tests/hosts/ uses 0.02)
 #   --compensate-lost  the coordinator's `lost_robot = "compensate"`: a silent arm is
 #                   counted as holding nothing and the other stiffened for it
 #

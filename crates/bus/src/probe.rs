@@ -11,7 +11,7 @@
 //! callback subtracts that from its own arrival time. [`hop`] runs both on a loopback
 //! pair; two processes of one machine (one clock, whatever their network namespaces) run
 //! one each on sessions of their own, e.g. across hosts through a router
-//! (`tests/hosts.rs`).
+//! (`tests/hosts/`).
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};

@@ -363,7 +363,7 @@ fn a_silent_robot_is_held_or_compensated_for_as_the_policy_says() {
     assert!(logic.status().compensation.weakened.is_empty());
 }
 
-/// tests/hosts.rs run B's case: the left arm weakened and compensated, then silent
+/// tests/hosts/ run B's case: the left arm weakened and compensated, then silent
 /// (compensated for whole), then heard again, still weakened: the right arm returns
 /// to the compensation of the weakening, not to its gains for a silent partner.
 #[test]
