@@ -274,7 +274,7 @@ pub fn sim_status() -> SimStatus {
 }
 
 /// The wire contract's README: its ```json blocks are part of the contract
-/// (`tests/readme.rs` checks them, `tests/fuzz.rs` mutates them).
+/// (`tests/readme.rs` checks them, `tests/fuzz/` mutates them).
 pub const README: &str = include_str!("../../README.md");
 
 /// What a block's marker says: `<!-- example: T -->` (decodes and validates as `T`) or
