@@ -370,7 +370,7 @@ fn every_reason_can_be_triggered() {
         Flooding,
         Superseded,
         // crates/decide/src/agent.rs (an agent that missed its control deadlines) and
-        // tests/multiprocess.rs.
+        // tests/multiprocess/failures.rs.
         SafeHold,
         // crates/decide/src/agent.rs (a commanded K_Px whose Λ K_Px is not symmetric: the
         // agent's Λ decides it).
