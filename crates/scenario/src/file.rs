@@ -499,187 +499,226 @@ impl Scenario {
 
     fn validate(&self) -> Result<()> {
         let f = &self.file;
-        if !(f.duration.is_finite() && f.duration > 0.0) {
+        validate_timing(f)?;
+        validate_robots(f)?;
+        validate_loads(f)?;
+        validate_events(f)?;
+        validate_human(f)?;
+        validate_compensation(f)?;
+        Ok(())
+    }
+}
+
+/// The clock: a positive duration and control rate, a substep within one control
+/// period, a finite gravity.
+fn validate_timing(f: &ScenarioFile) -> Result<()> {
+    if !(f.duration.is_finite() && f.duration > 0.0) {
+        return Err(ScenarioError::field(
+            "duration",
+            "must be a positive number of seconds",
+        ));
+    }
+    if !(f.control_rate.is_finite() && f.control_rate > 0.0) {
+        return Err(ScenarioError::field(
+            "control_rate",
+            "must be positive (Hz)",
+        ));
+    }
+    let period = 1.0 / f.control_rate;
+    if !(f.substep.is_finite() && f.substep > 0.0 && f.substep <= period) {
+        return Err(ScenarioError::field(
+            "substep",
+            format!("must be in (0, {period}] s (one control period)"),
+        ));
+    }
+    finite("gravity", &f.gravity)?;
+    Ok(())
+}
+
+/// The robots: at least one (and an object for several), each named once, with a known
+/// controller and consistent gain bounds.
+fn validate_robots(f: &ScenarioFile) -> Result<()> {
+    if f.robots.is_empty() {
+        return Err(ScenarioError::field(
+            "robots",
+            "at least one robot is needed",
+        ));
+    }
+    if f.robots.len() > 1 && f.object.is_none() {
+        return Err(ScenarioError::field(
+            "object",
+            "several robots need an [object] to be welded to",
+        ));
+    }
+    for (i, r) in f.robots.iter().enumerate() {
+        let at = |name: &str| format!("robots[{i}].{name}");
+        if r.name.is_empty() {
+            return Err(ScenarioError::field(&at("name"), "must not be empty"));
+        }
+        if f.robots[..i].iter().any(|o| o.name == r.name) {
             return Err(ScenarioError::field(
-                "duration",
-                "must be a positive number of seconds",
+                &at("name"),
+                format!("'{}' is used twice", r.name),
             ));
         }
-        if !(f.control_rate.is_finite() && f.control_rate > 0.0) {
+        finite(&at("base_translation"), &r.base_translation)?;
+        finite(&at("base_rpy"), &r.base_rpy)?;
+        finite(&at("q0"), &r.q0)?;
+        if !["joint", "cartesian", "cartesian-qp", "quasi-static"].contains(&r.controller.as_str())
+        {
             return Err(ScenarioError::field(
-                "control_rate",
-                "must be positive (Hz)",
+                &at("controller"),
+                format!(
+                    "'{}' is not one of joint, cartesian, cartesian-qp, quasi-static",
+                    r.controller
+                ),
             ));
         }
-        let period = 1.0 / f.control_rate;
-        if !(f.substep.is_finite() && f.substep > 0.0 && f.substep <= period) {
+        non_negative(&at("compensation_weight"), r.compensation_weight)?;
+        for (name, v) in [
+            ("kp_min", r.kp_min),
+            ("kp_max", r.kp_max),
+            ("kp_off_diagonal_max", r.kp_off_diagonal_max),
+        ] {
+            if let Some(v) = v {
+                non_negative(&at(name), v)?;
+            }
+        }
+        if let (Some(lo), Some(hi)) = (r.kp_min, r.kp_max)
+            && lo > hi
+        {
             return Err(ScenarioError::field(
-                "substep",
-                format!("must be in (0, {period}] s (one control period)"),
+                &at("kp_min"),
+                format!("{lo} is above kp_max {hi}"),
             ));
         }
-        finite("gravity", &f.gravity)?;
-        if f.robots.is_empty() {
+        if let Some(k) = r.null_kp {
+            non_negative(&at("null_kp"), k)?;
+        }
+    }
+    Ok(())
+}
+
+/// The object and what acts on it: its inertia, the loads hanging from it, the wrench
+/// steps.
+fn validate_loads(f: &ScenarioFile) -> Result<()> {
+    if let Some(o) = &f.object {
+        non_negative("object.mass", o.mass)?;
+        finite("object.com_offset", &o.com_offset)?;
+        for (k, &x) in o.inertia.iter().enumerate() {
+            non_negative(&format!("object.inertia[{k}]"), x)?;
+        }
+    }
+    for (i, l) in f.loads.iter().enumerate() {
+        non_negative(&format!("loads[{i}].mass"), l.mass)?;
+        non_negative(&format!("loads[{i}].at"), l.at)?;
+        finite(&format!("loads[{i}].offset"), &l.offset)?;
+        if f.object.is_none() {
             return Err(ScenarioError::field(
-                "robots",
-                "at least one robot is needed",
+                &format!("loads[{i}]"),
+                "a load hangs from the [object]",
             ));
         }
-        if f.robots.len() > 1 && f.object.is_none() {
+    }
+    for (i, w) in f.wrenches.iter().enumerate() {
+        non_negative(&format!("wrenches[{i}].at"), w.at)?;
+        finite(&format!("wrenches[{i}].force"), &w.force)?;
+        finite(&format!("wrenches[{i}].torque"), &w.torque)?;
+        finite(&format!("wrenches[{i}].offset"), &w.offset)?;
+        if let Some(u) = w.until
+            && !(u.is_finite() && u >= w.at)
+        {
             return Err(ScenarioError::field(
-                "object",
-                "several robots need an [object] to be welded to",
+                &format!("wrenches[{i}].until"),
+                "must be ≥ at",
             ));
         }
-        for (i, r) in f.robots.iter().enumerate() {
-            let at = |name: &str| format!("robots[{i}].{name}");
-            if r.name.is_empty() {
-                return Err(ScenarioError::field(&at("name"), "must not be empty"));
-            }
-            if f.robots[..i].iter().any(|o| o.name == r.name) {
-                return Err(ScenarioError::field(
-                    &at("name"),
-                    format!("'{}' is used twice", r.name),
-                ));
-            }
-            finite(&at("base_translation"), &r.base_translation)?;
-            finite(&at("base_rpy"), &r.base_rpy)?;
-            finite(&at("q0"), &r.q0)?;
-            if !["joint", "cartesian", "cartesian-qp", "quasi-static"]
-                .contains(&r.controller.as_str())
-            {
-                return Err(ScenarioError::field(
-                    &at("controller"),
-                    format!(
-                        "'{}' is not one of joint, cartesian, cartesian-qp, quasi-static",
-                        r.controller
-                    ),
-                ));
-            }
-            non_negative(&at("compensation_weight"), r.compensation_weight)?;
-            for (name, v) in [
-                ("kp_min", r.kp_min),
-                ("kp_max", r.kp_max),
-                ("kp_off_diagonal_max", r.kp_off_diagonal_max),
-            ] {
-                if let Some(v) = v {
-                    non_negative(&at(name), v)?;
-                }
-            }
-            if let (Some(lo), Some(hi)) = (r.kp_min, r.kp_max)
-                && lo > hi
-            {
-                return Err(ScenarioError::field(
-                    &at("kp_min"),
-                    format!("{lo} is above kp_max {hi}"),
-                ));
-            }
-            if let Some(k) = r.null_kp {
-                non_negative(&at("null_kp"), k)?;
-            }
-        }
-        if let Some(o) = &f.object {
-            non_negative("object.mass", o.mass)?;
-            finite("object.com_offset", &o.com_offset)?;
-            for (k, &x) in o.inertia.iter().enumerate() {
-                non_negative(&format!("object.inertia[{k}]"), x)?;
-            }
-        }
-        for (i, l) in f.loads.iter().enumerate() {
-            non_negative(&format!("loads[{i}].mass"), l.mass)?;
-            non_negative(&format!("loads[{i}].at"), l.at)?;
-            finite(&format!("loads[{i}].offset"), &l.offset)?;
-            if f.object.is_none() {
-                return Err(ScenarioError::field(
-                    &format!("loads[{i}]"),
-                    "a load hangs from the [object]",
-                ));
-            }
-        }
-        for (i, w) in f.wrenches.iter().enumerate() {
-            non_negative(&format!("wrenches[{i}].at"), w.at)?;
-            finite(&format!("wrenches[{i}].force"), &w.force)?;
-            finite(&format!("wrenches[{i}].torque"), &w.torque)?;
-            finite(&format!("wrenches[{i}].offset"), &w.offset)?;
-            if let Some(u) = w.until
-                && !(u.is_finite() && u >= w.at)
-            {
-                return Err(ScenarioError::field(
-                    &format!("wrenches[{i}].until"),
-                    "must be ≥ at",
-                ));
-            }
-        }
-        for (i, e) in f.events.iter().enumerate() {
-            let at = |name: &str| format!("events[{i}].{name}");
-            non_negative(&at("at"), e.at)?;
-            non_negative(&at("duration"), e.duration)?;
-            if !f.robots.iter().any(|r| r.name == e.robot) {
-                return Err(ScenarioError::field(
-                    &at("robot"),
-                    format!(
-                        "no robot named '{}' (robots: {})",
-                        e.robot,
-                        f.robots
-                            .iter()
-                            .map(|r| r.name.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ));
-            }
-        }
-        if let Some(h) = &f.human {
-            if f.object.is_none() {
-                return Err(ScenarioError::field("human", "a human holds the [object]"));
-            }
-            finite("human.grasp_offset", &h.grasp_offset)?;
-            h.stiffness.matrix(3, "human.stiffness")?;
-            h.damping.matrix(3, "human.damping")?;
-            let fa = &h.fatigue;
-            for (name, x) in [
-                ("decay", fa.decay),
-                ("recovery", fa.recovery),
-                ("rest_force", fa.rest_force),
-                ("start", fa.start),
-            ] {
-                non_negative(&format!("human.fatigue.{name}"), x)?;
-            }
-            if !(fa.reference_force.is_finite() && fa.reference_force > 0.0) {
-                return Err(ScenarioError::field(
-                    "human.fatigue.reference_force",
-                    "must be > 0",
-                ));
-            }
-            if !(fa.floor.is_finite() && fa.floor > 0.0 && fa.floor <= 1.0) {
-                return Err(ScenarioError::field(
-                    "human.fatigue.floor",
-                    "must be in (0, 1]",
-                ));
-            }
-        }
-        let c = &f.compensation;
-        if !["full", "paper"].contains(&c.model.as_str()) {
+    }
+    Ok(())
+}
+
+/// The gain events, each of a robot the file has.
+fn validate_events(f: &ScenarioFile) -> Result<()> {
+    for (i, e) in f.events.iter().enumerate() {
+        let at = |name: &str| format!("events[{i}].{name}");
+        non_negative(&at("at"), e.at)?;
+        non_negative(&at("duration"), e.duration)?;
+        if !f.robots.iter().any(|r| r.name == e.robot) {
             return Err(ScenarioError::field(
-                "compensation.model",
-                format!("'{}' is not one of full, paper", c.model),
+                &at("robot"),
+                format!(
+                    "no robot named '{}' (robots: {})",
+                    e.robot,
+                    f.robots
+                        .iter()
+                        .map(|r| r.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
             ));
         }
-        non_negative("compensation.dead_band", c.dead_band)?;
-        if !(c.human_period.is_finite() && c.human_period > 0.0) {
+    }
+    Ok(())
+}
+
+/// The person: on the object, with a 3×3 stiffness and damping and a fatigue model
+/// whose rates are non-negative.
+fn validate_human(f: &ScenarioFile) -> Result<()> {
+    if let Some(h) = &f.human {
+        if f.object.is_none() {
+            return Err(ScenarioError::field("human", "a human holds the [object]"));
+        }
+        finite("human.grasp_offset", &h.grasp_offset)?;
+        h.stiffness.matrix(3, "human.stiffness")?;
+        h.damping.matrix(3, "human.damping")?;
+        let fa = &h.fatigue;
+        for (name, x) in [
+            ("decay", fa.decay),
+            ("recovery", fa.recovery),
+            ("rest_force", fa.rest_force),
+            ("start", fa.start),
+        ] {
+            non_negative(&format!("human.fatigue.{name}"), x)?;
+        }
+        if !(fa.reference_force.is_finite() && fa.reference_force > 0.0) {
             return Err(ScenarioError::field(
-                "compensation.human_period",
+                "human.fatigue.reference_force",
                 "must be > 0",
             ));
         }
-        if let Some(r) = c.reevaluate_after {
-            non_negative("compensation.reevaluate_after", r)?;
+        if !(fa.floor.is_finite() && fa.floor > 0.0 && fa.floor <= 1.0) {
+            return Err(ScenarioError::field(
+                "human.fatigue.floor",
+                "must be in (0, 1]",
+            ));
         }
-        non_negative("compensation.latency", c.latency)?;
-        non_negative("compensation.command_lead", c.command_lead)?;
-        non_negative("compensation.unannounced_ramp", c.unannounced_ramp)?;
-        Ok(())
     }
+    Ok(())
+}
+
+/// The coordinator's settings: a known model, non-negative dead band, lead and ramps.
+fn validate_compensation(f: &ScenarioFile) -> Result<()> {
+    let c = &f.compensation;
+    if !["full", "paper"].contains(&c.model.as_str()) {
+        return Err(ScenarioError::field(
+            "compensation.model",
+            format!("'{}' is not one of full, paper", c.model),
+        ));
+    }
+    non_negative("compensation.dead_band", c.dead_band)?;
+    if !(c.human_period.is_finite() && c.human_period > 0.0) {
+        return Err(ScenarioError::field(
+            "compensation.human_period",
+            "must be > 0",
+        ));
+    }
+    if let Some(r) = c.reevaluate_after {
+        non_negative("compensation.reevaluate_after", r)?;
+    }
+    non_negative("compensation.latency", c.latency)?;
+    non_negative("compensation.command_lead", c.command_lead)?;
+    non_negative("compensation.unannounced_ramp", c.unannounced_ramp)?;
+    Ok(())
 }
 
 /// A robot config named in a file: a built-in name, an existing path, else a path
