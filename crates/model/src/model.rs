@@ -124,6 +124,83 @@ impl Model {
 }
 
 fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
+    check_locked_joints(robot, options)?;
+    let (root, on_chain) = root_and_chain(robot, options)?;
+
+    let moves = |j: &urdf_rs::Joint| {
+        j.joint_type != urdf_rs::JointType::Fixed && !options.locked_joints.contains_key(&j.name)
+    };
+
+    // Breadth-first from the root: each link gets its body and its pose in that body.
+    let mut link_frame: HashMap<&str, (Option<usize>, Se3)> = HashMap::new();
+    link_frame.insert(root, (None, Se3::identity()));
+    let mut joints: Vec<Joint> = Vec::new();
+    let mut queue: VecDeque<&str> = VecDeque::from([root]);
+    let mut frames: Vec<Frame> = vec![Frame {
+        name: root.to_string(),
+        body: None,
+        placement: Se3::identity(),
+    }];
+    while let Some(parent) = queue.pop_front() {
+        let (body, parent_placement) = link_frame[parent];
+        for j in robot.joints.iter().filter(|j| j.parent.link == parent) {
+            let origin =
+                parent_placement.compose(&Se3::from_xyz_rpy(j.origin.xyz.0, j.origin.rpy.0));
+            let child = j.child.link.as_str();
+            let entry = if moves(j) {
+                if !on_chain.contains(&j.name.as_str()) {
+                    return Err(ModelError::JointOffChain {
+                        joint: j.name.clone(),
+                        frame: options.end_effector.clone(),
+                    });
+                }
+                joints.push(moving_joint(j, origin)?);
+                (Some(joints.len() - 1), Se3::identity())
+            } else {
+                let locked = match options.locked_joints.get(&j.name) {
+                    Some(&value) => locked_joint(j, value)?.joint_transform(value),
+                    None => Se3::identity(),
+                };
+                (body, origin.compose(&locked))
+            };
+            link_frame.insert(child, entry);
+            frames.push(Frame {
+                name: child.to_string(),
+                body: entry.0,
+                placement: entry.1,
+            });
+            queue.push_back(child);
+        }
+    }
+
+    // Body inertias: every link's inertia moved into the frame of the body it is welded to.
+    let inertias = body_inertias(robot, &link_frame, joints.len());
+
+    let end_effector = frames
+        .iter()
+        .position(|f| f.name == options.end_effector)
+        .ok_or_else(|| ModelError::UnknownFrame {
+            name: options.end_effector.clone(),
+            known: vec![],
+        })?;
+    if joints.is_empty() {
+        return Err(ModelError::Urdf(format!(
+            "no moving joint between the root link {root} and {}",
+            options.end_effector
+        )));
+    }
+    Ok(Model {
+        name: robot.name.clone(),
+        joints,
+        inertias,
+        frames,
+        end_effector,
+        gravity: Vector3::new(0.0, 0.0, -9.81),
+    })
+}
+
+/// Every locked joint is one of the robot's and is locked at a finite value.
+fn check_locked_joints(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<()> {
     for name in options.locked_joints.keys() {
         if !robot.joints.iter().any(|j| &j.name == name) {
             return Err(ModelError::UnknownJoint { name: name.clone() });
@@ -136,6 +213,15 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
             });
         }
     }
+    Ok(())
+}
+
+/// The root link (there must be exactly one) and the joints on the chain from the end
+/// effector up to it.
+fn root_and_chain<'a>(
+    robot: &'a urdf_rs::Robot,
+    options: &BuildOptions,
+) -> Result<(&'a str, Vec<&'a str>)> {
     let link_names: Vec<&str> = robot.links.iter().map(|l| l.name.as_str()).collect();
     let parent_joint: HashMap<&str, &urdf_rs::Joint> = robot
         .joints
@@ -169,91 +255,62 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
         on_chain.push(joint.name.as_str());
         link = joint.parent.link.as_str();
     }
+    Ok((root, on_chain))
+}
 
-    let moves = |j: &urdf_rs::Joint| {
-        j.joint_type != urdf_rs::JointType::Fixed && !options.locked_joints.contains_key(&j.name)
-    };
-
-    // Breadth-first from the root: each link gets its body and its pose in that body.
-    let mut link_frame: HashMap<&str, (Option<usize>, Se3)> = HashMap::new();
-    link_frame.insert(root, (None, Se3::identity()));
-    let mut joints: Vec<Joint> = Vec::new();
-    let mut queue: VecDeque<&str> = VecDeque::from([root]);
-    let mut frames: Vec<Frame> = vec![Frame {
-        name: root.to_string(),
-        body: None,
-        placement: Se3::identity(),
-    }];
-    while let Some(parent) = queue.pop_front() {
-        let (body, parent_placement) = link_frame[parent];
-        for j in robot.joints.iter().filter(|j| j.parent.link == parent) {
-            let origin =
-                parent_placement.compose(&Se3::from_xyz_rpy(j.origin.xyz.0, j.origin.rpy.0));
-            let child = j.child.link.as_str();
-            let entry = if moves(j) {
-                if !on_chain.contains(&j.name.as_str()) {
-                    return Err(ModelError::JointOffChain {
-                        joint: j.name.clone(),
-                        frame: options.end_effector.clone(),
-                    });
-                }
-                let kind = joint_kind(j)?;
-                let axis = unit_axis(j)?;
-                let continuous = j.joint_type == urdf_rs::JointType::Continuous;
-                joints.push(Joint {
-                    name: j.name.clone(),
-                    kind,
-                    axis,
-                    placement: origin,
-                    limits: JointLimits {
-                        lower: if continuous {
-                            f64::NEG_INFINITY
-                        } else {
-                            j.limit.lower
-                        },
-                        upper: if continuous {
-                            f64::INFINITY
-                        } else {
-                            j.limit.upper
-                        },
-                        velocity: positive_or_infinite(j.limit.velocity),
-                        effort: positive_or_infinite(j.limit.effort),
-                        torque_rate: f64::INFINITY,
-                    },
-                });
-                (Some(joints.len() - 1), Se3::identity())
+/// A moving joint of the chain, at `origin` in its parent body (a continuous joint has
+/// no position limits).
+fn moving_joint(j: &urdf_rs::Joint, origin: Se3) -> Result<Joint> {
+    let kind = joint_kind(j)?;
+    let axis = unit_axis(j)?;
+    let continuous = j.joint_type == urdf_rs::JointType::Continuous;
+    Ok(Joint {
+        name: j.name.clone(),
+        kind,
+        axis,
+        placement: origin,
+        limits: JointLimits {
+            lower: if continuous {
+                f64::NEG_INFINITY
             } else {
-                let locked = match options.locked_joints.get(&j.name) {
-                    Some(&value) => Joint {
-                        name: j.name.clone(),
-                        kind: joint_kind(j)?,
-                        axis: unit_axis(j)?,
-                        placement: Se3::identity(),
-                        limits: JointLimits {
-                            lower: value,
-                            upper: value,
-                            velocity: 0.0,
-                            effort: 0.0,
-                            torque_rate: 0.0,
-                        },
-                    }
-                    .joint_transform(value),
-                    None => Se3::identity(),
-                };
-                (body, origin.compose(&locked))
-            };
-            link_frame.insert(child, entry);
-            frames.push(Frame {
-                name: child.to_string(),
-                body: entry.0,
-                placement: entry.1,
-            });
-            queue.push_back(child);
-        }
-    }
+                j.limit.lower
+            },
+            upper: if continuous {
+                f64::INFINITY
+            } else {
+                j.limit.upper
+            },
+            velocity: positive_or_infinite(j.limit.velocity),
+            effort: positive_or_infinite(j.limit.effort),
+            torque_rate: f64::INFINITY,
+        },
+    })
+}
 
-    // Body inertias: every link's inertia moved into the frame of the body it is welded to.
-    let mut inertias = vec![Inertia::zero(); joints.len()];
+/// A locked joint as a joint held at `value` (its transform welds the child link).
+fn locked_joint(j: &urdf_rs::Joint, value: f64) -> Result<Joint> {
+    Ok(Joint {
+        name: j.name.clone(),
+        kind: joint_kind(j)?,
+        axis: unit_axis(j)?,
+        placement: Se3::identity(),
+        limits: JointLimits {
+            lower: value,
+            upper: value,
+            velocity: 0.0,
+            effort: 0.0,
+            torque_rate: 0.0,
+        },
+    })
+}
+
+/// Each body's inertia: the inertias of the links welded to it, moved into its frame.
+fn body_inertias(
+    robot: &urdf_rs::Robot,
+    link_frame: &HashMap<&str, (Option<usize>, Se3)>,
+    n: usize,
+) -> Vec<Inertia> {
+    let mut inertias = vec![Inertia::zero(); n];
     for l in &robot.links {
         let Some(&(Some(body), placement)) = link_frame.get(l.name.as_str()) else {
             continue;
@@ -278,28 +335,7 @@ fn build(robot: &urdf_rs::Robot, options: &BuildOptions) -> Result<Model> {
         };
         inertias[body] = inertias[body].combine(&placement.act_inertia(&in_link));
     }
-
-    let end_effector = frames
-        .iter()
-        .position(|f| f.name == options.end_effector)
-        .ok_or_else(|| ModelError::UnknownFrame {
-            name: options.end_effector.clone(),
-            known: vec![],
-        })?;
-    if joints.is_empty() {
-        return Err(ModelError::Urdf(format!(
-            "no moving joint between the root link {root} and {}",
-            options.end_effector
-        )));
-    }
-    Ok(Model {
-        name: robot.name.clone(),
-        joints,
-        inertias,
-        frames,
-        end_effector,
-        gravity: Vector3::new(0.0, 0.0, -9.81),
-    })
+    inertias
 }
 
 fn joint_kind(j: &urdf_rs::Joint) -> Result<JointKind> {
