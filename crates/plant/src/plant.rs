@@ -33,8 +33,8 @@ use nalgebra::{
 
 use crate::chol;
 use crate::config::{
-    Attachment, HumanImpedance, KktSolver, ObjectSpec, PlantConfig, PointLoad, Stabilisation,
-    StiffnessSchedule, WrenchStep,
+    ArmSpec, Attachment, HumanImpedance, KktSolver, ObjectSpec, PlantConfig, PointLoad,
+    Stabilisation, StiffnessSchedule, WrenchStep,
 };
 use crate::error::{PlantError, Result, check_finite, check_vector};
 use dyad_model::log3;
@@ -165,6 +165,57 @@ impl ArmState {
     /// world axes): what the simulator publishes as the "external joint torque" (N·m).
     pub fn external_joint_torque(&self) -> &DVector<f64> {
         &self.external_torque
+    }
+
+    /// Arm `index` from its spec at rest at its `q0`, its model's gravity in its base
+    /// axes, its kinematics refreshed.
+    fn at_rest(index: usize, spec: ArmSpec, gravity: &Vector3<f64>) -> Result<ArmState> {
+        spec.validate(index)?;
+        let n = spec.model.nq();
+        let mut model = spec.model;
+        model.gravity = spec.base.rotation.transpose() * gravity;
+        let mut data = Data::new(&model);
+        let qdot = DVector::zeros(n);
+        let terms = model
+            .compute_all_terms(&mut data, &spec.q0, &qdot)
+            .map_err(|source| PlantError::Model {
+                arm: index,
+                name: spec.name.clone(),
+                source,
+            })?;
+        let mut arm = ArmState {
+            name: spec.name,
+            model,
+            data,
+            base: spec.base,
+            q: spec.q0,
+            qdot,
+            qddot: DVector::zeros(n),
+            friction: spec.friction.unwrap_or_else(|| DVector::zeros(n)),
+            terms,
+            ee_pose: Se3::identity(),
+            jacobian: Matrix6xX::zeros(n),
+            bias: Vector6::zeros(),
+            twist: Vector6::zeros(),
+            weld: None,
+            applied: Vector6::zeros(),
+            lambda: Vector6::zeros(),
+            external_torque: DVector::zeros(n),
+            force: DVector::zeros(n),
+            half_force: DVector::zeros(n),
+            half_jt: MatrixXx6::zeros(n),
+            mass_factor: DMatrix::zeros(n, n),
+            lever: Vector3::zeros(),
+            transport: Matrix6::identity(),
+            weld_velocity: Vector6::zeros(),
+            gamma: Vector6::zeros(),
+            free_gap: Vector6::zeros(),
+            inv_inertia_factor: Matrix6::zeros(),
+            half_transport: Matrix6::zeros(),
+            half_gap: Vector6::zeros(),
+        };
+        arm.refresh(index)?;
+        Ok(arm)
     }
 
     fn refresh(&mut self, index: usize) -> Result<()> {
@@ -373,110 +424,15 @@ impl Plant {
             stabilisation,
             solver,
         } = config;
-        if arm_specs.is_empty() {
-            return Err(PlantError::Invalid {
-                what: "plant".into(),
-                reason: "it has no arm".into(),
-            });
-        }
-        check_finite("gravity", gravity.as_slice())?;
-        if !(substep.is_finite() && substep > 0.0) {
-            return Err(PlantError::TimeStep { dt: substep });
-        }
-        for (what, g) in [
-            ("stabilisation rate gain", stabilisation.rate),
-            ("stabilisation position gain", stabilisation.position),
-        ] {
-            if !(0.0..=1.0).contains(&g) {
-                return Err(PlantError::Invalid {
-                    what: what.into(),
-                    reason: format!("{g} is outside [0, 1] (unstable with semi-implicit Euler)"),
-                });
-            }
-        }
+        check_settings(&arm_specs, &gravity, substep, &stabilisation)?;
         let mut arms = Vec::with_capacity(arm_specs.len());
         for (index, spec) in arm_specs.into_iter().enumerate() {
-            spec.validate(index)?;
-            let n = spec.model.nq();
-            let mut model = spec.model;
-            model.gravity = spec.base.rotation.transpose() * gravity;
-            let mut data = Data::new(&model);
-            let qdot = DVector::zeros(n);
-            let terms = model
-                .compute_all_terms(&mut data, &spec.q0, &qdot)
-                .map_err(|source| PlantError::Model {
-                    arm: index,
-                    name: spec.name.clone(),
-                    source,
-                })?;
-            let mut arm = ArmState {
-                name: spec.name,
-                model,
-                data,
-                base: spec.base,
-                q: spec.q0,
-                qdot,
-                qddot: DVector::zeros(n),
-                friction: spec.friction.unwrap_or_else(|| DVector::zeros(n)),
-                terms,
-                ee_pose: Se3::identity(),
-                jacobian: Matrix6xX::zeros(n),
-                bias: Vector6::zeros(),
-                twist: Vector6::zeros(),
-                weld: None,
-                applied: Vector6::zeros(),
-                lambda: Vector6::zeros(),
-                external_torque: DVector::zeros(n),
-                force: DVector::zeros(n),
-                half_force: DVector::zeros(n),
-                half_jt: MatrixXx6::zeros(n),
-                mass_factor: DMatrix::zeros(n, n),
-                lever: Vector3::zeros(),
-                transport: Matrix6::identity(),
-                weld_velocity: Vector6::zeros(),
-                gamma: Vector6::zeros(),
-                free_gap: Vector6::zeros(),
-                inv_inertia_factor: Matrix6::zeros(),
-                half_transport: Matrix6::zeros(),
-                half_gap: Vector6::zeros(),
-            };
-            arm.refresh(index)?;
-            arms.push(arm);
+            arms.push(ArmState::at_rest(index, spec, &gravity)?);
         }
 
         let object = match object {
             None => None,
-            Some(spec) => {
-                spec.validate()?;
-                let centroid = arms
-                    .iter()
-                    .map(|a| a.ee_pose.translation)
-                    .sum::<Vector3<f64>>()
-                    / arms.len() as f64;
-                for arm in &mut arms {
-                    arm.weld = Some(Weld {
-                        offset: arm.ee_pose.translation - centroid,
-                        rotation: arm.ee_pose.rotation,
-                    });
-                }
-                let start = Se3::new(Matrix3::identity(), centroid);
-                Some(ObjectState {
-                    spec,
-                    position: centroid,
-                    orientation: UnitQuaternion::identity(),
-                    twist: Vector6::zeros(),
-                    acceleration: Vector6::zeros(),
-                    start,
-                    inertia: Inertia {
-                        mass: spec.mass,
-                        com: spec.com,
-                        rotational: spec.inertia,
-                    },
-                    mass_matrix: Matrix6::zeros(),
-                    applied: Vector6::zeros(),
-                    force: Vector6::zeros(),
-                })
-            }
+            Some(spec) => Some(weld_object(spec, &mut arms)?),
         };
         let reference_start = match &object {
             Some(o) => o.start,
@@ -717,6 +673,71 @@ impl Plant {
         });
         arms + object
     }
+}
+
+/// The plant's settings: at least one arm, a finite gravity, a positive substep, and
+/// stabilisation gains semi-implicit Euler keeps stable.
+fn check_settings(
+    arm_specs: &[ArmSpec],
+    gravity: &Vector3<f64>,
+    substep: f64,
+    stabilisation: &Stabilisation,
+) -> Result<()> {
+    if arm_specs.is_empty() {
+        return Err(PlantError::Invalid {
+            what: "plant".into(),
+            reason: "it has no arm".into(),
+        });
+    }
+    check_finite("gravity", gravity.as_slice())?;
+    if !(substep.is_finite() && substep > 0.0) {
+        return Err(PlantError::TimeStep { dt: substep });
+    }
+    for (what, g) in [
+        ("stabilisation rate gain", stabilisation.rate),
+        ("stabilisation position gain", stabilisation.position),
+    ] {
+        if !(0.0..=1.0).contains(&g) {
+            return Err(PlantError::Invalid {
+                what: what.into(),
+                reason: format!("{g} is outside [0, 1] (unstable with semi-implicit Euler)"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The object welded at the arms' end effectors, its reference point at their centroid.
+fn weld_object(spec: ObjectSpec, arms: &mut [ArmState]) -> Result<ObjectState> {
+    spec.validate()?;
+    let centroid = arms
+        .iter()
+        .map(|a| a.ee_pose.translation)
+        .sum::<Vector3<f64>>()
+        / arms.len() as f64;
+    for arm in arms.iter_mut() {
+        arm.weld = Some(Weld {
+            offset: arm.ee_pose.translation - centroid,
+            rotation: arm.ee_pose.rotation,
+        });
+    }
+    let start = Se3::new(Matrix3::identity(), centroid);
+    Ok(ObjectState {
+        spec,
+        position: centroid,
+        orientation: UnitQuaternion::identity(),
+        twist: Vector6::zeros(),
+        acceleration: Vector6::zeros(),
+        start,
+        inertia: Inertia {
+            mass: spec.mass,
+            com: spec.com,
+            rotational: spec.inertia,
+        },
+        mass_matrix: Matrix6::zeros(),
+        applied: Vector6::zeros(),
+        force: Vector6::zeros(),
+    })
 }
 
 fn weld_error(
