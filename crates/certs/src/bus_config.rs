@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use dyad_proto::keys;
+use dyad_proto::{Id, keys};
 use serde_json::{Value, json};
 
 use crate::{IdentityPaths, ROUTER, Role, Roster};
@@ -95,14 +95,55 @@ pub fn access_control(roster: &Roster, topology: Topology) -> Value {
     match topology {
         Topology::Mesh | Topology::Router => {}
     }
-    let (team, world) = (&roster.team, &roster.world);
+    let team = &roster.team;
     let roles = roster.roles();
     let cn = |r: &Role| r.common_name().to_owned();
     let everyone: Vec<String> = roles.iter().map(cn).collect();
     let coordinator = Role::Coordinator(roster.coordinator.clone());
     let simulator = Role::Simulator(roster.simulator.clone());
 
-    let mut rules = vec![
+    let mut rules = team_rules(roster);
+    let mut policies = vec![
+        policy("read".into(), vec!["read".into()], everyone.clone()),
+        policy("send".into(), vec!["send".into()], everyone.clone()),
+        policy(
+            "coordinator".into(),
+            vec![
+                "coordinator-put".into(),
+                "coordinator-token".into(),
+                "coordinator-serve".into(),
+            ],
+            vec![cn(&coordinator)],
+        ),
+        policy(
+            "simulator".into(),
+            vec!["simulator-put".into(), "simulator-token".into()],
+            vec![cn(&simulator)],
+        ),
+    ];
+    let mut publishers = vec![cn(&coordinator), cn(&simulator)];
+    for p in &roster.partners {
+        let (own_rules, own_policy) = partner_rules(team, p);
+        rules.extend(own_rules);
+        policies.push(own_policy);
+        publishers.push(p.to_string());
+    }
+    policies.push(policy("events".into(), vec!["events".into()], publishers));
+
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": roles.iter().map(subject).collect::<Vec<_>>(),
+        "policies": policies,
+    })
+}
+
+/// The rules of the team's fixed roles: everyone reads and sends, the coordinator puts
+/// gains and the status, the simulator its messages, and the events.
+fn team_rules(roster: &Roster) -> Vec<Value> {
+    let (team, world) = (&roster.team, &roster.world);
+    vec![
         rule(
             "read".into(),
             &READ_MESSAGES,
@@ -157,66 +198,43 @@ pub fn access_control(roster: &Roster, topology: Topology) -> Value {
             vec![keys::events(team)],
             "ingress",
         ),
-    ];
-    let mut policies = vec![
-        policy("read".into(), vec!["read".into()], everyone.clone()),
-        policy("send".into(), vec!["send".into()], everyone.clone()),
-        policy(
-            "coordinator".into(),
-            vec![
-                "coordinator-put".into(),
-                "coordinator-token".into(),
-                "coordinator-serve".into(),
-            ],
-            vec![cn(&coordinator)],
-        ),
-        policy(
-            "simulator".into(),
-            vec!["simulator-put".into(), "simulator-token".into()],
-            vec![cn(&simulator)],
-        ),
-    ];
-    let mut publishers = vec![cn(&coordinator), cn(&simulator)];
-    for p in &roster.partners {
-        let prefix = format!("partner-{p}");
-        rules.push(rule(
+    ]
+}
+
+/// A partner's rules (put its own state, its token, serve its own config) and the
+/// policy granting them to it alone.
+fn partner_rules(team: &Id, p: &Id) -> (Vec<Value>, Value) {
+    let prefix = format!("partner-{p}");
+    let rules = vec![
+        rule(
             format!("{prefix}-put"),
             &["put"],
             vec![keys::partner_state(team, p)],
             "ingress",
-        ));
-        rules.push(rule(
+        ),
+        rule(
             format!("{prefix}-token"),
             &["liveliness_token"],
             vec![keys::alive(team, p)],
             "ingress",
-        ));
-        rules.push(rule(
+        ),
+        rule(
             format!("{prefix}-serve"),
             &["declare_queryable", "reply"],
             vec![keys::query_partner_config(team, p)],
             "ingress",
-        ));
-        policies.push(policy(
-            prefix.clone(),
-            vec![
-                format!("{prefix}-put"),
-                format!("{prefix}-token"),
-                format!("{prefix}-serve"),
-            ],
-            vec![p.to_string()],
-        ));
-        publishers.push(p.to_string());
-    }
-    policies.push(policy("events".into(), vec!["events".into()], publishers));
-
-    json!({
-        "enabled": true,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": roles.iter().map(subject).collect::<Vec<_>>(),
-        "policies": policies,
-    })
+        ),
+    ];
+    let grant = policy(
+        prefix.clone(),
+        vec![
+            format!("{prefix}-put"),
+            format!("{prefix}-token"),
+            format!("{prefix}-serve"),
+        ],
+        vec![p.to_string()],
+    );
+    (rules, grant)
 }
 
 /// The `access_control` block of a client in a [`Topology::Router`] deployment: it

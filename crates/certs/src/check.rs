@@ -74,13 +74,53 @@ pub fn check_identity(paths: &IdentityPaths, now: SystemTime) -> Result<Identity
     let (not_before, not_after) = valid_at(&paths.cert, &cert, now)?;
     valid_at(&paths.ca, &ca, now)?;
 
-    // The same verifier (rustls-webpki) and algorithms (ring) zenoh's TLS link uses, so
-    // what passes here passes the handshake.
-    let anchor = webpki::anchor_from_trusted_cert(&ca_der).map_err(|e| CertError::Parse {
+    verify_issued(paths, &ca_der, &cert_der, now)?;
+
+    let key = KeyPair::try_from(&key_der).map_err(|e| CertError::Parse {
+        path: paths.key.clone(),
+        problem: format!(
+            "not a private key this build can use (PKCS#8 ECDSA, Ed25519 or RSA): {}",
+            one_line(e)
+        ),
+    })?;
+    if key.der_bytes() != &cert.public_key().subject_public_key.data[..] {
+        return Err(CertError::KeyMismatch {
+            key: paths.key.clone(),
+            cert: paths.cert.clone(),
+        });
+    }
+
+    let common_name = cert
+        .subject()
+        .iter_common_name()
+        .next()
+        .and_then(|cn| cn.as_str().ok())
+        .ok_or_else(|| CertError::Parse {
+            path: paths.cert.clone(),
+            problem: "certificate has no common name (access control needs one)".into(),
+        })?
+        .to_owned();
+    Ok(Identity {
+        common_name,
+        not_before,
+        not_after,
+    })
+}
+
+/// Whether the CA issued the certificate for both listening and connecting at `now`. The
+/// same verifier (rustls-webpki) and algorithms (ring) zenoh's TLS link uses, so what
+/// passes here passes the handshake.
+fn verify_issued(
+    paths: &IdentityPaths,
+    ca_der: &CertificateDer<'static>,
+    cert_der: &CertificateDer<'static>,
+    now: SystemTime,
+) -> Result<(), CertError> {
+    let anchor = webpki::anchor_from_trusted_cert(ca_der).map_err(|e| CertError::Parse {
         path: paths.ca.clone(),
         problem: format!("not a usable CA certificate ({})", one_line(e)),
     })?;
-    let leaf = EndEntityCert::try_from(&cert_der).map_err(|e| CertError::Parse {
+    let leaf = EndEntityCert::try_from(cert_der).map_err(|e| CertError::Parse {
         path: paths.cert.clone(),
         problem: format!("not a usable certificate ({})", one_line(e)),
     })?;
@@ -119,36 +159,7 @@ pub fn check_identity(paths: &IdentityPaths, now: SystemTime) -> Result<Identity
             }
         })?;
     }
-
-    let key = KeyPair::try_from(&key_der).map_err(|e| CertError::Parse {
-        path: paths.key.clone(),
-        problem: format!(
-            "not a private key this build can use (PKCS#8 ECDSA, Ed25519 or RSA): {}",
-            one_line(e)
-        ),
-    })?;
-    if key.der_bytes() != &cert.public_key().subject_public_key.data[..] {
-        return Err(CertError::KeyMismatch {
-            key: paths.key.clone(),
-            cert: paths.cert.clone(),
-        });
-    }
-
-    let common_name = cert
-        .subject()
-        .iter_common_name()
-        .next()
-        .and_then(|cn| cn.as_str().ok())
-        .ok_or_else(|| CertError::Parse {
-            path: paths.cert.clone(),
-            problem: "certificate has no common name (access control needs one)".into(),
-        })?
-        .to_owned();
-    Ok(Identity {
-        common_name,
-        not_before,
-        not_after,
-    })
+    Ok(())
 }
 
 /// [`check_identity`], and the certificate must be `role`'s: a service started with a

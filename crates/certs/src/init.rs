@@ -141,6 +141,28 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
     }
     let sans = subject_alt_names(&options.extra_sans)?;
 
+    let set = planned_set(dir, roster);
+
+    // Check every file before writing any, so a refusal leaves the directory untouched.
+    refuse_existing(dir, &set)?;
+
+    let (not_before, not_after) = validity(options)?;
+    let team_org = format!("dyad {}", roster.team);
+
+    let planned = issue(&set, &sans, &team_org, (not_before, not_after))?;
+
+    write_all(dir, &planned)?;
+
+    Ok(CredentialSet {
+        not_before: to_system_time(not_before),
+        not_after: to_system_time(not_after),
+        ..set
+    })
+}
+
+/// The set `init` makes in `dir` for `roster`: the CA's files, the roster's, and each
+/// role's (its validity filled in once the certificates are made).
+fn planned_set(dir: &Path, roster: &Roster) -> CredentialSet {
     let ca_paths = IdentityPaths::ca_in_dir(dir);
     let roles = roster.roles();
     let credentials: Vec<Credential> = roles
@@ -151,7 +173,7 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
             paths: IdentityPaths::in_dir(dir, role),
         })
         .collect();
-    let set = CredentialSet {
+    CredentialSet {
         dir: dir.to_owned(),
         ca_cert: ca_paths.0,
         ca_key: ca_paths.1,
@@ -160,9 +182,11 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
         not_before: UNIX_EPOCH,
         not_after: UNIX_EPOCH,
         credentials,
-    };
+    }
+}
 
-    // Check every file before writing any, so a refusal leaves the directory untouched.
+/// Refuses a `dir` that is not a directory or already holds any of the set's files.
+fn refuse_existing(dir: &Path, set: &CredentialSet) -> Result<(), CertError> {
     if dir.exists() && !dir.is_dir() {
         return Err(CertError::Io {
             action: "use as a directory",
@@ -178,14 +202,22 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
             });
         }
     }
+    Ok(())
+}
 
-    let (not_before, not_after) = validity(options)?;
-    let team_org = format!("dyad {}", roster.team);
-
+/// The CA and every role's key and certificate, signed by it, with the roster: the
+/// files to write, not yet written.
+fn issue(
+    set: &CredentialSet,
+    sans: &[SanType],
+    team_org: &str,
+    (not_before, not_after): (OffsetDateTime, OffsetDateTime),
+) -> Result<Vec<Planned>, CertError> {
+    let roster = &set.roster;
     // The CA: may sign leaves only (path length 0), valid as long as they are.
     let ca_key = KeyPair::generate_for(KEY_ALGORITHM)?;
     let mut ca_params = CertificateParams::default();
-    ca_params.distinguished_name = name(&format!("dyad {} CA", roster.team), &team_org);
+    ca_params.distinguished_name = name(&format!("dyad {} CA", roster.team), team_org);
     ca_params.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
     ca_params.key_usages = vec![
         KeyUsagePurpose::KeyCertSign,
@@ -217,8 +249,8 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
     for credential in &set.credentials {
         let key = KeyPair::generate_for(KEY_ALGORITHM)?;
         let mut params = CertificateParams::default();
-        params.distinguished_name = name(&credential.common_name, &team_org);
-        params.subject_alt_names = sans.clone();
+        params.distinguished_name = name(&credential.common_name, team_org);
+        params.subject_alt_names = sans.to_vec();
         params.is_ca = IsCa::ExplicitNoCa;
         params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         params.extended_key_usages = vec![
@@ -240,7 +272,12 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
             mode: KEY_MODE,
         });
     }
+    Ok(planned)
+}
 
+/// Writes the planned files into `dir` (created if absent); on a failure removes what it
+/// wrote, and `dir` if it made it.
+fn write_all(dir: &Path, planned: &[Planned]) -> Result<(), CertError> {
     let created_dir = !dir.exists();
     fs::create_dir_all(dir).map_err(|source| CertError::Io {
         action: "create directory",
@@ -248,7 +285,7 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
         source,
     })?;
     let mut written: Vec<&Path> = Vec::new();
-    for file in &planned {
+    for file in planned {
         if let Err(e) = write_new(file) {
             // Leave no half set behind: a CA without its leaves is worse than nothing.
             for path in written {
@@ -261,12 +298,7 @@ pub fn init(dir: &Path, options: &InitOptions) -> Result<CredentialSet, CertErro
         }
         written.push(&file.path);
     }
-
-    Ok(CredentialSet {
-        not_before: to_system_time(not_before),
-        not_after: to_system_time(not_after),
-        ..set
-    })
+    Ok(())
 }
 
 /// `localhost`, `127.0.0.1`, then the extra names, each once.
