@@ -307,10 +307,6 @@ fn micrometres(v: &Option<[f64; 6]>) -> String {
 /// The terminal view of a snapshot.
 pub fn render(s: &Snapshot) -> String {
     let mut out = String::new();
-    let line = |out: &mut String, text: String| {
-        out.push_str(&text);
-        out.push('\n');
-    };
     match &s.coordinator {
         Some(c) => line(
             &mut out,
@@ -325,6 +321,29 @@ pub fn render(s: &Snapshot) -> String {
         ),
         None => line(&mut out, format!("team {}: no coordinator heard", s.team)),
     }
+    let table = partner_table(s);
+    line(&mut out, table.to_string());
+    line(
+        &mut out,
+        format!(
+            "reference point deviation: predicted {} (reference wrench), measured {}",
+            micrometres(&s.predicted_deviation),
+            micrometres(&s.measured_deviation)
+        ),
+    );
+    compensation_lines(&mut out, s);
+    alarm_and_event_lines(&mut out, s);
+    out
+}
+
+/// One line of the view.
+fn line(out: &mut String, text: String) {
+    out.push_str(&text);
+    out.push('\n');
+}
+
+/// The partners, a row each: link, gains, stiffness, tank and state age.
+fn partner_table(s: &Snapshot) -> comfy_table::Table {
     let mut table = comfy_table::Table::new();
     table.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
     table.set_header([
@@ -362,15 +381,11 @@ pub fn render(s: &Snapshot) -> String {
                 .unwrap_or_else(|| "none heard".into()),
         ]);
     }
-    line(&mut out, table.to_string());
-    line(
-        &mut out,
-        format!(
-            "reference point deviation: predicted {} (reference wrench), measured {}",
-            micrometres(&s.predicted_deviation),
-            micrometres(&s.measured_deviation)
-        ),
-    );
+    table
+}
+
+/// The compensation in force and the last one made, with its latency.
+fn compensation_lines(out: &mut String, s: &Snapshot) {
     if let Some(c) = &s.compensation {
         let mut text = if c.active {
             format!(
@@ -385,7 +400,7 @@ pub fn render(s: &Snapshot) -> String {
         if !c.binding_bounds.is_empty() {
             text.push_str(&format!(", bounded by {}", c.binding_bounds.join(", ")));
         }
-        line(&mut out, text);
+        line(out, text);
     }
     if let Some(c) = &s.last_compensation {
         let latency = c
@@ -393,20 +408,24 @@ pub fn render(s: &Snapshot) -> String {
             .map(|l| format!("{:.2} ms", l * 1e3))
             .unwrap_or_else(|| "not measured".into());
         line(
-            &mut out,
+            out,
             format!(
                 "last compensation at t = {:.3} s: {} (latency {latency})",
                 c.stamp, c.message
             ),
         );
     }
+}
+
+/// The alarms raised, and the recent events.
+fn alarm_and_event_lines(out: &mut String, s: &Snapshot) {
     if s.alarms.is_empty() {
-        line(&mut out, "alarms: none".into());
+        line(out, "alarms: none".into());
     } else {
-        line(&mut out, "alarms:".into());
+        line(out, "alarms:".into());
         for a in &s.alarms {
             line(
-                &mut out,
+                out,
                 format!(
                     "  {:?}{} since t = {:.3} s: {}",
                     a.kind,
@@ -421,10 +440,10 @@ pub fn render(s: &Snapshot) -> String {
         }
     }
     if !s.events.is_empty() {
-        line(&mut out, "recent events:".into());
+        line(out, "recent events:".into());
         for e in &s.events {
             line(
-                &mut out,
+                out,
                 format!(
                     "  t = {:.3} s {:?}{}: {}",
                     e.stamp,
@@ -438,7 +457,6 @@ pub fn render(s: &Snapshot) -> String {
             );
         }
     }
-    out
 }
 
 fn list(ids: &[String]) -> String {
