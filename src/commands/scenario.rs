@@ -142,6 +142,26 @@ fn norm(v: &[f64; 3]) -> f64 {
 
 fn table(r: &Report) -> String {
     let mut out = vec![format!("scenario {}", r.scenario)];
+    phase_lines(r, &mut out);
+    exact_lines(r, &mut out);
+    event_lines(r, &mut out);
+    compensation_lines(r, &mut out);
+    out.push(
+        "err: the full model at the phase's end configuration; nominal: at its start (before \
+         the load); paper: eqs. (21)–(22) position-only"
+            .into(),
+    );
+    out.push(format!(
+        "largest weld drift {:.2e} m, {:.2e} rad",
+        r.max_weld_drift[0], r.max_weld_drift[1]
+    ));
+    out.extend(r.arms.iter().map(torque_line));
+    out.join("\n")
+}
+
+/// The phases: measured against the full, nominal and paper's predictions, with the
+/// internal wrench of each.
+fn phase_lines(r: &Report, out: &mut Vec<String>) {
     out.push(format!(
         "{:>13}  {:^29}  {:^29}  {:^29}  {:>9} {:>11} {:>10}",
         "phase (s)",
@@ -181,6 +201,10 @@ fn table(r: &Report) -> String {
         ));
         out.push(internal_line(p));
     }
+}
+
+/// The exact static solve's prediction per phase, when the run made it.
+fn exact_lines(r: &Report, out: &mut Vec<String>) {
     if r.phases.iter().any(|p| p.predicted_exact.is_some()) {
         out.push("exact static solve, from the state before each phase:".into());
         for p in &r.phases {
@@ -200,6 +224,10 @@ fn table(r: &Report) -> String {
             }
         }
     }
+}
+
+/// How far the deviation moved at each event, and each event's largest excursion.
+fn event_lines(r: &Report, out: &mut Vec<String>) {
     for pair in r.phases.windows(2) {
         let (a, b) = (&pair[0], &pair[1]);
         let d = [
@@ -224,6 +252,10 @@ fn table(r: &Report) -> String {
             e.max_excursion * 1e6
         ));
     }
+}
+
+/// Each compensation: its trigger, the gains commanded, and a binding bound's deficit.
+fn compensation_lines(r: &Report, out: &mut Vec<String>) {
     for c in &r.compensations {
         let gains: Vec<String> = c
             .commands
@@ -254,17 +286,6 @@ fn table(r: &Report) -> String {
             }
         ));
     }
-    out.push(
-        "err: the full model at the phase's end configuration; nominal: at its start (before \
-         the load); paper: eqs. (21)–(22) position-only"
-            .into(),
-    );
-    out.push(format!(
-        "largest weld drift {:.2e} m, {:.2e} rad",
-        r.max_weld_drift[0], r.max_weld_drift[1]
-    ));
-    out.extend(r.arms.iter().map(torque_line));
-    out.join("\n")
 }
 
 /// An arm's largest commanded torque rate (τ − g, every control tick) against its limit.
