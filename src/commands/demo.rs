@@ -358,17 +358,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     })?;
     let certs = credentials(args, &scenario, &team, world, &dir)?;
     if let Some(c) = &certs {
-        eprintln!(
-            "dyad: every role on mutual TLS with access control; the observer's zenoh config is {} (watch the team: dyad status --certs {}{} --port {})",
-            c.join("observer.json5").display(),
-            c.display(),
-            if args.router {
-                " --router 127.0.0.1"
-            } else {
-                ""
-            },
-            args.port
-        );
+        announce_certs(args, c);
     }
     let setup = Setup {
         args,
@@ -398,6 +388,51 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     };
     let codes = stop_all(&mut roles, grace).await;
     // Every child has stopped: nothing more to record.
+    let recorded = finish_recording(&mut window).await;
+    dyad_bus::close(&window.session).await;
+    // The simulator flushed its trace before announcing `finished` (or, stopped, before
+    // it exited), and has exited.
+    let trace = match (&watched.failure, interrupted) {
+        (None, false) => Some(read_trace(&configs.trace)),
+        (None, true) => read_trace(&configs.trace).ok().map(Ok),
+        (Some(_), _) => None,
+    };
+    let summary = sim_summary(&configs.summary);
+    let _ = std::fs::remove_dir_all(&setup.dir);
+    check_ended(&watched.failure, &codes, interrupted, recorded)?;
+    let trace = trace
+        .transpose()
+        .map_err(|e| CliError::input(format!("demo failed: {e}")))?
+        .unwrap_or_default();
+    let mut r = report(&setup, watched, trace, &boundaries, wall_time);
+    r.interrupted = interrupted;
+    if let Some(s) = summary {
+        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
+        r.repeated_torques = s["repeated_torques"].clone();
+    }
+    Ok(r)
+}
+
+/// Where the observer's config is, and how to watch the secured team.
+fn announce_certs(args: &Args, c: &Path) {
+    eprintln!(
+        "dyad: every role on mutual TLS with access control; the observer's zenoh config is {} (watch the team: dyad status --certs {}{} --port {})",
+        c.join("observer.json5").display(),
+        c.display(),
+        if args.router {
+            " --router 127.0.0.1"
+        } else {
+            ""
+        },
+        args.port
+    );
+}
+
+/// Stops the recording, if any (every child has stopped: nothing more to record), and
+/// says what it wrote.
+async fn finish_recording(
+    window: &mut Window,
+) -> Option<Result<dyad_record::RecordSummary, dyad_record::RecordError>> {
     let recorded = match window.recording.take() {
         Some(r) => Some(r.finish().await),
         None => None,
@@ -414,17 +449,18 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         Some(Err(e)) => eprintln!("dyad: error: {e}"),
         None => {}
     }
-    dyad_bus::close(&window.session).await;
-    // The simulator flushed its trace before announcing `finished` (or, stopped, before
-    // it exited), and has exited.
-    let trace = match (&watched.failure, interrupted) {
-        (None, false) => Some(read_trace(&configs.trace)),
-        (None, true) => read_trace(&configs.trace).ok().map(Ok),
-        (Some(_), _) => None,
-    };
-    let summary = sim_summary(&configs.summary);
-    let _ = std::fs::remove_dir_all(&setup.dir);
-    if let Some(why) = &watched.failure {
+    recorded
+}
+
+/// Whether the run ended well: no failure seen, every child exited cleanly (unless
+/// interrupted), the recording written.
+fn check_ended(
+    failure: &Option<String>,
+    codes: &[(String, Option<i32>)],
+    interrupted: bool,
+    recorded: Option<Result<dyad_record::RecordSummary, dyad_record::RecordError>>,
+) -> Result<(), CliError> {
+    if let Some(why) = failure {
         return Err(CliError::input(format!("demo failed: {why}")));
     }
     let bad: Vec<String> = codes
@@ -439,15 +475,5 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     if let Some(Err(e)) = recorded {
         return Err(CliError::input(e.to_string()));
     }
-    let trace = trace
-        .transpose()
-        .map_err(|e| CliError::input(format!("demo failed: {e}")))?
-        .unwrap_or_default();
-    let mut r = report(&setup, watched, trace, &boundaries, wall_time);
-    r.interrupted = interrupted;
-    if let Some(s) = summary {
-        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
-        r.repeated_torques = s["repeated_torques"].clone();
-    }
-    Ok(r)
+    Ok(())
 }
