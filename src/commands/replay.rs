@@ -212,44 +212,8 @@ async fn replay(args: &Args) -> Result<ReplaySummary, CliError> {
     let session = dyad_bus::open(&settings)
         .await
         .map_err(|e| CliError::input(format!("dyad replay: {e}")))?;
-    let mut topics: Vec<String> = Vec::new();
-    let mut index: BTreeMap<String, Option<usize>> = BTreeMap::new();
-    let mut plan = Vec::with_capacity(messages.len());
-    let mut skipped = 0;
-    for m in messages {
-        let topic = &m.channel.topic;
-        let slot = *index.entry(topic.clone()).or_insert_with(|| {
-            selected(topic, &only, &skip).then(|| {
-                topics.push(topic.clone());
-                topics.len() - 1
-            })
-        });
-        match slot {
-            Some(topic) => plan.push(Planned {
-                topic,
-                log_time: m.log_time,
-                data: m.data,
-            }),
-            None => skipped += 1,
-        }
-    }
-    let mut publishers = Vec::with_capacity(topics.len());
-    for t in &topics {
-        let qos = Qos::for_key(t);
-        let p = session
-            .declare_publisher(t.clone())
-            .encoding(Encoding::APPLICATION_JSON)
-            // Block, never drop, whatever the topic's live class: a replay exists to
-            // deliver the recording.
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .priority(qos.priority())
-            .express(qos.express())
-            .await
-            .map_err(|e| {
-                CliError::input(format!("dyad replay: declaring a publisher on {t:?}: {e}"))
-            })?;
-        publishers.push(p);
-    }
+    let (topics, plan, skipped) = plan_messages(messages, &only, &skip);
+    let publishers = declare_publishers(&session, &topics).await?;
     wait_for_subscribers(&publishers, Duration::from_secs_f64(args.wait)).await;
     let mut summary = ReplaySummary {
         file: args.file.display().to_string(),
@@ -308,6 +272,62 @@ async fn replay(args: &Args) -> Result<ReplaySummary, CliError> {
     drop(publishers);
     dyad_bus::close(&session).await;
     Ok(summary)
+}
+
+/// The messages to replay, each with its topic's index, in the recording's order: the
+/// selected topics, the plan, and how many messages were skipped.
+fn plan_messages<'a>(
+    messages: Vec<mcap::Message<'a>>,
+    only: &[KeyExpr<'_>],
+    skip: &[KeyExpr<'_>],
+) -> (Vec<String>, Vec<Planned<'a>>, u64) {
+    let mut topics: Vec<String> = Vec::new();
+    let mut index: BTreeMap<String, Option<usize>> = BTreeMap::new();
+    let mut plan = Vec::with_capacity(messages.len());
+    let mut skipped = 0;
+    for m in messages {
+        let topic = &m.channel.topic;
+        let slot = *index.entry(topic.clone()).or_insert_with(|| {
+            selected(topic, only, skip).then(|| {
+                topics.push(topic.clone());
+                topics.len() - 1
+            })
+        });
+        match slot {
+            Some(topic) => plan.push(Planned {
+                topic,
+                log_time: m.log_time,
+                data: m.data,
+            }),
+            None => skipped += 1,
+        }
+    }
+    (topics, plan, skipped)
+}
+
+/// A publisher per topic, blocking rather than dropping, at the topic's priority.
+async fn declare_publishers<'s>(
+    session: &'s zenoh::Session,
+    topics: &[String],
+) -> Result<Vec<zenoh::pubsub::Publisher<'s>>, CliError> {
+    let mut publishers = Vec::with_capacity(topics.len());
+    for t in topics {
+        let qos = Qos::for_key(t);
+        let p = session
+            .declare_publisher(t.clone())
+            .encoding(Encoding::APPLICATION_JSON)
+            // Block, never drop, whatever the topic's live class: a replay exists to
+            // deliver the recording.
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .priority(qos.priority())
+            .express(qos.express())
+            .await
+            .map_err(|e| {
+                CliError::input(format!("dyad replay: declaring a publisher on {t:?}: {e}"))
+            })?;
+        publishers.push(p);
+    }
+    Ok(publishers)
 }
 
 /// Waits until some publisher has a subscriber, or `limit` passes (then warns).
