@@ -1,8 +1,8 @@
 //! `dyad model`: the robot model at one configuration, in the reference file's layout.
 
 use dyad_deviation::apparent_mass;
-use dyad_model::Data;
-use nalgebra::DMatrix;
+use dyad_model::{Data, Model};
+use nalgebra::{DMatrix, DVector};
 use serde_json::{Map, Value, json};
 
 use crate::commands::load_robot;
@@ -33,18 +33,8 @@ pub fn run(args: Args) -> Result<(), CliError> {
     let (_, model) = load_robot(&args.robot)?;
     let n = model.nq();
     let q = vector_of(&args.q.0, n, "--q").map_err(CliError::input)?;
-    let v = args
-        .v
-        .as_ref()
-        .map(|v| vector_of(&v.0, n, "--v"))
-        .transpose()
-        .map_err(CliError::input)?;
-    let tau = args
-        .tau
-        .as_ref()
-        .map(|t| vector_of(&t.0, n, "--tau"))
-        .transpose()
-        .map_err(CliError::input)?;
+    let v = optional_vector(args.v.as_ref(), n, "--v")?;
+    let tau = optional_vector(args.tau.as_ref(), n, "--tau")?;
 
     let mut data = Data::new(&model);
     model.forward_kinematics(&mut data, &q)?;
@@ -93,38 +83,83 @@ pub fn run(args: Args) -> Result<(), CliError> {
         table("apparent mass, position only Λ_p (kg)", &lambda_p, 1.0, 4),
     ];
     if let Some(v) = &v {
-        let h = model.coriolis_centrifugal_torque(&mut data, &q, v)?;
-        let jdot_qdot = model.frame_bias_acceleration(&mut data, &q, v, model.end_effector)?;
-        out.insert("coriolis_centrifugal_torque".into(), json!(list(&h)));
-        out.insert("bias_acceleration".into(), json!(list(&jdot_qdot)));
-        text.push(table(
-            "Coriolis and centrifugal torque h (N·m)",
-            &h.transpose(),
-            1.0,
-            5,
-        ));
-        text.push(table(
-            "J̇q̇ [a; α] (classical, base axes)",
-            &jdot_qdot.transpose(),
-            1.0,
-            5,
-        ));
+        velocity_terms(&model, &mut data, &q, v, &mut out, &mut text)?;
     }
     if let Some(tau) = &tau {
-        let rest = nalgebra::DVector::zeros(n);
-        let qdd = model.forward_dynamics(&mut data, &q, v.as_ref().unwrap_or(&rest), tau)?;
-        out.insert("forward_dynamics_qdd".into(), json!(list(&qdd)));
-        text.push(table(
-            "forward dynamics q̈ (rad/s²)",
-            &qdd.transpose(),
-            1.0,
-            5,
-        ));
+        forward_dynamics(
+            &model,
+            &mut data,
+            (&q, v.as_ref()),
+            tau,
+            &mut out,
+            &mut text,
+        )?;
     }
     if args.json {
         emit(&Value::Object(out).to_string());
     } else {
         emit(&text.join("\n"));
     }
+    Ok(())
+}
+
+/// An optional joint vector argument (`--v`, `--tau`) of `n` entries.
+fn optional_vector(
+    arg: Option<&List>,
+    n: usize,
+    what: &str,
+) -> Result<Option<DVector<f64>>, CliError> {
+    arg.map(|x| vector_of(&x.0, n, what))
+        .transpose()
+        .map_err(CliError::input)
+}
+
+/// With `--v`: the Coriolis and centrifugal torque and the frame's bias acceleration.
+fn velocity_terms(
+    model: &Model,
+    data: &mut Data,
+    q: &DVector<f64>,
+    v: &DVector<f64>,
+    out: &mut Map<String, Value>,
+    text: &mut Vec<String>,
+) -> Result<(), CliError> {
+    let h = model.coriolis_centrifugal_torque(data, q, v)?;
+    let jdot_qdot = model.frame_bias_acceleration(data, q, v, model.end_effector)?;
+    out.insert("coriolis_centrifugal_torque".into(), json!(list(&h)));
+    out.insert("bias_acceleration".into(), json!(list(&jdot_qdot)));
+    text.push(table(
+        "Coriolis and centrifugal torque h (N·m)",
+        &h.transpose(),
+        1.0,
+        5,
+    ));
+    text.push(table(
+        "J̇q̇ [a; α] (classical, base axes)",
+        &jdot_qdot.transpose(),
+        1.0,
+        5,
+    ));
+    Ok(())
+}
+
+/// With `--tau`: the forward dynamics' q̈ (at rest when no `--v` is given).
+fn forward_dynamics(
+    model: &Model,
+    data: &mut Data,
+    (q, v): (&DVector<f64>, Option<&DVector<f64>>),
+    tau: &DVector<f64>,
+    out: &mut Map<String, Value>,
+    text: &mut Vec<String>,
+) -> Result<(), CliError> {
+    let n = model.nq();
+    let rest = nalgebra::DVector::zeros(n);
+    let qdd = model.forward_dynamics(data, q, v.unwrap_or(&rest), tau)?;
+    out.insert("forward_dynamics_qdd".into(), json!(list(&qdd)));
+    text.push(table(
+        "forward dynamics q̈ (rad/s²)",
+        &qdd.transpose(),
+        1.0,
+        5,
+    ));
     Ok(())
 }
