@@ -287,13 +287,7 @@ fn json_report(args: &Args, found: &Found) -> serde_json::Value {
 }
 
 fn text_report(args: &Args, model: &Model, found: &Found) -> String {
-    let (m, prediction, summary, wrench_box) = (
-        found.m,
-        &found.prediction,
-        &found.summary,
-        &found.wrench_box,
-    );
-    let axes = ["x", "y", "z", "rx", "ry", "rz"];
+    let (m, prediction, wrench_box) = (found.m, &found.prediction, &found.wrench_box);
     let mut text = vec![
         format!(
             "{:?} controller, {} space, end effector {} (base axes)",
@@ -337,6 +331,15 @@ fn text_report(args: &Args, model: &Model, found: &Found) -> String {
                 .join(", ")
         ),
     ];
+    polytope_lines(found, &mut text);
+    force_lines(found, &mut text);
+    text.join("\n")
+}
+
+/// The polytope's extent per axis, its size, and the exact solve's worst case.
+fn polytope_lines(found: &Found, text: &mut Vec<String>) {
+    let (m, summary) = (found.m, &found.summary);
+    let axes = ["x", "y", "z", "rx", "ry", "rz"];
     for (axis, [lo, hi]) in axes.iter().zip(&summary.extents) {
         text.push(format!(
             "  {axis:>2}: {:>10.4} .. {:>10.4} mm",
@@ -359,6 +362,10 @@ fn text_report(args: &Args, model: &Model, found: &Found) -> String {
             (worst - summary.max_norm) * 1e6
         ));
     }
+}
+
+/// The deviation under `--force`, linear and (when solved) exact.
+fn force_lines(found: &Found, text: &mut Vec<String>) {
     if let Some(d) = &found.deviation {
         let show = |v: &DVector<f64>| {
             v.iter()
@@ -377,5 +384,4 @@ fn text_report(args: &Args, model: &Model, found: &Found) -> String {
             ));
         }
     }
-    text.join("\n")
 }

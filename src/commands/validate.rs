@@ -246,68 +246,76 @@ fn draw(
         for (row, t0) in [(0, 0.0), (1, 0.5 * o.duration)] {
             let area = &panels[row * 2 + col];
             let part: Vec<&(f64, [f64; 5])> = b.iter().filter(|(t, _)| *t >= t0).collect();
-            let lo = part.iter().map(|(_, p)| p[0]).fold(f64::INFINITY, f64::min);
-            let hi = part
-                .iter()
-                .map(|(_, p)| p[4])
-                .fold(f64::NEG_INFINITY, f64::max);
-            let pad = ((hi - lo) * 0.1).max(1e-6);
-            let mut chart = ChartBuilder::on(area)
-                .caption(
-                    format!(
-                        "‖ε̂‖ − ‖ε_s‖ (µm), ±{} N on x — {name}{}",
-                        o.force,
-                        if row == 1 { " (static phase)" } else { "" }
-                    ),
-                    ("sans-serif", 14),
-                )
-                .margin(8)
-                .x_label_area_size(30)
-                .y_label_area_size(70)
-                .build_cartesian_2d(t0..o.duration, (lo - pad)..(hi + pad))?;
-            chart
-                .configure_mesh()
-                .x_desc("t (s), force from t = 0")
-                .y_desc("µm")
-                .draw()?;
-            let band = |i: usize, j: usize| -> Vec<(f64, f64)> {
-                part.iter()
-                    .map(|(t, p)| (*t, p[i]))
-                    .chain(part.iter().rev().map(|(t, p)| (*t, p[j])))
-                    .collect()
-            };
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    band(0, 4),
-                    BLUE.mix(0.12).filled(),
-                )))?
-                .label("5–95 %")
-                .legend(|(x, y)| {
-                    Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.12).filled())
-                });
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    band(1, 3),
-                    BLUE.mix(0.35).filled(),
-                )))?
-                .label("interquartile range")
-                .legend(|(x, y)| {
-                    Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.35).filled())
-                });
-            chart
-                .draw_series(LineSeries::new(
-                    part.iter().map(|(t, p)| (*t, p[2])),
-                    BLUE.stroke_width(2),
-                ))?
-                .label("median")
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
-            chart
-                .configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()?;
+            draw_panel(area, &part, (name, row, t0), o)?;
         }
     }
     root.present()?;
+    Ok(())
+}
+
+/// One panel: the bands of `part` (the runs' percentiles over time from `t0`) for the
+/// model `name`, the static phase in the second row.
+fn draw_panel(
+    area: &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>,
+    part: &[&(f64, [f64; 5])],
+    (name, row, t0): (&str, usize, f64),
+    o: &SweepOptions,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let lo = part.iter().map(|(_, p)| p[0]).fold(f64::INFINITY, f64::min);
+    let hi = part
+        .iter()
+        .map(|(_, p)| p[4])
+        .fold(f64::NEG_INFINITY, f64::max);
+    let pad = ((hi - lo) * 0.1).max(1e-6);
+    let mut chart = ChartBuilder::on(area)
+        .caption(
+            format!(
+                "‖ε̂‖ − ‖ε_s‖ (µm), ±{} N on x — {name}{}",
+                o.force,
+                if row == 1 { " (static phase)" } else { "" }
+            ),
+            ("sans-serif", 14),
+        )
+        .margin(8)
+        .x_label_area_size(30)
+        .y_label_area_size(70)
+        .build_cartesian_2d(t0..o.duration, (lo - pad)..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("t (s), force from t = 0")
+        .y_desc("µm")
+        .draw()?;
+    let band = |i: usize, j: usize| -> Vec<(f64, f64)> {
+        part.iter()
+            .map(|(t, p)| (*t, p[i]))
+            .chain(part.iter().rev().map(|(t, p)| (*t, p[j])))
+            .collect()
+    };
+    chart
+        .draw_series(std::iter::once(Polygon::new(
+            band(0, 4),
+            BLUE.mix(0.12).filled(),
+        )))?
+        .label("5–95 %")
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.12).filled()));
+    chart
+        .draw_series(std::iter::once(Polygon::new(
+            band(1, 3),
+            BLUE.mix(0.35).filled(),
+        )))?
+        .label("interquartile range")
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.35).filled()));
+    chart
+        .draw_series(LineSeries::new(
+            part.iter().map(|(t, p)| (*t, p[2])),
+            BLUE.stroke_width(2),
+        ))?
+        .label("median")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
     Ok(())
 }
