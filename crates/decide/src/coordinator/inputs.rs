@@ -82,68 +82,12 @@ impl Coordinator {
         let dead_band = self.cfg.dead_band;
         let rec = self.partners.entry(id.clone()).or_default();
         let first = rec.state.is_none();
-        // Announced ramps: the first one that has not ended is what the partner's own
-        // gains are heading to.
-        if let Some(r) = state
-            .planned_ramps
-            .iter()
-            .find(|r| r.start + r.duration > now)
-        {
-            if rec.ramp.as_ref() != Some(r) {
-                tracing::info!(partner = %id, start = r.start, duration = r.duration, reason = %r.reason, "ramp announced");
-            }
-            rec.ramp = Some(r.clone());
-        } else if rec
-            .ramp
-            .as_ref()
-            .is_some_and(|r| r.start + r.duration <= now)
-        {
-            rec.ramp = None;
-        }
+        note_ramp(rec, &id, &state, now);
         let kind = state.kind;
         let seq = state.header.seq;
         rec.state = Some(state);
-        let mut timing = None;
-        let mut trigger = first;
-        // Which way the stiffness moved since the last plan (+1 stiffer, −1 weaker).
-        let mut direction = 0.0;
-        match kind {
-            PartnerKind::Robot => {
-                if let Some((own, announced)) = effective_own(rec) {
-                    let planned = self.planned_own.get(&id);
-                    let moved = planned.is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
-                    if let Some(p) = planned {
-                        direction = (own.norm() - p.norm()).signum();
-                    }
-                    if moved && !first {
-                        trigger = true;
-                        timing = Some(match announced {
-                            Some((start, duration)) => Timing::Announced { start, duration },
-                            None => Timing::Unannounced,
-                        });
-                    } else if moved {
-                        timing = announced
-                            .map(|(start, duration)| Timing::Announced { start, duration });
-                    }
-                }
-            }
-            PartnerKind::Human => {
-                if let Some((k, nominal)) = human_estimate(rec) {
-                    let planned = self.planned_human.get(&id);
-                    let moved = planned.is_none_or(|p| {
-                        let d = (k - p).norm();
-                        d > dead_band * nominal.norm() && d > 0.0
-                    });
-                    if let Some(p) = planned {
-                        direction = (k.norm() - p.norm()).signum();
-                    }
-                    if moved {
-                        trigger = true;
-                        timing = Some(Timing::Human);
-                    }
-                }
-            }
-        }
+        let planned = (self.planned_own.get(&id), self.planned_human.get(&id));
+        let (trigger, timing, direction) = state_change(rec, kind, first, dead_band, planned);
         let mut out = Outputs::default();
         if first {
             tracing::info!(partner = %id, kind = ?kind, stamp, "first state");
@@ -315,4 +259,79 @@ impl Coordinator {
             || r.last_stamp
                 .is_none_or(|s| self.now - s > self.cfg.stale_after)
     }
+}
+
+/// Announced ramps: the first one that has not ended is what the partner's own gains are
+/// heading to; an ended one is forgotten.
+fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerState, now: f64) {
+    if let Some(r) = state
+        .planned_ramps
+        .iter()
+        .find(|r| r.start + r.duration > now)
+    {
+        if rec.ramp.as_ref() != Some(r) {
+            tracing::info!(partner = %id, start = r.start, duration = r.duration, reason = %r.reason, "ramp announced");
+        }
+        rec.ramp = Some(r.clone());
+    } else if rec
+        .ramp
+        .as_ref()
+        .is_some_and(|r| r.start + r.duration <= now)
+    {
+        rec.ramp = None;
+    }
+}
+
+/// Whether a partner's new state calls for a plan — a first state, or its stiffness moved
+/// beyond the dead band from what the last plan assumed —, with the ramp timing that calls
+/// for and which way it moved since the last plan (+1 stiffer, −1 weaker, 0 unknown).
+fn state_change(
+    rec: &PartnerRecord,
+    kind: PartnerKind,
+    first: bool,
+    dead_band: f64,
+    (planned_own, planned_human): (Option<&Matrix6<f64>>, Option<&Matrix3<f64>>),
+) -> (bool, Option<Timing>, f64) {
+    let mut timing = None;
+    let mut trigger = first;
+    // Which way the stiffness moved since the last plan (+1 stiffer, −1 weaker).
+    let mut direction = 0.0;
+    match kind {
+        PartnerKind::Robot => {
+            if let Some((own, announced)) = effective_own(rec) {
+                let planned = planned_own;
+                let moved = planned.is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
+                if let Some(p) = planned {
+                    direction = (own.norm() - p.norm()).signum();
+                }
+                if moved && !first {
+                    trigger = true;
+                    timing = Some(match announced {
+                        Some((start, duration)) => Timing::Announced { start, duration },
+                        None => Timing::Unannounced,
+                    });
+                } else if moved {
+                    timing =
+                        announced.map(|(start, duration)| Timing::Announced { start, duration });
+                }
+            }
+        }
+        PartnerKind::Human => {
+            if let Some((k, nominal)) = human_estimate(rec) {
+                let planned = planned_human;
+                let moved = planned.is_none_or(|p| {
+                    let d = (k - p).norm();
+                    d > dead_band * nominal.norm() && d > 0.0
+                });
+                if let Some(p) = planned {
+                    direction = (k.norm() - p.norm()).signum();
+                }
+                if moved {
+                    trigger = true;
+                    timing = Some(Timing::Human);
+                }
+            }
+        }
+    }
+    (trigger, timing, direction)
 }

@@ -12,56 +12,7 @@ impl Coordinator {
         for (id, rec) in &self.partners {
             let Some(st) = &rec.state else { continue };
             match st.kind {
-                PartnerKind::Robot => {
-                    let Some(lambda) = &st.apparent_mass else {
-                        tracing::warn!(partner = %id, "robot state without apparent_mass: left out of the plan");
-                        continue;
-                    };
-                    let Some((own, _)) = effective_own(rec) else {
-                        tracing::warn!(partner = %id, "robot state without own_kp or kp: left out of the plan");
-                        continue;
-                    };
-                    // Lost or silent, and compensated for: it holds nothing (§Lost partners).
-                    let gone = self.cfg.lost_robot == LostRobot::Compensate && self.is_stale(rec);
-                    let own = if gone { Matrix6::zeros() } else { own };
-                    let nominal = st
-                        .nominal_kp
-                        .as_ref()
-                        .map(Matrix6::from_wire)
-                        .unwrap_or(own);
-                    let bounds = match &st.envelope {
-                        Some(env) => {
-                            let env = Envelope::from_wire(env);
-                            env.validate().map(|_| env).unwrap_or_else(|e| {
-                                tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
-                                Envelope::unbounded()
-                            })
-                        }
-                        None => Envelope::unbounded(),
-                    };
-                    let (compensates, weight) = rec
-                        .config
-                        .as_ref()
-                        .map(|c| (c.compensates, c.weight))
-                        .unwrap_or((true, 1.0));
-                    // A robot in its safe hold refuses every command: not a compensator.
-                    let compensates = compensates && !st.safe_hold && !gone;
-                    let weight = weight * WEIGHT_SCALE;
-                    let lambda = Matrix6::from_wire(lambda);
-                    let tank = tank_budget(st, &lambda, &own);
-                    robots.push(RobotPartner {
-                        name: id.to_string(),
-                        apparent_mass: lambda,
-                        base_rotation: Matrix3::from_wire(&st.base_rotation),
-                        grasp_point: Vector3::from_wire(&st.grasp_point),
-                        own_kp: own,
-                        nominal_kp: nominal,
-                        bounds,
-                        weight,
-                        compensates,
-                        tank,
-                    });
-                }
+                PartnerKind::Robot => robots.extend(self.robot_partner(id, rec, st)),
                 PartnerKind::Human => {
                     if let Some((k, nominal)) = human_estimate(rec) {
                         humans.push(HumanPartner {
@@ -87,6 +38,65 @@ impl Coordinator {
             robots,
             humans,
             reference_point,
+        })
+    }
+
+    /// A robot as dyad-team plans for it: its own gains as they will be once its
+    /// announced ramp ends, nothing held if it is lost and compensated for, not a
+    /// compensator in its safe hold; `None` (logged) if its state lacks what a plan needs.
+    fn robot_partner(
+        &self,
+        id: &Id,
+        rec: &PartnerRecord,
+        st: &PartnerState,
+    ) -> Option<RobotPartner> {
+        let Some(lambda) = &st.apparent_mass else {
+            tracing::warn!(partner = %id, "robot state without apparent_mass: left out of the plan");
+            return None;
+        };
+        let Some((own, _)) = effective_own(rec) else {
+            tracing::warn!(partner = %id, "robot state without own_kp or kp: left out of the plan");
+            return None;
+        };
+        // Lost or silent, and compensated for: it holds nothing (§Lost partners).
+        let gone = self.cfg.lost_robot == LostRobot::Compensate && self.is_stale(rec);
+        let own = if gone { Matrix6::zeros() } else { own };
+        let nominal = st
+            .nominal_kp
+            .as_ref()
+            .map(Matrix6::from_wire)
+            .unwrap_or(own);
+        let bounds = match &st.envelope {
+            Some(env) => {
+                let env = Envelope::from_wire(env);
+                env.validate().map(|_| env).unwrap_or_else(|e| {
+                                tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
+                                Envelope::unbounded()
+                            })
+            }
+            None => Envelope::unbounded(),
+        };
+        let (compensates, weight) = rec
+            .config
+            .as_ref()
+            .map(|c| (c.compensates, c.weight))
+            .unwrap_or((true, 1.0));
+        // A robot in its safe hold refuses every command: not a compensator.
+        let compensates = compensates && !st.safe_hold && !gone;
+        let weight = weight * WEIGHT_SCALE;
+        let lambda = Matrix6::from_wire(lambda);
+        let tank = tank_budget(st, &lambda, &own);
+        Some(RobotPartner {
+            name: id.to_string(),
+            apparent_mass: lambda,
+            base_rotation: Matrix3::from_wire(&st.base_rotation),
+            grasp_point: Vector3::from_wire(&st.grasp_point),
+            own_kp: own,
+            nominal_kp: nominal,
+            bounds,
+            weight,
+            compensates,
+            tank,
         })
     }
 

@@ -1,6 +1,7 @@
 //! The team status the coordinator publishes.
 
 use super::*;
+use dyad_proto::{Mat6, Vec6};
 
 impl Coordinator {
     /// The compensation as the last plan left it (what the team status reports).
@@ -10,6 +11,38 @@ impl Coordinator {
 
     /// The team status now (full-form K_team from the partners' reported stiffness).
     pub fn status(&mut self) -> TeamStatus {
+        let (summaries, partners, o) = self.status_partners();
+        let (k_team, deviation, polytope, singular) = self.prediction(partners, o);
+        let _ = match singular {
+            Some(msg) => self.raise(
+                AlarmKind::SingularTeam,
+                None,
+                format!("no prediction: {msg}"),
+            ),
+            None => self.clear(AlarmKind::SingularTeam, None),
+        };
+        TeamStatus {
+            header: self.status_hdr.next(self.now),
+            epoch: self.epoch,
+            model: match self.model {
+                TeamModel::Full => PredictionModel::Full,
+                TeamModel::Paper => PredictionModel::Paper,
+            },
+            reference_point: [o.x, o.y, o.z],
+            reference_wrench: self.cfg.reference_wrench,
+            partners: summaries,
+            team_stiffness: k_team,
+            predicted_deviation: deviation,
+            polytope,
+            compensation: self.compensation.clone(),
+            alarms: self.alarms.clone(),
+            rejected: Default::default(),
+        }
+    }
+
+    /// Each partner's summary, the partners the prediction is made for, and the
+    /// reference point: the robots' grasp points' centroid (the people's without robots).
+    fn status_partners(&self) -> (Vec<PartnerSummary>, Vec<Partner>, Vector3<f64>) {
         let mut summaries = Vec::new();
         let mut partners = Vec::new();
         let mut robot_points = Vec::new();
@@ -55,6 +88,17 @@ impl Coordinator {
         } else {
             points.iter().sum::<Vector3<f64>>() / points.len() as f64
         };
+        (summaries, partners, o)
+    }
+
+    /// K_team, the deviation under the reference wrench and its polytope over the wrench
+    /// box, from the partners' reported stiffness at `o`; why there is no prediction if
+    /// there is none.
+    fn prediction(
+        &self,
+        partners: Vec<Partner>,
+        o: Vector3<f64>,
+    ) -> (Mat6, Vec6, Option<PolytopeSummary>, Option<String>) {
         let mut k_team = [[0.0; 6]; 6];
         let mut deviation = [0.0; 6];
         let mut polytope = None;
@@ -82,30 +126,6 @@ impl Coordinator {
                 Err(e) => singular = Some(e.to_string()),
             }
         }
-        let _ = match singular {
-            Some(msg) => self.raise(
-                AlarmKind::SingularTeam,
-                None,
-                format!("no prediction: {msg}"),
-            ),
-            None => self.clear(AlarmKind::SingularTeam, None),
-        };
-        TeamStatus {
-            header: self.status_hdr.next(self.now),
-            epoch: self.epoch,
-            model: match self.model {
-                TeamModel::Full => PredictionModel::Full,
-                TeamModel::Paper => PredictionModel::Paper,
-            },
-            reference_point: [o.x, o.y, o.z],
-            reference_wrench: self.cfg.reference_wrench,
-            partners: summaries,
-            team_stiffness: k_team,
-            predicted_deviation: deviation,
-            polytope,
-            compensation: self.compensation.clone(),
-            alarms: self.alarms.clone(),
-            rejected: Default::default(),
-        }
+        (k_team, deviation, polytope, singular)
     }
 }
