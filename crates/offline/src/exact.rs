@@ -164,14 +164,7 @@ pub fn team_equilibrium(
     let e0_start = weld_poses[0];
     let o_in_e0 = e0_start.inverse().act_point(o_start);
 
-    let mut x = DVector::zeros(nq + 6 * na);
-    let mut offset = 0;
-    for (a, &n) in arms.iter().zip(&sizes) {
-        x.rows_mut(offset, n).copy_from(&a.q);
-        offset += n;
-    }
-    let mut steps = DVector::from_element(nq + 6 * na, 1.0);
-    steps.rows_mut(0, nq).fill(FD_STEP);
+    let (x, steps) = start_point(arms, &sizes);
 
     let mut residual = |x: &DVector<f64>| -> Result<DVector<f64>> {
         let mut r = DVector::zeros(nq + 6 * na);
@@ -181,61 +174,36 @@ pub fn team_equilibrium(
             let n = sizes[i];
             let q = x.rows(off, n).into_owned();
             let lambda_world: Vector6<f64> = x.fixed_rows::<6>(nq + 6 * i).into_owned();
-            let rb = arms[i].base.rotation;
-            let mut lambda_base = Vector6::zeros();
-            lambda_base
-                .fixed_rows_mut::<3>(0)
-                .copy_from(&(rb.transpose() * lambda_world.fixed_rows::<3>(0)));
-            lambda_base
-                .fixed_rows_mut::<3>(3)
-                .copy_from(&(rb.transpose() * lambda_world.fixed_rows::<3>(3)));
-            let tau = arms[i].controller.torque(time, &q, &DVector::zeros(n))?;
-            let model = &models[i];
-            let data = &mut datas[i];
-            model.forward_kinematics(data, &q)?;
-            let j = model.frame_jacobian(data, model.end_effector);
-            let pose = arms[i]
-                .base
-                .compose(&model.frame_placement(data, model.end_effector));
-            let g = model.gravity_torque(data, &q)?;
-            let lb = DVector::from_column_slice(lambda_base.as_slice());
-            r.rows_mut(off, n)
-                .copy_from(&(tau + j.transpose() * lb - g));
+            let (balance, pose) = arm_balance(
+                &mut arms[i],
+                (&models[i], &mut datas[i]),
+                &q,
+                &lambda_world,
+                time,
+            )?;
+            r.rows_mut(off, n).copy_from(&balance);
             poses.push(pose);
             off += n;
         }
         // The object moves with arm 0's end effector.
         let r_o = poses[0].rotation * e0_start.rotation.transpose();
         let o = poses[0].act_point(&o_in_e0);
-        for i in 1..na {
-            let target = Se3::new(
-                r_o * weld_poses[i].rotation,
-                o + r_o * (weld_poses[i].translation - o_start),
-            );
-            let dp = poses[i].translation - target.translation;
-            let dr = log3(&(poses[i].rotation * target.rotation.transpose()));
-            r.fixed_rows_mut::<3>(off).copy_from(&dp);
-            r.fixed_rows_mut::<3>(off + 3).copy_from(&dr);
-            off += 6;
-        }
+        let welds = 6 * (na - 1);
+        weld_residuals(
+            r.rows_mut(off, welds),
+            &poses,
+            &weld_poses,
+            (&r_o, &o, o_start),
+        );
+        off += welds;
         // Object balance at o: the loads plus −λ_i from every end effector.
         let mut balance = load(&r_o, &o);
-        for (i, pose) in poses.iter().enumerate() {
-            let lambda: Vector6<f64> = x.fixed_rows::<6>(nq + 6 * i).into_owned();
-            let f = -lambda.fixed_rows::<3>(0).into_owned();
-            let m = -lambda.fixed_rows::<3>(3).into_owned() + (pose.translation - o).cross(&f);
-            balance += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
-        }
+        add_weld_wrenches(&mut balance, &poses, x.rows(nq, 6 * na), &o);
         r.fixed_rows_mut::<6>(off).copy_from(&balance);
         Ok(r)
     };
     let (x, iterations) = newton(x, &steps, &mut residual)?;
-    let mut q = Vec::with_capacity(na);
-    let mut off = 0;
-    for &n in &sizes {
-        q.push(x.rows(off, n).into_owned());
-        off += n;
-    }
+    let q = split_joints(&x, &sizes);
     let pose0 = arms[0]
         .base
         .compose(&ee_pose(&models[0], &mut datas[0], &q[0])?);
@@ -248,4 +216,98 @@ pub fn team_equilibrium(
         deviation: Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z),
         iterations,
     })
+}
+
+/// Newton's start, the joints then the weld wrenches: each arm's `q` and no wrench; its
+/// finite-difference steps (FD_STEP on the joints, 1 on the wrenches).
+fn start_point(arms: &[TeamArm<'_>], sizes: &[usize]) -> (DVector<f64>, DVector<f64>) {
+    let nq: usize = sizes.iter().sum();
+    let na = arms.len();
+    let mut x = DVector::zeros(nq + 6 * na);
+    let mut offset = 0;
+    for (a, &n) in arms.iter().zip(sizes) {
+        x.rows_mut(offset, n).copy_from(&a.q);
+        offset += n;
+    }
+    let mut steps = DVector::from_element(nq + 6 * na, 1.0);
+    steps.rows_mut(0, nq).fill(FD_STEP);
+    (x, steps)
+}
+
+/// The arms' joints, out of the solution's stacked vector.
+fn split_joints(x: &DVector<f64>, sizes: &[usize]) -> Vec<DVector<f64>> {
+    let na = sizes.len();
+    let mut q = Vec::with_capacity(na);
+    let mut off = 0;
+    for &n in sizes {
+        q.push(x.rows(off, n).into_owned());
+        off += n;
+    }
+    q
+}
+
+/// Arm `arm`'s joint torque balance at `q` under its weld wrench `lambda_world` (world
+/// axes, turned into its base axes): its controller's torque + Jᵀ λ − g; and its end
+/// effector's pose (world).
+fn arm_balance(
+    arm: &mut TeamArm<'_>,
+    (model, data): (&Model, &mut Data),
+    q: &DVector<f64>,
+    lambda_world: &Vector6<f64>,
+    time: f64,
+) -> Result<(DVector<f64>, Se3)> {
+    let n = q.len();
+    let rb = arm.base.rotation;
+    let mut lambda_base = Vector6::zeros();
+    lambda_base
+        .fixed_rows_mut::<3>(0)
+        .copy_from(&(rb.transpose() * lambda_world.fixed_rows::<3>(0)));
+    lambda_base
+        .fixed_rows_mut::<3>(3)
+        .copy_from(&(rb.transpose() * lambda_world.fixed_rows::<3>(3)));
+    let tau = arm.controller.torque(time, q, &DVector::zeros(n))?;
+    model.forward_kinematics(data, q)?;
+    let j = model.frame_jacobian(data, model.end_effector);
+    let pose = arm
+        .base
+        .compose(&model.frame_placement(data, model.end_effector));
+    let g = model.gravity_torque(data, q)?;
+    let lb = DVector::from_column_slice(lambda_base.as_slice());
+    Ok((tau + j.transpose() * lb - g, pose))
+}
+
+/// Each arm after the first: how far its end effector is from where its weld holds it
+/// on the object moved with arm 0 (`(r_o, o)`, from `o_start`): `[δp; δθ]` per arm.
+fn weld_residuals(
+    mut r: nalgebra::DVectorViewMut<'_, f64>,
+    poses: &[Se3],
+    weld_poses: &[Se3],
+    (r_o, o, o_start): (&Matrix3<f64>, &Vector3<f64>, &Vector3<f64>),
+) {
+    for i in 1..poses.len() {
+        let target = Se3::new(
+            r_o * weld_poses[i].rotation,
+            o + r_o * (weld_poses[i].translation - o_start),
+        );
+        let dp = poses[i].translation - target.translation;
+        let dr = log3(&(poses[i].rotation * target.rotation.transpose()));
+        r.fixed_rows_mut::<3>(6 * (i - 1)).copy_from(&dp);
+        r.fixed_rows_mut::<3>(6 * (i - 1) + 3).copy_from(&dr);
+    }
+}
+
+/// Adds to the object's balance at `o` the wrench −λ_i each end effector applies to it
+/// (`lambdas`: the λ_i stacked, world axes, at the end effectors).
+fn add_weld_wrenches(
+    balance: &mut Vector6<f64>,
+    poses: &[Se3],
+    lambdas: nalgebra::DVectorView<'_, f64>,
+    o: &Vector3<f64>,
+) {
+    for (i, pose) in poses.iter().enumerate() {
+        let lambda: Vector6<f64> = lambdas.fixed_rows::<6>(6 * i).into_owned();
+        let f = -lambda.fixed_rows::<3>(0).into_owned();
+        let m = -lambda.fixed_rows::<3>(3).into_owned() + (pose.translation - o).cross(&f);
+        *balance += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
+    }
 }
