@@ -300,30 +300,7 @@ impl Runner {
         let World { plant, arms, human } = World::build(scenario)?;
         let f = &scenario.file;
         let policy = f.compensation.policy()?;
-        let arms = arms
-            .into_iter()
-            .map(|setup| {
-                let drive = if setup.kind.is_task_space() {
-                    Drive::Agent(Box::new(AgentRun::new(setup.agent(
-                        scenario,
-                        AgentTiming::default(),
-                        None,
-                    )?)))
-                } else if f.compensation.enabled {
-                    return Err(ScenarioError::field(
-                        &format!("robots.{}.controller", setup.name),
-                        "compensation needs every robot as a partner: a task-space controller (an agent drives K_Px)",
-                    ));
-                } else {
-                    Drive::Plain(setup.controller()?)
-                };
-                Ok(ArmRun {
-                    drive,
-                    torques: TorqueWatch::new(&setup.model.joint_limits()),
-                    setup,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let arms = arm_runs(scenario, arms)?;
         for (i, e) in f.events.iter().enumerate() {
             let arm = arms.iter().find(|a| a.setup.name == e.robot);
             if arm.is_some_and(|a| !a.setup.kind.is_task_space()) {
@@ -338,20 +315,7 @@ impl Runner {
         let substeps = (period / f.substep).round().max(1.0) as usize;
         let mut events = f.events.clone();
         events.sort_by(|a, b| a.at.total_cmp(&b.at));
-        let human = human
-            .map(|setup| {
-                let id = Id::new(setup.spec.name.clone())
-                    .map_err(|r| ScenarioError::field("human.name", r.to_string()))?;
-                Ok::<_, ScenarioError>(HumanRun {
-                    fatigue: Fatigue::new(setup.spec.fatigue.clone()),
-                    estimate: FatigueEstimate::new(setup.spec.fatigue.clone()),
-                    estimates: EstimateSchedule::new(HUMAN_ESTIMATE_PERIOD),
-                    headers: HeaderSource::new(id.clone()),
-                    id,
-                    setup,
-                })
-            })
-            .transpose()?;
+        let human = human_run(human)?;
         let mut expected: Vec<Id> = arms
             .iter()
             .filter_map(|a| match &a.drive {
@@ -469,4 +433,53 @@ impl Runner {
             trace: tally.trace,
         })
     }
+}
+
+/// Each arm's run: an agent for a task-space controller, else the controller alone
+/// (refused when the scenario compensates: every robot must then be a partner).
+fn arm_runs(scenario: &Scenario, arms: Vec<ArmSetup>) -> Result<Vec<ArmRun>> {
+    let f = &scenario.file;
+    arms
+            .into_iter()
+            .map(|setup| {
+                let drive = if setup.kind.is_task_space() {
+                    Drive::Agent(Box::new(AgentRun::new(setup.agent(
+                        scenario,
+                        AgentTiming::default(),
+                        None,
+                    )?)))
+                } else if f.compensation.enabled {
+                    return Err(ScenarioError::field(
+                        &format!("robots.{}.controller", setup.name),
+                        "compensation needs every robot as a partner: a task-space controller (an agent drives K_Px)",
+                    ));
+                } else {
+                    Drive::Plain(setup.controller()?)
+                };
+                Ok(ArmRun {
+                    drive,
+                    torques: TorqueWatch::new(&setup.model.joint_limits()),
+                    setup,
+                })
+            })
+            .collect::<Result<Vec<_>>>()
+}
+
+/// The person's run, if the scenario has one: true fatigue, its estimate and when that
+/// is published.
+fn human_run(human: Option<HumanSetup>) -> Result<Option<HumanRun>> {
+    human
+        .map(|setup| {
+            let id = Id::new(setup.spec.name.clone())
+                .map_err(|r| ScenarioError::field("human.name", r.to_string()))?;
+            Ok::<_, ScenarioError>(HumanRun {
+                fatigue: Fatigue::new(setup.spec.fatigue.clone()),
+                estimate: FatigueEstimate::new(setup.spec.fatigue.clone()),
+                estimates: EstimateSchedule::new(HUMAN_ESTIMATE_PERIOD),
+                headers: HeaderSource::new(id.clone()),
+                id,
+                setup,
+            })
+        })
+        .transpose()
 }

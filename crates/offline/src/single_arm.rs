@@ -106,24 +106,7 @@ pub fn simulate(
 ) -> Result<SingleArmRun> {
     let mut controller: Box<dyn ArmController> =
         build_controller(case.kind, model.clone(), &case.q0, case.kp.clone(), options)?;
-    let mut config = PlantConfig::new(
-        vec![ArmSpec::new(
-            "arm",
-            model.clone(),
-            Se3::identity(),
-            case.q0.clone(),
-        )],
-        None,
-    );
-    config.substep = case.substep;
-    config.wrenches.push(WrenchStep {
-        body: Attachment::EndEffector(0),
-        point: Vector3::zeros(),
-        wrench: case.wrench,
-        start: 0.0,
-        end: f64::INFINITY,
-    });
-    let mut plant = Plant::new(config)?;
+    let mut plant = pushed_plant(model, case)?;
     let mut data = dyad_model::Data::new(model);
     let start = plant.arm(0)?.ee_pose().translation;
     let model_ctrl = controller.deviation_model(0.0);
@@ -185,4 +168,26 @@ pub fn simulate(
         left_limits,
         trace,
     })
+}
+
+/// The arm alone at `q0`, pushed at its end effector by the case's wrench from t = 0 on.
+fn pushed_plant(model: &Model, case: &SingleArmCase) -> Result<Plant> {
+    let mut config = PlantConfig::new(
+        vec![ArmSpec::new(
+            "arm",
+            model.clone(),
+            Se3::identity(),
+            case.q0.clone(),
+        )],
+        None,
+    );
+    config.substep = case.substep;
+    config.wrenches.push(WrenchStep {
+        body: Attachment::EndEffector(0),
+        point: Vector3::zeros(),
+        wrench: case.wrench,
+        start: 0.0,
+        end: f64::INFINITY,
+    });
+    Ok(Plant::new(config)?)
 }

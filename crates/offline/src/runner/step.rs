@@ -122,36 +122,9 @@ impl Runner {
             let state = self.plant.arm(i)?;
             let tau = match &mut arm.drive {
                 Drive::Agent(run) => {
-                    let AgentRun {
-                        arm: a,
-                        snap,
-                        events,
-                        tau,
-                        q,
-                        v,
-                        ..
-                    } = run.as_mut();
-                    as_reported(state.q(), q);
-                    as_reported(state.qdot(), v);
-                    let own_change = a
-                        .control
-                        .cycle(t, q, v, tau, events)
-                        .map_err(|e| ScenarioError::field(&arm.setup.name, e.to_string()))?;
-                    // The plant measures no external torque for the agent.
-                    a.control
-                        .snapshot(k_of(t, self.period), t, q, v, &no_tau_ext, tau, snap);
-                    events.clear();
+                    let (applied, own_change) =
+                        agent_cycle(run, state, (t, self.period), &no_tau_ext, &arm.setup.name)?;
                     changed[i] |= own_change;
-                    // The robot adds its own gravity model at its true joint state: the
-                    // link carries τ − g(q as reported), the arm feels that + g(q).
-                    let mut applied = tau.clone();
-                    for ((a, g_robot), g_agent) in applied
-                        .iter_mut()
-                        .zip(state.terms().gravity_torque.iter())
-                        .zip(snap.gravity.iter())
-                    {
-                        *a += g_robot - g_agent;
-                    }
                     applied
                 }
                 Drive::Plain(c) => c.torque(t, state.q(), state.qdot())?,
@@ -228,4 +201,46 @@ impl Runner {
         }
         Ok(())
     }
+}
+
+/// One control cycle of an arm's agent at `t` (the loop, then its snapshot for the team
+/// side): the torque the arm feels — the link's τ − g(q as reported) plus the robot's own
+/// g(q) — and whether its own gains changed.
+fn agent_cycle(
+    run: &mut AgentRun,
+    state: &dyad_plant::ArmState,
+    (t, period): (f64, f64),
+    no_tau_ext: &DVector<f64>,
+    name: &str,
+) -> Result<(DVector<f64>, bool)> {
+    let AgentRun {
+        arm: a,
+        snap,
+        events,
+        tau,
+        q,
+        v,
+        ..
+    } = run;
+    as_reported(state.q(), q);
+    as_reported(state.qdot(), v);
+    let own_change = a
+        .control
+        .cycle(t, q, v, tau, events)
+        .map_err(|e| ScenarioError::field(name, e.to_string()))?;
+    // The plant measures no external torque for the agent.
+    a.control
+        .snapshot(k_of(t, period), t, q, v, no_tau_ext, tau, snap);
+    events.clear();
+    // The robot adds its own gravity model at its true joint state: the
+    // link carries τ − g(q as reported), the arm feels that + g(q).
+    let mut applied = tau.clone();
+    for ((a, g_robot), g_agent) in applied
+        .iter_mut()
+        .zip(state.terms().gravity_torque.iter())
+        .zip(snap.gravity.iter())
+    {
+        *a += g_robot - g_agent;
+    }
+    Ok((applied, own_change))
 }
