@@ -401,41 +401,17 @@ async fn serve(
         None => None,
     };
     let _token = dyad_bus::declare_token(session, &keys::sim_alive(world_id)).await?;
-    let mut arms = Vec::new();
-    for id in arm_ids {
-        arms.push((
-            id.clone(),
-            JsonPublisher::declare(session, keys::joint_state(world_id, id)).await?,
-        ));
-    }
-    let mut hands = Vec::new();
-    for id in human_ids {
-        hands.push((
-            id.clone(),
-            JsonPublisher::declare(session, keys::human_wrench(world_id, id)).await?,
-        ));
-    }
-    let reference = *stepper.plant.reference_start();
-    let publishers = Publishers {
-        status: JsonPublisher::declare(session, keys::sim_status(world_id)).await?,
-        arms,
-        hands,
-        headers: HeaderSource::new(sim_id.clone()),
-        world: world_id.clone(),
-        scenario: scenario_name,
-        reference_point: reference.translation.to_wire(),
-        reference_rotation: reference.rotation.to_wire(),
-    };
+    let publishers = declare_publishers(
+        session,
+        *stepper.plant.reference_start(),
+        (arm_ids, human_ids),
+        (world_id, sim_id),
+        scenario_name,
+    )
+    .await?;
     let names: Vec<String> = arm_ids.iter().map(|a| a.to_string()).collect();
     info!(scenario = %config.scenario.display(), world = %world_id, team = %team, arms = ?names, lockstep = config.lockstep, "simulator starting");
-    let pacing = Pacing {
-        lockstep: config.lockstep,
-        max_real_time_factor: config.max_real_time_factor,
-        wait_for_arms: Duration::from_secs_f64(config.wait_for_arms),
-        tick_timeout: Duration::from_secs_f64(config.tick_timeout),
-        on_tick_timeout: config.on_tick_timeout,
-        linger: FINISH_LINGER,
-    };
+    let pacing = pacing(config);
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     let stop = Arc::new(AtomicBool::new(false));
     let done = Arc::new(AtomicBool::new(false));
@@ -481,6 +457,53 @@ async fn serve(
     written?;
     recorded?;
     Ok(summary)
+}
+
+/// The simulator's publishers: each arm's joint states, each person's wrench, and its
+/// status (with the scenario's name and reference pose).
+async fn declare_publishers(
+    session: &dyad_bus::Session,
+    reference: dyad_model::Se3,
+    (arm_ids, human_ids): (&[Id], &[Id]),
+    (world_id, sim_id): (&Id, &Id),
+    scenario_name: String,
+) -> Result<Publishers, SimError> {
+    let mut arms = Vec::new();
+    for id in arm_ids {
+        arms.push((
+            id.clone(),
+            JsonPublisher::declare(session, keys::joint_state(world_id, id)).await?,
+        ));
+    }
+    let mut hands = Vec::new();
+    for id in human_ids {
+        hands.push((
+            id.clone(),
+            JsonPublisher::declare(session, keys::human_wrench(world_id, id)).await?,
+        ));
+    }
+    Ok(Publishers {
+        status: JsonPublisher::declare(session, keys::sim_status(world_id)).await?,
+        arms,
+        hands,
+        headers: HeaderSource::new(sim_id.clone()),
+        world: world_id.clone(),
+        scenario: scenario_name,
+        reference_point: reference.translation.to_wire(),
+        reference_rotation: reference.rotation.to_wire(),
+    })
+}
+
+/// How the stepping keeps time, from the config.
+fn pacing(config: &SimConfig) -> Pacing {
+    Pacing {
+        lockstep: config.lockstep,
+        max_real_time_factor: config.max_real_time_factor,
+        wait_for_arms: Duration::from_secs_f64(config.wait_for_arms),
+        tick_timeout: Duration::from_secs_f64(config.tick_timeout),
+        on_tick_timeout: config.on_tick_timeout,
+        linger: FINISH_LINGER,
+    }
 }
 
 fn write_summary(path: &Path, summary: &SimSummary) -> Result<(), SimError> {
