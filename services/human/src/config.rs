@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use dyad_bus::ZenohSettings;
 use dyad_proto::Id;
 use dyad_scenario::Scenario;
-use dyad_scenario::file::{FatigueSpec, GainSpec};
+use dyad_scenario::file::{FatigueSpec, GainSpec, HumanSpec};
 use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
@@ -161,10 +161,8 @@ impl HumanConfig {
         Ok(config)
     }
 
-    pub(crate) fn resolve(&self) -> Result<Resolved, HumanError> {
-        let id = Id::new(self.id.clone()).map_err(|r| invalid("id", r.to_string()))?;
-        let team = Id::team(self.team.clone()).map_err(|r| invalid("team", r.to_string()))?;
-        let world = Id::new(self.world.clone()).map_err(|r| invalid("world", r.to_string()))?;
+    /// The noise, watchdog, budgets and state rate are usable.
+    fn check_rates(&self) -> Result<(), HumanError> {
         if !(self.noise.is_finite() && self.noise >= 0.0) {
             return Err(invalid("noise", format!("{} must be ≥ 0", self.noise)));
         }
@@ -181,7 +179,12 @@ impl HumanConfig {
                 format!("{} Hz must be in (0, 10000]", self.state_rate),
             ));
         }
-        let human = match &self.scenario {
+        Ok(())
+    }
+
+    /// The scenario's `[human]`, when a scenario is given (it must have one).
+    fn scenario_human(&self) -> Result<Option<HumanSpec>, HumanError> {
+        Ok(match &self.scenario {
             Some(path) => {
                 let s = Scenario::load(path)?;
                 let h = s.file.human.clone().ok_or_else(|| {
@@ -193,7 +196,15 @@ impl HumanConfig {
                 Some(h)
             }
             None => None,
-        };
+        })
+    }
+
+    pub(crate) fn resolve(&self) -> Result<Resolved, HumanError> {
+        let id = Id::new(self.id.clone()).map_err(|r| invalid("id", r.to_string()))?;
+        let team = Id::team(self.team.clone()).map_err(|r| invalid("team", r.to_string()))?;
+        let world = Id::new(self.world.clone()).map_err(|r| invalid("world", r.to_string()))?;
+        self.check_rates()?;
+        let human = self.scenario_human()?;
         let table = match (self.source, &self.csv) {
             (Source::Csv, Some(path)) => Some(StiffnessTable::load(path)?),
             (Source::Csv, None) => return Err(invalid("csv", "source = \"csv\" needs a csv path")),
@@ -224,24 +235,7 @@ impl HumanConfig {
             .clone()
             .or(human.map(|h| h.fatigue))
             .unwrap_or_default();
-        for (field, x) in [
-            ("fatigue.decay", fatigue.decay),
-            ("fatigue.recovery", fatigue.recovery),
-            ("fatigue.reference_force", fatigue.reference_force),
-            ("fatigue.rest_force", fatigue.rest_force),
-            ("fatigue.floor", fatigue.floor),
-            ("fatigue.start", fatigue.start),
-        ] {
-            if !(x.is_finite() && x >= 0.0) {
-                return Err(invalid("fatigue", format!("{field} = {x} must be ≥ 0")));
-            }
-        }
-        if fatigue.reference_force <= 0.0 || fatigue.floor > 1.0 {
-            return Err(invalid(
-                "fatigue",
-                "reference_force must be > 0 and floor ≤ 1",
-            ));
-        }
+        check_fatigue(&fatigue)?;
         if self.source == Source::Csv && self.csv_clock == Clock::Unix && self.grasp_point.is_none()
         {
             tracing::info!(
@@ -257,6 +251,30 @@ impl HumanConfig {
             table,
         })
     }
+}
+
+/// The fatigue model's rates and forces are finite and non-negative, its reference force
+/// positive and its floor at most 1.
+fn check_fatigue(fatigue: &FatigueSpec) -> Result<(), HumanError> {
+    for (field, x) in [
+        ("fatigue.decay", fatigue.decay),
+        ("fatigue.recovery", fatigue.recovery),
+        ("fatigue.reference_force", fatigue.reference_force),
+        ("fatigue.rest_force", fatigue.rest_force),
+        ("fatigue.floor", fatigue.floor),
+        ("fatigue.start", fatigue.start),
+    ] {
+        if !(x.is_finite() && x >= 0.0) {
+            return Err(invalid("fatigue", format!("{field} = {x} must be ≥ 0")));
+        }
+    }
+    if fatigue.reference_force <= 0.0 || fatigue.floor > 1.0 {
+        return Err(invalid(
+            "fatigue",
+            "reference_force must be > 0 and floor ≤ 1",
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

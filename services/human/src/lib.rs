@@ -256,14 +256,7 @@ async fn serve(
     let counters = Arc::new(RejectCounters::new());
     let _token = dyad_bus::declare_alive(session, &r.team, &r.id).await?;
     let _queryable = serve_config(session, &r, config.state_rate).await?;
-    let mut publisher = Publisher {
-        publisher: JsonPublisher::declare(session, keys::partner_state(&r.team, &r.id)).await?,
-        header: HeaderSource::new(r.id.clone()),
-        rested: r.rested,
-        noise: Noise::new(config.seed, config.noise),
-        published: 0,
-        last_fraction: 1.0,
-    };
+    let mut publisher = state_publisher(session, config, &r).await?;
     let mut estimator = match r.table.clone() {
         Some(table) => Estimator::Csv(table),
         None => Estimator::Model(FatigueEstimate::new(r.fatigue.clone())),
@@ -327,6 +320,22 @@ async fn serve(
         }
     }
     Ok(summary(&publisher, hand.received, &counters))
+}
+
+/// The person's state publisher on its partner-state key, from its rested stiffness.
+async fn state_publisher(
+    session: &dyad_bus::Session,
+    config: &HumanConfig,
+    r: &config::Resolved,
+) -> Result<Publisher, HumanError> {
+    Ok(Publisher {
+        publisher: JsonPublisher::declare(session, keys::partner_state(&r.team, &r.id)).await?,
+        header: HeaderSource::new(r.id.clone()),
+        rested: r.rested,
+        noise: Noise::new(config.seed, config.noise),
+        published: 0,
+        last_fraction: 1.0,
+    })
 }
 
 fn summary(p: &Publisher, received: u64, counters: &RejectCounters) -> HumanSummary {
