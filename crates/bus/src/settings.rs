@@ -268,32 +268,7 @@ impl ZenohSettings {
                 pairs.push(("access_control", acl));
             }
         }
-        let mut config = zenoh::Config::default();
-        let mut tree = serde_json::json!({});
-        for (key, value) in pairs {
-            // Zenoh checks each value against its schema, so an error names the key.
-            config
-                .insert_json5(key, &value.to_string())
-                .map_err(|source| BusError::Config {
-                    what: format!("{key} = {value}"),
-                    source,
-                })?;
-            let mut node = &mut tree;
-            let parts: Vec<&str> = key.split('/').collect();
-            for part in &parts[..parts.len() - 1] {
-                node = node
-                    .as_object_mut()
-                    .map(|o| o.entry(part.to_string()).or_insert(serde_json::json!({})))
-                    .ok_or_else(|| BusError::Config {
-                        what: key.to_string(),
-                        source: "clashes with another setting".into(),
-                    })?;
-            }
-            if let (Some(o), Some(last)) = (node.as_object_mut(), parts.last()) {
-                o.insert(last.to_string(), value);
-            }
-        }
-        Ok(tree)
+        checked_tree(pairs)
     }
 }
 
@@ -589,6 +564,37 @@ pub fn free_local_port() -> Result<u16, BusError> {
     Err(BusError::Io(last.unwrap_or_else(|| {
         std::io::Error::other("no port free for both TCP and UDP")
     })))
+}
+
+/// The settings as one JSON tree, `a/b/c` keys nested; each value first checked by
+/// Zenoh against its schema, so an error names the key.
+fn checked_tree(pairs: Vec<(&str, serde_json::Value)>) -> Result<serde_json::Value, BusError> {
+    let mut config = zenoh::Config::default();
+    let mut tree = serde_json::json!({});
+    for (key, value) in pairs {
+        // Zenoh checks each value against its schema, so an error names the key.
+        config
+            .insert_json5(key, &value.to_string())
+            .map_err(|source| BusError::Config {
+                what: format!("{key} = {value}"),
+                source,
+            })?;
+        let mut node = &mut tree;
+        let parts: Vec<&str> = key.split('/').collect();
+        for part in &parts[..parts.len() - 1] {
+            node = node
+                .as_object_mut()
+                .map(|o| o.entry(part.to_string()).or_insert(serde_json::json!({})))
+                .ok_or_else(|| BusError::Config {
+                    what: key.to_string(),
+                    source: "clashes with another setting".into(),
+                })?;
+        }
+        if let (Some(o), Some(last)) = (node.as_object_mut(), parts.last()) {
+            o.insert(last.to_string(), value);
+        }
+    }
+    Ok(tree)
 }
 
 #[cfg(test)]
