@@ -200,6 +200,18 @@ struct Staged {
 }
 
 impl Staged {
+    /// Nothing planned yet: every drop to close, the whole deficit remaining.
+    fn open(drops: &[StiffnessDrop], deficit: Matrix6<f64>) -> Staged {
+        Staged {
+            to_close: drops.to_vec(),
+            remaining: deficit,
+            bound_binds: false,
+            binding_bounds: Vec::new(),
+            commands: Vec::new(),
+            unplanned: Vec::new(),
+        }
+    }
+
     /// `robots` keep their own gains.
     fn keep_own(&mut self, robots: &[&RobotPartner]) {
         self.commands.extend(robots.iter().map(|r| GainCommand {
@@ -484,14 +496,7 @@ impl TeamState {
             },
             internal_bound,
         };
-        let mut outcome = Staged {
-            to_close: drops.to_vec(),
-            remaining: deficit,
-            bound_binds: false,
-            binding_bounds: Vec::new(),
-            commands: Vec::new(),
-            unplanned: Vec::new(),
-        };
+        let mut outcome = Staged::open(drops, deficit);
         for stage in [strong, weak] {
             if stage.is_empty() {
                 continue;
