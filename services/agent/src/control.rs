@@ -282,32 +282,49 @@ pub fn run_loop(
             held(arm, &sample, &tau, side);
             return LoopEnd::Link(e);
         }
-        arm.snapshot(
-            sample.tick,
-            now,
-            &sample.q,
-            &sample.v,
-            &sample.tau_ext,
-            &tau,
-            side.snapshots.input_buffer_mut(),
-        );
-        side.snapshots.publish();
-        let took = u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX);
-        side.stats.max_cycle_ns.fetch_max(took, Ordering::Relaxed);
-        side.stats.clock.store(now.to_bits(), Ordering::Relaxed);
-        let answered = side.stats.ticks.fetch_add(1, Ordering::Release);
-        // libfranka's rate covers the last 100 commands: counted once that many went.
-        if answered >= SUCCESS_WINDOW {
-            let lowest = f64::from_bits(side.stats.min_success_rate.load(Ordering::Relaxed));
-            if sample.success_rate < lowest {
-                side.stats
-                    .min_success_rate
-                    .store(sample.success_rate.to_bits(), Ordering::Relaxed);
-            }
-        }
+        publish_snapshot(arm, &sample, &tau, &mut side.snapshots);
+        record_tick(&side.stats, &sample, started);
         beat();
         if sink.pushed || changed || sample.tick.is_multiple_of(ring_every) {
             side.ringer.ring();
+        }
+    }
+}
+
+/// The arm's snapshot of this tick, published for the team side (lock-free, no
+/// allocation).
+fn publish_snapshot(
+    arm: &mut ArmLoop,
+    sample: &JointSample,
+    tau: &DVector<f64>,
+    snapshots: &mut triple_buffer::Input<ArmSnapshot>,
+) {
+    arm.snapshot(
+        sample.tick,
+        sample.time,
+        &sample.q,
+        &sample.v,
+        &sample.tau_ext,
+        tau,
+        snapshots.input_buffer_mut(),
+    );
+    snapshots.publish();
+}
+
+/// The tick's figures for the summary: its duration since `started`, the robot's clock,
+/// the ticks answered, and the lowest control success rate the robot reported.
+fn record_tick(stats: &LoopStats, sample: &JointSample, started: Instant) {
+    let took = u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX);
+    stats.max_cycle_ns.fetch_max(took, Ordering::Relaxed);
+    stats.clock.store(sample.time.to_bits(), Ordering::Relaxed);
+    let answered = stats.ticks.fetch_add(1, Ordering::Release);
+    // libfranka's rate covers the last 100 commands: counted once that many went.
+    if answered >= SUCCESS_WINDOW {
+        let lowest = f64::from_bits(stats.min_success_rate.load(Ordering::Relaxed));
+        if sample.success_rate < lowest {
+            stats
+                .min_success_rate
+                .store(sample.success_rate.to_bits(), Ordering::Relaxed);
         }
     }
 }
