@@ -341,13 +341,7 @@ async fn serve(
     let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
     let watchdog_limit = Duration::from_secs_f64(config.watchdog).max(status_period * 2);
     let (cfg_tx, mut cfg_rx) = mpsc::unbounded_channel::<(Id, PartnerConfig)>();
-    let mut logic = Coordinator::new(
-        checked.id.clone(),
-        checked.expected.clone(),
-        config.policy(checked.model),
-        epoch,
-    );
-    let mut w = Wiring::declare(session, &config, &checked, logic.status(), cfg_tx).await?;
+    let (mut logic, mut w) = start(session, &config, &checked, epoch, cfg_tx).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let watchdog = watchdog(session, watchdog_limit, &w.team, &checked.id, clock.clone())?;
 
@@ -420,6 +414,25 @@ async fn serve(
             .await;
     }
     Ok(summary(&logic, &w.counters))
+}
+
+/// The coordinator's state machine for `checked`'s team and its wiring on the bus (its
+/// first status published as it declares).
+async fn start(
+    session: &dyad_bus::Session,
+    config: &CoordinatorConfig,
+    checked: &config::Checked,
+    epoch: u64,
+    cfg_tx: mpsc::UnboundedSender<(Id, PartnerConfig)>,
+) -> Result<(Coordinator, Wiring), CoordinatorError> {
+    let mut logic = Coordinator::new(
+        checked.id.clone(),
+        checked.expected.clone(),
+        config.policy(checked.model),
+        epoch,
+    );
+    let w = Wiring::declare(session, config, checked, logic.status(), cfg_tx).await?;
+    Ok((logic, w))
 }
 
 fn summary(logic: &Coordinator, counters: &RejectCounters) -> CoordinatorSummary {
