@@ -204,16 +204,7 @@ pub enum LoopEnd {
 /// The loop's last word when the motion ended under it: the snapshot of the last state it
 /// read, with the hold engaged, and the doorbell.
 fn held(arm: &ArmLoop, sample: &JointSample, tau: &DVector<f64>, side: &mut LoopSide) {
-    arm.snapshot(
-        sample.tick,
-        sample.time,
-        &sample.q,
-        &sample.v,
-        &sample.tau_ext,
-        tau,
-        side.snapshots.input_buffer_mut(),
-    );
-    side.snapshots.publish();
+    publish_snapshot(arm, sample, tau, &mut side.snapshots);
     side.ringer.ring();
 }
 
@@ -294,7 +285,7 @@ pub fn run_loop(
 /// The arm's snapshot of this tick, published for the team side (lock-free, no
 /// allocation).
 fn publish_snapshot(
-    arm: &mut ArmLoop,
+    arm: &ArmLoop,
     sample: &JointSample,
     tau: &DVector<f64>,
     snapshots: &mut triple_buffer::Input<ArmSnapshot>,
