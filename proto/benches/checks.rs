@@ -46,8 +46,25 @@ fn as_msg<T: Message>(b: &[u8]) -> Result<(), Rejection> {
     })
 }
 
+/// The README's valid GainCommand and PartnerState, which the cases change, and a K_Px
+/// with a negative eigenvalue.
+type Examples<'a> = (&'a String, &'a String, &'a Value);
+
+fn case(
+    name: &'static str,
+    reason: Option<RejectReason>,
+    bytes: Vec<u8>,
+    decode: fn(&[u8]) -> Result<(), Rejection>,
+) -> Case {
+    Case {
+        name,
+        reason,
+        bytes,
+        decode,
+    }
+}
+
 fn cases() -> Vec<Case> {
-    use RejectReason::*;
     let gains = block("<!-- example: GainCommand -->");
     let state = block("<!-- example: PartnerState -->");
     let indefinite = serde_json::json!([
@@ -58,14 +75,18 @@ fn cases() -> Vec<Case> {
         [0, 0, 0, 0, 500, 0],
         [0, 0, 0, 0, 0, 500]
     ]);
-    let g = as_msg::<GainCommand>;
-    let s = as_msg::<PartnerState>;
-    let case = |name, reason, bytes, decode| Case {
-        name,
-        reason,
-        bytes,
-        decode,
-    };
+    let e = (&gains, &state, &indefinite);
+    let mut cases = decoding_cases(e);
+    cases.extend(matrix_cases(e));
+    cases.extend(bound_cases(e));
+    cases
+}
+
+/// The valid messages, and what decoding itself refuses: malformed JSON, another schema, a
+/// number JSON cannot carry, a matrix of the wrong size.
+fn decoding_cases((gains, state, _): Examples<'_>) -> Vec<Case> {
+    use RejectReason::*;
+    let (g, s) = (as_msg::<GainCommand>, as_msg::<PartnerState>);
     vec![
         case("valid GainCommand", None, gains.clone().into_bytes(), g),
         case(
@@ -77,7 +98,7 @@ fn cases() -> Vec<Case> {
         case(
             "malformed: GainCommand, misspelt field",
             Some(Malformed),
-            tweak(&gains, |v| {
+            tweak(gains, |v| {
                 let r = v["reason"].take();
                 v.as_object_mut().unwrap().remove("reason");
                 v["reasn"] = r;
@@ -99,7 +120,7 @@ fn cases() -> Vec<Case> {
         case(
             "schema: GainCommand, schema 2",
             Some(Schema),
-            tweak(&gains, |v| v["header"]["schema"] = 2.into()),
+            tweak(gains, |v| v["header"]["schema"] = 2.into()),
             g,
         ),
         case(
@@ -113,47 +134,63 @@ fn cases() -> Vec<Case> {
         case(
             "dimension: GainCommand, 5 rows of kp",
             Some(Dimension),
-            tweak(&gains, |v| {
+            tweak(gains, |v| {
                 v["kp"].as_array_mut().unwrap().pop();
             }),
             g,
         ),
+    ]
+}
+
+/// Matrices that are not what they must be: not positive, not symmetric, not a rotation.
+fn matrix_cases((gains, state, indefinite): Examples<'_>) -> Vec<Case> {
+    use RejectReason::*;
+    let (g, s) = (as_msg::<GainCommand>, as_msg::<PartnerState>);
+    vec![
         case(
             "not_positive: GainCommand, kp eigenvalue -5",
             Some(NotPositive),
-            tweak(&gains, |v| v["kp"] = indefinite.clone()),
+            tweak(gains, |v| v["kp"] = indefinite.clone()),
             g,
         ),
         case(
             "not_positive: PartnerState, apparent_mass indefinite",
             Some(NotPositive),
-            tweak(&state, |v| v["apparent_mass"] = indefinite.clone()),
+            tweak(state, |v| v["apparent_mass"] = indefinite.clone()),
             s,
         ),
         case(
             "not_symmetric: PartnerState, apparent_mass",
             Some(NotSymmetric),
-            tweak(&state, |v| v["apparent_mass"][0][1] = 0.5.into()),
+            tweak(state, |v| v["apparent_mass"][0][1] = 0.5.into()),
             s,
         ),
         case(
             "not_rotation: PartnerState, base_rotation × 2",
             Some(NotRotation),
-            tweak(&state, |v| {
+            tweak(state, |v| {
                 v["base_rotation"] = serde_json::json!([[2, 0, 0], [0, 2, 0], [0, 0, 2]])
             }),
             s,
         ),
+    ]
+}
+
+/// Values out of bounds (also with a costly fault beside them), bad ids, too large a message.
+fn bound_cases((gains, state, indefinite): Examples<'_>) -> Vec<Case> {
+    use RejectReason::*;
+    let (g, s) = (as_msg::<GainCommand>, as_msg::<PartnerState>);
+    vec![
         case(
             "out_of_bounds: GainCommand, ramp_duration -0.5",
             Some(OutOfBounds),
-            tweak(&gains, |v| v["ramp_duration"] = (-0.5).into()),
+            tweak(gains, |v| v["ramp_duration"] = (-0.5).into()),
             g,
         ),
         case(
             "out_of_bounds + not PD: GainCommand",
             Some(OutOfBounds),
-            tweak(&gains, |v| {
+            tweak(gains, |v| {
                 v["ramp_duration"] = (-0.5).into();
                 v["kp"] = indefinite.clone();
             }),
@@ -162,7 +199,7 @@ fn cases() -> Vec<Case> {
         case(
             "out_of_bounds + not PD: PartnerState, pose_error 1e13",
             Some(OutOfBounds),
-            tweak(&state, |v| {
+            tweak(state, |v| {
                 v["pose_error"][0] = 1e13.into();
                 v["apparent_mass"] = indefinite.clone();
                 v["kp"] = indefinite.clone();
@@ -172,13 +209,13 @@ fn cases() -> Vec<Case> {
         case(
             "bad_id: GainCommand, target a/b",
             Some(BadId),
-            tweak(&gains, |v| v["target"] = "a/b".into()),
+            tweak(gains, |v| v["target"] = "a/b".into()),
             g,
         ),
         case(
             "bad_id + not PD: PartnerState, sender a/b",
             Some(BadId),
-            tweak(&state, |v| {
+            tweak(state, |v| {
                 v["header"]["sender"] = "a/b".into();
                 v["stiffness"] = indefinite.clone();
             }),
