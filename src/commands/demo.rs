@@ -33,6 +33,12 @@ use super::services::Realtime;
 use crate::error::CliError;
 use crate::format::{emit, emit_json, millimetres};
 
+mod children;
+mod report;
+
+use children::*;
+use report::*;
+
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Scenario to play.
@@ -90,7 +96,7 @@ pub struct Args {
     /// offline.
     #[arg(long, value_name = "S")]
     command_lead: Option<f64>,
-    /// Record the run to FILE.mcap for Foxglove (README §Recording a run): every message
+    /// Record the run to FILE.mcap for Foxglove (docs/usage.md §Recording a run): every message
     /// on the team's keys (`dyad/<team>/**`: both arms' partner states, gain commands,
     /// team status, events) and the simulator's status (the reference point's deviation),
     /// as JSON with JSON Schemas from the wire types, log time = receive time, publish
@@ -184,222 +190,6 @@ struct Role {
     child: Child,
 }
 
-/// A child's `[zenoh]` table: its place in the deployment, over mutual TLS with the
-/// credentials in `certs` when given (the child presents its own id's certificate).
-fn zenoh_settings(
-    deployment: &dyad_bus::Deployment,
-    role: &dyad_certs::Role,
-    certs: Option<&Path>,
-) -> Result<dyad_bus::ZenohSettings, CliError> {
-    let zenoh = deployment
-        .settings(role)
-        .ok_or_else(|| CliError::input(format!("the {} runs no session here", role.kind())))?;
-    // TLS 1.3 over Zenoh's QUIC link (see `ZenohSettings::with_tls`).
-    Ok(match certs {
-        Some(dir) => zenoh.with_tls(dir, None),
-        None => zenoh,
-    })
-}
-
-/// A `[zenoh]` table for `role`.
-fn zenoh_block(
-    deployment: &dyad_bus::Deployment,
-    role: &dyad_certs::Role,
-    certs: Option<&Path>,
-) -> Result<String, CliError> {
-    #[derive(Serialize)]
-    struct Block {
-        zenoh: dyad_bus::ZenohSettings,
-    }
-    let zenoh = zenoh_settings(deployment, role, certs)?;
-    toml::to_string(&Block { zenoh }).map_err(|e| CliError::input(format!("a zenoh config: {e}")))
-}
-
-/// The credentials of the run: `--certs DIR` (checked against the scenario's team), or a
-/// fresh set in `dir/certs` whose roster is the scenario's; `None` with `--insecure`.
-fn credentials(
-    args: &Args,
-    scenario: &Scenario,
-    team: &str,
-    world: &str,
-    dir: &Path,
-) -> Result<Option<PathBuf>, CliError> {
-    if args.insecure {
-        tracing::warn!(
-            "--insecure: plain TCP, no certificates, no access control — anyone who reaches the port can command the arms"
-        );
-        eprintln!(
-            "dyad: warning: --insecure: plain TCP without certificates or access control; anyone who reaches 127.0.0.1:{} can command the arms' gains",
-            args.port
-        );
-        return Ok(None);
-    }
-    let id = |s: &str| Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")));
-    let partners: Vec<String> = scenario
-        .file
-        .robots
-        .iter()
-        .map(|r| r.name.clone())
-        .chain(scenario.file.human.iter().map(|h| h.name.clone()))
-        .collect();
-    if let Some(certs) = &args.certs {
-        let roster = dyad_certs::Roster::load(&certs.join(dyad_certs::ROSTER_FILE))?;
-        let missing: Vec<&String> = partners
-            .iter()
-            .filter(|p| !roster.partners.iter().any(|r| r.as_str() == p.as_str()))
-            .collect();
-        if roster.team.as_str() != team || roster.world.as_str() != world || !missing.is_empty() {
-            return Err(CliError::input(format!(
-                "--certs {}: made for team {} (world {}, partners {:?}); this scenario needs team {team}, world {world}, partners {partners:?}",
-                certs.display(),
-                roster.team,
-                roster.world,
-                roster
-                    .partners
-                    .iter()
-                    .map(|p| p.as_str())
-                    .collect::<Vec<_>>()
-            )));
-        }
-        return Ok(Some(
-            std::path::absolute(certs).unwrap_or_else(|_| certs.clone()),
-        ));
-    }
-    let certs = dir.join("certs");
-    let roster = dyad_certs::Roster {
-        team: Id::team(team).map_err(|r| CliError::input(r.to_string()))?,
-        world: id(world)?,
-        coordinator: id("coordinator")?,
-        simulator: id(dyad_sim::SIM_ID)?,
-        partners: partners.iter().map(|p| id(p)).collect::<Result<_, _>>()?,
-    };
-    let options = dyad_certs::InitOptions {
-        roster,
-        days: 1,
-        ..dyad_certs::InitOptions::default()
-    };
-    dyad_certs::init(&certs, &options)?;
-    dyad_bus::write_role_configs(&certs, &args.deployment())
-        .map_err(|e| CliError::input(e.to_string()))?;
-    Ok(Some(certs))
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> Result<PathBuf, CliError> {
-    let path = dir.join(name);
-    std::fs::write(&path, text).map_err(|e| CliError::Write {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    })?;
-    Ok(path)
-}
-
-fn spawn(name: &str, args: &[&str], realtime: Realtime) -> Result<Role, CliError> {
-    let exe = std::env::current_exe()
-        .map_err(|e| CliError::input(format!("cannot find this executable: {e}")))?;
-    let child = Command::new(exe)
-        .args(args)
-        .args(realtime.args())
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .kill_on_drop(true)
-        .spawn()
-        .map_err(|e| CliError::input(format!("cannot start the {name}: {e}")))?;
-    Ok(Role {
-        name: name.to_string(),
-        child,
-    })
-}
-
-/// Asks a child to stop (SIGTERM), the way Ctrl-C would.
-fn terminate(role: &Role) {
-    if let Some(pid) = role.child.id() {
-        // SAFETY: kill(2) on a pid we spawned and still own; no memory is touched.
-        unsafe {
-            libc::kill(pid as libc::pid_t, libc::SIGTERM);
-        }
-    }
-}
-
-/// Stops every child, each given until `grace` from now to exit before it is killed.
-async fn stop_all(roles: &mut [Role], grace: Duration) -> Vec<(String, Option<i32>)> {
-    for r in roles.iter() {
-        terminate(r);
-    }
-    let deadline = tokio::time::Instant::now() + grace;
-    let mut out = Vec::new();
-    for r in roles.iter_mut() {
-        let code = match tokio::time::timeout_at(deadline, r.child.wait()).await {
-            Ok(Ok(status)) => status.code(),
-            _ => {
-                let _ = r.child.kill().await;
-                None
-            }
-        };
-        out.push((r.name.clone(), code));
-    }
-    out
-}
-
-/// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
-fn predict(
-    states: &BTreeMap<String, PartnerState>,
-    status: &SimStatus,
-    scenario: &Scenario,
-    t: f64,
-) -> Option<([f64; 3], [f64; 3])> {
-    // The team model at the current configuration (as `dyad scenario run`): o where it
-    // is now, its start plus the measured displacement.
-    let dev = status.reference_deviation?;
-    let o = Vector3::from(status.reference_point?) + Vector3::new(dev[0], dev[1], dev[2]);
-    // The frame now: the measured rotation after the start orientation (identity when an
-    // older simulator does not send it).
-    let r_start = status
-        .reference_rotation
-        .as_ref()
-        .map_or_else(Matrix3::identity, Matrix3::from_wire);
-    let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner() * r_start;
-    let mut partners = Vec::new();
-    for (name, s) in states {
-        let partner = match s.kind {
-            PartnerKind::Robot => {
-                let (lambda, kp) = (s.apparent_mass?, s.kp?);
-                let r = Matrix3::from_wire(&s.base_rotation);
-                let k = dyad_deviation::robot_world_stiffness(
-                    &Matrix6::from_wire(&lambda),
-                    &r,
-                    &Matrix6::from_wire(&kp),
-                );
-                Partner::robot(name.clone(), Vector3::from(s.grasp_point), k).ok()?
-            }
-            PartnerKind::Human => Partner::human(
-                name.clone(),
-                Vector3::from(s.grasp_point),
-                Matrix3::from_wire(&s.stiffness_position?),
-            )
-            .ok()?,
-        };
-        partners.push(partner);
-    }
-    let team = Team::with_reference_point(partners, o).ok()?;
-    let g = Vector3::from(scenario.file.gravity);
-    let mut w = Vector6::zeros();
-    for l in scenario.file.loads.iter().filter(|l| l.at < t) {
-        let f = g * l.mass;
-        let m = (r_o * Vector3::from(l.offset)).cross(&f);
-        w += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
-    }
-    let full = team.deviation(&w).ok()?;
-    let paper = team
-        .deviation_paper(&w.fixed_rows::<3>(0).into_owned())
-        .ok()?;
-    Some(([full[0], full[1], full[2]], [paper.x, paper.y, paper.z]))
-}
-
-fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
-    m.iter().map(|r| r.to_vec()).collect()
-}
-
 pub fn run(args: Args) -> Result<(), CliError> {
     args.realtime().enter()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -423,106 +213,6 @@ pub fn run(args: Args) -> Result<(), CliError> {
     Ok(())
 }
 
-fn text_report(r: &DemoReport) -> String {
-    let dist = |a: &[f64; 3], b: &[f64; 3]| {
-        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-    };
-    let mut out = vec![format!(
-        "demo {}: {:.1} s simulated in {:.1} s (real-time factor {:.1}), every role a process on loopback, {}",
-        r.scenario,
-        r.sim_time,
-        r.wall_time,
-        r.real_time_factor,
-        if r.compensated {
-            "compensated"
-        } else {
-            "without compensation (monitor-only coordinator)"
-        }
-    )];
-    if r.interrupted {
-        out.push(format!(
-            "interrupted (Ctrl-C or SIGTERM) at sim time {:.2} s: what was measured until then",
-            r.sim_time
-        ));
-    }
-    out.push(format!(
-        "{:>13}  {:^29}  {:^29}  {:>9} {:>10} {:>13}",
-        "phase (s)",
-        "measured δ_o (mm)",
-        "predicted, full 6D (mm)",
-        "err (µm)",
-        "paper (µm)",
-        "max exc. (µm)"
-    ));
-    for p in &r.phases {
-        out.push(format!(
-            "{:>5.2} – {:>5.2}  {}  {}  {:>9.3} {:>10.2} {:>13.3}",
-            p.from,
-            p.to,
-            millimetres(&p.deviation),
-            millimetres(&p.predicted),
-            dist(&p.predicted, &p.deviation) * 1e6,
-            dist(&p.predicted_paper, &p.deviation) * 1e6,
-            p.max_excursion * 1e6
-        ));
-    }
-    for e in &r.events {
-        out.push(format!(
-            "event at {:.2} s ({} gains, {}): the load moved at most {:.3} µm from where it was just before, until its phase ended",
-            e.at,
-            e.robot,
-            if e.duration > 0.0 {
-                format!("{:.2} s ramp", e.duration)
-            } else {
-                "step".to_string()
-            },
-            e.max_excursion * 1e6
-        ));
-    }
-    for w in r.phases.windows(2) {
-        out.push(format!(
-            "the phase {:.2}–{:.2} s ends {:.3} µm from where the phase {:.2}–{:.2} s ended",
-            w[1].from,
-            w[1].to,
-            dist(&w[0].deviation, &w[1].deviation) * 1e6,
-            w[0].from,
-            w[0].to
-        ));
-    }
-    for (i, l) in r.compensation_latency_s.iter().enumerate() {
-        out.push(format!(
-            "compensation {}: {:.2} ms from the weakening to the applied gains",
-            i + 1,
-            l * 1e3
-        ));
-    }
-    out.extend(r.arms.iter().map(arm_torque_line));
-    out.join("\n")
-}
-
-/// One arm's torques as the simulator stepped it, from its summary.
-fn arm_torque_line(a: &serde_json::Value) -> String {
-    let largest = |field: &str| {
-        a[field]
-            .as_array()
-            .map(|v| v.iter().filter_map(|x| x.as_f64()).fold(0.0, f64::max))
-            .unwrap_or(f64::NAN)
-    };
-    let limit = a["torque_rate_limit"]
-        .as_array()
-        .and_then(|v| v.iter().filter_map(|x| x.as_f64()).reduce(f64::min));
-    let over = a["ticks_over_rate_limit"].as_u64().unwrap_or(0);
-    format!(
-        "{}: stepped with torque rates up to {:.0} N·m/s (limit {}), {} tick{} over it; largest |τ − g| {:.2} N·m",
-        a["name"].as_str().unwrap_or("?"),
-        largest("max_torque_rate"),
-        limit.map_or("none".to_string(), |l| format!("{l:.0} N·m/s")),
-        over,
-        if over == 1 { "" } else { "s" },
-        largest("max_torque"),
-    )
-}
-
 /// Where and as whom the demo's children run.
 struct Setup<'a> {
     args: &'a Args,
@@ -540,25 +230,6 @@ struct Setup<'a> {
     /// Where the simulator serves each robot (FCI, `host:port`): robots[i] on 127.0.0.(2
     /// + i), each its own address as each real arm has its own IP, at a port free now.
     arms: BTreeMap<String, String>,
-}
-
-/// A free FCI address for each of `robots`: robots[i] on 127.0.0.(2 + i), at a port the
-/// kernel gives (free for TCP now; the simulator binds it moments later).
-fn arm_addresses(
-    robots: &[dyad_scenario::file::RobotSpec],
-) -> Result<BTreeMap<String, String>, CliError> {
-    robots
-        .iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let host = format!("127.0.0.{}", 2 + i.min(250));
-            let port = std::net::TcpListener::bind((host.as_str(), 0))
-                .and_then(|l| l.local_addr())
-                .map_err(|e| CliError::input(format!("no free FCI port on {host}: {e}")))?
-                .port();
-            Ok((r.name.clone(), format!("{host}:{port}")))
-        })
-        .collect()
 }
 
 /// The files the demo's children run from.
@@ -595,278 +266,6 @@ struct Watched {
     failure: Option<String>,
     /// Ctrl-C or SIGTERM ended the watch.
     interrupted: bool,
-}
-
-fn as_id(s: &str) -> Result<Id, CliError> {
-    Id::new(s).map_err(|r| CliError::input(format!("{s:?}: {r}")))
-}
-
-fn toml_of(what: &str, value: &impl Serialize) -> Result<String, CliError> {
-    toml::to_string(value).map_err(|e| CliError::input(format!("{what}'s config: {e}")))
-}
-
-impl Setup<'_> {
-    fn zenoh(&self, role: &dyad_certs::Role) -> Result<dyad_bus::ZenohSettings, CliError> {
-        zenoh_settings(&self.deployment, role, self.certs.as_deref())
-    }
-
-    /// The coordinator decides by the scenario's policy (the one `dyad scenario run`
-    /// decides with), plans as soon as every partner is heard (a short grace, not the
-    /// default 0.5 s: a lockstep run reaches its first announcement within half a second
-    /// of wall time), and follows the simulator's clock (the one no partner sets).
-    fn coordinator(&self) -> Result<String, CliError> {
-        let f = &self.scenario.file;
-        let policy = f
-            .compensation
-            .policy()
-            .map_err(|e| CliError::input(e.to_string()))?;
-        let mut c =
-            dyad_coordinator::CoordinatorConfig::new(self.team.clone()).with_policy(&policy);
-        c.compensate = self.compensate;
-        c.sim_world = Some(self.world.to_string());
-        c.grace = 0.05;
-        c.expected_partners = f
-            .robots
-            .iter()
-            .map(|r| r.name.clone())
-            .chain(f.human.iter().map(|h| h.name.clone()))
-            .collect();
-        c.zenoh = self.zenoh(&dyad_certs::Role::Coordinator(as_id("coordinator")?))?;
-        toml_of("the coordinator", &c)
-    }
-
-    fn sim(&self, trace: &Path, summary: &Path) -> Result<String, CliError> {
-        let mut c = dyad_sim::SimConfig::new(self.path.clone())
-            .map_err(|e| CliError::input(e.to_string()))?;
-        c.world = self.world.to_string();
-        c.team = self.team.clone();
-        c.lockstep = self.args.lockstep;
-        c.max_real_time_factor = self.args.max_real_time_factor;
-        // The FCI's stops — after 20 missed commands, and on a torque step between two
-        // commands it received (after a missed one the next can be two ticks' change) —
-        // with the agents' safe hold (`--safe-hold`).
-        c.enforce_comm_constraints = self.args.safe_hold;
-        c.enforce_torque_rate = self.args.safe_hold;
-        c.status_rate = 100.0;
-        c.trace = Some(trace.to_path_buf());
-        c.summary = Some(summary.to_path_buf());
-        c.arms = self
-            .arms
-            .iter()
-            .map(|(name, listen)| {
-                let link = dyad_sim::ArmLink {
-                    listen: listen.clone(),
-                    client: "127.0.0.1".into(),
-                };
-                (name.clone(), link)
-            })
-            .collect();
-        c.zenoh = self.zenoh(&dyad_certs::Role::Simulator(as_id(dyad_sim::SIM_ID)?))?;
-        toml_of("the simulator", &c)
-    }
-
-    /// An agent is configured with its arm alone (no scenario): what the agent of a real
-    /// arm would be given.
-    fn agent(&self, r: &dyad_scenario::file::RobotSpec) -> Result<String, CliError> {
-        let f = &self.scenario.file;
-        let mut robot = r.clone();
-        robot.robot = self.scenario.resolve_robot(&r.robot);
-        let arm = dyad_agent::AgentArm {
-            control_rate: f.control_rate,
-            gravity: f.gravity,
-            robot,
-            events: f
-                .events
-                .iter()
-                .filter(|e| e.robot == r.name)
-                .cloned()
-                .collect(),
-        };
-        let mut c = dyad_agent::AgentConfig::with_arm(self.team.clone(), arm);
-        c.world = self.world.to_string();
-        c.safe_hold = self.args.safe_hold;
-        let address = self
-            .arms
-            .get(&r.name)
-            .ok_or_else(|| CliError::input(format!("robot {:?} has no FCI address", r.name)))?;
-        c.robot = dyad_agent::RobotLinkConfig::sim(address.clone());
-        c.zenoh = self.zenoh(&dyad_certs::Role::Partner(as_id(&r.name)?))?;
-        toml_of(&format!("the agent {}", r.name), &c)
-    }
-
-    fn human(&self, name: &str) -> Result<String, CliError> {
-        let c = dyad_human::HumanConfig {
-            id: name.to_string(),
-            team: self.team.clone(),
-            world: self.world.to_string(),
-            scenario: Some(self.path.clone()),
-            zenoh: self.zenoh(&dyad_certs::Role::Partner(as_id(name)?))?,
-            ..dyad_human::HumanConfig::default()
-        };
-        toml_of("the human", &c)
-    }
-
-    /// Writes every child's config, serialised from its typed settings.
-    fn write_configs(&self) -> Result<Configs, CliError> {
-        let dir = &self.dir;
-        let router = if self.args.router {
-            let text = zenoh_block(
-                &self.deployment,
-                &dyad_certs::Role::Router,
-                self.certs.as_deref(),
-            )?;
-            Some(write(dir, "router.toml", &text)?)
-        } else {
-            None
-        };
-        let trace = dir.join("trace.csv");
-        let summary = dir.join("sim-summary.json");
-        let mut agents = Vec::new();
-        for r in &self.scenario.file.robots {
-            let path = write(dir, &format!("agent-{}.toml", r.name), &self.agent(r)?)?;
-            agents.push((r.name.clone(), path));
-        }
-        let human = match &self.scenario.file.human {
-            Some(h) => Some(write(dir, "human.toml", &self.human(&h.name)?)?),
-            None => None,
-        };
-        Ok(Configs {
-            router,
-            coordinator: write(dir, "coordinator.toml", &self.coordinator()?)?,
-            sim: write(dir, "sim.toml", &self.sim(&trace, &summary)?)?,
-            trace,
-            summary,
-            agents,
-            human,
-        })
-    }
-
-    /// Our own window on the system: a peer of the hub, or a client of the router, with
-    /// the observer's credential in the secure mode.
-    async fn window(&self) -> Result<Window, CliError> {
-        let port = self.args.port;
-        let mut settings = if self.args.router {
-            dyad_bus::ZenohSettings::client_of("127.0.0.1", port)
-        } else {
-            dyad_bus::ZenohSettings::connect_to(port)
-        };
-        if let Some(c) = &self.certs {
-            settings = settings.with_tls(c, Some(dyad_certs::OBSERVER.to_string()));
-        }
-        let bus = |e: dyad_bus::BusError| CliError::input(e.to_string());
-        let session = dyad_bus::open(&settings).await.map_err(bus)?;
-        let team = Id::team(self.team.clone()).map_err(|e| CliError::input(e.to_string()))?;
-        let world = as_id(self.world)?;
-        let counters = Arc::new(RejectCounters::new());
-        let states =
-            dyad_bus::subscribe(&session, &keys::all_partner_states(&team), counters.clone())
-                .await
-                .map_err(bus)?;
-        let statuses = dyad_bus::subscribe(&session, &keys::sim_status(&world), counters.clone())
-            .await
-            .map_err(bus)?;
-        let events = dyad_bus::subscribe(&session, &keys::events(&team), counters)
-            .await
-            .map_err(bus)?;
-        let recording = match &self.args.record {
-            Some(path) => Some(
-                dyad_record::Recording::start(
-                    &session,
-                    path,
-                    &dyad_record::team_keys(&team, Some(&world)),
-                    Some(&team),
-                )
-                .await
-                .map_err(|e| CliError::input(e.to_string()))?,
-            ),
-            None => None,
-        };
-        Ok(Window {
-            recording,
-            session,
-            states,
-            statuses,
-            events,
-        })
-    }
-}
-
-/// Starts the children: the router and the coordinator, our window, then the simulator
-/// — it waits for its arms, announcing itself; once its status reaches us the link is up
-/// and no phase can be missed — then the partners.
-async fn start(setup: &Setup<'_>, configs: &Configs) -> Result<(Vec<Role>, Window), CliError> {
-    let config = |p: &Path| p.display().to_string();
-    let rt = setup.args.realtime();
-    let mut roles = Vec::new();
-    if let Some(router) = &configs.router {
-        roles.push(spawn(
-            "router",
-            &["router", "--config", &config(router)],
-            rt,
-        )?);
-    }
-    roles.push(spawn(
-        "coordinator",
-        &["coordinator", "--config", &config(&configs.coordinator)],
-        rt,
-    )?);
-    let mut window = setup.window().await?;
-    roles.push(spawn(
-        "simulator",
-        &["sim", "--config", &config(&configs.sim)],
-        rt,
-    )?);
-    if !matches!(
-        tokio::time::timeout(Duration::from_secs(20), window.statuses.recv()).await,
-        Ok(Some(_))
-    ) {
-        stop_all(&mut roles, Duration::from_secs(5)).await;
-        return Err(CliError::input(
-            "demo failed: no status from the simulator within 20 s",
-        ));
-    }
-    for (id, path) in &configs.agents {
-        roles.push(spawn(
-            &format!("agent {id}"),
-            &["agent", "--config", &config(path)],
-            rt,
-        )?);
-    }
-    if let Some(h) = &configs.human {
-        roles.push(spawn("human", &["human", "--config", &config(h)], rt)?);
-    }
-    Ok((roles, window))
-}
-
-/// The phase that ends at `end`: predicted from the partners as they were at the last
-/// status before it (a phase is predicted with its own gains, not with those of the
-/// event that ends it). Its deviation is the last status's until the trace gives the
-/// mean of its end.
-fn phase_at(
-    from: f64,
-    end: f64,
-    before: &BTreeMap<String, PartnerState>,
-    last_status: Option<&SimStatus>,
-    scenario: &Scenario,
-) -> Phase {
-    let (predicted, paper) = last_status
-        .and_then(|ls| predict(before, ls, scenario, end - 1e-9))
-        .unwrap_or(([f64::NAN; 3], [f64::NAN; 3]));
-    let deviation = last_status
-        .and_then(|ls| ls.reference_deviation)
-        .map_or([f64::NAN; 3], |d| [d[0], d[1], d[2]]);
-    Phase {
-        from,
-        to: end,
-        deviation,
-        predicted,
-        predicted_paper: paper,
-        gains: before
-            .iter()
-            .filter_map(|(k, s)| s.kp.as_ref().map(|kp| (k.clone(), rows6(kp))))
-            .collect(),
-        max_excursion: 0.0,
-    }
 }
 
 /// Listens until the simulator finished, a child exited early, or Ctrl-C: the partners'
@@ -959,17 +358,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     })?;
     let certs = credentials(args, &scenario, &team, world, &dir)?;
     if let Some(c) = &certs {
-        eprintln!(
-            "dyad: every role on mutual TLS with access control; the observer's zenoh config is {} (watch the team: dyad status --certs {}{} --port {})",
-            c.join("observer.json5").display(),
-            c.display(),
-            if args.router {
-                " --router 127.0.0.1"
-            } else {
-                ""
-            },
-            args.port
-        );
+        announce_certs(args, c);
     }
     let setup = Setup {
         args,
@@ -999,6 +388,51 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     };
     let codes = stop_all(&mut roles, grace).await;
     // Every child has stopped: nothing more to record.
+    let recorded = finish_recording(&mut window).await;
+    dyad_bus::close(&window.session).await;
+    // The simulator flushed its trace before announcing `finished` (or, stopped, before
+    // it exited), and has exited.
+    let trace = match (&watched.failure, interrupted) {
+        (None, false) => Some(read_trace(&configs.trace)),
+        (None, true) => read_trace(&configs.trace).ok().map(Ok),
+        (Some(_), _) => None,
+    };
+    let summary = sim_summary(&configs.summary);
+    let _ = std::fs::remove_dir_all(&setup.dir);
+    check_ended(&watched.failure, &codes, interrupted, recorded)?;
+    let trace = trace
+        .transpose()
+        .map_err(|e| CliError::input(format!("demo failed: {e}")))?
+        .unwrap_or_default();
+    let mut r = report(&setup, watched, trace, &boundaries, wall_time);
+    r.interrupted = interrupted;
+    if let Some(s) = summary {
+        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
+        r.repeated_torques = s["repeated_torques"].clone();
+    }
+    Ok(r)
+}
+
+/// Where the observer's config is, and how to watch the secured team.
+fn announce_certs(args: &Args, c: &Path) {
+    eprintln!(
+        "dyad: every role on mutual TLS with access control; the observer's zenoh config is {} (watch the team: dyad status --certs {}{} --port {})",
+        c.join("observer.json5").display(),
+        c.display(),
+        if args.router {
+            " --router 127.0.0.1"
+        } else {
+            ""
+        },
+        args.port
+    );
+}
+
+/// Stops the recording, if any (every child has stopped: nothing more to record), and
+/// says what it wrote.
+async fn finish_recording(
+    window: &mut Window,
+) -> Option<Result<dyad_record::RecordSummary, dyad_record::RecordError>> {
     let recorded = match window.recording.take() {
         Some(r) => Some(r.finish().await),
         None => None,
@@ -1015,17 +449,18 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         Some(Err(e)) => eprintln!("dyad: error: {e}"),
         None => {}
     }
-    dyad_bus::close(&window.session).await;
-    // The simulator flushed its trace before announcing `finished` (or, stopped, before
-    // it exited), and has exited.
-    let trace = match (&watched.failure, interrupted) {
-        (None, false) => Some(read_trace(&configs.trace)),
-        (None, true) => read_trace(&configs.trace).ok().map(Ok),
-        (Some(_), _) => None,
-    };
-    let summary = sim_summary(&configs.summary);
-    let _ = std::fs::remove_dir_all(&setup.dir);
-    if let Some(why) = &watched.failure {
+    recorded
+}
+
+/// Whether the run ended well: no failure seen, every child exited cleanly (unless
+/// interrupted), the recording written.
+fn check_ended(
+    failure: &Option<String>,
+    codes: &[(String, Option<i32>)],
+    interrupted: bool,
+    recorded: Option<Result<dyad_record::RecordSummary, dyad_record::RecordError>>,
+) -> Result<(), CliError> {
+    if let Some(why) = failure {
         return Err(CliError::input(format!("demo failed: {why}")));
     }
     let bad: Vec<String> = codes
@@ -1040,84 +475,5 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     if let Some(Err(e)) = recorded {
         return Err(CliError::input(e.to_string()));
     }
-    let trace = trace
-        .transpose()
-        .map_err(|e| CliError::input(format!("demo failed: {e}")))?
-        .unwrap_or_default();
-    let mut r = report(&setup, watched, trace, &boundaries, wall_time);
-    r.interrupted = interrupted;
-    if let Some(s) = summary {
-        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
-        r.repeated_torques = s["repeated_torques"].clone();
-    }
-    Ok(r)
-}
-
-/// The simulator's summary file, when it wrote one.
-fn sim_summary(path: &Path) -> Option<serde_json::Value> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| tracing::warn!(file = %path.display(), error = %e, "no simulator summary"))
-        .ok()?;
-    serde_json::from_str(&text)
-        .map_err(
-            |e| tracing::warn!(file = %path.display(), error = %e, "unreadable simulator summary"),
-        )
-        .ok()
-}
-
-/// The report: each phase's deviation and excursion, and each event's, from the
-/// simulator's sim-time trace (as offline: the statuses come at a wall-clock rate).
-fn report(
-    setup: &Setup<'_>,
-    watched: Watched,
-    trace: Vec<TracePoint>,
-    boundaries: &[f64],
-    wall_time: f64,
-) -> DemoReport {
-    let Watched {
-        mut phases,
-        last_status,
-        latency,
-        stepping,
-        stepped,
-        ..
-    } = watched;
-    let samples: Vec<(f64, [f64; 3])> = trace.iter().map(|p| (p.t, p.deviation)).collect();
-    let events = event_excursions(&setup.scenario.file.events, boundaries, &samples);
-    for ((p, e), mean) in phases
-        .iter_mut()
-        .zip(phase_excursions(boundaries, &samples))
-        .zip(phase_means(boundaries, &samples))
-    {
-        p.max_excursion = e;
-        if let Some(m) = mean {
-            p.deviation = m;
-        }
-    }
-    let sim_time = setup.scenario.file.duration.min(
-        last_status
-            .as_ref()
-            .map_or(0.0, |s| s.sim_time + 1.0 / 100.0),
-    );
-    let real_time_factor = match (stepping, stepped) {
-        (Some((w0, t0)), Some((w1, t1))) if w1 > w0 && t1 > t0 => {
-            (t1 - t0) / (w1 - w0).as_secs_f64()
-        }
-        _ => sim_time / wall_time.max(1e-9),
-    };
-    DemoReport {
-        scenario: setup.name.clone(),
-        compensated: setup.compensate,
-        phases,
-        events,
-        compensation_stages_us: latency.stages(),
-        compensation_latency_s: latency.latencies,
-        sim_time,
-        wall_time,
-        real_time_factor,
-        arms: Vec::new(),
-        repeated_torques: serde_json::Value::Null,
-        interrupted: false,
-        trace,
-    }
+    Ok(())
 }

@@ -33,11 +33,14 @@ use nalgebra::{
 
 use crate::chol;
 use crate::config::{
-    Attachment, HumanImpedance, KktSolver, ObjectSpec, PlantConfig, PointLoad, Stabilisation,
-    StiffnessSchedule, WrenchStep,
+    ArmSpec, Attachment, HumanImpedance, KktSolver, ObjectSpec, PlantConfig, PointLoad,
+    Stabilisation, StiffnessSchedule, WrenchStep,
 };
 use crate::error::{PlantError, Result, check_finite, check_vector};
 use dyad_model::log3;
+
+mod kkt;
+mod step;
 
 /// Events (loads, wrench steps) start on the first substep whose start time is within
 /// this much (s) of the event: the accumulated time's rounding must not shift an event by
@@ -162,6 +165,57 @@ impl ArmState {
     /// world axes): what the simulator publishes as the "external joint torque" (N·m).
     pub fn external_joint_torque(&self) -> &DVector<f64> {
         &self.external_torque
+    }
+
+    /// Arm `index` from its spec at rest at its `q0`, its model's gravity in its base
+    /// axes, its kinematics refreshed.
+    fn at_rest(index: usize, spec: ArmSpec, gravity: &Vector3<f64>) -> Result<ArmState> {
+        spec.validate(index)?;
+        let n = spec.model.nq();
+        let mut model = spec.model;
+        model.gravity = spec.base.rotation.transpose() * gravity;
+        let mut data = Data::new(&model);
+        let qdot = DVector::zeros(n);
+        let terms = model
+            .compute_all_terms(&mut data, &spec.q0, &qdot)
+            .map_err(|source| PlantError::Model {
+                arm: index,
+                name: spec.name.clone(),
+                source,
+            })?;
+        let mut arm = ArmState {
+            name: spec.name,
+            model,
+            data,
+            base: spec.base,
+            q: spec.q0,
+            qdot,
+            qddot: DVector::zeros(n),
+            friction: spec.friction.unwrap_or_else(|| DVector::zeros(n)),
+            terms,
+            ee_pose: Se3::identity(),
+            jacobian: Matrix6xX::zeros(n),
+            bias: Vector6::zeros(),
+            twist: Vector6::zeros(),
+            weld: None,
+            applied: Vector6::zeros(),
+            lambda: Vector6::zeros(),
+            external_torque: DVector::zeros(n),
+            force: DVector::zeros(n),
+            half_force: DVector::zeros(n),
+            half_jt: MatrixXx6::zeros(n),
+            mass_factor: DMatrix::zeros(n, n),
+            lever: Vector3::zeros(),
+            transport: Matrix6::identity(),
+            weld_velocity: Vector6::zeros(),
+            gamma: Vector6::zeros(),
+            free_gap: Vector6::zeros(),
+            inv_inertia_factor: Matrix6::zeros(),
+            half_transport: Matrix6::zeros(),
+            half_gap: Vector6::zeros(),
+        };
+        arm.refresh(index)?;
+        Ok(arm)
     }
 
     fn refresh(&mut self, index: usize) -> Result<()> {
@@ -370,110 +424,15 @@ impl Plant {
             stabilisation,
             solver,
         } = config;
-        if arm_specs.is_empty() {
-            return Err(PlantError::Invalid {
-                what: "plant".into(),
-                reason: "it has no arm".into(),
-            });
-        }
-        check_finite("gravity", gravity.as_slice())?;
-        if !(substep.is_finite() && substep > 0.0) {
-            return Err(PlantError::TimeStep { dt: substep });
-        }
-        for (what, g) in [
-            ("stabilisation rate gain", stabilisation.rate),
-            ("stabilisation position gain", stabilisation.position),
-        ] {
-            if !(0.0..=1.0).contains(&g) {
-                return Err(PlantError::Invalid {
-                    what: what.into(),
-                    reason: format!("{g} is outside [0, 1] (unstable with semi-implicit Euler)"),
-                });
-            }
-        }
+        check_settings(&arm_specs, &gravity, substep, &stabilisation)?;
         let mut arms = Vec::with_capacity(arm_specs.len());
         for (index, spec) in arm_specs.into_iter().enumerate() {
-            spec.validate(index)?;
-            let n = spec.model.nq();
-            let mut model = spec.model;
-            model.gravity = spec.base.rotation.transpose() * gravity;
-            let mut data = Data::new(&model);
-            let qdot = DVector::zeros(n);
-            let terms = model
-                .compute_all_terms(&mut data, &spec.q0, &qdot)
-                .map_err(|source| PlantError::Model {
-                    arm: index,
-                    name: spec.name.clone(),
-                    source,
-                })?;
-            let mut arm = ArmState {
-                name: spec.name,
-                model,
-                data,
-                base: spec.base,
-                q: spec.q0,
-                qdot,
-                qddot: DVector::zeros(n),
-                friction: spec.friction.unwrap_or_else(|| DVector::zeros(n)),
-                terms,
-                ee_pose: Se3::identity(),
-                jacobian: Matrix6xX::zeros(n),
-                bias: Vector6::zeros(),
-                twist: Vector6::zeros(),
-                weld: None,
-                applied: Vector6::zeros(),
-                lambda: Vector6::zeros(),
-                external_torque: DVector::zeros(n),
-                force: DVector::zeros(n),
-                half_force: DVector::zeros(n),
-                half_jt: MatrixXx6::zeros(n),
-                mass_factor: DMatrix::zeros(n, n),
-                lever: Vector3::zeros(),
-                transport: Matrix6::identity(),
-                weld_velocity: Vector6::zeros(),
-                gamma: Vector6::zeros(),
-                free_gap: Vector6::zeros(),
-                inv_inertia_factor: Matrix6::zeros(),
-                half_transport: Matrix6::zeros(),
-                half_gap: Vector6::zeros(),
-            };
-            arm.refresh(index)?;
-            arms.push(arm);
+            arms.push(ArmState::at_rest(index, spec, &gravity)?);
         }
 
         let object = match object {
             None => None,
-            Some(spec) => {
-                spec.validate()?;
-                let centroid = arms
-                    .iter()
-                    .map(|a| a.ee_pose.translation)
-                    .sum::<Vector3<f64>>()
-                    / arms.len() as f64;
-                for arm in &mut arms {
-                    arm.weld = Some(Weld {
-                        offset: arm.ee_pose.translation - centroid,
-                        rotation: arm.ee_pose.rotation,
-                    });
-                }
-                let start = Se3::new(Matrix3::identity(), centroid);
-                Some(ObjectState {
-                    spec,
-                    position: centroid,
-                    orientation: UnitQuaternion::identity(),
-                    twist: Vector6::zeros(),
-                    acceleration: Vector6::zeros(),
-                    start,
-                    inertia: Inertia {
-                        mass: spec.mass,
-                        com: spec.com,
-                        rotational: spec.inertia,
-                    },
-                    mass_matrix: Matrix6::zeros(),
-                    applied: Vector6::zeros(),
-                    force: Vector6::zeros(),
-                })
-            }
+            Some(spec) => Some(weld_object(spec, &mut arms)?),
         };
         let reference_start = match &object {
             Some(o) => o.start,
@@ -714,476 +673,71 @@ impl Plant {
         });
         arms + object
     }
+}
 
-    /// Sets the velocities and makes them consistent with the welds by the impulse an
-    /// inelastic weld would apply: `[M −J_cᵀ; J_c 0][Δu; Π] = [0; −J_c u]` (the M-metric
-    /// projection onto the weld's null space; it works with a massless object too). On
-    /// error the velocities are left as they were.
-    pub fn set_velocities(
-        &mut self,
-        qdots: &[DVector<f64>],
-        object_twist: Option<Vector6<f64>>,
-    ) -> Result<()> {
-        self.check_per_arm("joint velocities", qdots)?;
-        if object_twist.is_some() && self.object.is_none() {
-            return Err(PlantError::Invalid {
-                what: "object twist".into(),
-                reason: "the plant has no object".into(),
-            });
-        }
-        if let Some(t) = &object_twist {
-            check_finite("object twist", t.as_slice())?;
-        }
-        let before: Vec<DVector<f64>> = self.arms.iter().map(|a| a.qdot.clone()).collect();
-        let twist_before = self.object.as_ref().map(|o| o.twist);
-        let result = self.project_velocities(qdots, object_twist);
-        if result.is_err() {
-            for (arm, qdot) in self.arms.iter_mut().zip(before) {
-                arm.qdot = qdot;
-            }
-            if let (Some(o), Some(t)) = (&mut self.object, twist_before) {
-                o.twist = t;
-            }
-            for (i, arm) in self.arms.iter_mut().enumerate() {
-                // The previous state was valid: refreshing it cannot fail.
-                let _ = arm.refresh(i);
-            }
-        }
-        result
-    }
-
-    fn project_velocities(
-        &mut self,
-        qdots: &[DVector<f64>],
-        object_twist: Option<Vector6<f64>>,
-    ) -> Result<()> {
-        for (i, (arm, qdot)) in self.arms.iter_mut().zip(qdots).enumerate() {
-            arm.qdot.copy_from(qdot);
-            arm.refresh(i)?;
-        }
-        if self.object.is_none() {
-            return Ok(());
-        }
-        if let Some(o) = &mut self.object {
-            o.twist = object_twist.unwrap_or_else(Vector6::zeros);
-        }
-        self.prepare_object(self.time);
-        for arm in &mut self.arms {
-            arm.force.fill(0.0);
-            // γ = −J_c u: the impulse cancels the weld's velocity error.
-            arm.gamma = -arm.weld_velocity;
-        }
-        if let Some(o) = &mut self.object {
-            o.force = Vector6::zeros();
-        }
-        self.factor_masses()?;
-        self.solve()?;
-        for (i, arm) in self.arms.iter_mut().enumerate() {
-            arm.qdot += &arm.qddot;
-            arm.qddot.fill(0.0);
-            arm.lambda = Vector6::zeros();
-            arm.refresh(i)?;
-        }
-        if let Some(o) = &mut self.object {
-            o.twist += o.acceleration;
-            o.acceleration = Vector6::zeros();
-        }
-        Ok(())
-    }
-
-    fn check_per_arm(&self, what: &str, values: &[DVector<f64>]) -> Result<()> {
-        if values.len() != self.arms.len() {
-            return Err(PlantError::Dimension {
-                what: format!("{what} (one vector per arm)"),
-                expected: self.arms.len(),
-                got: values.len(),
-            });
-        }
-        for (i, (arm, v)) in self.arms.iter().zip(values).enumerate() {
-            check_vector(
-                &format!("{what} of arm {i} ('{}')", arm.name),
-                v.as_slice(),
-                arm.model.nq(),
-            )?;
-        }
-        Ok(())
-    }
-
-    /// Evaluates the constrained dynamics at the current state under `torques` (one vector
-    /// per arm, N·m) without moving: fills q̈, ν̇_o, λ_i and the external joint torques.
-    /// The stabilisation gains use the configured substep.
-    pub fn compute_dynamics(&mut self, torques: &[DVector<f64>]) -> Result<()> {
-        self.evaluate(torques, self.substep)
-    }
-
-    /// One semi-implicit Euler step of `dt` seconds under constant `torques` (one vector
-    /// per arm, N·m): the caller holds a 1 kHz controller's torques over two 0.5 ms steps.
-    /// On error the state is left as it was, except after [`PlantError::Diverged`].
-    pub fn step(&mut self, torques: &[DVector<f64>], dt: f64) -> Result<()> {
-        if !(dt.is_finite() && dt > 0.0) {
-            return Err(PlantError::TimeStep { dt });
-        }
-        self.evaluate(torques, dt)?;
-        for arm in &mut self.arms {
-            arm.qdot.axpy(dt, &arm.qddot, 1.0);
-            arm.q.axpy(dt, &arm.qdot, 1.0);
-        }
-        if let Some(o) = &mut self.object {
-            o.twist += o.acceleration * dt;
-            o.position += linear(&o.twist) * dt;
-            o.orientation =
-                UnitQuaternion::from_scaled_axis(angular(&o.twist) * dt) * o.orientation;
-            o.orientation.renormalize();
-        }
-        // Kahan summation keeps t = k·dt to the last bit over millions of steps.
-        let y = dt - self.time_error;
-        let t = self.time + y;
-        self.time_error = (t - self.time) - y;
-        self.time = t;
-        let time = self.time;
-        for (i, arm) in self.arms.iter_mut().enumerate() {
-            if let Some(bad) = arm
-                .q
-                .iter()
-                .chain(arm.qdot.iter())
-                .position(|x| !x.is_finite())
-            {
-                return Err(PlantError::Diverged {
-                    time,
-                    what: format!("state entry {bad} of arm {i}"),
-                });
-            }
-            arm.refresh(i)?;
-        }
-        if let Some(o) = &self.object
-            && !(o
-                .position
-                .iter()
-                .chain(o.twist.iter())
-                .all(|x| x.is_finite()))
-        {
-            return Err(PlantError::Diverged {
-                time,
-                what: "object state".into(),
-            });
-        }
-        Ok(())
-    }
-
-    /// Advances by `duration` (s) in equal substeps no longer than the configured one.
-    pub fn step_for(&mut self, torques: &[DVector<f64>], duration: f64) -> Result<()> {
-        if !(duration.is_finite() && duration > 0.0) {
-            return Err(PlantError::TimeStep { dt: duration });
-        }
-        let count = (duration / self.substep - 1e-9).ceil().max(1.0);
-        let dt = duration / count;
-        for _ in 0..count as u64 {
-            self.step(torques, dt)?;
-        }
-        Ok(())
-    }
-
-    fn evaluate(&mut self, torques: &[DVector<f64>], dt: f64) -> Result<()> {
-        self.check_per_arm("torques", torques)?;
-        let t = self.time;
-        self.prepare_object(t);
-        self.apply_external(t)?;
-        for (arm, tau) in self.arms.iter_mut().zip(torques) {
-            // f_i = τ − (h + g) − b∘q̇ + J_wᵀ W.
-            arm.force.copy_from(tau);
-            arm.force -= &arm.terms.nonlinear_effects;
-            for j in 0..arm.force.len() {
-                arm.force[j] -= arm.friction[j] * arm.qdot[j];
-            }
-            arm.force.gemv_tr(1.0, &arm.jacobian, &arm.applied, 1.0);
-        }
-        if let Some(o) = &mut self.object {
-            let i = &o.inertia;
-            let weight = self.gravity * i.mass;
-            let weight_wrench = stack(&weight, &i.com.cross(&weight));
-            o.force = o.applied + weight_wrench - object_bias(i, &o.twist);
-            let rate = self.stabilisation.rate / dt;
-            let position = self.stabilisation.position / (dt * dt);
-            let w = angular(&o.twist);
-            let rotation = o.rotation();
-            for arm in &mut self.arms {
-                let Some(weld) = &arm.weld else { continue };
-                let phi = weld_error(arm, weld, &rotation, &o.position);
-                let centripetal = w.cross(&w.cross(&arm.lever));
-                // J̇_c u = R_b (J̇q̇)_i − [ω×(ω×r_i); 0].
-                let bias = arm.bias - stack(&centripetal, &Vector3::zeros());
-                // Semi-implicit Euler moves q with u over the whole step, so u_k is the
-                // velocity of the half step before t_k: its weld error is measured there,
-                // J_c(q_{k−½}) u_k ≈ J_c u_k − ½ dt J̇_c u_k. Measured at t_k instead, the
-                // dead-beat correction leaves ½ dt² J̇_c u of position error per step.
-                let midpoint_velocity = arm.weld_velocity - bias * (0.5 * dt);
-                arm.gamma = -bias - midpoint_velocity * rate - phi * position;
-            }
-        }
-        self.factor_masses()?;
-        self.solve()?;
-        for arm in &mut self.arms {
-            let total = arm.lambda + arm.applied;
-            arm.external_torque.gemv_tr(1.0, &arm.jacobian, &total, 0.0);
-        }
-        let bad_arm = self.arms.iter().position(|a| {
-            !(a.qddot.iter().all(|x| x.is_finite()) && a.lambda.iter().all(|x| x.is_finite()))
+/// The plant's settings: at least one arm, a finite gravity, a positive substep, and
+/// stabilisation gains semi-implicit Euler keeps stable.
+fn check_settings(
+    arm_specs: &[ArmSpec],
+    gravity: &Vector3<f64>,
+    substep: f64,
+    stabilisation: &Stabilisation,
+) -> Result<()> {
+    if arm_specs.is_empty() {
+        return Err(PlantError::Invalid {
+            what: "plant".into(),
+            reason: "it has no arm".into(),
         });
-        let bad_object = self
-            .object
-            .as_ref()
-            .is_some_and(|o| !o.acceleration.iter().all(|x| x.is_finite()));
-        if bad_arm.is_some() || bad_object {
-            return Err(PlantError::Diverged {
-                time: t,
-                what: match bad_arm {
-                    Some(i) => format!("the accelerations of arm {i}"),
-                    None => "the object's acceleration".into(),
-                },
+    }
+    check_finite("gravity", gravity.as_slice())?;
+    if !(substep.is_finite() && substep > 0.0) {
+        return Err(PlantError::TimeStep { dt: substep });
+    }
+    for (what, g) in [
+        ("stabilisation rate gain", stabilisation.rate),
+        ("stabilisation position gain", stabilisation.position),
+    ] {
+        if !(0.0..=1.0).contains(&g) {
+            return Err(PlantError::Invalid {
+                what: what.into(),
+                reason: format!("{g} is outside [0, 1] (unstable with semi-implicit Euler)"),
             });
         }
-        Ok(())
     }
+    Ok(())
+}
 
-    /// Object plus the loads attached at time t, world axes, about o.
-    fn object_inertia(&self, o: &ObjectState, t: f64) -> Inertia {
-        let r = o.rotation();
-        let mut inertia = Inertia {
-            mass: o.spec.mass,
-            com: r * o.spec.com,
-            rotational: r * o.spec.inertia * r.transpose(),
-        };
-        for load in self.loads.iter().filter(|l| t >= l.at - EVENT_TOLERANCE) {
-            inertia = inertia.combine(&Inertia {
-                mass: load.mass,
-                com: r * load.point,
-                rotational: Matrix3::zeros(),
-            });
-        }
-        inertia
+/// The object welded at the arms' end effectors, its reference point at their centroid.
+fn weld_object(spec: ObjectSpec, arms: &mut [ArmState]) -> Result<ObjectState> {
+    spec.validate()?;
+    let centroid = arms
+        .iter()
+        .map(|a| a.ee_pose.translation)
+        .sum::<Vector3<f64>>()
+        / arms.len() as f64;
+    for arm in arms.iter_mut() {
+        arm.weld = Some(Weld {
+            offset: arm.ee_pose.translation - centroid,
+            rotation: arm.ee_pose.rotation,
+        });
     }
-
-    /// The object's inertia at t, and each weld's lever r_i, transport X_i and velocity
-    /// error J_c,i u.
-    fn prepare_object(&mut self, t: f64) {
-        let Some(o) = &self.object else { return };
-        let inertia = self.object_inertia(o, t);
-        let rotation = o.rotation();
-        let twist = o.twist;
-        for arm in &mut self.arms {
-            let Some(weld) = &arm.weld else { continue };
-            arm.lever = rotation * weld.offset;
-            arm.transport = transport(&arm.lever);
-            arm.weld_velocity = arm.twist - arm.transport * twist;
-        }
-        if let Some(o) = &mut self.object {
-            o.mass_matrix = spatial_matrix(&inertia);
-            o.inertia = inertia;
-        }
-    }
-
-    /// The wrench steps and human impedances active at t, on the EEs and the object.
-    fn apply_external(&mut self, t: f64) -> Result<()> {
-        for arm in &mut self.arms {
-            arm.applied = Vector6::zeros();
-        }
-        if let Some(o) = &mut self.object {
-            o.applied = Vector6::zeros();
-        }
-        for k in 0..self.wrenches.len() {
-            let w = self.wrenches[k];
-            if !(t >= w.start - EVENT_TOLERANCE && t < w.end - EVENT_TOLERANCE) {
-                continue;
-            }
-            let (rotation, _, _) = self.body_motion(w.body);
-            let r = rotation * w.point;
-            let f = linear(&w.wrench);
-            self.add_to_body(w.body, stack(&f, &(angular(&w.wrench) + r.cross(&f))));
-        }
-        for h in 0..self.humans.len() {
-            let spec = &self.humans[h].spec;
-            let body = spec.body;
-            let (rotation, origin, twist) = self.body_motion(body);
-            let r = rotation * spec.grasp;
-            let p = origin + r;
-            let v = linear(&twist) + angular(&twist).cross(&r);
-            let k = spec.stiffness.at(t)?;
-            let equilibrium = spec.equilibrium.unwrap_or(p);
-            let f = k * (equilibrium - p) - spec.damping * v;
-            let m = match &spec.rotational {
-                Some(rot) => {
-                    let eq = rot.equilibrium.unwrap_or(rotation);
-                    rot.stiffness * log3(&(eq * rotation.transpose()))
-                        - rot.damping * angular(&twist)
-                }
-                None => Vector3::zeros(),
-            };
-            let wrench = stack(&f, &m);
-            check_finite(&format!("wrench of human {h}"), wrench.as_slice())?;
-            self.humans[h].wrench = wrench;
-            self.add_to_body(body, stack(&f, &(m + r.cross(&f))));
-        }
-        Ok(())
-    }
-
-    /// Adds a wrench referred to a body's reference point (o, or the EE origin). The body
-    /// exists: attachments are checked when wrenches and humans are added.
-    fn add_to_body(&mut self, body: Attachment, wrench: Vector6<f64>) {
-        match body {
-            Attachment::Object => {
-                if let Some(o) = &mut self.object {
-                    o.applied += wrench;
-                }
-            }
-            Attachment::EndEffector(i) => {
-                if let Some(arm) = self.arms.get_mut(i) {
-                    arm.applied += wrench;
-                }
-            }
-        }
-    }
-
-    /// Rotation, reference point and twist (world) of a body.
-    fn body_motion(&self, body: Attachment) -> (Matrix3<f64>, Vector3<f64>, Vector6<f64>) {
-        match body {
-            Attachment::Object => match &self.object {
-                Some(o) => (o.rotation(), o.position, o.twist),
-                None => (Matrix3::identity(), Vector3::zeros(), Vector6::zeros()),
-            },
-            Attachment::EndEffector(i) => match self.arms.get(i) {
-                Some(a) => (a.ee_pose.rotation, a.ee_pose.translation, a.twist),
-                None => (Matrix3::identity(), Vector3::zeros(), Vector6::zeros()),
-            },
-        }
-    }
-
-    fn factor_masses(&mut self) -> Result<()> {
-        let time = self.time;
-        for (i, arm) in self.arms.iter_mut().enumerate() {
-            arm.factor_mass(i, time)?;
-        }
-        Ok(())
-    }
-
-    /// Solves the KKT system for u̇ and λ from the forces, γ and the factored M_i.
-    fn solve(&mut self) -> Result<()> {
-        self.fell_back = false;
-        if self.object.is_none() {
-            for arm in &mut self.arms {
-                arm.qddot.copy_from(&arm.force);
-                chol::solve(
-                    arm.mass_factor.as_slice(),
-                    arm.model.nq(),
-                    arm.qddot.as_mut_slice(),
-                );
-                arm.lambda = Vector6::zeros();
-            }
-            return Ok(());
-        }
-        if self.solver == KktSolver::Schur && self.solve_schur() {
-            return Ok(());
-        }
-        self.fell_back = self.solver == KktSolver::Schur;
-        self.solve_dense_lu()
-    }
-
-    /// The Schur-complement path; `Ok(false)` if an arm is singular.
-    fn solve_schur(&mut self) -> bool {
-        let Some(o) = &mut self.object else {
-            return false;
-        };
-        let mut team = o.mass_matrix;
-        let mut rhs = o.force;
-        for arm in &mut self.arms {
-            let n = arm.model.nq();
-            let factor = arm.mass_factor.as_slice();
-            arm.half_jt.tr_copy_from(&arm.jacobian);
-            chol::forward(factor, n, arm.half_jt.as_mut_slice());
-            arm.half_force.copy_from(&arm.force);
-            chol::forward(factor, n, arm.half_force.as_mut_slice());
-            // Λ_i⁻¹ = J_w M⁻¹ J_wᵀ = WᵀW, and the EE's acceleration without the weld Wᵀg.
-            arm.inv_inertia_factor = arm.half_jt.tr_mul(&arm.half_jt);
-            let free: Vector6<f64> = arm.half_jt.tr_mul(&arm.half_force);
-            arm.free_gap = arm.gamma - free;
-            if !chol::factor(arm.inv_inertia_factor.as_mut_slice(), 6, SCHUR_PIVOT_RATIO) {
-                return false;
-            }
-            // X_iᵀ Λ_i X_i = ZᵀZ and X_iᵀ Λ_i c_i = Zᵀ z with Z = L_A⁻¹ X_i, z = L_A⁻¹ c_i.
-            let l = arm.inv_inertia_factor.as_slice();
-            arm.half_transport = arm.transport;
-            chol::forward(l, 6, arm.half_transport.as_mut_slice());
-            arm.half_gap = arm.free_gap;
-            chol::forward(l, 6, arm.half_gap.as_mut_slice());
-            team += arm.half_transport.tr_mul(&arm.half_transport);
-            rhs -= arm.half_transport.tr_mul(&arm.half_gap);
-        }
-        if !chol::factor(team.as_mut_slice(), 6, SCHUR_PIVOT_RATIO) {
-            return false;
-        }
-        let mut accel = rhs;
-        chol::solve(team.as_slice(), 6, accel.as_mut_slice());
-        o.acceleration = accel;
-        for arm in &mut self.arms {
-            // λ_i = Λ_i (X_i ν̇ + c_i) = L_A⁻ᵀ (Z ν̇ + z).
-            let mut lambda = arm.half_transport * accel + arm.half_gap;
-            chol::backward(arm.inv_inertia_factor.as_slice(), 6, lambda.as_mut_slice());
-            arm.lambda = lambda;
-            // q̈_i = M_i⁻¹ (f_i + J_w,iᵀ λ_i) = L_M⁻ᵀ (g + W λ_i).
-            arm.qddot.copy_from(&arm.half_force);
-            arm.qddot.gemv(1.0, &arm.half_jt, &arm.lambda, 1.0);
-            chol::backward(
-                arm.mass_factor.as_slice(),
-                arm.model.nq(),
-                arm.qddot.as_mut_slice(),
-            );
-        }
-        true
-    }
-
-    /// The whole KKT matrix by LU with partial pivoting (fallback and cross-check).
-    fn solve_dense_lu(&mut self) -> Result<()> {
-        let time = self.time;
-        let Some(o) = &mut self.object else {
-            return Ok(());
-        };
-        let nq: usize = self.arms.iter().map(|a| a.model.nq()).sum();
-        let size = nq + 6 + 6 * self.arms.len();
-        let mut k = DMatrix::zeros(size, size);
-        let mut rhs = DVector::zeros(size);
-        let mut offset = 0;
-        for (i, arm) in self.arms.iter().enumerate() {
-            let n = arm.model.nq();
-            let row = nq + 6 + 6 * i;
-            k.view_mut((offset, offset), (n, n))
-                .copy_from(&arm.terms.mass_matrix);
-            k.view_mut((offset, row), (n, 6))
-                .copy_from(&(-arm.jacobian.transpose()));
-            k.view_mut((row, offset), (6, n)).copy_from(&arm.jacobian);
-            k.view_mut((nq, row), (6, 6))
-                .copy_from(&arm.transport.transpose());
-            k.view_mut((row, nq), (6, 6)).copy_from(&(-arm.transport));
-            rhs.rows_mut(offset, n).copy_from(&arm.force);
-            rhs.fixed_rows_mut::<6>(row).copy_from(&arm.gamma);
-            offset += n;
-        }
-        k.view_mut((nq, nq), (6, 6)).copy_from(&o.mass_matrix);
-        rhs.fixed_rows_mut::<6>(nq).copy_from(&o.force);
-        let solution = k.lu().solve(&rhs).ok_or_else(|| PlantError::Singular {
-            time,
-            reason:
-                "the KKT matrix is singular (redundant welds along a direction no arm can move in)"
-                    .into(),
-        })?;
-        let mut offset = 0;
-        for (i, arm) in self.arms.iter_mut().enumerate() {
-            let n = arm.model.nq();
-            arm.qddot.copy_from(&solution.rows(offset, n));
-            arm.lambda = solution.fixed_rows::<6>(nq + 6 + 6 * i).into_owned();
-            offset += n;
-        }
-        o.acceleration = solution.fixed_rows::<6>(nq).into_owned();
-        Ok(())
-    }
+    let start = Se3::new(Matrix3::identity(), centroid);
+    Ok(ObjectState {
+        spec,
+        position: centroid,
+        orientation: UnitQuaternion::identity(),
+        twist: Vector6::zeros(),
+        acceleration: Vector6::zeros(),
+        start,
+        inertia: Inertia {
+            mass: spec.mass,
+            com: spec.com,
+            rotational: spec.inertia,
+        },
+        mass_matrix: Matrix6::zeros(),
+        applied: Vector6::zeros(),
+        force: Vector6::zeros(),
+    })
 }
 
 fn weld_error(
