@@ -219,7 +219,7 @@ fn row_step(s: f64, ds: f64, limit: f64) -> f64 {
 
 /// The interior-point iterations from the strictly feasible `x0` (h − G x0 inside every
 /// cone and row; `None` if it is not). A numerical breakdown or the iteration limit
-/// returns the last iterate, still strictly feasible, with `converged` false.
+/// returns the best iterate, still strictly feasible, with `converged` false.
 pub(crate) fn solve<P: Program>(
     program: &mut P,
     x0: DVector<f64>,
@@ -230,58 +230,23 @@ pub(crate) fn solve<P: Program>(
     let mut w = Work::new(n, nc, nr);
     let mut it = start(program, x0, &mut w)?;
     let (mut affine, mut combined) = (Direction::new(n, nc, nr), Direction::new(n, nc, nr));
-    let scale_h = (0..nc)
-        .map(|j| program.cone_offset(j).amax())
-        .chain((0..nr).map(|i| program.row_offset(i).abs()))
-        .fold(0.0, f64::max);
-    let scale_q = program.objective_linear().amax();
+    let scales = Scales::of(program);
+    let mut best = Best::new(&it);
     let mut converged = false;
     let mut iterations = 0;
     // The largest of the three relative measures at the latest iterate.
     let mut worst;
-    // The iterate with the smallest of them: close to the optimum HKM's Newton solves lose
-    // their accuracy, and one step can throw the dual residual from 1e-11 to 1e-3 (seen in
-    // two-pandas-asymmetric-b's second stage, at a gap of 1e-7) before the steps stall; the
-    // best iterate is returned, not the last, so the plan does not hang on rounding.
-    // (measure, iterate); the iterate's storage is reused, not reallocated per iteration.
-    let mut best: (f64, Iterate) = (f64::INFINITY, it.clone());
-    let mut stalled = 0;
     loop {
-        let objective = residuals(program, &it, &mut w);
-        let gap = it.gap();
-        let primal = w
-            .residual_cones
-            .iter()
-            .map(|r| r.amax())
-            .chain(w.residual_rows.iter().map(|r| r.abs()))
-            .fold(0.0, f64::max);
-        let dual = w.residual_dual.amax();
-        worst = (primal / (1.0 + scale_h))
-            .max(dual / (1.0 + scale_q))
-            .max(gap / (1.0 + objective.abs()));
+        let gap;
+        (worst, gap) = measure(program, &it, &mut w, &scales);
         if worst <= settings.tolerance {
             converged = true;
             break;
         }
-        // Iterations since the best measure last halved.
-        let b = best.0;
-        if b <= worst {
-            // Diverging from a good point: the rest is rounding.
-            if worst > DIVERGED * b && b <= settings.acceptable.sqrt() {
-                break;
-            }
-            stalled += 1;
-        } else {
-            stalled = if worst > 0.5 * b { stalled + 1 } else { 0 };
-            best.0 = worst;
-            best.1.copy_from(&it);
-        }
-        // Acceptable and no longer improving: the Newton solves' rounding floor
-        // (two-pandas' binding stage spent 16 of its 30 iterations between 1e-11 and 5e-11).
-        if stalled >= STALL && best.0 <= settings.acceptable {
-            break;
-        }
-        if iterations >= settings.max_iterations || !scale(program, &it, &mut w) {
+        if best.stop(worst, &it, settings)
+            || iterations >= settings.max_iterations
+            || !scale(program, &it, &mut w)
+        {
             break;
         }
         iterations += 1;
@@ -316,9 +281,9 @@ pub(crate) fn solve<P: Program>(
         }
         it.advance(&combined, alpha);
     }
-    if best.0 < worst {
-        worst = best.0;
-        it = best.1;
+    if best.measure < worst {
+        worst = best.measure;
+        it = best.iterate;
     }
     converged |= worst <= settings.acceptable;
     Some(Solution {
@@ -329,6 +294,83 @@ pub(crate) fn solve<P: Program>(
         converged,
         iterations,
     })
+}
+
+/// What the residuals are measured against: the largest offset |h| and linear term |q|.
+struct Scales {
+    offset: f64,
+    linear: f64,
+}
+
+impl Scales {
+    fn of<P: Program>(program: &P) -> Self {
+        Self {
+            offset: (0..program.cone_count())
+                .map(|j| program.cone_offset(j).amax())
+                .chain((0..program.row_count()).map(|i| program.row_offset(i).abs()))
+                .fold(0.0, f64::max),
+            linear: program.objective_linear().amax(),
+        }
+    }
+}
+
+/// The iterate's residuals into `w`, and (the largest of the relative primal residual,
+/// dual residual and gap, the gap).
+fn measure<P: Program>(program: &P, it: &Iterate, w: &mut Work, scales: &Scales) -> (f64, f64) {
+    let objective = residuals(program, it, w);
+    let gap = it.gap();
+    let primal = w
+        .residual_cones
+        .iter()
+        .map(|r| r.amax())
+        .chain(w.residual_rows.iter().map(|r| r.abs()))
+        .fold(0.0, f64::max);
+    let dual = w.residual_dual.amax();
+    let worst = (primal / (1.0 + scales.offset))
+        .max(dual / (1.0 + scales.linear))
+        .max(gap / (1.0 + objective.abs()));
+    (worst, gap)
+}
+
+/// The iterate with the smallest measure so far: close to the optimum HKM's Newton solves
+/// lose their accuracy, and one step can throw the dual residual from 1e-11 to 1e-3 (seen
+/// in two-pandas-asymmetric-b's second stage, at a gap of 1e-7) before the steps stall;
+/// the best iterate is returned, not the last, so the plan does not hang on rounding. Its
+/// storage is reused, not reallocated per iteration.
+struct Best {
+    measure: f64,
+    iterate: Iterate,
+    /// Iterations since the best measure last halved.
+    stalled: usize,
+}
+
+impl Best {
+    fn new(it: &Iterate) -> Self {
+        Self {
+            measure: f64::INFINITY,
+            iterate: it.clone(),
+            stalled: 0,
+        }
+    }
+
+    /// Keeps `it` if it is the best so far; whether the iterations should stop: diverging
+    /// from a good point (the rest is rounding), or acceptable and no longer improving
+    /// (the Newton solves' rounding floor: two-pandas' binding stage spent 16 of its 30
+    /// iterations between 1e-11 and 5e-11).
+    fn stop(&mut self, worst: f64, it: &Iterate, settings: &Settings) -> bool {
+        let b = self.measure;
+        if b <= worst {
+            if worst > DIVERGED * b && b <= settings.acceptable.sqrt() {
+                return true;
+            }
+            self.stalled += 1;
+        } else {
+            self.stalled = if worst > 0.5 * b { self.stalled + 1 } else { 0 };
+            self.measure = worst;
+            self.iterate.copy_from(it);
+        }
+        self.stalled >= STALL && self.measure <= settings.acceptable
+    }
 }
 
 /// The primal-dual iterate.
