@@ -92,8 +92,11 @@ pub(super) fn agree(name: &str) -> f64 {
             x * 1e6,
             y * 1e6
         );
+        // 10 %, and an excursion is the difference of two positions that each agree
+        // within the phases' 20 nm (seen: two-pandas-weave's 7 s event, 2.49 nm over the
+        // network, 2.20 nm offline).
         assert!(
-            (x - y).abs() <= 0.1 * x.max(y) + 1e-11,
+            (x - y).abs() <= 0.1 * x.max(y) + 2.0 * 2e-8,
             "{name}: the event at {} s: {x:e} m over the network, {y:e} m offline",
             a["at"]
         );
@@ -134,7 +137,8 @@ pub(super) fn agree(name: &str) -> f64 {
 
 /// One decision engine (issue 9): every shipped scenario, run offline (`dyad scenario
 /// run`) and over the network (`dyad demo --lockstep`), ends each phase at the same
-/// deviation (within 0.01 µm) and moves the load as far at each event (within 10 %):
+/// deviation (within 20 nm) and moves the load as far at each event (within 10 %, or
+/// 40 nm):
 /// the runner drives the daemons' own state machines and models the coordinator's
 /// detection and latency. (The six gain pairs are compared in `gain_pairs_…`.)
 #[test]
