@@ -546,24 +546,49 @@ pub async fn open_config(config: zenoh::Config) -> Result<zenoh::Session, BusErr
     zenoh::open(config).await.map_err(BusError::Open)
 }
 
-/// A port on 127.0.0.1 free for both TCP and UDP (bound, read, released): for tests and
-/// the demo, which pick the hub's port at run time. Both, because the secure transport is
+/// A port on 127.0.0.1 free for both TCP and UDP (bound, released): for tests and the
+/// demo, which pick the hub's port at run time. Both, because the secure transport is
 /// QUIC (UDP) and the insecure one TCP: a port free for TCP alone was once still held
-/// for UDP, and the coordinator's QUIC listener failed with "address in use". Another
-/// process could take it in between; on loopback in a test that is rare enough.
+/// for UDP, and the coordinator's QUIC listener failed with "address in use". Below the
+/// kernel's ephemeral range (`ip_local_port_range`, 32768–60999 by default): a port from
+/// that range is what the kernel hands every socket bound to port 0 (a client's QUIC
+/// endpoint, an FCI link), and one did take the probed port before the coordinator bound
+/// it in a full test run. Only another explicit pick can take it now.
 pub fn free_local_port() -> Result<u16, BusError> {
+    let (low, high) = (FIXED_PORTS.start, ephemeral_low().min(FIXED_PORTS.end));
+    let span = u32::from(high.saturating_sub(low)).max(1);
+    // A start that differs between processes picking at once.
+    let seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos())
+        ^ std::process::id().wrapping_mul(2_654_435_761);
     let mut last = None;
-    for _ in 0..32 {
-        let tcp = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(BusError::Io)?;
-        let port = tcp.local_addr().map_err(BusError::Io)?.port();
-        match std::net::UdpSocket::bind(("127.0.0.1", port)) {
-            Ok(_) => return Ok(port),
-            Err(e) => last = Some(e),
+    for k in 0..64u32 {
+        let port = low + ((seed.wrapping_add(k.wrapping_mul(7919))) % span) as u16;
+        let tcp = std::net::TcpListener::bind(("127.0.0.1", port));
+        let udp = std::net::UdpSocket::bind(("127.0.0.1", port));
+        match (tcp, udp) {
+            (Ok(_), Ok(_)) => return Ok(port),
+            (Err(e), _) | (_, Err(e)) => last = Some(e),
         }
     }
     Err(BusError::Io(last.unwrap_or_else(|| {
         std::io::Error::other("no port free for both TCP and UDP")
     })))
+}
+
+/// Where [`free_local_port`] picks: above the registered services' usual ports, below
+/// the default ephemeral range.
+const FIXED_PORTS: std::ops::Range<u16> = 20000..32768;
+
+/// The low end of the kernel's ephemeral port range (Linux's default when it cannot be
+/// read).
+fn ephemeral_low() -> u16 {
+    std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .filter(|low: &u16| *low > FIXED_PORTS.start)
+        .unwrap_or(FIXED_PORTS.end)
 }
 
 /// The settings as one JSON tree, `a/b/c` keys nested; each value first checked by

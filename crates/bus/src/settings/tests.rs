@@ -137,9 +137,12 @@ fn the_observer_alone_keeps_the_normal_transport() {
     }
 }
 
+/// Outside the kernel's ephemeral range, where no socket bound to port 0 can take it.
 #[test]
-fn free_port_is_nonzero() {
-    assert_ne!(free_local_port().unwrap(), 0);
+fn a_free_local_port_is_below_the_ephemeral_range() {
+    let port = free_local_port().unwrap();
+    assert!(FIXED_PORTS.contains(&port), "{port}");
+    assert!(port < ephemeral_low(), "{port}");
 }
 
 fn temp(tag: &str) -> PathBuf {
