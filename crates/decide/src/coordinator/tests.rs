@@ -126,30 +126,15 @@ fn a_human_estimate_ramps_from_its_stamp_not_from_when_it_was_heard() {
     assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
 }
 
-/// Two robots at full strength, planning enabled with `lead` (s), and the simulator's
-/// status saying `heard` (s).
-fn two_robots_planning(lead: f64, heard: f64) -> Coordinator {
-    let mut logic = coordinator(Policy {
-        command_lead: lead,
-        ..Policy::default()
-    });
-    for (id, s) in [
-        robot("left", 500.0, 500.0, 0.0, 0),
-        robot("right", 500.0, 500.0, 0.0, 0),
-    ] {
-        logic.on_liveness(id.clone(), true);
-        logic.on_state(id, s);
-    }
-    assert!(logic.enable_planning().commands.is_empty());
-    logic.on_sim_time(heard);
-    logic
-}
-
 /// Two robots, planning enabled, `lead` (s); the simulator's status says `heard`
 /// before the left arm's unannounced weakening stamped 1 s arrives: the ramp start of
 /// the compensating command.
 fn unannounced_ramp_start(lead: f64, heard: f64) -> f64 {
-    let mut logic = two_robots_planning(lead, heard);
+    let mut logic = planning_pair(Policy {
+        command_lead: lead,
+        ..Policy::default()
+    });
+    logic.on_sim_time(heard);
     let (id, s) = robot("left", 250.0, 250.0, 1.0, 1);
     let out = logic.on_state(id, s);
     assert_eq!(out.commands.len(), 1, "the right arm stiffens");
@@ -177,7 +162,11 @@ fn an_unannounced_change_ramps_from_its_stamp_not_from_the_simulators_clock() {
 /// announcing the ramp to 250 1/s² it began at 0.9 s (0.5 s long): the compensating
 /// commands' ramp (start, end).
 fn joined_ramp(heard: f64) -> (f64, f64) {
-    let mut logic = two_robots_planning(0.003, heard);
+    let mut logic = planning_pair(Policy {
+        command_lead: 0.003,
+        ..Policy::default()
+    });
+    logic.on_sim_time(heard);
     let (right, s) = robot("right", 500.0, 500.0, 1.0, 1);
     assert!(logic.on_state(right, s).commands.is_empty());
     let (left, mut s) = robot("left", 400.0, 400.0, 1.0, 1);
