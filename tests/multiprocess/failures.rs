@@ -62,7 +62,36 @@ fn a_killed_agent_raises_an_alarm_within_200_ms() {
 #[test]
 fn a_stalled_agent_engages_its_safe_hold() {
     let _serial = serial();
-    let rig = Rig::new("stall");
+    // The premise is a robot that ran until the stall. On a loaded 2-core machine an arm's
+    // link can miss 20 ticks on its own while the five processes start (its robot then
+    // stops it, as a real Franka would): such a run says nothing about the stall and is
+    // run again, at most three times in all.
+    for attempt in 1..=3 {
+        match stall_the_left_agent(attempt) {
+            Stalled::Held => return,
+            Stalled::HeldBeforeTheStall(why) => {
+                println!("attempt {attempt}: the left arm was held before the stall ({why})");
+            }
+        }
+    }
+    panic!("the left arm was held before the stall in each of 3 runs");
+}
+
+enum Stalled {
+    /// The stall engaged the safe hold, as the assertions checked.
+    Held,
+    /// The left agent was already held before the stall: the run tested nothing.
+    HeldBeforeTheStall(String),
+}
+
+fn is_left_alarm(e: &dyad_proto::messages::Event, alarm: &str) -> bool {
+    matches!(e.kind, dyad_proto::messages::EventKind::Alarm)
+        && e.partner.as_deref() == Some("left")
+        && e.data.as_ref().is_some_and(|d| d["alarm"] == alarm)
+}
+
+fn stall_the_left_agent(attempt: u32) -> Stalled {
+    let rig = Rig::new(&format!("stall-{attempt}"));
     let scen = scenario("two-pandas.toml");
     let coord = rig.coordinator();
     let sim = rig.sim(&scen, false);
@@ -106,28 +135,33 @@ fn a_stalled_agent_engages_its_safe_hold() {
             before_stop.is_finite(),
             "no state from the left agent before the stall"
         );
+        // Every alarm so far: one from the left arm means it was held before the stall.
+        while let Ok(Some(e)) = tokio::time::timeout(Duration::from_millis(2), events.recv()).await
+        {
+            if is_left_alarm(&e.msg, "safe_hold") || is_left_alarm(&e.msg, "robot_stopped") {
+                return Stalled::HeldBeforeTheStall(e.msg.data.unwrap_or_default().to_string());
+            }
+        }
         signal("-STOP");
         tokio::time::sleep(Duration::from_millis(300)).await;
         signal("-CONT");
         let resumed = Instant::now();
-        let mut alarm = None;
-        while resumed.elapsed() < Duration::from_secs(5) {
+        // The left arm's alarms after resuming, each with when it arrived: the safe hold
+        // and the robot's own stop, in whichever order they come.
+        let (mut hold, mut stopped) = (None, None);
+        while resumed.elapsed() < Duration::from_secs(5) && (hold.is_none() || stopped.is_none()) {
             match tokio::time::timeout(Duration::from_millis(100), events.recv()).await {
-                Ok(Some(e)) => {
-                    let data = e.msg.data.clone().unwrap_or_default();
-                    if matches!(e.msg.kind, dyad_proto::messages::EventKind::Alarm)
-                        && e.msg.partner.as_deref() == Some("left")
-                        && data["alarm"] == "safe_hold"
-                    {
-                        alarm = Some((resumed.elapsed(), data));
-                        break;
-                    }
+                Ok(Some(e)) if is_left_alarm(&e.msg, "safe_hold") && hold.is_none() => {
+                    hold = Some((resumed.elapsed(), e.msg.data.unwrap_or_default()));
                 }
+                Ok(Some(e)) if is_left_alarm(&e.msg, "robot_stopped") && stopped.is_none() => {
+                    stopped = e.msg.data;
+                }
+                Ok(Some(_)) | Err(_) => {}
                 Ok(None) => break,
-                Err(_) => {}
             }
         }
-        let (after, data) = alarm.expect("a safe-hold alarm from the stalled agent");
+        let (after, data) = hold.expect("a safe-hold alarm from the stalled agent");
         println!("safe hold after {after:?}: {data}");
         assert!(
             after < Duration::from_millis(200),
@@ -140,20 +174,6 @@ fn a_stalled_agent_engages_its_safe_hold() {
             "hold since {since} s, before the stall ({before_stop} s)"
         );
         // The robot's own stop, named.
-        let mut stopped = None;
-        let until = Instant::now() + Duration::from_secs(3);
-        while Instant::now() < until && stopped.is_none() {
-            if let Ok(Some(e)) =
-                tokio::time::timeout(Duration::from_millis(100), events.recv()).await
-                && e.msg.partner.as_deref() == Some("left")
-                && e.msg
-                    .data
-                    .as_ref()
-                    .is_some_and(|d| d["alarm"] == "robot_stopped")
-            {
-                stopped = e.msg.data.clone();
-            }
-        }
         let stopped = stopped.expect("a robot_stopped alarm from the stalled agent");
         println!("robot stopped: {stopped}");
         assert!(
@@ -173,5 +193,6 @@ fn a_stalled_agent_engages_its_safe_hold() {
         assert!(last.safe_hold, "its states say it is held");
         let kp = last.kp.expect("its K_Px");
         assert_eq!(kp[0][0], 500.0, "held at its gains");
-    });
+        Stalled::Held
+    })
 }
