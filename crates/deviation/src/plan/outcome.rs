@@ -41,19 +41,11 @@ pub(crate) fn assemble(
         .iter()
         .map(|p| physical(&p.member, &smat(&objective.linear), objective.scale).norm())
         .fold(0.0, f64::max);
-    let mut certificates: Vec<Option<CompensatorCertificate>> = vec![None; compensators.len()];
+    let (mut certificates, max_force) = certify(compensators, planned, &duals, objective.scale);
+    let threshold = BINDING_TOLERANCE * pull.max(max_force);
     let mut gains: Vec<Matrix6<f64>> = compensators.iter().map(|c| *c.kp()).collect();
     let mut binding = Vec::new();
     let mut binding_limits = Vec::new();
-    let mut max_force: f64 = 0.0;
-    for (p, d) in planned.iter().zip(&duals) {
-        let cert = certificate(&compensators[p.index], p, d, objective.scale);
-        let lambda_inv = &p.member.frame.lambda_inv;
-        let largest = forces(&compensators[p.index], lambda_inv, &cert).fold(0.0, f64::max);
-        max_force = max_force.max(largest);
-        certificates[p.index] = Some(cert);
-    }
-    let threshold = BINDING_TOLERANCE * pull.max(max_force);
     for (c, p) in planned.iter().enumerate() {
         let comp = &compensators[p.index];
         let Some(cert) = certificates[p.index].as_mut() else {
@@ -66,36 +58,18 @@ pub(crate) fn assemble(
         binding.extend(entries);
         finish_slacks(comp, &gains[p.index], cert);
     }
-    let mut unplanned_list = Vec::new();
-    for &(i, why) in unplanned {
-        let c = &compensators[i];
-        unplanned_list.push(UnplannedCompensator {
-            name: c.name().to_string(),
-            reason: match why {
-                Infeasible::Envelope => Unplannable::InfeasibleEnvelope,
-                Infeasible::ApparentMass => Unplannable::SingularApparentMass,
-            },
-        });
-        certificates[i] = Some(unplanned_certificate(c));
-    }
-    // What the gains change at o (the unplanned change nothing).
-    let mut remaining = *deficit;
-    for p in planned {
-        let c = &compensators[p.index];
-        let change = c.apparent_mass() * (gains[p.index] - c.kp());
-        remaining -= p.member.frame.at_reference(&change);
-    }
-    let mut gain_changes = Vec::with_capacity(compensators.len());
-    for (c, new_kp) in compensators.iter().zip(&gains) {
-        gain_changes.push(GainChange {
+    let unplanned_list = unplanned_compensators(compensators, unplanned, &mut certificates);
+    let remaining = remaining_deficit(compensators, deficit, planned, &gains);
+    check_finite_slice(remaining.as_slice(), "remaining deficit")?;
+    let gain_changes = compensators
+        .iter()
+        .zip(&gains)
+        .map(|(c, new_kp)| GainChange {
             name: c.name().to_string(),
             new_kp: *new_kp,
             delta_kp: c.kp() - new_kp,
-        });
-    }
-    check_finite_slice(remaining.as_slice(), "remaining deficit")?;
-    let compensators_cert: Vec<CompensatorCertificate> =
-        certificates.into_iter().flatten().collect();
+        })
+        .collect();
     let certificate = plan_certificate(
         planned,
         objective,
@@ -103,7 +77,7 @@ pub(crate) fn assemble(
         &gains,
         compensators,
         pull,
-        compensators_cert,
+        certificates.into_iter().flatten().collect(),
     );
     let internal_binds = optimum.internal_binds;
     Ok(CompensationPlan {
@@ -125,6 +99,65 @@ pub(crate) fn assemble(
         },
         certificate,
     })
+}
+
+/// Each planned compensator's certificate (indexed as `compensators`; `None` for the
+/// others), and the largest force among their bounds' multipliers (N/m), which scales
+/// what counts as binding.
+fn certify(
+    compensators: &[Compensator],
+    planned: &[Planned],
+    duals: &[Duals],
+    scale: f64,
+) -> (Vec<Option<CompensatorCertificate>>, f64) {
+    let mut certificates: Vec<Option<CompensatorCertificate>> = vec![None; compensators.len()];
+    let mut max_force: f64 = 0.0;
+    for (p, d) in planned.iter().zip(duals) {
+        let cert = certificate(&compensators[p.index], p, d, scale);
+        let lambda_inv = &p.member.frame.lambda_inv;
+        let largest = forces(&compensators[p.index], lambda_inv, &cert).fold(0.0, f64::max);
+        max_force = max_force.max(largest);
+        certificates[p.index] = Some(cert);
+    }
+    (certificates, max_force)
+}
+
+/// The compensators left at their start gains, each with why, and their certificates.
+fn unplanned_compensators(
+    compensators: &[Compensator],
+    unplanned: &[(usize, Infeasible)],
+    certificates: &mut [Option<CompensatorCertificate>],
+) -> Vec<UnplannedCompensator> {
+    unplanned
+        .iter()
+        .map(|&(i, why)| {
+            let c = &compensators[i];
+            certificates[i] = Some(unplanned_certificate(c));
+            UnplannedCompensator {
+                name: c.name().to_string(),
+                reason: match why {
+                    Infeasible::Envelope => Unplannable::InfeasibleEnvelope,
+                    Infeasible::ApparentMass => Unplannable::SingularApparentMass,
+                },
+            }
+        })
+        .collect()
+}
+
+/// The deficit at o that the planned gains leave (the unplanned change nothing).
+fn remaining_deficit(
+    compensators: &[Compensator],
+    deficit: &Matrix6<f64>,
+    planned: &[Planned],
+    gains: &[Matrix6<f64>],
+) -> Matrix6<f64> {
+    let mut remaining = *deficit;
+    for p in planned {
+        let c = &compensators[p.index];
+        let change = c.apparent_mass() * (gains[p.index] - c.kp());
+        remaining -= p.member.frame.at_reference(&change);
+    }
+    remaining
 }
 
 /// B mat Bᵀ / s: a y-space dual or gradient as its grasp-stiffness form.
