@@ -346,19 +346,6 @@ fn may_run_realtime(priority: u64) -> bool {
         .is_some_and(|caps| caps & (1 << 23) != 0)
 }
 
-/// (policy, rt_priority) of every thread of `pid`: fields 41 and 40 of
-/// /proc/PID/task/TID/stat (proc(5)), counted after the command name's ')'.
-fn thread_scheduling(pid: u32) -> Vec<(u32, u32)> {
-    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("the process's threads");
-    tasks
-        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("stat")).ok())
-        .filter_map(|stat| {
-            let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-            Some((fields.get(38)?.parse().ok()?, fields.get(37)?.parse().ok()?))
-        })
-        .collect()
-}
-
 /// `--realtime-priority` puts every thread of a service under SCHED_FIFO at that
 /// priority — the runtime's, Zenoh's, the logger's — or, where the user may not, the
 /// service refuses to start and says what it needs; 0 and 100 are refused before
@@ -405,7 +392,7 @@ fn a_service_at_realtime_priority_runs_every_thread_under_sched_fifo() {
         .by_ref()
         .map_while(Result::ok)
         .any(|l| l.contains("router up"));
-    let threads = thread_scheduling(child.id());
+    let threads = dyad_testkit::thread_scheduling(child.id());
     let _ = child.kill();
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&dir);
@@ -413,7 +400,10 @@ fn a_service_at_realtime_priority_runs_every_thread_under_sched_fifo() {
     // The runtime's two workers, Zenoh's own runtimes and the main thread at least.
     assert!(threads.len() > 3, "{threads:?}");
     // SCHED_FIFO is policy 1 (sched.h).
-    assert!(threads.iter().all(|&t| t == (1, 7)), "{threads:?}");
+    assert!(
+        threads.iter().all(|(_, policy, p)| (*policy, *p) == (1, 7)),
+        "{threads:?}"
+    );
 }
 
 /// An agent whose robot is not there: a refused connection (nothing listens at its FCI

@@ -75,8 +75,8 @@ pub struct SimArgs {
     /// s, m, rad, world axes) every 5 ms of sim time; overrides the config's `trace`.
     #[arg(long, value_name = "FILE")]
     trace: Option<PathBuf>,
-    /// Record what the simulator's session hears to FILE.mcap for Foxglove (README
-    /// §Recording a run): every message on the team's keys (`dyad/<team>/**`: partner
+    /// Record what the simulator's session hears to FILE.mcap for Foxglove
+    /// (docs/usage.md §Recording a run): every message on the team's keys (`dyad/<team>/**`: partner
     /// states, gain commands, team status, events) and the simulator's own status (the
     /// reference point's deviation), as JSON with JSON Schemas; log time = receive time,
     /// publish time = `header.stamp` (sim time). The 1 kHz joint states and torques are
@@ -93,8 +93,8 @@ pub struct CoordinatorArgs {
     /// The coordinator's config file (config/coordinator/*.toml).
     #[arg(long)]
     config: PathBuf,
-    /// Record what the coordinator's session hears to FILE.mcap for Foxglove (README
-    /// §Recording a run): every message on the team's keys (`dyad/<team>/**`: partner
+    /// Record what the coordinator's session hears to FILE.mcap for Foxglove
+    /// (docs/usage.md §Recording a run): every message on the team's keys (`dyad/<team>/**`: partner
     /// states, its own gain commands, team status and events) and, with `sim_world` in
     /// the config, the simulator's status (the reference point's deviation), as JSON with
     /// JSON Schemas; log time = receive time, publish time = `header.stamp`. Every role

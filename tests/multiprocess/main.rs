@@ -11,6 +11,7 @@ use serde_json::Value;
 mod agreement;
 mod failures;
 mod network;
+mod priority;
 mod refusals;
 mod restart;
 mod rig;

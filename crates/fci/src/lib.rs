@@ -37,6 +37,7 @@ mod commands;
 mod config;
 mod error;
 mod poll;
+mod priority;
 mod server;
 mod session;
 mod state;
@@ -46,6 +47,7 @@ pub mod urdf;
 
 pub use config::{ArmConfig, EndEffector};
 pub use error::FciError;
+pub use priority::{LINK_PRIORITY_BOOST, raise_link_thread, raise_link_thread_logged};
 pub use server::{
     Actuation, ArmMonitor, ArmServer, MAX_MISSED_IN_A_ROW, TickCommand, torque_rate_violation,
 };

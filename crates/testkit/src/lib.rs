@@ -141,6 +141,27 @@ pub fn python_venv(root: &std::path::Path, venv: &str, requirements: &str) -> st
     python
 }
 
+/// Every thread of process `pid` as (name, policy, real-time priority): its `comm` and
+/// fields 41 and 40 of /proc/PID/task/TID/stat (proc(5)), counted after the command name's
+/// ')'. SCHED_FIFO is policy 1 (sched.h).
+pub fn thread_scheduling(pid: u32) -> Vec<(String, u32, u32)> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap_or_else(|e| panic!("the threads of process {pid}: {e}"));
+    tasks
+        .filter_map(|t| {
+            let dir = t.ok()?.path();
+            let name = std::fs::read_to_string(dir.join("comm")).ok()?;
+            let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+            let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+            Some((
+                name.trim_end().to_string(),
+                fields.get(38)?.parse().ok()?,
+                fields.get(37)?.parse().ok()?,
+            ))
+        })
+        .collect()
+}
+
 /// A fresh directory under the system's temporary one, `<prefix>-<pid>`, removed (with
 /// what the test left in it) however the test ends.
 pub struct ScratchDir(pub std::path::PathBuf);

@@ -175,6 +175,7 @@ pub async fn run(
     let thread = std::thread::Builder::new()
         .name(format!("control-{id}"))
         .spawn(move || {
+            dyad_fci::raise_link_thread_logged("control");
             let robot = match connect(&address, options, want_urdf, retry) {
                 Ok((robot, urdf)) => {
                     if hello_tx.send(Ok(urdf)).is_err() {
@@ -261,6 +262,7 @@ pub async fn run_on<L: RobotLink + Send + 'static>(
     let thread = std::thread::Builder::new()
         .name(format!("control-{id}"))
         .spawn(move || {
+            dyad_fci::raise_link_thread_logged("control");
             if let Ok(started) = arm_rx.recv() {
                 started.run(&mut link);
             }

@@ -419,6 +419,7 @@ async fn serve(
     let stepping = std::thread::Builder::new()
         .name("sim-stepping".into())
         .spawn(move || {
+            dyad_fci::raise_link_thread_logged("sim-stepping");
             let result = step_all(stepper, pacing, steps, thread_stop, status_period);
             thread_done.store(true, Ordering::Release);
             result

@@ -1,0 +1,84 @@
+//! A robot link's thread above its own process's team side. `--realtime-priority P` puts
+//! every thread of a service under SCHED_FIFO at P; among equal FIFO priorities none
+//! preempts another, so a Zenoh thread busy with a slow reader's backlog could hold a core
+//! while the link's tick waits behind it. The link's thread (an agent's control loop, the
+//! simulator's stepping) runs at P + [`LINK_PRIORITY_BOOST`] instead, as libfranka puts its
+//! control thread above the rest of the program.
+
+/// How far above the process's SCHED_FIFO priority a robot link's thread runs.
+pub const LINK_PRIORITY_BOOST: i32 = 10;
+
+/// Raises the calling thread to its SCHED_FIFO priority + [`LINK_PRIORITY_BOOST`] (at most
+/// the policy's maximum, 99) when it runs under SCHED_FIFO; the new priority, or `None` for
+/// an ordinary thread, which is left as it is. Threads it starts afterwards inherit it.
+pub fn raise_link_thread() -> std::io::Result<Option<i32>> {
+    // SAFETY: sched_getscheduler(2) on the calling thread (pid 0); no pointer.
+    let policy = unsafe { libc::sched_getscheduler(0) };
+    if policy == -1 {
+        return Err(std::io::Error::last_os_error());
+    }
+    if policy != libc::SCHED_FIFO {
+        return Ok(None);
+    }
+    let mut param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_getparam(2) writes one initialised sched_param we own.
+    if unsafe { libc::sched_getparam(0, &mut param) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: no arguments but the policy.
+    let max = unsafe { libc::sched_get_priority_max(libc::SCHED_FIFO) };
+    param.sched_priority = (param.sched_priority + LINK_PRIORITY_BOOST).min(max);
+    // SAFETY: sched_setscheduler(2) on the calling thread with a valid sched_param.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(Some(param.sched_priority))
+}
+
+/// [`raise_link_thread`] for the thread named `thread`, said in the log; a refusal (an
+/// RLIMIT_RTPRIO below the raised priority) leaves it at its process's priority, warned.
+pub fn raise_link_thread_logged(thread: &str) {
+    match raise_link_thread() {
+        Ok(Some(priority)) => tracing::info!(thread, priority, "robot link above the team side"),
+        Ok(None) => {}
+        Err(e) => tracing::warn!(thread, "robot link left at the process's priority: {e}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An ordinary thread is left ordinary; a SCHED_FIFO one (where this process may set
+    /// it: root, CAP_SYS_NICE) goes up by the boost, and the threads it starts inherit it.
+    #[test]
+    fn a_link_thread_runs_above_its_process() {
+        let ordinary = std::thread::spawn(raise_link_thread)
+            .join()
+            .expect("thread");
+        assert_eq!(ordinary.expect("an ordinary thread"), None);
+        let fifo = std::thread::spawn(|| {
+            let param = libc::sched_param { sched_priority: 5 };
+            // SAFETY: as above, the calling thread only.
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+                return None; // Not allowed here: nothing to check.
+            }
+            let raised = raise_link_thread().expect("raised");
+            let inherited = std::thread::spawn(|| {
+                let mut p = libc::sched_param { sched_priority: 0 };
+                // SAFETY: as above.
+                unsafe { libc::sched_getparam(0, &mut p) };
+                p.sched_priority
+            })
+            .join()
+            .expect("child");
+            Some((raised, inherited))
+        })
+        .join()
+        .expect("thread");
+        if let Some((raised, inherited)) = fifo {
+            assert_eq!(raised, Some(5 + LINK_PRIORITY_BOOST));
+            assert_eq!(inherited, 5 + LINK_PRIORITY_BOOST);
+        }
+    }
+}
