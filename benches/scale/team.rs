@@ -81,7 +81,8 @@ pub(super) fn states(scenario: &Scenario) -> Result<Vec<(Id, PartnerState)>, Err
             control.cycle(0.0, &arm.q0, &still, &mut tau, &mut events)?;
             control.snapshot(0, 0.0, &arm.q0, &still, &DVector::zeros(0), &tau, &mut snap);
             let header = agent.state_due(0.0, 0, true).ok_or("no state due")?;
-            let state = agent.state(header, &snap).ok_or("no state after a cycle")?;
+            let view = agent.state(header, &snap).ok_or("no state after a cycle")?;
+            let state = dyad_decide::wire::to_state(&view);
             Ok((Id::new(arm.name.clone())?, state))
         })
         .collect()

@@ -89,51 +89,6 @@ impl FromWire for DVector<f64> {
     }
 }
 
-/// Smallest `kp_min` the wire accepts (it must be > 0).
-const WIRE_KP_MIN: f64 = 1e-9;
-
-/// As published: every bound within what the wire takes (`kp_min` > 0, |x| ≤
-/// [`MAX_MAGNITUDE`](crate::MAX_MAGNITUDE)), no rate limit as the largest one.
-impl ToWire for dyad_deviation::Envelope {
-    type Wire = crate::GainEnvelope;
-    fn to_wire(&self) -> crate::GainEnvelope {
-        let bound = |k: f64| k.clamp(WIRE_KP_MIN, crate::MAX_MAGNITUDE);
-        crate::GainEnvelope {
-            kp_min: self.kp_min.map(bound),
-            kp_max: self.kp_max.map(bound),
-            off_diagonal_max: self.off_diagonal_max.clamp(0.0, crate::MAX_MAGNITUDE),
-            max_rate: self.max_rate.map_or(crate::MAX_MAGNITUDE, bound),
-            omega_max: self.omega_max,
-            grasp_stiffness_max: self
-                .grasp_stiffness_max
-                .map(|s| crate::GraspStiffnessLimit {
-                    translational: s.translational,
-                    rotational: s.rotational,
-                }),
-        }
-    }
-}
-
-/// A published envelope (validated by the bus); the largest rate limit is none.
-impl FromWire for dyad_deviation::Envelope {
-    type Wire = crate::GainEnvelope;
-    fn from_wire(w: &crate::GainEnvelope) -> Self {
-        dyad_deviation::Envelope {
-            kp_min: w.kp_min,
-            kp_max: w.kp_max,
-            off_diagonal_max: w.off_diagonal_max,
-            max_rate: (w.max_rate < crate::MAX_MAGNITUDE).then_some(w.max_rate),
-            omega_max: w.omega_max,
-            grasp_stiffness_max: w
-                .grasp_stiffness_max
-                .map(|s| dyad_deviation::GraspStiffnessMax {
-                    translational: s.translational,
-                    rotational: s.rotational,
-                }),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

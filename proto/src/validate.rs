@@ -672,9 +672,7 @@ fn eigen_real_part<const N: usize>(
 ) -> Result<(), Rejection> {
     let a = dmatrix(m);
     let scale = max_abs(&a);
-    // The bounded Schur iteration of the deviation layer (its tolerance scales with the
-    // matrix: an absolute ε never converges for gains of 1e3–1e4).
-    let min = dyad_deviation::min_eigenvalue_real_part(&a).ok_or_else(|| {
+    let min = min_real_part(&a).ok_or_else(|| {
         Rejection::new(
             RejectReason::NotPositive,
             format!("{what}: eigenvalues did not converge"),
@@ -699,6 +697,19 @@ fn eigen_real_part<const N: usize>(
         ));
     }
     Ok(())
+}
+
+/// The smallest real part of `a`'s eigenvalues by a bounded Schur iteration (nalgebra's
+/// `complex_eigenvalues` alone may never end); `None` when it does not converge. Its
+/// tolerance scales with `a` (an absolute ε never converges for gains of 1e3–1e4), looser
+/// twice if it stalls — the same iteration as `dyad_deviation::min_eigenvalue_real_part`.
+fn min_real_part(a: &DMatrix<f64>) -> Option<f64> {
+    let scale = a.norm().max(1.0);
+    let schur = [1.0, 1e3, 1e6]
+        .into_iter()
+        .find_map(|k| nalgebra::Schur::try_new(a.clone(), k * f64::EPSILON * scale, 10_000))?;
+    let re = schur.complex_eigenvalues();
+    Some(re.iter().map(|l| l.re).fold(f64::INFINITY, f64::min))
 }
 
 /// Orthonormal with determinant +1, within [`ROTATION_TOLERANCE`]. Cheap: fixed 3×3

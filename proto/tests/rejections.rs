@@ -500,7 +500,9 @@ fn a_compensated_full_gain_is_accepted() {
         [-459.0, -2.2, -358.5, -203.9, 6368.3, 678.3],
         [-69.2, 113.5, -42.4, -1691.4, 769.6, 22016.7],
     ];
-    let m = nalgebra::DMatrix::from_fn(6, 6, |i, j| kp[i][j]);
-    let min = dyad_deviation::min_eigenvalue_real_part(&m).expect("converges");
-    assert!(min > 0.0, "{min}");
+    let cmd = GainCommand {
+        kp,
+        ..gain_command()
+    };
+    assert!(cmd.validate().is_ok(), "{:?}", cmd.validate());
 }

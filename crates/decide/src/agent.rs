@@ -15,14 +15,14 @@ pub use dyad_deviation::Envelope;
 use dyad_deviation::{STIFFNESS_ASYMMETRY_TOLERANCE, stiffness_asymmetry};
 use dyad_model::Se3;
 use dyad_proto::{
-    CommandGate, FromWire, GainCommand, GainEnvelope, Header, HeaderSource, Id, PartnerConfig,
-    PartnerKind, PartnerState, PlannedRamp, RejectReason, Rejection, TankLevel, ToWire,
-    check_fresh, check_target,
+    CommandGate, Header, HeaderSource, Id, PartnerConfig, PartnerKind, RejectReason, Rejection,
+    TankLevel, check_fresh, check_target,
 };
-use nalgebra::Matrix6;
+use nalgebra::{Matrix6, Vector6};
 
 use crate::admission::{Admission, CoordinatorWatch};
 use crate::arm_loop::{Apply, ArmLoop, ArmSnapshot, nominal_gains};
+use crate::wire::{self, Command, PartnerView, Ramp};
 
 /// One of the arm's own gain changes (a scenario event): from `at` (s) over `duration`
 /// (s) to `kp` (K_Px, 1/s², base axes); announced ones appear in `planned_ramps` ahead.
@@ -120,9 +120,10 @@ pub const WAITING_COMMANDS: usize = 8;
 
 /// Gain commands held until they can be decided, in arrival order, each with what the
 /// caller keeps of its arrival (`M`: the daemon's arrival time and key, nothing offline).
+/// The daemon converts a received command once ([`wire::from_command`]) to hold it.
 #[derive(Clone, Debug)]
 pub struct HeldCommands<M> {
-    waiting: VecDeque<(GainCommand, M)>,
+    waiting: VecDeque<(Command, M)>,
 }
 
 impl<M> Default for HeldCommands<M> {
@@ -135,7 +136,7 @@ impl<M> Default for HeldCommands<M> {
 
 impl<M> HeldCommands<M> {
     /// Holds `cmd`; the oldest one it supersedes (beyond [`WAITING_COMMANDS`]), if any.
-    pub fn push(&mut self, cmd: GainCommand, meta: M) -> Option<(GainCommand, M)> {
+    pub fn push(&mut self, cmd: Command, meta: M) -> Option<(Command, M)> {
         let superseded = (self.waiting.len() >= WAITING_COMMANDS)
             .then(|| self.waiting.pop_front())
             .flatten();
@@ -166,8 +167,8 @@ pub struct ArmAgent {
     nominal_kp: Matrix6<f64>,
     /// The own gain changes in time order (the loop starts them; the team side announces).
     events: Vec<OwnEvent>,
+    /// As published (within what the wire carries), and so as enforced.
     envelope: Envelope,
-    wire_envelope: GainEnvelope,
     /// Its joints' torque-rate limits (N·m/s), when every one is finite.
     torque_rate_limit: Option<Vec<f64>>,
     gate: CommandGate,
@@ -232,10 +233,10 @@ impl ArmAgent {
         let id = params.id.to_string();
         let nominal_kp = nominal_gains(&params, controller)?;
         // It enforces what it publishes.
-        let wire_envelope = envelope.to_wire();
+        let wire_envelope = wire::to_envelope(&envelope);
         dyad_proto::Validate::validate(&wire_envelope)
             .map_err(|rejection| ArmError::Envelope { id, rejection })?;
-        let envelope = Envelope::from_wire(&wire_envelope);
+        let envelope = wire::from_envelope(&wire_envelope);
         events.sort_by(|a, b| a.at.total_cmp(&b.at));
         let rates: Vec<f64> = controller
             .model()
@@ -249,7 +250,6 @@ impl ArmAgent {
             nominal_kp,
             events,
             envelope,
-            wire_envelope,
             torque_rate_limit: rates.iter().all(|r| r.is_finite()).then_some(rates),
             gate: CommandGate::new(),
             timing,
@@ -286,7 +286,7 @@ impl ArmAgent {
         now: f64,
         coordinator: &CoordinatorWatch,
         now_ms: u64,
-    ) -> Vec<(GainCommand, M, Decision)> {
+    ) -> Vec<(Command, M, Decision)> {
         let mut out = Vec::new();
         for (cmd, meta) in std::mem::take(&mut held.waiting) {
             match self.admit(&cmd, snap, now, coordinator, now_ms) {
@@ -303,7 +303,7 @@ impl ArmAgent {
     /// (its order admitted), or `None` while it waits.
     pub fn admit(
         &mut self,
-        cmd: &GainCommand,
+        cmd: &Command,
         snap: &ArmSnapshot,
         now: f64,
         coordinator: &CoordinatorWatch,
@@ -328,7 +328,7 @@ impl ArmAgent {
         }
         let mut gate = self.gate;
         gate.admit(cmd.epoch, cmd.command_id)?;
-        let kp = Matrix6::from_wire(&cmd.kp);
+        let kp = cmd.kp;
         self.check_gains(&kp, snap)?;
         self.gate = gate;
         let command = dyad_proto::CommandRef {
@@ -443,7 +443,7 @@ impl ArmAgent {
     /// or not — once its own gains are on their way the arm says where to and until when,
     /// so that the coordinator's compensation follows the ramp instead of stepping to its
     /// end while the arm is still on the way there.
-    fn planned_ramps(&self, now: f64, started: usize) -> Vec<PlannedRamp> {
+    fn planned_ramps(&self, now: f64, started: usize) -> Vec<Ramp> {
         let in_progress = self
             .events
             .iter()
@@ -451,10 +451,10 @@ impl ArmAgent {
             .filter(|e| e.duration > 0.0 && now < e.at + e.duration);
         in_progress
             .chain(self.announced_events(now, started))
-            .map(|e| PlannedRamp {
+            .map(|e| Ramp {
                 start: e.at,
                 duration: e.duration,
-                target_kp: e.kp.to_wire(),
+                target_kp: e.kp,
                 reason: format!(
                     "scenario: {} gains change at {} s over {} s",
                     self.params.id, e.at, e.duration
@@ -486,8 +486,9 @@ impl ArmAgent {
     }
 
     /// What the arm feels like in snapshot `snap` (its τ_ext estimate, when it has one,
-    /// gives the external wrench); `None` before the loop's first cycle.
-    pub fn state(&self, header: Header, snap: &ArmSnapshot) -> Option<PartnerState> {
+    /// gives the external wrench); `None` before the loop's first cycle. It goes out as
+    /// [`wire::to_state`] of it.
+    pub fn state(&self, header: Header, snap: &ArmSnapshot) -> Option<PartnerView> {
         if !snap.valid {
             return None;
         }
@@ -512,33 +513,32 @@ impl ArmAgent {
             })
             .flatten()
             .filter(|w| w.iter().all(|x| x.is_finite()));
-        Some(PartnerState {
+        Some(PartnerView {
             header,
             kind: PartnerKind::Robot,
             controller: self.params.kind.wire_name().into(),
-            base_rotation: r.to_wire(),
-            grasp_point: grasp_point.to_wire(),
-            grasp_rotation: grasp_rotation.to_wire(),
-            apparent_mass: Some(lambda.to_wire()),
-            kp: Some(kp.to_wire()),
-            kd: Some(kd.to_wire()),
-            own_kp: Some(snap.own_kp.to_wire()),
-            nominal_kp: Some(self.nominal_kp.to_wire()),
-            stiffness: stiffness.to_wire(),
+            base_rotation: r,
+            grasp_point,
+            grasp_rotation,
+            apparent_mass: Some(lambda),
+            kp: Some(kp),
+            kd: Some(kd),
+            own_kp: Some(snap.own_kp),
+            nominal_kp: Some(self.nominal_kp),
+            stiffness,
             stiffness_position: None,
             nominal_stiffness_position: None,
-            external_wrench: external_wrench.map(|w| [w[0], w[1], w[2], w[3], w[4], w[5]]),
-            pose_error: snap.pose_error.map(|e| e.to_wire()),
+            external_wrench: external_wrench.map(|w| Vector6::from_column_slice(w.as_slice())),
+            pose_error: snap.pose_error,
             applied_command: self.admitted.or(snap.applied),
-            envelope: Some(self.wire_envelope.clone()),
+            envelope: Some(self.envelope.clone()),
             planned_ramps: self.planned_ramps(now, snap.own_started),
-            rejected: Default::default(),
             safe_hold: snap.hold.is_some(),
-            jacobian: Some(
-                j.column_iter()
-                    .map(|c| [c[0], c[1], c[2], c[3], c[4], c[5]])
-                    .collect(),
-            ),
+            jacobian: Some(nalgebra::DMatrix::from_column_slice(
+                6,
+                j.ncols(),
+                j.as_slice(),
+            )),
             torque_rate_limit: self.torque_rate_limit.clone(),
             tank: snap.tank.map(|t| TankLevel {
                 level: t.level,
@@ -550,21 +550,12 @@ impl ArmAgent {
     /// Its configuration as the coordinator asks for it (header stamp 0: the caller
     /// stamps it).
     pub fn config(&self) -> PartnerConfig {
-        let p = &self.params;
-        let t = &p.base.translation;
-        PartnerConfig {
-            header: Header::new(&p.id, 0.0, 0),
-            kind: PartnerKind::Robot,
-            controller: p.kind.wire_name().into(),
-            dof: u32::try_from(p.dof).ok(),
-            base_position: Some(t.to_wire()),
-            base_rotation: p.base.rotation.to_wire(),
-            state_rate: self.timing.state_rate,
-            nominal_kp: Some(self.nominal_kp.to_wire()),
-            envelope: Some(self.wire_envelope.clone()),
-            compensates: p.compensates,
-            weight: p.weight,
-        }
+        wire::arm_config(
+            &self.params,
+            self.timing.state_rate,
+            &self.nominal_kp,
+            &self.envelope,
+        )
     }
 }
 
@@ -575,14 +566,14 @@ mod tests {
     use crate::arm_loop::tests::{Q0, arm, arm_with, tick};
     use dyad_proto::HeaderSource;
 
-    fn command(target: &str, now: f64) -> GainCommand {
+    fn command(target: &str, now: f64) -> Command {
         let coordinator = Id::new("coordinator").expect("id");
-        GainCommand {
+        Command {
             header: HeaderSource::new(coordinator).next(now),
             target: target.into(),
             command_id: 1,
             epoch: 1,
-            kp: (Matrix6::identity() * 600.0).to_wire(),
+            kp: Matrix6::identity() * 600.0,
             ramp_start: now,
             ramp_duration: 0.0,
             reason: "test".into(),
@@ -668,8 +659,8 @@ mod tests {
         let mut snap = arm.snapshot();
         tick(&mut arm.control, 0, &mut snap);
         let watch = watching();
-        let with_kp = |k: f64, id: u64, now: f64| GainCommand {
-            kp: (Matrix6::identity() * k).to_wire(),
+        let with_kp = |k: f64, id: u64, now: f64| Command {
+            kp: Matrix6::identity() * k,
             command_id: id,
             ..command("left", now)
         };
@@ -717,8 +708,8 @@ mod tests {
         let spring = lambda.try_inverse().expect("Λ⁻¹") * s;
         assert!(stiffness_asymmetry(&lambda, &spring) < 1e-12);
         let watch = watching();
-        let with = |kp: Matrix6<f64>, id: u64| GainCommand {
-            kp: kp.to_wire(),
+        let with = |kp: Matrix6<f64>, id: u64| Command {
+            kp,
             command_id: id,
             ..command("left", 0.0)
         };

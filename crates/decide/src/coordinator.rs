@@ -7,23 +7,24 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use dyad_deviation::{BoxBounds, Envelope, Partner, Team};
 use dyad_proto::{
-    Alarm, AlarmKind, CompensationStatus, Event, EventKind, FromWire, GainCommand, HeaderSource,
-    Id, PartnerConfig, PartnerKind, PartnerState, PartnerSummary, PlannedRamp, PolytopeSummary,
-    PredictionModel, TeamStatus, ToWire,
+    Alarm, AlarmKind, CompensationStatus, Event, EventKind, HeaderSource, Id, PartnerConfig,
+    PartnerKind, PartnerState, PartnerSummary, PolytopeSummary, PredictionModel, TeamStatus,
 };
 use dyad_team::{HumanPartner, RobotPartner, TankBudget, TeamModel, TeamState};
 
 use crate::torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
+use crate::wire::{Command, PartnerView, Ramp};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
 
 mod inputs;
 mod planning;
 mod status;
 
-/// What the daemon must publish after an input.
+/// What the daemon must publish after an input (its commands go out through
+/// [`crate::wire::to_command`]).
 #[derive(Debug, Default)]
 pub struct Outputs {
-    pub commands: Vec<GainCommand>,
+    pub commands: Vec<Command>,
     pub events: Vec<Event>,
     /// The team status changed: publish it now rather than at the next period.
     pub status_changed: bool,
@@ -43,7 +44,7 @@ impl Outputs {
 
 #[derive(Debug, Default)]
 struct PartnerRecord {
-    state: Option<PartnerState>,
+    state: Option<PartnerView>,
     last_stamp: Option<f64>,
     /// Recent triggers: (time, direction of the stiffness change, +1 or −1).
     triggers: std::collections::VecDeque<(f64, f64)>,
@@ -53,7 +54,7 @@ struct PartnerRecord {
     config: Option<PartnerConfig>,
     /// The announced ramp being compensated (its target counts as the partner's own
     /// gains until the ramp ends, even if the partner stops listing it once started).
-    ramp: Option<PlannedRamp>,
+    ramp: Option<Ramp>,
 }
 
 impl PartnerRecord {
@@ -382,11 +383,7 @@ impl Coordinator {
                     .as_ref()
                     .is_some_and(|c| c.epoch != self.epoch);
                 let away = match (&st.kp, &st.own_kp) {
-                    (Some(kp), Some(own)) => differs(
-                        &Matrix6::from_wire(kp),
-                        &Matrix6::from_wire(own),
-                        self.cfg.gain_tolerance,
-                    ),
+                    (Some(kp), Some(own)) => differs(kp, own, self.cfg.gain_tolerance),
                     _ => false,
                 };
                 other_epoch && away
@@ -562,10 +559,10 @@ fn reversals(triggers: &std::collections::VecDeque<(f64, f64)>) -> usize {
 /// What a robot's energy tank can pay a plan, counted from its own gains `own` (the plan's
 /// origin): the tank pays from the gains applied now, so its budget grows by what
 /// stepping back from them to `own` would return, ½ eᵀ Λ (K_applied − K_own) e.
-fn tank_budget(st: &PartnerState, lambda: &Matrix6<f64>, own: &Matrix6<f64>) -> Option<TankBudget> {
+fn tank_budget(st: &PartnerView, lambda: &Matrix6<f64>, own: &Matrix6<f64>) -> Option<TankBudget> {
     let tank = st.tank.as_ref()?;
-    let e = Vector6::from_wire(st.pose_error.as_ref()?);
-    let applied = st.kp.as_ref().map_or(*own, Matrix6::from_wire);
+    let e = st.pose_error?;
+    let applied = st.kp.unwrap_or(*own);
     let returned = 0.5 * e.dot(&(lambda * (applied - own) * e));
     Some(TankBudget {
         pose_error: e,
@@ -576,33 +573,14 @@ fn tank_budget(st: &PartnerState, lambda: &Matrix6<f64>, own: &Matrix6<f64>) -> 
 fn effective_own(rec: &PartnerRecord) -> Option<OwnGains> {
     let st = rec.state.as_ref()?;
     if let Some(r) = &rec.ramp {
-        return Some((
-            Matrix6::from_wire(&r.target_kp),
-            Some((r.start, r.duration)),
-        ));
+        return Some((r.target_kp, Some((r.start, r.duration))));
     }
-    let own = st.own_kp.as_ref().or(st.kp.as_ref())?;
-    Some((Matrix6::from_wire(own), None))
+    Some((st.own_kp.or(st.kp)?, None))
 }
 
 /// A human's (estimate, rested) translational stiffness.
 fn human_estimate(rec: &PartnerRecord) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
-    let st = rec.state.as_ref()?;
-    let k = st
-        .stiffness_position
-        .as_ref()
-        .map(Matrix3::from_wire)
-        .unwrap_or_else(|| {
-            Matrix6::from_wire(&st.stiffness)
-                .fixed_view::<3, 3>(0, 0)
-                .into()
-        });
-    let nominal = st
-        .nominal_stiffness_position
-        .as_ref()
-        .map(Matrix3::from_wire)
-        .unwrap_or(k);
-    Some((k, nominal))
+    rec.state.as_ref().map(crate::prediction::human_estimate)
 }
 
 #[cfg(test)]

@@ -1,12 +1,14 @@
 //! A human partner as the coordinator hears it: a stiffness estimate, published by the
 //! human service and by the offline runner alike.
 
-use dyad_proto::{Header, PartnerKind, PartnerState, ToWire};
-use nalgebra::{Matrix3, Vector3};
+use dyad_proto::{Header, PartnerKind, PartnerState};
+use nalgebra::{Matrix3, Matrix6, Vector3};
+
+use crate::wire::{PartnerView, to_state};
 
 /// The state of a person whose translational stiffness is estimated as `estimate` (N/m,
 /// world axes; made exactly symmetric here), rested `rested`, holding the object at
-/// `grasp_point` (m, world).
+/// `grasp_point` (m, world): blkdiag(K_h, 0) as its stiffness.
 pub fn human_state(
     header: Header,
     estimate: &Matrix3<f64>,
@@ -14,39 +16,33 @@ pub fn human_state(
     grasp_point: &Vector3<f64>,
 ) -> PartnerState {
     let k = (estimate + estimate.transpose()) * 0.5;
-    let mut stiffness = [[0.0; 6]; 6];
-    for (i, row) in stiffness.iter_mut().take(3).enumerate() {
-        for (j, x) in row.iter_mut().take(3).enumerate() {
-            *x = k[(i, j)];
-        }
-    }
-    let identity = Matrix3::identity().to_wire();
-    PartnerState {
+    let mut stiffness = Matrix6::zeros();
+    stiffness.fixed_view_mut::<3, 3>(0, 0).copy_from(&k);
+    to_state(&PartnerView {
         header,
         kind: PartnerKind::Human,
         controller: "human".into(),
-        base_rotation: identity,
-        grasp_point: grasp_point.to_wire(),
-        grasp_rotation: identity,
+        base_rotation: Matrix3::identity(),
+        grasp_point: *grasp_point,
+        grasp_rotation: Matrix3::identity(),
         apparent_mass: None,
         kp: None,
         kd: None,
         own_kp: None,
         nominal_kp: None,
         stiffness,
-        stiffness_position: Some(k.to_wire()),
-        nominal_stiffness_position: Some(rested.to_wire()),
+        stiffness_position: Some(k),
+        nominal_stiffness_position: Some(*rested),
         external_wrench: None,
         pose_error: None,
         applied_command: None,
         envelope: None,
         planned_ramps: vec![],
-        rejected: Default::default(),
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
         tank: None,
-    }
+    })
 }
 
 /// When a person's estimate goes out: on multiples of `period` (s of the clock it is

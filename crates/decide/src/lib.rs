@@ -16,6 +16,8 @@
 //!   hears its coordinator (the coordinator-lost alarm).
 //! - [`human::human_state`]: what a person's stiffness estimate looks like on the bus.
 //! - [`admission::CoordinatorWatch`]: which coordinator's commands an agent takes.
+//! - [`wire`]: the machines' partner states and gain commands ([`PartnerView`],
+//!   [`Command`]) from and to their messages, converted once at the edge.
 //!
 //! A robot and a person carry a load; the person tires (their estimated stiffness falls to
 //! 60 %) and the coordinator stiffens the robot. Time is the partners' clock, given:
@@ -92,7 +94,7 @@
 //! let out = coordinator.on_state(arm.clone(), robot_at(0.05));
 //! let command = &out.commands[0];
 //! assert_eq!(command.target, "arm");
-//! let stiffer = Matrix6::from_fn(|i, j| command.kp[i][j]);
+//! let stiffer = command.kp;
 //! assert!(stiffer.trace() > kp.trace(), "the arm takes over what the person lost");
 //! ```
 
@@ -102,7 +104,9 @@ pub mod arm_loop;
 pub mod contact;
 pub mod coordinator;
 pub mod human;
+pub mod prediction;
 pub mod torque_rate;
+pub mod wire;
 
 pub use admission::{Admission, CoordinatorWatch};
 pub use agent::{
@@ -116,3 +120,4 @@ pub use contact::{
 pub use coordinator::{Coordinator, LostRobot, Outputs, Policy, StartGate, WrenchBox};
 pub use human::{EstimateSchedule, human_state};
 pub use torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
+pub use wire::{Command, PartnerView, Ramp};

@@ -7,10 +7,10 @@
 //! is a quintic smoothstep, whose steepest slope is 15/8 of its mean, so joint i moves at
 //! up to 1.875 |Δτ_i| / T. For the quasi-static law Λ is replaced by I (eq. (18)).
 
-use dyad_control::{ControllerKind, SMOOTHSTEP_PEAK_RATE};
-use dyad_proto::PartnerState;
-use dyad_proto::convert::FromWire;
-use nalgebra::{DMatrix, Matrix6, Vector6};
+use dyad_control::SMOOTHSTEP_PEAK_RATE;
+use nalgebra::{DMatrix, Matrix6};
+
+use crate::wire::PartnerView;
 
 /// The share of a joint's torque-rate limit a planned ramp may use: the rest is left to
 /// the torque changes of the motion itself (the load settling, the other partners).
@@ -30,18 +30,16 @@ pub struct TorqueRateRamp {
 /// The shortest ramp from the K_Px `state` reports to `kp` (1/s², base axes) whose torque
 /// rate stays within `share` of its published limits: `None` when the state lacks what it
 /// takes (a human, an older agent, no limits).
-pub fn min_ramp(state: &PartnerState, kp: &Matrix6<f64>, share: f64) -> Option<TorqueRateRamp> {
+pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>, share: f64) -> Option<TorqueRateRamp> {
     let limits = state.torque_rate_limit.as_ref()?;
-    let columns = state.jacobian.as_ref()?;
-    let kind = ControllerKind::from_wire_name(&state.controller)?;
-    let lambda = Matrix6::from_wire(state.apparent_mass.as_ref()?);
-    let mass = kind.stiffness_mass(&lambda)?;
-    let k_now = Matrix6::from_wire(state.kp.as_ref()?);
-    let e = Vector6::from_column_slice(state.pose_error.as_ref()?);
-    if columns.len() != limits.len() {
+    let j = state.jacobian.as_ref()?;
+    let kind = state.controller_kind()?;
+    let mass = kind.stiffness_mass(&state.apparent_mass?)?;
+    let k_now = state.kp?;
+    let e = state.pose_error?;
+    if j.ncols() != limits.len() {
         return None;
     }
-    let j = DMatrix::from_fn(6, columns.len(), |r, c| columns[c][r]);
     let wrench = mass * (kp - k_now) * e;
     let dtau = j.transpose() * DMatrix::from_column_slice(6, 1, wrench.as_slice());
     dtau.iter()
@@ -59,8 +57,9 @@ pub fn min_ramp(state: &PartnerState, kp: &Matrix6<f64>, share: f64) -> Option<T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dyad_proto::convert::ToWire;
+    use dyad_control::ControllerKind;
     use dyad_proto::{Header, Id, PartnerKind};
+    use nalgebra::{Matrix3, Vector3, Vector6};
 
     /// A Panda-sized arm: the reference step's torque change comes out as a ramp time at
     /// half the limit, and a larger gain change or a larger load needs proportionally more.
@@ -76,7 +75,7 @@ mod tests {
         assert!((r.duration - 1.875 * 4.7e-3).abs() < 1e-12, "{r:?}");
         let double = min_ramp(&s, &(Matrix6::identity() * 0.0), TORQUE_RATE_SHARE).expect("ramp");
         assert!((double.duration - 2.0 * r.duration).abs() < 1e-12);
-        s.pose_error = Some([0.0, 0.0, -9.4e-3, 0.0, 0.0, 0.0]);
+        s.pose_error = Some(Vector6::new(0.0, 0.0, -9.4e-3, 0.0, 0.0, 0.0));
         let heavier = min_ramp(&s, &kp, TORQUE_RATE_SHARE).expect("ramp");
         assert!((heavier.duration - 2.0 * r.duration).abs() < 1e-12);
         // No change, no ramp; no limits published, no answer.
@@ -86,36 +85,33 @@ mod tests {
         assert_eq!(min_ramp(&s, &kp, TORQUE_RATE_SHARE), None);
     }
 
-    fn state() -> PartnerState {
-        let mut j = vec![[0.0; 6]; 7];
-        for (i, c) in j.iter_mut().enumerate().take(6) {
-            c[i] = 1.0;
-        }
+    /// J = [I | 0] (a 7th joint that moves nothing), Λ = 2 I, K_Px = 500 I, e_z = −4.7 mm.
+    fn state() -> PartnerView {
+        let jacobian = DMatrix::from_fn(6, 7, |r, c| if r == c { 1.0 } else { 0.0 });
         let lambda = Matrix6::identity() * 2.0;
         let kp = Matrix6::identity() * 500.0;
-        PartnerState {
+        PartnerView {
             header: Header::new(&Id::new("left").expect("id"), 0.0, 0),
             kind: PartnerKind::Robot,
             controller: ControllerKind::Cartesian.wire_name().into(),
-            base_rotation: nalgebra::Matrix3::identity().to_wire(),
-            grasp_point: [0.0; 3],
-            grasp_rotation: nalgebra::Matrix3::identity().to_wire(),
-            apparent_mass: Some(lambda.to_wire()),
-            kp: Some(kp.to_wire()),
+            base_rotation: Matrix3::identity(),
+            grasp_point: Vector3::zeros(),
+            grasp_rotation: Matrix3::identity(),
+            apparent_mass: Some(lambda),
+            kp: Some(kp),
             kd: None,
             own_kp: None,
             nominal_kp: None,
-            stiffness: (lambda * kp).to_wire(),
+            stiffness: lambda * kp,
             stiffness_position: None,
             nominal_stiffness_position: None,
             external_wrench: None,
-            pose_error: Some([0.0, 0.0, -4.7e-3, 0.0, 0.0, 0.0]),
+            pose_error: Some(Vector6::new(0.0, 0.0, -4.7e-3, 0.0, 0.0, 0.0)),
             applied_command: None,
             envelope: None,
             planned_ramps: Vec::new(),
-            rejected: Default::default(),
             safe_hold: false,
-            jacobian: Some(j),
+            jacobian: Some(jacobian),
             torque_rate_limit: Some(vec![1000.0; 7]),
             tank: None,
         }

@@ -11,6 +11,7 @@
 use std::collections::BTreeMap;
 
 use dyad_control::{ArmController, GainMatrix, ScheduleRef, TorqueWatch};
+use dyad_decide::Command;
 use dyad_decide::{
     AgentTiming, Arm, ArmSnapshot, Coordinator, CoordinatorWatch, Decision, EstimateSchedule,
     HeldCommands, LoopEvent, Outputs, human_state,
@@ -20,7 +21,7 @@ use dyad_deviation::{
     min_eigenvalue_real_part,
 };
 use dyad_plant::{Plant, StiffnessSchedule};
-use dyad_proto::{EventKind, GainCommand, HeaderSource, Id, ToWire};
+use dyad_proto::{EventKind, HeaderSource, Id, ToWire};
 use dyad_team::{HumanPartner, RobotPartner, TeamState};
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
 
@@ -243,7 +244,7 @@ pub struct Runner {
     /// From a partner state to its command at the agent (s).
     latency: f64,
     /// Commands on their way: (arrival time, command).
-    in_flight: Vec<(f64, GainCommand)>,
+    in_flight: Vec<(f64, Command)>,
     human_period: f64,
     /// [`phase_boundaries`] of the file (s).
     boundaries: Vec<f64>,
@@ -289,6 +290,11 @@ fn k_of(t: f64, period: f64) -> u64 {
 struct Prediction {
     full: Vector3<f64>,
     paper: Vector3<f64>,
+}
+
+/// A gain's rows, as the report lists them.
+fn rows(m: &Matrix6<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
 }
 
 fn to6(m: &DMatrix<f64>) -> Result<Matrix6<f64>> {

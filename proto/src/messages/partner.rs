@@ -6,7 +6,7 @@ use super::*;
 /// The gains an agent will accept (applied gains stay inside it: docs/decisions.md
 /// §Command admission), in its base axes. Entry-wise: diagonal entries within
 /// `[kp_min, kp_max]`, off-diagonal entries within `±off_diagonal_max`. The wire form of
-/// `dyad_deviation::Envelope` (conversions in [`crate::convert`]), which decides.
+/// `dyad_deviation::Envelope` (converted in `dyad_decide::wire`), which decides.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GainEnvelope {

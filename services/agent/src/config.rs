@@ -342,7 +342,7 @@ impl AgentConfig {
                     "envelope.max_rate = {r} must be > 0"
                 )));
             }
-            dyad_proto::Validate::validate(&dyad_proto::ToWire::to_wire(env))
+            dyad_proto::Validate::validate(&dyad_decide::wire::to_envelope(env))
                 .map_err(|r| AgentError::Config(format!("envelope: {r}")))?;
         }
         Ok((id, team, world))

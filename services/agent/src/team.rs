@@ -15,8 +15,8 @@ use dyad_bus::{
     TypedSubscriber,
 };
 use dyad_decide::{
-    ApplyRefusal, ArmAgent, ArmSnapshot, ContactChange, CoordinatorContact, CoordinatorWatch,
-    Decision, HeldCommands, LoopEvent,
+    ApplyRefusal, ArmAgent, ArmSnapshot, Command, ContactChange, CoordinatorContact,
+    CoordinatorWatch, Decision, HeldCommands, LoopEvent, wire,
 };
 use dyad_proto::{
     CommandRef, Event, EventKind, GainCommand, HeaderSource, Id, PartnerConfig, PartnerState,
@@ -141,7 +141,7 @@ struct Arrival {
 
 /// An admitted command the loop has not confirmed yet.
 struct Pending {
-    cmd: GainCommand,
+    cmd: Command,
     arrival: Arrival,
     /// When it was admitted and handed to the loop.
     picked: Instant,
@@ -337,7 +337,11 @@ impl Team {
             key: r.key,
             arrived: r.arrived,
         };
-        if self.held.push(r.msg, arrival).is_some() {
+        if self
+            .held
+            .push(wire::from_command(&r.msg), arrival)
+            .is_some()
+        {
             self.outbox.counters.record(RejectReason::Superseded);
         }
     }
@@ -413,8 +417,9 @@ impl Team {
         if let Some(header) = self
             .agent
             .state_due(now, self.snap.own_started, gains_changed)
-            && let Some(mut state) = self.agent.state(header, &self.snap)
+            && let Some(view) = self.agent.state(header, &self.snap)
         {
+            let mut state = wire::to_state(&view);
             state.rejected = merged(&[&links.bus_counters, &self.outbox.counters]);
             if let Err(e) = links.state_pub.put(&state).await {
                 warn!(arm = %self.id, error = %e, "could not publish the partner state");

@@ -225,7 +225,8 @@ impl Wiring {
                 continue;
             };
             let key = keys::partner_gains(&self.team, &target);
-            if let Err(e) = dyad_bus::put_json(session, &key, cmd).await {
+            let cmd = dyad_decide::wire::to_command(cmd);
+            if let Err(e) = dyad_bus::put_json(session, &key, &cmd).await {
                 tracing::warn!(error = %e, "could not send a gain command");
             }
         }

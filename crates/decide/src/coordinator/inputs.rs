@@ -73,8 +73,9 @@ impl Coordinator {
         Outputs::default()
     }
 
-    /// A validated, fresh partner state from `id` (the key's id).
+    /// A validated, fresh partner state from `id` (the key's id), converted once here.
     pub fn on_state(&mut self, id: Id, state: PartnerState) -> Outputs {
+        let state = crate::wire::from_state(&state);
         let stamp = state.header.stamp;
         self.partners.entry(id.clone()).or_default().last_stamp = Some(stamp);
         self.update_clock();
@@ -263,7 +264,7 @@ impl Coordinator {
 
 /// Announced ramps: the first one that has not ended is what the partner's own gains are
 /// heading to; an ended one is forgotten.
-fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerState, now: f64) {
+fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerView, now: f64) {
     if let Some(r) = state
         .planned_ramps
         .iter()

@@ -2,6 +2,7 @@
 //! commands ramp, and what it reports of the compensation.
 
 use super::*;
+use dyad_proto::ToWire;
 
 impl Coordinator {
     /// The team as dyad-team sees it, with the robots' own gains as they will be once
@@ -17,7 +18,7 @@ impl Coordinator {
                     if let Some((k, nominal)) = human_estimate(rec) {
                         humans.push(HumanPartner {
                             name: id.to_string(),
-                            grasp_point: Vector3::from_wire(&st.grasp_point),
+                            grasp_point: st.grasp_point,
                             stiffness: k,
                             nominal_stiffness: nominal,
                         });
@@ -48,9 +49,9 @@ impl Coordinator {
         &self,
         id: &Id,
         rec: &PartnerRecord,
-        st: &PartnerState,
+        st: &PartnerView,
     ) -> Option<RobotPartner> {
-        let Some(lambda) = &st.apparent_mass else {
+        let Some(lambda) = st.apparent_mass else {
             tracing::warn!(partner = %id, "robot state without apparent_mass: left out of the plan");
             return None;
         };
@@ -61,14 +62,10 @@ impl Coordinator {
         // Lost or silent, and compensated for: it holds nothing (§Lost partners).
         let gone = self.cfg.lost_robot == LostRobot::Compensate && self.is_stale(rec);
         let own = if gone { Matrix6::zeros() } else { own };
-        let nominal = st
-            .nominal_kp
-            .as_ref()
-            .map(Matrix6::from_wire)
-            .unwrap_or(own);
+        let nominal = st.nominal_kp.unwrap_or(own);
         let bounds = match &st.envelope {
             Some(env) => {
-                let env = Envelope::from_wire(env);
+                let env = env.clone();
                 env.validate().map(|_| env).unwrap_or_else(|e| {
                                 tracing::warn!(partner = %id, error = %e, "unusable envelope: planning unbounded");
                                 Envelope::unbounded()
@@ -84,13 +81,12 @@ impl Coordinator {
         // A robot in its safe hold refuses every command: not a compensator.
         let compensates = compensates && !st.safe_hold && !gone;
         let weight = weight * WEIGHT_SCALE;
-        let lambda = Matrix6::from_wire(lambda);
         let tank = tank_budget(st, &lambda, &own);
         Some(RobotPartner {
             name: id.to_string(),
             apparent_mass: lambda,
-            base_rotation: Matrix3::from_wire(&st.base_rotation),
-            grasp_point: Vector3::from_wire(&st.grasp_point),
+            base_rotation: st.base_rotation,
+            grasp_point: st.grasp_point,
             own_kp: own,
             nominal_kp: nominal,
             bounds,
@@ -328,7 +324,7 @@ impl Coordinator {
         team: &TeamState,
         (ramp_start, ramp_duration): (f64, f64),
         reason: &str,
-    ) -> (Vec<GainCommand>, Vec<String>, bool) {
+    ) -> (Vec<Command>, Vec<String>, bool) {
         let mut commands = Vec::new();
         let mut compensators = Vec::new();
         let mut deferred = false;
@@ -350,7 +346,7 @@ impl Coordinator {
                 self.partners
                     .get(&target)
                     .and_then(|r| r.state.as_ref())
-                    .and_then(|s| s.kp.as_ref().map(Matrix6::from_wire))
+                    .and_then(|s| s.kp)
             });
             if reference.is_some_and(|k| !differs(&c.kp, &k, self.cfg.gain_tolerance)) {
                 continue;
@@ -373,12 +369,12 @@ impl Coordinator {
                 .entry(target.clone())
                 .or_insert_with(|| HeaderSource::new(self.id.clone()))
                 .next(self.now);
-            let cmd = GainCommand {
+            let cmd = Command {
                 header,
                 target: c.robot.clone(),
                 command_id: self.next_command_id,
                 epoch: self.epoch,
-                kp: c.kp.to_wire(),
+                kp: c.kp,
                 ramp_start,
                 ramp_duration,
                 reason: reason.to_string(),
@@ -403,7 +399,7 @@ impl Coordinator {
     fn compensation_event(
         &mut self,
         plan: &dyad_team::Plan,
-        commands: &[GainCommand],
+        commands: &[Command],
         reason: &str,
         (ramp_start, ramp_duration): (f64, f64),
     ) -> Event {
@@ -449,11 +445,7 @@ impl Coordinator {
             remaining_deficit_norm: plan.remaining_deficit_norm,
             bound_binds: plan.bound_binds,
             binding_bounds: plan.binding_bounds.clone(),
-            deviation_growth: plan.deviation_growth.map(|g| {
-                let mut v = [0.0; 6];
-                v.copy_from_slice(g.as_slice());
-                v
-            }),
+            deviation_growth: plan.deviation_growth.map(|g| g.to_wire()),
         };
         if plan.bound_binds {
             let growth = plan

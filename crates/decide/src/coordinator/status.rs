@@ -1,7 +1,7 @@
 //! The team status the coordinator publishes.
 
 use super::*;
-use dyad_proto::{Mat6, Vec6};
+use dyad_proto::{Mat6, ToWire, Vec6};
 
 impl Coordinator {
     /// The compensation as the last plan left it (what the team status reports).
@@ -28,7 +28,7 @@ impl Coordinator {
                 TeamModel::Full => PredictionModel::Full,
                 TeamModel::Paper => PredictionModel::Paper,
             },
-            reference_point: [o.x, o.y, o.z],
+            reference_point: o.to_wire(),
             reference_wrench: self.cfg.reference_wrench,
             partners: summaries,
             team_stiffness: k_team,
@@ -57,23 +57,12 @@ impl Coordinator {
                 last_stamp: rec.last_stamp,
             });
             let Some(st) = &rec.state else { continue };
-            let p = Vector3::from_wire(&st.grasp_point);
-            let partner = match kind {
-                PartnerKind::Robot => {
-                    robot_points.push(p);
-                    Partner::robot(id.to_string(), p, Matrix6::from_wire(&st.stiffness))
-                }
-                PartnerKind::Human => {
-                    let k = human_estimate(rec).map(|(k, _)| k).unwrap_or_else(|| {
-                        Matrix6::from_wire(&st.stiffness)
-                            .fixed_view::<3, 3>(0, 0)
-                            .into()
-                    });
-                    Partner::human(id.to_string(), p, k)
-                }
-            };
+            let p = st.grasp_point;
+            if kind == PartnerKind::Robot {
+                robot_points.push(p);
+            }
             all_points.push(p);
-            match partner {
+            match crate::prediction::partner(id.as_str(), st) {
                 Ok(p) => partners.push(p),
                 Err(e) => tracing::debug!(partner = %id, error = %e, "left out of the status"),
             }
@@ -108,7 +97,7 @@ impl Coordinator {
                 Ok(team) => {
                     k_team = team.team_stiffness().to_wire();
                     match team.deviation(&self.reference_wrench) {
-                        Ok(d) => deviation.copy_from_slice(d.as_slice()),
+                        Ok(d) => deviation = d.to_wire(),
                         Err(e) => singular = Some(e.to_string()),
                     }
                     if let Some(b) = &self.wrench_box

@@ -1,5 +1,6 @@
 use super::*;
 use dyad_deviation::robot_world_stiffness;
+use dyad_proto::ToWire;
 
 fn diag6(k: f64) -> Matrix6<f64> {
     Matrix6::identity() * k
@@ -221,7 +222,7 @@ fn a_restart_waits_for_the_expected_partners_before_it_plans() {
     // What the first coordinator's plan gave it (epoch 1), in the same team.
     let (_, first, _) = left_weakens(true);
     let kp = first.commands[0].kp;
-    right.kp = Some(kp);
+    right.kp = Some(kp.to_wire());
     right.applied_command = Some(dyad_proto::messages::CommandRef {
         epoch: 1,
         command_id: 1,
@@ -271,11 +272,7 @@ fn without_expected_partners_a_restart_plans_for_the_partners_heard() {
     logic.on_state(id, right);
     let out = gate.poll(0.6, &mut logic).expect("grace over: planning");
     assert_eq!(out.commands.len(), 1, "{:?}", out.commands);
-    assert_eq!(
-        out.commands[0].kp,
-        diag6(500.0).to_wire(),
-        "relaxed to nominal"
-    );
+    assert_eq!(out.commands[0].kp, diag6(500.0), "relaxed to nominal");
 }
 
 #[test]
@@ -283,7 +280,7 @@ fn a_compensating_coordinator_commands_the_partner() {
     let (logic, out, status) = left_weakens(true);
     assert_eq!(out.commands.len(), 1);
     assert_eq!(out.commands[0].target, "right");
-    assert!(out.commands[0].kp[2][2] > 500.0, "the right arm stiffens");
+    assert!(out.commands[0].kp[(2, 2)] > 500.0, "the right arm stiffens");
     assert_eq!(logic.commands_sent, 1);
     assert!(status.compensation.active);
     assert_eq!(status.compensation.compensators, vec!["right".to_string()]);
@@ -381,7 +378,7 @@ fn a_silent_robot_is_held_or_compensated_for_as_the_policy_says() {
     let (mut logic, sent) = silence(LostRobot::Compensate);
     assert!(!sent.is_empty(), "the right arm compensates");
     assert!(sent.iter().all(|c| c.target == "right"), "{sent:?}");
-    let stiffer = Matrix6::from_wire(&sent[sent.len() - 1].kp);
+    let stiffer = sent[sent.len() - 1].kp;
     assert!(stiffer.trace() > 6.0 * 500.0 * 1.5, "{stiffer}");
     let status = logic.status();
     assert_eq!(status.compensation.weakened, vec!["left".to_string()]);
@@ -396,7 +393,7 @@ fn a_silent_robot_is_held_or_compensated_for_as_the_policy_says() {
         .iter()
         .rev()
         .find(|c| c.target == "right")
-        .map(|c| Matrix6::from_wire(&c.kp))
+        .map(|c| c.kp)
         .expect("a command back to the right's own gains");
     assert!((relaxed - diag6(500.0)).norm() < 1e-6 * 500.0, "{relaxed}");
     assert!(logic.status().compensation.weakened.is_empty());
@@ -411,12 +408,12 @@ fn a_weakened_robot_heard_again_gets_its_compensation_back() {
         lost_robot: LostRobot::Compensate,
         ..Policy::default()
     });
-    let last_right = |commands: &[GainCommand]| {
+    let last_right = |commands: &[Command]| {
         commands
             .iter()
             .rev()
             .find(|c| c.target == "right")
-            .map(|c| Matrix6::from_wire(&c.kp))
+            .map(|c| c.kp)
     };
     // The left weakens to 250 (unannounced) at 0.05.
     logic.on_sim_time(0.05);
@@ -459,7 +456,7 @@ fn a_weakened_robot_heard_again_gets_its_compensation_back() {
 
 /// Only the right arm is heard, at full strength, at t = 0.05 k s for each k of
 /// `ticks` (the clock and a status tick with each): the commands that go out.
-fn right_alone(logic: &mut Coordinator, ticks: std::ops::RangeInclusive<u64>) -> Vec<GainCommand> {
+fn right_alone(logic: &mut Coordinator, ticks: std::ops::RangeInclusive<u64>) -> Vec<Command> {
     let mut commands = Vec::new();
     for k in ticks {
         let t = 0.05 * k as f64;

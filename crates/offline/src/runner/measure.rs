@@ -106,9 +106,7 @@ impl Runner {
                             ],
                         },
                     );
-                    g.kp.row_iter()
-                        .map(|r| r.iter().copied().collect())
-                        .collect()
+                    rows(&g.kp)
                 }
                 None => c.gain_schedule().kp_rows_at(t),
             };

@@ -44,7 +44,7 @@ impl Runner {
             commands: out
                 .commands
                 .iter()
-                .map(|c| (c.target.clone(), c.kp.iter().map(|r| r.to_vec()).collect()))
+                .map(|c| (c.target.clone(), rows(&c.kp)))
                 .collect(),
             ramp_start: out.commands[0].ramp_start,
             ramp_duration: out.commands[0].ramp_duration,
@@ -140,6 +140,7 @@ impl Runner {
             let Some(state) = agent
                 .state_due(t, run.snap.own_started, changed)
                 .and_then(|header| agent.state(header, &run.snap))
+                .map(|view| dyad_decide::wire::to_state(&view))
             else {
                 continue;
             };

@@ -23,7 +23,7 @@ impl Outbox {
         &mut self,
         now: f64,
         id: &Id,
-        cmd: &GainCommand,
+        cmd: &Command,
         arrival: &Arrival,
         picked: Instant,
     ) {
