@@ -14,17 +14,17 @@ use std::process::Stdio;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use dyad_deviation::{Partner, Team};
+use dyad_decide::PartnerView;
 use dyad_proto::FromWire;
 use dyad_proto::keys::{self, Id};
-use dyad_proto::messages::{Event, PartnerKind, PartnerState, SimRunState, SimStatus};
+use dyad_proto::messages::{Event, PartnerState, SimRunState, SimStatus};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::Scenario;
 use dyad_scenario::measure::{
     EventRecord, event_excursions, phase_boundaries, phase_excursions, phase_means,
 };
 use dyad_sim::trace::{TracePoint, read_trace};
-use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3};
 use serde::Serialize;
 use tokio::process::{Child, Command};
 
@@ -277,8 +277,8 @@ async fn watch(
     scenario: &Scenario,
     boundaries: &[f64],
 ) -> Watched {
-    let mut latest: BTreeMap<String, PartnerState> = BTreeMap::new();
-    let mut before_boundary: BTreeMap<String, PartnerState> = BTreeMap::new();
+    let mut latest: BTreeMap<String, PartnerView> = BTreeMap::new();
+    let mut before_boundary: BTreeMap<String, PartnerView> = BTreeMap::new();
     let mut w = Watched {
         phases: Vec::new(),
         last_status: None,
@@ -303,7 +303,7 @@ async fn watch(
                 let id = msg.header.sender.clone();
                 let applied = msg.applied_command.as_ref().map(|c| (c.epoch, c.command_id));
                 w.latency.on_state(&id, msg.header.seq, applied, s.arrived);
-                latest.insert(id, msg);
+                latest.insert(id, dyad_decide::wire::from_state(&msg));
             }
             Some(e) = window.events.recv() => w.latency.on_event(&e.msg),
             Some(s) = window.statuses.recv() => {

@@ -20,6 +20,7 @@
 mod chol;
 pub mod config;
 pub mod error;
+mod loads;
 pub mod plant;
 pub mod reference;
 

@@ -3,9 +3,11 @@
 
 use super::*;
 
-/// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)).
+/// δ_o predicted from what the partners publish, full form and the paper's (eq. (21)),
+/// under the loads `dyad scenario run` predicts with (the object's weight, the loads, the
+/// wrench steps: [`dyad_plant::Plant::load_wrench`]).
 fn predict(
-    states: &BTreeMap<String, PartnerState>,
+    states: &BTreeMap<String, PartnerView>,
     status: &SimStatus,
     scenario: &Scenario,
     t: f64,
@@ -21,36 +23,14 @@ fn predict(
         .as_ref()
         .map_or_else(Matrix3::identity, Matrix3::from_wire);
     let r_o = Rotation3::new(Vector3::new(dev[3], dev[4], dev[5])).into_inner() * r_start;
-    let mut partners = Vec::new();
-    for (name, s) in states {
-        let partner = match s.kind {
-            PartnerKind::Robot => {
-                let (lambda, kp) = (s.apparent_mass?, s.kp?);
-                let r = Matrix3::from_wire(&s.base_rotation);
-                let k = dyad_deviation::robot_world_stiffness(
-                    &Matrix6::from_wire(&lambda),
-                    &r,
-                    &Matrix6::from_wire(&kp),
-                );
-                Partner::robot(name.clone(), Vector3::from(s.grasp_point), k).ok()?
-            }
-            PartnerKind::Human => Partner::human(
-                name.clone(),
-                Vector3::from(s.grasp_point),
-                Matrix3::from_wire(&s.stiffness_position?),
-            )
-            .ok()?,
-        };
-        partners.push(partner);
-    }
-    let team = Team::with_reference_point(partners, o).ok()?;
-    let g = Vector3::from(scenario.file.gravity);
-    let mut w = Vector6::zeros();
-    for l in scenario.file.loads.iter().filter(|l| l.at < t) {
-        let f = g * l.mass;
-        let m = (r_o * Vector3::from(l.offset)).cross(&f);
-        w += Vector6::new(f.x, f.y, f.z, m.x, m.y, m.z);
-    }
+    let team = dyad_decide::prediction::team(states.iter().map(|(n, s)| (n.as_str(), s)), o)
+        .map_err(|e| tracing::warn!(error = %e, "no team prediction"))
+        .ok()?;
+    let plant = dyad_scenario::world::World::build(scenario)
+        .map_err(|e| tracing::warn!(error = %e, "no plant for the loads"))
+        .ok()?
+        .plant;
+    let w = plant.load_wrench(&r_o, &o, t);
     let full = team.deviation(&w).ok()?;
     let paper = team
         .deviation_paper(&w.fixed_rows::<3>(0).into_owned())
@@ -58,8 +38,8 @@ fn predict(
     Some(([full[0], full[1], full[2]], [paper.x, paper.y, paper.z]))
 }
 
-fn rows6(m: &[[f64; 6]; 6]) -> Vec<Vec<f64>> {
-    m.iter().map(|r| r.to_vec()).collect()
+fn rows6(m: &Matrix6<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
 }
 
 pub(super) fn text_report(r: &DemoReport) -> String {
@@ -169,7 +149,7 @@ fn arm_torque_line(a: &serde_json::Value) -> String {
 pub(super) fn phase_at(
     from: f64,
     end: f64,
-    before: &BTreeMap<String, PartnerState>,
+    before: &BTreeMap<String, PartnerView>,
     last_status: Option<&SimStatus>,
     scenario: &Scenario,
 ) -> Phase {

@@ -45,7 +45,7 @@ impl Runner {
     /// What pushes on the object at rest at (R_o, o) for the exact solve: the loads and,
     /// unlike the team model (where the human is a partner), the human's spring.
     fn object_load(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
-        let mut w = self.loads_at(r_o, o, t);
+        let mut w = self.plant.load_wrench(r_o, o, t);
         if let Some(h) = &self.human {
             let offset = dyad_scenario::file::vec3(&h.setup.spec.grasp_offset);
             let o_start = self.plant.reference_start().translation;
@@ -134,41 +134,7 @@ impl Runner {
     /// predicted without it.
     pub(super) fn external_wrench(&self, t: f64) -> Vector6<f64> {
         let pose = self.plant.reference_pose();
-        self.loads_at(&pose.rotation, &pose.translation, t)
-    }
-
-    /// Weights and wrench steps active just before `t` on the object at (R_o, o) — R_o
-    /// its rotation from the start (object axes are world axes at the start) — referred
-    /// to o, world axes.
-    fn loads_at(&self, r_o: &Matrix3<f64>, o: &Vector3<f64>, t: f64) -> Vector6<f64> {
-        let g = *self.plant.gravity();
-        let mut w = Vector6::zeros();
-        let mut add = |point: Vector3<f64>, f: Vector3<f64>, m: Vector3<f64>| {
-            let moment = m + (point - o).cross(&f);
-            w += Vector6::new(f.x, f.y, f.z, moment.x, moment.y, moment.z);
-        };
-        if let Some(obj) = self.plant.object() {
-            let spec = obj.spec();
-            if spec.mass > 0.0 {
-                add(o + r_o * spec.com, g * spec.mass, Vector3::zeros());
-            }
-        }
-        for l in self.plant.loads().iter().filter(|l| l.at < t) {
-            add(o + r_o * l.point, g * l.mass, Vector3::zeros());
-        }
-        for s in self
-            .plant
-            .wrench_steps()
-            .iter()
-            .filter(|s| s.start < t && t <= s.end)
-        {
-            add(
-                o + r_o * s.point,
-                s.wrench.fixed_rows::<3>(0).into_owned(),
-                s.wrench.fixed_rows::<3>(3).into_owned(),
-            );
-        }
-        w
+        self.plant.load_wrench(&pose.rotation, &pose.translation, t)
     }
 
     /// δ_o predicted by the full team model and by the paper's sum, now, under the loads
