@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 use dyad_control::{ArmTorques, TorqueWatch};
 use dyad_fci::{Actuation, ArmServer, ArmState, SessionState, TickCommand};
 use dyad_plant::{Plant, StiffnessSchedule};
-use dyad_proto::{Id, SimRunState};
+use dyad_proto::{Id, SimRunState, ToWire};
 use dyad_scenario::fatigue::Fatigue;
 use nalgebra::{DVector, Matrix3, Vector3};
 use tracing::{info, warn};
@@ -280,7 +280,7 @@ impl Stepper {
         s.state = state;
         s.tick = self.tick;
         s.sim_time = self.plant.time();
-        s.deviation = [d[0], d[1], d[2], d[3], d[4], d[5]];
+        s.deviation = d.to_wire();
         s.real_time_factor = if rtf.is_finite() { rtf.max(0.0) } else { 0.0 };
         self.out.status.publish();
     }
@@ -545,8 +545,8 @@ impl Stepper {
             let sample = HandSample {
                 human: h.index,
                 sim_time: t,
-                force: [wrench[0], wrench[1], wrench[2]],
-                grasp_point: [grasp.x, grasp.y, grasp.z],
+                force: wrench.xyz().to_wire(),
+                grasp_point: grasp.to_wire(),
                 stiffness_truth: h.stiffness * h.fraction,
             };
             Outbound::push(&mut self.out.hands, &self.out.dropped, sample);
