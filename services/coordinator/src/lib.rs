@@ -338,21 +338,14 @@ async fn serve(
     epoch: u64,
     shutdown: &mut watch::Receiver<bool>,
 ) -> Result<CoordinatorSummary, CoordinatorError> {
-    let grace = Duration::from_secs_f64(config.grace);
-    let status_period = Duration::from_secs_f64(1.0 / config.status_rate);
-    let watchdog_limit = Duration::from_secs_f64(config.watchdog).max(status_period * 2);
+    let watchdog_limit =
+        Duration::from_secs_f64(config.watchdog).max(Timers::status_period(&config) * 2);
     let (cfg_tx, mut cfg_rx) = mpsc::unbounded_channel::<(Id, PartnerConfig)>();
     let (mut logic, mut w) = start(session, &config, &checked, epoch, cfg_tx).await?;
     let clock = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let watchdog = watchdog(session, watchdog_limit, &w.team, &checked.id, clock.clone())?;
-
-    let started = Instant::now();
-    let mut gate = StartGate::new(config.grace, EXPECTED_PARTNERS_CAP.as_secs_f64());
-    let mut grace_over = false;
-    let mut status_timer = tokio::time::interval(status_period);
-    status_timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let grace_timer = tokio::time::sleep_until(started + grace);
-    tokio::pin!(grace_timer);
+    // The grace counts from here, once the wiring is declared.
+    let mut t = Timers::new(&config);
 
     tracing::info!(team = %w.team, epoch, "coordinator running");
     if *shutdown.borrow() {
@@ -400,14 +393,14 @@ async fn serve(
             },
             // Once: a finished Sleep stays ready, and polling it again would spin the loop
             // until every expected partner is heard (the status timer re-checks meanwhile).
-            () = &mut grace_timer, if !gate.planning() && !grace_over => grace_over = true,
-            _ = status_timer.tick() => {
+            () = &mut t.grace, if !t.gate.planning() && !t.grace_over => t.grace_over = true,
+            _ = t.status.tick() => {
                 periodic = true;
                 out = logic.tick();
                 out.events.extend(w.flood_events(&mut logic));
             },
         }
-        if let Some(o) = gate.poll(started.elapsed().as_secs_f64(), &mut logic) {
+        if let Some(o) = t.gate.poll(t.started.elapsed().as_secs_f64(), &mut logic) {
             out.merge_from(o);
         }
         clock.store(logic.now().to_bits(), std::sync::atomic::Ordering::Relaxed);
@@ -415,6 +408,36 @@ async fn serve(
             .await;
     }
     Ok(summary(&logic, &w.counters))
+}
+
+/// The daemon's clocks: the status period, and the start gate with its grace (wall time).
+struct Timers {
+    started: Instant,
+    gate: StartGate,
+    grace_over: bool,
+    status: tokio::time::Interval,
+    grace: std::pin::Pin<Box<tokio::time::Sleep>>,
+}
+
+impl Timers {
+    fn status_period(config: &CoordinatorConfig) -> Duration {
+        Duration::from_secs_f64(1.0 / config.status_rate)
+    }
+
+    fn new(config: &CoordinatorConfig) -> Timers {
+        let started = Instant::now();
+        let mut status = tokio::time::interval(Timers::status_period(config));
+        status.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        Timers {
+            started,
+            gate: StartGate::new(config.grace, EXPECTED_PARTNERS_CAP.as_secs_f64()),
+            grace_over: false,
+            status,
+            grace: Box::pin(tokio::time::sleep_until(
+                started + Duration::from_secs_f64(config.grace),
+            )),
+        }
+    }
 }
 
 /// The coordinator's state machine for `checked`'s team and its wiring on the bus (its
