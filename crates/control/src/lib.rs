@@ -22,6 +22,7 @@
 //! §Compensation). Every failure is a typed [`ControlError`]; near a singularity the
 //! task-space laws report [`ControlError::Singular`] rather than return huge torques.
 
+pub mod build;
 pub mod cartesian;
 mod common;
 pub mod controller;
@@ -31,17 +32,17 @@ pub mod joint;
 mod least_distance;
 pub mod limited;
 pub mod qp;
+mod qp_stats;
 pub mod quasi_static;
 pub mod reference;
 pub mod tank;
 pub mod task;
 pub mod torque;
 
+pub use build::{ControllerOptions, build_controller};
 pub use cartesian::{CartesianComputedTorque, cartesian_torque, cartesian_torque_into};
 pub use common::NullSpace;
-pub use controller::{
-    ArmController, ControllerKind, ControllerOptions, ScheduleMut, ScheduleRef, build_controller,
-};
+pub use controller::{ArmController, ControllerKind, ScheduleMut, ScheduleRef};
 pub use error::ControlError;
 pub use gains::{
     Damping, GainMatrix, GainRamp, GainSchedule, Gains, JointGains, JointSchedule, KpSpec,
