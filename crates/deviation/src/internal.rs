@@ -21,7 +21,7 @@
 use nalgebra::{Matrix6, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::compensation::Compensator;
+use crate::compensator::Compensator;
 use crate::error::{DeviationError, Result};
 use crate::linalg::{check_finite_slice, inverse6};
 use crate::sdp::svec::{SVEC, basis};
@@ -324,7 +324,7 @@ pub const BOUND_TOLERANCE: f64 = 1e-6;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::compensation::robot_world_stiffness;
+    use crate::compensator::robot_world_stiffness;
     use crate::team::Partner;
     use nalgebra::{DVector, Matrix3, Rotation3};
 

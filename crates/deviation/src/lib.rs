@@ -20,6 +20,7 @@
 //!   solvers (the QP controller's).
 
 pub mod compensation;
+mod compensator;
 pub mod compliance;
 pub mod error;
 pub mod internal;

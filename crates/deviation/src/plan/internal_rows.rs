@@ -9,7 +9,7 @@
 use nalgebra::{DVector, Matrix6};
 
 use super::{Optimum, Planned, objective::Objective, symmetric};
-use crate::compensation::Compensator;
+use crate::compensator::Compensator;
 use crate::error::Result;
 use crate::internal::{BOUND_TOLERANCE, InternalLimit};
 use crate::sdp::blocks::BlockProgram;

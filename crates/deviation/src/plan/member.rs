@@ -7,7 +7,7 @@
 
 use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
 
-use crate::compensation::{BoundSide, Compensator, LimitKind};
+use crate::compensator::{BoundSide, Compensator, LimitKind};
 use crate::error::{DeviationError, Result};
 use crate::linalg::block_rotation;
 use crate::sdp::dense::{DenseCone, DenseProgram, DenseRow};

@@ -10,10 +10,11 @@ mod member;
 mod objective;
 mod outcome;
 
-use nalgebra::{DVector, Matrix6, Vector3};
+use nalgebra::{DVector, Matrix6, Vector3, Vector6};
 
-use crate::compensation::{CompensationPlan, Compensator, Load, StiffnessDrop, stiffness_deficit};
+use crate::compensator::{CompensationPlan, Compensator, StiffnessDrop, stiffness_deficit};
 use crate::error::Result;
+use crate::internal::InternalLimit;
 use crate::sdp::blocks::{Block, BlockCone, BlockProgram, BlockRow};
 use crate::sdp::ipm::{self, Settings, Solution};
 use crate::sdp::svec::{SVEC, Svec, SvecMatrix, svec};
@@ -21,6 +22,17 @@ use crate::sdp::svec::{SVEC, Svec, SvecMatrix, svec};
 pub(crate) use member::Infeasible;
 use member::{Frame, Member, check_finite_matrix};
 use objective::{Objective, compensator_hessian};
+
+/// The team's load, for a plan that must leave a deficit: the nominal team stiffness
+/// (before the drops) and the wrench on the object at the reference point.
+#[derive(Clone, Copy, Debug)]
+pub struct Load<'a> {
+    pub team_stiffness: &'a Matrix6<f64>,
+    pub wrench: &'a Vector6<f64>,
+    /// A bound on the internal wrench after the plan (docs/team-model.md §Internal
+    /// wrench); `None`: unbounded.
+    pub internal: Option<InternalLimit<'a>>,
+}
 
 /// A compensator the program plans: its part, its objective Hessian P_c (y-space) and
 /// strictly feasible start.

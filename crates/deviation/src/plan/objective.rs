@@ -11,7 +11,8 @@
 
 use nalgebra::{Matrix6, SMatrix, Vector6};
 
-use crate::compensation::{DEVIATION_WEIGHT, Load, TIE_BREAK};
+use super::Load;
+use crate::compensator::{DEVIATION_WEIGHT, TIE_BREAK};
 use crate::error::Result;
 use crate::linalg::inverse6;
 use crate::sdp::svec::{SVEC, Svec, SvecMatrix, basis, skron, svec};

@@ -6,7 +6,7 @@ use nalgebra::{DMatrix, DVector, Matrix6};
 use super::member::{Member, RowKind};
 use super::objective::Objective;
 use super::{Infeasible, Optimum, Planned, symmetric, y_of_stiffness};
-use crate::compensation::{
+use crate::compensator::{
     BINDING_TOLERANCE, BindingBound, BindingLimit, BoundSide, CompensationPlan, Compensator,
     CompensatorCertificate, ConeCertificate, GainChange, LimitKind, PlanCertificate, PlanMethod,
     RowCertificate, Unplannable, UnplannedCompensator, stiffness_asymmetry,
