@@ -19,7 +19,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::validate::{RejectReason, Rejection};
+use crate::reject::{RejectReason, Rejection};
 
 /// First chunk of every dyad key.
 pub const ROOT: &str = "dyad";

@@ -9,6 +9,7 @@
 pub mod convert;
 pub mod keys;
 pub mod messages;
+mod reject;
 pub mod validate;
 
 use serde::de::DeserializeOwned;
