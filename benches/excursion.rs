@@ -3,7 +3,7 @@
 //! run offline twice with each of its events made unannounced (`announced = false`, its
 //! duration kept: a step stays a step) — compensated (the coordinator's latency and
 //! command lead of the scenario's `[compensation]`, the torque-rate limits and envelopes
-//! of its robots) and not (`enabled = false`) — and each event's largest excursion of the
+//! of its robots) and not (`compensate = false`) — and each event's largest excursion of the
 //! reference point (`EventRecord.max_excursion`, m) compensated is printed as a
 //! percentage of the uncompensated one. Goal ≤ 0.5 %. A third run, compensated with zero
 //! latency and zero command lead, gives what the rest — the torque-rate-limited ramp, the
@@ -35,10 +35,10 @@ fn variant(path: &Path, how: Compensation) -> Result<Scenario, Error> {
         e.announced = false;
     }
     let c = &mut scenario.file.compensation;
-    c.enabled = how != Compensation::Off;
+    c.compensate = how != Compensation::Off;
     if how == Compensation::Instant {
-        c.latency = 0.0;
         c.command_lead = 0.0;
+        scenario.file.coordinator_latency = 0.0;
     }
     Ok(scenario)
 }

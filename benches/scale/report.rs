@@ -55,7 +55,7 @@ pub(super) fn size_figures(
     case: EnvelopeCase,
 ) -> Result<Value, Error> {
     let scenario = team_scenario(n, case)?;
-    let mut policy = scenario.file.compensation.policy()?;
+    let mut policy = scenario.file.compensation.clone();
     // The daemon's status carries the reference coordinator's deviation polytope.
     policy.wrench_box = Some(reference_wrench_box()?);
     let team = states(&scenario)?;

@@ -69,7 +69,12 @@ pub(super) fn states(scenario: &Scenario) -> Result<Vec<(Id, PartnerState)>, Err
         .map(|(i, r)| {
             let arm =
                 ArmSetup::from_spec(r, &gravity, f.control_rate, dir, &format!("robots[{i}]"))?;
-            let both = arm.agent_with(&[], arm.envelope.clone(), AgentTiming::default())?;
+            let both = dyad_decide::Arm::from_setup(
+                &arm,
+                &[],
+                arm.envelope.clone(),
+                AgentTiming::default(),
+            )?;
             let mut snap = both.snapshot();
             let dyad_decide::Arm {
                 mut agent,

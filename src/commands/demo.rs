@@ -70,7 +70,7 @@ pub struct Args {
     json: bool,
     /// Run the coordinator monitor-only (compensate = false): it tracks the team and
     /// raises alarms but sends no gain commands, to see what the load does without
-    /// compensation. A scenario with `[compensation] enabled = false` runs so anyway.
+    /// compensation. A scenario with `[compensation] compensate = false` runs so anyway.
     #[arg(long)]
     no_compensation: bool,
     /// Leave the per-sample trace out of the JSON.
@@ -150,7 +150,7 @@ struct Phase {
 struct DemoReport {
     scenario: String,
     /// Whether the coordinator sent compensating gains (false: monitor-only, from
-    /// `--no-compensation` or the scenario's `[compensation] enabled = false`).
+    /// `--no-compensation` or the scenario's `[compensation] compensate = false`).
     compensated: bool,
     phases: Vec<Phase>,
     /// Per gain event of the scenario: the largest ‖δ(t) − δ(before)‖ from the event to
@@ -364,7 +364,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
         args,
         scenario: &scenario,
         path,
-        compensate: !args.no_compensation && scenario.file.compensation.enabled,
+        compensate: !args.no_compensation && scenario.file.compensation.compensate,
         name,
         team,
         world,

@@ -15,7 +15,7 @@ pub enum Command {
     /// reference point, the full team model's prediction, the paper's, the gains.
     ///
     /// The agents and the coordinator are the daemons' own state machines: a change is
-    /// compensated only once an agent's state shows it, `[compensation] latency` (1.5 ms)
+    /// compensated only once an agent's state shows it, `coordinator_latency` (1.5 ms)
     /// later it reaches the agents, and it takes effect `command_lead` (3 ms) after the
     /// state that caused it — what `dyad demo` would do with the same file.
     Run(RunArgs),
@@ -45,7 +45,7 @@ pub struct RunArgs {
     /// long after the state that caused it an unannounced change's compensation starts.
     #[arg(long, value_name = "S")]
     command_lead: Option<f64>,
-    /// The coordinator's latency offline (s; overrides `[compensation] latency`).
+    /// The coordinator's latency offline (s; overrides `coordinator_latency`).
     #[arg(long, value_name = "S")]
     latency: Option<f64>,
 }
@@ -78,7 +78,7 @@ fn run_file(args: RunArgs) -> Result<(), CliError> {
         if !(l.is_finite() && l >= 0.0) {
             return Err(CliError::input(format!("--latency {l}: must be ≥ 0 s")));
         }
-        scenario.file.compensation.latency = l;
+        scenario.file.coordinator_latency = l;
     }
     let duration = scenario.file.duration;
     let runner = Runner::new(&scenario)?.with_exact(args.exact);
@@ -98,7 +98,7 @@ fn run_file(args: RunArgs) -> Result<(), CliError> {
     }
     let uncompensated = if args.compare {
         let mut alone = scenario.clone();
-        alone.file.compensation.enabled = false;
+        alone.file.compensation.compensate = false;
         let r = Runner::new(&alone)?.run(|_| {})?;
         if !args.json {
             for (a, b) in report.phases.iter().zip(&r.phases) {

@@ -214,7 +214,7 @@ fn hosts_as_namespaces_compensate_and_survive_partitions() {
             &[(MOUNT, &certs_s), ("../scenarios/two-pandas.toml", &long_s)],
             &[(
                 "sim_world = \"dyad\"",
-                "sim_world = \"dyad\"\nlost_robot = \"compensate\"",
+                "sim_world = \"dyad\"\n\n[policy]\nlost_robot = \"compensate\"",
             )],
         ),
         "b",

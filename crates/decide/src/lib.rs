@@ -99,6 +99,7 @@
 pub mod admission;
 pub mod agent;
 pub mod arm_loop;
+mod arm_setup;
 pub mod contact;
 pub mod coordinator;
 pub mod human;

@@ -4,7 +4,7 @@
 //! which admits the commands from the loop's snapshots and publishes its state) and the
 //! coordinator (`dyad_decide::Coordinator`) are the very state machines the daemons run. The runner stands in for the bus: it
 //! hands each agent's partner states to the coordinator when the agent would publish
-//! them, and the coordinator's commands to the agents `[compensation] latency` later, so
+//! them, and the coordinator's commands to the agents `coordinator_latency` later, so
 //! the coordinator detects a change only from what the partners publish, as over the
 //! network (docs/decisions.md §One decision engine).
 
@@ -299,7 +299,7 @@ impl Runner {
     pub fn new(scenario: &Scenario) -> Result<Runner> {
         let World { plant, arms, human } = World::build(scenario)?;
         let f = &scenario.file;
-        let policy = f.compensation.policy()?;
+        let policy = f.compensation.clone();
         let arms = arm_runs(scenario, arms)?;
         for (i, e) in f.events.iter().enumerate() {
             let arm = arms.iter().find(|a| a.setup.name == e.robot);
@@ -346,9 +346,9 @@ impl Runner {
             substeps,
             coordinator,
             watch,
-            latency: f.compensation.latency,
+            latency: f.coordinator_latency,
             in_flight: Vec::new(),
-            human_period: f.compensation.human_period,
+            human_period: f.compensation.human_ramp,
             boundaries: phase_boundaries(f),
             exact: false,
         })
@@ -443,12 +443,13 @@ fn arm_runs(scenario: &Scenario, arms: Vec<ArmSetup>) -> Result<Vec<ArmRun>> {
             .into_iter()
             .map(|setup| {
                 let drive = if setup.kind.is_task_space() {
-                    Drive::Agent(Box::new(AgentRun::new(setup.agent(
-                        scenario,
+                    Drive::Agent(Box::new(AgentRun::new(Arm::from_setup(
+                        &setup,
+                        &f.events,
+                        setup.envelope.clone(),
                         AgentTiming::default(),
-                        None,
                     )?)))
-                } else if f.compensation.enabled {
+                } else if f.compensation.compensate {
                     return Err(ScenarioError::field(
                         &format!("robots.{}.controller", setup.name),
                         "compensation needs every robot as a partner: a task-space controller (an agent drives K_Px)",

@@ -23,7 +23,7 @@ fn run(name: &str, exact: bool) -> Report {
 /// Scenario `name` with its `[compensation]` disabled: what the load does alone.
 fn run_uncompensated(name: &str) -> Report {
     let mut scenario = Scenario::load(&file(name)).expect("the scenario file loads");
-    scenario.file.compensation.enabled = false;
+    scenario.file.compensation.compensate = false;
     Runner::new(&scenario)
         .expect("the scenario builds")
         .run(|_| {})
@@ -230,7 +230,7 @@ fn an_unannounced_ramp_is_followed_from_the_first_state_that_shows_it() {
         .iter()
         .find(|c| c.weakened == ["left"])
         .expect("a compensation of the left arm");
-    let lead = dyad_scenario::file::CompensationSpec::default().command_lead;
+    let lead = dyad_policy::DEFAULT_COMMAND_LEAD;
     assert!(
         c.at >= event.at - 1e-9,
         "planned at {} s, before the ramp began at {} s",

@@ -5,146 +5,21 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, Matrix6, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use dyad_decide::Policy;
+use dyad_arm::SpecError;
+use dyad_arm::spec::{check_control_rate, check_events, check_robot, finite, non_negative};
+use dyad_policy::Policy;
 
 use crate::error::{Result, ScenarioError};
 
-/// A gain as written in a file: k (k·I), a diagonal, or a full matrix (list of rows).
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(untagged)]
-pub enum GainSpec {
-    Scalar(f64),
-    Diagonal(Vec<f64>),
-    Matrix(Vec<Vec<f64>>),
-}
-
-impl GainSpec {
-    /// The n×n matrix it denotes; `field` names it in errors.
-    pub fn matrix(&self, n: usize, field: &str) -> Result<nalgebra::DMatrix<f64>> {
-        let m = match self {
-            GainSpec::Scalar(k) => nalgebra::DMatrix::identity(n, n) * *k,
-            GainSpec::Diagonal(d) if d.len() == n => {
-                nalgebra::DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(d))
-            }
-            GainSpec::Diagonal(d) => {
-                return Err(ScenarioError::field(
-                    field,
-                    format!(
-                        "{} values, expected 1, {n} (a diagonal) or {n}×{n}",
-                        d.len()
-                    ),
-                ));
-            }
-            GainSpec::Matrix(rows) => {
-                if rows.len() != n || rows.iter().any(|r| r.len() != n) {
-                    return Err(ScenarioError::field(
-                        field,
-                        format!("expected a {n}×{n} matrix"),
-                    ));
-                }
-                nalgebra::DMatrix::from_fn(n, n, |i, j| rows[i][j])
-            }
-        };
-        if m.iter().any(|x| !x.is_finite()) {
-            return Err(ScenarioError::field(field, "not finite"));
-        }
-        // A positive gain: every eigenvalue with a positive real part (full compensated
-        // gains Λ⁻¹ S need not have a definite symmetric part).
-        if m.complex_eigenvalues()
-            .iter()
-            .any(|l| l.re.is_nan() || l.re <= 0.0)
-        {
-            return Err(ScenarioError::field(
-                field,
-                "must be a positive gain (every eigenvalue with a positive real part)",
-            ));
-        }
-        Ok(m)
-    }
-
-    /// The 6×6 task gain it denotes.
-    pub fn matrix6(&self, field: &str) -> Result<Matrix6<f64>> {
-        let m = self.matrix(6, field)?;
-        Ok(Matrix6::from_fn(|i, j| m[(i, j)]))
-    }
-}
-
-/// A robot's natural-frequency bound in a scenario: a number (rad/s) or `"unbounded"`.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(untagged)]
-pub enum OmegaMax {
-    Limit(f64),
-    Unbounded(Unbounded),
-}
-
-/// A robot's grasp-stiffness bound in a scenario: `{ translational = N/m, rotational =
-/// N·m/rad }` or `"unbounded"`.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(untagged)]
-pub enum GraspStiffnessSpec {
-    Limit(dyad_deviation::GraspStiffnessMax),
-    Unbounded(Unbounded),
-}
-
-/// The word `"unbounded"`.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(rename_all = "lowercase")]
-pub enum Unbounded {
-    Unbounded,
-}
-
-/// One arm: a scenario's `[[robots]]` entry, and an agent's `[arm]`.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct RobotSpec {
-    /// Unique name, used by events and in reports.
-    pub name: String,
-    /// A robot config path (relative to the working directory or to the scenario file) or
-    /// a built-in name (`panda`).
-    #[serde(default = "default_robot")]
-    pub robot: String,
-    /// Base position in the world (m).
-    #[serde(default)]
-    pub base_translation: [f64; 3],
-    /// Base orientation in the world (rad; roll, pitch, yaw: R = Rz Ry Rx).
-    #[serde(default)]
-    pub base_rpy: [f64; 3],
-    /// Start configuration (rad), at rest; also the controller's reference.
-    pub q0: Vec<f64>,
-    /// `joint`, `cartesian`, `cartesian-qp` or `quasi-static`.
-    #[serde(default = "default_controller")]
-    pub controller: String,
-    /// Proportional gain (1/s²): k·I, a diagonal or a full matrix (6×6, or n×n for the
-    /// joint controller). Defaults to the robot config's default gain.
-    pub kp: Option<GainSpec>,
-    /// Derivative gain (1/s); default 2·sqrt(K_P).
-    pub kd: Option<GainSpec>,
-    /// Null-space posture stiffness (1/s²) of the Cartesian controllers.
-    pub null_kp: Option<f64>,
-    /// Gain envelope for compensation: smallest and largest diagonal entry of K_Px (1/s²).
-    pub kp_min: Option<f64>,
-    pub kp_max: Option<f64>,
-    /// Largest |off-diagonal| entry a compensation may put in K_Px (1/s²).
-    pub kp_off_diagonal_max: Option<f64>,
-    /// Highest closed-loop natural frequency of its gains (rad/s; every eigenvalue of
-    /// K_Px at most its square), or `"unbounded"`; absent: the robot file's
-    /// `gains.omega_max`.
-    pub omega_max: Option<OmegaMax>,
-    /// Largest grasp stiffness S = Λ K_Px (sym(S) ≼ blkdiag(s_t I₃, s_r I₃), base axes,
-    /// N/m and N·m/rad), or `"unbounded"`; absent: the robot file's
-    /// `gains.grasp_stiffness_max`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub grasp_stiffness_max: Option<GraspStiffnessSpec>,
-    /// Weight of this arm's gain changes in a multi-compensator program (kg², ≥ 0).
-    #[serde(default)]
-    pub compensation_weight: f64,
-    /// Whether this arm stiffens when a partner weakens.
-    #[serde(default = "yes")]
-    pub compensates: bool,
-}
+/// An arm's description is `dyad_arm`'s; a scenario's `[[robots]]` and `[[events]]` are
+/// written with it.
+pub use dyad_arm::spec::{
+    EventSpec, GainSpec, GraspStiffnessSpec, OmegaMax, RobotSpec, Unbounded, default_control_rate,
+    default_gravity, resolve_robot,
+};
 
 /// The rigid interface welded to every end effector.
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -193,26 +68,6 @@ pub struct WrenchSpec {
     /// Point of application from the reference point, object axes (m).
     #[serde(default)]
     pub offset: [f64; 3],
-}
-
-/// A partner's gains change.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct EventSpec {
-    /// Start of the change (s).
-    pub at: f64,
-    /// Which robot.
-    pub robot: String,
-    /// The new K_Px (1/s²).
-    pub kp: GainSpec,
-    /// Ramp duration (s); 0 is a step.
-    #[serde(default)]
-    pub duration: f64,
-    /// Whether the partner announces the change before it starts: the coordinator then
-    /// ramps the compensation with the same start and duration
-    /// (docs/decisions.md §Ramp timing).
-    #[serde(default = "yes")]
-    pub announced: bool,
 }
 
 /// A human partner holding the object through an impedance (docs/architecture.md §Plant).
@@ -272,91 +127,6 @@ impl Default for FatigueSpec {
     }
 }
 
-/// How the coordinator logic reacts to a weakening partner.
-#[derive(Clone, Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CompensationSpec {
-    /// Compensate at events (eq. (24), full form).
-    #[serde(default)]
-    pub enabled: bool,
-    /// `full` (default) or `paper` (the paper's position-only eq. (24), for comparison).
-    #[serde(default = "default_team_model")]
-    pub model: String,
-    /// After an event has settled, re-evaluate the compensation at the current
-    /// configuration (s after the ramp's end; absent: one shot only).
-    pub reevaluate_after: Option<f64>,
-    /// Human partners: recompute when the stiffness estimate moved by more than this
-    /// fraction since the last compensation (dead band).
-    #[serde(default = "default_dead_band")]
-    pub dead_band: f64,
-    /// Human partners: how often the estimate is looked at (s), and the ramp of the
-    /// commands that follow it.
-    #[serde(default = "default_human_period")]
-    pub human_period: f64,
-    /// Offline: the coordinator's latency, from a partner state to its command arriving
-    /// at an agent (s; the default is the p50 measured over mTLS on loopback, 1.3–1.7
-    /// ms).
-    #[serde(default = "default_latency")]
-    pub latency: f64,
-    /// How far after the state that caused it an unannounced change's compensation
-    /// starts (s, the coordinator's `command_lead`): the compensators switch together at
-    /// an instant set by the plan, offline and over the network alike, when the command
-    /// arrives within it.
-    #[serde(default = "default_command_lead")]
-    pub command_lead: f64,
-    /// Ramp of the commands compensating an unannounced robot change (s).
-    #[serde(default)]
-    pub unannounced_ramp: f64,
-    /// Bound the predicted internal wrench after each plan: `{ max_force = N, max_moment
-    /// = N·m }`, every component of every partner's, world axes at its grasp point
-    /// (docs/team-model.md §Internal wrench; absent, the default: off).
-    #[serde(default)]
-    pub internal_wrench_max: Option<dyad_deviation::InternalWrenchBound>,
-}
-
-impl CompensationSpec {
-    /// The coordinator's decision policy for this scenario: what `dyad scenario run`
-    /// decides with and what `dyad demo` configures its coordinator with.
-    pub fn policy(&self) -> Result<Policy> {
-        Ok(Policy {
-            model: self
-                .model
-                .parse()
-                .map_err(|e: String| ScenarioError::field("compensation.model", e))?,
-            dead_band: self.dead_band,
-            human_ramp: self.human_period,
-            command_lead: self.command_lead,
-            unannounced_ramp: self.unannounced_ramp,
-            reevaluate_after: self.reevaluate_after,
-            compensate: self.enabled,
-            internal_wrench_max: self
-                .internal_wrench_max
-                .map(|b| b.validate().map(|()| b))
-                .transpose()
-                .map_err(|e| {
-                    ScenarioError::field("compensation.internal_wrench_max", e.to_string())
-                })?,
-            ..Policy::default()
-        })
-    }
-}
-
-impl Default for CompensationSpec {
-    fn default() -> Self {
-        Self {
-            enabled: false,
-            model: default_team_model(),
-            reevaluate_after: None,
-            dead_band: default_dead_band(),
-            human_period: default_human_period(),
-            latency: default_latency(),
-            command_lead: default_command_lead(),
-            unannounced_ramp: 0.0,
-            internal_wrench_max: None,
-        }
-    }
-}
-
 /// A whole scenario file.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -385,8 +155,18 @@ pub struct ScenarioFile {
     #[serde(default)]
     pub events: Vec<EventSpec>,
     pub human: Option<HumanSpec>,
-    #[serde(default)]
-    pub compensation: CompensationSpec,
+    /// How the coordinator decides, offline and in `dyad demo` alike: the coordinator's
+    /// own policy type, field for field (`compensate`, `model`, `command_lead`,
+    /// `human_ramp`, …, each with its default). A file without `[compensation]` is run
+    /// monitor-only (`compensate = false`); a `[compensation]` table compensates unless
+    /// it says `compensate = false`.
+    #[serde(default = "monitor_only")]
+    pub compensation: Policy,
+    /// Offline: the coordinator's latency, from a partner state to its command arriving
+    /// at an agent (s; the default is the p50 measured over mTLS on loopback, 1.3–1.7
+    /// ms). Not the coordinator's to decide, so not in `[compensation]`.
+    #[serde(default = "default_latency")]
+    pub coordinator_latency: f64,
 }
 
 /// A parsed scenario with the directory its relative paths start from.
@@ -397,15 +177,6 @@ pub struct Scenario {
     pub source: PathBuf,
 }
 
-fn yes() -> bool {
-    true
-}
-fn default_robot() -> String {
-    "panda".into()
-}
-fn default_controller() -> String {
-    "cartesian".into()
-}
 fn default_human_name() -> String {
     "human".into()
 }
@@ -424,53 +195,24 @@ fn default_rest_force() -> f64 {
 fn default_floor() -> f64 {
     0.2
 }
-fn default_team_model() -> String {
-    "full".into()
-}
-fn default_dead_band() -> f64 {
-    0.01
-}
-fn default_human_period() -> f64 {
-    0.01
-}
 fn default_latency() -> f64 {
     0.0015
 }
-fn default_command_lead() -> f64 {
-    0.003
-}
-pub fn default_control_rate() -> f64 {
-    1000.0
+/// No `[compensation]`: the coordinator monitors only.
+fn monitor_only() -> Policy {
+    Policy {
+        compensate: false,
+        ..Policy::default()
+    }
 }
 fn default_substep() -> f64 {
     0.0005
-}
-pub fn default_gravity() -> [f64; 3] {
-    [0.0, 0.0, -9.81]
-}
-
-fn finite(field: &str, values: &[f64]) -> Result<()> {
-    match values.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(ScenarioError::field(
-            field,
-            format!("entry {i} is not finite"),
-        )),
-        None => Ok(()),
-    }
-}
-
-fn non_negative(field: &str, x: f64) -> Result<()> {
-    if x.is_finite() && x >= 0.0 {
-        Ok(())
-    } else {
-        Err(ScenarioError::field(field, format!("{x} must be ≥ 0")))
-    }
 }
 
 impl Scenario {
     /// Reads and validates a scenario file.
     pub fn load(path: &Path) -> Result<Scenario> {
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+        let text = std::fs::read_to_string(path).map_err(|e| SpecError::Io {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
@@ -479,7 +221,7 @@ impl Scenario {
 
     /// Parses and validates scenario text; `source` locates relative robot paths.
     pub fn parse(text: &str, source: &Path) -> Result<Scenario> {
-        let file: ScenarioFile = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        let file: ScenarioFile = toml::from_str(text).map_err(|e| SpecError::Parse {
             path: source.to_path_buf(),
             message: e.to_string(),
         })?;
@@ -518,12 +260,7 @@ fn validate_timing(f: &ScenarioFile) -> Result<()> {
             "must be a positive number of seconds",
         ));
     }
-    if !(f.control_rate.is_finite() && f.control_rate > 0.0) {
-        return Err(ScenarioError::field(
-            "control_rate",
-            "must be positive (Hz)",
-        ));
-    }
+    check_control_rate(f.control_rate)?;
     let period = 1.0 / f.control_rate;
     if !(f.substep.is_finite() && f.substep > 0.0 && f.substep <= period) {
         return Err(ScenarioError::field(
@@ -550,51 +287,8 @@ fn validate_robots(f: &ScenarioFile) -> Result<()> {
             "several robots need an [object] to be welded to",
         ));
     }
-    for (i, r) in f.robots.iter().enumerate() {
-        let at = |name: &str| format!("robots[{i}].{name}");
-        if r.name.is_empty() {
-            return Err(ScenarioError::field(&at("name"), "must not be empty"));
-        }
-        if f.robots[..i].iter().any(|o| o.name == r.name) {
-            return Err(ScenarioError::field(
-                &at("name"),
-                format!("'{}' is used twice", r.name),
-            ));
-        }
-        finite(&at("base_translation"), &r.base_translation)?;
-        finite(&at("base_rpy"), &r.base_rpy)?;
-        finite(&at("q0"), &r.q0)?;
-        if !["joint", "cartesian", "cartesian-qp", "quasi-static"].contains(&r.controller.as_str())
-        {
-            return Err(ScenarioError::field(
-                &at("controller"),
-                format!(
-                    "'{}' is not one of joint, cartesian, cartesian-qp, quasi-static",
-                    r.controller
-                ),
-            ));
-        }
-        non_negative(&at("compensation_weight"), r.compensation_weight)?;
-        for (name, v) in [
-            ("kp_min", r.kp_min),
-            ("kp_max", r.kp_max),
-            ("kp_off_diagonal_max", r.kp_off_diagonal_max),
-        ] {
-            if let Some(v) = v {
-                non_negative(&at(name), v)?;
-            }
-        }
-        if let (Some(lo), Some(hi)) = (r.kp_min, r.kp_max)
-            && lo > hi
-        {
-            return Err(ScenarioError::field(
-                &at("kp_min"),
-                format!("{lo} is above kp_max {hi}"),
-            ));
-        }
-        if let Some(k) = r.null_kp {
-            non_negative(&at("null_kp"), k)?;
-        }
+    for i in 0..f.robots.len() {
+        check_robot(&f.robots, i)?;
     }
     Ok(())
 }
@@ -639,26 +333,7 @@ fn validate_loads(f: &ScenarioFile) -> Result<()> {
 
 /// The gain events, each of a robot the file has.
 fn validate_events(f: &ScenarioFile) -> Result<()> {
-    for (i, e) in f.events.iter().enumerate() {
-        let at = |name: &str| format!("events[{i}].{name}");
-        non_negative(&at("at"), e.at)?;
-        non_negative(&at("duration"), e.duration)?;
-        if !f.robots.iter().any(|r| r.name == e.robot) {
-            return Err(ScenarioError::field(
-                &at("robot"),
-                format!(
-                    "no robot named '{}' (robots: {})",
-                    e.robot,
-                    f.robots
-                        .iter()
-                        .map(|r| r.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            ));
-        }
-    }
-    Ok(())
+    Ok(check_events(&f.events, &f.robots)?)
 }
 
 /// The person: on the object, with a 3×3 stiffness and damping and a fatigue model
@@ -696,38 +371,26 @@ fn validate_human(f: &ScenarioFile) -> Result<()> {
     Ok(())
 }
 
-/// The coordinator's settings: a known model, non-negative dead band, lead and ramps.
+/// The coordinator's policy (the checks the daemon applies to its `[policy]`, the field
+/// named `compensation.<field>`), a human period that can pace the person (> 0), and a
+/// non-negative latency.
 fn validate_compensation(f: &ScenarioFile) -> Result<()> {
     let c = &f.compensation;
-    if !["full", "paper"].contains(&c.model.as_str()) {
-        return Err(ScenarioError::field(
-            "compensation.model",
-            format!("'{}' is not one of full, paper", c.model),
-        ));
-    }
     non_negative("compensation.dead_band", c.dead_band)?;
-    if !(c.human_period.is_finite() && c.human_period > 0.0) {
+    if !(c.human_ramp.is_finite() && c.human_ramp > 0.0) {
         return Err(ScenarioError::field(
-            "compensation.human_period",
+            "compensation.human_ramp",
             "must be > 0",
         ));
     }
     if let Some(r) = c.reevaluate_after {
         non_negative("compensation.reevaluate_after", r)?;
     }
-    non_negative("compensation.latency", c.latency)?;
+    non_negative("coordinator_latency", f.coordinator_latency)?;
     non_negative("compensation.command_lead", c.command_lead)?;
     non_negative("compensation.unannounced_ramp", c.unannounced_ramp)?;
-    Ok(())
-}
-
-/// A robot config named in a file: a built-in name, an existing path, else a path
-/// relative to `dir` (the file's directory).
-pub fn resolve_robot(robot: &str, dir: &Path) -> String {
-    if dyad_model::config::BUILTIN_ROBOTS.contains(&robot) || Path::new(robot).exists() {
-        return robot.to_string();
-    }
-    dir.join(robot).display().to_string()
+    c.check()
+        .map_err(|e| ScenarioError::field(&format!("compensation.{}", e.field), e.message))
 }
 
 /// A 3-vector from a file array.

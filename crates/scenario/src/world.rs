@@ -2,146 +2,17 @@
 //! loads, wrenches, a human hand) and, per arm, its model, base and controller settings.
 //! The offline runner and the simulator service build their worlds here.
 
-use dyad_control::{ControllerKind, ControllerOptions, KpSpec, NullSpace, build_controller};
-use dyad_decide::{AgentTiming, Arm, ArmParams, Envelope, OwnEvent};
-use dyad_deviation::GraspStiffnessMax;
-use dyad_model::{Model, RobotConfig, Se3};
 use dyad_plant::{
     ArmSpec, Attachment, HumanImpedance, ObjectSpec, Plant, PlantConfig, PointLoad,
     StiffnessSchedule, WrenchStep,
 };
-use dyad_proto::Id;
-use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{DMatrix, Matrix3, Vector6};
 
-use crate::error::{Result, ScenarioError};
-use crate::file::{
-    EventSpec, GainSpec, GraspStiffnessSpec, HumanSpec, OmegaMax, RobotSpec, Scenario, diag3, vec3,
-};
+use crate::error::Result;
+use crate::file::{HumanSpec, Scenario, diag3, vec3};
 
-/// One arm as the scenario sets it up.
-#[derive(Clone, Debug)]
-pub struct ArmSetup {
-    pub name: String,
-    /// The URDF text its model was built from (what a robot link serves of it).
-    pub urdf: String,
-    /// The arm's model, gravity expressed in its base frame.
-    pub model: Model,
-    /// Base pose in the world.
-    pub base: Se3,
-    pub q0: DVector<f64>,
-    pub kind: ControllerKind,
-    /// K_P at the start: 6×6 for the task-space controllers, n×n for the joint one.
-    pub kp: DMatrix<f64>,
-    pub options: ControllerOptions,
-    /// The gains it accepts (K_Px, base axes): what its agent admits and publishes, and
-    /// what the planner keeps compensated gains within.
-    pub envelope: Envelope,
-    pub weight: f64,
-    pub compensates: bool,
-}
-
-impl ArmSetup {
-    /// Its controller, at rest at q0 with the start pose as reference.
-    pub fn controller(&self) -> Result<Box<dyn dyad_control::ArmController>> {
-        Ok(build_controller(
-            self.kind,
-            self.model.clone(),
-            &self.q0,
-            KpSpec::Full(self.kp.clone()),
-            &self.options,
-        )?)
-    }
-
-    /// K_P as a 6×6 task gain (task-space controllers only).
-    pub fn kp6(&self) -> Option<Matrix6<f64>> {
-        (self.kp.nrows() == 6 && self.kind.is_task_space())
-            .then(|| Matrix6::from_fn(|i, j| self.kp[(i, j)]))
-    }
-}
-
-impl ArmSetup {
-    /// The agent of this arm (the state machines the agent daemon and the offline runner
-    /// both drive: its team side and its control loop): its controller, the scenario's events of this robot as its own gain
-    /// changes, and `envelope` (absent: its own, [`envelope_of`] its robot entry).
-    pub fn agent(
-        &self,
-        scenario: &Scenario,
-        timing: AgentTiming,
-        envelope: Option<Envelope>,
-    ) -> Result<Arm> {
-        let envelope = envelope.unwrap_or_else(|| self.envelope.clone());
-        self.agent_with(&scenario.file.events, envelope, timing)
-    }
-
-    /// The agent of this arm with the gain events of `events` that name it as its own
-    /// changes, accepting `envelope`.
-    pub fn agent_with(
-        &self,
-        events: &[EventSpec],
-        envelope: Envelope,
-        timing: AgentTiming,
-    ) -> Result<Arm> {
-        let id = Id::new(self.name.clone())
-            .map_err(|r| ScenarioError::field("robots.name", r.to_string()))?;
-        let events = events
-            .iter()
-            .enumerate()
-            .filter(|(_, e)| e.robot == self.name)
-            .map(|(i, e)| {
-                Ok(OwnEvent {
-                    at: e.at,
-                    duration: e.duration,
-                    kp: e.kp.matrix6(&format!("events[{i}].kp"))?,
-                    announced: e.announced,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let params = ArmParams {
-            id,
-            base: self.base,
-            kind: self.kind,
-            dof: self.q0.len(),
-            compensates: self.compensates,
-            weight: self.weight,
-        };
-        Arm::new(params, self.controller()?, events, envelope, timing)
-            .map_err(|e| ScenarioError::field(&format!("robots.{}", self.name), e.to_string()))
-    }
-}
-
-/// Diagonal bounds of K_Px (1/s²) a robot entry accepts when it sets none.
-pub const DEFAULT_KP_RANGE: (f64, f64) = (0.0, 1e6);
-/// |Off-diagonal| bound of K_Px (1/s²) when a robot entry sets none.
-pub const DEFAULT_OFF_DIAGONAL_MAX: f64 = 1e6;
-
-/// The gain envelope a robot entry's `kp_min`, `kp_max`, `kp_off_diagonal_max` give (unset:
-/// [`DEFAULT_KP_RANGE`], [`DEFAULT_OFF_DIAGONAL_MAX`]), any rate; `field` names the entry
-/// in errors.
-pub fn envelope_of(r: &RobotSpec, robot: &RobotConfig, field: &str) -> Result<Envelope> {
-    let omega_max = match r.omega_max {
-        Some(OmegaMax::Unbounded(_)) => None,
-        Some(OmegaMax::Limit(w)) => Some(w),
-        None => robot.gains.omega_max,
-    };
-    let grasp_stiffness_max = match r.grasp_stiffness_max {
-        Some(GraspStiffnessSpec::Unbounded(_)) => None,
-        Some(GraspStiffnessSpec::Limit(s)) => Some(s),
-        None => robot.gains.grasp_stiffness_max.map(|s| GraspStiffnessMax {
-            translational: s.translational,
-            rotational: s.rotational,
-        }),
-    };
-    Envelope::diagonal(
-        r.kp_min.unwrap_or(DEFAULT_KP_RANGE.0),
-        r.kp_max.unwrap_or(DEFAULT_KP_RANGE.1),
-        r.kp_off_diagonal_max.unwrap_or(DEFAULT_OFF_DIAGONAL_MAX),
-    )
-    .map_err(|e| ScenarioError::field(&format!("{field}.kp_min"), e.to_string()))?
-    .with_omega_max(omega_max)
-    .map_err(|e| ScenarioError::field(&format!("{field}.omega_max"), e.to_string()))?
-    .with_grasp_stiffness_max(grasp_stiffness_max)
-    .map_err(|e| ScenarioError::field(&format!("{field}.grasp_stiffness_max"), e.to_string()))
-}
+/// An arm's setup is `dyad_arm`'s: what every scenario robot is built as.
+pub use dyad_arm::setup::{ArmSetup, DEFAULT_KP_RANGE, DEFAULT_OFF_DIAGONAL_MAX, envelope_of};
 
 /// A human hand on the object.
 #[derive(Clone, Debug)]
@@ -160,104 +31,6 @@ pub struct World {
     pub human: Option<HumanSetup>,
 }
 
-fn gain_of(spec: &Option<GainSpec>, default: f64, dim: usize, field: &str) -> Result<DMatrix<f64>> {
-    match spec {
-        Some(g) => g.matrix(dim, field),
-        None => GainSpec::Scalar(default).matrix(dim, field),
-    }
-}
-
-impl ArmSetup {
-    /// The arm described by `r` (its fields named in errors as `<field>.<name>`), its
-    /// robot file a built-in name or resolved against `dir`, under `gravity` (m/s²,
-    /// world): what the simulator and the offline runner build for every scenario robot,
-    /// and an agent for its `[arm]`.
-    pub fn from_spec(
-        r: &RobotSpec,
-        gravity: &Vector3<f64>,
-        control_rate: f64,
-        dir: &std::path::Path,
-        field: &str,
-    ) -> Result<ArmSetup> {
-        Self::from_spec_with_urdf(r, gravity, control_rate, dir, field, None)
-    }
-
-    /// [`ArmSetup::from_spec`] with the model built from `urdf` when given — the URDF a
-    /// robot serves over its protocol — and the robot file's end effector, locked joints,
-    /// limits, default gains and tank.
-    pub fn from_spec_with_urdf(
-        r: &RobotSpec,
-        gravity: &Vector3<f64>,
-        control_rate: f64,
-        dir: &std::path::Path,
-        field: &str,
-        urdf: Option<&str>,
-    ) -> Result<ArmSetup> {
-        let at = |name: &str| format!("{field}.{name}");
-        let mut config = RobotConfig::resolve(&crate::file::resolve_robot(&r.robot, dir))
-            .map_err(|e| ScenarioError::field(&at("robot"), e.to_string()))?;
-        if let Some(urdf) = urdf {
-            config.urdf = urdf.to_string();
-        }
-        let mut model = config.model()?;
-        let base = Se3::from_xyz_rpy(r.base_translation, r.base_rpy);
-        // The controller's model must see gravity in its own base frame.
-        model.gravity = base.rotation.transpose() * gravity;
-        let n = model.nq();
-        if r.q0.len() != n {
-            return Err(ScenarioError::field(
-                &at("q0"),
-                format!("{} values, the arm has {n} joints", r.q0.len()),
-            ));
-        }
-        let kind: ControllerKind =
-            r.controller
-                .parse()
-                .map_err(|e: dyad_control::ControlError| {
-                    ScenarioError::field(&at("controller"), e.to_string())
-                })?;
-        let dim = if kind.is_task_space() { 6 } else { n };
-        let default_kp = if kind.is_task_space() {
-            config.gains.cartesian_kp
-        } else {
-            config.gains.joint_kp
-        };
-        let kp = gain_of(&r.kp, default_kp, dim, &at("kp"))?;
-        let mut options = ControllerOptions {
-            // What a real arm accepts (its robot file's torque-rate and effort limits), at
-            // the output of every controller of this arm, the agent's and the runner's.
-            torque_limiter_period: Some(1.0 / control_rate),
-            // Stiffening paid from its energy tank (docs/decisions.md §Energy tank).
-            tank: config.tank,
-            ..ControllerOptions::default()
-        };
-        if let Some(kd) = &r.kd {
-            options.kd = Some(KpSpec::Full(kd.matrix(dim, &at("kd"))?));
-        }
-        if let Some(k) = r.null_kp {
-            options.null_space = Some(NullSpace {
-                stiffness: k,
-                damping: 2.0 * k.sqrt(),
-                posture: None,
-            });
-        }
-        let envelope = envelope_of(r, &config, field)?;
-        Ok(ArmSetup {
-            name: r.name.clone(),
-            urdf: config.urdf.clone(),
-            model,
-            base,
-            q0: DVector::from_column_slice(&r.q0),
-            kind,
-            kp,
-            options,
-            envelope,
-            weight: r.compensation_weight,
-            compensates: r.compensates && kind.is_task_space(),
-        })
-    }
-}
-
 impl World {
     /// Builds the plant and the arms of `scenario`.
     pub fn build(scenario: &Scenario) -> Result<World> {
@@ -272,7 +45,13 @@ impl World {
                     .source
                     .parent()
                     .unwrap_or(std::path::Path::new("."));
-                ArmSetup::from_spec(r, &gravity, f.control_rate, dir, &format!("robots[{i}]"))
+                Ok(ArmSetup::from_spec(
+                    r,
+                    &gravity,
+                    f.control_rate,
+                    dir,
+                    &format!("robots[{i}]"),
+                )?)
             })
             .collect::<Result<Vec<_>>>()?;
         let specs = arms
@@ -336,47 +115,4 @@ impl World {
 
 fn to3(m: &DMatrix<f64>) -> Matrix3<f64> {
     Matrix3::from_fn(|i, j| m[(i, j)])
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn spec(extra: &str) -> RobotSpec {
-        let text = format!("name = \"r\"\nq0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]\n{extra}");
-        toml::from_str(&text).expect("a robot entry")
-    }
-
-    /// A robot entry's `grasp_stiffness_max`: absent, the robot file's (the Panda's 10⁴ N/m
-    /// and 10³ N·m/rad); a table, its own; `"unbounded"`, none; a bad one names the field.
-    #[test]
-    fn grasp_stiffness_max_defaults_to_the_robot_file_and_can_be_overridden() {
-        let panda = RobotConfig::builtin("panda").expect("the built-in Panda");
-        let env = |extra: &str| envelope_of(&spec(extra), &panda, "robots.r");
-        let default = env("").expect("envelope").grasp_stiffness_max;
-        assert_eq!(
-            default,
-            Some(GraspStiffnessMax {
-                translational: 1e4,
-                rotational: 1e3
-            })
-        );
-        let own = env("grasp_stiffness_max = { translational = 3000.0, rotational = 300.0 }")
-            .expect("envelope");
-        assert_eq!(
-            own.grasp_stiffness_max,
-            Some(GraspStiffnessMax {
-                translational: 3000.0,
-                rotational: 300.0
-            })
-        );
-        let none = env("grasp_stiffness_max = \"unbounded\"").expect("envelope");
-        assert_eq!(none.grasp_stiffness_max, None);
-        let bad = env("grasp_stiffness_max = { translational = -1.0, rotational = 300.0 }")
-            .expect_err("a negative stiffness");
-        assert!(
-            bad.to_string().contains("robots.r.grasp_stiffness_max"),
-            "{bad}"
-        );
-    }
 }

@@ -102,10 +102,10 @@ pub enum ModelSource {
 #[serde(deny_unknown_fields)]
 pub struct AgentArm {
     /// The robot's control rate (Hz): the robot steps one period per tick.
-    #[serde(default = "dyad_scenario::file::default_control_rate")]
+    #[serde(default = "dyad_arm::default_control_rate")]
     pub control_rate: f64,
     /// Gravity (m/s², world axes).
-    #[serde(default = "dyad_scenario::file::default_gravity")]
+    #[serde(default = "dyad_arm::default_gravity")]
     pub gravity: [f64; 3],
     /// The arm (`[arm.robot]`): the fields of a scenario's `[[robots]]` entry — `name`
     /// (= the agent's id), `robot` (a built-in name or a robot file, relative to the
@@ -147,7 +147,7 @@ pub struct AgentConfig {
     /// How early an announced event appears in `planned_ramps` (s).
     #[serde(default = "default_announce_lead")]
     pub announce_lead: f64,
-    /// The gains it accepts; `None`: its robot's (`dyad_scenario::world::envelope_of`).
+    /// The gains it accepts; `None`: its robot's (`dyad_arm::envelope_of`).
     #[serde(default)]
     pub envelope: Option<Envelope>,
     /// Oldest gain command accepted (s, robot clock).
@@ -289,7 +289,7 @@ impl AgentConfig {
             *s = dir.join(&*s);
         }
         if let Some(arm) = &mut config.arm {
-            arm.robot.robot = dyad_scenario::file::resolve_robot(&arm.robot.robot, dir);
+            arm.robot.robot = dyad_arm::resolve_robot(&arm.robot.robot, dir);
         }
         Ok(config)
     }

@@ -29,25 +29,22 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
+use dyad_arm::{ArmSetup, ArmsFile, EventSpec, RobotSpec, SpecError};
 use dyad_bus::ZenohSettings;
 use dyad_decide::{AgentTiming, Arm, ArmLoop};
 use dyad_proto::{Id, Rejection};
-use dyad_scenario::file::{EventSpec, RobotSpec};
-use dyad_scenario::{ArmSetup, Scenario, ScenarioError, World};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tracing::info;
 
 pub use dyad_decide::{Admission, CoordinatorWatch, Envelope};
-pub use link::{
-    FrankaLink, JointSample, LinkError, PlantLink, PlantLog, PlantSample, RobotLink, StampClock,
-};
+pub use link::{FrankaLink, JointSample, LinkError, RobotLink, StampClock};
 
 use control::{LoopEnd, LoopSide, run_loop};
 use team::{Links, Team};
 
 pub use config::*;
-pub use setup::plant_link;
+pub use setup::arm_setup_of;
 use setup::*;
 
 /// Wall time in UNIX ms (for the coordinator's epoch).
@@ -66,10 +63,7 @@ pub enum AgentError {
     #[error("agent config: {0}")]
     Config(String),
     #[error("scenario {}: {source}", path.display())]
-    Scenario {
-        path: PathBuf,
-        source: dyad_scenario::ScenarioError,
-    },
+    Scenario { path: PathBuf, source: SpecError },
     #[error("scenario {} has no robot named {id:?} (it has {available:?})", path.display())]
     UnknownRobot {
         path: PathBuf,
@@ -81,7 +75,7 @@ pub enum AgentError {
     #[error(transparent)]
     Arm(#[from] dyad_decide::ArmError),
     #[error("agent config [arm]: {0}")]
-    ArmConfig(ScenarioError),
+    ArmConfig(SpecError),
     /// The robot could not be reached or refused the agent (address, version, refused
     /// connection, real-time requirements).
     #[error("robot {address}: {message}")]
@@ -249,7 +243,7 @@ fn connect(
     Ok((robot, urdf))
 }
 
-/// Runs the agent of `config` on `link` (any backend: a [`PlantLink`] in-process, …)
+/// Runs the agent of `config` on `link` (any backend: a Franka, `dyad sim`'s arm, a test's in-process plant, …)
 /// until the robot's states end or `shutdown`.
 pub async fn run_on<L: RobotLink + Send + 'static>(
     config: AgentConfig,

@@ -1,5 +1,5 @@
-//! The arm an agent runs, from its config's `[arm]` or its scenario: the model, the
-//! controller and the in-process plant link.
+//! The arm an agent runs, from its config's `[arm]` or its scenario: the model and the
+//! controller.
 
 use super::*;
 
@@ -33,9 +33,8 @@ fn arm_of(
 ) -> Result<(Arm, f64), AgentError> {
     let setup = arm_setup(arm, id, urdf)?;
     let envelope = envelope.unwrap_or_else(|| setup.envelope.clone());
-    let agent = setup
-        .agent_with(&arm.events, envelope, timing)
-        .map_err(AgentError::ArmConfig)?;
+    let agent =
+        Arm::from_setup(&setup, &arm.events, envelope, timing).map_err(AgentError::ArmConfig)?;
     Ok((agent, 1.0 / arm.control_rate))
 }
 
@@ -43,7 +42,7 @@ fn arm_of(
 fn arm_setup(arm: &AgentArm, id: &Id, urdf: Option<&str>) -> Result<ArmSetup, AgentError> {
     let invalid = AgentError::ArmConfig;
     if arm.robot.name != id.as_str() {
-        return Err(invalid(ScenarioError::field(
+        return Err(invalid(SpecError::field(
             "arm.robot.name",
             format!("{:?} is not the agent's id {id}", arm.robot.name),
         )));
@@ -54,13 +53,13 @@ fn arm_setup(arm: &AgentArm, id: &Id, urdf: Option<&str>) -> Result<ArmSetup, Ag
         .enumerate()
         .find(|(_, e)| e.robot != id.as_str())
     {
-        return Err(invalid(ScenarioError::field(
+        return Err(invalid(SpecError::field(
             &format!("arm.events[{i}].robot"),
             format!("{:?} is not this arm ({id})", e.robot),
         )));
     }
     if !(arm.control_rate.is_finite() && arm.control_rate > 0.0) {
-        return Err(invalid(ScenarioError::field(
+        return Err(invalid(SpecError::field(
             "arm.control_rate",
             format!("{} Hz must be > 0", arm.control_rate),
         )));
@@ -77,45 +76,30 @@ fn arm_setup(arm: &AgentArm, id: &Id, urdf: Option<&str>) -> Result<ArmSetup, Ag
     .map_err(invalid)
 }
 
-/// The arm of `config` (its `[arm]` or its scenario's robot) simulated in this process
-/// for `duration` (s of robot clock) under `wrenches` on its end effector (see
-/// [`link::ee_wrench`]).
-pub fn plant_link(
-    config: &AgentConfig,
-    duration: f64,
-    wrenches: Vec<dyad_plant::WrenchStep>,
-) -> Result<PlantLink, AgentError> {
+/// The arm `config` describes (its `[arm]` or its scenario's robot), its gravity (m/s²,
+/// world) and control rate (Hz): what a robot link simulating it needs.
+pub fn arm_setup_of(config: &AgentConfig) -> Result<(ArmSetup, [f64; 3], f64), AgentError> {
     let (id, ..) = config.check()?;
-    let (setup, gravity, control_rate) = match (&config.arm, &config.scenario) {
-        (Some(arm), None) => (arm_setup(arm, &id, None)?, arm.gravity, arm.control_rate),
+    match (&config.arm, &config.scenario) {
+        (Some(arm), None) => Ok((arm_setup(arm, &id, None)?, arm.gravity, arm.control_rate)),
         (None, Some(path)) => {
-            let (setup, scenario) = scenario_setup(path, &id)?;
-            (setup, scenario.file.gravity, scenario.file.control_rate)
+            let (setup, arms) = scenario_setup(path, &id)?;
+            Ok((setup, arms.gravity, arms.control_rate))
         }
-        _ => {
-            return Err(AgentError::Config(
-                "give exactly one of [arm] (the arm itself) and scenario (a file naming it)".into(),
-            ));
-        }
-    };
-    PlantLink::new(
-        &setup,
-        nalgebra::Vector3::from(gravity),
-        1.0 / control_rate,
-        duration,
-        wrenches,
-    )
-    .map_err(AgentError::Config)
+        _ => Err(AgentError::Config(
+            "give exactly one of [arm] (the arm itself) and scenario (a file naming it)".into(),
+        )),
+    }
 }
 
-/// The robot named `id` in the scenario at `path`, and the scenario.
-fn scenario_setup(path: &Path, id: &Id) -> Result<(ArmSetup, Scenario), AgentError> {
+/// The robot named `id` in the scenario at `path`, and the scenario's arms.
+fn scenario_setup(path: &Path, id: &Id) -> Result<(ArmSetup, ArmsFile), AgentError> {
     let at = |source| AgentError::Scenario {
         path: path.to_path_buf(),
         source,
     };
-    let scenario = Scenario::load(path).map_err(at)?;
-    let World { arms, .. } = World::build(&scenario).map_err(at)?;
+    let file = ArmsFile::load(path).map_err(at)?;
+    let arms = file.setups().map_err(at)?;
     let available: Vec<String> = arms.iter().map(|a| a.name.clone()).collect();
     let setup = arms
         .into_iter()
@@ -125,7 +109,7 @@ fn scenario_setup(path: &Path, id: &Id) -> Result<(ArmSetup, Scenario), AgentErr
             id: id.to_string(),
             available,
         })?;
-    Ok((setup, scenario))
+    Ok((setup, file))
 }
 
 fn scenario_arm(
@@ -134,12 +118,13 @@ fn scenario_arm(
     id: &Id,
     timing: AgentTiming,
 ) -> Result<(Arm, f64), AgentError> {
-    let (setup, scenario) = scenario_setup(path, id)?;
-    let arm = setup
-        .agent(&scenario, timing, envelope)
-        .map_err(|source| AgentError::Scenario {
+    let (setup, file) = scenario_setup(path, id)?;
+    let envelope = envelope.unwrap_or_else(|| setup.envelope.clone());
+    let arm = Arm::from_setup(&setup, &file.events, envelope, timing).map_err(|source| {
+        AgentError::Scenario {
             path: path.to_path_buf(),
             source,
-        })?;
-    Ok((arm, 1.0 / scenario.file.control_rate))
+        }
+    })?;
+    Ok((arm, 1.0 / file.control_rate))
 }

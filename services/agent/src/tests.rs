@@ -10,7 +10,7 @@ fn root() -> PathBuf {
 #[test]
 fn shipped_agent_configs_describe_the_simulated_arms() {
     let path = root().join("config/scenarios/two-pandas.toml");
-    let scenario = Scenario::load(&path).expect("the scenario");
+    let scenario = ArmsFile::load(&path).expect("the scenario's arms");
     for file in [
         "config/agents/left.toml",
         "config/agents/right.toml",
@@ -22,21 +22,19 @@ fn shipped_agent_configs_describe_the_simulated_arms() {
         let arm = config.arm.as_ref().expect("an [arm]");
         assert!(config.scenario.is_none(), "{file}");
         let robot = scenario
-            .file
             .robots
             .iter()
             .find(|r| r.name == config.id)
             .expect("the scenario's robot");
         assert_eq!(&arm.robot, robot, "{file}");
         let events: Vec<&EventSpec> = scenario
-            .file
             .events
             .iter()
             .filter(|e| e.robot == config.id)
             .collect();
         assert_eq!(arm.events.iter().collect::<Vec<_>>(), events, "{file}");
-        assert_eq!(arm.control_rate, scenario.file.control_rate);
-        assert_eq!(arm.gravity, scenario.file.gravity);
+        assert_eq!(arm.control_rate, scenario.control_rate);
+        assert_eq!(arm.gravity, scenario.gravity);
         let (agent, period) = build_arm(&config, &id, None).expect("the agent");
         let mut from_scenario = config.clone();
         from_scenario.arm = None;

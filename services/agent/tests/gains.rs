@@ -2,6 +2,8 @@
 //! 1 kHz), its gain commands and states over real zenoh sessions in peer mode on loopback,
 //! multicast scouting off, explicit endpoints. Every wait is bounded.
 
+mod support;
+
 use dyad_testkit::within as bounded;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -158,7 +160,7 @@ impl Rig {
     fn start_sim(&mut self, world: &str) {
         let config = self.config.take().expect("started once");
         assert_eq!(config.world, world);
-        let link = dyad_agent::plant_link(&config, 1000.0, Vec::new())
+        let link = support::plant_link::plant_link(&config, 1000.0, Vec::new())
             .expect("the in-process arm")
             .paced();
         self.agent = Some(tokio::spawn(dyad_agent::run_on(

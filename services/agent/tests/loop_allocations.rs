@@ -13,9 +13,9 @@ use std::sync::{Arc, Mutex};
 
 use dyad_agent::control::{LoopEnd, channels, run_loop};
 use dyad_agent::{JointSample, LinkError, RobotLink};
-use dyad_decide::{AgentTiming, Apply};
+use dyad_arm::{ArmSetup, ArmsFile};
+use dyad_decide::{AgentTiming, Apply, Arm};
 use dyad_proto::CommandRef;
-use dyad_scenario::{ArmSetup, Scenario};
 use nalgebra::{DVector, Matrix6, Vector3};
 
 #[global_allocator]
@@ -68,8 +68,7 @@ impl RobotLink for Replay {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_control_loop_allocates_nothing_per_tick_once_warm() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/scenarios/two-pandas.toml");
-    let scenario = Scenario::load(&path).expect("the reference scenario");
-    let f = &scenario.file;
+    let f = ArmsFile::load(&path).expect("the reference scenario's arms");
     let left = f
         .robots
         .iter()
@@ -90,8 +89,7 @@ async fn the_control_loop_allocates_nothing_per_tick_once_warm() {
         .cloned()
         .collect();
     assert!(!own.is_empty(), "the left arm's own step");
-    let arm = setup
-        .agent_with(&own, setup.envelope.clone(), AgentTiming::default())
+    let arm = Arm::from_setup(&setup, &own, setup.envelope.clone(), AgentTiming::default())
         .expect("its machines");
     let snap = arm.snapshot();
     let (mut side, mut team) = channels(&snap).expect("the loop's buffers");

@@ -4,15 +4,18 @@
 //! after the arm's own planned step 500 → 250 1/s² at 2 s. A real zenoh session on
 //! loopback carries the agent's states to this test; every wait is bounded.
 
+mod support;
+
 use std::path::Path;
 use std::time::Duration;
 
-use dyad_agent::{AgentConfig, PlantSample, link::ee_wrench};
+use dyad_agent::AgentConfig;
 use dyad_bus::{SubscribeOptions, ZenohSettings, free_local_port};
 use dyad_model::log3;
 use dyad_proto::convert::FromWire;
 use dyad_proto::{Id, PartnerState, keys};
 use nalgebra::{Matrix6, Vector6};
+use support::plant_link::{PlantSample, ee_wrench};
 use tokio::sync::watch;
 
 /// The push (world axes, N): sideways and down, no moment.
@@ -69,7 +72,7 @@ async fn a_push_deflects_the_arm_by_its_published_compliance() {
     .await
     .expect("subscribe to the agent's states");
 
-    let robot = dyad_agent::plant_link(
+    let robot = support::plant_link::plant_link(
         &config,
         DURATION,
         vec![ee_wrench(push(), PUSH_FROM, f64::INFINITY)],

@@ -29,7 +29,7 @@ use dyad_proto::{
 use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 
-pub use config::{CoordinatorConfig, CoordinatorError, WrenchBox};
+pub use config::{CoordinatorConfig, CoordinatorError, Policy, WrenchBox};
 
 use dyad_decide::{Coordinator, Outputs, StartGate};
 
@@ -58,8 +58,8 @@ pub async fn run(
 ) -> Result<CoordinatorSummary, CoordinatorError> {
     let checked = config.check()?;
     let epoch = new_epoch();
-    tracing::info!(team = %checked.team, id = %checked.id, epoch, model = %config.model, compensate = config.compensate, "coordinator starting");
-    if !config.compensate {
+    tracing::info!(team = %checked.team, id = %checked.id, epoch, model = ?config.policy.model, compensate = config.policy.compensate, "coordinator starting");
+    if !config.policy.compensate {
         tracing::info!(
             "monitor only (compensate = false): tracking, predicting and alarming, never sending gain commands"
         );
@@ -428,7 +428,7 @@ async fn start(
     let mut logic = Coordinator::new(
         checked.id.clone(),
         checked.expected.clone(),
-        config.policy(checked.model),
+        config.policy.clone(),
         epoch,
     );
     let w = Wiring::declare(session, config, checked, logic.status(), cfg_tx).await?;

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use dyad_bus::{Session, ZenohSettings, free_local_port, open};
-use dyad_coordinator::{CoordinatorConfig, CoordinatorSummary, run};
+use dyad_coordinator::{CoordinatorConfig, CoordinatorSummary, Policy, run};
 use dyad_deviation::{Partner, Team, apparent_mass, robot_world_stiffness};
 use dyad_proto::{
     AlarmKind, Event, EventKind, GainCommand, GainEnvelope, HeaderSource, Id, Mat6, PartnerKind,
@@ -269,8 +269,11 @@ impl World {
             },
             grace: 0.3,
             status_rate: 20.0,
-            // The fake arms publish at 50 Hz on a wall-clock stamp.
-            stale_after: 0.5,
+            policy: Policy {
+                // The fake arms publish at 50 Hz on a wall-clock stamp.
+                stale_after: 0.5,
+                ..Policy::default()
+            },
             ..CoordinatorConfig::new(self.team.to_string())
         };
         let (tx, rx) = watch::channel(false);

@@ -216,7 +216,9 @@ impl HumanConfig {
             .or(human.as_ref().map(|h| &h.stiffness));
         let rested = match (spec, &table) {
             (Some(g), _) => {
-                let m = g.matrix(3, "stiffness")?;
+                let m = g
+                    .matrix(3, "stiffness")
+                    .map_err(dyad_scenario::ScenarioError::from)?;
                 Matrix3::from_fn(|i, j| m[(i, j)])
             }
             (None, Some(t)) => t.first(),

@@ -187,7 +187,7 @@ fn build_stepper(
         plant,
         arms,
         humans,
-        human_period: f.compensation.human_period,
+        human_period: f.compensation.human_ramp,
         period,
         substeps,
         tick: 0,

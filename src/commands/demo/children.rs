@@ -201,13 +201,9 @@ impl Setup<'_> {
     /// of wall time), and follows the simulator's clock (the one no partner sets).
     pub(super) fn coordinator(&self) -> Result<String, CliError> {
         let f = &self.scenario.file;
-        let policy = f
-            .compensation
-            .policy()
-            .map_err(|e| CliError::input(e.to_string()))?;
-        let mut c =
-            dyad_coordinator::CoordinatorConfig::new(self.team.clone()).with_policy(&policy);
-        c.compensate = self.compensate;
+        let mut c = dyad_coordinator::CoordinatorConfig::new(self.team.clone());
+        c.policy = f.compensation.clone();
+        c.policy.compensate = self.compensate;
         c.sim_world = Some(self.world.to_string());
         c.grace = 0.05;
         c.expected_partners = f
