@@ -26,8 +26,8 @@ top = lambda m: m.split('::')[0]
 edges = {}
 def strip_tests(text):
     # drop #[cfg(test)] mod tests { ... } blocks (roughly: from the cfg(test) line to end if it's a trailing mod)
-    i = text.find('#[cfg(test)]\nmod tests')
-    return text if i < 0 else text[:i]
+    m = re.search(r'#\[cfg\(test\)\]\n(pub(\(crate\))? )?mod tests', text)
+    return text if m is None else text[:m.start()]
 for name, p in mods.items():
     t = strip_tests(open(p).read())
     t = re.sub(r'//[^\n]*', '', t)

@@ -10,10 +10,9 @@
 
 use std::collections::VecDeque;
 
-use dyad_control::{ArmController, ControlError, ControllerKind};
+use dyad_control::ArmController;
 pub use dyad_deviation::Envelope;
 use dyad_deviation::{STIFFNESS_ASYMMETRY_TOLERANCE, stiffness_asymmetry};
-use dyad_model::Se3;
 use dyad_proto::{
     CommandGate, Header, HeaderSource, Id, PartnerConfig, PartnerKind, RejectReason, Rejection,
     TankLevel, check_fresh, check_target,
@@ -22,31 +21,8 @@ use nalgebra::{Matrix6, Vector6};
 
 use crate::admission::{Admission, CoordinatorWatch};
 use crate::arm_loop::{Apply, ArmLoop, ArmSnapshot, nominal_gains};
+pub use crate::arm_params::{ArmError, ArmParams, OwnEvent, SafeHold, StiffeningSlowed};
 use crate::wire::{self, Command, PartnerView, Ramp};
-
-/// One of the arm's own gain changes (a scenario event): from `at` (s) over `duration`
-/// (s) to `kp` (K_Px, 1/s², base axes); announced ones appear in `planned_ramps` ahead.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct OwnEvent {
-    pub at: f64,
-    pub duration: f64,
-    pub kp: Matrix6<f64>,
-    pub announced: bool,
-}
-
-/// What an arm is, besides its controller: where its base is, its controller's kind,
-/// its joints, and what the coordinator may do with it.
-#[derive(Clone, Debug)]
-pub struct ArmParams {
-    pub id: Id,
-    /// Base pose in the world.
-    pub base: Se3,
-    pub kind: ControllerKind,
-    pub dof: usize,
-    /// Whether the coordinator may command it; its weight (larger = changed less).
-    pub compensates: bool,
-    pub weight: f64,
-}
 
 /// The agent's timing settings.
 #[derive(Clone, Debug, PartialEq)]
@@ -82,36 +58,6 @@ impl Default for AgentTiming {
             max_missed_ticks: Some(FCI_MAX_MISSED_TICKS),
         }
     }
-}
-
-/// The agent stopped changing its gains: it missed `missed_in_a_row` control ticks in a
-/// row at `since` (s, robot clock). It keeps controlling with the gains it had and its
-/// reference, starts no own gain change and admits no command until it is restarted —
-/// what the FCI's stop asks of a real arm's operator.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SafeHold {
-    pub since: f64,
-    pub missed_in_a_row: u64,
-}
-
-/// A stiffening its energy tank could not pay for, slowed from `since` (controller time,
-/// s) with the tank at `level` (J) against its `minimum` (docs/decisions.md §Energy tank).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct StiffeningSlowed {
-    pub since: f64,
-    pub level: f64,
-    pub minimum: f64,
-}
-
-/// What can go wrong in the agent's own decisions.
-#[derive(Debug, thiserror::Error)]
-pub enum ArmError {
-    #[error("robot {id:?}: {what}")]
-    Unsupported { id: String, what: String },
-    #[error("envelope of {id}: {rejection}")]
-    Envelope { id: String, rejection: Rejection },
-    #[error("controller at t = {time} s: {source}")]
-    Control { time: f64, source: ControlError },
 }
 
 /// At most this many gain commands wait for a coordinator (or for the arm's first tick);
@@ -564,6 +510,7 @@ mod tests {
     use super::*;
     use crate::arm_loop::LoopEvent;
     use crate::arm_loop::tests::{Q0, arm, arm_with, tick};
+    use dyad_control::ControllerKind;
     use dyad_proto::HeaderSource;
 
     fn command(target: &str, now: f64) -> Command {

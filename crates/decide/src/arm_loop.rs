@@ -17,7 +17,7 @@ use dyad_model::Se3;
 use dyad_proto::CommandRef;
 use nalgebra::{DVector, Matrix6, Matrix6xX, Vector6};
 
-use crate::agent::{ArmError, ArmParams, OwnEvent, SafeHold, StiffeningSlowed};
+use crate::arm_params::{ArmError, ArmParams, OwnEvent, SafeHold, StiffeningSlowed};
 
 /// A gain command the agent admitted, for the loop to apply at its next tick boundary.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -101,6 +101,7 @@
 pub mod admission;
 pub mod agent;
 pub mod arm_loop;
+pub mod arm_params;
 mod arm_setup;
 pub mod contact;
 pub mod coordinator;

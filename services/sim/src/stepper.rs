@@ -590,3 +590,22 @@ impl Stepper {
             .collect()
     }
 }
+
+impl Stepper {
+    /// Records the plant's deviation now in the trace, if there is one (after a step).
+    pub(crate) fn record_trace(&mut self) -> Result<(), SimError> {
+        let t = self.plant.time();
+        match &mut self.trace {
+            Some(w) => w.record(t, &self.plant.deviation(), self.arms.iter().map(|a| &a.tau)),
+            None => Ok(()),
+        }
+    }
+
+    /// Flushes the trace and closes it (idempotent).
+    pub(crate) fn finish_trace(&mut self) -> Result<(), SimError> {
+        match self.trace.take() {
+            Some(w) => w.finish(),
+            None => Ok(()),
+        }
+    }
+}

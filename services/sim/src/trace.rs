@@ -23,7 +23,6 @@ use nalgebra::{DVector, Vector6};
 use serde::{Deserialize, Serialize};
 
 use crate::SimError;
-use crate::stepper::Stepper;
 
 /// The CSV's header line.
 pub const HEADER: &str = "t,dx,dy,dz,drx,dry,drz";
@@ -194,25 +193,6 @@ pub fn read_trace(path: &Path) -> Result<Vec<TracePoint>, SimError> {
         });
     }
     Ok(points)
-}
-
-impl Stepper {
-    /// Records the plant's deviation now in the trace, if there is one (after a step).
-    pub(crate) fn record_trace(&mut self) -> Result<(), SimError> {
-        let t = self.plant.time();
-        match &mut self.trace {
-            Some(w) => w.record(t, &self.plant.deviation(), self.arms.iter().map(|a| &a.tau)),
-            None => Ok(()),
-        }
-    }
-
-    /// Flushes the trace and closes it (idempotent).
-    pub(crate) fn finish_trace(&mut self) -> Result<(), SimError> {
-        match self.trace.take() {
-            Some(w) => w.finish(),
-            None => Ok(()),
-        }
-    }
 }
 
 #[cfg(test)]
