@@ -15,6 +15,23 @@ use crate::validate::{
     rotation, tally, text,
 };
 
+/// `Message` for each listed type: its name and the id its key must carry; each area's
+/// file lists its own messages.
+macro_rules! message {
+    ($($t:ident: |$m:ident| $key_id:expr;)*) => {$(
+        impl Message for $t {
+            const NAME: &'static str = stringify!($t);
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            fn key_id(&self) -> Option<&str> {
+                let $m = self;
+                $key_id
+            }
+        }
+    )*};
+}
+
 mod partner;
 mod sim;
 mod team;
@@ -137,32 +154,6 @@ pub fn new_epoch() -> u64 {
 pub enum PartnerKind {
     Robot,
     Human,
-}
-
-macro_rules! message {
-    ($($t:ident: |$m:ident| $key_id:expr;)*) => {$(
-        impl Message for $t {
-            const NAME: &'static str = stringify!($t);
-            fn header(&self) -> &Header {
-                &self.header
-            }
-            fn key_id(&self) -> Option<&str> {
-                let $m = self;
-                $key_id
-            }
-        }
-    )*};
-}
-
-message! {
-    PartnerState: |m| Some(m.header.sender.as_str());
-    GainCommand: |m| Some(m.target.as_str());
-    TeamStatus: |_m| None;
-    Event: |_m| None;
-    PartnerConfig: |m| Some(m.header.sender.as_str());
-    JointState: |m| Some(m.arm.as_str());
-    HumanWrench: |m| Some(m.human.as_str());
-    SimStatus: |m| Some(m.world.as_str());
 }
 
 /// `wrong_sender` unless the id a message names for itself ([`Message::key_id`]) is the one

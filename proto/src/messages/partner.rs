@@ -394,3 +394,8 @@ impl Validate for GainCommand {
         Positivity::PositiveReal.costly("kp", &self.kp)
     }
 }
+
+message! {
+    PartnerState: |m| Some(m.header.sender.as_str());
+    GainCommand: |m| Some(m.target.as_str());
+}

@@ -168,3 +168,9 @@ impl Validate for SimStatus {
         Ok(())
     }
 }
+
+message! {
+    JointState: |m| Some(m.arm.as_str());
+    HumanWrench: |m| Some(m.human.as_str());
+    SimStatus: |m| Some(m.world.as_str());
+}

@@ -415,3 +415,9 @@ impl Validate for PartnerConfig {
         Ok(())
     }
 }
+
+message! {
+    TeamStatus: |_m| None;
+    Event: |_m| None;
+    PartnerConfig: |m| Some(m.header.sender.as_str());
+}

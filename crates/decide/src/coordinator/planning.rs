@@ -112,8 +112,19 @@ impl Coordinator {
             // Too soon after the last plan: the next state or tick plans from the latest.
             return Outputs::default();
         }
+        // An announced ramp leaves time: its plan waits up to half the way to the ramp's
+        // start for every partner's state of the same instant (the offline runner has
+        // them within the tick; over the network another's may come later in sim time
+        // than SNAPSHOT_WAIT, and a plan from its previous state differs while the load
+        // moves).
+        let wait = match self.pending {
+            Some(Some(Timing::Announced { start, .. })) => self
+                .snapshot
+                .map_or(SNAPSHOT_WAIT, |s| SNAPSHOT_WAIT.max(0.5 * (start - s))),
+            _ => SNAPSHOT_WAIT,
+        };
         if let Some(s) = self.snapshot
-            && self.now < s + SNAPSHOT_WAIT
+            && self.now < s + wait
             && self.partners.values().any(|r| {
                 r.state.is_some() && !self.is_stale(r) && r.last_stamp.is_some_and(|t| t < s - 1e-9)
             })

@@ -205,6 +205,54 @@ fn an_announced_ramp_under_way_is_joined_from_its_stamp() {
     assert!((end - 1.4).abs() < 1e-12, "{end}");
 }
 
+/// An announced change is planned from every partner's state of its instant: the
+/// right's state stamped with the announcement may reach the coordinator after the
+/// simulator's clock ran past SNAPSHOT_WAIT (a loaded host, a lock-step world), and the
+/// plan waits for it — up to half the way to the ramp's start, then plans without it.
+#[test]
+fn an_announced_change_waits_for_every_partners_state_of_its_instant() {
+    let announced = |logic: &mut Coordinator| {
+        logic.on_sim_time(0.49);
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.49, 1),
+            robot("right", 500.0, 500.0, 0.49, 1),
+        ] {
+            assert!(logic.on_state(id, s).commands.is_empty());
+        }
+        logic.on_sim_time(0.5);
+        let (left, mut s) = robot("left", 500.0, 500.0, 0.5, 2);
+        s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
+            start: 1.0,
+            duration: 0.0,
+            target_kp: diag6(250.0).to_wire(),
+            reason: "test".into(),
+        }];
+        assert!(logic.on_state(left, s).commands.is_empty(), "waits");
+        logic.on_sim_time(0.53);
+        logic.tick().commands
+    };
+    let mut logic = planning_pair(Policy::default());
+    assert!(announced(&mut logic).is_empty(), "still waits at 0.53 s");
+    let (right, s) = robot("right", 500.0, 500.0, 0.5, 2);
+    let out = logic.on_state(right, s);
+    assert!(
+        !out.commands.is_empty(),
+        "planned once the right's state came"
+    );
+    assert!(out.commands.iter().all(|c| c.ramp_start == 1.0));
+    // Never heard, and not stale for a second: planned without it halfway to the ramp.
+    let patient = Policy {
+        stale_after: 1.0,
+        ..Policy::default()
+    };
+    let mut logic = planning_pair(patient.clone());
+    assert!(announced(&mut logic).is_empty());
+    logic.on_sim_time(0.74);
+    assert!(logic.tick().commands.is_empty(), "waits until 0.75 s");
+    logic.on_sim_time(0.76);
+    assert!(!logic.tick().commands.is_empty(), "planned without it");
+}
+
 /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
 /// (running epoch 1's command) waits for the expected left arm instead of planning for
 /// the right alone — which relaxes it to nominal — and then keeps its gains.
