@@ -117,14 +117,12 @@ impl Coordinator {
         // them within the tick; over the network another's may come later in sim time
         // than SNAPSHOT_WAIT, and a plan from its previous state differs while the load
         // moves).
-        let wait = match self.pending {
-            Some(Some(Timing::Announced { start, .. })) => self
-                .snapshot
-                .map_or(SNAPSHOT_WAIT, |s| SNAPSHOT_WAIT.max(0.5 * (start - s))),
+        let wait = |s: f64| match self.pending {
+            Some(Some(Timing::Announced { start, .. })) => SNAPSHOT_WAIT.max(0.5 * (start - s)),
             _ => SNAPSHOT_WAIT,
         };
         if let Some(s) = self.snapshot
-            && self.now < s + wait
+            && self.now < s + wait(s)
             && self.partners.values().any(|r| {
                 r.state.is_some() && !self.is_stale(r) && r.last_stamp.is_some_and(|t| t < s - 1e-9)
             })
