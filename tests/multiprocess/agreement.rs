@@ -28,24 +28,11 @@ pub(super) fn offline(path: &str, extra: &[&str]) -> Value {
 pub(super) const LEAD: &str = "0.2";
 
 /// Offline and networked runs of one scenario decide the same: each phase's deviation
-/// within 20 nm (5 µm with a person), each gain event's largest excursion within 10 % (or 1e-11 m, for an
-/// event the load does not feel), and each arm's steepest torque rate within 5 % (and no
-/// tick over a Panda's limit). Returns the largest phase difference (m).
+/// within 20 nm, each gain event's largest excursion within 10 % (or 40 nm), and each
+/// arm's steepest torque rate within 5 % (and no tick over a Panda's limit). Returns the
+/// largest phase difference (m).
 pub(super) fn agree(name: &str) -> f64 {
-    // With a person, at real time's pace: the human service's estimate runs on a
-    // wall-clock timer, which a faster lock-step world outruns.
-    let net = if name.starts_with("robot-human") {
-        let extra = [
-            "--no-trace",
-            "--command-lead",
-            LEAD,
-            "--max-real-time-factor",
-            "1",
-        ];
-        demo(name, &extra)
-    } else {
-        demo(name, &["--no-trace", "--command-lead", LEAD])
-    };
+    let net = demo(name, &["--no-trace", "--command-lead", LEAD]);
     let off = offline(&scenario(name), &["--command-lead", LEAD]);
     let (pn, po) = (
         net["phases"].as_array().expect("phases"),
@@ -60,17 +47,11 @@ pub(super) fn agree(name: &str) -> f64 {
         // digits (the f32 positions of the FCI dither across an ulp), so the plans where
         // a bound binds differ by what that changes (seen: 0.7 nm in
         // two-pandas-asymmetric-b, 0.4 nm in -c; a 1e-13 rad nudge moves the load ≤ 5 nm
-        // offline, crates/offline/tests/scenarios.rs).
-        // A person's estimate goes out on the human service's wall-clock timer, which a
-        // lock-step world does not wait for: 5 µm there (seen: 0–3.2 µm; docs/decisions.md
-        // §Known gaps).
-        let tolerance = if name.starts_with("robot-human") {
-            5e-6
-        } else {
-            2e-8
-        };
+        // offline, crates/offline/tests/scenarios.rs). With a person, up to 3.5 nm on a
+        // loaded host, once each plan is made from the team of one instant
+        // (docs/decisions.md §Ramp timing).
         assert!(
-            d < tolerance,
+            d < 2e-8,
             "{name}: the phase from {} s differs by {:.4} µm",
             a["from"],
             d * 1e6

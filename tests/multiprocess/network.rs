@@ -188,17 +188,16 @@ fn a_tiring_human_is_compensated_over_the_network() {
         );
         (max, norm(d0))
     };
-    // At real time's pace: the person's estimate goes out on the human service's
-    // wall-clock timer, which a faster lock-step world outruns.
-    let pace = ["--max-real-time-factor", "1"];
-    let r = demo("robot-human.toml", &pace);
+    // The person's estimate follows the simulator's time (the hand's force it reads), so
+    // the demo's usual pace (at most 2× real time) holds for it too.
+    let r = demo("robot-human.toml", &[]);
     let (with, d0) = drift(&r);
     // The team model from what the robot and the person's estimate publish, at the
     // current configuration, predicts where the load ended (offline: 24 µm).
     let loaded = &r["phases"][1];
     let miss = dist(vec3(&loaded["deviation"]), vec3(&loaded["predicted"]));
     assert!(miss < 100e-6, "predicted vs measured: {miss:e} m");
-    let alone = demo("robot-human.toml", &["--no-compensation", pace[0], pace[1]]);
+    let alone = demo("robot-human.toml", &["--no-compensation"]);
     let (without, d0_alone) = drift(&alone);
     println!(
         "robot-human over the network, from t = {t0} s (|δ| = {:.4} mm): drift {:.1} µm compensated, {:.1} µm without",

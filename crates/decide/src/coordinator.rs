@@ -12,6 +12,7 @@ use dyad_proto::{
 };
 use dyad_team::{HumanPartner, RobotPartner, TankBudget, TeamModel, TeamState};
 
+use crate::prediction::human_estimate;
 use crate::torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
 use crate::wire::{Command, PartnerView, Ramp};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
@@ -44,7 +45,11 @@ impl Outputs {
 
 #[derive(Debug, Default)]
 struct PartnerRecord {
+    /// The latest state.
     state: Option<PartnerView>,
+    /// The states before it, oldest first (at most [`RECENT_STATES`]): an unhurried plan
+    /// is made from each partner's state of one instant ([`PartnerRecord::state_at`]).
+    earlier: std::collections::VecDeque<PartnerView>,
     last_stamp: Option<f64>,
     /// Recent triggers: (time, direction of the stiffness change, +1 or −1).
     triggers: std::collections::VecDeque<(f64, f64)>,
@@ -58,6 +63,29 @@ struct PartnerRecord {
 }
 
 impl PartnerRecord {
+    /// Keeps `state` as the latest, the one it replaces among the earlier ones.
+    fn receive(&mut self, state: PartnerView) {
+        if let Some(old) = self.state.replace(state) {
+            self.earlier.push_back(old);
+            if self.earlier.len() > RECENT_STATES {
+                self.earlier.pop_front();
+            }
+        }
+    }
+
+    /// Its kept states, oldest first.
+    fn states(&self) -> impl DoubleEndedIterator<Item = &PartnerView> {
+        self.earlier.iter().chain(self.state.as_ref())
+    }
+
+    /// Its newest state stamped at or before `t` (s), else its oldest kept.
+    fn state_at(&self, t: f64) -> Option<&PartnerView> {
+        self.states()
+            .rev()
+            .find(|v| v.header.stamp <= t + 1e-9)
+            .or_else(|| self.states().next())
+    }
+
     fn kind(&self) -> Option<PartnerKind> {
         self.state
             .as_ref()
@@ -82,6 +110,10 @@ enum Timing {
 /// Longest wait for a consistent snapshot before an unhurried plan (s, the partners'
 /// clock): two state periods at 100 Hz.
 const SNAPSHOT_WAIT: f64 = 0.02;
+
+/// States kept per partner before its latest (0.32 s at 100 Hz): enough to find each
+/// partner's state of a snapshot's instant when another's came up to the wait later.
+const RECENT_STATES: usize = 32;
 
 /// Ramp of a re-evaluation's commands (s): slow, since nothing urgent changed.
 pub const REEVALUATION_RAMP: f64 = 0.2;
@@ -478,17 +510,13 @@ fn tank_budget(st: &PartnerView, lambda: &Matrix6<f64>, own: &Matrix6<f64>) -> O
     })
 }
 
-fn effective_own(rec: &PartnerRecord) -> Option<OwnGains> {
-    let st = rec.state.as_ref()?;
+/// A robot's own gains in `st` (the target of an announced ramp of `rec` until it ends),
+/// and that ramp's (start, duration).
+fn effective_own(rec: &PartnerRecord, st: &PartnerView) -> Option<OwnGains> {
     if let Some(r) = &rec.ramp {
         return Some((r.target_kp, Some((r.start, r.duration))));
     }
     Some((st.own_kp.or(st.kp)?, None))
-}
-
-/// A human's (estimate, rested) translational stiffness.
-fn human_estimate(rec: &PartnerRecord) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
-    rec.state.as_ref().map(crate::prediction::human_estimate)
 }
 
 #[cfg(test)]

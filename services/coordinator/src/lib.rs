@@ -51,6 +51,9 @@ pub struct CoordinatorSummary {
 /// Longest wait for the expected partners after the grace period before planning anyway.
 const EXPECTED_PARTNERS_CAP: Duration = Duration::from_secs(10);
 
+/// States queued per partner before the oldest is dropped (80 ms at 100 Hz).
+const STATE_LANE: usize = 8;
+
 /// Runs the coordinator until `shutdown` turns true (or its sender is dropped).
 pub async fn run(
     config: CoordinatorConfig,
@@ -134,14 +137,16 @@ impl Wiring {
         let _token = dyad_bus::declare_alive(session, &team, &checked.id).await?;
         let alive = dyad_bus::watch_alive(session, &team).await?;
         let team_for_check = team.clone();
-        // Latest-wins per partner: a burst on one partner's key neither delays another's
-        // states nor queues up behind itself.
+        // A lane per partner, served in turn: a burst on one partner's key does not delay
+        // another's states. Each lane holds STATE_LANE states, so a coordinator behind
+        // by a few state periods still hears each one (a person's estimate that crosses
+        // the dead band is its plan's instant); beyond that the oldest are dropped.
         let states_key = keys::all_partner_states(&team);
         let states = dyad_bus::subscribe_with(
             session,
             &states_key,
             SubscribeOptions::new(counters.clone())
-                .capacity(1)
+                .capacity(STATE_LANE)
                 .budget(budgets.state(), floods.clone())
                 .check(move |key, _m: &PartnerState| {
                     Topic::parse_in_team(key, &team_for_check).map(|_| ())

@@ -86,7 +86,7 @@ impl Coordinator {
         note_ramp(rec, &id, &state, now);
         let kind = state.kind;
         let seq = state.header.seq;
-        rec.state = Some(state);
+        rec.receive(state);
         let planned = (self.planned_own.get(&id), self.planned_human.get(&id));
         let (trigger, timing, direction) = state_change(rec, kind, first, dead_band, planned);
         let mut out = Outputs::default();
@@ -107,8 +107,10 @@ impl Coordinator {
                 self.trigger_stamp = Some(self.trigger_stamp.map_or(stamp, |s| s.max(stamp)));
             }
             self.snapshot = match timing {
+                // The first unhurried cause's instant: a later one (a person's next
+                // estimate) neither postpones the plan nor moves what it is made from.
                 Some(Timing::Announced { .. } | Timing::Human) => {
-                    Some(self.snapshot.map_or(stamp, |s| s.max(stamp)))
+                    Some(self.snapshot.unwrap_or(stamp))
                 }
                 // Urgent: from what there is.
                 _ => None,
@@ -299,7 +301,8 @@ fn state_change(
     let mut direction = 0.0;
     match kind {
         PartnerKind::Robot => {
-            if let Some((own, announced)) = effective_own(rec) {
+            if let Some((own, announced)) = rec.state.as_ref().and_then(|st| effective_own(rec, st))
+            {
                 let planned = planned_own;
                 let moved = planned.is_none_or(|p| differs(&own, p, dead_band.max(1e-9)));
                 if let Some(p) = planned {
@@ -318,7 +321,7 @@ fn state_change(
             }
         }
         PartnerKind::Human => {
-            if let Some((k, nominal)) = human_estimate(rec) {
+            if let Some((k, nominal)) = rec.state.as_ref().map(human_estimate) {
                 let planned = planned_human;
                 let moved = planned.is_none_or(|p| {
                     let d = (k - p).norm();

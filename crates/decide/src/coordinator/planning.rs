@@ -6,23 +6,27 @@ use dyad_proto::ToWire;
 
 impl Coordinator {
     /// The team as dyad-team sees it, with the robots' own gains as they will be once
-    /// their announced ramps end.
-    fn team_state(&self) -> Option<TeamState> {
+    /// their announced ramps end: from each partner's state of instant `at` (s), else
+    /// from its latest.
+    fn team_state(&self, at: Option<f64>) -> Option<TeamState> {
         let mut robots = Vec::new();
         let mut humans = Vec::new();
         for (id, rec) in &self.partners {
-            let Some(st) = &rec.state else { continue };
+            let state = match at {
+                Some(t) => rec.state_at(t),
+                None => rec.state.as_ref(),
+            };
+            let Some(st) = state else { continue };
             match st.kind {
                 PartnerKind::Robot => robots.extend(self.robot_partner(id, rec, st)),
                 PartnerKind::Human => {
-                    if let Some((k, nominal)) = human_estimate(rec) {
-                        humans.push(HumanPartner {
-                            name: id.to_string(),
-                            grasp_point: st.grasp_point,
-                            stiffness: k,
-                            nominal_stiffness: nominal,
-                        });
-                    }
+                    let (k, nominal) = human_estimate(st);
+                    humans.push(HumanPartner {
+                        name: id.to_string(),
+                        grasp_point: st.grasp_point,
+                        stiffness: k,
+                        nominal_stiffness: nominal,
+                    });
                 }
             }
         }
@@ -55,7 +59,7 @@ impl Coordinator {
             tracing::warn!(partner = %id, "robot state without apparent_mass: left out of the plan");
             return None;
         };
-        let Some((own, _)) = effective_own(rec) else {
+        let Some((own, _)) = effective_own(rec, st) else {
             tracing::warn!(partner = %id, "robot state without own_kp or kp: left out of the plan");
             return None;
         };
@@ -140,8 +144,23 @@ impl Coordinator {
         out
     }
 
-    /// Plans for the team as it is; `snapshot`: the stamp of the newest state that asked
-    /// for an unhurried plan; `trigger`: of the newest that asked for any.
+    /// The instant an unhurried plan for the snapshot `s` (s) is made at: the first state
+    /// at or after `s` of the live partner that reported one last. Each partner is planned
+    /// from its newest state at or before that instant, so the plan is the same whatever
+    /// order the states arrived in (the offline runner hears them in sim-time order and
+    /// plans when the last one comes); a partner that sent none by the end of the wait is
+    /// planned from its latest.
+    fn snapshot_instant(&self, s: f64) -> f64 {
+        self.partners
+            .values()
+            .filter(|r| !self.is_stale(r))
+            .filter_map(|r| r.states().map(|v| v.header.stamp).find(|t| *t >= s - 1e-9))
+            .fold(s, f64::max)
+    }
+
+    /// Plans for the team; `snapshot`: the stamp of the first state that asked for an
+    /// unhurried plan (made from the team of one instant, [`Self::snapshot_instant`]);
+    /// `trigger`: of the newest that asked for any.
     pub(super) fn plan(
         &mut self,
         timing: Option<Timing>,
@@ -152,7 +171,8 @@ impl Coordinator {
             status_changed: true,
             ..Outputs::default()
         };
-        let Some(team) = self.team_state() else {
+        let at = snapshot.map(|s| self.snapshot_instant(s));
+        let Some(team) = self.team_state(at) else {
             return out;
         };
         let Some(plan) = self.make_plan(&team) else {

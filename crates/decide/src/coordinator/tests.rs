@@ -127,6 +127,91 @@ fn a_human_estimate_ramps_from_its_stamp_not_from_when_it_was_heard() {
     assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
 }
 
+/// The person's state at stiffness `k`·I (N/m) stamped `t` (s), rested at 400 N/m.
+fn person(k: f64, t: f64) -> (Id, PartnerState) {
+    let id = Id::new("human").unwrap();
+    let mut header = HeaderSource::new(id.clone()).next(t);
+    header.seq = (t * 100.0).round() as u64;
+    let rested = Matrix3::identity() * 400.0;
+    let grasp = Vector3::new(0.6, 0.0, 0.5);
+    let s = crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp);
+    (id, s)
+}
+
+/// The left robot's state at full strength, stamped `t` (s).
+fn left_at(t: f64) -> (Id, PartnerState) {
+    robot("left", 500.0, 500.0, t, (t * 100.0).round() as u64)
+}
+
+/// A robot and a person at rest, planning enabled, both heard at 0.99 s.
+fn robot_and_person() -> Coordinator {
+    let mut logic = coordinator(Policy {
+        command_lead: 0.2,
+        ..Policy::default()
+    });
+    for (id, s) in [left_at(0.0), person(400.0, 0.0)] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    assert!(logic.enable_planning().commands.is_empty());
+    for (id, s) in [left_at(0.99), person(400.0, 0.99)] {
+        logic.on_state(id, s);
+    }
+    logic
+}
+
+/// A person's estimates that reach the coordinator ahead of the robot's states of the
+/// same instants (a loaded host) neither postpone the plan nor change what it is made
+/// from: the estimate that crossed the dead band is the plan's instant, as when the
+/// states come in sim-time order (the offline runner), and the plan waits at most
+/// SNAPSHOT_WAIT after it, however many estimates follow. (Each new estimate used to
+/// restart the wait: a tiring person went uncompensated for up to a second.)
+#[test]
+fn later_estimates_neither_postpone_nor_change_an_unhurried_plan() {
+    let estimate = |t: f64| 240.0 - 1000.0 * (t - 1.0);
+    // In sim-time order: the estimate of 1.00 s, then the robot's state of 1.00 s.
+    let mut logic = robot_and_person();
+    let (h, s) = person(estimate(1.0), 1.0);
+    assert!(
+        logic.on_state(h, s).commands.is_empty(),
+        "waits for the robot"
+    );
+    let (r, s) = left_at(1.0);
+    let reference = logic.on_state(r, s).commands;
+    assert_eq!(reference.len(), 1, "the robot stiffens for the person");
+    // The estimates of 1.00–1.02 s first, the robot's state of 1.00 s after them.
+    let mut logic = robot_and_person();
+    for t in [1.0, 1.01] {
+        let (h, s) = person(estimate(t), t);
+        assert!(logic.on_state(h, s).commands.is_empty(), "waits at {t} s");
+    }
+    let (r, s) = left_at(1.0);
+    let out = logic.on_state(r, s).commands;
+    assert_eq!(out.len(), 1);
+    assert_eq!(
+        out[0].kp, reference[0].kp,
+        "planned from the estimate of 1.00 s"
+    );
+    assert_eq!(out[0].ramp_start, reference[0].ramp_start);
+    // The robot's state never comes: planned SNAPSHOT_WAIT after the first estimate,
+    // from it, while the person's estimates keep coming every 10 ms.
+    let mut logic = robot_and_person();
+    let mut planned = None;
+    for k in 0..=5 {
+        let t = 1.0 + 0.01 * k as f64;
+        let (h, s) = person(estimate(t), t);
+        let out = logic.on_state(h, s).commands;
+        if !out.is_empty() {
+            planned = Some((t, out));
+            break;
+        }
+    }
+    let (t, out) = planned.expect("planned while the estimates kept coming");
+    assert!(t <= 1.0 + SNAPSHOT_WAIT + 1e-9, "planned at {t} s");
+    assert_eq!(out[0].kp, reference[0].kp, "from the estimate of 1.00 s");
+    assert_eq!(out[0].ramp_start, reference[0].ramp_start);
+}
+
 /// Two robots, planning enabled, `lead` (s); the simulator's status says `heard`
 /// before the left arm's unannounced weakening stamped 1 s arrives: the ramp start of
 /// the compensating command.
