@@ -127,6 +127,13 @@ pub trait ArmController: Send {
         None
     }
 
+    /// The robot holds `tau_j_d` (τ − g, N·m, its state's `tau_J_d`): a torque limiter
+    /// limits the next tick from it ([`crate::TorqueLimiter::hold`]); a law without one
+    /// ignores it.
+    fn robot_holds(&mut self, tau_j_d: &DVector<f64>) {
+        let _ = tau_j_d;
+    }
+
     /// Books its task-space impedance in `tank`, which slows stiffenings it cannot pay
     /// for (docs/decisions.md §Energy tank); the joint law has no task-space impedance.
     fn set_tank(&mut self, tank: EnergyTank) -> Result<(), ControlError> {

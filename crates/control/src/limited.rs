@@ -76,6 +76,10 @@ impl ArmController for Limited {
         self.inner.qp_stats()
     }
 
+    fn robot_holds(&mut self, tau_j_d: &DVector<f64>) {
+        self.limiter.hold(tau_j_d);
+    }
+
     fn limiter_stats(&self) -> Option<LimiterStats> {
         Some(self.limiter.stats())
     }

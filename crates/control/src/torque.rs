@@ -23,9 +23,13 @@ pub struct TorqueLimiter {
     step: DVector<f64>,
     /// |τ| ≤ effort (N·m).
     effort: DVector<f64>,
-    /// τ − g of the last tick (N·m), once there was one.
+    /// τ − g of the last tick (N·m), once there was one: the limiter's own last output,
+    /// or what the robot says it holds ([`TorqueLimiter::hold`]).
     last: DVector<f64>,
     has_last: bool,
+    /// Taken off the next step (N·m): the rounding of a `last` the robot published as
+    /// f32.
+    margin: DVector<f64>,
     stats: LimiterStats,
 }
 
@@ -78,8 +82,27 @@ impl TorqueLimiter {
             effort: DVector::from_iterator(limits.len(), limits.iter().map(|l| l.effort)),
             last: DVector::zeros(limits.len()),
             has_last: false,
+            margin: DVector::zeros(limits.len()),
             stats: LimiterStats::default(),
         })
+    }
+
+    /// The robot holds `tau_j_d` (τ − g, N·m: libfranka's `RobotState::tau_J_d`, the last
+    /// command it received, published as f32): the next tick is limited from it, as
+    /// libfranka's `limitRate` limits against the state's `tau_J_d`. After a command the
+    /// robot never got (late, lost), the next then changes by one tick's step from what
+    /// the robot applied, not two — which its torque-discontinuity reflex would stop.
+    /// The step shrinks by half an f32 ulp of `tau_j_d`, the rounding the robot's own
+    /// double may differ by (franka-rs's `torque_rate_margin`).
+    pub fn hold(&mut self, tau_j_d: &DVector<f64>) {
+        if tau_j_d.len() != self.last.len() {
+            return;
+        }
+        for i in 0..tau_j_d.len() {
+            self.last[i] = tau_j_d[i];
+            self.margin[i] = 0.5 * f64::from(f32::EPSILON) * tau_j_d[i].abs();
+        }
+        self.has_last = true;
     }
 
     /// The torque to send at `time` (s) for the law's `tau` (N·m, gravity included) with
@@ -101,11 +124,13 @@ impl TorqueLimiter {
         for i in 0..tau.len() {
             let mut cmd = tau[i] - gravity[i];
             if self.has_last {
-                cmd = cmd.clamp(self.last[i] - self.step[i], self.last[i] + self.step[i]);
+                let step = (self.step[i] - self.margin[i]).max(0.0);
+                cmd = cmd.clamp(self.last[i] - step, self.last[i] + step);
             }
             let out = (cmd + gravity[i]).clamp(-self.effort[i], self.effort[i]);
             correction = correction.max((out - tau[i]).abs());
             self.last[i] = out - gravity[i];
+            self.margin[i] = 0.0;
             tau[i] = out;
         }
         if correction > LIMITER_TOLERANCE {
@@ -254,6 +279,36 @@ mod tests {
         assert_eq!(l.apply(0.0, &big, &g), DVector::from_vec(vec![87.0, -87.0]));
         assert!(TorqueLimiter::new(&limits(0.0), period).is_err());
         assert!(TorqueLimiter::new(&limits(1000.0), 0.0).is_err());
+    }
+
+    /// A command the robot never got (late) leaves it holding the one before: limited
+    /// from what the robot reports holding, the next command is one step from that, not
+    /// two — and within the limit judged against the robot's double, though the report is
+    /// an f32 rounded up (here by 2.6e-6 N·m, 2.6e-3 N·m/s over 1 ms).
+    #[test]
+    fn after_a_missed_command_the_next_is_one_step_from_what_the_robot_holds() {
+        let period = 0.001;
+        let g = DVector::from_vec(vec![0.0, 0.0]);
+        let mut l = TorqueLimiter::new(&limits(1000.0), period).expect("limiter");
+        let start = DVector::from_vec(vec![70.000_005, -5.0]);
+        let applied = l.apply(0.0, &start, &g);
+        // The law steps 3 N·m up: ticks 1 and 2 each move 1 N·m; tick 1's never arrives.
+        let law = DVector::from_vec(vec![73.5, -5.0]);
+        let lost = l.apply(0.001, &law, &g);
+        assert!((lost[0] - applied[0] - 1.0).abs() < 1e-9);
+        let reported = applied.map(|t| f64::from(t as f32));
+        assert!(reported[0] > applied[0], "the report is rounded up");
+        l.hold(&reported);
+        let next = l.apply(0.002, &law, &g);
+        let rate = (next[0] - applied[0]) / period;
+        assert!(rate <= 1000.0, "{rate} N·m/s from what the robot applied");
+        assert!(rate > 999.9, "{rate}: still the whole step");
+        // Without the report, two ticks' change at once.
+        let mut blind = TorqueLimiter::new(&limits(1000.0), period).expect("limiter");
+        blind.apply(0.0, &start, &g);
+        blind.apply(0.001, &law, &g);
+        let two = blind.apply(0.002, &law, &g);
+        assert!(((two[0] - applied[0]) / period - 2000.0).abs() < 1e-6);
     }
 
     fn limits(rate: f64) -> Vec<JointLimits> {

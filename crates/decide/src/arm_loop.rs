@@ -220,6 +220,12 @@ impl ArmLoop {
         self.controller.as_ref()
     }
 
+    /// The robot reports holding `tau_j_d` (τ − g, N·m): the next cycle's torque is rate
+    /// limited from what it applied rather than from what was sent (libfranka's rule).
+    pub fn robot_holds(&mut self, tau_j_d: &DVector<f64>) {
+        self.controller.robot_holds(tau_j_d);
+    }
+
     pub fn nominal_kp(&self) -> &Matrix6<f64> {
         &self.nominal_kp
     }

@@ -252,6 +252,9 @@ pub fn run_loop(
         while let Ok(a) = side.inputs.pop() {
             changed |= arm.apply(&a, now, &mut sink);
         }
+        if sample.holds {
+            arm.robot_holds(&sample.tau_j_d);
+        }
         let cycled =
             ticked.and_then(|()| arm.cycle(now, &sample.q, &sample.v, &mut tau, &mut sink));
         match cycled {

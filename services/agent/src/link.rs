@@ -34,6 +34,10 @@ pub struct JointSample {
     /// `control_command_success_rate`: the share of the last 100 commands it received in
     /// time; 1 when the robot does not say).
     pub success_rate: f64,
+    /// The torque the robot applies, τ − g (N·m: libfranka's `tau_J_d`, the last command
+    /// it received), when it says (`holds`); the next command is rate limited from it.
+    pub tau_j_d: DVector<f64>,
+    pub holds: bool,
 }
 
 impl JointSample {
@@ -47,6 +51,8 @@ impl JointSample {
             tau_ext: DVector::zeros(dof),
             repeated_in_a_row: 0,
             success_rate: 1.0,
+            tau_j_d: DVector::zeros(dof),
+            holds: false,
         }
     }
 }
@@ -187,7 +193,9 @@ impl RobotLink for FrankaLink<'_> {
             sample.q[j] = state.q[j];
             sample.v[j] = state.dq[j];
             sample.tau_ext[j] = state.tau_ext_hat_filtered[j];
+            sample.tau_j_d[j] = state.tau_J_d[j];
         }
+        sample.holds = n == 7;
         sample.repeated_in_a_row = 0;
         sample.success_rate = state.control_command_success_rate;
         Ok(true)

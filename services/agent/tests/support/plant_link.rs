@@ -49,6 +49,13 @@ pub struct PlantLink {
     log: PlantLog,
     /// Paced as a robot is: tick k handed out at wall time start + k·period.
     paced: Option<std::time::Instant>,
+    /// The tick whose answer is lost on the way (late, dropped): the torque before it is
+    /// repeated.
+    lose: Option<u64>,
+    /// Whether each state reports the torque applied (τ − g: libfranka's `tau_J_d`).
+    reports_held: bool,
+    /// τ − g (N·m) applied, once a command came.
+    held: Option<DVector<f64>>,
 }
 
 /// One tick of a [`PlantLink`]: the end effector where the tick's state put it, and the
@@ -61,6 +68,9 @@ pub struct PlantSample {
     pub ee_pose: Se3,
     /// The torque that answered this tick (N·m, gravity included).
     pub tau: DVector<f64>,
+    /// What the arm applies for this tick, τ − g (N·m): the answer, or the torque before
+    /// when the answer was lost.
+    pub applied: DVector<f64>,
 }
 
 /// The samples of a [`PlantLink`], readable while the agent owns the link.
@@ -136,7 +146,23 @@ impl PlantLink {
             missed: 0,
             log: PlantLog::default(),
             paced: None,
+            lose: None,
+            reports_held: false,
+            held: None,
         })
+    }
+
+    /// Loses the answer to tick `tick`, as a late or dropped datagram is: the arm repeats
+    /// the torque before.
+    pub fn losing(mut self, tick: u64) -> PlantLink {
+        self.lose = Some(tick);
+        self
+    }
+
+    /// Reports in each state the torque the arm applies (τ − g), as a Franka's `tau_J_d`.
+    pub fn reporting_held(mut self) -> PlantLink {
+        self.reports_held = true;
+        self
     }
 
     /// Hands out tick k at wall time k·period from the first state, as a robot does
@@ -196,10 +222,14 @@ impl RobotLink for PlantLink {
         sample.tau_ext.copy_from(arm.external_joint_torque());
         // Stepped here, after its torque: never repeated.
         sample.repeated_in_a_row = 0;
+        if let (true, Some(held)) = (self.reports_held, &self.held) {
+            sample.tau_j_d.copy_from(held);
+            sample.holds = true;
+        }
         Ok(true)
     }
 
-    fn send(&mut self, tau: &DVector<f64>, _gravity: &DVector<f64>) -> Result<(), LinkError> {
+    fn send(&mut self, tau: &DVector<f64>, gravity: &DVector<f64>) -> Result<(), LinkError> {
         let Some(tick) = self.tick else {
             return Err(LinkError::Protocol(
                 "in-process plant: a torque before the first state".into(),
@@ -212,13 +242,17 @@ impl RobotLink for PlantLink {
                 self.tau.len()
             )));
         }
-        self.tau.copy_from(tau);
-        self.answered = true;
+        if self.lose != Some(tick) {
+            self.tau.copy_from(tau);
+            self.answered = true;
+            self.held = Some(tau - gravity);
+        }
         let arm = self.plant.arm(0).map_err(plant_error)?;
         self.log.push(PlantSample {
             time: tick as f64 * self.period,
             ee_pose: *arm.ee_pose(),
             tau: tau.clone(),
+            applied: self.held.clone().unwrap_or_else(|| tau - gravity),
         });
         Ok(())
     }
