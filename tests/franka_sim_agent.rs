@@ -574,8 +574,9 @@ async fn a_dyad_agent_drives_franka_sims_fr3_through_a_weakening_and_its_compens
         .parse()
         .expect("missed_ticks, a number");
     assert!(missed < 20, "{missed} states unanswered: {summary}");
+    // The rate is the robot's f32 (5 of 100 lost reads 0.949999988).
     assert!(
-        success_rate >= MIN_SUCCESS_RATE,
+        success_rate >= MIN_SUCCESS_RATE - 1e-6,
         "{summary}; lost at {lost:?}"
     );
     assert!(

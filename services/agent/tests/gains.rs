@@ -439,3 +439,45 @@ async fn commands_need_the_live_coordinators_epoch() {
     let summary = rig.stop().await;
     assert_eq!(summary.commands_applied, 1, "{summary:?}");
 }
+
+/// A command of the coordinator's epoch that comes before the coordinator is seen (its
+/// command overtook its status on the way) waits, unapplied, and applies once the
+/// coordinator's liveliness and status are heard — as `ArmAgent::decide` holds it for the
+/// offline runner's agents too (`held_commands_wait_for_the_first_tick_and_a_coordinator`,
+/// crates/decide).
+#[tokio::test(flavor = "multi_thread")]
+async fn an_early_command_of_the_live_epoch_waits_for_its_coordinator() {
+    init_tracing();
+    let mut rig = rig("t5", "w5", |config| config.command_max_age = 5.0).await;
+    rig.start_sim("w5");
+    let first = until("a state", &mut rig.states, |s| s.header.stamp > 0.1).await;
+    let gains = keys::partner_gains(&rig.team, &rig.arm);
+    let epoch = dyad_testkit::epoch_now();
+    dyad_bus::put_json(
+        &rig.hub,
+        &gains,
+        &command("arm", epoch, 1, 650.0, first.header.stamp, 0.0),
+    )
+    .await
+    .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = newest(&mut rig.states, Duration::from_secs(2)).await;
+    assert_eq!(s.kp.unwrap(), diag6(500.0), "held: no coordinator seen");
+    assert!(s.applied_command.is_none());
+    assert!(s.rejected.is_empty(), "held, not refused: {:?}", s.rejected);
+    let _coordinator = coordinator_presence(&rig.hub, &rig.team, epoch).await;
+    let s = until("the held command applied", &mut rig.states, |st| {
+        st.applied_command.is_some()
+    })
+    .await;
+    assert_eq!(s.kp.unwrap(), diag6(650.0));
+    assert_eq!(
+        s.applied_command,
+        Some(CommandRef {
+            epoch,
+            command_id: 1
+        })
+    );
+    let summary = rig.stop().await;
+    assert_eq!(summary.commands_applied, 1, "{summary:?}");
+}

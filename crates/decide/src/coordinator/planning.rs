@@ -286,7 +286,9 @@ impl Coordinator {
             // A ramp already under way (or about to be) is joined `command_lead` from the
             // causing state's stamp (from now once that has passed) and ends with it.
             Some(Timing::Announced { start, duration }) => {
-                let lead = lead_from(trigger);
+                // From the first state that asked for the plan (its snapshot): the plan is
+                // made for that instant, whatever came while it waited.
+                let lead = lead_from(snapshot.or(trigger));
                 if start >= lead {
                     // Not begun: exactly the partner's ramp (no rounding of start + d − start).
                     return (start, duration, "announced ramp");

@@ -290,6 +290,50 @@ fn an_announced_ramp_under_way_is_joined_from_its_stamp() {
     assert!((end - 1.4).abs() < 1e-12, "{end}");
 }
 
+/// A ramp under way is joined `command_lead` (here 50 ms) from the stamp of the state
+/// that first showed it, though the announcing arm's next state (10 ms on) comes before
+/// its partner's of the first instant: the plan is made for that instant, as the offline runner makes it (over the
+/// network it was once joined from the next state, 10 ms late: 65.3 µm against 57.2 µm
+/// offline in two-pandas-unannounced-ramp, 2026-12-24).
+#[test]
+fn a_ramp_under_way_is_joined_from_the_state_that_first_showed_it() {
+    let mut logic = planning_pair(Policy {
+        command_lead: 0.05,
+        ..Policy::default()
+    });
+    let left_at = |t: f64, seq: u64| {
+        let (left, mut s) = robot("left", 400.0, 400.0, t, seq);
+        s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
+            start: 0.9,
+            duration: 0.5,
+            target_kp: diag6(250.0).to_wire(),
+            reason: "test".into(),
+        }];
+        (left, s)
+    };
+    logic.on_sim_time(0.99);
+    for (id, s) in [
+        robot("left", 500.0, 500.0, 0.99, 1),
+        robot("right", 500.0, 500.0, 0.99, 1),
+    ] {
+        assert!(logic.on_state(id, s).commands.is_empty());
+    }
+    logic.on_sim_time(1.0);
+    for (id, s) in [left_at(1.0, 2), left_at(1.01, 3)] {
+        assert!(
+            logic.on_state(id, s).commands.is_empty(),
+            "waits for the right"
+        );
+    }
+    let (right, s) = robot("right", 500.0, 500.0, 1.0, 2);
+    let out = logic.on_state(right, s);
+    assert!(!out.commands.is_empty(), "the team is compensated");
+    for c in &out.commands {
+        assert!((c.ramp_start - 1.05).abs() < 1e-12, "{}", c.ramp_start);
+        assert!((c.ramp_start + c.ramp_duration - 1.4).abs() < 1e-12);
+    }
+}
+
 /// An announced change is planned from every partner's state of its instant: the
 /// right's state stamped with the announcement may reach the coordinator after the
 /// simulator's clock ran past SNAPSHOT_WAIT (a loaded host, a lock-step world), and the
