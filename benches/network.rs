@@ -50,6 +50,15 @@ struct Options {
     no_observers: bool,
 }
 
+const USAGE: &str = "cargo bench --bench network -- [--weakenings N] [--lockstep-runs N] [--json] [--insecure] [--no-observers] [--router] [--realtime-priority P]
+  --weakenings         unannounced weakenings timed in the real-time demo (default 100)
+  --lockstep-runs      lock-step demos whose real-time factor is measured (default 3)
+  --json               one JSON document instead of the table
+  --insecure           no TLS, no access control (default: mutual TLS over QUIC)
+  --no-observers       part 4 alone, without the stopped and the slow Python reader
+  --router             the services as clients of `dyad router` instead of peers
+  --realtime-priority  the demos' services under SCHED_FIFO at P (`dyad demo --realtime-priority`)";
+
 fn options() -> Result<Options, Error> {
     let mut o = Options {
         weakenings: 100,
@@ -75,8 +84,13 @@ fn options() -> Result<Options, Error> {
                 o.realtime_priority =
                     Some(args.next().ok_or("--realtime-priority PRIORITY")?.parse()?)
             }
-            // cargo bench passes --bench; other harness flags are not ours.
-            _ => {}
+            "--help" | "-h" => {
+                println!("{USAGE}");
+                std::process::exit(0);
+            }
+            // cargo bench passes --bench.
+            "--bench" => {}
+            other => return Err(format!("unknown argument {other:?}\n{USAGE}").into()),
         }
     }
     if o.weakenings == 0 || o.lockstep_runs == 0 {

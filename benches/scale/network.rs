@@ -33,15 +33,15 @@ fn coordinator_config(
     Ok(path)
 }
 
-/// The wrench box of config/coordinator/two-pandas.toml (world, N and N·m).
+/// The wrench box of config/coordinator/two-pandas.toml's policy (world, N and N·m), as
+/// the daemon loads it.
 pub(super) fn reference_wrench_box() -> Result<dyad_decide::WrenchBox, Error> {
     let root = env!("CARGO_MANIFEST_DIR");
-    let text = std::fs::read_to_string(format!("{root}/config/coordinator/two-pandas.toml"))?;
-    let c: toml::Table = toml::from_str(&text)?;
-    let b = c
-        .get("wrench_box")
-        .ok_or("no [wrench_box] in the reference coordinator")?;
-    Ok(b.clone().try_into()?)
+    let path = format!("{root}/config/coordinator/two-pandas.toml");
+    let c = dyad_coordinator::CoordinatorConfig::load(&path)?;
+    Ok(c.policy
+        .wrench_box
+        .ok_or("no [policy.wrench_box] in the reference coordinator")?)
 }
 
 /// utime + stime of `pid` (s).

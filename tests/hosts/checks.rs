@@ -184,7 +184,7 @@ pub(super) fn arm_cut(b: &Run) {
         .and_then(|r| r.split(',').next())
         .and_then(|n| n.trim().parse().ok());
     println!(
-        "left arm's team link cut (lock-step; its robot link up): cut at sim time {cut_sim:.3} s; the coordinator's partner-silent alarm heard {:.1} ms after the cut (stamped {:.1} ms of sim time after it); left's coordinator-lost raised {:.1} ms after the cut; left's safe hold: {}; the simulator's repeated torques {repeated}",
+        "left arm's team link cut (real time; its robot link up): cut at sim time {cut_sim:.3} s; the coordinator's partner-silent alarm heard {:.1} ms after the cut (stamped {:.1} ms of sim time after it); left's coordinator-lost raised {:.1} ms after the cut; left's safe hold: {}; the simulator's repeated torques {repeated}",
         (silent_at - cut) * 1e3,
         (silent_sim - cut_sim) * 1e3,
         (lost - cut) * 1e3,
