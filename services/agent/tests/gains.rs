@@ -424,11 +424,14 @@ async fn commands_need_the_live_coordinators_epoch() {
     )
     .await
     .unwrap();
-    let s = until("the genuine command applied", &mut rig.states, |st| {
-        st.applied_command.is_some()
-    })
-    .await;
-    assert_eq!(s.kp.unwrap(), diag6(700.0));
+    applied_alone(rig, "the genuine command applied", epoch, 700.0).await;
+}
+
+/// Waits for the state that shows command 1 of `epoch` applied (`what`), at K_Px = `k`·I;
+/// stops the agent, which applied that one command only.
+async fn applied_alone(mut rig: Rig, what: &str, epoch: u64, k: f64) {
+    let s = until(what, &mut rig.states, |st| st.applied_command.is_some()).await;
+    assert_eq!(s.kp.unwrap(), diag6(k));
     assert_eq!(
         s.applied_command,
         Some(CommandRef {
@@ -466,18 +469,5 @@ async fn an_early_command_of_the_live_epoch_waits_for_its_coordinator() {
     assert!(s.applied_command.is_none());
     assert!(s.rejected.is_empty(), "held, not refused: {:?}", s.rejected);
     let _coordinator = coordinator_presence(&rig.hub, &rig.team, epoch).await;
-    let s = until("the held command applied", &mut rig.states, |st| {
-        st.applied_command.is_some()
-    })
-    .await;
-    assert_eq!(s.kp.unwrap(), diag6(650.0));
-    assert_eq!(
-        s.applied_command,
-        Some(CommandRef {
-            epoch,
-            command_id: 1
-        })
-    );
-    let summary = rig.stop().await;
-    assert_eq!(summary.commands_applied, 1, "{summary:?}");
+    applied_alone(rig, "the held command applied", epoch, 650.0).await;
 }
