@@ -6,11 +6,9 @@
 
 mod support;
 
-use std::path::Path;
 use std::time::Duration;
 
-use dyad_agent::AgentConfig;
-use dyad_bus::{SubscribeOptions, ZenohSettings, free_local_port};
+use dyad_bus::SubscribeOptions;
 use dyad_model::log3;
 use dyad_proto::convert::FromWire;
 use dyad_proto::{Id, PartnerState, keys};
@@ -55,13 +53,7 @@ fn stiffness_at(states: &[PartnerState], from: f64, to: f64) -> Matrix6<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_push_deflects_the_arm_by_its_published_compliance() {
     dyad_testkit::init_tracing("info");
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/agents/left.toml");
-    let mut config = AgentConfig::load(&path).expect("the shipped left-arm config");
-    let port = free_local_port().expect("a free port");
-    let hub = dyad_bus::open(&ZenohSettings::listen_on(port))
-        .await
-        .expect("hub session");
-    config.zenoh = ZenohSettings::connect_to(port);
+    let (config, hub) = support::plant_link::shipped_left_on_a_hub().await;
     let team = Id::team(config.team.clone()).expect("team id");
     let arm = Id::new(config.id.clone()).expect("arm id");
     let mut states = dyad_bus::subscribe_with::<PartnerState>(

@@ -7,11 +7,9 @@
 
 mod support;
 
-use std::path::Path;
 use std::time::Duration;
 
 use dyad_agent::AgentConfig;
-use dyad_bus::{ZenohSettings, free_local_port};
 use nalgebra::Vector6;
 use support::plant_link::{PlantLink, PlantSample, ee_wrench};
 use tokio::sync::watch;
@@ -38,13 +36,7 @@ fn rates(samples: &[PlantSample], from: usize) -> (f64, Vec<usize>) {
 
 /// One run of the agent on its plant, made by `link`.
 async fn run(link: impl FnOnce(&AgentConfig) -> PlantLink) -> Vec<PlantSample> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/agents/left.toml");
-    let mut config = AgentConfig::load(&path).expect("the shipped left-arm config");
-    let port = free_local_port().expect("a free port");
-    let _hub = dyad_bus::open(&ZenohSettings::listen_on(port))
-        .await
-        .expect("hub session");
-    config.zenoh = ZenohSettings::connect_to(port);
+    let (config, _hub) = support::plant_link::shipped_left_on_a_hub().await;
     let robot = link(&config);
     let log = robot.log();
     let (_stop, stop_rx) = watch::channel(false);

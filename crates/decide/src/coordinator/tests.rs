@@ -82,6 +82,17 @@ fn left_weakens(compensate: bool) -> (Coordinator, Outputs, TeamStatus) {
     (logic, out, status)
 }
 
+/// The person's state at stiffness `k`·I (N/m) stamped `t` (s), rested at 400 N/m.
+fn person(k: f64, t: f64) -> (Id, PartnerState) {
+    let id = Id::new("human").unwrap();
+    let mut header = HeaderSource::new(id.clone()).next(t);
+    header.seq = (t * 100.0).round() as u64;
+    let rested = Matrix3::identity() * 400.0;
+    let grasp = Vector3::new(0.6, 0.0, 0.5);
+    let s = crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp);
+    (id, s)
+}
+
 /// A person's estimate and a robot, planning enabled; then the estimate falls to 60 %
 /// stamped `stamp` and is heard when the robot's clock is at `heard`: the ramp start
 /// of the compensating command, with `lead` (s).
@@ -90,26 +101,19 @@ fn human_ramp_start(lead: f64, stamp: f64, heard: f64) -> f64 {
         command_lead: lead,
         ..Policy::default()
     });
-    let rested = Matrix3::identity() * 400.0;
-    let grasp = Vector3::new(0.6, 0.0, 0.5);
-    let human = |k: f64, t: f64, seq: u64| {
-        let mut header = HeaderSource::new(Id::new("human").unwrap()).next(t);
-        header.seq = seq;
-        crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp)
-    };
-    let hid = Id::new("human").unwrap();
+    let (hid, h0) = person(400.0, 0.0);
     let (rid, r0) = robot("left", 500.0, 500.0, 0.0, 0);
     for id in [&rid, &hid] {
         logic.on_liveness(id.clone(), true);
     }
     logic.on_state(rid.clone(), r0);
-    logic.on_state(hid.clone(), human(400.0, 0.0, 0));
+    logic.on_state(hid.clone(), h0);
     assert!(logic.enable_planning().commands.is_empty());
     // The robot runs ahead (lock-step: the person's process is not in the loop).
     logic.on_sim_time(heard);
     let (_, r1) = robot("left", 500.0, 500.0, heard, 1);
     logic.on_state(rid, r1);
-    let out = logic.on_state(hid, human(240.0, stamp, 1));
+    let out = logic.on_state(hid, person(240.0, stamp).1);
     assert_eq!(out.commands.len(), 1, "the robot stiffens for the person");
     out.commands[0].ramp_start
 }
@@ -125,17 +129,6 @@ fn a_human_estimate_ramps_from_its_stamp_not_from_when_it_was_heard() {
     assert_eq!(late, on_time, "heard 50 ms later, within the 0.2 s lead");
     let past = human_ramp_start(0.01, 1.0, 1.05);
     assert!((past - 1.06).abs() < 1e-12, "lead passed: from now, {past}");
-}
-
-/// The person's state at stiffness `k`·I (N/m) stamped `t` (s), rested at 400 N/m.
-fn person(k: f64, t: f64) -> (Id, PartnerState) {
-    let id = Id::new("human").unwrap();
-    let mut header = HeaderSource::new(id.clone()).next(t);
-    header.seq = (t * 100.0).round() as u64;
-    let rested = Matrix3::identity() * 400.0;
-    let grasp = Vector3::new(0.6, 0.0, 0.5);
-    let s = crate::human_state(header, &(Matrix3::identity() * k), &rested, &grasp);
-    (id, s)
 }
 
 /// The left robot's state at full strength, stamped `t` (s).
@@ -243,6 +236,19 @@ fn an_unannounced_change_ramps_from_its_stamp_not_from_the_simulators_clock() {
     );
 }
 
+/// The left robot at own gains `own`·I stamped `t` (s), announcing a ramp of its own gains
+/// to 250 1/s² from `start` (s) for `duration` (s).
+fn ramping_left(own: f64, t: f64, seq: u64, start: f64, duration: f64) -> (Id, PartnerState) {
+    let (left, mut s) = robot("left", own, own, t, seq);
+    s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
+        start,
+        duration,
+        target_kp: diag6(250.0).to_wire(),
+        reason: "test".into(),
+    }];
+    (left, s)
+}
+
 /// Two robots, planning enabled, a 3 ms lead; the simulator's status says `heard`
 /// before both arms' states stamped 1 s arrive (the right's first), the left's
 /// announcing the ramp to 250 1/s² it began at 0.9 s (0.5 s long): the compensating
@@ -255,13 +261,7 @@ fn joined_ramp(heard: f64) -> (f64, f64) {
     logic.on_sim_time(heard);
     let (right, s) = robot("right", 500.0, 500.0, 1.0, 1);
     assert!(logic.on_state(right, s).commands.is_empty());
-    let (left, mut s) = robot("left", 400.0, 400.0, 1.0, 1);
-    s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
-        start: 0.9,
-        duration: 0.5,
-        target_kp: diag6(250.0).to_wire(),
-        reason: "test".into(),
-    }];
+    let (left, s) = ramping_left(400.0, 1.0, 1, 0.9, 0.5);
     let out = logic.on_state(left, s);
     assert!(!out.commands.is_empty(), "the team is compensated");
     // Every command joins the ramp alike.
@@ -292,25 +292,15 @@ fn an_announced_ramp_under_way_is_joined_from_its_stamp() {
 
 /// A ramp under way is joined `command_lead` (here 50 ms) from the stamp of the state
 /// that first showed it, though the announcing arm's next state (10 ms on) comes before
-/// its partner's of the first instant: the plan is made for that instant, as the offline runner makes it (over the
-/// network it was once joined from the next state, 10 ms late: 65.3 µm against 57.2 µm
-/// offline in two-pandas-unannounced-ramp, 2026-12-24).
+/// its partner's of the first instant: the plan is made for that instant, as the offline
+/// runner makes it (over the network it was once joined from the next state, 10 ms late:
+/// 65.3 µm against 57.2 µm offline in two-pandas-unannounced-ramp, 2026-12-24).
 #[test]
 fn a_ramp_under_way_is_joined_from_the_state_that_first_showed_it() {
     let mut logic = planning_pair(Policy {
         command_lead: 0.05,
         ..Policy::default()
     });
-    let left_at = |t: f64, seq: u64| {
-        let (left, mut s) = robot("left", 400.0, 400.0, t, seq);
-        s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
-            start: 0.9,
-            duration: 0.5,
-            target_kp: diag6(250.0).to_wire(),
-            reason: "test".into(),
-        }];
-        (left, s)
-    };
     logic.on_sim_time(0.99);
     for (id, s) in [
         robot("left", 500.0, 500.0, 0.99, 1),
@@ -319,7 +309,10 @@ fn a_ramp_under_way_is_joined_from_the_state_that_first_showed_it() {
         assert!(logic.on_state(id, s).commands.is_empty());
     }
     logic.on_sim_time(1.0);
-    for (id, s) in [left_at(1.0, 2), left_at(1.01, 3)] {
+    for (id, s) in [
+        ramping_left(400.0, 1.0, 2, 0.9, 0.5),
+        ramping_left(400.0, 1.01, 3, 0.9, 0.5),
+    ] {
         assert!(
             logic.on_state(id, s).commands.is_empty(),
             "waits for the right"
@@ -349,13 +342,7 @@ fn an_announced_change_waits_for_every_partners_state_of_its_instant() {
             assert!(logic.on_state(id, s).commands.is_empty());
         }
         logic.on_sim_time(0.5);
-        let (left, mut s) = robot("left", 500.0, 500.0, 0.5, 2);
-        s.planned_ramps = vec![dyad_proto::messages::PlannedRamp {
-            start: 1.0,
-            duration: 0.0,
-            target_kp: diag6(250.0).to_wire(),
-            reason: "test".into(),
-        }];
+        let (left, s) = ramping_left(500.0, 0.5, 2, 1.0, 0.0);
         assert!(logic.on_state(left, s).commands.is_empty(), "waits");
         logic.on_sim_time(0.53);
         logic.tick().commands

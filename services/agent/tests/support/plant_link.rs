@@ -12,6 +12,20 @@ use dyad_model::Se3;
 use dyad_plant::{ArmSpec, Attachment, Plant, PlantConfig, WrenchStep};
 use nalgebra::{DVector, Vector3, Vector6};
 
+/// The shipped left-arm config (config/agents/left.toml) connected to a hub session that
+/// listens on a free loopback port: the config and the hub.
+pub async fn shipped_left_on_a_hub() -> (AgentConfig, dyad_bus::Session) {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/agents/left.toml");
+    let mut config = AgentConfig::load(&path).expect("the shipped left-arm config");
+    let port = dyad_bus::free_local_port().expect("a free port");
+    let hub = dyad_bus::open(&dyad_bus::ZenohSettings::listen_on(port))
+        .await
+        .expect("hub session");
+    config.zenoh = dyad_bus::ZenohSettings::connect_to(port);
+    (config, hub)
+}
+
 /// The arm of `config` (its `[arm]` or its scenario's robot) simulated in this process
 /// for `duration` (s of robot clock) under `wrenches` on its end effector (see
 /// [`ee_wrench`]).
