@@ -27,9 +27,8 @@ pub struct TorqueLimiter {
     /// or what the robot says it holds ([`TorqueLimiter::hold`]).
     last: DVector<f64>,
     has_last: bool,
-    /// Taken off the next step (N·m): the rounding of a `last` the robot published as
-    /// f32.
-    margin: DVector<f64>,
+    /// Whether `last` is the robot's f32 report rather than the limiter's own output.
+    last_reported: bool,
     stats: LimiterStats,
 }
 
@@ -82,7 +81,7 @@ impl TorqueLimiter {
             effort: DVector::from_iterator(limits.len(), limits.iter().map(|l| l.effort)),
             last: DVector::zeros(limits.len()),
             has_last: false,
-            margin: DVector::zeros(limits.len()),
+            last_reported: false,
             stats: LimiterStats::default(),
         })
     }
@@ -98,11 +97,9 @@ impl TorqueLimiter {
         if tau_j_d.len() != self.last.len() {
             return;
         }
-        for i in 0..tau_j_d.len() {
-            self.last[i] = tau_j_d[i];
-            self.margin[i] = 0.5 * f64::from(f32::EPSILON) * tau_j_d[i].abs();
-        }
+        self.last.copy_from(tau_j_d);
         self.has_last = true;
+        self.last_reported = true;
     }
 
     /// The torque to send at `time` (s) for the law's `tau` (N·m, gravity included) with
@@ -124,13 +121,18 @@ impl TorqueLimiter {
         for i in 0..tau.len() {
             let mut cmd = tau[i] - gravity[i];
             if self.has_last {
-                let step = (self.step[i] - self.margin[i]).max(0.0);
+                // Half an f32 ulp of a reported `last` off the step.
+                let margin = if self.last_reported {
+                    0.5 * f64::from(f32::EPSILON) * self.last[i].abs()
+                } else {
+                    0.0
+                };
+                let step = (self.step[i] - margin).max(0.0);
                 cmd = cmd.clamp(self.last[i] - step, self.last[i] + step);
             }
             let out = (cmd + gravity[i]).clamp(-self.effort[i], self.effort[i]);
             correction = correction.max((out - tau[i]).abs());
             self.last[i] = out - gravity[i];
-            self.margin[i] = 0.0;
             tau[i] = out;
         }
         if correction > LIMITER_TOLERANCE {
@@ -139,6 +141,7 @@ impl TorqueLimiter {
         }
         self.stats.max_correction = self.stats.max_correction.max(correction);
         self.has_last = true;
+        self.last_reported = false;
     }
 
     pub fn stats(&self) -> LimiterStats {
