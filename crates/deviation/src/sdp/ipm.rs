@@ -59,14 +59,17 @@ pub(crate) struct Settings {
 impl Default for Settings {
     /// The plan's: the remaining deficit's error goes as √gap where strict
     /// complementarity fails, so 1e-9 (a7e4f8e) left up to 1.6e-5 ‖D‖ against cvxpy on
-    /// tests/plan_optimality.rs's teams; 1e-11 with two refinement passes leaves the
-    /// disagreements to Clarabel's inaccurate solves, at ~1.5× the iterations.
+    /// tests/plan_optimality.rs's teams; 1e-11 leaves the disagreements to Clarabel's
+    /// inaccurate solves, at ~1.5× the iterations. One refinement pass leaves the same 21
+    /// of its 240 teams beyond 1e-6 ‖D‖ as two did (worst 1.37e-5 against 1.36e-5, the
+    /// certificates' figures alike) for 12 % fewer instructions per plan at n = 2, 8 % at
+    /// 8 (scale bench, binding envelope, under callgrind).
     fn default() -> Self {
         Self {
             max_iterations: 80,
             tolerance: 1e-11,
             acceptable: 1e-9,
-            refinement: 2,
+            refinement: 1,
         }
     }
 }
