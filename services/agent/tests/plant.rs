@@ -90,7 +90,11 @@ async fn a_push_deflects_the_arm_by_its_published_compliance() {
     while let Some(r) = states.try_recv() {
         received.push(r.msg);
     }
-    assert!(received.len() > 100, "{} states", received.len());
+    // The in-process plant runs faster than real time (3.5 s in ~35 ms) and the team side
+    // publishes the newest tick it sees, dropping the rest: how many of the 351 states
+    // arrive depends on the host (98 in a full test run beside a build, more alone). Each
+    // measured window needs one (`stiffness_at` says which has none).
+    assert!(!received.is_empty(), "no states");
 
     let f = push();
     for (from, to, k_nominal) in [(1.5, 2.0, 500.0), (3.0, 3.5, 250.0)] {
