@@ -83,7 +83,7 @@ impl Coordinator {
         let dead_band = self.cfg.dead_band;
         let rec = self.partners.entry(id.clone()).or_default();
         let first = rec.state.is_none();
-        note_ramp(rec, &id, &state, now);
+        note_ramp(rec, &id, &state);
         let kind = state.kind;
         let seq = state.header.seq;
         rec.receive(state);
@@ -264,13 +264,19 @@ impl Coordinator {
     }
 }
 
-/// Announced ramps: the first one that has not ended is what the partner's own gains are
-/// heading to; an ended one is forgotten.
-fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerView, now: f64) {
+/// Announced ramps: the first one that has not ended by the state's stamp is what the
+/// partner's own gains are heading to; one ended by then is forgotten. Judged at the
+/// state's own time, not the coordinator's clock: the simulator's status runs ahead of the
+/// states on a loaded host, and a state stamped before a step, heard after it, still shows
+/// the old own gains, which read as an unannounced change back (two-pandas-weave over the
+/// network: its 5 s step uncompensated until a re-plan, 19.1 µm against 0.002 µm offline,
+/// where each state is heard at its stamp).
+fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerView) {
+    let at = state.header.stamp;
     if let Some(r) = state
         .planned_ramps
         .iter()
-        .find(|r| r.start + r.duration > now)
+        .find(|r| r.start + r.duration > at)
     {
         if rec.ramp.as_ref() != Some(r) {
             tracing::info!(partner = %id, start = r.start, duration = r.duration, reason = %r.reason, "ramp announced");
@@ -279,7 +285,7 @@ fn note_ramp(rec: &mut PartnerRecord, id: &Id, state: &PartnerView, now: f64) {
     } else if rec
         .ramp
         .as_ref()
-        .is_some_and(|r| r.start + r.duration <= now)
+        .is_some_and(|r| r.start + r.duration <= at)
     {
         rec.ramp = None;
     }

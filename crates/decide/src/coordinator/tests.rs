@@ -327,6 +327,50 @@ fn a_ramp_under_way_is_joined_from_the_state_that_first_showed_it() {
     }
 }
 
+/// A state stamped before an announced step, heard after the simulator's clock passed
+/// it (a loaded host), still shows the old own gains: the step is what they are heading
+/// to, not an unannounced change back, so nothing is re-planned. (Judged at the
+/// coordinator's clock, the ramp was forgotten, the old gains read as a recovery and the
+/// new ones as a fresh weakening: two-pandas-weave's 5 s step went uncompensated over the
+/// network until the re-plan took effect.)
+#[test]
+fn a_state_from_before_an_announced_step_heard_after_it_changes_no_plan() {
+    let mut logic = planning_pair(Policy {
+        command_lead: 0.2,
+        ..Policy::default()
+    });
+    logic.on_sim_time(4.5);
+    let (right, s) = robot("right", 500.0, 500.0, 4.5, 1);
+    assert!(logic.on_state(right, s).commands.is_empty());
+    let (left, s) = ramping_left(500.0, 4.5, 1, 5.0, 0.0);
+    let out = logic.on_state(left, s);
+    assert!(
+        !out.commands.is_empty(),
+        "the announced step is compensated"
+    );
+    assert!(
+        out.commands
+            .iter()
+            .all(|c| (c.ramp_start - 5.0).abs() < 1e-12)
+    );
+    // The simulator's clock runs past the step before the arms' states of 4.99 s arrive.
+    logic.on_sim_time(5.05);
+    for (id, s) in [
+        ramping_left(500.0, 4.99, 50, 5.0, 0.0),
+        robot("right", 500.0, 500.0, 4.99, 50),
+    ] {
+        let out = logic.on_state(id.clone(), s);
+        assert!(
+            out.commands.is_empty(),
+            "{id} at 4.99 s: {:?}",
+            out.commands
+        );
+    }
+    // After the step: the new own gains are those planned for.
+    let (left, s) = robot("left", 250.0, 250.0, 5.0, 51);
+    assert!(logic.on_state(left, s).commands.is_empty());
+}
+
 /// An announced change is planned from every partner's state of its instant: the
 /// right's state stamped with the announcement may reach the coordinator after the
 /// simulator's clock ran past SNAPSHOT_WAIT (a loaded host, a lock-step world), and the
