@@ -13,7 +13,7 @@
 //! program's ([`Program::factor`]); its solves get iterative refinement against the
 //! matrix applied term by term.
 
-use nalgebra::{DVector, Matrix6};
+use nalgebra::{DVector, Matrix6, linalg::SymmetricTridiagonal};
 
 use super::kernels::{cholesky, spd_inverse};
 use super::svec::{SvecMatrix, skron_into, smat, svec};
@@ -184,21 +184,25 @@ fn sym_product(a: &Matrix6<f64>, b: &Matrix6<f64>) -> Matrix6<f64> {
 
 /// The largest α ≤ `limit` with s + α Δs positive definite, to within 0.1 % from below:
 /// `limit` itself when the Cholesky factor of s + limit·Δs exists, else halvings to the
-/// first α that is inside and a bisection between it and its double (a 6×6 factor is
-/// ~10 times cheaper than its eigenvalues, and only the cones that limit the step get
-/// here). 0 when s itself is not inside, or the direction or `limit` is not finite (a
-/// NaN step would halve forever).
-fn cone_step(s: &Matrix6<f64>, ds: &Matrix6<f64>, limit: f64) -> f64 {
+/// first α that is inside and a bisection between it and its double. The trials after
+/// the first are not Cholesky factors: with s = L Lᵀ, s + α Δs = L (I + α M) Lᵀ, M =
+/// L⁻¹ Δs L⁻ᵀ, and M = Q T Qᵀ with T tridiagonal, so each trial is the O(6) pivot
+/// recurrence of I + α T (a 6×6 factor cost 25 of them per limiting cone, a fifth of the
+/// plan at n = 2). 0 when s itself is not inside, or the direction or `limit` is not
+/// finite (a NaN step would halve forever).
+pub(crate) fn cone_step(s: &Matrix6<f64>, ds: &Matrix6<f64>, limit: f64) -> f64 {
     if !(limit > 0.0 && limit.is_finite() && ds.iter().all(|v| v.is_finite())) {
         return 0.0;
     }
-    let inside = |alpha: f64| cholesky(&(s + ds * alpha)).is_some();
-    if inside(limit) {
+    if cholesky(&(s + ds * limit)).is_some() {
         return limit;
     }
+    let Some(pencil) = Pencil::new(s, ds) else {
+        return 0.0;
+    };
     let mut hi = limit;
     let mut lo = 0.5 * limit;
-    while !inside(lo) {
+    while !pencil.inside(lo) {
         hi = lo;
         lo *= 0.5;
         if lo < 1e-18 * limit {
@@ -207,13 +211,53 @@ fn cone_step(s: &Matrix6<f64>, ds: &Matrix6<f64>, limit: f64) -> f64 {
     }
     for _ in 0..10 {
         let mid = 0.5 * (lo + hi);
-        if inside(mid) {
+        if pencil.inside(mid) {
             lo = mid;
         } else {
             hi = mid;
         }
     }
     lo
+}
+
+/// s + α Δs as I + α T (see [`cone_step`]): T's diagonal and off-diagonal.
+struct Pencil {
+    diagonal: [f64; 6],
+    off_diagonal: [f64; 5],
+}
+
+impl Pencil {
+    /// `None` when s is not positive definite.
+    fn new(s: &Matrix6<f64>, ds: &Matrix6<f64>) -> Option<Self> {
+        let l = cholesky(s)?;
+        // M = L⁻¹ (L⁻¹ Δs)ᵀ, Δs symmetric.
+        let half = l.solve_lower_triangular(ds)?;
+        let m = l.solve_lower_triangular(&half.transpose())?;
+        let t = SymmetricTridiagonal::new((m + m.transpose()) * 0.5);
+        let (d, e) = (t.diagonal(), t.off_diagonal());
+        Some(Self {
+            diagonal: d.into(),
+            off_diagonal: e.into(),
+        })
+    }
+
+    /// Whether I + α T is positive definite: every pivot of its LDLᵀ positive.
+    fn inside(&self, alpha: f64) -> bool {
+        // A NaN pivot is outside too.
+        let positive = |p: f64| p.partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater);
+        let mut pivot = 1.0 + alpha * self.diagonal[0];
+        if !positive(pivot) {
+            return false;
+        }
+        for (d, e) in self.diagonal[1..].iter().zip(&self.off_diagonal) {
+            let coupling = alpha * e;
+            pivot = 1.0 + alpha * d - coupling * coupling / pivot;
+            if !positive(pivot) {
+                return false;
+            }
+        }
+        true
+    }
 }
 
 fn row_step(s: f64, ds: f64, limit: f64) -> f64 {

@@ -17,35 +17,39 @@ pub(crate) fn cholesky<const N: usize>(a: &SMatrix<f64, N, N>) -> Option<SMatrix
 
 /// [`cholesky`] overwriting `a` with L; false (and `a` garbage) when a pivot is not
 /// positive.
+#[allow(
+    clippy::needless_range_loop,
+    reason = "index loops over arrays of the constant length N: 8–10 % fewer instructions per \
+              plan than zipped iterators over sub-slices (callgrind, scale bench)"
+)]
 pub(crate) fn cholesky_in_place<const N: usize>(a: &mut SMatrix<f64, N, N>) -> bool {
-    let s = a.as_mut_slice();
-    // Right-looking, column by column: the update of column j by column k runs down
-    // contiguous memory (split borrows, so the loops carry no bounds checks).
+    // Right-looking, column by column, on the storage's columns as arrays of a constant
+    // length: the update of column j by column k runs down contiguous memory, with no
+    // bounds checks and, at N = 6, no loops left (the cone steps' test of a 6×6 matrix).
+    let m = &mut a.data.0;
     for k in 0..N {
-        let (done, rest) = s.split_at_mut(N * (k + 1));
-        let col_k = &mut done[N * k..];
-        let d = col_k[k];
+        let d = m[k][k];
         if !(d > 0.0 && d.is_finite()) {
             return false;
         }
         let pivot = d.sqrt();
-        col_k[k] = pivot;
         let inv = 1.0 / pivot;
-        for v in &mut col_k[k + 1..] {
-            *v *= inv;
+        let mut col_k = m[k];
+        col_k[k] = pivot;
+        for i in k + 1..N {
+            col_k[i] *= inv;
         }
-        let col_k = &col_k[..];
-        for (j, col_j) in rest.chunks_exact_mut(N).enumerate() {
-            let j = j + k + 1;
+        m[k] = col_k;
+        for j in k + 1..N {
             let ljk = col_k[j];
-            for (x, y) in col_j[j..].iter_mut().zip(&col_k[j..]) {
-                *x -= y * ljk;
+            for i in j..N {
+                m[j][i] -= col_k[i] * ljk;
             }
         }
     }
-    for (j, col) in s.chunks_exact_mut(N).enumerate() {
-        for v in &mut col[..j] {
-            *v = 0.0;
+    for j in 1..N {
+        for i in 0..j {
+            m[j][i] = 0.0;
         }
     }
     true
@@ -56,27 +60,25 @@ pub(crate) fn cholesky_solve<const N: usize>(
     l: &SMatrix<f64, N, N>,
     b: &SVector<f64, N>,
 ) -> SVector<f64, N> {
-    let s = l.as_slice();
-    let mut x = *b;
-    let xs = x.as_mut_slice();
+    let l = &l.data.0;
+    let mut x = b.data.0[0];
     // L y = b (forward, column-oriented), then Lᵀ x = y (backward, dot products down
     // the columns of L).
-    for (k, col) in s.chunks_exact(N).enumerate() {
-        let xk = xs[k] / col[k];
-        xs[k] = xk;
-        for (x, c) in xs[k + 1..].iter_mut().zip(&col[k + 1..]) {
-            *x -= c * xk;
+    for k in 0..N {
+        let xk = x[k] / l[k][k];
+        x[k] = xk;
+        for i in k + 1..N {
+            x[i] -= l[k][i] * xk;
         }
     }
-    for (k, col) in s.chunks_exact(N).enumerate().rev() {
-        let dot: f64 = xs[k + 1..]
-            .iter()
-            .zip(&col[k + 1..])
-            .map(|(x, c)| x * c)
-            .sum();
-        xs[k] = (xs[k] - dot) / col[k];
+    for k in (0..N).rev() {
+        let mut dot = 0.0;
+        for i in k + 1..N {
+            dot += x[i] * l[k][i];
+        }
+        x[k] = (x[k] - dot) / l[k][k];
     }
-    x
+    SVector::from(x)
 }
 
 /// a⁻¹ = L⁻ᵀ L⁻¹ from the factor L of a ([`cholesky`]).
@@ -94,32 +96,32 @@ pub(crate) fn cholesky_inverse_into<const N: usize>(
     out: &mut SMatrix<f64, N, N>,
     scratch: &mut SMatrix<f64, N, N>,
 ) {
-    let s = l.as_slice();
+    let l = &l.data.0;
     // X = L⁻¹ (lower triangular), column by column: L X e_j = e_j by forward
     // substitution down the columns of L.
-    let x = scratch;
-    x.fill(0.0);
-    for (j, xj) in x.as_mut_slice().chunks_exact_mut(N).enumerate() {
+    let x = &mut scratch.data.0;
+    for (j, xj) in x.iter_mut().enumerate() {
+        *xj = [0.0; N];
         xj[j] = 1.0;
-        for (k, col) in s.chunks_exact(N).enumerate().skip(j) {
-            let v = xj[k] / col[k];
+        for k in j..N {
+            let v = xj[k] / l[k][k];
             xj[k] = v;
-            for (x, c) in xj[k + 1..].iter_mut().zip(&col[k + 1..]) {
-                *x -= c * v;
+            for i in k + 1..N {
+                xj[i] -= l[k][i] * v;
             }
         }
     }
     // a⁻¹ = Xᵀ X: entry (i, j), i ≥ j, is the dot product of columns i and j of X from
     // row i down.
-    let xs = x.as_slice();
-    let os = out.as_mut_slice();
+    let o = &mut out.data.0;
     for j in 0..N {
-        let xj = &xs[N * j..N * j + N];
         for i in j..N {
-            let xi = &xs[N * i..N * i + N];
-            let v: f64 = xi[i..].iter().zip(&xj[i..]).map(|(a, b)| a * b).sum();
-            os[i + N * j] = v;
-            os[j + N * i] = v;
+            let mut v = 0.0;
+            for (a, b) in x[i][i..].iter().zip(&x[j][i..]) {
+                v += a * b;
+            }
+            o[j][i] = v;
+            o[i][j] = v;
         }
     }
 }
@@ -130,11 +132,11 @@ pub(crate) fn rank_one_lower<const N: usize>(
     w: f64,
     g: &SVector<f64, N>,
 ) {
-    let gs = g.as_slice();
-    for (j, col) in a.as_mut_slice().chunks_exact_mut(N).enumerate() {
-        let wg = w * gs[j];
-        for (x, gi) in col[j..].iter_mut().zip(&gs[j..]) {
-            *x += wg * gi;
+    let g = &g.data.0[0];
+    for (j, col) in a.data.0.iter_mut().enumerate() {
+        let wg = w * g[j];
+        for i in j..N {
+            col[i] += wg * g[i];
         }
     }
 }

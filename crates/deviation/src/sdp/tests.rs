@@ -4,7 +4,7 @@
 use nalgebra::{DVector, Matrix6};
 
 use super::blocks::{Block, BlockCone, BlockProgram, BlockRow};
-use super::ipm::{Program, Settings, solve};
+use super::ipm::{Program, Settings, cone_step, solve};
 use super::svec::{SVEC, Svec, SvecMatrix, smat, svec};
 
 /// SplitMix64, uniform in [−1, 1).
@@ -201,4 +201,42 @@ fn fixed_directions_stay_fixed() {
         (&a.x - &b.x).amax()
     );
     let _ = smat(&svec(&Matrix6::identity()));
+}
+
+/// The cone step is the boundary of s + α Δs ≽ 0 to within 0.1 % from below, α* =
+/// 1/λ_max(−L⁻¹ Δs L⁻ᵀ) from the eigenvalues, on well and badly conditioned pairs (the
+/// planner's slacks near the optimum): `limit` when α* is beyond it, 0 for an s outside.
+#[test]
+fn the_cone_step_is_the_boundary_from_below() {
+    let mut rng = Rng(11);
+    let mut limited = 0;
+    for case in 0..400 {
+        // Slack eigenvalues from 1 down to 10⁻¹⁰ in the later cases.
+        let q = rng.spd(0.5).symmetric_eigen().eigenvectors;
+        let spread = 10f64.powi(-((case % 11) as i32));
+        let d = nalgebra::Vector6::from_fn(|i, _| spread.powf(i as f64 / 5.0));
+        let s = q * Matrix6::from_diagonal(&d) * q.transpose();
+        let ds = (rng.spd(0.0) - Matrix6::identity() * 1.2) * (0.5 + rng.next().abs()) * 3.0;
+        let ds = (ds + ds.transpose()) * 0.5;
+        let l = s.cholesky().expect("positive definite").l();
+        let l_inv = l.try_inverse().expect("invertible");
+        let m = l_inv * ds * l_inv.transpose();
+        let worst = (-(m + m.transpose()) * 0.5).symmetric_eigenvalues().max();
+        let exact = if worst > 0.0 { 1.0 / worst } else { f64::INFINITY };
+        let limit = 1.0 + rng.next().abs();
+        let step = cone_step(&s, &ds, limit);
+        if exact >= limit {
+            assert_eq!(step, limit, "case {case}: α* {exact:e} beyond the limit");
+        } else {
+            limited += 1;
+            assert!(
+                step <= exact * (1.0 + 1e-9) && step >= exact * (1.0 - 1e-3),
+                "case {case}: step {step:e} against α* {exact:e}"
+            );
+        }
+    }
+    assert!(limited > 100, "only {limited} cases limited the step");
+    let outside = -Matrix6::<f64>::identity();
+    assert_eq!(cone_step(&outside, &Matrix6::identity(), 1.0), 0.0);
+    assert_eq!(cone_step(&Matrix6::identity(), &(Matrix6::identity() * f64::NAN), 1.0), 0.0);
 }
