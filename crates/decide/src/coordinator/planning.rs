@@ -125,13 +125,22 @@ impl Coordinator {
             Some(Some(Timing::Announced { start, .. })) => SNAPSHOT_WAIT.max(0.5 * (start - s)),
             _ => SNAPSHOT_WAIT,
         };
+        // Every live partner must have reported at or after the plan's instant, not only
+        // after the snapshot: a partner planned from its newest state at or before the
+        // instant may still have one on the way that is newer than what it sent so far
+        // (the announcing arm's own 100 Hz state, after its off-grid announcement), and
+        // a plan made before it came would hang on the order of arrival.
         if let Some(s) = self.snapshot
             && self.now < s + wait(s)
-            && self.partners.values().any(|r| {
-                r.state.is_some() && !self.is_stale(r) && r.last_stamp.is_some_and(|t| t < s - 1e-9)
-            })
         {
-            return Outputs::default();
+            let instant = self.snapshot_instant(s);
+            if self.partners.values().any(|r| {
+                r.state.is_some()
+                    && !self.is_stale(r)
+                    && r.last_stamp.is_some_and(|t| t < instant - 1e-9)
+            }) {
+                return Outputs::default();
+            }
         }
         let snapshot = self.snapshot.take();
         let Some(timing) = self.pending.take() else {

@@ -413,6 +413,56 @@ fn an_announced_change_waits_for_every_partners_state_of_its_instant() {
     assert!(!logic.tick().commands.is_empty(), "planned without it");
 }
 
+/// The left robot's state `(id, s)` with its apparent mass `factor` times the test's
+/// (its stiffness to match).
+fn heavier((id, mut s): (Id, PartnerState), factor: f64, kp: f64) -> (Id, PartnerState) {
+    let lambda = Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 }) * factor;
+    s.apparent_mass = Some(lambda.to_wire());
+    s.stiffness = robot_world_stiffness(&lambda, &Matrix3::identity(), &diag6(kp)).to_wire();
+    (id, s)
+}
+
+/// The plan of an announced change is the same whatever order the partners' states of
+/// its instant arrive in: the left announces off the 100 Hz grid (0.503 s), and its own
+/// state of the plan's instant (0.51 s, the right's first after the announcement) may
+/// come after the right's. Planned on the right's arrival, the left was planned from its
+/// announcement, and the plan hung on the order (two-pandas-weave over the network: the
+/// phase after the 1 s step 19.7 nm from the offline runner's, 2026-12-24).
+#[test]
+fn an_announced_plan_does_not_hang_on_the_order_of_arrival() {
+    let plan = |left_first: bool| -> Vec<[f64; 6]> {
+        let mut logic = planning_pair(Policy::default());
+        logic.on_sim_time(0.49);
+        for (id, s) in [
+            robot("left", 500.0, 500.0, 0.49, 1),
+            robot("right", 500.0, 500.0, 0.49, 1),
+        ] {
+            assert!(logic.on_state(id, s).commands.is_empty());
+        }
+        logic.on_sim_time(0.505);
+        let (left, s) = ramping_left(500.0, 0.503, 2, 1.0, 0.0);
+        assert!(logic.on_state(left, s).commands.is_empty(), "waits");
+        let left = heavier(ramping_left(500.0, 0.51, 3, 1.0, 0.0), 1.05, 500.0);
+        let right = robot("right", 500.0, 500.0, 0.51, 2);
+        let order = if left_first {
+            [left, right]
+        } else {
+            [right, left]
+        };
+        logic.on_sim_time(0.512);
+        let mut commands = Vec::new();
+        for (id, s) in order {
+            commands.extend(logic.on_state(id, s).commands);
+        }
+        assert_eq!(commands.len(), 2, "one plan: {commands:?}");
+        commands
+            .iter()
+            .map(|c| std::array::from_fn(|i| c.kp[(i, i)]))
+            .collect()
+    };
+    assert_eq!(plan(true), plan(false));
+}
+
 /// A restarted coordinator (epoch 2) that has heard only the compensated right arm
 /// (running epoch 1's command) waits for the expected left arm instead of planning for
 /// the right alone — which relaxes it to nominal — and then keeps its gains.

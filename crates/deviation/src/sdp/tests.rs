@@ -222,7 +222,11 @@ fn the_cone_step_is_the_boundary_from_below() {
         let l_inv = l.try_inverse().expect("invertible");
         let m = l_inv * ds * l_inv.transpose();
         let worst = (-(m + m.transpose()) * 0.5).symmetric_eigenvalues().max();
-        let exact = if worst > 0.0 { 1.0 / worst } else { f64::INFINITY };
+        let exact = if worst > 0.0 {
+            1.0 / worst
+        } else {
+            f64::INFINITY
+        };
         let limit = 1.0 + rng.next().abs();
         let step = cone_step(&s, &ds, limit);
         if exact >= limit {
@@ -238,5 +242,8 @@ fn the_cone_step_is_the_boundary_from_below() {
     assert!(limited > 100, "only {limited} cases limited the step");
     let outside = -Matrix6::<f64>::identity();
     assert_eq!(cone_step(&outside, &Matrix6::identity(), 1.0), 0.0);
-    assert_eq!(cone_step(&Matrix6::identity(), &(Matrix6::identity() * f64::NAN), 1.0), 0.0);
+    assert_eq!(
+        cone_step(&Matrix6::identity(), &(Matrix6::identity() * f64::NAN), 1.0),
+        0.0
+    );
 }
