@@ -210,10 +210,10 @@ fn fixed_directions_stay_fixed() {
 fn the_cone_step_is_the_boundary_from_below() {
     let mut rng = Rng(11);
     let mut limited = 0;
-    for case in 0..400 {
+    for case in 0..400_i32 {
         // Slack eigenvalues from 1 down to 10⁻¹⁰ in the later cases.
         let q = rng.spd(0.5).symmetric_eigen().eigenvectors;
-        let spread = 10f64.powi(-((case % 11) as i32));
+        let spread = 10f64.powi(-(case % 11));
         let d = nalgebra::Vector6::from_fn(|i, _| spread.powf(i as f64 / 5.0));
         let s = q * Matrix6::from_diagonal(&d) * q.transpose();
         let ds = (rng.spd(0.0) - Matrix6::identity() * 1.2) * (0.5 + rng.next().abs()) * 3.0;
