@@ -125,19 +125,26 @@ impl Coordinator {
             Some(Some(Timing::Announced { start, .. })) => SNAPSHOT_WAIT.max(0.5 * (start - s)),
             _ => SNAPSHOT_WAIT,
         };
-        // Every live partner must have reported at or after the plan's instant, not only
-        // after the snapshot: a partner planned from its newest state at or before the
-        // instant may still have one on the way that is newer than what it sent so far
-        // (the announcing arm's own 100 Hz state, after its off-grid announcement), and
-        // a plan made before it came would hang on the order of arrival.
+        // An announced ramp's plan waits until every live partner has reported at or after
+        // the plan's instant, not only after the snapshot: a partner planned from its
+        // newest state at or before the instant may still have one on the way that is
+        // newer than what it sent so far (the announcing arm's own 100 Hz state, after its
+        // off-grid announcement), and a plan made before it came would hang on the order
+        // of arrival. A person's estimate waits for the snapshot only: its estimates come
+        // from outside the control loop, and waiting for the next one made robot-human's
+        // plans from the estimate after, 10 ms later (1 of 3 networked runs, 1.53 µm from
+        // offline).
         if let Some(s) = self.snapshot
             && self.now < s + wait(s)
         {
-            let instant = self.snapshot_instant(s);
+            let until = match self.pending {
+                Some(Some(Timing::Announced { .. })) => self.snapshot_instant(s),
+                _ => s,
+            };
             if self.partners.values().any(|r| {
                 r.state.is_some()
                     && !self.is_stale(r)
-                    && r.last_stamp.is_some_and(|t| t < instant - 1e-9)
+                    && r.last_stamp.is_some_and(|t| t < until - 1e-9)
             }) {
                 return Outputs::default();
             }
