@@ -249,6 +249,17 @@ fn ramping_left(own: f64, t: f64, seq: u64, start: f64, duration: f64) -> (Id, P
     (left, s)
 }
 
+/// Both robots at full strength, stamped and heard at `t` (s): nothing to command.
+fn both_at_full_strength(logic: &mut Coordinator, t: f64) {
+    logic.on_sim_time(t);
+    for (id, s) in [
+        robot("left", 500.0, 500.0, t, 1),
+        robot("right", 500.0, 500.0, t, 1),
+    ] {
+        assert!(logic.on_state(id, s).commands.is_empty());
+    }
+}
+
 /// Two robots, planning enabled, a 3 ms lead; the simulator's status says `heard`
 /// before both arms' states stamped 1 s arrive (the right's first), the left's
 /// announcing the ramp to 250 1/s² it began at 0.9 s (0.5 s long): the compensating
@@ -301,13 +312,7 @@ fn a_ramp_under_way_is_joined_from_the_state_that_first_showed_it() {
         command_lead: 0.05,
         ..Policy::default()
     });
-    logic.on_sim_time(0.99);
-    for (id, s) in [
-        robot("left", 500.0, 500.0, 0.99, 1),
-        robot("right", 500.0, 500.0, 0.99, 1),
-    ] {
-        assert!(logic.on_state(id, s).commands.is_empty());
-    }
+    both_at_full_strength(&mut logic, 0.99);
     logic.on_sim_time(1.0);
     for (id, s) in [
         ramping_left(400.0, 1.0, 2, 0.9, 0.5),
@@ -378,13 +383,7 @@ fn a_state_from_before_an_announced_step_heard_after_it_changes_no_plan() {
 #[test]
 fn an_announced_change_waits_for_every_partners_state_of_its_instant() {
     let announced = |logic: &mut Coordinator| {
-        logic.on_sim_time(0.49);
-        for (id, s) in [
-            robot("left", 500.0, 500.0, 0.49, 1),
-            robot("right", 500.0, 500.0, 0.49, 1),
-        ] {
-            assert!(logic.on_state(id, s).commands.is_empty());
-        }
+        both_at_full_strength(logic, 0.49);
         logic.on_sim_time(0.5);
         let (left, s) = ramping_left(500.0, 0.5, 2, 1.0, 0.0);
         assert!(logic.on_state(left, s).commands.is_empty(), "waits");
@@ -432,13 +431,7 @@ fn heavier((id, mut s): (Id, PartnerState), factor: f64, kp: f64) -> (Id, Partne
 fn an_announced_plan_does_not_hang_on_the_order_of_arrival() {
     let plan = |left_first: bool| -> Vec<[f64; 6]> {
         let mut logic = planning_pair(Policy::default());
-        logic.on_sim_time(0.49);
-        for (id, s) in [
-            robot("left", 500.0, 500.0, 0.49, 1),
-            robot("right", 500.0, 500.0, 0.49, 1),
-        ] {
-            assert!(logic.on_state(id, s).commands.is_empty());
-        }
+        both_at_full_strength(&mut logic, 0.49);
         logic.on_sim_time(0.505);
         let (left, s) = ramping_left(500.0, 0.503, 2, 1.0, 0.0);
         assert!(logic.on_state(left, s).commands.is_empty(), "waits");
