@@ -116,36 +116,33 @@ impl Coordinator {
             // Too soon after the last plan: the next state or tick plans from the latest.
             return Outputs::default();
         }
-        // An announced ramp leaves time: its plan waits up to half the way to the ramp's
-        // start for every partner's state of the same instant (the offline runner has
-        // them within the tick; over the network another's may come later in sim time
-        // than SNAPSHOT_WAIT, and a plan from its previous state differs while the load
-        // moves).
-        let wait = |s: f64| match self.pending {
-            Some(Some(Timing::Announced { start, .. })) => SNAPSHOT_WAIT.max(0.5 * (start - s)),
-            _ => SNAPSHOT_WAIT,
-        };
-        // An announced ramp's plan waits until every live partner has reported at or after
-        // the plan's instant, not only after the snapshot: a partner planned from its
-        // newest state at or before the instant may still have one on the way that is
-        // newer than what it sent so far (the announcing arm's own 100 Hz state, after its
-        // off-grid announcement), and a plan made before it came would hang on the order
-        // of arrival. A person's estimate waits for the snapshot only: its estimates come
-        // from outside the control loop, and waiting for the next one made robot-human's
-        // plans from the estimate after, 10 ms later (1 of 3 networked runs, 1.53 µm from
-        // offline).
-        if let Some(s) = self.snapshot
-            && self.now < s + wait(s)
-        {
-            let until = match self.pending {
-                Some(Some(Timing::Announced { .. })) => self.snapshot_instant(s),
-                _ => s,
+        // How long an unhurried plan waits, and for which instant every live partner must
+        // have reported by. A person's estimate: SNAPSHOT_WAIT, for the snapshot (its
+        // estimates come from outside the control loop, and waiting for the next one made
+        // robot-human's plans from the estimate after, 10 ms later: 1 of 3 networked runs,
+        // 1.53 µm from offline). An announced ramp leaves time: up to half the way to its
+        // start (the offline runner has every partner's state of the instant within the
+        // tick; over the network another's may come later than SNAPSHOT_WAIT, and a plan
+        // from its previous state differs while the load moves), and for the plan's
+        // instant, not only the snapshot: a partner planned from its newest state at or
+        // before the instant may still have one on the way (the announcing arm's own
+        // 100 Hz state, after its off-grid announcement), and a plan made before it came
+        // would hang on the order of arrival.
+        if let Some(s) = self.snapshot {
+            let (wait, until) = match self.pending {
+                Some(Some(Timing::Announced { start, .. })) => (
+                    SNAPSHOT_WAIT.max(0.5 * (start - s)),
+                    self.snapshot_instant(s),
+                ),
+                _ => (SNAPSHOT_WAIT, s),
             };
-            if self.partners.values().any(|r| {
-                r.state.is_some()
-                    && !self.is_stale(r)
-                    && r.last_stamp.is_some_and(|t| t < until - 1e-9)
-            }) {
+            if self.now < s + wait
+                && self.partners.values().any(|r| {
+                    r.state.is_some()
+                        && !self.is_stale(r)
+                        && r.last_stamp.is_some_and(|t| t < until - 1e-9)
+                })
+            {
                 return Outputs::default();
             }
         }

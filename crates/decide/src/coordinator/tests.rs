@@ -6,8 +6,14 @@ fn diag6(k: f64) -> Matrix6<f64> {
     Matrix6::identity() * k
 }
 
-/// A robot partner's state: a symmetric positive definite Λ (not a Panda's: the logic
-/// does not care), nominal K_Px 500·I, own gains `own`·I, applied `kp`·I.
+/// The test robots' apparent mass: symmetric positive definite, not a Panda's (the logic
+/// does not care).
+fn test_lambda() -> Matrix6<f64> {
+    Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 })
+}
+
+/// A robot partner's state: Λ [`test_lambda`], nominal K_Px 500·I, own gains `own`·I,
+/// applied `kp`·I.
 fn robot(name: &str, own: f64, kp: f64, stamp: f64, seq: u64) -> (Id, PartnerState) {
     let id = Id::new(name).unwrap();
     let (rotation, grasp) = match name {
@@ -18,7 +24,7 @@ fn robot(name: &str, own: f64, kp: f64, stamp: f64, seq: u64) -> (Id, PartnerSta
             [0.8, 0.0, 0.5],
         ),
     };
-    let lambda = Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 });
+    let lambda = test_lambda();
     let mut header = HeaderSource::new(id.clone()).next(stamp);
     header.seq = seq;
     let state = PartnerState {
@@ -415,7 +421,7 @@ fn an_announced_change_waits_for_every_partners_state_of_its_instant() {
 /// The left robot's state `(id, s)` with its apparent mass `factor` times the test's
 /// (its stiffness to match).
 fn heavier((id, mut s): (Id, PartnerState), factor: f64, kp: f64) -> (Id, PartnerState) {
-    let lambda = Matrix6::from_fn(|i, j| if i == j { 3.0 + i as f64 } else { 0.1 }) * factor;
+    let lambda = test_lambda() * factor;
     s.apparent_mass = Some(lambda.to_wire());
     s.stiffness = robot_world_stiffness(&lambda, &Matrix3::identity(), &diag6(kp)).to_wire();
     (id, s)
