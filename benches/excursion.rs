@@ -5,9 +5,10 @@
 //! command lead of the scenario's `[compensation]`, the torque-rate limits and envelopes
 //! of its robots) and not (`compensate = false`) — and each event's largest excursion of the
 //! reference point (`EventRecord.max_excursion`, m) compensated is printed as a
-//! percentage of the uncompensated one. Goal ≤ 0.5 %. A third run, compensated with zero
-//! latency and zero command lead, gives what the rest — the torque-rate-limited ramp, the
-//! envelopes, the control period — lets through by itself: the floor latency cannot beat.
+//! percentage of the uncompensated one. A third run, compensated with zero latency and
+//! zero command lead, gives what the rest — the torque-rate-limited ramp, the envelopes,
+//! the control period — lets through by itself: the floor latency cannot beat. Goals
+//! (issue 27): every event ≤ 3 % and ≤ 1.2× its own floor.
 //! Run: `cargo bench --bench excursion` (`-- --json` for figures).
 
 use std::path::{Path, PathBuf};
@@ -17,6 +18,11 @@ use dyad_scenario::Scenario;
 use serde_json::json;
 
 type Error = Box<dyn std::error::Error + Send + Sync>;
+
+/// The goals: the worst excursion compensated, % of the uncompensated one, and over the
+/// same event's zero-latency floor.
+const GOAL_PERCENT: f64 = 3.0;
+const GOAL_OVER_FLOOR: f64 = 1.2;
 
 /// How a variant compensates.
 #[derive(Clone, Copy, PartialEq)]
@@ -59,7 +65,8 @@ fn main() -> Result<(), Error> {
     files.sort();
     if !json {
         println!(
-            "unannounced weakenings, offline: the largest excursion compensated vs not (goal ≤ 0.5 %)"
+            "unannounced weakenings, offline: the largest excursion compensated vs not (goal ≤ {:.0} % and ≤ {GOAL_OVER_FLOOR}× its zero-latency floor)",
+            GOAL_PERCENT
         );
         println!(
             "{:<34} {:>7} {:>16} {:>18} {:>9} {:>22}",
@@ -72,7 +79,7 @@ fn main() -> Result<(), Error> {
         );
     }
     let mut rows = Vec::new();
-    let (mut worst, mut worst_floor): (f64, f64) = (0.0, 0.0);
+    let (mut worst, mut worst_floor, mut worst_over): (f64, f64, f64) = (0.0, 0.0, 0.0);
     for path in &files {
         let name = path
             .file_stem()
@@ -95,6 +102,10 @@ fn main() -> Result<(), Error> {
             let (ratio, floor) = (of(*c), of(*z));
             worst = worst.max(ratio);
             worst_floor = worst_floor.max(floor);
+            // An event nothing lets through (an announced ramp's) has no floor to exceed.
+            if *z > 1e-3 * u {
+                worst_over = worst_over.max(c / z);
+            }
             if !json {
                 println!(
                     "{name:<34} {:>7} {:>16.3} {:>18.1} {:>8.3} % {:>20.3} %",
@@ -116,14 +127,20 @@ fn main() -> Result<(), Error> {
         println!(
             "{}",
             json!({"events": rows, "worst_percent": worst * 100.0,
-                   "worst_zero_latency_percent": worst_floor * 100.0})
+                   "worst_zero_latency_percent": worst_floor * 100.0,
+                   "worst_over_floor": worst_over})
         );
     } else {
+        let verdict = |met: bool| if met { "met" } else { "NOT met" };
         println!(
-            "worst: {:.3} % — goal ≤ 0.5 %: {}; at zero latency and lead: {:.3} %",
+            "worst: {:.3} % — goal ≤ {GOAL_PERCENT:.0} %: {}; at zero latency and lead: {:.3} %",
             worst * 100.0,
-            if worst <= 0.005 { "met" } else { "NOT met" },
+            verdict(worst * 100.0 <= GOAL_PERCENT),
             worst_floor * 100.0
+        );
+        println!(
+            "worst over its own floor: {worst_over:.2}× — goal ≤ {GOAL_OVER_FLOOR}×: {}",
+            verdict(worst_over <= GOAL_OVER_FLOOR)
         );
     }
     Ok(())

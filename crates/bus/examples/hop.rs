@@ -75,6 +75,7 @@ fn state(seq: u64) -> Result<PartnerState, Error> {
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     })
 }

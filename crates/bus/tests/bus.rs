@@ -108,6 +108,7 @@ fn state(sender: &str, seq: u64) -> PartnerState {
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     }
 }

@@ -127,6 +127,12 @@ pub trait ArmController: Send {
         None
     }
 
+    /// The torque rate its limiter's output used lately (N·m/s of τ − g per joint,
+    /// [`crate::TorqueLimiter::recent_rate`]; `None`: it has no limiter).
+    fn recent_torque_rate(&self) -> Option<&DVector<f64>> {
+        None
+    }
+
     /// The robot holds `tau_j_d` (τ − g, N·m, its state's `tau_J_d`): a torque limiter
     /// limits the next tick from it ([`crate::TorqueLimiter::hold`]); a law without one
     /// ignores it.

@@ -56,4 +56,6 @@ pub use quasi_static::QuasiStatic;
 pub use reference::{JointReference, PoseReference, Reference};
 pub use tank::{EnergyTank, TankConfig, TankStats, TankStep};
 pub use task::{DEFAULT_MAX_TASK_CONDITION, TaskSpace, pose_error};
-pub use torque::{ArmTorques, LimiterStats, TorqueExtremes, TorqueLimiter, TorqueWatch};
+pub use torque::{
+    ArmTorques, LimiterStats, RECENT_RATE_MEMORY, TorqueExtremes, TorqueLimiter, TorqueWatch,
+};

@@ -84,6 +84,10 @@ impl ArmController for Limited {
         Some(self.limiter.stats())
     }
 
+    fn recent_torque_rate(&self) -> Option<&DVector<f64>> {
+        Some(self.limiter.recent_rate())
+    }
+
     fn task_gains_at(&self, time: f64) -> Option<TaskGains> {
         self.inner.task_gains_at(time)
     }

@@ -29,8 +29,26 @@ pub struct TorqueLimiter {
     has_last: bool,
     /// Whether `last` is the robot's f32 report rather than the limiter's own output.
     last_reported: bool,
+    /// The rate its output has used lately, per joint (N·m/s): a peak of |Δ(τ − g)| /
+    /// period that decays by `recent_decay` per tick, of the motion's changes only: a
+    /// tick counts the smaller of its change and the one before (a one-tick jump is a
+    /// step), and ticks the rate limit clamped, with the one after, do not count (a
+    /// larger step spread over a few ticks). Steps of the law — a gain step, a new
+    /// reference — are over before a ramp planned from them starts.
+    recent_rate: DVector<f64>,
+    /// Per joint: the rate limit clamped the last tick (a step's tail follows).
+    clamped: Vec<bool>,
+    /// Per joint: |Δ(τ − g)| of the last tick (N·m).
+    last_change: DVector<f64>,
+    period: f64,
+    recent_decay: f64,
     stats: LimiterStats,
 }
+
+/// How long the limiter remembers a torque rate its output used (s, the time constant of
+/// [`TorqueLimiter::recent_rate`]'s decay): a ramp's length (10–20 ms on a Panda), so a
+/// plan made now sees the rate the motion of the last ramp's span took.
+pub const RECENT_RATE_MEMORY: f64 = 0.02;
 
 /// What the limiter did over a run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -82,6 +100,11 @@ impl TorqueLimiter {
             last: DVector::zeros(limits.len()),
             has_last: false,
             last_reported: false,
+            recent_rate: DVector::zeros(limits.len()),
+            clamped: vec![false; limits.len()],
+            last_change: DVector::zeros(limits.len()),
+            period,
+            recent_decay: (-period / RECENT_RATE_MEMORY).exp(),
             stats: LimiterStats::default(),
         })
     }
@@ -120,6 +143,8 @@ impl TorqueLimiter {
         let mut correction: f64 = 0.0;
         for i in 0..tau.len() {
             let mut cmd = tau[i] - gravity[i];
+            // A law's step the rate limit spreads over ticks: its rate is the limiter's.
+            let mut stepping = false;
             if self.has_last {
                 // Half an f32 ulp of a reported `last` off the step.
                 let margin = if self.last_reported {
@@ -128,10 +153,28 @@ impl TorqueLimiter {
                     0.0
                 };
                 let step = (self.step[i] - margin).max(0.0);
+                let asked = cmd;
                 cmd = cmd.clamp(self.last[i] - step, self.last[i] + step);
+                stepping = cmd != asked;
             }
             let out = (cmd + gravity[i]).clamp(-self.effort[i], self.effort[i]);
             correction = correction.max((out - tau[i]).abs());
+            // A step's last tick, the remainder, is the step's too; a change is the
+            // motion's when the tick before changed as much (a one-tick jump is a step).
+            let change = if self.has_last {
+                (out - gravity[i] - self.last[i]).abs()
+            } else {
+                0.0
+            };
+            let counted = self.has_last && !stepping && !self.clamped[i];
+            self.clamped[i] = stepping;
+            let rate = if counted {
+                change.min(self.last_change[i]) / self.period
+            } else {
+                0.0
+            };
+            self.last_change[i] = change;
+            self.recent_rate[i] = rate.max(self.recent_rate[i] * self.recent_decay);
             self.last[i] = out - gravity[i];
             tau[i] = out;
         }
@@ -146,6 +189,14 @@ impl TorqueLimiter {
 
     pub fn stats(&self) -> LimiterStats {
         self.stats
+    }
+
+    /// The torque rate its output used lately, per joint (N·m/s of τ − g): the largest
+    /// tick-to-tick rate the rate limit did not clamp, fading with time constant
+    /// [`RECENT_RATE_MEMORY`]. What a gain ramp planned now may not count on
+    /// (docs/decisions.md §Torque rate).
+    pub fn recent_rate(&self) -> &DVector<f64> {
+        &self.recent_rate
     }
 }
 
@@ -312,6 +363,58 @@ mod tests {
         blind.apply(0.001, &law, &g);
         let two = blind.apply(0.002, &law, &g);
         assert!(((two[0] - applied[0]) / period - 2000.0).abs() < 1e-6);
+    }
+
+    /// The rate the output used is remembered, then fades with RECENT_RATE_MEMORY: after
+    /// a ramp at 600 N·m/s the joint reads 600, one memory later 600/e; a step the rate
+    /// limit spreads over ticks is not counted, nor a one-tick jump, nor gravity's own
+    /// change.
+    #[test]
+    fn the_rate_used_lately_is_remembered_and_fades() {
+        let period = 0.001;
+        let mut l = TorqueLimiter::new(&limits(1000.0), period).expect("limiter");
+        let g = DVector::from_vec(vec![0.0, 3.0]);
+        l.apply(0.0, &DVector::from_vec(vec![0.0, 3.0]), &g);
+        assert_eq!(l.recent_rate().as_slice(), &[0.0, 0.0]);
+        // A 2.3 N·m step asked at once: two ticks at the limit and the rest, counted as none.
+        let step = DVector::from_vec(vec![2.3, 3.0]);
+        let mut t = 0.0;
+        for _ in 0..3 {
+            t += period;
+            l.apply(t, &step, &g);
+        }
+        assert_eq!(l.recent_rate().as_slice(), &[0.0, 0.0]);
+        // At rest, then a 0.7 N·m jump in one tick, within the limit.
+        for _ in 0..2 {
+            t += period;
+            l.apply(t, &step, &g);
+        }
+        t += period;
+        l.apply(t, &DVector::from_vec(vec![3.0, 3.0]), &g);
+        t += period;
+        l.apply(t, &DVector::from_vec(vec![3.0, 3.0]), &g);
+        assert_eq!(l.recent_rate().as_slice(), &[0.0, 0.0]);
+        // 0.6 N·m per tick on joint 0 for three ticks, gravity moving on joint 1.
+        for k in 1..=3 {
+            t += period;
+            let g2 = DVector::from_vec(vec![0.0, 3.0 + k as f64]);
+            let tau = DVector::from_vec(vec![3.0 + 0.6 * k as f64, 3.0 + k as f64]);
+            l.apply(t, &tau, &g2);
+        }
+        assert!(
+            (l.recent_rate()[0] - 600.0).abs() < 1e-9,
+            "{}",
+            l.recent_rate()
+        );
+        assert!(l.recent_rate()[1].abs() < 1e-9, "{}", l.recent_rate());
+        let ticks = (RECENT_RATE_MEMORY / period).round() as usize;
+        let g2 = DVector::from_vec(vec![0.0, 6.0]);
+        for _ in 0..ticks {
+            t += period;
+            l.apply(t, &DVector::from_vec(vec![4.8, 6.0]), &g2);
+        }
+        let faded = l.recent_rate()[0];
+        assert!((faded - 600.0 / std::f64::consts::E).abs() < 0.5, "{faded}");
     }
 
     fn limits(rate: f64) -> Vec<JointLimits> {

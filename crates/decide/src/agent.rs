@@ -486,6 +486,13 @@ impl ArmAgent {
                 j.as_slice(),
             )),
             torque_rate_limit: self.torque_rate_limit.clone(),
+            // What the limits leave a ramp: only beside them.
+            torque_rate_used: self
+                .torque_rate_limit
+                .as_ref()
+                .and(snap.torque_rate_used.as_ref())
+                .filter(|u| Some(u.len()) == self.torque_rate_limit.as_ref().map(Vec::len))
+                .map(|u| u.as_slice().to_vec()),
             tank: snap.tank.map(|t| TankLevel {
                 level: t.level,
                 minimum: t.minimum,

@@ -106,6 +106,9 @@ pub struct ArmSnapshot {
     /// The torque the loop commanded (N·m, gravity included) and g(q) of its model.
     pub tau: DVector<f64>,
     pub gravity: DVector<f64>,
+    /// The torque rate its commands used lately (N·m/s of τ − g per joint, the limiter's
+    /// fading peak); `None` without a torque limiter.
+    pub torque_rate_used: Option<DVector<f64>>,
     /// End-effector pose and frame Jacobian (6×n, LOCAL_WORLD_ALIGNED), base frame.
     pub pose: Se3,
     pub jacobian: Matrix6xX<f64>,
@@ -139,6 +142,7 @@ impl ArmSnapshot {
             tau_ext: DVector::zeros(dof),
             tau: DVector::zeros(dof),
             gravity: DVector::zeros(dof),
+            torque_rate_used: Some(DVector::zeros(dof)),
             pose: Se3::default(),
             jacobian: Matrix6xX::zeros(dof),
             lambda: None,
@@ -458,6 +462,14 @@ impl ArmLoop {
         out.applied = self.applied;
         out.own_started = self.started;
         out.tank = self.controller.tank_stats();
+        match (
+            self.controller.recent_torque_rate(),
+            &mut out.torque_rate_used,
+        ) {
+            (Some(r), Some(used)) => copy_into(used, r),
+            (Some(r), none) => *none = Some(r.clone()),
+            (None, used) => *used = None,
+        }
         out.gains = self.controller.task_gains_at(now);
         out.lambda = self
             .controller

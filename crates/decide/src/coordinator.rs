@@ -13,7 +13,7 @@ use dyad_proto::{
 use dyad_team::{HumanPartner, RobotPartner, TankBudget, TeamModel, TeamState};
 
 use crate::prediction::human_estimate;
-use crate::torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
+use crate::torque_rate::TorqueRateRamp;
 use crate::wire::{Command, PartnerView, Ramp};
 use nalgebra::{DVector, Matrix3, Matrix6, Vector3, Vector6};
 

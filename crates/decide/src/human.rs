@@ -41,6 +41,7 @@ pub fn human_state(
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     })
 }

@@ -121,5 +121,5 @@ pub use contact::{
 };
 pub use coordinator::{Coordinator, LostRobot, Outputs, Policy, StartGate, WrenchBox};
 pub use human::{EstimateSchedule, human_state};
-pub use torque_rate::{TORQUE_RATE_SHARE, TorqueRateRamp};
+pub use torque_rate::{RAMP_SHARE_MAX, RAMP_SHARE_MIN, TORQUE_RATE_SHARE, TorqueRateRamp};
 pub use wire::{Command, PartnerView, Ramp};

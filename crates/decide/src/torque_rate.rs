@@ -12,9 +12,20 @@ use nalgebra::{DMatrix, Matrix6};
 
 use crate::wire::PartnerView;
 
-/// The share of a joint's torque-rate limit a planned ramp may use: the rest is left to
-/// the torque changes of the motion itself (the load settling, the other partners).
+/// The share of a joint's torque-rate limit a planned ramp may use when the partner does
+/// not say what its commands use (an older agent): the other half is left to the torque
+/// changes of the motion itself (the load settling, the other partners).
 pub const TORQUE_RATE_SHARE: f64 = 0.5;
+
+/// The most of a joint's limit a ramp may use beside what the motion used lately: the
+/// rest is for the torque the ramp itself sets moving (the load's response to the
+/// compensation; on the reference step at 0.9 it peaked at 92 % of the limit).
+pub const RAMP_SHARE_MAX: f64 = 0.9;
+
+/// The least of a joint's limit a ramp is given however busy the joint was (a joint the
+/// motion used beyond [`RAMP_SHARE_MAX`] − this would otherwise never ramp): the agent's
+/// torque limiter clamps what the two together ask beyond the limit.
+pub const RAMP_SHARE_MIN: f64 = 0.25;
 
 /// The shortest ramp a gain change needs, and the joint that sets it.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -25,12 +36,27 @@ pub struct TorqueRateRamp {
     pub joint: usize,
     /// |Δτ| of that joint over the ramp (N·m).
     pub torque_change: f64,
+    /// The rate the ramp may use on that joint (N·m/s).
+    pub budget: f64,
+}
+
+/// The rate (N·m/s) a ramp planned now may use on a joint whose limit is `limit` and whose
+/// commands used `used` lately (`None`: not said): what [`RAMP_SHARE_MAX`] of the limit
+/// leaves of it, within [[`RAMP_SHARE_MIN`], [`RAMP_SHARE_MAX`]] of the limit, or
+/// [`TORQUE_RATE_SHARE`] of it.
+pub fn ramp_budget(limit: f64, used: Option<f64>) -> f64 {
+    match used {
+        Some(u) => {
+            (RAMP_SHARE_MAX * limit - u).clamp(RAMP_SHARE_MIN * limit, RAMP_SHARE_MAX * limit)
+        }
+        None => TORQUE_RATE_SHARE * limit,
+    }
 }
 
 /// The shortest ramp from the K_Px `state` reports to `kp` (1/s², base axes) whose torque
-/// rate stays within `share` of its published limits: `None` when the state lacks what it
-/// takes (a human, an older agent, no limits).
-pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>, share: f64) -> Option<TorqueRateRamp> {
+/// rate stays within each joint's [`ramp_budget`] at its present load: `None` when the
+/// state lacks what it takes (a human, an older agent, no limits).
+pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>) -> Option<TorqueRateRamp> {
     let limits = state.torque_rate_limit.as_ref()?;
     let j = state.jacobian.as_ref()?;
     let kind = state.controller_kind()?;
@@ -40,15 +66,23 @@ pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>, share: f64) -> Option<To
     if j.ncols() != limits.len() {
         return None;
     }
+    let used = state
+        .torque_rate_used
+        .as_ref()
+        .filter(|u| u.len() == limits.len());
     let wrench = mass * (kp - k_now) * e;
     let dtau = j.transpose() * DMatrix::from_column_slice(6, 1, wrench.as_slice());
     dtau.iter()
         .zip(limits)
         .enumerate()
-        .map(|(joint, (d, r))| TorqueRateRamp {
-            duration: SMOOTHSTEP_PEAK_RATE * d.abs() / (share * r),
-            joint,
-            torque_change: d.abs(),
+        .map(|(joint, (d, r))| {
+            let budget = ramp_budget(*r, used.map(|u| u[joint]));
+            TorqueRateRamp {
+                duration: SMOOTHSTEP_PEAK_RATE * d.abs() / budget,
+                joint,
+                torque_change: d.abs(),
+                budget,
+            }
         })
         .filter(|r| r.duration.is_finite())
         .max_by(|a, b| a.duration.total_cmp(&b.duration))
@@ -67,22 +101,45 @@ mod tests {
     fn the_ramp_grows_with_the_gain_change_and_the_load() {
         let mut s = state();
         let kp = Matrix6::identity() * 250.0;
-        let r = min_ramp(&s, &kp, TORQUE_RATE_SHARE).expect("a ramp");
+        let r = min_ramp(&s, &kp).expect("a ramp");
         // Δτ = Jᵀ Λ ΔK e with J = [I | 0] (7th column zero), Λ = 2 I, ΔK = −250, e_z = 4.7 mm:
         // 2.35 N·m on joint 2; at 500 N·m/s at the smoothstep's steepest, 1.875 × 4.7 ms.
         assert_eq!(r.joint, 2);
         assert!((r.torque_change - 2.35).abs() < 1e-12, "{r:?}");
         assert!((r.duration - 1.875 * 4.7e-3).abs() < 1e-12, "{r:?}");
-        let double = min_ramp(&s, &(Matrix6::identity() * 0.0), TORQUE_RATE_SHARE).expect("ramp");
+        let double = min_ramp(&s, &(Matrix6::identity() * 0.0)).expect("ramp");
         assert!((double.duration - 2.0 * r.duration).abs() < 1e-12);
         s.pose_error = Some(Vector6::new(0.0, 0.0, -9.4e-3, 0.0, 0.0, 0.0));
-        let heavier = min_ramp(&s, &kp, TORQUE_RATE_SHARE).expect("ramp");
+        let heavier = min_ramp(&s, &kp).expect("ramp");
         assert!((heavier.duration - 2.0 * r.duration).abs() < 1e-12);
         // No change, no ramp; no limits published, no answer.
-        let same = min_ramp(&s, &(Matrix6::identity() * 500.0), TORQUE_RATE_SHARE).expect("ramp");
+        let same = min_ramp(&s, &(Matrix6::identity() * 500.0)).expect("ramp");
         assert_eq!(same.duration, 0.0);
         s.torque_rate_limit = None;
-        assert_eq!(min_ramp(&s, &kp, TORQUE_RATE_SHARE), None);
+        assert_eq!(min_ramp(&s, &kp), None);
+    }
+
+    /// What the arm's commands used lately is what a ramp may not count on: at rest it gets
+    /// 0.9 of the limit, a joint busy at 400 N·m/s gets 500, one busy beyond the limit
+    /// still a quarter; rates for other joints than the limits' are not read.
+    #[test]
+    fn the_ramp_gets_what_the_motion_leaves_of_the_limit() {
+        let mut s = state();
+        let kp = Matrix6::identity() * 250.0;
+        let half = min_ramp(&s, &kp).expect("a ramp");
+        assert_eq!(half.budget, 500.0);
+        s.torque_rate_used = Some(vec![0.0; 7]);
+        let rest = min_ramp(&s, &kp).expect("a ramp");
+        assert_eq!(rest.budget, 900.0);
+        assert!((rest.duration - half.duration * 500.0 / 900.0).abs() < 1e-15);
+        s.torque_rate_used = Some(vec![0.0, 0.0, 400.0, 0.0, 0.0, 0.0, 0.0]);
+        let busy = min_ramp(&s, &kp).expect("a ramp");
+        assert_eq!((busy.joint, busy.budget), (2, 500.0));
+        s.torque_rate_used = Some(vec![0.0, 0.0, 1200.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(min_ramp(&s, &kp).expect("a ramp").budget, 250.0);
+        s.torque_rate_used = Some(vec![0.0; 6]);
+        assert_eq!(min_ramp(&s, &kp).expect("a ramp").budget, 500.0);
+        assert_eq!(ramp_budget(1000.0, Some(100.0)), 800.0);
     }
 
     /// J = [I | 0] (a 7th joint that moves nothing), Λ = 2 I, K_Px = 500 I, e_z = −4.7 mm.
@@ -113,6 +170,7 @@ mod tests {
             safe_hold: false,
             jacobian: Some(jacobian),
             torque_rate_limit: Some(vec![1000.0; 7]),
+            torque_rate_used: None,
             tank: None,
         }
     }

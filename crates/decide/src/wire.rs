@@ -50,6 +50,8 @@ pub struct PartnerView {
     pub jacobian: Option<DMatrix<f64>>,
     /// N·m/s per joint.
     pub torque_rate_limit: Option<Vec<f64>>,
+    /// The rate of τ − g its commands used lately (N·m/s per joint).
+    pub torque_rate_used: Option<Vec<f64>>,
     pub tank: Option<TankLevel>,
 }
 
@@ -123,6 +125,7 @@ pub fn from_state(s: &PartnerState) -> PartnerView {
             .as_ref()
             .map(|c| DMatrix::from_fn(6, c.len(), |r, j| c[j][r])),
         torque_rate_limit: s.torque_rate_limit.clone(),
+        torque_rate_used: s.torque_rate_used.clone(),
         tank: s.tank,
     }
 }
@@ -157,6 +160,7 @@ pub fn to_state(v: &PartnerView) -> PartnerState {
                 .collect()
         }),
         torque_rate_limit: v.torque_rate_limit.clone(),
+        torque_rate_used: v.torque_rate_used.clone(),
         tank: v.tank,
     }
 }

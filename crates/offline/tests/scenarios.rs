@@ -258,8 +258,9 @@ fn an_unannounced_ramp_is_followed_from_the_first_state_that_shows_it() {
 /// output sends it as a ramp at 1 N·m per tick: the reported rates stay within the
 /// limit, and the limiter's first correction, at the step's tick, is the 1.3 N·m the step
 /// asked beyond it. Compensated, the coordinator plans one ramp for both arms long
-/// enough for half of every joint's limit (the smoothstep's steepest slope included), so
-/// the limiter never binds and the load stays within 1 µm — within the 0.5 µm the plan
+/// enough for what the arms at rest leave of every joint's limit (0.9 of it,
+/// `RAMP_SHARE_MAX`; the smoothstep's steepest slope included): the joint that sets it
+/// peaks near 900 N·m/s, the limiter never binds and the load stays within 1 µm — within the 0.5 µm the plan
 /// says its binding bound (the right arm's ω_max) costs. Every trace sample carries
 /// each arm's 7 torques.
 #[test]
@@ -289,6 +290,7 @@ fn torque_rates_are_held_at_the_panda_limit() {
     );
 
     let step = run("two-pandas.toml", false);
+    let mut peak: f64 = 0.0;
     for a in &step.arms {
         let rate = a
             .extremes
@@ -296,9 +298,15 @@ fn torque_rates_are_held_at_the_panda_limit() {
             .iter()
             .copied()
             .fold(0.0, f64::max);
-        assert!(rate <= 1000.0 * 0.5 * 1.05, "{}: {rate} N·m/s", a.name);
+        assert!(
+            rate <= 1000.0 * dyad_decide::RAMP_SHARE_MAX * 1.05,
+            "{}: {rate} N·m/s",
+            a.name
+        );
         assert_eq!(a.limiter.map(|l| l.limited_ticks), Some(0), "{}", a.name);
+        peak = peak.max(rate);
     }
+    assert!(peak > 850.0, "the ramp used {peak} N·m/s of 900");
     let moved = step.events[0].max_excursion;
     let c = &step.compensations[0];
     assert!(

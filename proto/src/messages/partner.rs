@@ -217,6 +217,11 @@ pub struct PartnerState {
     /// Panda: 1000); absent: unlimited. The coordinator plans its ramps within it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub torque_rate_limit: Option<Vec<f64>>,
+    /// Robots: the rate its commanded torque τ − g used lately, per joint (N·m/s, ≥ 0; a
+    /// peak fading over 20 ms). A ramp planned now gets what its limit leaves of it;
+    /// absent: half the limit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub torque_rate_used: Option<Vec<f64>>,
     /// Robots with an energy tank on their impedance (docs/decisions.md §Energy tank):
     /// what a stiffening may still draw from it. The coordinator plans no stiffening of
     /// this partner costing more than `level − minimum` at its present `pose_error`.
@@ -276,8 +281,8 @@ impl PartnerState {
 }
 
 impl PartnerState {
-    /// `jacobian` and `torque_rate_limit`: at most MAX_JOINTS, finite, positive rates, one
-    /// per Jacobian column.
+    /// `jacobian`, `torque_rate_limit` and `torque_rate_used`: at most MAX_JOINTS, finite,
+    /// positive limits and non-negative rates used, one per Jacobian column.
     fn validate_torque_map(&self) -> Result<(), Rejection> {
         if let Some(j) = &self.jacobian {
             count("jacobian", j.len(), MAX_JOINTS)?;
@@ -303,6 +308,28 @@ impl PartnerState {
                         "torque_rate_limit has {} joints, jacobian {}",
                         r.len(),
                         j.len()
+                    ),
+                ));
+            }
+        }
+        if let Some(u) = &self.torque_rate_used {
+            count("torque_rate_used", u.len(), MAX_JOINTS)?;
+            finite_slice("torque_rate_used", u)?;
+            if let Some((i, x)) = u.iter().enumerate().find(|(_, x)| **x < 0.0) {
+                return Err(Rejection::new(
+                    RejectReason::OutOfBounds,
+                    format!("torque_rate_used[{i}] = {x} must be ≥ 0 (N·m/s)"),
+                ));
+            }
+            if let Some(r) = &self.torque_rate_limit
+                && r.len() != u.len()
+            {
+                return Err(Rejection::new(
+                    RejectReason::Dimension,
+                    format!(
+                        "torque_rate_used has {} joints, torque_rate_limit {}",
+                        u.len(),
+                        r.len()
                     ),
                 ));
             }

@@ -101,6 +101,7 @@ pub fn robot_state() -> PartnerState {
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     }
 }
@@ -141,6 +142,7 @@ pub fn human_state() -> PartnerState {
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     }
 }

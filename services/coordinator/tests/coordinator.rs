@@ -149,6 +149,7 @@ fn state(arm: &Arm, g: &Gains, hdr: &mut HeaderSource, stamp: f64) -> PartnerSta
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     }
 }

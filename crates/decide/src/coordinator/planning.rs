@@ -197,7 +197,7 @@ impl Coordinator {
         let torque_rate = self.torque_rate_ramp(&plan);
         let duration = torque_rate.as_ref().map_or(duration, |(robot, r)| {
             if r.duration > duration {
-                tracing::info!(robot = %robot, joint = r.joint + 1, torque_change = r.torque_change, from = duration, to = r.duration, "ramp lengthened for the torque-rate limit");
+                tracing::info!(robot = %robot, joint = r.joint + 1, torque_change = r.torque_change, rate_budget = r.budget, from = duration, to = r.duration, "ramp lengthened for the torque-rate limit");
             }
             duration.max(r.duration)
         });
@@ -226,6 +226,7 @@ impl Coordinator {
                     "joint": r.joint + 1,
                     "torque_change": r.torque_change,
                     "min_duration": r.duration,
+                    "rate_budget": r.budget,
                 });
             }
             out.events.push(e);
@@ -268,14 +269,15 @@ impl Coordinator {
     }
 
     /// The partner whose torque-rate limit needs the longest ramp to its planned gains
-    /// (at [`TORQUE_RATE_SHARE`] of the limit, at its present load), and that ramp.
+    /// (within what its motion leaves of the limit, `torque_rate::ramp_budget`, at its
+    /// present load), and that ramp.
     fn torque_rate_ramp(&self, plan: &dyad_team::Plan) -> Option<(String, TorqueRateRamp)> {
         plan.commands
             .iter()
             .filter_map(|c| {
                 let id = Id::new(c.robot.clone()).ok()?;
                 let state = self.partners.get(&id)?.state.as_ref()?;
-                let r = crate::torque_rate::min_ramp(state, &c.kp, TORQUE_RATE_SHARE)?;
+                let r = crate::torque_rate::min_ramp(state, &c.kp)?;
                 Some((c.robot.clone(), r))
             })
             .max_by(|a, b| a.1.duration.total_cmp(&b.1.duration))

@@ -51,6 +51,7 @@ fn robot(name: &str, own: f64, kp: f64, stamp: f64, seq: u64) -> (Id, PartnerSta
         safe_hold: false,
         jacobian: None,
         torque_rate_limit: None,
+        torque_rate_used: None,
         tank: None,
     };
     (id, state)
