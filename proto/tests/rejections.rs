@@ -153,6 +153,24 @@ fn every_reason_can_be_triggered() {
         }),
         OutOfBounds,
     );
+    // The rates a ramp is planned against: limits > 0, the rate used ≥ 0, one per joint.
+    let rates = |limit: Value, used: Value| {
+        tweak(&robot_state(), |v| {
+            v["torque_rate_limit"] = limit;
+            v["torque_rate_used"] = used;
+        })
+    };
+    seen.expect::<PartnerState>(&rates(json!([1000.0, 0.0]), json!([0.0, 0.0])), OutOfBounds);
+    seen.expect::<PartnerState>(
+        &rates(json!([1000.0, 1000.0]), json!([0.0, -1.0])),
+        OutOfBounds,
+    );
+    seen.expect::<PartnerState>(
+        &rates(json!([1000.0, 1000.0]), json!([0.0, 1.0, 2.0])),
+        Dimension,
+    );
+    decode::<PartnerState>(rates(json!([1000.0, 1000.0]), json!([0.0, 650.5])).as_bytes())
+        .expect("rates used within the limits' joints pass");
     seen.expect::<PartnerConfig>(
         &tweak(&partner_config(), |v| v["state_rate"] = json!(0.0)),
         OutOfBounds,

@@ -57,6 +57,7 @@
 //!     safe_hold: false,
 //!     jacobian: None,
 //!     torque_rate_limit: None,
+//!     torque_rate_used: None,
 //!     tank: None,
 //! };
 //! let rested = Matrix3::identity() * 400.0; // N/m, world axes

@@ -291,50 +291,53 @@ impl PartnerState {
             }
         }
         if let Some(r) = &self.torque_rate_limit {
-            count("torque_rate_limit", r.len(), MAX_JOINTS)?;
-            finite_slice("torque_rate_limit", r)?;
-            if let Some((i, x)) = r.iter().enumerate().find(|(_, x)| **x <= 0.0) {
-                return Err(Rejection::new(
-                    RejectReason::OutOfBounds,
-                    format!("torque_rate_limit[{i}] = {x} must be > 0 (N·m/s)"),
-                ));
-            }
-            if let Some(j) = &self.jacobian
-                && j.len() != r.len()
-            {
-                return Err(Rejection::new(
-                    RejectReason::Dimension,
-                    format!(
-                        "torque_rate_limit has {} joints, jacobian {}",
-                        r.len(),
-                        j.len()
-                    ),
-                ));
-            }
+            let joints = self.jacobian.as_ref().map(|j| ("jacobian", j.len()));
+            joint_rates("torque_rate_limit", r, Sign::Positive, joints)?;
         }
         if let Some(u) = &self.torque_rate_used {
-            count("torque_rate_used", u.len(), MAX_JOINTS)?;
-            finite_slice("torque_rate_used", u)?;
-            if let Some((i, x)) = u.iter().enumerate().find(|(_, x)| **x < 0.0) {
-                return Err(Rejection::new(
-                    RejectReason::OutOfBounds,
-                    format!("torque_rate_used[{i}] = {x} must be ≥ 0 (N·m/s)"),
-                ));
-            }
-            if let Some(r) = &self.torque_rate_limit
-                && r.len() != u.len()
-            {
-                return Err(Rejection::new(
-                    RejectReason::Dimension,
-                    format!(
-                        "torque_rate_used has {} joints, torque_rate_limit {}",
-                        u.len(),
-                        r.len()
-                    ),
-                ));
-            }
+            let joints = self
+                .torque_rate_limit
+                .as_ref()
+                .map(|r| ("torque_rate_limit", r.len()));
+            joint_rates("torque_rate_used", u, Sign::NonNegative, joints)?;
         }
         Ok(())
+    }
+}
+
+/// What a per-joint rate must be beside finite.
+#[derive(Clone, Copy)]
+enum Sign {
+    Positive,
+    NonNegative,
+}
+
+/// A per-joint rate list (N·m/s): at most MAX_JOINTS, finite, of `sign`, and as many as
+/// `joints` (the list it goes with, and its length) when given.
+fn joint_rates(
+    name: &str,
+    rates: &[f64],
+    sign: Sign,
+    joints: Option<(&str, usize)>,
+) -> Result<(), Rejection> {
+    count(name, rates.len(), MAX_JOINTS)?;
+    finite_slice(name, rates)?;
+    let (bad, rule): (fn(f64) -> bool, &str) = match sign {
+        Sign::Positive => (|x| x <= 0.0, "> 0"),
+        Sign::NonNegative => (|x| x < 0.0, "≥ 0"),
+    };
+    if let Some((i, x)) = rates.iter().enumerate().find(|(_, x)| bad(**x)) {
+        return Err(Rejection::new(
+            RejectReason::OutOfBounds,
+            format!("{name}[{i}] = {x} must be {rule} (N·m/s)"),
+        ));
+    }
+    match joints {
+        Some((other, n)) if n != rates.len() => Err(Rejection::new(
+            RejectReason::Dimension,
+            format!("{name} has {} joints, {other} {n}", rates.len()),
+        )),
+        _ => Ok(()),
     }
 }
 
