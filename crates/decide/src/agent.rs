@@ -486,13 +486,11 @@ impl ArmAgent {
                 j.as_slice(),
             )),
             torque_rate_limit: self.torque_rate_limit.clone(),
-            // What the limits leave a ramp: only beside them.
-            torque_rate_used: self
-                .torque_rate_limit
-                .as_ref()
-                .and(snap.torque_rate_used.as_ref())
-                .filter(|u| Some(u.len()) == self.torque_rate_limit.as_ref().map(Vec::len))
-                .map(|u| u.as_slice().to_vec()),
+            // Only beside limits of the same joints (receivers refuse it otherwise).
+            torque_rate_used: match (&self.torque_rate_limit, &snap.torque_rate_used) {
+                (Some(l), Some(u)) if l.len() == u.len() => Some(u.as_slice().to_vec()),
+                _ => None,
+            },
             tank: snap.tank.map(|t| TankLevel {
                 level: t.level,
                 minimum: t.minimum,
