@@ -40,6 +40,9 @@ services:
   sim:
     image: dyad
     command: ["dyad", "sim", "--config", "config/compose/sim.toml"]
+    # SCHED_FIFO for the stepping thread, as an arm's controller has (without it: warned,
+    # ordinary; docs/decisions.md §Real-time priority).
+    cap_add: [SYS_NICE]
     volumes:
       - certs:/etc/dyad/certs:ro
     networks:
@@ -51,6 +54,8 @@ services:
   agent-left:
     image: dyad
     command: ["dyad", "agent", "--config", "config/compose/agent-left.toml"]
+    # SCHED_FIFO for the control loop, as franka-rs asks for it.
+    cap_add: [SYS_NICE]
     volumes:
       - certs:/etc/dyad/certs:ro
     networks:
@@ -63,6 +68,8 @@ services:
   agent-right:
     image: dyad
     command: ["dyad", "agent", "--config", "config/compose/agent-right.toml"]
+    # SCHED_FIFO for the control loop, as franka-rs asks for it.
+    cap_add: [SYS_NICE]
     volumes:
       - certs:/etc/dyad/certs:ro
     networks:

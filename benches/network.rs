@@ -140,6 +140,11 @@ fn weakening_scenario(n: usize, dir: &Path) -> Result<PathBuf, Error> {
 
 /// Runs `dyad demo --json` with `extra` arguments; its report.
 fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
+    demo_logged(o, extra, "warn")
+}
+
+/// [`demo`] with its services' log filter `log`.
+fn demo_logged(o: &Options, extra: &[&str], log: &str) -> Result<Value, Error> {
     let port = dyad_bus::free_local_port()?.to_string();
     let security: &[&str] = if o.insecure { &["--insecure"] } else { &[] };
     let realtime = o
@@ -152,7 +157,7 @@ fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
         .args(realtime.iter().flatten())
         .args(extra)
         .current_dir(root())
-        .env("RUST_LOG", "warn")
+        .env("RUST_LOG", log)
         .stdin(Stdio::null())
         .stderr(Stdio::inherit())
         .output()?;
@@ -160,6 +165,26 @@ fn demo(o: &Options, extra: &[&str]) -> Result<Value, Error> {
         return Err(format!("dyad demo {extra:?} failed ({})", out.status).into());
     }
     Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+/// One `dyad demo --lockstep --no-trace` with `extra` arguments: its real-time factor, said
+/// with whether the weakening was compensated.
+fn lockstep_run(o: &Options, say: &dyn Fn(&str), extra: &[&str], log: &str) -> Result<f64, Error> {
+    let args: Vec<&str> = ["--lockstep", "--no-trace"]
+        .into_iter()
+        .chain(extra.iter().copied())
+        .collect();
+    let r = demo_logged(o, &args, log)?;
+    let f = r["real_time_factor"]
+        .as_f64()
+        .ok_or("the demo report has no real_time_factor")?;
+    let answered = r["compensation_latency_s"].as_array().map_or(0, Vec::len);
+    say(&format!(
+        "  {:.1} s simulated in {:.2} s: real-time factor {f:.2}; {answered} compensation(s) answered",
+        r["sim_time"].as_f64().unwrap_or(f64::NAN),
+        r["wall_time"].as_f64().unwrap_or(f64::NAN)
+    ));
+    Ok(f)
 }
 
 /// A reader of the demo's team bus: `observer_load.py` with the observer's credential.
@@ -393,19 +418,28 @@ async fn run() -> Result<(), Error> {
     ));
     let mut rtf = Vec::new();
     for _ in 0..o.lockstep_runs {
-        let r = demo(&o, &["--lockstep", "--no-trace"])?;
-        let f = r["real_time_factor"]
-            .as_f64()
-            .ok_or("the demo report has no real_time_factor")?;
-        say(&format!(
-            "  {:.1} s simulated in {:.2} s: real-time factor {f:.2}",
-            r["sim_time"].as_f64().unwrap_or(f64::NAN),
-            r["wall_time"].as_f64().unwrap_or(f64::NAN)
-        ));
-        rtf.push(f);
+        rtf.push(lockstep_run(&o, &say, &[], "warn")?);
     }
     rtf.sort_by(f64::total_cmp);
     let rtf_median = rtf[rtf.len() / 2];
+    // The robot links' own capacity: the stepping thread under SCHED_FIFO, which the team
+    // cannot follow (docs/decisions.md §Real-time priority; its services' warnings of
+    // stale states and commands are left out).
+    say(&format!(
+        "  … and with --stepping-priority 80 (the robot links alone; the team falls behind) × {} …",
+        o.lockstep_runs
+    ));
+    let mut rtf_fifo = Vec::new();
+    for _ in 0..o.lockstep_runs {
+        rtf_fifo.push(lockstep_run(
+            &o,
+            &say,
+            &["--stepping-priority", "80"],
+            "error",
+        )?);
+    }
+    rtf_fifo.sort_by(f64::total_cmp);
+    let rtf_fifo_median = rtf_fifo[rtf_fifo.len() / 2];
 
     let observed = if o.no_observers {
         Value::Null
@@ -447,13 +481,15 @@ async fn run() -> Result<(), Error> {
                 "raw_hop": hop, "raw_round_trip": trip, "compensation_latency": latency,
                 "compensation_stages": stages,
                 "lockstep_real_time_factor": rtf, "lockstep_real_time_factor_median": rtf_median,
+                "lockstep_fifo_stepping_real_time_factor": rtf_fifo,
+                "lockstep_fifo_stepping_real_time_factor_median": rtf_fifo_median,
                 "realtime_priority": o.realtime_priority, "repeated_torques": observed, "goals": goals,
             })
         );
     } else {
         let mark = |b: bool| if b { "met" } else { "NOT met" };
         println!(
-            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; p50 {:.0} µs ≤ 2× hop p50 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {}",
+            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; p50 {:.0} µs ≤ 2× hop p50 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {} ({rtf_fifo_median:.2} with the stepping under SCHED_FIFO)",
             p99,
             mark(goals["latency_p99_le_1ms"] == true),
             3.0 * hop99,

@@ -52,6 +52,11 @@ pub struct Args {
     /// services answer in wall time; a faster world gives them more sim time to answer).
     #[arg(long, value_name = "FACTOR")]
     max_real_time_factor: Option<f64>,
+    /// The simulator's stepping thread under SCHED_FIFO at PRIORITY (1–99; 0: ordinary).
+    /// Default: 80 in real time, ordinary with `--lockstep`, where it makes the world run
+    /// faster than the team's services answer (docs/decisions.md §Real-time priority).
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(0..=99))]
+    stepping_priority: Option<u8>,
     /// Arm each agent's safe hold and the simulator's FCI rules (20 control ticks missed in
     /// a row, or a torque step over 1000 N·m/s between two commands it received, stop the
     /// arm's motion, as a Franka's FCI does). Off by default here: the

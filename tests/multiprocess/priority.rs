@@ -55,3 +55,95 @@ fn the_robot_links_run_above_their_team_side() {
         );
     }
 }
+
+/// Without `--realtime-priority` the simulator's stepping thread, the robot's side of
+/// each link, asks for SCHED_FIFO at `ROBOT_SIDE_PRIORITY` in real time (as franka-rs's
+/// control loop takes 99 wherever it may) and its team side stays ordinary; in lock-step
+/// it stays ordinary (there it would outrun the team's services), unless its config's
+/// `stepping_priority` says otherwise. Where this process may not use SCHED_FIFO the
+/// simulator runs on at an ordinary priority, warned.
+#[test]
+fn the_simulators_stepping_asks_for_sched_fifo_in_real_time() {
+    let _serial = serial();
+    let rig = Rig::new("stepping");
+    let scen = scenario("two-pandas.toml");
+    let real_time = rig.sim(&scen, true);
+    let text = std::fs::read_to_string(&real_time).expect("sim config");
+    let lockstep = rig.write(
+        "lockstep.toml",
+        text.replace("lockstep = false", "lockstep = true"),
+    );
+    let asked = rig.write(
+        "asked.toml",
+        text.replace(
+            "lockstep = false",
+            "lockstep = true\nstepping_priority = 12",
+        ),
+    );
+    // Whether this process may use SCHED_FIFO (the simulator runs as the same user).
+    let allowed = std::thread::spawn(|| {
+        let param = libc::sched_param { sched_priority: 1 };
+        // SAFETY: sched_setscheduler(2) on a probe thread of its own, which then ends.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    })
+    .join()
+    .expect("probe thread");
+    // A priority SCHED_FIFO has not: one line naming it, exit 2, nothing started.
+    let beyond = rig.write(
+        "beyond.toml",
+        text.replace(
+            "lockstep = false",
+            "lockstep = false\nstepping_priority = 120",
+        ),
+    );
+    let out = dyad()
+        .args(["sim", "--config", &beyond])
+        .output()
+        .expect("dyad sim");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("stepping_priority = 120 must be") && err.lines().count() == 1,
+        "{err}"
+    );
+    let fifo = dyad_fci::ROBOT_SIDE_PRIORITY as u32;
+    for (config, expected) in [
+        (&real_time, (1, fifo)),
+        (&lockstep, (0, 0)),
+        (&asked, (1, 12)),
+    ] {
+        let mut sim = KillOnDrop(
+            dyad()
+                .args(["sim", "--config", config])
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("dyad sim"),
+        );
+        // The stepping thread waits for its arms' agents, at the priority it asked for.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let threads = loop {
+            assert!(
+                sim.0.try_wait().expect("the simulator's status").is_none(),
+                "dyad sim --config {config} ended"
+            );
+            let threads = dyad_testkit::thread_scheduling(sim.0.id());
+            if threads.iter().any(|t| t.0 == "sim-stepping") || Instant::now() > deadline {
+                break threads;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        println!("{config}: {threads:?}");
+        let (stepping, team_side): (Vec<_>, Vec<_>) =
+            threads.iter().partition(|t| t.0 == "sim-stepping");
+        let expected = if allowed { expected } else { (0, 0) };
+        assert!(
+            stepping.len() == 1 && (stepping[0].1, stepping[0].2) == expected,
+            "{config}: the stepping thread is not at {expected:?}: {threads:?}"
+        );
+        assert!(team_side.len() >= 3, "the team side: {threads:?}");
+        assert!(
+            team_side.iter().all(|t| (t.1, t.2) == (0, 0)),
+            "{config}: the team side is not ordinary: {threads:?}"
+        );
+    }
+}

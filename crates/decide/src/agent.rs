@@ -517,6 +517,7 @@ mod tests {
     use crate::arm_loop::tests::{Q0, arm, arm_with, tick};
     use dyad_control::ControllerKind;
     use dyad_proto::HeaderSource;
+    use nalgebra::DVector;
 
     fn command(target: &str, now: f64) -> Command {
         let coordinator = Id::new("coordinator").expect("id");
@@ -670,7 +671,7 @@ mod tests {
             .admit(&with(spring, 2), &snap, 0.0, &watch, 1000)
             .expect("a spring");
         assert!(admitted.is_some());
-        // A diagonal K_Px that is not k·I: Λ K_Px is not symmetric for the Panda's Λ.
+        // A diagonal K_Px far from k·I: Λ K_Px is not symmetric for the Panda's Λ.
         let mut diag = Matrix6::identity() * 500.0;
         diag[(0, 0)] = 800.0;
         diag[(4, 4)] = 300.0;
@@ -682,5 +683,56 @@ mod tests {
             .expect_err("not a spring");
         assert_eq!(refused.reason, RejectReason::NotASpring);
         let _ = Q0;
+    }
+
+    /// A spring planned at the Λ of a state the arm has since moved on from (30 mrad on
+    /// joints 4 and 5) is admitted: the tolerance covers the motion between a state and
+    /// its plan's arrival, which the former 1e-3 did not. The same gain made 8× as skew is
+    /// refused.
+    #[test]
+    fn a_spring_planned_a_little_motion_ago_is_admitted() {
+        let mut arm = arm();
+        let mut snap = arm.snapshot();
+        tick(&mut arm.control, 0, &mut snap);
+        let planned_at = snap.lambda.expect("Λ");
+        // 550 Λ plus a diagonal: a grasp stiffness S that is not a multiple
+        // of Λ, so Λ' K_Px is not symmetric at another Λ'.
+        let extra = Matrix6::from_diagonal(&Vector6::new(500.0, 500.0, 500.0, 5.0, 5.0, 5.0));
+        let spring = planned_at.try_inverse().expect("Λ⁻¹") * (planned_at * 550.0 + extra);
+        let mut q = DVector::from_column_slice(&Q0);
+        q[3] += 3e-2;
+        q[4] += 3e-2;
+        let (v, mut tau, mut events) = (DVector::zeros(7), DVector::zeros(7), Vec::new());
+        let a = &mut arm.control;
+        a.on_tick(1, 0, 1e-3, &mut events).expect("tick");
+        a.cycle(1e-3, &q, &v, &mut tau, &mut events).expect("cycle");
+        a.snapshot(1, 1e-3, &q, &v, &DVector::zeros(0), &tau, &mut snap);
+        let now = snap.lambda.expect("Λ");
+        let asym = stiffness_asymmetry(&now, &spring);
+        assert!(
+            asym > 1e-3 && asym < STIFFNESS_ASYMMETRY_TOLERANCE,
+            "the motion reads between the former tolerance and the present: {asym}"
+        );
+        let watch = watching();
+        let with = |kp: Matrix6<f64>, id: u64| Command {
+            kp,
+            command_id: id,
+            ..command("left", 0.0)
+        };
+        let admitted = arm
+            .agent
+            .admit(&with(spring, 2), &snap, 1e-3, &watch, 1000)
+            .expect("a spring a little motion old");
+        assert!(admitted.is_some());
+        // Its skew part scaled 8×: beyond the tolerance.
+        let held = now * spring;
+        let skew = (held - held.transpose()) * 0.5;
+        let skewed = now.try_inverse().expect("Λ⁻¹") * (held + skew * 7.0);
+        assert!(stiffness_asymmetry(&now, &skewed) > STIFFNESS_ASYMMETRY_TOLERANCE);
+        let refused = arm
+            .agent
+            .admit(&with(skewed, 3), &snap, 1e-3, &watch, 1000)
+            .expect_err("not a spring");
+        assert_eq!(refused.reason, RejectReason::NotASpring);
     }
 }

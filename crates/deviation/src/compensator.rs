@@ -280,8 +280,14 @@ pub const BINDING_TOLERANCE: f64 = 1e-6;
 
 /// The asymmetry an agent may accept in a commanded gain, ‖skew(Λ K_Px)‖_F /
 /// ‖Λ K_Px‖_F at its own Λ ([`stiffness_asymmetry`]): the planner's gains are symmetric to
-/// 1e-9 at the coordinator's Λ, and the arm has moved since.
-pub const STIFFNESS_ASYMMETRY_TOLERANCE: f64 = 1e-3;
+/// 1e-9 at the coordinator's Λ, and the arm has moved since. For the gain the reference
+/// step plans for the right Panda (K_Px = Λ⁻¹ sym(Λ diag(998, 817, 1422, 934, 6333, 9153))
+/// at the reference pose) the flange's motion since the plan reads ≤ 8e-4 per mm of
+/// translation and up to 1.8e-3 per mrad of rotation (about y, base frame): 1e-3 refused a
+/// plan half a milliradian old, 2e-2 admits one ~10 mrad or ~20 mm old. What skew such a
+/// gain holds, and what any held gain gathers while the arm moves, the tank pays (§Energy
+/// tank in docs/decisions.md).
+pub const STIFFNESS_ASYMMETRY_TOLERANCE: f64 = 2e-2;
 
 /// How far the grasp stiffness Λ K_Px of gains `kp` on stiffness mass `mass` is from a
 /// spring: ‖skew(Λ K)‖_F / ‖Λ K‖_F (0 for Λ K = 0). A skew part is circulatory — it

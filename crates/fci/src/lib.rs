@@ -47,7 +47,10 @@ pub mod urdf;
 
 pub use config::{ArmConfig, EndEffector};
 pub use error::FciError;
-pub use priority::{LINK_PRIORITY_BOOST, raise_link_thread, raise_link_thread_logged};
+pub use priority::{
+    LINK_PRIORITY_BOOST, ROBOT_SIDE_PRIORITY, raise_link_thread, raise_link_thread_logged,
+    raise_robot_side_thread, raise_robot_side_thread_logged,
+};
 pub use server::{
     Actuation, ArmMonitor, ArmServer, MAX_MISSED_IN_A_ROW, TickCommand, torque_rate_violation,
 };

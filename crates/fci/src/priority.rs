@@ -45,6 +45,49 @@ pub fn raise_link_thread_logged(thread: &str) {
     }
 }
 
+/// The SCHED_FIFO priority a robot side's link thread (the simulator's stepping, which
+/// stands in for the arm's own controller) asks for in an ordinary process: below
+/// franka-rs's control loop, which takes the highest (99) wherever it may, as libfranka's
+/// does. At an ordinary priority the stepping thread waits behind its clients' team
+/// sides: when a control thread at 99 answers, the kernel's fair scheduler hands the core
+/// to whichever Zenoh or tokio thread is due before the simulator.
+pub const ROBOT_SIDE_PRIORITY: u8 = 80;
+
+/// A robot side's link thread: in a SCHED_FIFO process, [`raise_link_thread`]; in an
+/// ordinary one, SCHED_FIFO at `ordinary` (`None` or 0: left ordinary). The priority it
+/// runs at, `None` when ordinary; an error when the kernel refused (no CAP_SYS_NICE, an
+/// RLIMIT_RTPRIO below it), the thread then unchanged.
+pub fn raise_robot_side_thread(ordinary: Option<u8>) -> std::io::Result<Option<i32>> {
+    if let Some(priority) = raise_link_thread()? {
+        return Ok(Some(priority));
+    }
+    let Some(priority) = ordinary.filter(|p| *p > 0) else {
+        return Ok(None);
+    };
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
+    // SAFETY: sched_setscheduler(2) on the calling thread with a valid sched_param.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(Some(param.sched_priority))
+}
+
+/// [`raise_robot_side_thread`] for the thread named `thread`, said in the log; refused, it
+/// stays ordinary, warned with what that costs.
+pub fn raise_robot_side_thread_logged(thread: &str, ordinary: Option<u8>) {
+    match raise_robot_side_thread(ordinary) {
+        Ok(Some(priority)) => tracing::info!(thread, priority, "robot side under SCHED_FIFO"),
+        Ok(None) => tracing::info!(thread, "robot side at an ordinary priority"),
+        Err(e) => tracing::warn!(
+            thread,
+            "robot side left at an ordinary priority ({e}): its ticks wait behind the team \
+             side's threads, so lock-step runs slower and real time repeats more torques"
+        ),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -79,6 +122,52 @@ mod tests {
         if let Some((raised, inherited)) = fifo {
             assert_eq!(raised, Some(5 + LINK_PRIORITY_BOOST));
             assert_eq!(inherited, 5 + LINK_PRIORITY_BOOST);
+        }
+    }
+
+    /// A robot side's thread: left ordinary when asked to, under SCHED_FIFO at the asked
+    /// priority where this process may set it, refused with the kernel's reason where not
+    /// (the thread then unchanged); in a SCHED_FIFO process, boosted as any link thread.
+    #[test]
+    fn a_robot_side_thread_asks_for_its_priority() {
+        let policy = || {
+            // SAFETY: as above, the calling thread only.
+            let p = unsafe { libc::sched_getscheduler(0) };
+            let mut param = libc::sched_param { sched_priority: 0 };
+            // SAFETY: as above.
+            unsafe { libc::sched_getparam(0, &mut param) };
+            (p, param.sched_priority)
+        };
+        let left = std::thread::spawn(move || (raise_robot_side_thread(Some(0)), policy()))
+            .join()
+            .expect("thread");
+        assert_eq!(left.0.expect("ordinary"), None);
+        assert_eq!(left.1, (libc::SCHED_OTHER, 0));
+        let asked = std::thread::spawn(move || (raise_robot_side_thread(Some(12)), policy()))
+            .join()
+            .expect("thread");
+        match asked.0 {
+            Ok(p) => {
+                assert_eq!(p, Some(12));
+                assert_eq!(asked.1, (libc::SCHED_FIFO, 12));
+            }
+            Err(e) => {
+                assert_eq!(e.raw_os_error(), Some(libc::EPERM), "{e}");
+                assert_eq!(asked.1, (libc::SCHED_OTHER, 0));
+            }
+        }
+        let boosted = std::thread::spawn(move || {
+            let param = libc::sched_param { sched_priority: 5 };
+            // SAFETY: as above, the calling thread only.
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+                return None;
+            }
+            Some(raise_robot_side_thread(Some(12)).expect("raised"))
+        })
+        .join()
+        .expect("thread");
+        if let Some(p) = boosted {
+            assert_eq!(p, Some(5 + LINK_PRIORITY_BOOST));
         }
     }
 }

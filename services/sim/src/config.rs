@@ -41,6 +41,15 @@ pub struct SimConfig {
     /// torque changes faster than 1000 N·m/s on a joint, as a Franka does (default true).
     #[serde(default = "yes")]
     pub enforce_torque_rate: bool,
+    /// The stepping thread's SCHED_FIFO priority (1–99; 0: ordinary) in an ordinary
+    /// process. It stands in for the arm's own controller: above the team side, below
+    /// franka-rs's control loop (99). Absent: [`dyad_fci::ROBOT_SIDE_PRIORITY`] in real
+    /// time, ordinary in lock-step, where the stepping thread under SCHED_FIFO outruns the
+    /// team's services, which answer in wall time (docs/decisions.md §Real-time priority).
+    /// Under `--realtime-priority P` it is P + 10. Refused (no CAP_SYS_NICE), the simulator
+    /// runs on, warned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stepping_priority: Option<u8>,
     #[serde(default)]
     pub zenoh: ZenohSettings,
     /// How long to wait at the start for every arm's torque control (s).
@@ -201,6 +210,7 @@ impl SimConfig {
             arms: BTreeMap::new(),
             enforce_comm_constraints: true,
             enforce_torque_rate: true,
+            stepping_priority: None,
             watchdog: default_watchdog(),
             trace: None,
             summary: None,
@@ -241,6 +251,14 @@ impl SimConfig {
         Ok(config)
     }
 
+    /// The stepping thread's SCHED_FIFO priority in an ordinary process (`None`:
+    /// ordinary): `stepping_priority`, else the mode's default.
+    pub fn stepping_priority(&self) -> Option<u8> {
+        self.stepping_priority
+            .or((!self.lockstep).then_some(dyad_fci::ROBOT_SIDE_PRIORITY))
+            .filter(|p| *p > 0)
+    }
+
     pub(super) fn check(&self) -> Result<(Id, Id), SimError> {
         let world = Id::new(self.world.clone())
             .map_err(|r| SimError::Config(format!("world {:?}: {r}", self.world)))?;
@@ -261,6 +279,13 @@ impl SimConfig {
         {
             return Err(SimError::Config(format!(
                 "max_real_time_factor = {f} must be > 0"
+            )));
+        }
+        if let Some(p) = self.stepping_priority
+            && p > 99
+        {
+            return Err(SimError::Config(format!(
+                "stepping_priority = {p} must be 0 (ordinary) or a SCHED_FIFO priority, 1–99"
             )));
         }
         if self.tick_timeout >= 1.0 {

@@ -416,10 +416,11 @@ async fn serve(
     let stop = Arc::new(AtomicBool::new(false));
     let done = Arc::new(AtomicBool::new(false));
     let (thread_stop, thread_done) = (stop.clone(), done.clone());
+    let stepping_priority = config.stepping_priority();
     let stepping = std::thread::Builder::new()
         .name("sim-stepping".into())
         .spawn(move || {
-            dyad_fci::raise_link_thread_logged("sim-stepping");
+            dyad_fci::raise_robot_side_thread_logged("sim-stepping", stepping_priority);
             let result = step_all(stepper, pacing, steps, thread_stop, status_period);
             thread_done.store(true, Ordering::Release);
             result
