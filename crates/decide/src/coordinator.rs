@@ -224,6 +224,12 @@ pub struct Coordinator {
     trigger_stamp: Option<f64>,
     next_command_id: u64,
     last_sent: BTreeMap<String, Matrix6<f64>>,
+    /// Per target, the last command sent and the partner time by which its states
+    /// should name it applied ([`NOT_APPLIED_AFTER`]).
+    awaiting: BTreeMap<String, (dyad_proto::CommandRef, f64)>,
+    /// Per target, the commands sent again in a row because its states never named
+    /// them applied ([`RESEND_LIMIT`]).
+    resent: BTreeMap<String, u32>,
     planned_own: BTreeMap<Id, Matrix6<f64>>,
     planned_human: BTreeMap<Id, Matrix3<f64>>,
     weakened: Vec<String>,
@@ -236,6 +242,16 @@ pub struct Coordinator {
     pub compensations: u64,
     pub alarms_raised: u64,
 }
+
+/// How long after a command's ramp start (s, partners' clock) the target's states may
+/// go on naming an older command before it counts as not applied — refused (`stale`,
+/// `not_a_spring`, out of bounds: the partner's `rejected` tally says which) or lost —
+/// and the plan is sent again: ten 100 Hz states.
+pub const NOT_APPLIED_AFTER: f64 = 0.1;
+
+/// Commands sent again in a row to one target whose states never name them applied;
+/// then the coordinator waits for the plan to change.
+pub const RESEND_LIMIT: u32 = 3;
 
 /// ‖a − b‖_F > tol · ‖b‖_F (and a non-zero difference when b = 0).
 fn differs<const R: usize, const C: usize>(
@@ -288,6 +304,8 @@ impl Coordinator {
             trigger_stamp: None,
             next_command_id: 1,
             last_sent: BTreeMap::new(),
+            awaiting: BTreeMap::new(),
+            resent: BTreeMap::new(),
             planned_own: BTreeMap::new(),
             planned_human: BTreeMap::new(),
             weakened: vec![],

@@ -86,6 +86,7 @@ impl Coordinator {
         note_ramp(rec, &id, &state);
         let kind = state.kind;
         let seq = state.header.seq;
+        let applied = state.applied_command;
         rec.receive(state);
         let planned = (self.planned_own.get(&id), self.planned_human.get(&id));
         let (trigger, timing, direction) = state_change(rec, kind, first, dead_band, planned);
@@ -117,9 +118,45 @@ impl Coordinator {
             };
             self.request_plan(timing);
         }
+        if self.not_applied(&id, stamp, applied) {
+            self.request_plan(Some(Timing::Unannounced));
+        }
         out.merge(self.unflap());
         out.merge(self.maybe_plan());
         out
+    }
+
+    /// Whether the command last sent to `id` is due and its state stamped `stamp` still
+    /// names an older one (`applied`): then it is forgotten, so that the next plan is
+    /// sent again — at most [`RESEND_LIMIT`] times in a row; a state naming it (or a
+    /// newer one) applied ends the wait.
+    fn not_applied(
+        &mut self,
+        id: &Id,
+        stamp: f64,
+        applied: Option<dyad_proto::CommandRef>,
+    ) -> bool {
+        let Some(&(sent, due)) = self.awaiting.get(id.as_str()) else {
+            return false;
+        };
+        if applied.is_some_and(|a| a.epoch == sent.epoch && a.command_id >= sent.command_id) {
+            self.awaiting.remove(id.as_str());
+            self.resent.remove(id.as_str());
+            return false;
+        }
+        if stamp < due {
+            return false;
+        }
+        self.awaiting.remove(id.as_str());
+        let resent = self.resent.entry(id.to_string()).or_default();
+        if *resent >= RESEND_LIMIT {
+            tracing::warn!(partner = %id, command_id = sent.command_id, resent = *resent, "command not applied again: not sent again until the plan changes");
+            return false;
+        }
+        *resent += 1;
+        tracing::warn!(partner = %id, command_id = sent.command_id, ?applied, stamp, "command not applied (refused or lost, see the partner's rejected tally): sending the plan again");
+        self.last_sent.remove(id.as_str());
+        true
     }
 
     /// Records a trigger of `id` going `direction`; raises the flapping alarm when its

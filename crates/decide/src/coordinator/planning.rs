@@ -436,6 +436,12 @@ impl Coordinator {
                 "compensation command"
             );
             self.last_sent.insert(c.robot.clone(), c.kp);
+            let sent = dyad_proto::CommandRef {
+                epoch: self.epoch,
+                command_id: cmd.command_id,
+            };
+            let due = ramp_start.max(now) + NOT_APPLIED_AFTER;
+            self.awaiting.insert(c.robot.clone(), (sent, due));
             commands.push(cmd);
         }
         (commands, compensators, deferred)

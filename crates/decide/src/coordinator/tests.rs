@@ -817,6 +817,8 @@ fn an_oscillating_partner_is_held_not_followed() {
     let mut logic = planning_pair(Policy::default());
     let mut commands = 0;
     let mut flapping = 0;
+    // The right arm applies each command it gets, by the next state.
+    let mut applied = None;
     // Forged and genuine states alternating: 250, 500, 250, 500, … every 10 ms.
     for k in 1..=100_u64 {
         let t = 0.01 * k as f64;
@@ -826,9 +828,16 @@ fn an_oscillating_partner_is_held_not_followed() {
         let mut out = logic.on_state(id, s);
         let (rid, mut rs) = robot("right", 500.0, 500.0, t, k);
         rs.kp = logic.last_sent.get("right").map(ToWire::to_wire).or(rs.kp);
+        rs.applied_command = applied;
         out.merge(logic.on_state(rid, rs));
         out.merge(logic.tick());
         commands += out.commands.len();
+        if let Some(c) = out.commands.iter().rev().find(|c| c.target == "right") {
+            applied = Some(dyad_proto::messages::CommandRef {
+                epoch: c.epoch,
+                command_id: c.command_id,
+            });
+        }
         for e in &out.events {
             if e.kind == EventKind::Flapping
                 || (e.kind == EventKind::Alarm
@@ -892,4 +901,73 @@ fn commands_to_one_partner_are_capped_per_second() {
         assert!(w[5] - w[0] >= 1.0 - 1e-9, "6 commands within 1 s: {w:?}");
     }
     assert!(times.len() >= 10, "{} commands", times.len());
+}
+
+/// A command whose target's states go on naming no command once it is due (refused, or
+/// lost) is sent again, with a new id, from a new plan — [`RESEND_LIMIT`] times in a
+/// row, then no more until the plan changes; a state that names it applied ends the wait.
+#[test]
+fn a_command_the_target_never_applies_is_sent_again() {
+    let (mut logic, out, _) = left_weakens(true);
+    let first = out.commands[0].clone();
+    assert_eq!(first.target, "right");
+    let due = first.ramp_start + NOT_APPLIED_AFTER;
+    let mut seq = 1;
+    let mut right_at = |logic: &mut Coordinator, t: f64, applied: Option<u64>| {
+        seq += 1;
+        logic.on_sim_time(t);
+        let (id, mut s) = robot("right", 500.0, 500.0, t, seq);
+        s.applied_command = applied.map(|command_id| dyad_proto::messages::CommandRef {
+            epoch: 1,
+            command_id,
+        });
+        logic.on_state(id, s)
+    };
+    // Before it is due, a state without it is no news.
+    assert!(right_at(&mut logic, due - 0.05, None).commands.is_empty());
+    let mut ids = vec![first.command_id];
+    let mut t = due;
+    for _ in 0..RESEND_LIMIT {
+        let out = right_at(&mut logic, t, None);
+        assert_eq!(
+            out.commands.len(),
+            1,
+            "sent again at {t}: {:?}",
+            out.commands
+        );
+        let again = &out.commands[0];
+        assert_eq!(again.target, "right");
+        assert!(
+            !differs(&again.kp, &first.kp, 1e-6),
+            "the same plan: {:?}",
+            diagonal(&again.kp)
+        );
+        assert!(again.command_id > *ids.last().expect("an id"));
+        ids.push(again.command_id);
+        t = again.ramp_start + NOT_APPLIED_AFTER;
+    }
+    let out = right_at(&mut logic, t, None);
+    assert!(
+        out.commands.is_empty(),
+        "{RESEND_LIMIT} times in a row, then not again: {:?}",
+        out.commands
+    );
+    assert_eq!(logic.commands_sent, 1 + u64::from(RESEND_LIMIT));
+
+    // Applied in time: never sent again.
+    let (mut logic, out, _) = left_weakens(true);
+    let first = &out.commands[0];
+    let due = first.ramp_start + NOT_APPLIED_AFTER;
+    let mut seq = 1;
+    for t in [first.ramp_start, due, due + 0.5] {
+        seq += 1;
+        logic.on_sim_time(t);
+        let (id, mut s) = robot("right", 500.0, 500.0, t, seq);
+        s.kp = Some(first.kp.to_wire());
+        s.applied_command = Some(dyad_proto::messages::CommandRef {
+            epoch: 1,
+            command_id: first.command_id,
+        });
+        assert!(logic.on_state(id, s).commands.is_empty(), "at {t}");
+    }
 }
