@@ -519,6 +519,15 @@ mod tests {
     use dyad_proto::HeaderSource;
     use nalgebra::DVector;
 
+    /// A command to the left arm at 0 s of gains `kp`, id `id`.
+    fn command_of(kp: Matrix6<f64>, id: u64) -> Command {
+        Command {
+            kp,
+            command_id: id,
+            ..command("left", 0.0)
+        }
+    }
+
     fn command(target: &str, now: f64) -> Command {
         let coordinator = Id::new("coordinator").expect("id");
         Command {
@@ -661,14 +670,9 @@ mod tests {
         let spring = lambda.try_inverse().expect("Λ⁻¹") * s;
         assert!(stiffness_asymmetry(&lambda, &spring) < 1e-12);
         let watch = watching();
-        let with = |kp: Matrix6<f64>, id: u64| Command {
-            kp,
-            command_id: id,
-            ..command("left", 0.0)
-        };
         let admitted = arm
             .agent
-            .admit(&with(spring, 2), &snap, 0.0, &watch, 1000)
+            .admit(&command_of(spring, 2), &snap, 0.0, &watch, 1000)
             .expect("a spring");
         assert!(admitted.is_some());
         // A diagonal K_Px far from k·I: Λ K_Px is not symmetric for the Panda's Λ.
@@ -679,7 +683,7 @@ mod tests {
         assert!(asym > STIFFNESS_ASYMMETRY_TOLERANCE, "{asym}");
         let refused = arm
             .agent
-            .admit(&with(diag, 3), &snap, 0.0, &watch, 1000)
+            .admit(&command_of(diag, 3), &snap, 0.0, &watch, 1000)
             .expect_err("not a spring");
         assert_eq!(refused.reason, RejectReason::NotASpring);
         let _ = Q0;
@@ -714,14 +718,9 @@ mod tests {
             "the motion reads between the former tolerance and the present: {asym}"
         );
         let watch = watching();
-        let with = |kp: Matrix6<f64>, id: u64| Command {
-            kp,
-            command_id: id,
-            ..command("left", 0.0)
-        };
         let admitted = arm
             .agent
-            .admit(&with(spring, 2), &snap, 1e-3, &watch, 1000)
+            .admit(&command_of(spring, 2), &snap, 1e-3, &watch, 1000)
             .expect("a spring a little motion old");
         assert!(admitted.is_some());
         // Its skew part scaled 8×: beyond the tolerance.
@@ -731,7 +730,7 @@ mod tests {
         assert!(stiffness_asymmetry(&now, &skewed) > STIFFNESS_ASYMMETRY_TOLERANCE);
         let refused = arm
             .agent
-            .admit(&with(skewed, 3), &snap, 1e-3, &watch, 1000)
+            .admit(&command_of(skewed, 3), &snap, 1e-3, &watch, 1000)
             .expect_err("not a spring");
         assert_eq!(refused.reason, RejectReason::NotASpring);
     }
