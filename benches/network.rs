@@ -422,24 +422,19 @@ async fn run() -> Result<(), Error> {
     }
     rtf.sort_by(f64::total_cmp);
     let rtf_median = rtf[rtf.len() / 2];
-    // The robot links' own capacity: the stepping thread under SCHED_FIFO, which the team
-    // cannot follow (docs/decisions.md §Real-time priority; its services' warnings of
+    // The robot links' own capacity: a world that does not wait for its team, which then
+    // falls behind (docs/decisions.md §Real-time priority; its services' warnings of
     // stale states and commands are left out).
     say(&format!(
-        "  … and with --stepping-priority 80 (the robot links alone; the team falls behind) × {} …",
+        "  … and with --follow-team 0 (the robot links alone; the team falls behind) × {} …",
         o.lockstep_runs
     ));
-    let mut rtf_fifo = Vec::new();
+    let mut rtf_free = Vec::new();
     for _ in 0..o.lockstep_runs {
-        rtf_fifo.push(lockstep_run(
-            &o,
-            &say,
-            &["--stepping-priority", "80"],
-            "error",
-        )?);
+        rtf_free.push(lockstep_run(&o, &say, &["--follow-team", "0"], "error")?);
     }
-    rtf_fifo.sort_by(f64::total_cmp);
-    let rtf_fifo_median = rtf_fifo[rtf_fifo.len() / 2];
+    rtf_free.sort_by(f64::total_cmp);
+    let rtf_free_median = rtf_free[rtf_free.len() / 2];
 
     let observed = if o.no_observers {
         Value::Null
@@ -481,15 +476,15 @@ async fn run() -> Result<(), Error> {
                 "raw_hop": hop, "raw_round_trip": trip, "compensation_latency": latency,
                 "compensation_stages": stages,
                 "lockstep_real_time_factor": rtf, "lockstep_real_time_factor_median": rtf_median,
-                "lockstep_fifo_stepping_real_time_factor": rtf_fifo,
-                "lockstep_fifo_stepping_real_time_factor_median": rtf_fifo_median,
+                "lockstep_unfollowed_real_time_factor": rtf_free,
+                "lockstep_unfollowed_real_time_factor_median": rtf_free_median,
                 "realtime_priority": o.realtime_priority, "repeated_torques": observed, "goals": goals,
             })
         );
     } else {
         let mark = |b: bool| if b { "met" } else { "NOT met" };
         println!(
-            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; p50 {:.0} µs ≤ 2× hop p50 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {} ({rtf_fifo_median:.2} with the stepping under SCHED_FIFO)",
+            "goals: latency p99 {:.0} µs ≤ 1000 µs: {}; ≤ 3× hop p99 ({:.0} µs): {}; p50 {:.0} µs ≤ 2× hop p50 ({:.0} µs): {}; real-time factor {rtf_median:.2} ≥ 10: {} ({rtf_free_median:.2} not waiting for the team)",
             p99,
             mark(goals["latency_p99_le_1ms"] == true),
             3.0 * hop99,

@@ -5,6 +5,7 @@
 //! dyad/<team>/partner/<id>/state                 PartnerState   (partner → all)
 //! dyad/<team>/partner/<id>/gains                 GainCommand    (coordinator → partner <id>)
 //! dyad/<team>/team                               TeamStatus     (coordinator → all)
+//! dyad/<team>/clock                              TeamClock      (coordinator → all)
 //! dyad/<team>/events                             Event          (anyone → all)
 //! dyad/<team>/alive/<id>                         liveliness token, no payload
 //! dyad/<team>/query/team                         queryable → TeamStatus
@@ -189,6 +190,8 @@ pub enum Topic {
     PartnerGains { team: Id, id: Id },
     /// `dyad/<team>/team`
     Team { team: Id },
+    /// `dyad/<team>/clock`
+    Clock { team: Id },
     /// `dyad/<team>/events`
     Events { team: Id },
     /// `dyad/<team>/alive/<id>`
@@ -224,6 +227,7 @@ impl Topic {
             Topic::JointState { arm, .. } => Some(arm),
             Topic::HumanWrench { human, .. } => Some(human),
             Topic::Team { .. }
+            | Topic::Clock { .. }
             | Topic::Events { .. }
             | Topic::QueryTeam { .. }
             | Topic::SimStatus { .. }
@@ -237,6 +241,7 @@ impl Topic {
             Topic::PartnerState { team, .. }
             | Topic::PartnerGains { team, .. }
             | Topic::Team { team }
+            | Topic::Clock { team }
             | Topic::Events { team }
             | Topic::Alive { team, .. }
             | Topic::QueryTeam { team }
@@ -276,6 +281,7 @@ impl Topic {
                     ["partner", p, "state"] => Ok(Topic::PartnerState { team, id: id(p)? }),
                     ["partner", p, "gains"] => Ok(Topic::PartnerGains { team, id: id(p)? }),
                     ["team"] => Ok(Topic::Team { team }),
+                    ["clock"] => Ok(Topic::Clock { team }),
                     ["events"] => Ok(Topic::Events { team }),
                     ["alive", p] => Ok(Topic::Alive { team, id: id(p)? }),
                     ["query", "team"] => Ok(Topic::QueryTeam { team }),
@@ -312,6 +318,7 @@ impl fmt::Display for Topic {
             Topic::PartnerState { team, id } => write!(f, "{ROOT}/{team}/partner/{id}/state"),
             Topic::PartnerGains { team, id } => write!(f, "{ROOT}/{team}/partner/{id}/gains"),
             Topic::Team { team } => write!(f, "{ROOT}/{team}/team"),
+            Topic::Clock { team } => write!(f, "{ROOT}/{team}/clock"),
             Topic::Events { team } => write!(f, "{ROOT}/{team}/events"),
             Topic::Alive { team, id } => write!(f, "{ROOT}/{team}/alive/{id}"),
             Topic::QueryTeam { team } => write!(f, "{ROOT}/{team}/query/team"),
@@ -361,6 +368,11 @@ pub fn all_partner_gains(team: &Id) -> String {
 /// `dyad/<team>/team`
 pub fn team_status(team: &Id) -> String {
     Topic::Team { team: team.clone() }.key()
+}
+
+/// `dyad/<team>/clock`
+pub fn team_clock(team: &Id) -> String {
+    Topic::Clock { team: team.clone() }.key()
 }
 
 /// `dyad/<team>/events`
@@ -481,6 +493,7 @@ mod tests {
                 id: p.clone(),
             },
             Topic::Team { team: t.clone() },
+            Topic::Clock { team: t.clone() },
             Topic::Events { team: t.clone() },
             Topic::Alive {
                 team: t.clone(),
@@ -508,6 +521,7 @@ mod tests {
         assert_eq!(partner_state(&t, &p), "dyad/lab/partner/left/state");
         assert_eq!(partner_gains(&t, &p), "dyad/lab/partner/left/gains");
         assert_eq!(team_status(&t), "dyad/lab/team");
+        assert_eq!(team_clock(&t), "dyad/lab/clock");
         assert_eq!(events(&t), "dyad/lab/events");
         assert_eq!(alive(&t, &p), "dyad/lab/alive/left");
         assert_eq!(query_team(&t), "dyad/lab/query/team");

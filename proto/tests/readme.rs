@@ -42,6 +42,7 @@ fn readme_examples_parse_and_validate() {
             "PartnerState" => check::<PartnerState>(*line, expect, body),
             "GainCommand" => check::<GainCommand>(*line, expect, body),
             "TeamStatus" => check::<TeamStatus>(*line, expect, body),
+            "TeamClock" => check::<TeamClock>(*line, expect, body),
             "Event" => check::<Event>(*line, expect, body),
             "PartnerConfig" => check::<PartnerConfig>(*line, expect, body),
             "JointState" => check::<JointState>(*line, expect, body),
@@ -55,7 +56,7 @@ fn readme_examples_parse_and_validate() {
         reasons += usize::from(r.is_some());
     }
     // Every message type has at least one valid example.
-    assert_eq!(types.len(), 8, "examples for {types:?}");
+    assert_eq!(types.len(), 9, "examples for {types:?}");
     assert!(reasons >= 8, "only {reasons} rejection examples");
 }
 

@@ -52,11 +52,15 @@ pub struct Args {
     /// services answer in wall time; a faster world gives them more sim time to answer).
     #[arg(long, value_name = "FACTOR")]
     max_real_time_factor: Option<f64>,
-    /// The simulator's stepping thread under SCHED_FIFO at PRIORITY (1–99; 0: ordinary).
-    /// Default: 80 in real time, ordinary with `--lockstep`, where it makes the world run
-    /// faster than the team's services answer (docs/decisions.md §Real-time priority).
+    /// The simulator's stepping thread under SCHED_FIFO at PRIORITY (1–99; 0: ordinary;
+    /// default 80), as an arm's controller runs (docs/decisions.md §Real-time priority).
     #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(0..=99))]
     stepping_priority: Option<u8>,
+    /// With `--lockstep`: step no further than S seconds of sim time past how far the
+    /// coordinator has decided (its `dyad/<team>/clock`), so that the world waits for the
+    /// team's answers; 0: it does not wait (default 0.03, at least 0.02).
+    #[arg(long, value_name = "S", value_parser = follow_team)]
+    follow_team: Option<f64>,
     /// Arm each agent's safe hold and the simulator's FCI rules (20 control ticks missed in
     /// a row, or a torque step over 1000 N·m/s between two commands it received, stop the
     /// arm's motion, as a Franka's FCI does). Off by default here: the
@@ -117,6 +121,19 @@ pub struct Args {
     /// ones hears a weakened state late, and its latencies come out short).
     #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
     realtime_priority: Option<u8>,
+}
+
+/// `--follow-team`: 0, or at least [`dyad_sim::MIN_FOLLOW_TEAM`] s.
+fn follow_team(s: &str) -> Result<f64, String> {
+    let f: f64 = s.parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if f == 0.0 || (f.is_finite() && f >= dyad_sim::MIN_FOLLOW_TEAM) {
+        Ok(f)
+    } else {
+        Err(format!(
+            "{f} s: 0 (the world does not wait for its team) or at least {} s",
+            dyad_sim::MIN_FOLLOW_TEAM
+        ))
+    }
 }
 
 impl Args {
@@ -184,6 +201,9 @@ struct DemoReport {
     arms: Vec<serde_json::Value>,
     /// Per arm, ticks stepped with a repeated torque (none answered in time).
     repeated_torques: serde_json::Value,
+    /// Lock-step: the ticks the world held back for the coordinator (`--follow-team`),
+    /// the wall time that took (s), and how often it gave a stopped clock up.
+    waited_for_team: serde_json::Value,
     /// Stopped by Ctrl-C or SIGTERM before its end: what was measured until then (the
     /// demo exits with status 130).
     interrupted: bool,
@@ -414,6 +434,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     if let Some(s) = summary {
         r.arms = s["arms"].as_array().cloned().unwrap_or_default();
         r.repeated_torques = s["repeated_torques"].clone();
+        r.waited_for_team = s["waited_for_team"].clone();
     }
     Ok(r)
 }

@@ -10,6 +10,7 @@ use serde_json::Value;
 
 mod agreement;
 mod failures;
+mod lockstep;
 mod network;
 mod priority;
 mod refusals;

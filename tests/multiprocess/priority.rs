@@ -57,29 +57,41 @@ fn the_robot_links_run_above_their_team_side() {
 }
 
 /// Without `--realtime-priority` the simulator's stepping thread, the robot's side of
-/// each link, asks for SCHED_FIFO at `ROBOT_SIDE_PRIORITY` in real time (as franka-rs's
-/// control loop takes 99 wherever it may) and its team side stays ordinary; in lock-step
-/// it stays ordinary (there it would outrun the team's services), unless its config's
-/// `stepping_priority` says otherwise. Where this process may not use SCHED_FIFO the
-/// simulator runs on at an ordinary priority, warned.
+/// each link, asks for SCHED_FIFO at `ROBOT_SIDE_PRIORITY` (as franka-rs's control loop
+/// takes 99 wherever it may), in real time and in lock-step alike, and its team side stays
+/// ordinary; its config's `stepping_priority` chooses another (0: ordinary). Where this
+/// process may not use SCHED_FIFO the simulator runs on at an ordinary priority, warned.
+/// A priority SCHED_FIFO has not, or a `follow_team` the world would stall at, is one line
+/// and exit 2.
 #[test]
-fn the_simulators_stepping_asks_for_sched_fifo_in_real_time() {
+fn the_simulators_stepping_asks_for_sched_fifo() {
     let _serial = serial();
     let rig = Rig::new("stepping");
     let scen = scenario("two-pandas.toml");
     let real_time = rig.sim(&scen, true);
     let text = std::fs::read_to_string(&real_time).expect("sim config");
-    let lockstep = rig.write(
-        "lockstep.toml",
-        text.replace("lockstep = false", "lockstep = true"),
-    );
-    let asked = rig.write(
-        "asked.toml",
-        text.replace(
-            "lockstep = false",
-            "lockstep = true\nstepping_priority = 12",
-        ),
-    );
+    // `lines` in place of the config's `lockstep = false`.
+    let with = |name: &str, lines: &str| rig.write(name, text.replace("lockstep = false", lines));
+    for (name, bad) in [
+        ("beyond.toml", "lockstep = false\nstepping_priority = 120"),
+        ("stalls.toml", "lockstep = true\nfollow_team = 0.01"),
+    ] {
+        let config = with(name, bad);
+        let out = dyad()
+            .args(["sim", "--config", &config])
+            .output()
+            .expect("dyad sim");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{bad}: {err}");
+        let key = bad.rsplit('\n').next().unwrap_or(bad);
+        assert!(
+            err.contains(&format!("{key} ")) && err.contains("must be") && err.lines().count() == 1,
+            "{bad}: {err}"
+        );
+    }
+    let lockstep = with("lockstep.toml", "lockstep = true");
+    let ordinary = with("ordinary.toml", "lockstep = false\nstepping_priority = 0");
+    let asked = with("asked.toml", "lockstep = true\nstepping_priority = 12");
     // Whether this process may use SCHED_FIFO (the simulator runs as the same user).
     let allowed = std::thread::spawn(|| {
         let param = libc::sched_param { sched_priority: 1 };
@@ -88,28 +100,11 @@ fn the_simulators_stepping_asks_for_sched_fifo_in_real_time() {
     })
     .join()
     .expect("probe thread");
-    // A priority SCHED_FIFO has not: one line naming it, exit 2, nothing started.
-    let beyond = rig.write(
-        "beyond.toml",
-        text.replace(
-            "lockstep = false",
-            "lockstep = false\nstepping_priority = 120",
-        ),
-    );
-    let out = dyad()
-        .args(["sim", "--config", &beyond])
-        .output()
-        .expect("dyad sim");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(
-        err.contains("stepping_priority = 120 must be") && err.lines().count() == 1,
-        "{err}"
-    );
     let fifo = dyad_fci::ROBOT_SIDE_PRIORITY as u32;
     for (config, expected) in [
         (&real_time, (1, fifo)),
-        (&lockstep, (0, 0)),
+        (&lockstep, (1, fifo)),
+        (&ordinary, (0, 0)),
         (&asked, (1, 12)),
     ] {
         let mut sim = KillOnDrop(

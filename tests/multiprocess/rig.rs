@@ -122,6 +122,11 @@ impl Rig {
         )
     }
 
+    /// Where file `name` of this rig goes.
+    pub(super) fn path(&self, name: &str) -> std::path::PathBuf {
+        self.dir.join(name)
+    }
+
     pub(super) fn write(&self, name: &str, text: String) -> String {
         let p = self.dir.join(name);
         std::fs::write(&p, text).expect("write config");

@@ -32,7 +32,8 @@ impl Qos {
     /// The class the README assigns to a key.
     pub fn for_topic(topic: &Topic) -> Qos {
         match topic {
-            Topic::PartnerState { .. } => Qos::State,
+            // The clock paces a lock-step world: as fresh as the states it follows.
+            Topic::PartnerState { .. } | Topic::Clock { .. } => Qos::State,
             Topic::PartnerGains { .. } => Qos::Command,
             Topic::Team { .. } | Topic::SimStatus { .. } => Qos::Status,
             Topic::Events { .. } => Qos::Event,

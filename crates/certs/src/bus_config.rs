@@ -80,7 +80,7 @@ fn subject(role: &Role) -> Value {
 /// The `access_control` block enforcing who may do what on the bus (default deny):
 ///
 /// - every role, the observer included: subscribe, query, watch liveliness on `dyad/**`;
-/// - the coordinator only: put gains and the team status, its liveliness token, serve
+/// - the coordinator only: put gains, the team status and clock, its liveliness token, serve
 ///   the team query;
 /// - each partner only: put its own state and torque, its own token, serve its own config;
 /// - the simulator only: put joint states, human wrenches and its status, its token;
@@ -140,7 +140,7 @@ pub fn access_control(roster: &Roster, topology: Topology) -> Value {
 }
 
 /// The rules of the team's fixed roles: everyone reads and sends, the coordinator puts
-/// gains and the status, the simulator its messages, and the events.
+/// gains, the status and the clock, the simulator its messages, and the events.
 fn team_rules(roster: &Roster) -> Vec<Value> {
     let (team, world) = (&roster.team, &roster.world);
     vec![
@@ -161,7 +161,11 @@ fn team_rules(roster: &Roster) -> Vec<Value> {
         rule(
             "coordinator-put".into(),
             &["put"],
-            vec![keys::all_partner_gains(team), keys::team_status(team)],
+            vec![
+                keys::all_partner_gains(team),
+                keys::team_status(team),
+                keys::team_clock(team),
+            ],
             "ingress",
         ),
         rule(

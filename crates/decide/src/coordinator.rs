@@ -429,6 +429,18 @@ impl Coordinator {
         self.now
     }
 
+    /// How far it has decided (s, the partners' clock; the `heard` of its `TeamClock`):
+    /// the oldest of the newest states of the partners alive and heard within
+    /// `stale_after`, every one of which it has planned for. `None` before any.
+    pub fn heard(&self) -> Option<f64> {
+        self.partners
+            .values()
+            .filter(|r| r.alive)
+            .filter_map(|r| r.last_stamp)
+            .filter(|t| *t >= self.now - self.cfg.stale_after)
+            .min_by(f64::total_cmp)
+    }
+
     /// The `flooding` event for a key whose messages are dropped over their budget.
     pub fn flooding(&mut self, key: &str, dropped: u64, rate: f64) -> Event {
         tracing::warn!(

@@ -3,7 +3,7 @@
 
 use dyad_proto::keys::Topic;
 use dyad_proto::messages::{
-    Event, GainCommand, HumanWrench, JointState, PartnerState, SimStatus, TeamStatus,
+    Event, GainCommand, HumanWrench, JointState, PartnerState, SimStatus, TeamClock, TeamStatus,
 };
 use schemars::JsonSchema;
 use schemars::generate::SchemaSettings;
@@ -20,6 +20,7 @@ pub fn type_of(key: &str) -> Option<&'static str> {
         Topic::PartnerState { .. } => "PartnerState",
         Topic::PartnerGains { .. } => "GainCommand",
         Topic::Team { .. } => "TeamStatus",
+        Topic::Clock { .. } => "TeamClock",
         Topic::Events { .. } => "Event",
         Topic::JointState { .. } => "JointState",
         Topic::HumanWrench { .. } => "HumanWrench",
@@ -38,6 +39,7 @@ pub fn schema_of(name: &str) -> Option<serde_json::Value> {
         "PartnerState" => generate::<PartnerState>(),
         "GainCommand" => generate::<GainCommand>(),
         "TeamStatus" => generate::<TeamStatus>(),
+        "TeamClock" => generate::<TeamClock>(),
         "Event" => generate::<Event>(),
         "JointState" => generate::<JointState>(),
         "HumanWrench" => generate::<HumanWrench>(),

@@ -416,7 +416,29 @@ impl Validate for PartnerConfig {
     }
 }
 
+/// How far the coordinator has decided, on `dyad/<team>/clock` whenever its clock moved
+/// on: a lock-step simulator steps no further than its `follow_team` past `heard`, so that
+/// the world waits for the team's answers (docs/decisions.md §Lock-step and the team).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TeamClock {
+    /// `stamp` = the coordinator's clock (s, the partners' clock).
+    pub header: Header,
+    /// The oldest of the live partners' newest states the coordinator has decided on (s,
+    /// the partners' clock): every state up to it has been planned for, and the commands
+    /// it caused are sent.
+    pub heard: f64,
+}
+
+impl Validate for TeamClock {
+    fn validate_cheap(&self) -> Result<(), Rejection> {
+        self.header.validate_cheap()?;
+        non_negative("heard", self.heard)
+    }
+}
+
 message! {
+    TeamClock: |_m| None;
     TeamStatus: |_m| None;
     Event: |_m| None;
     PartnerConfig: |m| Some(m.header.sender.as_str());

@@ -127,10 +127,11 @@ pub(super) fn check_as<T: Message + PartialEq + Debug>(
     Ok(outcome)
 }
 
-pub(super) const TYPES: [&str; 8] = [
+pub(super) const TYPES: [&str; 9] = [
     "PartnerState",
     "GainCommand",
     "TeamStatus",
+    "TeamClock",
     "Event",
     "PartnerConfig",
     "JointState",
@@ -148,6 +149,7 @@ pub(super) fn check_named(
         "PartnerState" => check_as::<PartnerState>(bytes, stats, what),
         "GainCommand" => check_as::<GainCommand>(bytes, stats, what),
         "TeamStatus" => check_as::<TeamStatus>(bytes, stats, what),
+        "TeamClock" => check_as::<TeamClock>(bytes, stats, what),
         "Event" => check_as::<Event>(bytes, stats, what),
         "PartnerConfig" => check_as::<PartnerConfig>(bytes, stats, what),
         "JointState" => check_as::<JointState>(bytes, stats, what),

@@ -23,8 +23,8 @@ use std::time::Duration;
 
 use dyad_bus::{JsonPublisher, Liveness, RejectCounters, SubscribeOptions, TypedSubscriber};
 use dyad_proto::{
-    Event, EventKind, Id, PartnerConfig, PartnerState, SimStatus, TeamStatus, Topic, keys,
-    new_epoch,
+    Event, EventKind, Id, PartnerConfig, PartnerState, SimStatus, TeamClock, TeamStatus, Topic,
+    keys, new_epoch,
 };
 use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
@@ -108,6 +108,10 @@ struct Wiring {
     sim: Option<TypedSubscriber<SimStatus>>,
     events: JsonPublisher<Event>,
     status_pub: JsonPublisher<TeamStatus>,
+    /// How far it has decided, each time that moved on (a lock-step world waits for it).
+    clock_pub: JsonPublisher<TeamClock>,
+    clock_hdr: dyad_proto::HeaderSource,
+    heard: Option<f64>,
     /// The status the queryable answers with.
     latest: Arc<Mutex<TeamStatus>>,
     counters: Arc<RejectCounters>,
@@ -168,6 +172,7 @@ impl Wiring {
         };
         let events = JsonPublisher::declare(session, keys::events(&team)).await?;
         let status_pub = JsonPublisher::declare(session, keys::team_status(&team)).await?;
+        let clock_pub = JsonPublisher::declare(session, keys::team_clock(&team)).await?;
         let latest = Arc::new(Mutex::new(status));
         let for_query = latest.clone();
         let _queryable = dyad_bus::serve_json(session, &keys::query_team(&team), move |_| {
@@ -181,6 +186,9 @@ impl Wiring {
             sim,
             events,
             status_pub,
+            clock_pub,
+            clock_hdr: dyad_proto::HeaderSource::new(checked.id.clone()),
+            heard: None,
             latest,
             counters,
             floods,
@@ -218,7 +226,7 @@ impl Wiring {
     /// Publishes what the logic decided: commands, events, and the status when due. The
     /// events of commands a state caused carry their `stages_us` (proto/README.md, Event).
     async fn publish(
-        &self,
+        &mut self,
         session: &dyad_bus::Session,
         logic: &mut Coordinator,
         out: &mut Outputs,
@@ -245,6 +253,7 @@ impl Wiring {
                 tracing::warn!(error = %err, "could not publish an event");
             }
         }
+        self.publish_clock(logic).await;
         if status_due || out.status_changed {
             let mut status = logic.status();
             status.rejected = self.counters.tally();
@@ -252,6 +261,24 @@ impl Wiring {
                 tracing::warn!(error = %e, "could not publish the team status");
             }
             *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = status;
+        }
+    }
+
+    /// The `TeamClock`, when how far the logic has decided moved on.
+    async fn publish_clock(&mut self, logic: &Coordinator) {
+        let Some(heard) = logic
+            .heard()
+            .filter(|h| self.heard.is_none_or(|old| *h > old))
+        else {
+            return;
+        };
+        self.heard = Some(heard);
+        let clock = TeamClock {
+            header: self.clock_hdr.next(logic.now()),
+            heard,
+        };
+        if let Err(e) = self.clock_pub.put(&clock).await {
+            tracing::warn!(error = %e, "could not publish the team clock");
         }
     }
 

@@ -43,13 +43,22 @@ pub struct SimConfig {
     pub enforce_torque_rate: bool,
     /// The stepping thread's SCHED_FIFO priority (1–99; 0: ordinary) in an ordinary
     /// process. It stands in for the arm's own controller: above the team side, below
-    /// franka-rs's control loop (99). Absent: [`dyad_fci::ROBOT_SIDE_PRIORITY`] in real
-    /// time, ordinary in lock-step, where the stepping thread under SCHED_FIFO outruns the
-    /// team's services, which answer in wall time (docs/decisions.md §Real-time priority).
-    /// Under `--realtime-priority P` it is P + 10. Refused (no CAP_SYS_NICE), the simulator
-    /// runs on, warned.
+    /// franka-rs's control loop (99). Absent: [`dyad_fci::ROBOT_SIDE_PRIORITY`]. In
+    /// lock-step `follow_team` keeps such a world from outrunning the team's services,
+    /// which answer in wall time (docs/decisions.md §Real-time priority). Under
+    /// `--realtime-priority P` it is P + 10. Refused (no CAP_SYS_NICE), the simulator runs
+    /// on, warned.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stepping_priority: Option<u8>,
+    /// Lock-step: step no further than this (s of sim time) past how far the team's
+    /// coordinator has decided (its `TeamClock`, `dyad/<team>/clock`), so that the world
+    /// waits for the team's answers instead of outrunning services that answer in wall
+    /// time; at least [`MIN_FOLLOW_TEAM`] (at one 100 Hz state the world would wait at
+    /// every state for the next). 0: the world does not wait. Absent:
+    /// [`DEFAULT_FOLLOW_TEAM`]. A clock unchanged for 0.2 s is given up on until it moves
+    /// (no coordinator: no wait).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub follow_team: Option<f64>,
     #[serde(default)]
     pub zenoh: ZenohSettings,
     /// How long to wait at the start for every arm's torque control (s).
@@ -116,6 +125,15 @@ fn default_tick_timeout() -> f64 {
 fn yes() -> bool {
     true
 }
+
+/// How far a lock-step world may run ahead of its coordinator by default (s): three
+/// states at 100 Hz in flight. `dyad demo --lockstep` on this 2-core host: 0.02 gave a
+/// real-time factor of 7.4–8.5, 0.03 9.2–10.9, 0.05 10.2–11.6, every weakening
+/// compensated; 0.01 (one state) 0.6–0.8.
+pub const DEFAULT_FOLLOW_TEAM: f64 = 0.03;
+
+/// The least `follow_team` but 0 (s).
+pub const MIN_FOLLOW_TEAM: f64 = 0.02;
 
 /// Where one arm is served (`[arms.<id>]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -211,6 +229,7 @@ impl SimConfig {
             enforce_comm_constraints: true,
             enforce_torque_rate: true,
             stepping_priority: None,
+            follow_team: None,
             watchdog: default_watchdog(),
             trace: None,
             summary: None,
@@ -252,11 +271,18 @@ impl SimConfig {
     }
 
     /// The stepping thread's SCHED_FIFO priority in an ordinary process (`None`:
-    /// ordinary): `stepping_priority`, else the mode's default.
+    /// ordinary): `stepping_priority`, else [`dyad_fci::ROBOT_SIDE_PRIORITY`].
     pub fn stepping_priority(&self) -> Option<u8> {
         self.stepping_priority
-            .or((!self.lockstep).then_some(dyad_fci::ROBOT_SIDE_PRIORITY))
+            .or(Some(dyad_fci::ROBOT_SIDE_PRIORITY))
             .filter(|p| *p > 0)
+    }
+
+    /// Lock-step: how far past the coordinator's `heard` the world may step (s); `None`:
+    /// real time, or told not to wait.
+    pub fn follow_team(&self) -> Option<f64> {
+        let slack = self.follow_team.unwrap_or(DEFAULT_FOLLOW_TEAM);
+        (self.lockstep && slack > 0.0).then_some(slack)
     }
 
     pub(super) fn check(&self) -> Result<(Id, Id), SimError> {
@@ -286,6 +312,15 @@ impl SimConfig {
         {
             return Err(SimError::Config(format!(
                 "stepping_priority = {p} must be 0 (ordinary) or a SCHED_FIFO priority, 1–99"
+            )));
+        }
+        if let Some(f) = self.follow_team
+            && !(f == 0.0 || (f.is_finite() && f >= MIN_FOLLOW_TEAM))
+        {
+            return Err(SimError::Config(format!(
+                "follow_team = {f} s must be 0 (the world does not wait for its team) or at \
+                 least {MIN_FOLLOW_TEAM} s (two 100 Hz states: at one the world would wait at \
+                 every state for the next, which it has not stepped to yet)"
             )));
         }
         if self.tick_timeout >= 1.0 {

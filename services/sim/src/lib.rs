@@ -31,7 +31,7 @@ use dyad_bus::{JsonPublisher, ZenohSettings};
 use dyad_control::ArmTorques;
 use dyad_fci::{ArmConfig, ArmServer, EndEffector};
 use dyad_plant::{Attachment, Plant};
-use dyad_proto::{HeaderSource, Id, SimRunState, ToWire, keys};
+use dyad_proto::{HeaderSource, Id, SimRunState, TeamClock, ToWire, keys};
 use dyad_scenario::fatigue::Fatigue;
 pub use dyad_scenario::measure::TRACE_PERIOD;
 use dyad_scenario::world::HumanSetup;
@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tracing::{info, warn};
 
-use stepper::{ArmRun, HumanRun, Outbound, Pacing, StatusSample, Stepper};
+use stepper::{ArmRun, FollowTeam, HumanRun, Outbound, Pacing, StatusSample, Stepper};
 use team::{Inbound, Publishers};
 
 pub use config::*;
@@ -132,6 +132,17 @@ pub struct SimSummary {
     /// Per arm, the largest torque and torque rate it was stepped with (τ − g, every
     /// tick) against its robot's limits: what a real arm would have received.
     pub arms: Vec<ArmTorques>,
+    /// Lock-step: what waiting for the team's coordinator cost (`follow_team`).
+    pub waited_for_team: TeamWaits,
+}
+
+/// The ticks a lock-step world held back for its coordinator, how long in all (s, wall),
+/// and how often it gave a stopped clock up.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct TeamWaits {
+    pub ticks: u64,
+    pub wall_s: f64,
+    pub given_up: u64,
 }
 
 /// Ticks one arm's torque was repeated.
@@ -194,6 +205,7 @@ fn build_stepper(
         trace,
         out,
         waiting_message: 1,
+        follow: Default::default(),
     };
     Ok((stepper, arm_ids, human_ids))
 }
@@ -318,8 +330,13 @@ pub async fn run(
     let (hands_tx, hands_rx) = rtrb::RingBuffer::new(8192);
     let dropped = Arc::new(AtomicU64::new(0));
     let clock = Arc::new(AtomicU64::new(0.0_f64.to_bits()));
+    let team_heard = Arc::new(stepper::TeamHeard::default());
     // The session first: the watchdog's events go through it.
     let session = dyad_bus::open_as(&config.zenoh, SIM_ID).await?;
+    let _team_clock = match follow_team(&config) {
+        Some(_) => Some(follow_the_team_clock(&session, &team, team_heard.clone()).await?),
+        None => None,
+    };
     let watchdog = Arc::new(
         dyad_bus::Watchdog::with_events(
             "stepping",
@@ -339,6 +356,7 @@ pub async fn run(
         dropped: dropped.clone(),
         clock,
         beat: Box::new(move || beat.beat()),
+        team_heard,
     };
     let built = build_stepper(&config, &scenario, out);
     let (stepper, arm_ids, human_ids) = match built {
@@ -497,8 +515,38 @@ async fn declare_publishers(
 }
 
 /// How the stepping keeps time, from the config.
+/// A lock-step world's bound on how far it runs ahead of its team ([`SimConfig::follow_team`]).
+fn follow_team(config: &SimConfig) -> Option<FollowTeam> {
+    config.follow_team().map(|slack| FollowTeam {
+        slack,
+        patience: TEAM_PATIENCE,
+    })
+}
+
+/// How long a lock-step world waits for a coordinator whose clock stopped (wall): under
+/// the watchdog's 0.5 s, so a stopped coordinator is told as itself, not as a stall.
+const TEAM_PATIENCE: Duration = Duration::from_millis(200);
+
+/// Hands each `TeamClock`'s `heard` to the stepping thread.
+async fn follow_the_team_clock(
+    session: &dyad_bus::Session,
+    team: &Id,
+    heard: Arc<stepper::TeamHeard>,
+) -> Result<dyad_bus::CallbackSubscriber, SimError> {
+    let counters = Arc::new(dyad_bus::RejectCounters::default());
+    let sub = dyad_bus::subscribe_callback(
+        session,
+        &keys::team_clock(team),
+        dyad_bus::SubscribeOptions::<TeamClock>::new(counters),
+        move |r| heard.heard(r.msg.heard),
+    )
+    .await?;
+    Ok(sub)
+}
+
 fn pacing(config: &SimConfig) -> Pacing {
     Pacing {
+        follow_team: follow_team(config),
         lockstep: config.lockstep,
         max_real_time_factor: config.max_real_time_factor,
         wait_for_arms: Duration::from_secs_f64(config.wait_for_arms),
@@ -558,5 +606,10 @@ fn summary(s: &Stepper, wall_time: f64) -> SimSummary {
         rejected,
         repeated_torques,
         arms,
+        waited_for_team: TeamWaits {
+            ticks: s.follow.ticks_waited,
+            wall_s: s.follow.waited.as_secs_f64(),
+            given_up: s.follow.given_up,
+        },
     }
 }

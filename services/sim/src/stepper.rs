@@ -50,6 +50,10 @@ const BRAKE_OMEGA: f64 = 20.0;
 /// Telemetry every this many ticks (10 ms at 1 kHz: 100 Hz of sim time).
 pub const TELEMETRY_EVERY: u64 = 10;
 
+/// The longest a lock-step world waiting for its team sleeps before it looks again
+/// (wall): a newer clock wakes it at once.
+const FOLLOW_POLL: Duration = Duration::from_millis(1);
+
 /// One arm of the world.
 pub(crate) struct ArmRun {
     pub id: Id,
@@ -120,6 +124,64 @@ pub(crate) struct Outbound {
     /// Sim time (f64 bits) for the watchdog's events, and its beat.
     pub clock: Arc<AtomicU64>,
     pub beat: Box<dyn Fn() + Send>,
+    /// How far the team's coordinator has decided, as the team side hears it.
+    pub team_heard: Arc<TeamHeard>,
+}
+
+/// The newest `TeamClock`'s `heard` (f64 bits; NaN until one is heard), and the stepping
+/// thread to wake when it moves.
+#[derive(Debug)]
+pub struct TeamHeard {
+    heard: AtomicU64,
+    stepping: std::sync::OnceLock<std::thread::Thread>,
+}
+
+impl Default for TeamHeard {
+    fn default() -> Self {
+        TeamHeard {
+            heard: AtomicU64::new(f64::NAN.to_bits()),
+            stepping: std::sync::OnceLock::new(),
+        }
+    }
+}
+
+impl TeamHeard {
+    /// The team side: a clock heard; kept if it is the newest, and the stepping thread
+    /// woken (no lock, no wait).
+    pub fn heard(&self, t: f64) {
+        let old = f64::from_bits(self.heard.load(Ordering::Acquire));
+        if old.is_nan() || t > old {
+            self.heard.store(t.to_bits(), Ordering::Release);
+            if let Some(thread) = self.stepping.get() {
+                thread.unpark();
+            }
+        }
+    }
+
+    fn bits(&self) -> u64 {
+        self.heard.load(Ordering::Acquire)
+    }
+}
+
+/// Lock-step: how far the world may run ahead of what the coordinator has decided.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct FollowTeam {
+    /// At most this far past its `heard` (s of sim time).
+    pub slack: f64,
+    /// A `heard` unchanged for this long (wall) while the world waits is given up on, until
+    /// it moves again: a coordinator that stopped does not stop the world.
+    pub patience: Duration,
+}
+
+/// What following the team cost: the waits, and the times it was given up on.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct FollowTally {
+    pub waited: Duration,
+    pub ticks_waited: u64,
+    pub given_up: u64,
+    /// The last `heard` seen, and when it changed.
+    last: Option<(u64, Instant)>,
+    gave_up_on: Option<u64>,
 }
 
 impl Outbound {
@@ -144,6 +206,7 @@ pub(crate) struct Stepper {
     pub out: Outbound,
     /// The next message id of the waiting phase (from 1).
     pub waiting_message: u64,
+    pub follow: FollowTally,
 }
 
 /// How the stepping thread runs.
@@ -155,6 +218,8 @@ pub(crate) struct Pacing {
     pub tick_timeout: Duration,
     pub on_tick_timeout: OnTickTimeout,
     pub linger: Duration,
+    /// Lock-step: wait for the team's coordinator ([`FollowTeam`]); `None`: do not.
+    pub follow_team: Option<FollowTeam>,
 }
 
 /// Sleeps to start + k·period (std's sleep is a high-resolution timer on Linux; tokio's
@@ -366,6 +431,11 @@ impl Stepper {
                 info!(tick = self.tick, "stop requested");
                 break;
             }
+            if pacing.lockstep
+                && let Some(f) = pacing.follow_team
+            {
+                self.follow_team(f, stop);
+            }
             self.send_states(WORLD_MESSAGE + 1 + self.tick)?;
             if self.tick.is_multiple_of(TELEMETRY_EVERY) {
                 self.telemetry()?;
@@ -394,6 +464,60 @@ impl Stepper {
             "simulation finished"
         );
         Ok(wall)
+    }
+
+    /// Lock-step: waits (parked until the team side hears a newer clock, at most
+    /// [`FOLLOW_POLL`] at a time) until this tick's time is
+    /// within `f.slack` of how far the coordinator has decided, so that the world runs no
+    /// further ahead of the team's answers than a real one would; not before a
+    /// `TeamClock` was heard, and not while one unchanged for `f.patience` is given up on.
+    fn follow_team(&mut self, f: FollowTeam, stop: &AtomicBool) {
+        let mut started = None;
+        let _ = self
+            .out
+            .team_heard
+            .stepping
+            .get_or_init(std::thread::current);
+        loop {
+            let bits = self.out.team_heard.bits();
+            let heard = f64::from_bits(bits);
+            if heard.is_nan() {
+                return;
+            }
+            let now = Instant::now();
+            let tally = &mut self.follow;
+            let since = match tally.last {
+                Some((b, at)) if b == bits => at,
+                _ => {
+                    tally.last = Some((bits, now));
+                    tally.gave_up_on = None;
+                    now
+                }
+            };
+            let ahead = self.plant.time() > heard + f.slack;
+            if !ahead || tally.gave_up_on == Some(bits) || stop.load(Ordering::Acquire) {
+                break;
+            }
+            if now - since > f.patience {
+                tally.given_up += 1;
+                tally.gave_up_on = Some(bits);
+                warn!(
+                    tick = self.tick,
+                    sim_time = self.plant.time(),
+                    heard,
+                    patience_s = f.patience.as_secs_f64(),
+                    "the team's coordinator has not moved on: stepping without it until it does"
+                );
+                break;
+            }
+            started.get_or_insert(now);
+            self.beat();
+            std::thread::park_timeout(FOLLOW_POLL);
+        }
+        if let Some(t) = started {
+            self.follow.waited += t.elapsed();
+            self.follow.ticks_waited += 1;
+        }
     }
 
     /// Each arm's command for the state just sent: waited for (lock-step) or taken as it

@@ -224,6 +224,7 @@ impl Setup<'_> {
         c.lockstep = self.args.lockstep;
         c.max_real_time_factor = self.args.max_real_time_factor;
         c.stepping_priority = self.args.stepping_priority;
+        c.follow_team = self.args.follow_team;
         // The FCI's stops — after 20 missed commands, and on a torque step between two
         // commands it received (after a missed one the next can be two ticks' change) —
         // with the agents' safe hold (`--safe-hold`).

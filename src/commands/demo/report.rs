@@ -237,6 +237,7 @@ pub(super) fn report(
         real_time_factor,
         arms: Vec::new(),
         repeated_torques: serde_json::Value::Null,
+        waited_for_team: serde_json::Value::Null,
         interrupted: false,
         trace,
     }

@@ -971,3 +971,35 @@ fn a_command_the_target_never_applies_is_sent_again() {
         assert!(logic.on_state(id, s).commands.is_empty(), "at {t}");
     }
 }
+
+/// How far the coordinator has decided (its `TeamClock`): the oldest of the live,
+/// fresh partners' newest states; a partner gone or silent beyond `stale_after` does not
+/// hold it back.
+#[test]
+fn heard_is_the_oldest_live_partners_newest_state() {
+    let mut logic = coordinator(Policy::default());
+    assert_eq!(logic.heard(), None, "nothing heard");
+    for (id, s) in [
+        robot("left", 500.0, 500.0, 0.10, 1),
+        robot("right", 500.0, 500.0, 0.12, 1),
+    ] {
+        logic.on_liveness(id.clone(), true);
+        logic.on_state(id, s);
+    }
+    assert_eq!(logic.heard(), Some(0.10));
+    let (id, s) = robot("left", 500.0, 500.0, 0.13, 2);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), Some(0.12));
+    // Right gone: left alone.
+    logic.on_liveness(Id::new("right").unwrap(), false);
+    assert_eq!(logic.heard(), Some(0.13));
+    // Back, but silent while left and the simulator's clock run on past stale_after:
+    // left alone again.
+    logic.on_liveness(Id::new("right").unwrap(), true);
+    assert_eq!(logic.heard(), Some(0.12));
+    let late = 0.13 + Policy::default().stale_after + 0.05;
+    logic.on_sim_time(late);
+    let (id, s) = robot("left", 500.0, 500.0, late, 3);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), Some(late));
+}
