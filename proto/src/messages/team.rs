@@ -418,7 +418,7 @@ impl Validate for PartnerConfig {
 
 /// How far the coordinator has decided, on `dyad/<team>/clock` whenever its clock moved
 /// on: a lock-step simulator steps no further than its `follow_team` past `heard`, so that
-/// the world waits for the team's answers (docs/decisions.md §Lock-step and the team).
+/// the world waits for the team's answers (docs/decisions.md §Real-time priority).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TeamClock {
