@@ -466,11 +466,11 @@ impl Stepper {
         Ok(wall)
     }
 
-    /// Lock-step: waits (parked until the team side hears a newer clock, at most
-    /// [`FOLLOW_POLL`] at a time) until this tick's time is
-    /// within `f.slack` of how far the coordinator has decided, so that the world runs no
-    /// further ahead of the team's answers than a real one would; not before a
-    /// `TeamClock` was heard, and not while one unchanged for `f.patience` is given up on.
+    /// Lock-step: waits until this tick's time is within `f.slack` of how far the
+    /// coordinator has decided, parked until the team side hears a newer clock (at most
+    /// [`FOLLOW_POLL`] at a time), so that the world runs no further ahead of the team's
+    /// answers; not before a `TeamClock` was heard, and not while one unchanged for
+    /// `f.patience` is given up on.
     fn follow_team(&mut self, f: FollowTeam, stop: &AtomicBool) {
         let mut started = None;
         let _ = self
