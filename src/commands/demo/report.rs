@@ -116,7 +116,23 @@ pub(super) fn text_report(r: &DemoReport) -> String {
         ));
     }
     out.extend(r.arms.iter().map(arm_torque_line));
+    out.extend(team_wait_line(&r.waited_for_team));
     out.join("\n")
+}
+
+/// A lock-step world's waits for its coordinator (the simulator's `waited_for_team`),
+/// when it waited at all.
+fn team_wait_line(w: &serde_json::Value) -> Option<String> {
+    let ticks = w["ticks"].as_u64().filter(|t| *t > 0)?;
+    let given_up = w["given_up"].as_u64().unwrap_or(0);
+    Some(format!(
+        "lock-step: {ticks} ticks waited for the coordinator (--follow-team), {:.2} s in all{}",
+        w["wall_s"].as_f64().unwrap_or(f64::NAN),
+        match given_up {
+            0 => String::new(),
+            n => format!("; its clock stopped and was given up {n} time(s)"),
+        }
+    ))
 }
 
 /// One arm's torques as the simulator stepped it, from its summary.
@@ -240,5 +256,29 @@ pub(super) fn report(
         waited_for_team: serde_json::Value::Null,
         interrupted: false,
         trace,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The waits are said when the world waited, with the giving up when it happened,
+    /// and not at all in real time (no summary field) or when it never waited.
+    #[test]
+    fn a_lockstep_world_says_what_waiting_for_its_team_cost() {
+        let none = serde_json::json!({"ticks": 0, "wall_s": 0.0, "given_up": 0});
+        assert_eq!(team_wait_line(&none), None);
+        assert_eq!(team_wait_line(&serde_json::Value::Null), None);
+        let waited = serde_json::json!({"ticks": 241, "wall_s": 0.16, "given_up": 0});
+        assert_eq!(
+            team_wait_line(&waited).as_deref(),
+            Some("lock-step: 241 ticks waited for the coordinator (--follow-team), 0.16 s in all")
+        );
+        let gave_up = serde_json::json!({"ticks": 9, "wall_s": 0.92, "given_up": 1});
+        assert!(
+            team_wait_line(&gave_up)
+                .is_some_and(|l| l.ends_with("its clock stopped and was given up 1 time(s)"))
+        );
     }
 }
