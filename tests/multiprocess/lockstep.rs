@@ -7,8 +7,8 @@ use super::*;
 /// while the clock moves (every 100 ms of wall time, under the simulator's 0.2 s
 /// patience) the world's time, as the agents' states stamp it, stays within
 /// `follow_team` (+ one 100 Hz state) of it and reaches it; once the clock stops, the
-/// world gives it up and runs to its end, and its summary counts the waits and the
-/// giving up.
+/// world gives it up and runs on, in real time, to its end, and its summary counts the
+/// waits and the giving up.
 #[test]
 fn a_lockstep_world_waits_for_its_coordinators_clock() {
     let _serial = serial();

@@ -55,8 +55,8 @@ pub struct SimConfig {
     /// waits for the team's answers instead of outrunning services that answer in wall
     /// time; at least [`MIN_FOLLOW_TEAM`] (at one 100 Hz state the world would wait at
     /// every state for the next). 0: the world does not wait. Absent:
-    /// [`DEFAULT_FOLLOW_TEAM`]. A clock unchanged for 0.2 s is given up on until it moves
-    /// (no coordinator: no wait).
+    /// [`DEFAULT_FOLLOW_TEAM`]. A clock unchanged for 0.2 s is given up on until it moves,
+    /// the world stepping in real time meanwhile (no coordinator at all: no wait).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub follow_team: Option<f64>,
     #[serde(default)]

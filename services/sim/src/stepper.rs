@@ -182,6 +182,8 @@ pub(crate) struct FollowTally {
     /// The last `heard` seen, and when it changed.
     last: Option<(u64, Instant)>,
     gave_up_on: Option<u64>,
+    /// While given up: when the last tick was let go (real-time pacing).
+    paced: Option<Instant>,
 }
 
 impl Outbound {
@@ -469,8 +471,8 @@ impl Stepper {
     /// Lock-step: waits until this tick's time is within `f.slack` of how far the
     /// coordinator has decided, parked until the team side hears a newer clock (at most
     /// [`FOLLOW_POLL`] at a time), so that the world runs no further ahead of the team's
-    /// answers; not before a `TeamClock` was heard, and not while one unchanged for
-    /// `f.patience` is given up on.
+    /// answers; not before a `TeamClock` was heard. A clock unchanged for `f.patience` is
+    /// given up on: until it moves, the world steps in real time.
     fn follow_team(&mut self, f: FollowTeam, stop: &AtomicBool) {
         let mut started = None;
         let _ = self
@@ -495,18 +497,31 @@ impl Stepper {
                 }
             };
             let ahead = self.plant.time() > heard + f.slack;
-            if !ahead || tally.gave_up_on == Some(bits) || stop.load(Ordering::Acquire) {
+            if tally.gave_up_on == Some(bits) {
+                // Its coordinator silent: the world runs on as a real one would, in real
+                // time, until the clock moves (not racing its team's links meanwhile).
+                let due = tally
+                    .paced
+                    .map_or(now, |t| t + Duration::from_secs_f64(self.period));
+                if due > now {
+                    std::thread::sleep(due - now);
+                }
+                tally.paced = Some(due.max(now));
+                break;
+            }
+            if !ahead || stop.load(Ordering::Acquire) {
                 break;
             }
             if now - since > f.patience {
                 tally.given_up += 1;
                 tally.gave_up_on = Some(bits);
+                tally.paced = None;
                 warn!(
                     tick = self.tick,
                     sim_time = self.plant.time(),
                     heard,
                     patience_s = f.patience.as_secs_f64(),
-                    "the team's coordinator has not moved on: stepping without it until it does"
+                    "the team's coordinator has not moved on: stepping in real time until it does"
                 );
                 break;
             }
