@@ -27,12 +27,21 @@ pub fn raise_link_thread() -> std::io::Result<Option<i32>> {
     }
     // SAFETY: no arguments but the policy.
     let max = unsafe { libc::sched_get_priority_max(libc::SCHED_FIFO) };
-    param.sched_priority = (param.sched_priority + LINK_PRIORITY_BOOST).min(max);
+    let raised = (param.sched_priority + LINK_PRIORITY_BOOST).min(max);
+    set_fifo(raised)?;
+    Ok(Some(raised))
+}
+
+/// Puts the calling thread under SCHED_FIFO at `priority`.
+fn set_fifo(priority: i32) -> std::io::Result<()> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
     // SAFETY: sched_setscheduler(2) on the calling thread with a valid sched_param.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
         return Err(std::io::Error::last_os_error());
     }
-    Ok(Some(param.sched_priority))
+    Ok(())
 }
 
 /// [`raise_link_thread`] for the thread named `thread`, said in the log; a refusal (an
@@ -54,29 +63,23 @@ pub fn raise_link_thread_logged(thread: &str) {
 pub const ROBOT_SIDE_PRIORITY: u8 = 80;
 
 /// A robot side's link thread: in a SCHED_FIFO process, [`raise_link_thread`]; in an
-/// ordinary one, SCHED_FIFO at `ordinary` (`None` or 0: left ordinary). The priority it
-/// runs at, `None` when ordinary; an error when the kernel refused (no CAP_SYS_NICE, an
+/// ordinary one, SCHED_FIFO at `ordinary` (0: left ordinary). The priority it runs at,
+/// `None` when ordinary; an error when the kernel refused (no CAP_SYS_NICE, an
 /// RLIMIT_RTPRIO below it), the thread then unchanged.
-pub fn raise_robot_side_thread(ordinary: Option<u8>) -> std::io::Result<Option<i32>> {
+pub fn raise_robot_side_thread(ordinary: u8) -> std::io::Result<Option<i32>> {
     if let Some(priority) = raise_link_thread()? {
         return Ok(Some(priority));
     }
-    let Some(priority) = ordinary.filter(|p| *p > 0) else {
+    if ordinary == 0 {
         return Ok(None);
-    };
-    let param = libc::sched_param {
-        sched_priority: i32::from(priority),
-    };
-    // SAFETY: sched_setscheduler(2) on the calling thread with a valid sched_param.
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-        return Err(std::io::Error::last_os_error());
     }
-    Ok(Some(param.sched_priority))
+    set_fifo(i32::from(ordinary))?;
+    Ok(Some(i32::from(ordinary)))
 }
 
 /// [`raise_robot_side_thread`] for the thread named `thread`, said in the log; refused, it
 /// stays ordinary, warned with what that costs.
-pub fn raise_robot_side_thread_logged(thread: &str, ordinary: Option<u8>) {
+pub fn raise_robot_side_thread_logged(thread: &str, ordinary: u8) {
     match raise_robot_side_thread(ordinary) {
         Ok(Some(priority)) => tracing::info!(thread, priority, "robot side under SCHED_FIFO"),
         Ok(None) => tracing::info!(thread, "robot side at an ordinary priority"),
@@ -138,12 +141,12 @@ mod tests {
             unsafe { libc::sched_getparam(0, &mut param) };
             (p, param.sched_priority)
         };
-        let left = std::thread::spawn(move || (raise_robot_side_thread(Some(0)), policy()))
+        let left = std::thread::spawn(move || (raise_robot_side_thread(0), policy()))
             .join()
             .expect("thread");
         assert_eq!(left.0.expect("ordinary"), None);
         assert_eq!(left.1, (libc::SCHED_OTHER, 0));
-        let asked = std::thread::spawn(move || (raise_robot_side_thread(Some(12)), policy()))
+        let asked = std::thread::spawn(move || (raise_robot_side_thread(12), policy()))
             .join()
             .expect("thread");
         match asked.0 {
@@ -162,7 +165,7 @@ mod tests {
             if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
                 return None;
             }
-            Some(raise_robot_side_thread(Some(12)).expect("raised"))
+            Some(raise_robot_side_thread(12).expect("raised"))
         })
         .join()
         .expect("thread");

@@ -270,12 +270,11 @@ impl SimConfig {
         Ok(config)
     }
 
-    /// The stepping thread's SCHED_FIFO priority in an ordinary process (`None`:
-    /// ordinary): `stepping_priority`, else [`dyad_fci::ROBOT_SIDE_PRIORITY`].
-    pub fn stepping_priority(&self) -> Option<u8> {
+    /// The stepping thread's SCHED_FIFO priority in an ordinary process (0: ordinary):
+    /// `stepping_priority`, else [`dyad_fci::ROBOT_SIDE_PRIORITY`].
+    pub fn stepping_priority(&self) -> u8 {
         self.stepping_priority
-            .or(Some(dyad_fci::ROBOT_SIDE_PRIORITY))
-            .filter(|p| *p > 0)
+            .unwrap_or(dyad_fci::ROBOT_SIDE_PRIORITY)
     }
 
     /// Lock-step: how far past the coordinator's `heard` the world may step (s); `None`:
