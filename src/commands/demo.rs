@@ -123,17 +123,9 @@ pub struct Args {
     realtime_priority: Option<u8>,
 }
 
-/// `--follow-team`: 0, or at least [`dyad_sim::MIN_FOLLOW_TEAM`] s.
+/// `--follow-team`: [`dyad_sim::check_follow_team`].
 fn follow_team(s: &str) -> Result<f64, String> {
-    let f: f64 = s.parse().map_err(|e| format!("{s:?}: {e}"))?;
-    if f == 0.0 || (f.is_finite() && f >= dyad_sim::MIN_FOLLOW_TEAM) {
-        Ok(f)
-    } else {
-        Err(format!(
-            "{f} s: 0 (the world does not wait for its team) or at least {} s",
-            dyad_sim::MIN_FOLLOW_TEAM
-        ))
-    }
+    dyad_sim::check_follow_team(s.parse().map_err(|e| format!("{s:?}: {e}"))?)
 }
 
 impl Args {

@@ -135,6 +135,19 @@ pub const DEFAULT_FOLLOW_TEAM: f64 = 0.03;
 /// The least `follow_team` but 0 (s).
 pub const MIN_FOLLOW_TEAM: f64 = 0.02;
 
+/// A `follow_team` (s): 0, or at least [`MIN_FOLLOW_TEAM`]; what is wrong with it
+/// otherwise.
+pub fn check_follow_team(f: f64) -> Result<f64, String> {
+    if f == 0.0 || (f.is_finite() && f >= MIN_FOLLOW_TEAM) {
+        return Ok(f);
+    }
+    Err(format!(
+        "{f} s must be 0 (the world does not wait for its team) or at least \
+         {MIN_FOLLOW_TEAM} s (two 100 Hz states: at one the world would wait at every state \
+         for the next, which it has not stepped to yet)"
+    ))
+}
+
 /// Where one arm is served (`[arms.<id>]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -313,14 +326,8 @@ impl SimConfig {
                 "stepping_priority = {p} must be 0 (ordinary) or a SCHED_FIFO priority, 1–99"
             )));
         }
-        if let Some(f) = self.follow_team
-            && !(f == 0.0 || (f.is_finite() && f >= MIN_FOLLOW_TEAM))
-        {
-            return Err(SimError::Config(format!(
-                "follow_team = {f} s must be 0 (the world does not wait for its team) or at \
-                 least {MIN_FOLLOW_TEAM} s (two 100 Hz states: at one the world would wait at \
-                 every state for the next, which it has not stepped to yet)"
-            )));
+        if let Some(f) = self.follow_team {
+            check_follow_team(f).map_err(|e| SimError::Config(format!("follow_team = {e}")))?;
         }
         if self.tick_timeout >= 1.0 {
             return Err(SimError::Config(format!(

@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tracing::{info, warn};
 
-use stepper::{ArmRun, FollowTeam, HumanRun, Outbound, Pacing, StatusSample, Stepper};
+use stepper::{ArmRun, HumanRun, Outbound, Pacing, StatusSample, Stepper};
 use team::{Inbound, Publishers};
 
 pub use config::*;
@@ -333,7 +333,7 @@ pub async fn run(
     let team_heard = Arc::new(stepper::TeamHeard::default());
     // The session first: the watchdog's events go through it.
     let session = dyad_bus::open_as(&config.zenoh, SIM_ID).await?;
-    let _team_clock = match follow_team(&config) {
+    let _team_clock = match config.follow_team() {
         Some(_) => Some(follow_the_team_clock(&session, &team, team_heard.clone()).await?),
         None => None,
     };
@@ -514,19 +514,6 @@ async fn declare_publishers(
     })
 }
 
-/// How the stepping keeps time, from the config.
-/// A lock-step world's bound on how far it runs ahead of its team ([`SimConfig::follow_team`]).
-fn follow_team(config: &SimConfig) -> Option<FollowTeam> {
-    config.follow_team().map(|slack| FollowTeam {
-        slack,
-        patience: TEAM_PATIENCE,
-    })
-}
-
-/// How long a lock-step world waits for a coordinator whose clock stopped (wall): under
-/// the watchdog's 0.5 s, so a stopped coordinator is told as itself, not as a stall.
-const TEAM_PATIENCE: Duration = Duration::from_millis(200);
-
 /// Hands each `TeamClock`'s `heard` to the stepping thread.
 async fn follow_the_team_clock(
     session: &dyad_bus::Session,
@@ -544,9 +531,10 @@ async fn follow_the_team_clock(
     Ok(sub)
 }
 
+/// How the stepping keeps time, from the config.
 fn pacing(config: &SimConfig) -> Pacing {
     Pacing {
-        follow_team: follow_team(config),
+        follow_team: config.follow_team(),
         lockstep: config.lockstep,
         max_real_time_factor: config.max_real_time_factor,
         wait_for_arms: Duration::from_secs_f64(config.wait_for_arms),

@@ -54,6 +54,11 @@ pub const TELEMETRY_EVERY: u64 = 10;
 /// (wall): a newer clock wakes it at once.
 const FOLLOW_POLL: Duration = Duration::from_millis(1);
 
+/// How long a lock-step world waits for a coordinator whose clock stopped (wall) before
+/// it gives the clock up until it moves: under the watchdog's 0.5 s, so a stopped
+/// coordinator is told as itself, not as a stall.
+const TEAM_PATIENCE: Duration = Duration::from_millis(200);
+
 /// One arm of the world.
 pub(crate) struct ArmRun {
     pub id: Id,
@@ -163,16 +168,6 @@ impl TeamHeard {
     }
 }
 
-/// Lock-step: how far the world may run ahead of what the coordinator has decided.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct FollowTeam {
-    /// At most this far past its `heard` (s of sim time).
-    pub slack: f64,
-    /// A `heard` unchanged for this long (wall) while the world waits is given up on, until
-    /// it moves again: a coordinator that stopped does not stop the world.
-    pub patience: Duration,
-}
-
 /// What following the team cost: the waits, and the times it was given up on.
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct FollowTally {
@@ -220,8 +215,9 @@ pub(crate) struct Pacing {
     pub tick_timeout: Duration,
     pub on_tick_timeout: OnTickTimeout,
     pub linger: Duration,
-    /// Lock-step: wait for the team's coordinator ([`FollowTeam`]); `None`: do not.
-    pub follow_team: Option<FollowTeam>,
+    /// Lock-step: step at most this far (s of sim time) past how far the team's
+    /// coordinator has decided; `None`: do not wait for it.
+    pub follow_team: Option<f64>,
 }
 
 /// Sleeps to start + k·period (std's sleep is a high-resolution timer on Linux; tokio's
@@ -427,6 +423,8 @@ impl Stepper {
         };
         let mut pacer = Pacer::new(Duration::from_secs_f64(paced.unwrap_or(self.period)));
         let mut last_status = (start, 0.0_f64);
+        // The team side wakes this thread when the coordinator's clock moves.
+        let _ = self.out.team_heard.stepping.set(std::thread::current());
         while self.tick < steps {
             self.beat();
             if stop.load(Ordering::Acquire) {
@@ -434,9 +432,9 @@ impl Stepper {
                 break;
             }
             if pacing.lockstep
-                && let Some(f) = pacing.follow_team
+                && let Some(slack) = pacing.follow_team
             {
-                self.follow_team(f, stop);
+                self.follow_team(slack, stop);
             }
             self.send_states(WORLD_MESSAGE + 1 + self.tick)?;
             if self.tick.is_multiple_of(TELEMETRY_EVERY) {
@@ -468,18 +466,13 @@ impl Stepper {
         Ok(wall)
     }
 
-    /// Lock-step: waits until this tick's time is within `f.slack` of how far the
+    /// Lock-step: waits until this tick's time is within `slack` of how far the
     /// coordinator has decided, parked until the team side hears a newer clock (at most
     /// [`FOLLOW_POLL`] at a time), so that the world runs no further ahead of the team's
-    /// answers; not before a `TeamClock` was heard. A clock unchanged for `f.patience` is
-    /// given up on: until it moves, the world steps in real time.
-    fn follow_team(&mut self, f: FollowTeam, stop: &AtomicBool) {
+    /// answers; not before a `TeamClock` was heard. A clock unchanged for
+    /// [`TEAM_PATIENCE`] is given up on: until it moves, the world steps in real time.
+    fn follow_team(&mut self, slack: f64, stop: &AtomicBool) {
         let mut started = None;
-        let _ = self
-            .out
-            .team_heard
-            .stepping
-            .get_or_init(std::thread::current);
         loop {
             let bits = self.out.team_heard.bits();
             let heard = f64::from_bits(bits);
@@ -496,7 +489,7 @@ impl Stepper {
                     now
                 }
             };
-            let ahead = self.plant.time() > heard + f.slack;
+            let ahead = self.plant.time() > heard + slack;
             if tally.gave_up_on == Some(bits) {
                 // Its coordinator silent: the world runs on as a real one would, in real
                 // time, until the clock moves (not racing its team's links meanwhile).
@@ -512,7 +505,7 @@ impl Stepper {
             if !ahead || stop.load(Ordering::Acquire) {
                 break;
             }
-            if now - since > f.patience {
+            if now - since > TEAM_PATIENCE {
                 tally.given_up += 1;
                 tally.gave_up_on = Some(bits);
                 tally.paced = None;
@@ -520,7 +513,7 @@ impl Stepper {
                     tick = self.tick,
                     sim_time = self.plant.time(),
                     heard,
-                    patience_s = f.patience.as_secs_f64(),
+                    patience_s = TEAM_PATIENCE.as_secs_f64(),
                     "the team's coordinator has not moved on: stepping in real time until it does"
                 );
                 break;
