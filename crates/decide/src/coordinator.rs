@@ -435,9 +435,8 @@ impl Coordinator {
     pub fn heard(&self) -> Option<f64> {
         self.partners
             .values()
-            .filter(|r| r.alive)
+            .filter(|r| !self.is_stale(r))
             .filter_map(|r| r.last_stamp)
-            .filter(|t| *t >= self.now - self.cfg.stale_after)
             .min_by(f64::total_cmp)
     }
 
