@@ -35,15 +35,16 @@
 //! Run: `cargo bench --bench scale` (`-- --sizes 2,4,8|none --envelopes panda,binding
 //! --no-network --teams 1,8|none --plans N --weakenings N --json`; `-- --help`).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use dyad_bus::probe::percentile;
-use dyad_decide::{AgentTiming, Coordinator, Policy};
+use dyad_decide::{AgentTiming, Coordinator, Outputs, Policy};
 use dyad_proto::keys::{self, Id};
-use dyad_proto::messages::{GainCommand, PartnerState};
+use dyad_proto::messages::{CommandRef, GainCommand, PartnerState};
 use dyad_proto::validate::RejectCounters;
 use dyad_scenario::{ArmSetup, Scenario};
 use nalgebra::{DVector, Vector3};

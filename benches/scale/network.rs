@@ -150,23 +150,38 @@ pub(super) async fn drive(
     }
     // Until the coordinator is linked and planning (its grace): states at 100 Hz.
     let mut seq = 0u64;
-    // Every partner's state now; the first at `strength0`.
-    let publish_all = async |strength0: f64, seq: u64| -> Result<(), Error> {
+    // Every partner's state now; the first at `strength0`; each naming the last command
+    // it was sent applied.
+    let publish_all = async |strength0: f64,
+                             seq: u64,
+                             applied: &BTreeMap<String, CommandRef>|
+           -> Result<(), Error> {
         let now = dyad_proto::unix_now();
-        for (i, ((_, s), p)) in team.iter().zip(&publishers).enumerate() {
+        for (i, ((id, s), p)) in team.iter().zip(&publishers).enumerate() {
             let strength = if i == 0 { strength0 } else { 1.0 };
-            p.put(&at(s, now, seq, strength)).await?;
+            let applied = applied.get(id.as_str()).copied();
+            p.put(&at(s, now, seq, strength, applied)).await?;
         }
         Ok(())
+    };
+    let mut applied = BTreeMap::new();
+    let note = |c: &GainCommand, applied: &mut BTreeMap<String, CommandRef>| {
+        let sent = CommandRef {
+            epoch: c.epoch,
+            command_id: c.command_id,
+        };
+        applied.insert(c.target.clone(), sent);
     };
     let warm = Instant::now() + Duration::from_secs(3) + offset;
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     while Instant::now() < warm {
         tick.tick().await;
         seq += 1;
-        publish_all(1.0, seq).await?;
+        publish_all(1.0, seq, &applied).await?;
     }
-    while commands.try_recv().is_some() {}
+    while let Some(c) = commands.try_recv() {
+        note(&c.msg, &mut applied);
+    }
     let cpu0 = cpu_seconds(pid).ok_or("the coordinator's /proc stat")?;
     let wall0 = Instant::now();
     let mut latencies = Vec::new();
@@ -180,7 +195,7 @@ pub(super) async fn drive(
         // (past the flapping window), at most `answer_within`.
         seq += 1;
         let sent = Instant::now();
-        publish_all(strength, seq).await?;
+        publish_all(strength, seq, &applied).await?;
         let mut answered = None;
         let settle = sent + Duration::from_secs(1);
         let until = sent + answer_within;
@@ -188,10 +203,11 @@ pub(super) async fn drive(
             tokio::select! {
                 Some(c) = commands.recv() => {
                     answered.get_or_insert(c.arrived);
+                    note(&c.msg, &mut applied);
                 }
                 _ = tick.tick() => {
                     seq += 1;
-                    publish_all(strength, seq).await?;
+                    publish_all(strength, seq, &applied).await?;
                 }
             }
         }

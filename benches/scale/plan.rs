@@ -30,6 +30,18 @@ pub(super) fn plan_figures(
     }
     let mut f = PlanFigures::default();
     let (weak_id, weak) = &team[0];
+    // The last command each partner was sent: its states name it applied, as an agent's
+    // do (else the coordinator sends it again, docs/decisions.md §Commands).
+    let mut applied: BTreeMap<String, CommandRef> = BTreeMap::new();
+    let note = |out: &Outputs, applied: &mut BTreeMap<String, CommandRef>| {
+        for c in &out.commands {
+            let sent = CommandRef {
+                epoch: c.epoch,
+                command_id: c.command_id,
+            };
+            applied.insert(c.target.clone(), sent);
+        }
+    };
     let budget = Instant::now() + PLAN_BUDGET;
     for k in 0..plans {
         if k >= 4 && Instant::now() > budget {
@@ -40,15 +52,22 @@ pub(super) fn plan_figures(
         let seq = 1 + 2 * k as u64;
         let before = if k % 2 == 0 { 1.0 } else { 0.5 };
         logic.on_sim_time(t);
+        let state = |id: &Id, s, seq, strength, applied: &BTreeMap<String, CommandRef>| {
+            at(s, t, seq, strength, applied.get(id.as_str()).copied())
+        };
         // Everyone fresh at t (the changing partner first, as it was) …
-        logic.on_state(weak_id.clone(), at(weak, t, seq, before));
+        let out = logic.on_state(weak_id.clone(), state(weak_id, weak, seq, before, &applied));
+        note(&out, &mut applied);
         for (id, s) in &team[1..] {
-            logic.on_state(id.clone(), at(s, t, seq, 1.0));
+            let out = logic.on_state(id.clone(), state(id, s, seq, 1.0, &applied));
+            note(&out, &mut applied);
         }
         // … then the change.
+        let change = state(weak_id, weak, seq + 1, 1.5 - before, &applied);
         let started = Instant::now();
-        let out = logic.on_state(weak_id.clone(), at(weak, t, seq + 1, 1.5 - before));
+        let out = logic.on_state(weak_id.clone(), change);
         let took = started.elapsed();
+        note(&out, &mut applied);
         if out.commands.is_empty() {
             return Err(format!("no commands for change {k} with {} partners", team.len()).into());
         }

@@ -94,11 +94,20 @@ pub(super) fn states(scenario: &Scenario) -> Result<Vec<(Id, PartnerState)>, Err
 }
 
 /// The state `s` re-stamped `t` (s) with its next sequence number, at `strength` times its
-/// own gains (1: nominal, 0.5: the weakening). Λ K_Px is linear in K_Px: so is K.
-pub(super) fn at(s: &PartnerState, t: f64, seq: u64, strength: f64) -> PartnerState {
+/// own gains (1: nominal, 0.5: the weakening), naming `applied` the last command it was
+/// sent, as an agent does once it applies one (else the coordinator sends it again,
+/// docs/decisions.md §Commands). Λ K_Px is linear in K_Px: so is K.
+pub(super) fn at(
+    s: &PartnerState,
+    t: f64,
+    seq: u64,
+    strength: f64,
+    applied: Option<CommandRef>,
+) -> PartnerState {
     let mut s = s.clone();
     s.header.stamp = t;
     s.header.seq = seq;
+    s.applied_command = applied;
     let scale = |m: &mut [[f64; 6]; 6]| m.iter_mut().flatten().for_each(|x| *x *= strength);
     for m in [&mut s.kp, &mut s.own_kp].into_iter().flatten() {
         scale(m);
