@@ -180,8 +180,8 @@ struct DemoReport {
     sim_time: f64,
     /// From starting the first process to the simulator's end (s).
     wall_time: f64,
-    /// Simulated time over wall time while the simulator stepped (its first running
-    /// status to its last), start-up excluded.
+    /// Simulated time over wall time while the simulator stepped, start-up excluded: the
+    /// simulator's summary's, else from its first running status to its last.
     real_time_factor: f64,
     /// The reference point's deviation every `TRACE_PERIOD` of sim time (s; m and rad,
     /// world axes), from the simulator; empty with `--no-trace`.
@@ -424,9 +424,7 @@ async fn demo(args: &Args) -> Result<DemoReport, CliError> {
     let mut r = report(&setup, watched, trace, &boundaries, wall_time);
     r.interrupted = interrupted;
     if let Some(s) = summary {
-        r.arms = s["arms"].as_array().cloned().unwrap_or_default();
-        r.repeated_torques = s["repeated_torques"].clone();
-        r.waited_for_team = s["waited_for_team"].clone();
+        merge_summary(&mut r, &s);
     }
     Ok(r)
 }

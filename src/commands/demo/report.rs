@@ -201,6 +201,23 @@ pub(super) fn sim_summary(path: &Path) -> Option<serde_json::Value> {
         .ok()
 }
 
+/// What the simulator's summary adds to the report: the torques each arm was stepped
+/// with, the repeated torques, the lock-step waits, and the stepping's pace. That pace
+/// (its sim time over its stepping's wall time) is exact; the one from the statuses'
+/// arrival times here is not: over a lock-step run's few tenths of a second, a status
+/// delivered late put it anywhere from 5 to 470 (2026-12-24).
+pub(super) fn merge_summary(r: &mut DemoReport, summary: &serde_json::Value) {
+    r.arms = summary["arms"].as_array().cloned().unwrap_or_default();
+    r.repeated_torques = summary["repeated_torques"].clone();
+    r.waited_for_team = summary["waited_for_team"].clone();
+    if let Some(f) = summary["real_time_factor"]
+        .as_f64()
+        .filter(|f| f.is_finite() && *f > 0.0)
+    {
+        r.real_time_factor = f;
+    }
+}
+
 /// The report: each phase's deviation and excursion, and each event's, from the
 /// simulator's sim-time trace (as offline: the statuses come at a wall-clock rate).
 pub(super) fn report(
@@ -280,5 +297,45 @@ mod tests {
             team_wait_line(&gave_up)
                 .is_some_and(|l| l.ends_with("its clock stopped and was given up 1 time(s)"))
         );
+    }
+
+    /// The simulator's own pace replaces the statuses' estimate; a summary without one
+    /// (or with none measured, 0) leaves the estimate.
+    #[test]
+    fn the_pace_is_the_simulators_own() {
+        let mut r = DemoReport {
+            scenario: "two-pandas".into(),
+            compensated: true,
+            phases: Vec::new(),
+            events: Vec::new(),
+            compensation_latency_s: Vec::new(),
+            compensation_stages_us: Vec::new(),
+            sim_time: 4.0,
+            wall_time: 2.0,
+            real_time_factor: 472.1,
+            trace: Vec::new(),
+            arms: Vec::new(),
+            repeated_torques: serde_json::Value::Null,
+            waited_for_team: serde_json::Value::Null,
+            interrupted: false,
+        };
+        let summary = serde_json::json!({
+            "real_time_factor": 7.9,
+            "waited_for_team": {"ticks": 189, "wall_s": 0.16, "given_up": 0},
+            "repeated_torques": {"left": {"total": 0, "longest_run": 0}},
+            "arms": [{"name": "left"}],
+        });
+        merge_summary(&mut r, &summary);
+        assert_eq!(r.real_time_factor, 7.9);
+        assert_eq!(r.waited_for_team["ticks"], 189);
+        assert_eq!(r.arms.len(), 1);
+        r.real_time_factor = 3.0;
+        merge_summary(&mut r, &serde_json::json!({"real_time_factor": 0.0}));
+        assert_eq!(
+            r.real_time_factor, 3.0,
+            "no pace measured: the estimate stays"
+        );
+        merge_summary(&mut r, &serde_json::json!({}));
+        assert_eq!(r.real_time_factor, 3.0);
     }
 }
