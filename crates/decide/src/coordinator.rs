@@ -224,8 +224,9 @@ pub struct Coordinator {
     trigger_stamp: Option<f64>,
     next_command_id: u64,
     last_sent: BTreeMap<String, Matrix6<f64>>,
-    /// Per target, the last command sent and the partner time by which its states
-    /// should name it applied ([`NOT_APPLIED_AFTER`]).
+    /// Per target, the last command sent that its states do not yet name applied, and
+    /// when it takes effect (s, partners' clock: its ramp start, or the plan's now if
+    /// that was later); [`NOT_APPLIED_AFTER`] past that it counts as not applied.
     awaiting: BTreeMap<String, (dyad_proto::CommandRef, f64)>,
     /// Per target, the commands sent again in a row because its states never named
     /// them applied ([`RESEND_LIMIT`]).
@@ -432,12 +433,22 @@ impl Coordinator {
     /// How far it has decided (s, the partners' clock; the `heard` of its `TeamClock`):
     /// the oldest of the newest states of the partners alive and heard within
     /// `stale_after`, every one of which it has planned for. `None` before any.
+    ///
+    /// It goes no further than the start of a command a live, fresh target has not yet
+    /// named applied: a lock-step world that follows it waits for the command's hop to the
+    /// agent as well as for the plan. Without that, a world at 8–10× real time ran
+    /// 0.56 s of sim time past a compensation's start while an agent took 18–36 ms of
+    /// wall time to apply it, and the load sagged as if uncompensated (1.92 mm, a
+    /// `dyad demo --lockstep` of 2026-12-24).
     pub fn heard(&self) -> Option<f64> {
-        self.partners
-            .values()
-            .filter(|r| !self.is_stale(r))
-            .filter_map(|r| r.last_stamp)
-            .min_by(f64::total_cmp)
+        let fresh = || self.partners.iter().filter(|(_, r)| !self.is_stale(r));
+        let decided = fresh()
+            .filter_map(|(_, r)| r.last_stamp)
+            .min_by(f64::total_cmp)?;
+        let unapplied = fresh()
+            .filter_map(|(id, _)| self.awaiting.get(id.as_str()).map(|(_, start)| *start))
+            .min_by(f64::total_cmp);
+        Some(unapplied.map_or(decided, |start| decided.min(start)))
     }
 
     /// The `flooding` event for a key whose messages are dropped over their budget.

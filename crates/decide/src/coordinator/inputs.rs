@@ -136,9 +136,10 @@ impl Coordinator {
         stamp: f64,
         applied: Option<dyad_proto::CommandRef>,
     ) -> bool {
-        let Some(&(sent, due)) = self.awaiting.get(id.as_str()) else {
+        let Some(&(sent, start)) = self.awaiting.get(id.as_str()) else {
             return false;
         };
+        let due = start + NOT_APPLIED_AFTER;
         if applied.is_some_and(|a| a.epoch == sent.epoch && a.command_id >= sent.command_id) {
             self.awaiting.remove(id.as_str());
             self.resent.remove(id.as_str());

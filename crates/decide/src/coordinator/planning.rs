@@ -440,8 +440,8 @@ impl Coordinator {
                 epoch: self.epoch,
                 command_id: cmd.command_id,
             };
-            let due = ramp_start.max(now) + NOT_APPLIED_AFTER;
-            self.awaiting.insert(c.robot.clone(), (sent, due));
+            self.awaiting
+                .insert(c.robot.clone(), (sent, ramp_start.max(now)));
             commands.push(cmd);
         }
         (commands, compensators, deferred)

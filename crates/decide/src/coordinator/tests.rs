@@ -972,6 +972,43 @@ fn a_command_the_target_never_applies_is_sent_again() {
     }
 }
 
+/// `heard` holds at the start of a command its live target has not yet named applied
+/// (a lock-step world waits for the command's hop too), and moves on once it has.
+#[test]
+fn heard_holds_at_a_command_not_yet_applied() {
+    let (mut logic, out, _) = left_weakens(true);
+    assert!(!out.commands.is_empty(), "a compensation");
+    let start = out
+        .commands
+        .iter()
+        .map(|c| c.ramp_start)
+        .fold(f64::INFINITY, f64::min);
+    let sent = |target: &str| {
+        out.commands
+            .iter()
+            .find(|c| c.target == target)
+            .map(|c| dyad_proto::messages::CommandRef {
+                epoch: c.epoch,
+                command_id: c.command_id,
+            })
+    };
+    let both_at = |logic: &mut Coordinator, t: f64, seq: u64, named: bool| {
+        logic.on_sim_time(t);
+        for (name, k) in [("left", 250.0), ("right", 500.0)] {
+            let (id, mut s) = robot(name, k, k, t, seq);
+            if named {
+                s.applied_command = sent(name);
+            }
+            assert!(logic.on_state(id, s).commands.is_empty(), "{name} at {t}");
+        }
+    };
+    both_at(&mut logic, 0.15, 2, false);
+    assert!(start < 0.15);
+    assert_eq!(logic.heard(), Some(start), "held at the commands' start");
+    both_at(&mut logic, 0.16, 3, true);
+    assert_eq!(logic.heard(), Some(0.16), "applied: the newest states");
+}
+
 /// How far the coordinator has decided (its `TeamClock`): the oldest of the live,
 /// fresh partners' newest states; a partner gone or silent beyond `stale_after` does not
 /// hold it back.
