@@ -440,8 +440,26 @@ impl Coordinator {
     /// 0.56 s of sim time past a compensation's start while an agent took 18–36 ms of
     /// wall time to apply it, and the load sagged as if uncompensated (1.92 mm, a
     /// `dyad demo --lockstep` of 2026-12-24).
+    ///
+    /// A robot counts while it is alive even when its states come late: a lock-step world
+    /// must wait for it, not drop it. Dropped once stale, a robot whose team side had
+    /// fallen 0.3 s behind at the start was left behind for good (its states refused as
+    /// `stale`, the reference step's announcement among them; compensated 74 ms late, the
+    /// load sagged 785 µm). One that falls silent stops the clock, which the simulator
+    /// gives up on after 0.2 s. A person's estimate, made in wall time, counts only while
+    /// fresh.
+    ///
+    /// `None` until every expected partner has sent a state: a world that follows it
+    /// steps in real time until its team is up.
     pub fn heard(&self) -> Option<f64> {
-        let fresh = || self.partners.iter().filter(|(_, r)| !self.is_stale(r));
+        if !self.heard_expected() {
+            return None;
+        }
+        let fresh = || {
+            self.partners.iter().filter(|(_, r)| {
+                !self.is_stale(r) || (r.alive && r.kind() == Some(PartnerKind::Robot))
+            })
+        };
         let decided = fresh()
             .filter_map(|(_, r)| r.last_stamp)
             .min_by(f64::total_cmp)?;

@@ -59,6 +59,14 @@ const FOLLOW_POLL: Duration = Duration::from_millis(1);
 /// coordinator is told as itself, not as a stall.
 const TEAM_PATIENCE: Duration = Duration::from_millis(200);
 
+/// How long a lock-step world steps in real time at its start, waiting for a first
+/// coordinator's clock (wall), before it steps without a team. Racing ahead of a team
+/// still starting, a world at 8–15× was 0.44 s of sim time on before the coordinator
+/// heard its first states; a partner lagging since, refused as `stale`, had its
+/// announcement of the reference step missed, and the compensation went out 0.74 s late
+/// (the load sagged 1.92 mm, one `dyad demo --lockstep` in ten, 2026-12-24).
+const TEAM_START_PATIENCE: Duration = Duration::from_secs(3);
+
 /// One arm of the world.
 pub(crate) struct ArmRun {
     pub id: Id,
@@ -179,6 +187,8 @@ pub(crate) struct FollowTally {
     gave_up_on: Option<u64>,
     /// While given up: when the last tick was let go (real-time pacing).
     paced: Option<Instant>,
+    /// Until when a world with no clock yet steps in real time ([`TEAM_START_PATIENCE`]).
+    first_clock_by: Option<Instant>,
 }
 
 impl Outbound {
@@ -476,11 +486,37 @@ impl Stepper {
         loop {
             let bits = self.out.team_heard.bits();
             let heard = f64::from_bits(bits);
+            let now = Instant::now();
             if heard.is_nan() {
+                // No clock yet: a team may still be starting. In real time until the
+                // patience is over, then without a team.
+                let until = *self
+                    .follow
+                    .first_clock_by
+                    .get_or_insert(now + TEAM_START_PATIENCE);
+                if now < until {
+                    self.pace_real_time(now);
+                } else if self.follow.paced.take().is_some() {
+                    info!(
+                        tick = self.tick,
+                        patience_s = TEAM_START_PATIENCE.as_secs_f64(),
+                        "no coordinator's clock: stepping without waiting for a team"
+                    );
+                }
                 return;
             }
-            let now = Instant::now();
             let tally = &mut self.follow;
+            if tally.last.is_none()
+                && let Some(by) = tally.first_clock_by
+            {
+                let real_time = (now + TEAM_START_PATIENCE).saturating_duration_since(by);
+                info!(
+                    sim_time = self.plant.time(),
+                    heard,
+                    real_time_s = real_time.as_secs_f64(),
+                    "the coordinator's first clock: following the team"
+                );
+            }
             let since = match tally.last {
                 Some((b, at)) if b == bits => at,
                 _ => {
@@ -493,13 +529,7 @@ impl Stepper {
             if tally.gave_up_on == Some(bits) {
                 // Its coordinator silent: the world runs on as a real one would, in real
                 // time, until the clock moves (not racing its team's links meanwhile).
-                let due = tally
-                    .paced
-                    .map_or(now, |t| t + Duration::from_secs_f64(self.period));
-                if due > now {
-                    std::thread::sleep(due - now);
-                }
-                tally.paced = Some(due.max(now));
+                self.pace_real_time(now);
                 break;
             }
             if !ahead || stop.load(Ordering::Acquire) {
@@ -526,6 +556,18 @@ impl Stepper {
             self.follow.waited += t.elapsed();
             self.follow.ticks_waited += 1;
         }
+    }
+
+    /// Lets this tick go one period after the last one paced so (real time).
+    fn pace_real_time(&mut self, now: Instant) {
+        let due = self
+            .follow
+            .paced
+            .map_or(now, |t| t + Duration::from_secs_f64(self.period));
+        if due > now {
+            std::thread::sleep(due - now);
+        }
+        self.follow.paced = Some(due.max(now));
     }
 
     /// Each arm's command for the state just sent: waited for (lock-step) or taken as it

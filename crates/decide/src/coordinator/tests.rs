@@ -1009,9 +1009,9 @@ fn heard_holds_at_a_command_not_yet_applied() {
     assert_eq!(logic.heard(), Some(0.16), "applied: the newest states");
 }
 
-/// How far the coordinator has decided (its `TeamClock`): the oldest of the live,
-/// fresh partners' newest states; a partner gone or silent beyond `stale_after` does not
-/// hold it back.
+/// How far the coordinator has decided (its `TeamClock`): the oldest of the live
+/// partners' newest states — a robot while alive, however late; a person only while
+/// fresh; a partner gone does not hold it back.
 #[test]
 fn heard_is_the_oldest_live_partners_newest_state() {
     let mut logic = coordinator(Policy::default());
@@ -1030,13 +1030,55 @@ fn heard_is_the_oldest_live_partners_newest_state() {
     // Right gone: left alone.
     logic.on_liveness(Id::new("right").unwrap(), false);
     assert_eq!(logic.heard(), Some(0.13));
-    // Back, but silent while left and the simulator's clock run on past stale_after:
-    // left alone again.
+    // Back, and silent while left and the simulator's clock run on past stale_after: an
+    // alive robot holds the clock (the simulator gives a stopped one up).
     logic.on_liveness(Id::new("right").unwrap(), true);
     assert_eq!(logic.heard(), Some(0.12));
     let late = 0.13 + Policy::default().stale_after + 0.05;
     logic.on_sim_time(late);
     let (id, s) = robot("left", 500.0, 500.0, late, 3);
     logic.on_state(id, s);
+    assert_eq!(
+        logic.heard(),
+        Some(0.12),
+        "an alive robot late is waited for"
+    );
+    // Its late states, refused as stale, still move the clock on.
+    let (id, s) = robot("right", 500.0, 500.0, 0.14, 2);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), Some(0.14));
+    // Gone: left alone.
+    logic.on_liveness(Id::new("right").unwrap(), false);
     assert_eq!(logic.heard(), Some(late));
+    // A person's estimate counts only while fresh.
+    let (id, s) = person(400.0, late - 0.01);
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), Some(late - 0.01));
+    let later = late + Policy::default().stale_after + 0.05;
+    logic.on_sim_time(later);
+    let (id, s) = robot("left", 500.0, 500.0, later, 4);
+    logic.on_state(id, s);
+    assert_eq!(
+        logic.heard(),
+        Some(later),
+        "a stale estimate does not hold it"
+    );
+
+    // Expected partners: no clock until every one has sent a state.
+    let expected = vec![Id::new("left").unwrap(), Id::new("right").unwrap()];
+    let mut logic = Coordinator::new(
+        Id::new("coordinator").unwrap(),
+        expected,
+        Policy::default(),
+        1,
+    );
+    let (id, s) = robot("left", 500.0, 500.0, 0.10, 1);
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), None, "right expected, not heard yet");
+    let (id, s) = robot("right", 500.0, 500.0, 0.11, 1);
+    logic.on_liveness(id.clone(), true);
+    logic.on_state(id, s);
+    assert_eq!(logic.heard(), Some(0.10));
 }
