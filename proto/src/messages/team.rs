@@ -424,9 +424,10 @@ impl Validate for PartnerConfig {
 pub struct TeamClock {
     /// `stamp` = the coordinator's clock (s, the partners' clock).
     pub header: Header,
-    /// The oldest of the live partners' newest states the coordinator has decided on (s,
-    /// the partners' clock): every state up to it has been planned for, and the commands
-    /// it caused are sent.
+    /// The oldest of the partners' newest states the coordinator has decided on (s, the
+    /// partners' clock; every robot alive, a person while fresh): every state up to it
+    /// has been planned for, and the commands it caused are sent; no later than the start
+    /// of a command one of them has not yet named applied.
     pub heard: f64,
 }
 
