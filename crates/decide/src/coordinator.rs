@@ -431,26 +431,21 @@ impl Coordinator {
     }
 
     /// How far it has decided (s, the partners' clock; the `heard` of its `TeamClock`):
-    /// the oldest of the newest states of the partners alive and heard within
-    /// `stale_after`, every one of which it has planned for. `None` before any.
+    /// the oldest of its partners' newest states, every one of which it has planned for,
+    /// and no further than the start of a command one of them has not yet named applied;
+    /// `None` before every expected partner has sent a state. A lock-step world follows
+    /// it, so it waits for the whole team; each rule mends a failure of the reference
+    /// step seen in `dyad demo --lockstep` (2026-12-24, docs/decisions.md §Real-time
+    /// priority):
     ///
-    /// It goes no further than the start of a command a live, fresh target has not yet
-    /// named applied: a lock-step world that follows it waits for the command's hop to the
-    /// agent as well as for the plan. Without that, a world at 8–10× real time ran
-    /// 0.56 s of sim time past a compensation's start while an agent took 18–36 ms of
-    /// wall time to apply it, and the load sagged as if uncompensated (1.92 mm, a
-    /// `dyad demo --lockstep` of 2026-12-24).
-    ///
-    /// A robot counts while it is alive even when its states come late: a lock-step world
-    /// must wait for it, not drop it. Dropped once stale, a robot whose team side had
-    /// fallen 0.3 s behind at the start was left behind for good (its states refused as
-    /// `stale`, the reference step's announcement among them; compensated 74 ms late, the
-    /// load sagged 785 µm). One that falls silent stops the clock, which the simulator
-    /// gives up on after 0.2 s. A person's estimate, made in wall time, counts only while
-    /// fresh.
-    ///
-    /// `None` until every expected partner has sent a state: a world that follows it
-    /// steps in real time until its team is up.
+    /// - a command's start: a world at 8–10× ran 0.56 s of sim time past a
+    ///   compensation's start while an agent took 18–36 ms of wall time to apply it (the
+    ///   load sagged 1.92 mm);
+    /// - a robot counts while it is alive, however late its states (a person's estimate,
+    ///   made in wall time, only while fresh): dropped once stale, a robot whose team side
+    ///   had fallen 0.3 s behind was left behind for good (785 µm). One that falls silent
+    ///   stops the clock, which the simulator gives up on after 0.2 s;
+    /// - the expected partners: until they are heard the world steps in real time.
     pub fn heard(&self) -> Option<f64> {
         if !self.heard_expected() {
             return None;

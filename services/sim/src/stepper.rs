@@ -497,6 +497,7 @@ impl Stepper {
                 if now < until {
                     self.pace_real_time(now);
                 } else if self.follow.paced.take().is_some() {
+                    // Paced until now: said once.
                     info!(
                         tick = self.tick,
                         patience_s = TEAM_START_PATIENCE.as_secs_f64(),
