@@ -56,7 +56,8 @@ pub struct SimConfig {
     /// time; at least [`MIN_FOLLOW_TEAM`] (at one 100 Hz state the world would wait at
     /// every state for the next). 0: the world does not wait. Absent:
     /// [`DEFAULT_FOLLOW_TEAM`]. A clock unchanged for 0.2 s is given up on until it moves,
-    /// the world stepping in real time meanwhile (no coordinator at all: no wait).
+    /// the world stepping in real time meanwhile; before a first clock the world steps in
+    /// real time for up to 3 s, then without a team (no coordinator at all).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub follow_team: Option<f64>,
     #[serde(default)]
@@ -127,9 +128,10 @@ fn yes() -> bool {
 }
 
 /// How far a lock-step world may run ahead of its coordinator by default (s): three
-/// states at 100 Hz in flight. `dyad demo --lockstep` on this 2-core host: 0.02 gave a
-/// real-time factor of 7.4–8.5, 0.03 9.2–10.9, 0.05 10.2–11.6, every weakening
-/// compensated; 0.01 (one state) 0.6–0.8.
+/// states at 100 Hz in flight. `dyad demo --lockstep` on this 2-core host (the
+/// simulator's own real-time factor, stop 38): 0.02 gave 5.0–6.8, 0.03 4.8–8.2, 0.05
+/// 6.5–7.0, every weakening compensated on time; 0 (free) 7.3–9.0, none; 0.01 (one
+/// state) 0.6–0.8.
 pub const DEFAULT_FOLLOW_TEAM: f64 = 0.03;
 
 /// The least `follow_team` but 0 (s).

@@ -441,9 +441,8 @@ impl Stepper {
                 info!(tick = self.tick, "stop requested");
                 break;
             }
-            if pacing.lockstep
-                && let Some(slack) = pacing.follow_team
-            {
+            // Set in lock-step only (`SimConfig::follow_team`).
+            if let Some(slack) = pacing.follow_team {
                 self.follow_team(slack, stop);
             }
             self.send_states(WORLD_MESSAGE + 1 + self.tick)?;
