@@ -77,7 +77,8 @@ pub(crate) struct BlockProgram {
     /// Each block's Cholesky factor of H_c and the Schur complement's; with one block,
     /// the factor of the whole Newton matrix H_1 + N_1ᵀ Q N_1 and no Schur complement.
     factors: Vec<SvecMatrix>,
-    /// N_1ᵀ Q N_1 when there is one block (no Woodbury: one factor, one solve).
+    /// P_1 + N_1ᵀ Q N_1, the whole objective Hessian, when there is one block (no
+    /// Woodbury: one factor, one solve; one product for P x).
     single: Option<SvecMatrix>,
     schur: SvecMatrix,
     /// Scratch of the factorisation.
@@ -135,10 +136,13 @@ impl BlockProgram {
         }
         let factors = vec![SvecMatrix::zeros(); blocks.len()];
         let single = match blocks.as_slice() {
-            [b] => Some(match &b.null {
-                Some(n) => n.transpose() * coupling * n,
-                None => coupling,
-            }),
+            [b] => Some(
+                b.hessian
+                    + match &b.null {
+                        Some(n) => n.transpose() * coupling * n,
+                        None => coupling,
+                    },
+            ),
             _ => None,
         };
         Some(Self {
@@ -316,6 +320,11 @@ impl Program for BlockProgram {
     }
 
     fn objective_hessian(&self, x: &DVector<f64>, out: &mut DVector<f64>) {
+        if let Some(whole) = &self.single {
+            out.fixed_rows_mut::<SVEC>(0)
+                .gemv(1.0, whole, &x.fixed_rows::<SVEC>(0), 0.0);
+            return;
+        }
         let mut total = Svec::zeros();
         for (c, b) in self.blocks.iter().enumerate() {
             total += b.free_part(&part(x, c));
@@ -339,16 +348,18 @@ impl Program for BlockProgram {
         }
         for (c, b) in self.blocks.iter().enumerate() {
             let h = &mut self.factors[c];
+            // One block: the whole objective Hessian, and the factor is the Newton
+            // matrix's own (no inverse to lose digits in).
+            h.copy_from(self.single.as_ref().unwrap_or(&b.hessian));
             match &b.null {
                 Some(n) => {
                     let mut cones = SvecMatrix::zeros();
                     for &j in &self.cones_of[c] {
                         cones += cone_hessians[j];
                     }
-                    h.copy_from(&(b.hessian + n.transpose() * cones * n));
+                    *h += n.transpose() * cones * n;
                 }
                 None => {
-                    h.copy_from(&b.hessian);
                     for &j in &self.cones_of[c] {
                         *h += cone_hessians[j];
                     }
@@ -357,9 +368,7 @@ impl Program for BlockProgram {
             for &i in &self.rows_of[c] {
                 rank_one_lower(h, row_weights[i], &self.rows[i].gradient);
             }
-            if let Some(coupled) = &self.single {
-                // One block: the Newton matrix itself, no inverse to lose digits in.
-                *h += coupled;
+            if self.single.is_some() {
                 return regularised_cholesky(h);
             }
             if !regularised_cholesky(h) {

@@ -13,9 +13,9 @@
 //! program's ([`Program::factor`]); its solves get iterative refinement against the
 //! matrix applied term by term.
 
-use nalgebra::{DVector, Matrix6, linalg::SymmetricTridiagonal};
+use nalgebra::{DVector, Matrix6};
 
-use super::kernels::{cholesky, spd_inverse};
+use super::kernels::{cholesky, forward_substitute, spd_inverse, tridiagonal};
 use super::svec::{SvecMatrix, skron_into, smat, svec};
 
 /// The program's data and its Newton matrix's factorisation.
@@ -106,6 +106,13 @@ const DIVERGED: f64 = 1e3;
 /// Iterations without halving the best measure after which an acceptable one is
 /// returned.
 const STALL: usize = 3;
+
+/// The measure below which the corrector's Newton solve is refined. Above it a solve's
+/// error is far below the residuals the next iterations remove anyway: the slacks follow
+/// from dx exactly (ds = −(r_p + G dx)), and the dual residual an inexact dx leaves is
+/// carried into the next direction's right-hand side. Refining only here saved 5.6 % of
+/// a plan's instructions (callgrind, n = 1, ω_max binding, plan bench).
+const REFINE_BELOW: f64 = 1e-6;
 
 /// Step to the boundary kept (fraction-to-boundary rule).
 const STEP_FRACTION: f64 = 0.99;
@@ -231,13 +238,12 @@ impl Pencil {
     fn new(s: &Matrix6<f64>, ds: &Matrix6<f64>) -> Option<Self> {
         let l = cholesky(s)?;
         // M = L⁻¹ (L⁻¹ Δs)ᵀ, Δs symmetric.
-        let half = l.solve_lower_triangular(ds)?;
-        let m = l.solve_lower_triangular(&half.transpose())?;
-        let t = SymmetricTridiagonal::new((m + m.transpose()) * 0.5);
-        let (d, e) = (t.diagonal(), t.off_diagonal());
+        let half = forward_substitute(&l, ds);
+        let m = forward_substitute(&l, &half.transpose());
+        let (diagonal, off_diagonal) = tridiagonal(&((m + m.transpose()) * 0.5));
         Some(Self {
-            diagonal: d.into(),
-            off_diagonal: e.into(),
+            diagonal,
+            off_diagonal,
         })
     }
 
@@ -311,7 +317,13 @@ pub(crate) fn solve<P: Program>(
         let alpha_affine = step_length(&it, &affine, 1.0);
         let mu_affine = it.gap_after(&affine, alpha_affine) / degree;
         let sigma = (mu_affine / mu).clamp(0.0, 1.0).powi(3);
-        // Corrector: centred at σμ, with the affine direction's second-order term.
+        // Corrector: centred at σμ, with the affine direction's second-order term; refined
+        // only near the optimum, where the Newton matrix's conditioning costs digits.
+        let refinement = if worst <= REFINE_BELOW {
+            settings.refinement
+        } else {
+            0
+        };
         direction(
             program,
             &it,
@@ -319,7 +331,7 @@ pub(crate) fn solve<P: Program>(
             &mut combined,
             Some(&affine),
             sigma * mu,
-            settings.refinement,
+            refinement,
         );
         let alpha = STEP_FRACTION * step_length(&it, &combined, 1.0 / STEP_FRACTION);
         // A vanishing (or NaN) step: the iterations stall.

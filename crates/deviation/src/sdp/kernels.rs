@@ -5,7 +5,7 @@
 //! invert a 6×6 one; the planner does both for every compensator or cone in every
 //! interior-point iteration.
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::{Matrix6, SMatrix, SVector};
 
 /// The lower Cholesky factor L of a symmetric positive definite `a` (L Lᵀ = a), from its
 /// lower triangle; `None` when a pivot is not positive (a not positive definite to
@@ -141,6 +141,83 @@ pub(crate) fn rank_one_lower<const N: usize>(
     }
 }
 
+/// X with L X = B, L lower triangular with a positive diagonal (a [`cholesky`] factor):
+/// forward substitution on every column of B at once.
+pub(crate) fn forward_substitute<const N: usize>(
+    l: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, N>,
+) -> SMatrix<f64, N, N> {
+    let l = &l.data.0;
+    let mut x = *b;
+    for col in x.data.0.iter_mut() {
+        for k in 0..N {
+            let v = col[k] / l[k][k];
+            col[k] = v;
+            for i in k + 1..N {
+                col[i] -= l[k][i] * v;
+            }
+        }
+    }
+    x
+}
+
+/// The diagonal and off-diagonal of a tridiagonal T = Qᵀ A Q of a symmetric 6×6 `a`
+/// (Householder reflections on its lower triangle; Q orthogonal, not formed). The
+/// off-diagonal's signs are the reflections'.
+pub(crate) fn tridiagonal(a: &Matrix6<f64>) -> ([f64; 6], [f64; 5]) {
+    let mut m = a.data.0;
+    let mut off = [0.0; 5];
+    for k in 0..4 {
+        // Reflect column k below the diagonal onto its first entry: v = x − α e₁,
+        // α = −sign(x₀)‖x‖ (no cancellation in v₀).
+        let mut v = [0.0; 6];
+        let mut norm2 = 0.0;
+        for i in k + 1..6 {
+            v[i] = m[k][i];
+            norm2 += v[i] * v[i];
+        }
+        let x0 = v[k + 1];
+        let alpha = -norm2.sqrt().copysign(x0);
+        v[k + 1] -= alpha;
+        let vv = norm2 - x0 * x0 + v[k + 1] * v[k + 1];
+        if vv <= 0.0 || !vv.is_finite() {
+            off[k] = x0;
+            continue;
+        }
+        off[k] = alpha;
+        // A ← H A H = A − v wᵀ − w vᵀ on the trailing block, H = I − β v vᵀ, β = 2/vᵀv,
+        // p = β A v, w = p − (β/2)(vᵀp) v.
+        let beta = 2.0 / vv;
+        let mut p = [0.0; 6];
+        for j in k + 1..6 {
+            let mut sum = 0.0;
+            for i in k + 1..6 {
+                sum += m[j.min(i)][j.max(i)] * v[i];
+            }
+            p[j] = beta * sum;
+        }
+        let mut vp = 0.0;
+        for i in k + 1..6 {
+            vp += v[i] * p[i];
+        }
+        let half = 0.5 * beta * vp;
+        for i in k + 1..6 {
+            p[i] -= half * v[i];
+        }
+        for j in k + 1..6 {
+            for i in j..6 {
+                m[j][i] -= v[i] * p[j] + p[i] * v[j];
+            }
+        }
+    }
+    off[4] = m[4][5];
+    let mut diagonal = [0.0; 6];
+    for (i, d) in diagonal.iter_mut().enumerate() {
+        *d = m[i][i];
+    }
+    (diagonal, off)
+}
+
 /// a⁻¹ of a symmetric positive definite `a`; `None` if it is not.
 pub(crate) fn spd_inverse<const N: usize>(a: &SMatrix<f64, N, N>) -> Option<SMatrix<f64, N, N>> {
     cholesky(a).map(|l| cholesky_inverse(&l))
@@ -149,7 +226,6 @@ pub(crate) fn spd_inverse<const N: usize>(a: &SMatrix<f64, N, N>) -> Option<SMat
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Matrix6;
 
     fn spd21() -> SMatrix<f64, 21, 21> {
         let a = SMatrix::<f64, 21, 21>::from_fn(|i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
@@ -172,6 +248,34 @@ mod tests {
         let m6 = Matrix6::from_fn(|i, j| if i == j { 4.0 } else { 0.5 });
         let inv6 = spd_inverse(&m6).expect("positive definite");
         assert!((m6 * inv6 - Matrix6::identity()).amax() < 1e-14);
+    }
+
+    /// The tridiagonal form keeps the eigenvalues, and the forward substitution solves
+    /// L X = B.
+    #[test]
+    fn tridiagonal_keeps_the_spectrum() {
+        for seed in [0.3, 0.7, 1.9] {
+            let a = Matrix6::from_fn(|i, j| ((i * 5 + j * 11) as f64 * seed).sin());
+            let a = (a + a.transpose()) * 0.5;
+            let (d, e) = tridiagonal(&a);
+            let t = Matrix6::from_fn(|i, j| match i.abs_diff(j) {
+                0 => d[i],
+                1 => e[i.min(j)],
+                _ => 0.0,
+            });
+            let mut want: Vec<f64> = a.symmetric_eigenvalues().iter().copied().collect();
+            let mut got: Vec<f64> = t.symmetric_eigenvalues().iter().copied().collect();
+            want.sort_by(f64::total_cmp);
+            got.sort_by(f64::total_cmp);
+            for (w, g) in want.iter().zip(&got) {
+                assert!((w - g).abs() < 1e-12 * a.amax(), "{want:?} against {got:?}");
+            }
+        }
+        let a = spd21();
+        let l = cholesky(&a).expect("positive definite");
+        let b = SMatrix::<f64, 21, 21>::from_fn(|i, j| ((i + 3 * j) as f64).cos());
+        let x = forward_substitute(&l, &b);
+        assert!((l * x - b).amax() < 1e-10 * b.amax());
     }
 
     /// An indefinite matrix has no factor.
