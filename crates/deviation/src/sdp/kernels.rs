@@ -64,13 +64,7 @@ pub(crate) fn cholesky_solve<const N: usize>(
     let mut x = b.data.0[0];
     // L y = b (forward, column-oriented), then Lᵀ x = y (backward, dot products down
     // the columns of L).
-    for k in 0..N {
-        let xk = x[k] / l[k][k];
-        x[k] = xk;
-        for i in k + 1..N {
-            x[i] -= l[k][i] * xk;
-        }
-    }
+    forward_column(l, &mut x, 0);
     for k in (0..N).rev() {
         let mut dot = 0.0;
         for i in k + 1..N {
@@ -103,13 +97,7 @@ pub(crate) fn cholesky_inverse_into<const N: usize>(
     for (j, xj) in x.iter_mut().enumerate() {
         *xj = [0.0; N];
         xj[j] = 1.0;
-        for k in j..N {
-            let v = xj[k] / l[k][k];
-            xj[k] = v;
-            for i in k + 1..N {
-                xj[i] -= l[k][i] * v;
-            }
-        }
+        forward_column(l, xj, j);
     }
     // a⁻¹ = Xᵀ X: entry (i, j), i ≥ j, is the dot product of columns i and j of X from
     // row i down.
@@ -147,18 +135,24 @@ pub(crate) fn forward_substitute<const N: usize>(
     l: &SMatrix<f64, N, N>,
     b: &SMatrix<f64, N, N>,
 ) -> SMatrix<f64, N, N> {
-    let l = &l.data.0;
     let mut x = *b;
     for col in x.data.0.iter_mut() {
-        for k in 0..N {
-            let v = col[k] / l[k][k];
-            col[k] = v;
-            for i in k + 1..N {
-                col[i] -= l[k][i] * v;
-            }
-        }
+        forward_column(&l.data.0, col, 0);
     }
     x
+}
+
+/// Forward substitution in place: `col` ← y with L y = `col`, L (column-major storage)
+/// lower triangular with a positive diagonal; the entries above `from` are zero and stay
+/// so (a unit column's leading zeros are skipped).
+fn forward_column<const N: usize>(l: &[[f64; N]; N], col: &mut [f64; N], from: usize) {
+    for k in from..N {
+        let v = col[k] / l[k][k];
+        col[k] = v;
+        for i in k + 1..N {
+            col[i] -= l[k][i] * v;
+        }
+    }
 }
 
 /// The diagonal and off-diagonal of a tridiagonal T = Qᵀ A Q of a symmetric 6×6 `a`
