@@ -165,13 +165,6 @@ pub(super) async fn drive(
         Ok(())
     };
     let mut applied = BTreeMap::new();
-    let note = |c: &GainCommand, applied: &mut BTreeMap<String, CommandRef>| {
-        let sent = CommandRef {
-            epoch: c.epoch,
-            command_id: c.command_id,
-        };
-        applied.insert(c.target.clone(), sent);
-    };
     let warm = Instant::now() + Duration::from_secs(3) + offset;
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     while Instant::now() < warm {
@@ -180,7 +173,7 @@ pub(super) async fn drive(
         publish_all(1.0, seq, &applied).await?;
     }
     while let Some(c) = commands.try_recv() {
-        note(&c.msg, &mut applied);
+        applied.insert(c.msg.target.clone(), c.msg.reference());
     }
     let cpu0 = cpu_seconds(pid).ok_or("the coordinator's /proc stat")?;
     let wall0 = Instant::now();
@@ -203,7 +196,7 @@ pub(super) async fn drive(
             tokio::select! {
                 Some(c) = commands.recv() => {
                     answered.get_or_insert(c.arrived);
-                    note(&c.msg, &mut applied);
+                    applied.insert(c.msg.target.clone(), c.msg.reference());
                 }
                 _ = tick.tick() => {
                     seq += 1;

@@ -35,11 +35,7 @@ pub(super) fn plan_figures(
     let mut applied: BTreeMap<String, CommandRef> = BTreeMap::new();
     let note = |out: &Outputs, applied: &mut BTreeMap<String, CommandRef>| {
         for c in &out.commands {
-            let sent = CommandRef {
-                epoch: c.epoch,
-                command_id: c.command_id,
-            };
-            applied.insert(c.target.clone(), sent);
+            applied.insert(c.target.clone(), c.reference());
         }
     };
     let budget = Instant::now() + PLAN_BUDGET;

@@ -277,10 +277,7 @@ impl ArmAgent {
         let kp = cmd.kp;
         self.check_gains(&kp, snap)?;
         self.gate = gate;
-        let command = dyad_proto::CommandRef {
-            epoch: cmd.epoch,
-            command_id: cmd.command_id,
-        };
+        let command = cmd.reference();
         self.admitted = Some(command);
         Ok(Some(Apply {
             command,

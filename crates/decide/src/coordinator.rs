@@ -450,15 +450,16 @@ impl Coordinator {
         if !self.heard_expected() {
             return None;
         }
-        let fresh = || {
+        // Fresh partners, and alive robots however late.
+        let counted = || {
             self.partners.iter().filter(|(_, r)| {
                 !self.is_stale(r) || (r.alive && r.kind() == Some(PartnerKind::Robot))
             })
         };
-        let decided = fresh()
+        let decided = counted()
             .filter_map(|(_, r)| r.last_stamp)
             .min_by(f64::total_cmp)?;
-        let unapplied = fresh()
+        let unapplied = counted()
             .filter_map(|(id, _)| self.awaiting.get(id.as_str()).map(|(_, start)| *start))
             .min_by(f64::total_cmp);
         Some(unapplied.map_or(decided, |start| decided.min(start)))

@@ -86,6 +86,16 @@ pub struct Command {
     pub reason: String,
 }
 
+impl Command {
+    /// The name a partner state gives it once applied (`applied_command`).
+    pub fn reference(&self) -> CommandRef {
+        CommandRef {
+            epoch: self.epoch,
+            command_id: self.command_id,
+        }
+    }
+}
+
 fn mat6(m: &Option<dyad_proto::Mat6>) -> Option<Matrix6<f64>> {
     m.as_ref().map(Matrix6::from_wire)
 }

@@ -410,6 +410,16 @@ pub struct GainCommand {
     pub reason: String,
 }
 
+impl GainCommand {
+    /// The name a partner state gives it once applied (`applied_command`).
+    pub fn reference(&self) -> CommandRef {
+        CommandRef {
+            epoch: self.epoch,
+            command_id: self.command_id,
+        }
+    }
+}
+
 impl Validate for GainCommand {
     fn validate_cheap(&self) -> Result<(), Rejection> {
         self.header.validate_cheap()?;

@@ -436,12 +436,8 @@ impl Coordinator {
                 "compensation command"
             );
             self.last_sent.insert(c.robot.clone(), c.kp);
-            let sent = dyad_proto::CommandRef {
-                epoch: self.epoch,
-                command_id: cmd.command_id,
-            };
             self.awaiting
-                .insert(c.robot.clone(), (sent, ramp_start.max(now)));
+                .insert(c.robot.clone(), (cmd.reference(), ramp_start.max(now)));
             commands.push(cmd);
         }
         (commands, compensators, deferred)

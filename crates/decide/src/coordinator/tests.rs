@@ -987,10 +987,7 @@ fn heard_holds_at_a_command_not_yet_applied() {
         out.commands
             .iter()
             .find(|c| c.target == target)
-            .map(|c| dyad_proto::messages::CommandRef {
-                epoch: c.epoch,
-                command_id: c.command_id,
-            })
+            .map(Command::reference)
     };
     let both_at = |logic: &mut Coordinator, t: f64, seq: u64, named: bool| {
         logic.on_sim_time(t);
