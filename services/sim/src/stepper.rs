@@ -187,8 +187,9 @@ pub(crate) struct FollowTally {
     gave_up_on: Option<u64>,
     /// While given up: when the last tick was let go (real-time pacing).
     paced: Option<Instant>,
-    /// Until when a world with no clock yet steps in real time ([`TEAM_START_PATIENCE`]).
-    first_clock_by: Option<Instant>,
+    /// Since when a world with no clock yet has waited for one, stepping in real time
+    /// for up to [`TEAM_START_PATIENCE`].
+    no_clock_since: Option<Instant>,
 }
 
 impl Outbound {
@@ -489,11 +490,8 @@ impl Stepper {
             if heard.is_nan() {
                 // No clock yet: a team may still be starting. In real time until the
                 // patience is over, then without a team.
-                let until = *self
-                    .follow
-                    .first_clock_by
-                    .get_or_insert(now + TEAM_START_PATIENCE);
-                if now < until {
+                let since = *self.follow.no_clock_since.get_or_insert(now);
+                if now < since + TEAM_START_PATIENCE {
                     self.pace_real_time(now);
                 } else if self.follow.paced.take().is_some() {
                     // Paced until now: said once.
@@ -507,9 +505,9 @@ impl Stepper {
             }
             let tally = &mut self.follow;
             if tally.last.is_none()
-                && let Some(by) = tally.first_clock_by
+                && let Some(since) = tally.no_clock_since
             {
-                let real_time = (now + TEAM_START_PATIENCE).saturating_duration_since(by);
+                let real_time = now.saturating_duration_since(since);
                 info!(
                     sim_time = self.plant.time(),
                     heard,
