@@ -135,11 +135,12 @@ impl Member {
     pub(crate) fn new(c: &Compensator, frame: Frame, scale: f64) -> Self {
         let env = c.bounds();
         let floor = env.eigenvalue_floor();
-        let mut cones = vec![ConeSpec {
+        let mut cones = Vec::with_capacity(3);
+        cones.push(ConeSpec {
             kind: LimitKind::EigenvalueFloor,
             sign: 1.0,
             offset: frame.at_reference(&(frame.start - frame.lambda * floor)) / scale,
-        }];
+        });
         if let Some(w) = env.omega_max {
             cones.push(ConeSpec {
                 kind: LimitKind::NaturalFrequency,
@@ -445,7 +446,9 @@ fn entry_rows(
     let env = c.bounds();
     let k0 = frame.lambda_inv * frame.start;
     let implied = implied_entry_range(frame, floor, ceiling);
-    let (mut rows, mut fixed) = (Vec::new(), Vec::new());
+    // At most both sides of every entry and the energy row: reserved at once, since
+    // growing by pushes copied the rows over again (callgrind, 16 compensators).
+    let (mut rows, mut fixed) = (Vec::with_capacity(2 * 36 + 1), Vec::new());
     for col in 0..6 {
         let v = frame.b_inv.column(col).into_owned();
         for row in 0..6 {

@@ -98,7 +98,10 @@ fn members(
     reference_point: &Vector3<f64>,
     scale: f64,
 ) -> (Vec<Planned>, Vec<(usize, Infeasible)>) {
-    let (mut planned, mut unplanned) = (Vec::new(), Vec::new());
+    // Room for every compensator at once: a `Planned` is ≈ 8 kB, and growing the vector
+    // one push at a time copied them over again (9 % of a 16-compensator plan's
+    // instructions, callgrind).
+    let (mut planned, mut unplanned) = (Vec::with_capacity(compensators.len()), Vec::new());
     for (index, c) in compensators.iter().enumerate() {
         let Some(frame) = Frame::new(c, reference_point) else {
             unplanned.push((index, Infeasible::ApparentMass));
@@ -131,8 +134,13 @@ pub(crate) fn block_program(
         .filter_map(|p| p.member.reduction.as_ref().map(|r| r.particular))
         .sum();
     let shared = objective.linear + objective.coupling * fixed_total;
-    let (mut blocks, mut cones, mut rows, mut own) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let n = planned.len();
+    let (mut blocks, mut cones, mut rows, mut own) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(planned.iter().map(|p| p.member.cones.len()).sum()),
+        Vec::with_capacity(planned.iter().map(|p| p.member.rows.len()).sum()),
+        Vec::with_capacity(n),
+    );
     let mut linear = DVector::zeros(SVEC * planned.len());
     for (c, p) in planned.iter().enumerate() {
         let m = &p.member;
