@@ -298,12 +298,12 @@ fn matrix(v: &Value) -> Matrix6<f64> {
 }
 
 #[test]
-#[ignore = "issue 27, open: on 240 teams (every interior point converged) 21 deficits differ by \
-            1.0e-6 to 1.4e-5 ‖D‖; in 19 of them dyad's objective is the lower (by 3e-10 to 9e-8 \
-            relative: cvxpy/Clarabel stops short, optimal_inaccurate in 106 teams), in 2 \
-            Clarabel's (by 2.5e-10 and 1.8e-9, within dyad's own certified gap there, 3.5e-10 and \
-            1.8e-9); 11 binding sets differ (most at multipliers within 1.5× of the threshold, 7 \
-            of them fixed entries); run with --ignored"]
+#[ignore = "issue 27, open: on 240 teams (every interior point converged; run 2026-12-25) 25 \
+            deficits differ by 1.0e-6 to 1.5e-5 ‖D‖; in 23 of them dyad's objective is the lower \
+            (by 1e-10 to 3e-8 relative: cvxpy/Clarabel stops short, optimal_inaccurate in 103 \
+            teams), in 2 Clarabel's (by 3.5e-9 and 6.6e-9; dyad's certified gaps reach 7.1e-9); \
+            13 binding sets differ (8 of them at multipliers within 1.5× of the \
+            threshold, 8 of them fixed entries); run with --ignored"]
 fn plans_agree_with_an_independent_solver_and_their_certificates_check_out() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut rng = Rng(0x5eed_2027);

@@ -85,9 +85,16 @@ pub struct Phase {
 pub struct EnvelopeUse {
     /// The largest real part of K_Px's eigenvalues (1/s²): ω_max² bounds it.
     pub kp_eigenvalue_max: f64,
+    /// The smallest (1/s²): the plan's floor kp_min Λ ≼ Λ K_Px keeps it at or above the
+    /// envelope's `eigenvalue_floor`.
+    pub kp_eigenvalue_min: f64,
     /// The largest eigenvalues of the translational and rotational blocks of sym(S),
     /// S = Λ K_Px the grasp stiffness (N/m, N·m/rad): `grasp_stiffness_max` bounds them.
     pub grasp_stiffness_max: [f64; 2],
+    /// How far Λ K_Px is from a spring at the phase's end configuration, ‖skew‖_F / ‖·‖_F
+    /// (`dyad_deviation::stiffness_asymmetry`, what an agent admits a command by;
+    /// docs/decisions.md §Real springs).
+    pub stiffness_asymmetry: f64,
 }
 
 /// One partner's internal wrench h_int,i = h_i − S_i X_i S_team⁻¹ G h (S the nominal

@@ -480,6 +480,17 @@ fn the_binding_bound_is_named() {
         let (eig, grasp) = most(&r, arm);
         assert!(eig <= 1e4 * (1.0 + 1e-6), "{arm}: {eig}");
         assert!(grasp[0] <= 1e4 && grasp[1] <= 1e3, "{arm}: {grasp:?}");
+        // Springs (docs/decisions.md §Real springs): Λ K_Px symmetric at every phase's
+        // end, as planned (1e-9 at the plan's Λ) up to the little the arm moved since
+        // (1.2e-7 measured, `cargo bench --bench compensation`).
+        for p in &r.phases {
+            let skew = p.envelope[arm].stiffness_asymmetry;
+            assert!(
+                skew < 1e-5,
+                "{arm} at {} s: ‖skew‖/‖Λ K_Px‖ = {skew:e}",
+                p.to
+            );
+        }
     }
     let (eig, _) = most(&r, "right");
     assert!(eig > 0.99e4, "the bound is reached: {eig}");

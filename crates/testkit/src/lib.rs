@@ -117,7 +117,8 @@ pub fn python_venv(root: &std::path::Path, venv: &str, requirements: &str) -> st
         assert!(made.success(), "python3 -m venv {}", venv.display());
     }
     eprintln!(
-        "installing the tests' Python packages (tests/python/requirements.txt) into {}",
+        "installing the tests' Python packages ({}) into {}",
+        requirements.display(),
         venv.display()
     );
     let installed = Command::new(&python)

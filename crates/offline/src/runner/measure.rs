@@ -100,10 +100,13 @@ impl Runner {
                         EnvelopeUse {
                             kp_eigenvalue_max: -min_eigenvalue_real_part(&negated)
                                 .unwrap_or(f64::NAN),
+                            kp_eigenvalue_min: min_eigenvalue_real_part(&g.kp.to_dmatrix())
+                                .unwrap_or(f64::NAN),
                             grasp_stiffness_max: [
                                 largest(s.fixed_view::<3, 3>(0, 0).into_owned()),
                                 largest(s.fixed_view::<3, 3>(3, 3).into_owned()),
                             ],
+                            stiffness_asymmetry: dyad_deviation::stiffness_asymmetry(&mass, &g.kp),
                         },
                     );
                     rows(&g.kp)
