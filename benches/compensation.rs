@@ -259,11 +259,7 @@ fn print_run(variant: Variant, f: &Value) {
 fn main() -> Result<(), Error> {
     let json_out = std::env::args().any(|a| a == "--json");
     let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios"));
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
-        .collect();
-    files.sort();
+    let files = Scenario::files_in(&dir)?;
     if !json_out {
         println!(
             "compensation in the shipped scenarios, offline: as shipped, without the ω_max and S_max cones, and uncompensated"

@@ -58,11 +58,7 @@ fn excursions(scenario: &Scenario) -> Result<Vec<f64>, Error> {
 fn main() -> Result<(), Error> {
     let json = std::env::args().any(|a| a == "--json");
     let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios"));
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
-        .collect();
-    files.sort();
+    let files = Scenario::files_in(&dir)?;
     if !json {
         println!(
             "unannounced weakenings, offline: the largest excursion compensated vs not (goal ≤ {:.0} % and ≤ {GOAL_OVER_FLOOR}× its zero-latency floor)",

@@ -125,14 +125,12 @@ pub(super) fn agree(name: &str) -> f64 {
 #[test]
 fn every_shipped_scenario_is_decided_the_same_offline_and_over_the_network() {
     let _serial = serial();
-    let dir = format!("{}/config/scenarios", env!("CARGO_MANIFEST_DIR"));
-    let mut names: Vec<String> = std::fs::read_dir(&dir)
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
+    let names: Vec<String> = dyad_scenario::Scenario::files_in(&dir)
         .expect("the scenarios")
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.ends_with(".toml"))
+        .iter()
+        .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
         .collect();
-    names.sort();
     assert!(names.len() >= 8, "{names:?}");
     for name in &names {
         agree(name);

@@ -10,12 +10,7 @@ fn scenarios() -> Vec<PathBuf> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../config/scenarios");
     let mut files = Vec::new();
     for dir in [root.clone(), root.join("gain-pairs")] {
-        files.extend(
-            std::fs::read_dir(&dir)
-                .expect("config/scenarios is readable")
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "toml")),
-        );
+        files.extend(Scenario::files_in(&dir).expect("config/scenarios is readable"));
     }
     files.sort();
     assert!(files.len() >= 14, "the shipped scenarios: {files:?}");

@@ -210,6 +210,24 @@ fn default_substep() -> f64 {
 }
 
 impl Scenario {
+    /// The scenario files (`*.toml`) directly in `dir`, sorted by path (the shipped
+    /// `config/scenarios/` keeps its gain pairs in `gain-pairs/`, a directory of its own).
+    pub fn files_in(dir: &Path) -> Result<Vec<PathBuf>> {
+        let io = |e: std::io::Error| SpecError::Io {
+            path: dir.to_path_buf(),
+            message: e.to_string(),
+        };
+        let mut files = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(io)? {
+            let path = entry.map_err(io)?.path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                files.push(path);
+            }
+        }
+        files.sort();
+        Ok(files)
+    }
+
     /// Reads and validates a scenario file.
     pub fn load(path: &Path) -> Result<Scenario> {
         let text = std::fs::read_to_string(path).map_err(|e| SpecError::Io {

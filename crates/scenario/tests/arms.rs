@@ -12,12 +12,7 @@ fn shipped() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/scenarios");
     let mut files = Vec::new();
     for dir in [root.clone(), root.join("gain-pairs")] {
-        for entry in std::fs::read_dir(&dir).expect("the scenario directory") {
-            let path = entry.expect("an entry").path();
-            if path.extension().is_some_and(|e| e == "toml") {
-                files.push(path);
-            }
-        }
+        files.extend(Scenario::files_in(&dir).expect("the scenario directory"));
     }
     files.sort();
     files
