@@ -177,6 +177,9 @@ struct DemoReport {
     /// Where each timed compensation's latency went, when its coordinator and agent
     /// reported their stages (µs; [`dyad_record::Stages`]).
     compensation_stages_us: Vec<dyad_record::Stages>,
+    /// Every plan the coordinator commanded, from its `compensation` and `relaxation`
+    /// events: what `dyad scenario run` lists as its `compensations`.
+    compensations: Vec<CompensationSeen>,
     sim_time: f64,
     /// From starting the first process to the simulator's end (s).
     wall_time: f64,
@@ -277,6 +280,7 @@ struct Watched {
     phases: Vec<Phase>,
     last_status: Option<SimStatus>,
     latency: Latencies,
+    compensations: Vec<CompensationSeen>,
     /// The stepping's own pace: (wall, sim time) of the first and last running status.
     stepping: Option<(Instant, f64)>,
     stepped: Option<(Instant, f64)>,
@@ -300,6 +304,7 @@ async fn watch(
         phases: Vec::new(),
         last_status: None,
         latency: Latencies::default(),
+        compensations: Vec::new(),
         stepping: None,
         stepped: None,
         failure: None,
@@ -322,7 +327,10 @@ async fn watch(
                 w.latency.on_state(&id, msg.header.seq, applied, s.arrived);
                 latest.insert(id, dyad_decide::wire::from_state(&msg));
             }
-            Some(e) = window.events.recv() => w.latency.on_event(&e.msg),
+            Some(e) = window.events.recv() => {
+                w.compensations.extend(CompensationSeen::of(&e.msg));
+                w.latency.on_event(&e.msg);
+            }
             Some(s) = window.statuses.recv() => {
                 let st = s.msg;
                 let t = st.sim_time;

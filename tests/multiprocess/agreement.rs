@@ -52,9 +52,10 @@ pub(super) fn agree(name: &str) -> f64 {
         // (docs/decisions.md §Ramp timing).
         assert!(
             d < 2e-8,
-            "{name}: the phase from {} s differs by {:.4} µm",
+            "{name}: the phase from {} s differs by {:.4} µm; {}",
             a["from"],
-            d * 1e6
+            d * 1e6,
+            plans_differ(&net, &off)
         );
     }
     let (en, eo) = (
@@ -114,6 +115,48 @@ pub(super) fn agree(name: &str) -> f64 {
     }
     println!("{name}: phases agree within {:.5} µm", worst * 1e6);
     worst
+}
+
+/// Where the networked run's plans (`dyad demo`'s `compensations`) differ from the
+/// offline runner's: their count, and the first few whose instant or ramp start is off.
+fn plans_differ(net: &Value, off: &Value) -> String {
+    let plans = |r: &Value| -> Vec<(f64, f64)> {
+        r["compensations"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|c| {
+                        let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+                        (f("at"), f("ramp_start"))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let (n, o) = (plans(net), plans(off));
+    let off_by: Vec<String> = n
+        .iter()
+        .zip(&o)
+        .enumerate()
+        .filter(|(_, (a, b))| !((a.0 - b.0).abs() < 1e-6 && (a.1 - b.1).abs() < 1e-6))
+        .take(3)
+        .map(|(k, (a, b))| {
+            format!(
+                "plan {k}: at {:.4} s, ramp from {:.4} s over the network; {:.4} s, {:.4} s offline",
+                a.0, a.1, b.0, b.1
+            )
+        })
+        .collect();
+    format!(
+        "{} plans over the network, {} offline; {}",
+        n.len(),
+        o.len(),
+        if off_by.is_empty() {
+            "every plan at the same instant and ramp start".to_string()
+        } else {
+            off_by.join("; ")
+        }
+    )
 }
 
 /// One decision engine (issue 9): every shipped scenario, run offline (`dyad scenario

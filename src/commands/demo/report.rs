@@ -220,6 +220,50 @@ pub(super) fn merge_summary(r: &mut DemoReport, summary: &serde_json::Value) {
 
 /// The report: each phase's deviation and excursion, and each event's, from the
 /// simulator's sim-time trace (as offline: the statuses come at a wall-clock rate).
+/// A plan the coordinator commanded, from its `compensation` or `relaxation` event, in
+/// the fields the offline runner's `compensations` give it.
+#[derive(Clone, Debug, Serialize)]
+pub(super) struct CompensationSeen {
+    /// The coordinator's clock when it planned (s, sim time).
+    at: f64,
+    /// Nothing was weak: the compensators go back to their nominal gains.
+    relaxation: bool,
+    targets: Vec<String>,
+    ramp_start: Option<f64>,
+    ramp_duration: Option<f64>,
+    remaining_deficit_norm: Option<f64>,
+}
+
+impl CompensationSeen {
+    /// `e`'s plan; `None` for any other event.
+    pub(super) fn of(e: &dyad_proto::messages::Event) -> Option<Self> {
+        use dyad_proto::messages::EventKind;
+        let relaxation = match e.kind {
+            EventKind::Compensation => false,
+            EventKind::Relaxation => true,
+            _ => return None,
+        };
+        let field = |k: &str| e.data.as_ref().and_then(|d| d.get(k));
+        let number = |k: &str| field(k).and_then(serde_json::Value::as_f64);
+        let targets = field("targets")
+            .and_then(serde_json::Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(|t| t.as_str().map(str::to_string))
+                    .collect()
+            })
+            .unwrap_or_default();
+        Some(Self {
+            at: e.header.stamp,
+            relaxation,
+            targets,
+            ramp_start: number("ramp_start"),
+            ramp_duration: number("ramp_duration"),
+            remaining_deficit_norm: number("remaining_deficit_norm"),
+        })
+    }
+}
+
 pub(super) fn report(
     setup: &Setup<'_>,
     watched: Watched,
@@ -231,6 +275,7 @@ pub(super) fn report(
         mut phases,
         last_status,
         latency,
+        compensations,
         stepping,
         stepped,
         ..
@@ -265,6 +310,7 @@ pub(super) fn report(
         events,
         compensation_stages_us: latency.stages(),
         compensation_latency_s: latency.latencies,
+        compensations,
         sim_time,
         wall_time,
         real_time_factor,
@@ -279,6 +325,36 @@ pub(super) fn report(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A `compensation` event's plan is kept in the runner's fields; a `relaxation` is
+    /// marked so; any other event is not a plan.
+    #[test]
+    fn the_coordinators_plans_are_kept_from_its_events() {
+        use dyad_proto::messages::{Event, EventKind, Header};
+        let coordinator = Id::new("coordinator").expect("an id");
+        let event = |kind, data| Event {
+            header: Header::new(&coordinator, 1.5, 3),
+            kind,
+            partner: None,
+            message: String::new(),
+            data,
+        };
+        let data = serde_json::json!({
+            "targets": ["left", "right"], "ramp_start": 2.0, "ramp_duration": 0.0092,
+            "remaining_deficit_norm": 8.141,
+        });
+        let seen = CompensationSeen::of(&event(EventKind::Compensation, Some(data.clone())))
+            .expect("a plan");
+        assert_eq!(seen.at, 1.5);
+        assert!(!seen.relaxation);
+        assert_eq!(seen.targets, ["left", "right"]);
+        assert_eq!(seen.ramp_start, Some(2.0));
+        assert_eq!(seen.ramp_duration, Some(0.0092));
+        assert_eq!(seen.remaining_deficit_norm, Some(8.141));
+        let relaxed = CompensationSeen::of(&event(EventKind::Relaxation, Some(data.clone())));
+        assert!(relaxed.is_some_and(|r| r.relaxation));
+        assert!(CompensationSeen::of(&event(EventKind::CommandApplied, Some(data))).is_none());
+    }
 
     /// The waits are said when the world waited, with the giving up when it happened,
     /// and not at all in real time (no summary field) or when it never waited.
@@ -309,6 +385,7 @@ mod tests {
             phases: Vec::new(),
             events: Vec::new(),
             compensation_latency_s: Vec::new(),
+            compensations: Vec::new(),
             compensation_stages_us: Vec::new(),
             sim_time: 4.0,
             wall_time: 2.0,
