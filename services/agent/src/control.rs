@@ -5,7 +5,9 @@
 //! - admitted gain commands in, a bounded single-producer single-consumer queue (`rtrb`),
 //!   drained at each tick boundary;
 //! - the arm's [`ArmSnapshot`] out, a triple buffer (`triple_buffer`, written in place,
-//!   the team side reads the newest);
+//!   the team side reads the newest), and a second one written only when the doorbell
+//!   rings, which the published states are made from: the loop's at the state rate's
+//!   ticks (and at its news), however late the team side reads it;
 //! - the loop's [`LoopEvent`]s out, a bounded queue: full, the event is dropped and
 //!   counted, the loop never waits;
 //! - a doorbell (an `eventfd`: one non-blocking `write` syscall) that wakes the team side
@@ -123,6 +125,8 @@ pub struct LoopSide {
     pub inputs: rtrb::Consumer<Apply>,
     events: rtrb::Producer<LoopEvent>,
     snapshots: triple_buffer::Input<ArmSnapshot>,
+    /// The snapshot of the last tick the doorbell rang on.
+    rung: triple_buffer::Input<ArmSnapshot>,
     ringer: Ringer,
     pub stats: Arc<LoopStats>,
 }
@@ -139,6 +143,9 @@ pub struct TeamSide {
     pub inputs: rtrb::Producer<Apply>,
     pub events: rtrb::Consumer<LoopEvent>,
     pub snapshots: triple_buffer::Output<ArmSnapshot>,
+    /// The snapshot of the last tick the doorbell rang on: what a published state is
+    /// made from.
+    pub rung: triple_buffer::Output<ArmSnapshot>,
     pub bell: Bell,
     pub stats: Arc<LoopStats>,
 }
@@ -150,6 +157,7 @@ pub fn channels(initial: &ArmSnapshot) -> io::Result<(LoopSide, TeamSide)> {
     let (inputs_tx, inputs_rx) = rtrb::RingBuffer::new(INPUT_CAPACITY);
     let (events_tx, events_rx) = rtrb::RingBuffer::new(EVENT_CAPACITY);
     let (snap_in, snap_out) = triple_buffer::triple_buffer(initial);
+    let (rung_in, rung_out) = triple_buffer::triple_buffer(initial);
     let stats = Arc::new(LoopStats {
         min_success_rate: AtomicU64::new(1.0_f64.to_bits()),
         ..LoopStats::default()
@@ -159,6 +167,7 @@ pub fn channels(initial: &ArmSnapshot) -> io::Result<(LoopSide, TeamSide)> {
             inputs: inputs_rx,
             events: events_tx,
             snapshots: snap_in,
+            rung: rung_in,
             ringer,
             stats: stats.clone(),
         },
@@ -166,6 +175,7 @@ pub fn channels(initial: &ArmSnapshot) -> io::Result<(LoopSide, TeamSide)> {
             inputs: inputs_tx,
             events: events_rx,
             snapshots: snap_out,
+            rung: rung_out,
             bell,
             stats,
         },
@@ -205,12 +215,13 @@ pub enum LoopEnd {
 /// read, with the hold engaged, and the doorbell.
 fn held(arm: &ArmLoop, sample: &JointSample, tau: &DVector<f64>, side: &mut LoopSide) {
     publish_snapshot(arm, sample, tau, &mut side.snapshots);
+    publish_snapshot(arm, sample, tau, &mut side.rung);
     side.ringer.ring();
 }
 
 /// Runs `arm` on `link` until asked to stop or the robot ends: every state answered with
 /// a torque at once, then the snapshot and the events for the team side; the doorbell
-/// rung on news and every `ring_every` ticks; `beat` (the watchdog's: an atomic store)
+/// rung, with the state's snapshot, on news and every `ring_every` ticks; `beat` (the watchdog's: an atomic store)
 /// after every tick.
 pub fn run_loop(
     link: &mut impl RobotLink,
@@ -280,6 +291,13 @@ pub fn run_loop(
         record_tick(&side.stats, &sample, started);
         beat();
         if sink.pushed || changed || sample.tick.is_multiple_of(ring_every) {
+            // The state of this tick, however late the team side reads it (a lock-step
+            // world steps on meanwhile), as the offline runner's states are. Made from
+            // the newest snapshot, a team side that woke late published a later tick's:
+            // the likely cause of two-pandas-weave's announced steps planned 10 ms after
+            // the offline runner's, 0.044 µm from it (2 of 4 runs beside a busy loop,
+            // tests/multiprocess/agreement.rs).
+            publish_snapshot(arm, &sample, &tau, &mut side.rung);
             side.ringer.ring();
         }
     }

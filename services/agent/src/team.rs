@@ -165,6 +165,8 @@ pub(crate) struct Team {
     outbox: Outbox,
     /// The newest snapshot read, and the loop's tick count when it was.
     snap: ArmSnapshot,
+    /// The snapshot of the last tick the loop rang on, which the states are made from.
+    rung: ArmSnapshot,
     seen_ticks: u64,
     last_tick_at: Instant,
     /// The loop's events told of a gain change whose state is still to go out: it goes
@@ -213,6 +215,7 @@ impl Team {
             coordinator_lost: 0,
             held: HeldCommands::default(),
             pending: Vec::new(),
+            rung: snap.clone(),
             snap,
             seen_ticks: 0,
             last_tick_at: Instant::now(),
@@ -405,19 +408,22 @@ impl Team {
         if self.loop_events() {
             self.snap.clone_from(self.side.snapshots.read());
         }
+        // The state is the loop's at the tick it rang on (the state rate's, or its news),
+        // not at the newest tick: the same state whenever the team side wakes.
+        self.rung.clone_from(self.side.rung.read());
         let gains_changed = self.owed.is_some_and(|o| {
-            (o.applied.is_none() || self.snap.applied == o.applied)
-                && self.snap.own_started >= o.own_started
+            (o.applied.is_none() || self.rung.applied == o.applied)
+                && self.rung.own_started >= o.own_started
         });
         if gains_changed {
             self.owed = None;
         }
-        let now = self.now();
+        let now = self.rung.time;
         let started = Instant::now();
         if let Some(header) = self
             .agent
-            .state_due(now, self.snap.own_started, gains_changed)
-            && let Some(view) = self.agent.state(header, &self.snap)
+            .state_due(now, self.rung.own_started, gains_changed)
+            && let Some(view) = self.agent.state(header, &self.rung)
         {
             let mut state = wire::to_state(&view);
             state.rejected = merged(&[&links.bus_counters, &self.outbox.counters]);
