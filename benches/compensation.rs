@@ -6,9 +6,10 @@
 //!
 //! - **restoration**: the largest distance (µm) between the load's deviation at the end
 //!   of a phase after the first change (a robot's own gain event, or the person's fatigue
-//!   starting) and its deviation at that change (the trace sample nearest to it), and that
-//!   as a percentage of the same distance uncompensated; and the largest excursion of
-//!   the load during one of its own gain events (`EventRecord.max_excursion`);
+//!   starting) and its deviation just before that change (the last trace sample at or
+//!   before it), and that as a percentage of the same distance uncompensated; and the
+//!   largest excursion of the load during one of its own gain events
+//!   (`EventRecord.max_excursion`);
 //! - the compensations planned, the largest remaining deficit (‖·‖_F, N/m and N·m/rad at
 //!   o) and every bound that bound in one of them;
 //! - per arm, over the phases after the change: the smallest and largest real parts of
@@ -28,6 +29,7 @@ use std::path::{Path, PathBuf};
 use dyad_offline::{Report, Runner};
 use dyad_scenario::Scenario;
 use dyad_scenario::file::{GraspStiffnessSpec, OmegaMax, Unbounded};
+use dyad_scenario::measure::{dist, sample_at};
 use serde_json::{Value, json};
 
 type Error = Box<dyn std::error::Error + Send + Sync>;
@@ -75,29 +77,19 @@ fn first_change(scenario: &Scenario) -> Option<f64> {
     events.chain(fatigue).min_by(f64::total_cmp)
 }
 
-fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f64>()
-        .sqrt()
-}
-
 /// The largest distance (m) of a phase's end deviation after `change` from the deviation
-/// at `change`.
+/// just before `change` (the last trace sample at or before it, as an event's excursion
+/// is measured from).
 fn restoration(report: &Report, change: f64) -> f64 {
-    let Some(at) = report
-        .trace
-        .iter()
-        .min_by(|a, b| (a.t - change).abs().total_cmp(&(b.t - change).abs()))
-    else {
+    let samples: Vec<(f64, [f64; 3])> = report.trace.iter().map(|s| (s.t, s.deviation)).collect();
+    let Some(before) = sample_at(&samples, change) else {
         return f64::NAN;
     };
     report
         .phases
         .iter()
         .filter(|p| p.to > change + 1e-9)
-        .map(|p| distance(&p.deviation, &at.deviation))
+        .map(|p| dist(&p.deviation, &before))
         .fold(0.0, f64::max)
 }
 

@@ -42,12 +42,14 @@ pub fn phase_boundaries(file: &ScenarioFile) -> Vec<f64> {
     boundaries
 }
 
-fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+/// ‖a − b‖ of two deviations (m).
+pub fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
-/// The deviation of the last sample at or before `t` (the first sample if none is).
-fn sample_at(samples: &[(f64, [f64; 3])], t: f64) -> Option<[f64; 3]> {
+/// The deviation of the last sample at or before `t` (the first sample if none is):
+/// the deviation just before something that happens at `t` acts.
+pub fn sample_at(samples: &[(f64, [f64; 3])], t: f64) -> Option<[f64; 3]> {
     let n = samples.partition_point(|(ts, _)| *ts <= t + TIME_TOLERANCE);
     samples.get(n.saturating_sub(1)).map(|(_, d)| *d)
 }
