@@ -274,8 +274,10 @@ pub fn stiffness_deficit(reference_point: &Vector3<f64>, drops: &[StiffnessDrop]
 pub const TIE_BREAK: f64 = 1e-12;
 
 /// A bound binds when its multiplier's force — ‖U‖_F for an LMI, |ν|·‖sym(Λ⁻¹ e_i e_jᵀ)‖_F
-/// for an entry, η·½‖e‖² for the energy budget — is above this fraction of the
-/// objective's pull ([`PlanCertificate::pull`]).
+/// for an entry, η·½‖e‖² for the energy budget, and for a compensator's fixed entries
+/// together their resultant ‖Σ ν_ij sym(Λ⁻¹ e_i e_jᵀ)‖_F (unique where dependent
+/// equalities leave each ν_ij free) — is above this fraction of the objective's pull
+/// ([`PlanCertificate::pull`]).
 pub const BINDING_TOLERANCE: f64 = 1e-6;
 
 /// The asymmetry an agent may accept in a commanded gain, ‖skew(Λ K_Px)‖_F /

@@ -332,24 +332,51 @@ fn forces<'a>(
     .into_iter()
     .flatten()
     .map(|k| k.dual.norm());
-    let entries = (0..36).map(move |k| {
-        let (i, j) = (k % 6, k / 6);
-        let nu = cert.entry_upper[(i, j)] + cert.entry_lower[(i, j)];
-        nu * entry_gradient_norm(lambda_inv, i, j)
-    });
+    // A fixed entry's own multiplier is not unique when the equalities are dependent
+    // (every off-diagonal fixed at 0 is 30 of them on 21 unknowns); their resultant is.
+    let entries = (0..36)
+        .filter(|k| !is_fixed(c, k % 6, k / 6))
+        .map(move |k| {
+            let (i, j) = (k % 6, k / 6);
+            let nu = cert.entry_upper[(i, j)] + cert.entry_lower[(i, j)];
+            nu * entry_gradient(lambda_inv, i, j).norm()
+        });
+    let fixed = std::iter::once(fixed_resultant(c, lambda_inv, cert).norm());
     let energy = cert
         .energy_budget
         .iter()
         .zip(c.energy_budget())
         .map(|(r, b)| r.multiplier * 0.5 * b.pose_error.norm_squared());
-    cones.chain(entries).chain(energy)
+    cones.chain(entries).chain(fixed).chain(energy)
 }
 
-/// ‖sym(Λ⁻¹ e_i e_jᵀ)‖_F, the gradient of K_ij in S.
-fn entry_gradient_norm(lambda_inv: &Matrix6<f64>, i: usize, j: usize) -> f64 {
+/// sym(Λ⁻¹ e_i e_jᵀ), the gradient of K_ij in S.
+fn entry_gradient(lambda_inv: &Matrix6<f64>, i: usize, j: usize) -> Matrix6<f64> {
     let mut e = Matrix6::zeros();
     e.set_column(j, &lambda_inv.column(i));
-    symmetric(&e).norm()
+    symmetric(&e)
+}
+
+fn is_fixed(c: &Compensator, i: usize, j: usize) -> bool {
+    let (lo, hi) = c.bounds().entry(i, j);
+    lo == hi
+}
+
+/// The fixed entries' resultant on S, Σ ν_ij sym(Λ⁻¹ e_i e_jᵀ) with ν_ij their signed
+/// multipliers (upper minus lower): unique where the ν_ij are not.
+fn fixed_resultant(
+    c: &Compensator,
+    lambda_inv: &Matrix6<f64>,
+    cert: &CompensatorCertificate,
+) -> Matrix6<f64> {
+    let mut r = Matrix6::zeros();
+    for j in 0..6 {
+        for i in (0..6).filter(|&i| is_fixed(c, i, j)) {
+            let nu = cert.entry_upper[(i, j)] - cert.entry_lower[(i, j)];
+            r += entry_gradient(lambda_inv, i, j) * nu;
+        }
+    }
+    r
 }
 
 /// The entries whose multipliers are significant.
@@ -360,13 +387,14 @@ fn binding_entries(
     threshold: f64,
 ) -> Vec<BindingBound> {
     let mut out = Vec::new();
+    // The fixed entries bind together, when their resultant does.
+    let fixed_binds = fixed_resultant(c, lambda_inv, cert).norm() > threshold;
     for j in 0..6 {
         for i in 0..6 {
-            let norm = entry_gradient_norm(lambda_inv, i, j);
-            let (lo, hi) = c.bounds().entry(i, j);
+            let norm = entry_gradient(lambda_inv, i, j).norm();
             let (up, down) = (cert.entry_upper[(i, j)], cert.entry_lower[(i, j)]);
-            let side = if lo == hi {
-                ((up + down) * norm > threshold).then_some(BoundSide::Fixed)
+            let side = if is_fixed(c, i, j) {
+                fixed_binds.then_some(BoundSide::Fixed)
             } else if up * norm > threshold {
                 Some(BoundSide::Upper)
             } else if down * norm > threshold {

@@ -30,11 +30,13 @@ fn diagonal_only_gains_stay_diagonal() -> R {
     }
     assert_eq!(plan.method, PlanMethod::LeastSquares);
     assert!(plan.bound_binds && !plan.binding.is_empty());
+    // The 30 equalities on 21 unknowns bind together (their resultant), every one named.
     assert!(
         plan.binding
             .iter()
             .all(|b| b.side == BoundSide::Fixed && b.row != b.col)
     );
+    assert_eq!(plan.binding.len(), 30);
     assert!(plan.remaining_deficit_norm > 0.0);
     let k0 = k[(0, 0)];
     assert!((k - Matrix6::identity() * k0).amax() < 1e-9 * k0, "{k}");
