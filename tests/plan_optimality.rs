@@ -4,7 +4,9 @@
 //! random coupling, random weakenings, random envelopes (ω_max, S_max, kp_min, entry
 //! bounds, fixed entries, energy budgets; binding in most teams), some weights 0, half
 //! with a load — planned by `compensate_for_load` and by cvxpy with Clarabel from the raw
-//! data in tests/python/plan_optimality.py. They must agree on which compensators can be
+//! data in tests/python/plan_optimality.py, whose point Newton's method on the optimality
+//! conditions makes exact where it checks out as optimal on its own (docs/team-model.md
+//! §Several compensators). They must agree on which compensators can be
 //! planned, on the remaining deficit (within 1e-6 ‖D‖) and on which bounds bind, and
 //! dyad's duality certificate must check out against the problem data (primal and dual
 //! feasibility, stationarity, gap). Some teams have a compensator whose envelope has no
@@ -298,12 +300,11 @@ fn matrix(v: &Value) -> Matrix6<f64> {
 }
 
 #[test]
-#[ignore = "issue 27, open: on 240 teams (every interior point converged; run 2026-12-25) 25 \
-            deficits differ by 1.0e-6 to 1.5e-5 ‖D‖; in 23 of them dyad's objective is the lower \
-            (by 1e-10 to 3e-8 relative: cvxpy/Clarabel stops short, optimal_inaccurate in 103 \
-            teams), in 2 Clarabel's (by 3.5e-9 and 6.6e-9; dyad's certified gaps reach 7.1e-9); \
-            13 binding sets differ (8 of them at multipliers within 1.5× of the \
-            threshold, 8 of them fixed entries); run with --ignored"]
+#[ignore = "issue 27, open: on 240 teams (run 2026-12-25, stop 41; the reference made exact in \
+            191) every binding set and every plannable set agree and every certificate checks \
+            out, but 8 remaining deficits differ by 1.0e-6 to 3.9e-6 ‖D‖, each within what \
+            dyad's certified gap there (1.8e-10 to 6.7e-9) allows: dyad's interior point \
+            stops short on its Newton matrix's rounding floor; run with --ignored"]
 fn plans_agree_with_an_independent_solver_and_their_certificates_check_out() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut rng = Rng(0x5eed_2027);
@@ -359,6 +360,10 @@ struct Tally {
     sdp: usize,
     unplanned: usize,
     inaccurate: usize,
+    /// Teams whose reference Newton's method made exact (tests/python's `polish`): from
+    /// Clarabel's point; from dyad's, with multipliers of the reference's own; from
+    /// dyad's, the binding bounds from Clarabel's multipliers as they were; not at all.
+    polished: [usize; 4],
     /// Teams whose deficits differ where dyad's objective is the lower one.
     reference_short: usize,
     /// The weakest multiplier counted binding and the strongest not, over the threshold.
@@ -380,6 +385,13 @@ fn check(deficit: &Matrix6<f64>, plan: &CompensationPlan, r: &Value, t: &mut Tal
         Some("optimal") => {}
         Some("optimal_inaccurate") => t.inaccurate += 1,
         other => return t.failures.push(format!("team {id}: cvxpy {other:?}")),
+    }
+    match r["polished"].as_str() {
+        Some("clarabel") => t.polished[0] += 1,
+        Some("dyad-clarabel" | "dyad-multipliers") => t.polished[1] += 1,
+        Some("dyad") => t.polished[2] += 1,
+        Some("nothing planned") => {}
+        _ => t.polished[3] += 1,
     }
     // Which compensators could be planned.
     let feasible: Vec<bool> = r["feasible"]
@@ -426,7 +438,14 @@ fn check(deficit: &Matrix6<f64>, plan: &CompensationPlan, r: &Value, t: &mut Tal
             _ => "objectives not compared".into(),
         };
         t.failures.push(format!(
-            "team {id}: remaining deficits differ by {gap:.2e} ‖D‖; {lower}"
+            "team {id}: remaining deficits differ by {gap:.2e} ‖D‖; {lower}; reference {}, \
+             dyad's certified gap {:.1e}",
+            match r["polished"].as_str() {
+                Some("clarabel") => "exact from Clarabel's point",
+                Some(_) => "exact from dyad's point",
+                None => "not made exact",
+            },
+            r["certificate"]["gap"].as_f64().unwrap_or(f64::NAN)
         ));
     }
     t.deficit = t.deficit.max(gap);
@@ -484,7 +503,8 @@ fn compare(plans: &[(Matrix6<f64>, CompensationPlan)], results: &[Value]) {
     }
     println!(
         "{} teams: {} solved by the interior point, bounds binding in {}, {} compensators unplannable, \
-         cvxpy inaccurate in {}; worst remaining-deficit difference {:.2e} ‖D‖ (of the deficits beyond \
+         cvxpy inaccurate in {}; the reference made exact from Clarabel's point in {}, from dyad's in {} \
+         ({} of them with Clarabel's multipliers as they were), not at all in {}; worst remaining-deficit difference {:.2e} ‖D‖ (of the deficits beyond \
          {DEFICIT_AGREEMENT:.0e} ‖D‖, dyad's objective is the lower in {}); binding sets differ in {} \
          (weakest binding multiplier {:.1e}, strongest non-binding {:.1e} times the threshold); \
          certificate: primal {:.1e}, dual {:.1e}, stationarity {:.1e}, gap {:.1e}",
@@ -493,6 +513,10 @@ fn compare(plans: &[(Matrix6<f64>, CompensationPlan)], results: &[Value]) {
         t.binding_cases,
         t.unplanned,
         t.inaccurate,
+        t.polished[0],
+        t.polished[1] + t.polished[2],
+        t.polished[2],
+        t.polished[3],
         t.deficit,
         t.reference_short,
         t.mismatches.len(),

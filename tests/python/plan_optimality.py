@@ -16,9 +16,11 @@ and for each team
        ½ eᵀ (S_c − S_c0) e ≤ budget,
 
    Y = Σ_c B_cᵀ (S_c − S_c0) B_c, B_c = blkdiag(R_c, R_c)ᵀ X(p_c, o), S_c0 = sym(Λ_c K0_c),
-   D₀ = D + Σ_c B_cᵀ skew(Λ_c K0_c) B_c, s = ‖D‖_F, δ₀ = K⁻¹ W — and reports its
-   remaining deficit and which bounds bind (multiplier force above the binding tolerance
-   of the objective's pull),
+   D₀ = D + Σ_c B_cᵀ skew(Λ_c K0_c) B_c, s = ‖D‖_F, δ₀ = K⁻¹ W — polishes Clarabel's
+   point by Newton's method on the optimality conditions (kept only where the result
+   checks out as optimal to rounding, see `polish`), and reports its remaining deficit
+   and which bounds bind (multiplier force above the binding tolerance of the
+   objective's pull),
 3. checks dyad's duality certificate from the same data: primal and dual feasibility,
    stationarity and the gap.
 
@@ -30,6 +32,7 @@ import sys
 
 import cvxpy as cp
 import numpy as np
+import scipy.linalg
 
 
 def mat(rows):
@@ -214,12 +217,9 @@ def force(c, label, dual):
 
 
 def key(name, label):
-    """The comparison key of a bound, as text: fixed entries count as one bound per
-    compensator (their multipliers are not unique when the equalities are dependent)."""
+    """The comparison key of a bound other than the fixed entries, as text."""
     if isinstance(label, str):
         return f"{name}/{label}"
-    if label[0] == "fixed":
-        return f"{name}/fixed"
     return f"{name}/entry/{label[1]}/{label[2]}/{label[3]}"
 
 
@@ -256,6 +256,305 @@ def best_solve(prob, deltas, cons):
     return None if best is None else best[1:]
 
 
+# ---------------------------------------------------------------------------------------
+# Polish: Clarabel's point made exact by Newton's method on the optimality conditions.
+#
+# An interior point stops a tolerance short of the optimum, and where strict
+# complementarity fails the remaining deficit's error goes as √gap: Clarabel's 1e-10 is
+# not 1e-6 ‖D‖ on these programs (‖r − r*‖²/s² ≤ f − f*, r the remaining deficit).
+# From its point, Newton's method on the optimality conditions with the complementarity
+# held at zero — stationarity, M_j U_j + U_j M_j = 0 for each cone's slack M_j and
+# multiplier U_j, s_i z_i = 0 for each row, the fixed entries — converges to the optimum
+# (quadratically where complementarity is strict). Its point is kept only if it checks
+# out as optimal on its own: M_j ≽ 0 and rows ≥ 0, U_j ≽ 0 and z_i ≥ 0, stationarity,
+# and a duality gap Σ⟨M_j, U_j⟩ + Σ s_i z_i that bounds f − f* below POLISH_GAP.
+# Where it does not, Newton's method starts again from dyad's point (`solve` says why
+# that is sound); where nothing checks out, Clarabel's point stays, and the result says
+# it was not polished.
+
+SQRT2 = np.sqrt(2.0)
+
+
+def svec(m):
+    """The upper triangle of symmetric m, off-diagonals × √2 (an isometry)."""
+    r = m.shape[0]
+    return np.array([m[i, j] * (1.0 if i == j else SQRT2) for i in range(r) for j in range(i, r)])
+
+
+def smat(v, r=6):
+    m = np.zeros((r, r))
+    k = 0
+    for i in range(r):
+        for j in range(i, r):
+            m[i, j] = m[j, i] = v[k] if i == j else v[k] / SQRT2
+            k += 1
+    return m
+
+
+BASIS = [smat(np.eye(21)[k]) for k in range(21)]
+
+POLISH_STEPS = 8
+# Singular values below this (relative, after equilibration) are not stepped along.
+POLISH_RANK = 1e-14
+# Relative violations a polished point may keep: primal (of ‖S‖), dual and stationarity
+# (of the objective's pull), and the gap, which bounds f − f* (so ‖r − r*‖ ≤ √gap s).
+POLISH_PRIMAL = 1e-12
+POLISH_DUAL = 1e-9
+POLISH_GAP = 1e-14
+# A slack this small (relative, at a polished point) is zero.
+NULL_SLACK = 1e-10
+
+
+class Item:
+    """One constraint of one compensator, affine in its coordinates x (21: svec of ΔS/s)."""
+
+    def __init__(self, k, label, kind, v0, dv, s):
+        self.k, self.label, self.kind = k, label, kind
+        self.v0 = np.asarray(v0, dtype=float)
+        self.dv = [np.asarray(v, dtype=float) for v in dv]
+        # ∂ item / ∂x: a 21 × 21 block (svec of each column's matrix) for a cone, a row
+        # of 21 for a row.
+        self.jac = np.column_stack([svec(v) for v in self.dv]) if kind == "psd" else np.array([float(v) for v in self.dv])
+        # ‖∂ item / ∂S‖ (S in N/m) of a row: its value as a distance in S, its multiplier
+        # as a force (as `force` measures it).
+        self.size = 1.0 if kind == "psd" else (np.linalg.norm(self.jac) / s or 1.0)
+
+    def value(self, x):
+        xs = x[21 * self.k:21 * self.k + 21]
+        if self.kind == "psd":
+            return sym(self.v0 + sum(xs[b] * self.dv[b] for b in range(21)))
+        return float(self.v0) + float(self.jac @ xs)
+
+
+def lyapunov(m):
+    """dU ↦ svec(M dU + dU M) as a 21 × 21 matrix."""
+    return np.column_stack([svec(m @ b + b @ m) for b in BASIS])
+
+
+def equilibrated_solve(a, b):
+    """A least-squares solution of a x = b after scaling a's rows and columns to unit size
+    (Ruiz): its unknowns and equations are in N/m, 1/s², J and the objective's units."""
+    rows, cols = np.ones(a.shape[0]), np.ones(a.shape[1])
+    m = a.copy()
+    for _ in range(8):
+        r = np.sqrt(np.abs(m).max(axis=1))
+        c = np.sqrt(np.abs(m).max(axis=0))
+        r[r == 0] = 1.0
+        c[c == 0] = 1.0
+        m = m / r[:, None] / c[None, :]
+        rows, cols = rows / r, cols / c
+    y = scipy.linalg.lstsq(m, rows * b, lapack_driver="gelsy", cond=POLISH_RANK)[0]
+    return cols * y
+
+
+class Affine:
+    """The program in coordinates x (21 per planned compensator: svec of ΔS_c/s): the
+    objective's gradient q at x = 0 and Hessian, each constraint as an `Item`, the
+    objective's pull and the size of S (N/m) the relative figures are taken against."""
+
+    def __init__(self, case, comps, planned):
+        d, d0, s, dev = objective_parts(case, comps, planned)
+        self.comps, self.planned, self.s = comps, planned, s
+        self.n = n = 21 * len(planned)
+
+        def grad(x):
+            g = gradient(case, comps, planned, self.stiffnesses(x), d0, s, dev)
+            return np.concatenate([s * svec(g[c]) for c in planned])
+
+        self.q = grad(np.zeros(n))
+        self.hess = sym(np.column_stack([grad(np.eye(n)[k]) - self.q for k in range(n)]))
+        start = {c: comps[c].s0 for c in planned}
+        self.pull = max(np.linalg.norm(g) for g in gradient(case, comps, planned, start, d0, s, dev).values())
+        self.s_ref = max(max(np.linalg.norm(comps[c].s0) for c in planned), s)
+        self.items = []
+        for k, c in enumerate(planned):
+            base = comps[c].constraints(comps[c].s0)
+            moved = [comps[c].constraints(comps[c].s0 + s * b) for b in BASIS]
+            for t, (label, v0, kind) in enumerate(base):
+                self.items.append(Item(k, label, kind, v0, [moved[b][t][1] - np.asarray(v0) for b in range(21)], s))
+
+    def stiffnesses(self, x):
+        return {c: self.comps[c].s0 + self.s * smat(x[21 * k:21 * k + 21]) for k, c in enumerate(self.planned)}
+
+    def coordinates(self, s_of):
+        return np.concatenate([svec((s_of[c] - self.comps[c].s0) / self.s) for c in self.planned])
+
+
+def multipliers_at(case, comps, planned, s_of):
+    """Multipliers (in item order) that make the optimum `s_of` stationary, found on
+    their own: dual feasible and complementary — a cone's U = Q Φ Qᵀ, Φ ≽ 0, on its
+    slack's null space Q, a row's z ≥ 0 only where its slack is zero, the fixed entries'
+    free — by Clarabel minimising the stationarity residual, then that residual removed
+    by a least-norm correction. None unless they check out within POLISH_DUAL."""
+    a = Affine(case, comps, planned)
+    x = a.coordinates(s_of)
+    grad = a.hess @ x + a.q
+    # Each multiplier's parameters, as columns of the linear map to ∇f it must balance.
+    columns, params = [], []
+    for item in a.items:
+        value = item.value(x)
+        cols = slice(21 * item.k, 21 * item.k + 21)
+        if item.kind == "psd":
+            w, vecs = np.linalg.eigh(value)
+            qf = vecs[:, w <= NULL_SLACK * a.s_ref]
+            r = qf.shape[1]
+            block = []
+            for e in range(r * (r + 1) // 2):
+                col = np.zeros(a.n)
+                col[cols] = item.jac.T @ svec(qf @ smat(np.eye(r * (r + 1) // 2)[e], r) @ qf.T)
+                block.append(col)
+            params.append(("psd", qf, len(columns), r))
+            columns.extend(block)
+        elif item.kind == "eq" or value / item.size / a.s_ref <= NULL_SLACK:
+            col = np.zeros(a.n)
+            col[cols] = item.jac
+            params.append((item.kind, item.size, len(columns), 1))
+            columns.append(col)
+        else:
+            params.append(None)
+    lmap = np.array(columns).T.reshape(a.n, len(columns))
+    scale = a.s * a.pull
+    pieces = []
+    for par in params:
+        if par is None:
+            continue
+        kind, _, at, r = par
+        if kind == "psd":
+            phi = cp.Variable((r, r), PSD=True) if r else None
+            pieces.append(svec_expression(phi, r) if r else None)
+        else:
+            z = cp.Variable() if kind == "eq" else cp.Variable(nonneg=True)
+            pieces.append(cp.reshape(z, (1,), order="C"))
+    pieces = [p for p in pieces if p is not None]
+    if not pieces:
+        return [np.zeros((6, 6)) if item.kind == "psd" else 0.0 for item in a.items]
+    vector = cp.hstack(pieces)
+    prob = cp.Problem(cp.Minimize(cp.norm((grad - lmap @ vector) / scale)))
+    try:
+        prob.solve(**SOLVER)
+    except cp.error.SolverError:
+        return None
+    if prob.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    p = np.asarray(vector.value, dtype=float)
+    p = p + np.linalg.lstsq(lmap, grad - lmap @ p, rcond=None)[0]
+    if np.linalg.norm(grad - lmap @ p) / scale > POLISH_DUAL:
+        return None
+    out = []
+    for par in params:
+        if par is None:
+            out.append(0.0)
+            continue
+        kind, extra, at, r = par
+        if kind == "psd":
+            phi = smat(p[at:at + r * (r + 1) // 2], r)
+            if r and np.linalg.eigvalsh(phi).min() < -POLISH_DUAL * a.pull:
+                return None
+            out.append(extra @ phi @ extra.T if r else np.zeros((6, 6)))
+        else:
+            if kind != "eq" and p[at] * extra < -POLISH_DUAL * a.pull:
+                return None
+            out.append(float(p[at]))
+    return [np.zeros((6, 6)) if item.kind == "psd" and par is None else m
+            for item, par, m in zip(a.items, params, out)]
+
+
+def svec_expression(phi, r):
+    """svec of an r × r cvxpy matrix variable, in `svec`'s order."""
+    return cp.hstack([phi[i, j] * (1.0 if i == j else SQRT2) for i in range(r) for j in range(i, r)])
+
+
+def polish(case, comps, planned, deltas, duals):
+    """(grasp stiffnesses, multipliers per item, figures) at the optimum Newton's method
+    reaches from the point `deltas` (ΔS_c/s) and multipliers `duals` (in item order), or
+    None if it does not check out."""
+    a = Affine(case, comps, planned)
+    if not a.pull > 0:
+        return None
+    n, q, hess, items, pull, s_ref, s = a.n, a.q, a.hess, a.items, a.pull, a.s_ref, a.s
+    stiffnesses = a.stiffnesses
+    # Unknowns: x, then each item's multiplier (svec of U_j for a cone, z for a row).
+    offsets, at = [], n
+    for item in items:
+        offsets.append(at)
+        at += 21 if item.kind == "psd" else 1
+    size = at
+    v = np.zeros(size)
+    v[:n] = np.concatenate([svec(deltas[c]) for c in planned])
+    for item, o, dual in zip(items, offsets, duals):
+        v[o:o + (21 if item.kind == "psd" else 1)] = svec(sym(np.asarray(dual, dtype=float))) if item.kind == "psd" else float(dual)
+
+    def residual_and_jacobian(v):
+        x = v[:n]
+        res = np.zeros(size)
+        jac = np.zeros((size, size))
+        res[:n] = hess @ x + q
+        jac[:n, :n] = hess
+        for item, o in zip(items, offsets):
+            cols = slice(21 * item.k, 21 * item.k + 21)
+            if item.kind == "psd":
+                u_vec = v[o:o + 21]
+                res[cols] -= item.jac.T @ u_vec
+                jac[cols, o:o + 21] -= item.jac.T
+                m, u = item.value(x), smat(u_vec)
+                res[o:o + 21] = svec(m @ u + u @ m)
+                jac[o:o + 21, o:o + 21] = lyapunov(m)
+                jac[o:o + 21, cols] = np.column_stack([svec(dv @ u + u @ dv) for dv in item.dv])
+            else:
+                z = v[o]
+                res[cols] -= item.jac * z
+                jac[cols, o] -= item.jac
+                value = item.value(x)
+                if item.kind == "eq":
+                    res[o] = value
+                    jac[o, cols] = item.jac
+                else:
+                    res[o] = value * z
+                    jac[o, cols] = item.jac * z
+                    jac[o, o] = value
+        return res, jac
+
+    def check(v):
+        """The optimality conditions at v, on their own: (ok, figures, multipliers)."""
+        x = v[:n]
+        primal = dual = gap = 0.0
+        stationarity = hess @ x + q
+        multipliers = []
+        for item, o in zip(items, offsets):
+            cols = slice(21 * item.k, 21 * item.k + 21)
+            value = item.value(x)
+            if item.kind == "psd":
+                u = smat(v[o:o + 21])
+                stationarity[cols] -= item.jac.T @ v[o:o + 21]
+                primal = max(primal, -np.linalg.eigvalsh(value).min() / s_ref)
+                dual = max(dual, -np.linalg.eigvalsh(u).min() / pull)
+                gap += np.sum(value * u)
+                multipliers.append(u)
+            else:
+                z = v[o]
+                stationarity[cols] -= item.jac * z
+                if item.kind == "eq":
+                    primal = max(primal, abs(value) / item.size / s_ref)
+                else:
+                    primal = max(primal, -value / item.size / s_ref)
+                    dual = max(dual, -z * item.size / pull)
+                    gap += value * z
+                multipliers.append(z)
+        figures = {"primal": primal, "dual": dual, "stationarity": np.linalg.norm(stationarity) / (s * pull),
+                   "gap": abs(gap), "steps": steps}
+        ok = primal <= POLISH_PRIMAL and dual <= POLISH_DUAL and figures["stationarity"] <= POLISH_DUAL and abs(gap) <= POLISH_GAP
+        return ok, figures, multipliers
+
+    steps = 0
+    for steps in range(1, POLISH_STEPS + 1):
+        res, jac = residual_and_jacobian(v)
+        v = v + equilibrated_solve(jac, -res)
+        ok, figures, multipliers = check(v)
+        if ok:
+            return stiffnesses(v[:n]), multipliers, figures
+    return None, None, figures
+
+
 def solve(case, comps, planned):
     d, d0, s, dev = objective_parts(case, comps, planned)
     deltas = {i: cp.Variable((6, 6), symmetric=True) for i in planned}
@@ -277,18 +576,53 @@ def solve(case, comps, planned):
         return {"status": prob.status}
     status, values, duals = best
     s_of = {i: comps[i].s0 + s * values[i] for i in planned}
+    polished_s, polished_duals, polish_figures = polish(case, comps, planned, values, duals) or (None, None, None)
+    polished = "clarabel" if polished_s is not None else None
+    if polished:
+        s_of, duals = polished_s, polished_duals
+    else:
+        # The remaining deficit at the optimum is unique (‖r − r*‖²/s² ≤ f − f*), so
+        # any point that checks out as optimal gives it: Newton's method from dyad's
+        # point, checked the same way. With Clarabel's multipliers first: where they are
+        # not unique, Newton's least-norm steps keep the start's choice, and the binding
+        # bounds are to be the reference's, not dyad's. Only if that fails dyad's own
+        # multipliers, and then only the remaining deficit is taken, the binding bounds
+        # from multipliers Clarabel finds at that optimum (`multipliers_at`).
+        dyad_deltas, dyad_duals = dyad_start(case, comps, planned)
+        mixed, mixed_duals, figures = polish(case, comps, planned, dyad_deltas, duals) or (None, None, None)
+        if mixed is not None:
+            s_of, duals, polished, polish_figures = mixed, mixed_duals, "dyad-clarabel", figures
+        else:
+            from_dyad, _, figures = polish(case, comps, planned, dyad_deltas, dyad_duals) or (None, None, None)
+            if from_dyad is not None:
+                s_of, polished, polish_figures = from_dyad, "dyad", figures
+                # The multipliers at that optimum, found on their own.
+                found = multipliers_at(case, comps, planned, s_of)
+                if found is not None:
+                    duals, polished = found, "dyad-multipliers"
     dual_of = iter(duals)
     remaining = d - sum((comps[i].b.T @ (s_of[i] - comps[i].lam @ comps[i].k0) @ comps[i].b for i in planned), np.zeros((6, 6)))
     start = {i: comps[i].s0 for i in planned}
     pull = max((np.linalg.norm(g) for g in gradient(case, comps, planned, start, d0, s, dev).values()), default=0.0)
     forces = []
     for i in planned:
-        for (label, _, _), _con in zip(items[i], cons[i]):
-            forces.append((key(comps[i].name, label), force(comps[i], label, next(dual_of))))
+        # A compensator's fixed entries as one bound: their resultant on S (each one's
+        # multiplier is not unique when the equalities are dependent; their sum is).
+        fixed = np.zeros((6, 6))
+        for (label, _, kind), _con in zip(items[i], cons[i]):
+            dual = next(dual_of)
+            if kind == "eq":
+                fixed += float(dual) * comps[i].entry_gradient(label[1], label[2])
+            else:
+                forces.append((key(comps[i].name, label), force(comps[i], label, dual)))
+        if any(kind == "eq" for _, _, kind in items[i]):
+            forces.append((f"{comps[i].name}/fixed", np.linalg.norm(fixed)))
     threshold = case["binding_tolerance"] * max([pull] + [v for _, v in forces])
     binding = sorted({k for k, v in forces if v > threshold})
     return {
         "status": status,
+        "polished": polished,
+        "polish": polish_figures,
         "remaining_deficit": remaining.tolist(),
         "binding": binding,
         # The weakest multiplier counted binding and the strongest not, against the
@@ -299,6 +633,31 @@ def solve(case, comps, planned):
         ],
         "objective": objective_value(case, comps, planned, s_of, d0, s, dev),
     }
+
+
+def dyad_start(case, comps, planned):
+    """dyad's plan as a starting point for `polish`: (ΔS_c/s per planned compensator, its
+    certificate's multipliers in the order of `Compensator.constraints`, in the signs of
+    cvxpy's duals)."""
+    cert = case["dyad"]["certificate"]["compensators"]
+    s = objective_parts(case, comps, planned)[2]
+    deltas, duals = {}, []
+    for i in planned:
+        c, cc = comps[i], cert[i]
+        deltas[i] = (sym(c.lam @ mat(case["dyad"]["new_kp"][i])) - c.s0) / s
+        upper, lower = mat(cc["entry_upper"]), mat(cc["entry_lower"])
+        for label, _, kind in c.constraints(c.s0):
+            if kind == "psd":
+                name = {"floor": "floor", "natural_frequency": "natural_frequency",
+                        "grasp_stiffness": "grasp_stiffness_max"}[label]
+                duals.append(mat(cc[name]["dual"]))
+            elif label == "energy_budget":
+                duals.append(cc["energy_budget"]["multiplier"] if cc["energy_budget"] else 0.0)
+            elif kind == "eq":
+                duals.append(lower[label[1], label[2]] - upper[label[1], label[2]])
+            else:
+                duals.append((upper if label[3] == "upper" else lower)[label[1], label[2]])
+    return deltas, duals
 
 
 def check_certificate(case, comps, planned):
@@ -386,6 +745,7 @@ def main():
         result = {"id": case["id"], "feasible": feasible}
         result.update(solve(case, comps, planned) if planned else {
             "status": "optimal",
+            "polished": "nothing planned",
             "remaining_deficit": objective_parts(case, comps, planned)[0].tolist(),
             "binding": [],
             "binding_margin": [None, None],
