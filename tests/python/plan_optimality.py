@@ -16,9 +16,10 @@ and for each team
        ½ eᵀ (S_c − S_c0) e ≤ budget,
 
    Y = Σ_c B_cᵀ (S_c − S_c0) B_c, B_c = blkdiag(R_c, R_c)ᵀ X(p_c, o), S_c0 = sym(Λ_c K0_c),
-   D₀ = D + Σ_c B_cᵀ skew(Λ_c K0_c) B_c, s = ‖D‖_F, δ₀ = K⁻¹ W — polishes Clarabel's
-   point by Newton's method on the optimality conditions (kept only where the result
-   checks out as optimal to rounding, see `polish`), and reports its remaining deficit
+   D₀ = D + Σ_c B_cᵀ skew(Λ_c K0_c) B_c, s = ‖D‖_F, δ₀ = K⁻¹ W — makes that point exact
+   by Newton's method on the optimality conditions (from Clarabel's point, else from
+   dyad's; kept only where the result checks out as optimal to rounding, see `polish`),
+   and reports its remaining deficit
    and which bounds bind (multiplier force above the binding tolerance of the
    objective's pull),
 3. checks dyad's duality certificate from the same data: primal and dual feasibility,
@@ -380,13 +381,13 @@ class Affine:
         return np.concatenate([svec((s_of[c] - self.comps[c].s0) / self.s) for c in self.planned])
 
 
-def multipliers_at(case, comps, planned, s_of):
+def multipliers_at(a, s_of):
     """Multipliers (in item order) that make the optimum `s_of` stationary, found on
     their own: dual feasible and complementary — a cone's U = Q Φ Qᵀ, Φ ≽ 0, on its
     slack's null space Q, a row's z ≥ 0 only where its slack is zero, the fixed entries'
     free — by Clarabel minimising the stationarity residual, then that residual removed
-    by a least-norm correction. None unless they check out within POLISH_DUAL."""
-    a = Affine(case, comps, planned)
+    by a least-norm correction. None unless they check out within POLISH_DUAL. `a`: the
+    program (`Affine`)."""
     x = a.coordinates(s_of)
     grad = a.hess @ x + a.q
     # Each multiplier's parameters, as columns of the linear map to ∇f it must balance.
@@ -441,9 +442,9 @@ def multipliers_at(case, comps, planned, s_of):
     if np.linalg.norm(grad - lmap @ p) / scale > POLISH_DUAL:
         return None
     out = []
-    for par in params:
+    for item, par in zip(a.items, params):
         if par is None:
-            out.append(0.0)
+            out.append(np.zeros((6, 6)) if item.kind == "psd" else 0.0)
             continue
         kind, extra, at, r = par
         if kind == "psd":
@@ -455,8 +456,7 @@ def multipliers_at(case, comps, planned, s_of):
             if kind != "eq" and p[at] * extra < -POLISH_DUAL * a.pull:
                 return None
             out.append(float(p[at]))
-    return [np.zeros((6, 6)) if item.kind == "psd" and par is None else m
-            for item, par, m in zip(a.items, params, out)]
+    return out
 
 
 def svec_expression(phi, r):
@@ -464,14 +464,13 @@ def svec_expression(phi, r):
     return cp.hstack([phi[i, j] * (1.0 if i == j else SQRT2) for i in range(r) for j in range(i, r)])
 
 
-def polish(case, comps, planned, deltas, duals):
+def polish(a, deltas, duals):
     """(grasp stiffnesses, multipliers per item, figures) at the optimum Newton's method
-    reaches from the point `deltas` (ΔS_c/s) and multipliers `duals` (in item order), or
-    None if it does not check out."""
-    a = Affine(case, comps, planned)
+    reaches on the program `a` (`Affine`) from the point `deltas` (ΔS_c/s) and
+    multipliers `duals` (in item order), or None if it does not check out."""
     if not a.pull > 0:
         return None
-    n, q, hess, items, pull, s_ref, s = a.n, a.q, a.hess, a.items, a.pull, a.s_ref, a.s
+    n, q, hess, items, pull, s_ref, s, planned = a.n, a.q, a.hess, a.items, a.pull, a.s_ref, a.s, a.planned
     stiffnesses = a.stiffnesses
     # Unknowns: x, then each item's multiplier (svec of U_j for a cone, z for a row).
     offsets, at = [], n
@@ -576,7 +575,8 @@ def solve(case, comps, planned):
         return {"status": prob.status}
     status, values, duals = best
     s_of = {i: comps[i].s0 + s * values[i] for i in planned}
-    polished_s, polished_duals, polish_figures = polish(case, comps, planned, values, duals) or (None, None, None)
+    program = Affine(case, comps, planned)
+    polished_s, polished_duals, polish_figures = polish(program, values, duals) or (None, None, None)
     polished = "clarabel" if polished_s is not None else None
     if polished:
         s_of, duals = polished_s, polished_duals
@@ -589,21 +589,20 @@ def solve(case, comps, planned):
         # multipliers, and then only the remaining deficit is taken, the binding bounds
         # from multipliers Clarabel finds at that optimum (`multipliers_at`).
         dyad_deltas, dyad_duals = dyad_start(case, comps, planned)
-        mixed, mixed_duals, figures = polish(case, comps, planned, dyad_deltas, duals) or (None, None, None)
+        mixed, mixed_duals, figures = polish(program, dyad_deltas, duals) or (None, None, None)
         if mixed is not None:
             s_of, duals, polished, polish_figures = mixed, mixed_duals, "dyad-clarabel", figures
         else:
-            from_dyad, _, figures = polish(case, comps, planned, dyad_deltas, dyad_duals) or (None, None, None)
+            from_dyad, _, figures = polish(program, dyad_deltas, dyad_duals) or (None, None, None)
             if from_dyad is not None:
                 s_of, polished, polish_figures = from_dyad, "dyad", figures
                 # The multipliers at that optimum, found on their own.
-                found = multipliers_at(case, comps, planned, s_of)
+                found = multipliers_at(program, s_of)
                 if found is not None:
                     duals, polished = found, "dyad-multipliers"
     dual_of = iter(duals)
     remaining = d - sum((comps[i].b.T @ (s_of[i] - comps[i].lam @ comps[i].k0) @ comps[i].b for i in planned), np.zeros((6, 6)))
-    start = {i: comps[i].s0 for i in planned}
-    pull = max((np.linalg.norm(g) for g in gradient(case, comps, planned, start, d0, s, dev).values()), default=0.0)
+    pull = program.pull
     forces = []
     for i in planned:
         # A compensator's fixed entries as one bound: their resultant on S (each one's

@@ -221,8 +221,8 @@ fn held(arm: &ArmLoop, sample: &JointSample, tau: &DVector<f64>, side: &mut Loop
 
 /// Runs `arm` on `link` until asked to stop or the robot ends: every state answered with
 /// a torque at once, then the snapshot and the events for the team side; the doorbell
-/// rung, with the state's snapshot, on news and every `ring_every` ticks; `beat` (the watchdog's: an atomic store)
-/// after every tick.
+/// rung, with the state's snapshot, on news and every `ring_every` ticks; `beat` (the
+/// watchdog's: an atomic store) after every tick.
 pub fn run_loop(
     link: &mut impl RobotLink,
     arm: &mut ArmLoop,
