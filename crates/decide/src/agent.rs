@@ -122,6 +122,9 @@ pub struct ArmAgent {
     headers: HeaderSource,
     /// When the next periodic state is due (s).
     next_state: f64,
+    /// Periodic states that went unpublished: the team side read the loop's snapshot
+    /// after a later tick of the state rate had replaced it.
+    states_skipped: u64,
     /// Announced events published so far.
     announced: usize,
     /// The command admitted last: its state says it is applied (the loop applies it at
@@ -200,6 +203,7 @@ impl ArmAgent {
             gate: CommandGate::new(),
             timing,
             next_state: f64::NEG_INFINITY,
+            states_skipped: 0,
             announced: 0,
             admitted: None,
         })
@@ -419,6 +423,11 @@ impl ArmAgent {
         }
         if periodic {
             let period = 1.0 / self.timing.state_rate;
+            if self.next_state.is_finite() {
+                // Whole periods between the state due and `now`: each one's state was
+                // replaced by a later tick's before it was read.
+                self.states_skipped += ((now - self.next_state) / period + 1e-6).floor() as u64;
+            }
             self.next_state = if self.next_state + period > now {
                 self.next_state + period
             } else {
@@ -426,6 +435,13 @@ impl ArmAgent {
             };
         }
         Some(self.headers.next(now))
+    }
+
+    /// Periodic states that went unpublished because a later tick's snapshot replaced
+    /// theirs before the team side read it (a loaded host): the coordinator plans from the
+    /// state after.
+    pub fn states_skipped(&self) -> u64 {
+        self.states_skipped
     }
 
     /// What the arm feels like in snapshot `snap` (its τ_ext estimate, when it has one,
@@ -549,6 +565,24 @@ mod tests {
     /// A held command waits for the arm's first tick (no clock, no Λ) and for a
     /// coordinator; once both are there it is admitted; the loop applies it. Its target is
     /// checked first, and an arm in its safe hold refuses everything as `safe_hold`.
+    /// States fall due at the state rate; a team side that reads the loop's snapshot a
+    /// period or more late publishes the newest and counts the ones it skipped.
+    #[test]
+    fn a_late_reader_counts_the_states_it_skipped() {
+        let mut agent = arm().agent;
+        let period = 1.0 / agent.timing.state_rate;
+        let due = |agent: &mut ArmAgent, t: f64| agent.state_due(t, 0, false).is_some();
+        assert!(due(&mut agent, 0.0), "the first state");
+        assert!(!due(&mut agent, 0.5 * period), "not yet due");
+        assert!(due(&mut agent, period));
+        assert_eq!(agent.states_skipped(), 0);
+        // Read next at 4 periods: those of 2 and 3 periods were replaced, unpublished.
+        assert!(due(&mut agent, 4.0 * period));
+        assert_eq!(agent.states_skipped(), 2);
+        assert!(due(&mut agent, 5.0 * period));
+        assert_eq!(agent.states_skipped(), 2, "on time again");
+    }
+
     #[test]
     fn held_commands_wait_for_the_first_tick_and_a_coordinator() {
         let mut arm = arm();

@@ -101,6 +101,9 @@ pub struct AgentSummary {
     pub safe_hold_since: Option<f64>,
     /// Coordinator-lost alarms raised.
     pub coordinator_lost: u64,
+    /// Periodic states never published: the team side read the loop's snapshot after a
+    /// later tick of the state rate had replaced it.
+    pub states_skipped: u64,
     /// The lowest control command success rate its robot reported (libfranka's, over
     /// its last 100 commands; counted from the 100th tick; 1: every command in time).
     pub min_control_success_rate: f64,

@@ -565,11 +565,12 @@ impl Team {
             missed_ticks: self.snap.missed_ticks,
             safe_hold_since: self.snap.hold.map(|h| h.since),
             coordinator_lost: self.coordinator_lost,
+            states_skipped: self.agent.states_skipped(),
             min_control_success_rate: f64::from_bits(
                 stats.min_success_rate.load(Ordering::Relaxed),
             ),
         };
-        info!(arm = %self.id, cycles = summary.cycles, commands_applied = summary.commands_applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, missed_ticks = summary.missed_ticks, safe_hold_since = ?summary.safe_hold_since, "agent stopped");
+        info!(arm = %self.id, cycles = summary.cycles, commands_applied = summary.commands_applied, rejected = ?summary.rejected, max_cycle_us = summary.max_cycle_us, missed_ticks = summary.missed_ticks, states_skipped = summary.states_skipped, safe_hold_since = ?summary.safe_hold_since, "agent stopped");
         summary
     }
 }

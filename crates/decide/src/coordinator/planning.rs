@@ -172,8 +172,8 @@ impl Coordinator {
     }
 
     /// Plans for the team; `snapshot`: the stamp of the first state that asked for an
-    /// unhurried plan (made from the team of one instant, [`Self::snapshot_instant`]);
-    /// `trigger`: of the newest that asked for any.
+    /// unhurried plan (made from the team of one instant: the snapshot for a person's
+    /// estimate, [`Self::snapshot_instant`] for an announced ramp); `trigger`: of the newest that asked for any.
     pub(super) fn plan(
         &mut self,
         timing: Option<Timing>,
@@ -184,7 +184,15 @@ impl Coordinator {
             status_changed: true,
             ..Outputs::default()
         };
-        let at = snapshot.map(|s| self.snapshot_instant(s));
+        // A person's estimate is planned at its own stamp: each partner from its newest
+        // state at or before it. Its instant moved on by a partner's later state would
+        // plan the person from the estimate after (10 ms on) whenever a robot's state of
+        // the snapshot never came — an agent behind publishes its newest — and
+        // robot-human then ended 1.5 µm from the offline run (a CI run, 2026-12-25).
+        let at = snapshot.map(|s| match timing {
+            Some(Timing::Announced { .. }) => self.snapshot_instant(s),
+            _ => s,
+        });
         let Some(team) = self.team_state(at) else {
             return out;
         };

@@ -193,6 +193,22 @@ fn later_estimates_neither_postpone_nor_change_an_unhurried_plan() {
         "planned from the estimate of 1.00 s"
     );
     assert_eq!(out[0].ramp_start, reference[0].ramp_start);
+    // The robot's state of 1.00 s never comes (its agent published the newest when it
+    // fell behind, and the state of 1.01 s superseded it), and the estimate of 1.01 s
+    // comes first: still planned from the estimate of 1.00 s, not from the one after.
+    let mut logic = robot_and_person();
+    for t in [1.0, 1.01] {
+        let (h, s) = person(estimate(t), t);
+        assert!(logic.on_state(h, s).commands.is_empty(), "waits at {t} s");
+    }
+    let (r, s) = left_at(1.01);
+    let out = logic.on_state(r, s).commands;
+    assert_eq!(out.len(), 1);
+    assert_eq!(
+        out[0].kp, reference[0].kp,
+        "planned from the estimate of 1.00 s, the robot's state skipped"
+    );
+    assert_eq!(out[0].ramp_start, reference[0].ramp_start);
     // The robot's state never comes: planned SNAPSHOT_WAIT after the first estimate,
     // from it, while the person's estimates keep coming every 10 ms.
     let mut logic = robot_and_person();
