@@ -429,6 +429,7 @@ async fn a_dyad_agent_drives_franka_sims_fr3_through_a_weakening_and_its_compens
         kp: diag6(NOMINAL),
         ramp_start: now + 0.2,
         ramp_duration: RAMP,
+        ramp_shape: Default::default(),
         reason: "compensate fr3: back to nominal under the spring".into(),
     };
     dyad_bus::put_json(&hub, &keys::partner_gains(&team, &arm), &command)

@@ -56,6 +56,7 @@ pub const MAX_PAYLOAD_BYTES: usize = 256 * 1024;
 ///     kp,
 ///     ramp_start: 2.0,
 ///     ramp_duration: 0.02,
+///     ramp_shape: Default::default(),
 ///     reason: "compensate right".into(),
 /// };
 /// let received: GainCommand = decode(&encode(&command)).unwrap();

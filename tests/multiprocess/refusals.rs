@@ -64,6 +64,7 @@ fn bad_gain_commands_to_an_agent_process_are_refused() {
             kp,
             ramp_start: stamp,
             ramp_duration: 0.0,
+            ramp_shape: Default::default(),
             reason: "test".into(),
         };
         let diag = |k: f64| {

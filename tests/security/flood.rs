@@ -47,6 +47,7 @@ fn a_flood_does_not_silence_the_team() {
             kp: [[0.0; 6]; 6].map(|_| [100.0; 6]),
             ramp_start: 1.0,
             ramp_duration: 0.0,
+            ramp_shape: Default::default(),
             reason: "flood".into(),
         })
         .expect("json");

@@ -67,6 +67,7 @@ fn mutated_messages_on_every_key_crash_nothing() {
                 }),
                 ramp_start: right.header.stamp,
                 ramp_duration: 0.0,
+                ramp_shape: Default::default(),
                 reason: "fuzz".into(),
             };
             let joint = dyad_proto::messages::JointState {

@@ -56,6 +56,7 @@ fn strangers_and_wrong_members(setup: Setup) {
             kp: std::array::from_fn(|i| std::array::from_fn(|j| if i == j { k } else { 0.0 })),
             ramp_start: now,
             ramp_duration: 0.0,
+            ramp_shape: Default::default(),
             reason: "test".into(),
         };
         // No certificate: nothing listens on TCP, and QUIC wants a certificate.

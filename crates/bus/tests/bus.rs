@@ -303,6 +303,7 @@ async fn callback_subscription_with_a_freshness_check() {
             kp: diag6(750.0),
             ramp_start: stamp,
             ramp_duration: 0.5,
+            ramp_shape: Default::default(),
             reason: "test".into(),
         };
         publisher.put(&cmd(2.0, "right", 1)).await.unwrap(); // stale

@@ -1,9 +1,10 @@
 //! Gain matrices and their ramps.
 //!
 //! Gains an agent applies change by ramps only (docs/conventions.md §Gains and stiffness):
-//! a ramp moves K_P from its value at the ramp's start to a target along a quintic
-//! smoothstep (C², zero slope and curvature at both ends), so the arm never feels a step in
-//! stiffness. K_D follows K_P (2ζ·sqrtm of its symmetric part, critical damping of the
+//! a ramp moves K_P from its value at the ramp's start to a target, so the arm never feels
+//! a step in stiffness, along one of two [`RampShape`]s: a quintic smoothstep (C², zero
+//! slope and curvature at both ends) for the ramps partners follow, or a straight line,
+//! the shortest ramp a torque-rate budget allows, for the answer to a step. K_D follows K_P (2ζ·sqrtm of its symmetric part, critical damping of the
 //! unit-mass error dynamics of eq. (12) for ζ = 1) unless a fixed K_D was configured.
 //!
 //! Gains are fixed-size `Matrix6` for the task-space controllers (rows `[v; ω]`, base
@@ -19,6 +20,39 @@ use crate::error::ControlError;
 /// Peak of the quintic smoothstep's derivative, s'(½) = 15/8: the ramp's fastest rate is
 /// this times the average rate.
 pub const SMOOTHSTEP_PEAK_RATE: f64 = 1.875;
+
+/// How a gain ramp moves from its start to its target (u: the fraction of its duration).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum RampShape {
+    /// The quintic smoothstep 10u³ − 15u⁴ + 6u⁵ ([`smoothstep`]): C², so a partner that
+    /// joins it a few milliseconds late (the coordinator's command lead) has missed
+    /// almost nothing of it; steepest at 15/8 of its mean slope.
+    #[default]
+    Smooth,
+    /// u: at its mean slope throughout. Under a torque-rate budget b it is the shortest
+    /// ramp, |Δτ|/b against the smoothstep's 1.875 |Δτ|/b, for answering a step nobody
+    /// announced (the arm's torque rate is what a Panda limits, not its derivative).
+    Linear,
+}
+
+impl RampShape {
+    /// The fraction of the way at fraction `u` of the ramp's duration (clamped to [0, 1]).
+    pub fn at(self, u: f64) -> f64 {
+        match self {
+            RampShape::Smooth => smoothstep(u),
+            RampShape::Linear => u.clamp(0.0, 1.0),
+        }
+    }
+
+    /// The steepest slope over the mean slope: the ramp's fastest rate is this times
+    /// change/duration.
+    pub fn peak_rate(self) -> f64 {
+        match self {
+            RampShape::Smooth => SMOOTHSTEP_PEAK_RATE,
+            RampShape::Linear => 1.0,
+        }
+    }
+}
 
 /// Segments kept behind the current time, so that looking slightly into the past works.
 const KEPT_PAST_SEGMENTS: usize = 1;
@@ -237,21 +271,28 @@ impl<M> Default for Damping<M> {
 }
 
 /// A request to move K_P to `target_kp`, starting at `start` (s, controller time) over
-/// `duration` (s).
+/// `duration` (s), along `shape`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GainRamp<M = Matrix6<f64>> {
     pub target_kp: M,
     pub start: f64,
     pub duration: f64,
+    pub shape: RampShape,
 }
 
 impl<M> GainRamp<M> {
+    /// A smooth ramp ([`RampShape::Smooth`]).
     pub fn new(target_kp: M, start: f64, duration: f64) -> Self {
         Self {
             target_kp,
             start,
             duration,
+            shape: RampShape::Smooth,
         }
+    }
+
+    pub fn with_shape(self, shape: RampShape) -> Self {
+        Self { shape, ..self }
     }
 }
 
@@ -275,6 +316,7 @@ struct Segment<M> {
     t1: f64,
     k0: M,
     k1: M,
+    shape: RampShape,
 }
 
 impl<M: GainMatrix> Segment<M> {
@@ -282,7 +324,7 @@ impl<M: GainMatrix> Segment<M> {
         if t >= self.t1 {
             return self.k1.clone();
         }
-        let s = smoothstep((t - self.t0) / (self.t1 - self.t0));
+        let s = self.shape.at((t - self.t0) / (self.t1 - self.t0));
         self.k0.lerp(&self.k1, s)
     }
 }
@@ -294,7 +336,7 @@ pub fn smoothstep(u: f64) -> f64 {
     u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
 }
 
-/// K_P as a function of time: piecewise smoothstep ramps, continuous by construction.
+/// K_P as a function of time: piecewise ramps ([`RampShape`]), continuous by construction.
 #[derive(Clone, Debug)]
 pub struct GainSchedule<M = Matrix6<f64>> {
     dim: usize,
@@ -375,7 +417,7 @@ impl<M: GainMatrix> GainSchedule<M> {
         match self.segments.iter().rev().find(|s| t >= s.t0) {
             Some(seg) if t >= seg.t1 => out.assign(&seg.k1),
             Some(seg) => {
-                let s = smoothstep((t - seg.t0) / (seg.t1 - seg.t0));
+                let s = seg.shape.at((t - seg.t0) / (seg.t1 - seg.t0));
                 seg.k0.lerp_into(&seg.k1, s, out);
             }
             None => out.assign(&self.base),
@@ -475,7 +517,7 @@ impl<M: GainMatrix> GainSchedule<M> {
         let mut duration = ramp.duration;
         if let Some(rate) = self.max_rate {
             let step = ramp.target_kp.distance(&k0);
-            duration = duration.max(SMOOTHSTEP_PEAK_RATE * step / rate);
+            duration = duration.max(ramp.shape.peak_rate() * step / rate);
         }
         self.segments.retain(|s| s.t0 < start);
         self.segments.push(Segment {
@@ -483,6 +525,7 @@ impl<M: GainMatrix> GainSchedule<M> {
             t1: start + duration,
             k0,
             k1: ramp.target_kp,
+            shape: ramp.shape,
         });
         Ok(ScheduledRamp { start, duration })
     }

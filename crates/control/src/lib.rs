@@ -46,8 +46,8 @@ pub use controller::{ArmController, ControllerKind, ScheduleMut, ScheduleRef};
 pub use error::ControlError;
 pub use gains::{
     Damping, GainMatrix, GainRamp, GainSchedule, Gains, JointGains, JointSchedule, KpSpec,
-    SMOOTHSTEP_PEAK_RATE, ScheduledRamp, TaskGains, TaskSchedule, smoothstep, sqrtm, sqrtm_sym,
-    sqrtm6, symmetric_part, validate_gain,
+    RampShape, SMOOTHSTEP_PEAK_RATE, ScheduledRamp, TaskGains, TaskSchedule, smoothstep, sqrtm,
+    sqrtm_sym, sqrtm6, symmetric_part, validate_gain,
 };
 pub use joint::JointComputedTorque;
 pub use limited::Limited;

@@ -6,8 +6,8 @@ mod common;
 use common::*;
 use dyad_control::{
     ArmController, ControlError, ControllerKind, ControllerOptions, Damping, GainRamp,
-    GainSchedule, JointSchedule, KpSpec, ScheduleMut, ScheduleRef, build_controller, smoothstep,
-    sqrtm,
+    GainSchedule, JointSchedule, KpSpec, RampShape, ScheduleMut, ScheduleRef, build_controller,
+    smoothstep, sqrtm,
 };
 use nalgebra::{DMatrix, DVector, Matrix6};
 
@@ -92,6 +92,36 @@ fn ramp_is_monotone_and_smooth() {
     assert!(start_rate.abs() < 1e-3 && end_rate.abs() < 1e-3);
     assert_eq!(smoothstep(0.0), 0.0);
     assert_eq!(smoothstep(1.0), 1.0);
+}
+
+/// A linear ramp moves at its mean rate from its first instant to its last (the shortest
+/// ramp under a rate bound), and a rate limit stretches it by that rate, not by the
+/// smoothstep's 15/8 of it.
+#[test]
+fn a_linear_ramp_is_at_its_mean_rate_throughout() {
+    let mut s = schedule(500.0, None);
+    s.set_ramp(GainRamp::new(k6(250.0), 1.0, 0.5).with_shape(RampShape::Linear))
+        .expect("ramp");
+    let dt = 1e-4;
+    for (t, k) in samples(&s, 1.0, 1.5, dt) {
+        let expected = 500.0 - 250.0 * (t - 1.0) / 0.5;
+        assert!((k[(0, 0)] - expected).abs() < 1e-9, "{t} s: {}", k[(0, 0)]);
+    }
+    assert_eq!(s.kp_at(0.9), k6(500.0));
+    assert_eq!(s.kp_at(2.0), k6(250.0));
+    assert_eq!(RampShape::Linear.peak_rate(), 1.0);
+    assert_eq!(RampShape::Smooth.peak_rate(), 1.875);
+    let rate = 100.0;
+    let mut limited = schedule(500.0, Some(rate));
+    let r = limited
+        .set_ramp(GainRamp::new(k6(250.0), 0.0, 0.1).with_shape(RampShape::Linear))
+        .expect("ramp");
+    // The largest entry change, 250, at 100 per s.
+    assert!(
+        (r.duration - 250.0 / rate).abs() < 1e-12,
+        "duration {}",
+        r.duration
+    );
 }
 
 /// A ramp faster than the rate limit is stretched so that no entry of K_P changes faster

@@ -288,6 +288,7 @@ impl ArmAgent {
             target: kp,
             ramp_start: cmd.ramp_start,
             ramp_duration: cmd.ramp_duration,
+            ramp_shape: cmd.ramp_shape,
             // The coordinator plans against the target of an announced own change (see
             // `planned_ramps`), else against the own gains the agent reports.
             base: self
@@ -551,6 +552,7 @@ mod tests {
             kp: Matrix6::identity() * 600.0,
             ramp_start: now,
             ramp_duration: 0.0,
+            ramp_shape: dyad_control::RampShape::Smooth,
             reason: "test".into(),
         }
     }

@@ -11,7 +11,7 @@
 //! are the team side's ([`crate::agent::ArmAgent`]): it decides from the snapshots.
 
 use dyad_control::{
-    ArmController, ControllerKind, GainRamp, Reference, TankStats, TaskGains, pose_error,
+    ArmController, ControllerKind, GainRamp, RampShape, Reference, TankStats, TaskGains, pose_error,
 };
 use dyad_model::Se3;
 use dyad_proto::CommandRef;
@@ -28,6 +28,7 @@ pub struct Apply {
     /// Ramp start and duration (s, robot clock).
     pub ramp_start: f64,
     pub ramp_duration: f64,
+    pub ramp_shape: RampShape,
     /// The own gains the coordinator planned it against (the target of an announced own
     /// change when one was announced, else the own gains then): an own change that starts
     /// later moves the gains from the commanded ones by its own amount.
@@ -322,7 +323,9 @@ impl ArmLoop {
             Some(r) => Err(r),
             None => self
                 .controller
-                .set_task_ramp(GainRamp::new(a.target, a.ramp_start, a.ramp_duration))
+                .set_task_ramp(
+                    GainRamp::new(a.target, a.ramp_start, a.ramp_duration).with_shape(a.ramp_shape),
+                )
                 .map_err(|_| ApplyRefusal::Invalid),
         };
         match scheduled {
@@ -751,6 +754,7 @@ pub(crate) mod tests {
             target: Matrix6::identity() * 600.0,
             ramp_start: 0.002,
             ramp_duration: 0.01,
+            ramp_shape: RampShape::Smooth,
             base: Matrix6::identity() * 500.0,
         };
         let mut events = Vec::new();

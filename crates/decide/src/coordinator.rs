@@ -107,6 +107,24 @@ enum Timing {
     Reevaluation,
 }
 
+impl Timing {
+    /// The shape of the ramp a plan's commands get (docs/decisions.md §Torque rate). A
+    /// change nobody announced (a step, or a plan that cannot wait) is answered by the
+    /// shortest ramp the torque-rate budget allows, a linear one (1/1.875 of the
+    /// smoothstep's length; the reference step moved the load 3.60 % of its uncompensated
+    /// excursion with the smoothstep, 2.55 % with it). A ramp a partner follows — an own
+    /// ramp announced or under way, a person's estimate, a re-evaluation — stays a
+    /// smoothstep: an own ramp is one, and joined `command_lead` late it has barely begun.
+    fn ramp_shape(timing: Option<Timing>) -> dyad_control::RampShape {
+        match timing {
+            Some(Timing::Unannounced) | None => dyad_control::RampShape::Linear,
+            Some(Timing::Announced { .. } | Timing::Human | Timing::Reevaluation) => {
+                dyad_control::RampShape::Smooth
+            }
+        }
+    }
+}
+
 /// Longest wait for a consistent snapshot before an unhurried plan (s, the partners'
 /// clock): two state periods at 100 Hz.
 const SNAPSHOT_WAIT: f64 = 0.02;

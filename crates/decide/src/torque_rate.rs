@@ -3,11 +3,12 @@
 //!
 //! A computed-torque law commands τ − g = Jᵀ Λ (K_Px e − K_Dx ẋ) + …; along a ramp of K_Px
 //! from K to K′ over T s at a held pose error e = x* ⊖ x, its torque moves by
-//! Δτ = Jᵀ Λ (K′ − K) e (the damping term's change multiplies ẋ ≈ 0 at rest). A gain ramp
-//! is a quintic smoothstep, whose steepest slope is 15/8 of its mean, so joint i moves at
-//! up to 1.875 |Δτ_i| / T. For the quasi-static law Λ is replaced by I (eq. (18)).
+//! Δτ = Jᵀ Λ (K′ − K) e (the damping term's change multiplies ẋ ≈ 0 at rest). Joint i
+//! moves at up to p |Δτ_i| / T, p the ramp shape's steepest slope over its mean: 1.875 for
+//! the quintic smoothstep, 1 for a linear ramp ([`RampShape`]). For the quasi-static law Λ
+//! is replaced by I (eq. (18)).
 
-use dyad_control::SMOOTHSTEP_PEAK_RATE;
+use dyad_control::RampShape;
 use nalgebra::{DMatrix, Matrix6};
 
 use crate::wire::PartnerView;
@@ -53,10 +54,14 @@ pub fn ramp_budget(limit: f64, used: Option<f64>) -> f64 {
     }
 }
 
-/// The shortest ramp from the K_Px `state` reports to `kp` (1/s², base axes) whose torque
-/// rate stays within each joint's [`ramp_budget`] at its present load: `None` when the
-/// state lacks what it takes (a human, an older agent, no limits).
-pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>) -> Option<TorqueRateRamp> {
+/// The shortest ramp of `shape` from the K_Px `state` reports to `kp` (1/s², base axes)
+/// whose torque rate stays within each joint's [`ramp_budget`] at its present load: `None`
+/// when the state lacks what it takes (a human, an older agent, no limits).
+pub fn min_ramp(
+    state: &PartnerView,
+    kp: &Matrix6<f64>,
+    shape: RampShape,
+) -> Option<TorqueRateRamp> {
     let limits = state.torque_rate_limit.as_ref()?;
     let j = state.jacobian.as_ref()?;
     let kind = state.controller_kind()?;
@@ -78,7 +83,7 @@ pub fn min_ramp(state: &PartnerView, kp: &Matrix6<f64>) -> Option<TorqueRateRamp
         .map(|(joint, (d, r))| {
             let budget = ramp_budget(*r, used.map(|u| u[joint]));
             TorqueRateRamp {
-                duration: SMOOTHSTEP_PEAK_RATE * d.abs() / budget,
+                duration: shape.peak_rate() * d.abs() / budget,
                 joint,
                 torque_change: d.abs(),
                 budget,
@@ -101,22 +106,25 @@ mod tests {
     fn the_ramp_grows_with_the_gain_change_and_the_load() {
         let mut s = state();
         let kp = Matrix6::identity() * 250.0;
-        let r = min_ramp(&s, &kp).expect("a ramp");
+        let r = min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp");
         // Δτ = Jᵀ Λ ΔK e with J = [I | 0] (7th column zero), Λ = 2 I, ΔK = −250, e_z = 4.7 mm:
         // 2.35 N·m on joint 2; at 500 N·m/s at the smoothstep's steepest, 1.875 × 4.7 ms.
         assert_eq!(r.joint, 2);
         assert!((r.torque_change - 2.35).abs() < 1e-12, "{r:?}");
         assert!((r.duration - 1.875 * 4.7e-3).abs() < 1e-12, "{r:?}");
-        let double = min_ramp(&s, &(Matrix6::identity() * 0.0)).expect("ramp");
+        // A linear ramp is at its mean slope throughout: 4.7 ms.
+        let linear = min_ramp(&s, &kp, RampShape::Linear).expect("a ramp");
+        assert!((linear.duration - 4.7e-3).abs() < 1e-12, "{linear:?}");
+        let double = min_ramp(&s, &(Matrix6::identity() * 0.0), RampShape::Smooth).expect("ramp");
         assert!((double.duration - 2.0 * r.duration).abs() < 1e-12);
         s.pose_error = Some(Vector6::new(0.0, 0.0, -9.4e-3, 0.0, 0.0, 0.0));
-        let heavier = min_ramp(&s, &kp).expect("ramp");
+        let heavier = min_ramp(&s, &kp, RampShape::Smooth).expect("ramp");
         assert!((heavier.duration - 2.0 * r.duration).abs() < 1e-12);
         // No change, no ramp; no limits published, no answer.
-        let same = min_ramp(&s, &(Matrix6::identity() * 500.0)).expect("ramp");
+        let same = min_ramp(&s, &(Matrix6::identity() * 500.0), RampShape::Smooth).expect("ramp");
         assert_eq!(same.duration, 0.0);
         s.torque_rate_limit = None;
-        assert_eq!(min_ramp(&s, &kp), None);
+        assert_eq!(min_ramp(&s, &kp, RampShape::Smooth), None);
     }
 
     /// What the arm's commands used lately is what a ramp may not count on: at rest it gets
@@ -126,19 +134,25 @@ mod tests {
     fn the_ramp_gets_what_the_motion_leaves_of_the_limit() {
         let mut s = state();
         let kp = Matrix6::identity() * 250.0;
-        let half = min_ramp(&s, &kp).expect("a ramp");
+        let half = min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp");
         assert_eq!(half.budget, 500.0);
         s.torque_rate_used = Some(vec![0.0; 7]);
-        let rest = min_ramp(&s, &kp).expect("a ramp");
+        let rest = min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp");
         assert_eq!(rest.budget, 900.0);
         assert!((rest.duration - half.duration * 500.0 / 900.0).abs() < 1e-15);
         s.torque_rate_used = Some(vec![0.0, 0.0, 400.0, 0.0, 0.0, 0.0, 0.0]);
-        let busy = min_ramp(&s, &kp).expect("a ramp");
+        let busy = min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp");
         assert_eq!((busy.joint, busy.budget), (2, 500.0));
         s.torque_rate_used = Some(vec![0.0, 0.0, 1200.0, 0.0, 0.0, 0.0, 0.0]);
-        assert_eq!(min_ramp(&s, &kp).expect("a ramp").budget, 250.0);
+        assert_eq!(
+            min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp").budget,
+            250.0
+        );
         s.torque_rate_used = Some(vec![0.0; 6]);
-        assert_eq!(min_ramp(&s, &kp).expect("a ramp").budget, 500.0);
+        assert_eq!(
+            min_ramp(&s, &kp, RampShape::Smooth).expect("a ramp").budget,
+            500.0
+        );
         assert_eq!(ramp_budget(1000.0, Some(100.0)), 800.0);
     }
 

@@ -5,7 +5,7 @@
 //! every conversion is exact (a copy, no arithmetic) but the envelope's bounds, which the
 //! wire caps ([`to_envelope`]).
 
-use dyad_control::ControllerKind;
+use dyad_control::{ControllerKind, RampShape};
 use dyad_deviation::{Envelope, GraspStiffnessMax};
 use dyad_proto::{
     CommandRef, FromWire, GainCommand, GainEnvelope, GraspStiffnessLimit, Header, MAX_MAGNITUDE,
@@ -83,6 +83,7 @@ pub struct Command {
     pub kp: Matrix6<f64>,
     pub ramp_start: f64,
     pub ramp_duration: f64,
+    pub ramp_shape: RampShape,
     pub reason: String,
 }
 
@@ -203,7 +204,19 @@ pub fn from_command(c: &GainCommand) -> Command {
         kp: Matrix6::from_wire(&c.kp),
         ramp_start: c.ramp_start,
         ramp_duration: c.ramp_duration,
+        ramp_shape: match c.ramp_shape {
+            dyad_proto::RampShape::Smooth => RampShape::Smooth,
+            dyad_proto::RampShape::Linear => RampShape::Linear,
+        },
         reason: c.reason.clone(),
+    }
+}
+
+/// A ramp shape as the wire names it.
+pub fn to_ramp_shape(s: RampShape) -> dyad_proto::RampShape {
+    match s {
+        RampShape::Smooth => dyad_proto::RampShape::Smooth,
+        RampShape::Linear => dyad_proto::RampShape::Linear,
     }
 }
 
@@ -217,6 +230,7 @@ pub fn to_command(c: &Command) -> GainCommand {
         kp: c.kp.to_wire(),
         ramp_start: c.ramp_start,
         ramp_duration: c.ramp_duration,
+        ramp_shape: to_ramp_shape(c.ramp_shape),
         reason: c.reason.clone(),
     }
 }

@@ -123,6 +123,8 @@ pub struct CompensationRecord {
     pub commands: BTreeMap<String, Vec<Vec<f64>>>,
     pub ramp_start: f64,
     pub ramp_duration: f64,
+    /// `smooth` (a ramp partners follow) or `linear` (the answer to a step).
+    pub ramp_shape: dyad_proto::RampShape,
     pub remaining_deficit_norm: f64,
     pub bound_binds: bool,
     /// Which bounds stopped the plan (the coordinator status's `binding_bounds`).

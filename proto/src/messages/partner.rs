@@ -386,6 +386,17 @@ impl Validate for PartnerState {
     }
 }
 
+/// How a commanded gain ramp moves (u: the fraction of its duration).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RampShape {
+    /// The quintic smoothstep 10u³ − 15u⁴ + 6u⁵, steepest at 15/8 of its mean slope.
+    #[default]
+    Smooth,
+    /// u: at its mean slope throughout.
+    Linear,
+}
+
 /// The gains the coordinator asks one agent to move to, on `dyad/<team>/partner/<target>/gains`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -404,8 +415,11 @@ pub struct GainCommand {
     pub kp: Mat6,
     /// When to start ramping (s, the coordinator's `stamp` clock); in the past = now.
     pub ramp_start: f64,
-    /// Ramp length (s, ≥ 0). Linear from the gains at `ramp_start` to `kp`.
+    /// Ramp length (s, ≥ 0), from the gains at `ramp_start` to `kp` along `ramp_shape`.
     pub ramp_duration: f64,
+    /// How the gains move along the ramp; `smooth` when absent.
+    #[serde(default)]
+    pub ramp_shape: RampShape,
     /// Why (e.g. "compensate left: announced ramp"), for logs.
     pub reason: String,
 }

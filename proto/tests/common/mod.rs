@@ -156,6 +156,7 @@ pub fn gain_command() -> GainCommand {
         kp: full_kp(),
         ramp_start: 2.0,
         ramp_duration: 0.5,
+        ramp_shape: Default::default(),
         reason: "compensate left".into(),
     }
 }

@@ -64,6 +64,7 @@ fn command(target: &str, epoch: u64, id: u64, k: f64, stamp: f64, duration: f64)
         kp: diag6(k),
         ramp_start: stamp,
         ramp_duration: duration,
+        ramp_shape: Default::default(),
         reason: "test".into(),
     }
 }

@@ -104,6 +104,7 @@ async fn the_control_loop_allocates_nothing_per_tick_once_warm() {
         target: Matrix6::identity() * 600.0,
         ramp_start: 0.5,
         ramp_duration: 0.5,
+        ramp_shape: Default::default(),
         base: Matrix6::identity() * 500.0,
     };
     let counts = Arc::new(Mutex::new((0, 0)));

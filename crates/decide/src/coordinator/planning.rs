@@ -201,8 +201,9 @@ impl Coordinator {
         };
         self.remember_planned(&team);
         let (start, duration, why) = self.ramp_timing(timing, snapshot, trigger);
+        let shape = Timing::ramp_shape(timing);
         // Long enough for every commanded partner's torque-rate limit at its load.
-        let torque_rate = self.torque_rate_ramp(&plan);
+        let torque_rate = self.torque_rate_ramp(&plan, shape);
         let duration = torque_rate.as_ref().map_or(duration, |(robot, r)| {
             if r.duration > duration {
                 tracing::info!(robot = %robot, joint = r.joint + 1, torque_change = r.torque_change, rate_budget = r.budget, from = duration, to = r.duration, "ramp lengthened for the torque-rate limit");
@@ -216,7 +217,7 @@ impl Coordinator {
         } else {
             format!("compensate {} ({why})", plan.weakened.join(", "))
         };
-        let (commands, compensators, deferred) = self.commands(&plan, &team, ramp, &reason);
+        let (commands, compensators, deferred) = self.commands(&plan, &team, ramp, shape, &reason);
         out.commands = commands;
         if deferred {
             self.request_plan(timing);
@@ -278,14 +279,18 @@ impl Coordinator {
 
     /// The partner whose torque-rate limit needs the longest ramp to its planned gains
     /// (within what its motion leaves of the limit, `torque_rate::ramp_budget`, at its
-    /// present load), and that ramp.
-    fn torque_rate_ramp(&self, plan: &dyad_team::Plan) -> Option<(String, TorqueRateRamp)> {
+    /// present load), and that ramp, of `shape`.
+    fn torque_rate_ramp(
+        &self,
+        plan: &dyad_team::Plan,
+        shape: dyad_control::RampShape,
+    ) -> Option<(String, TorqueRateRamp)> {
         plan.commands
             .iter()
             .filter_map(|c| {
                 let id = Id::new(c.robot.clone()).ok()?;
                 let state = self.partners.get(&id)?.state.as_ref()?;
-                let r = crate::torque_rate::min_ramp(state, &c.kp)?;
+                let r = crate::torque_rate::min_ramp(state, &c.kp, shape)?;
                 Some((c.robot.clone(), r))
             })
             .max_by(|a, b| a.1.duration.total_cmp(&b.1.duration))
@@ -369,7 +374,8 @@ impl Coordinator {
         events
     }
 
-    /// The plan's commands that go out now, with `ramp` (start, duration) and `reason`;
+    /// The plan's commands that go out now, with `ramp` (start, duration) of `shape` and
+    /// `reason`;
     /// the compensators (commanded away from their own gains); whether one waits for the
     /// rate cap.
     pub(super) fn commands(
@@ -377,6 +383,7 @@ impl Coordinator {
         plan: &dyad_team::Plan,
         team: &TeamState,
         (ramp_start, ramp_duration): (f64, f64),
+        shape: dyad_control::RampShape,
         reason: &str,
     ) -> (Vec<Command>, Vec<String>, bool) {
         let mut commands = Vec::new();
@@ -431,6 +438,7 @@ impl Coordinator {
                 kp: c.kp,
                 ramp_start,
                 ramp_duration,
+                ramp_shape: shape,
                 reason: reason.to_string(),
             };
             self.next_command_id += 1;
@@ -440,6 +448,7 @@ impl Coordinator {
                 kp_diagonal = ?diagonal(&c.kp),
                 ramp_start,
                 ramp_duration,
+                ?shape,
                 command_id = cmd.command_id,
                 "compensation command"
             );
@@ -483,6 +492,7 @@ impl Coordinator {
             })),
             "ramp_start": ramp_start,
             "ramp_duration": ramp_duration,
+            "ramp_shape": commands.first().map(|c| crate::wire::to_ramp_shape(c.ramp_shape)),
             "remaining_deficit_norm": plan.remaining_deficit_norm,
             // What the deficit a bound leaves moves the load by under the reference wrench
             // (m, world axes, translation): the plan's own prediction of what it costs.

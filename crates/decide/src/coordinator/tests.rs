@@ -230,7 +230,7 @@ fn later_estimates_neither_postpone_nor_change_an_unhurried_plan() {
 
 /// Two robots, planning enabled, `lead` (s); the simulator's status says `heard`
 /// before the left arm's unannounced weakening stamped 1 s arrives: the ramp start of
-/// the compensating command.
+/// the compensating command (a linear one).
 fn unannounced_ramp_start(lead: f64, heard: f64) -> f64 {
     let mut logic = planning_pair(Policy {
         command_lead: lead,
@@ -240,6 +240,11 @@ fn unannounced_ramp_start(lead: f64, heard: f64) -> f64 {
     let (id, s) = robot("left", 250.0, 250.0, 1.0, 1);
     let out = logic.on_state(id, s);
     assert_eq!(out.commands.len(), 1, "the right arm stiffens");
+    assert_eq!(
+        out.commands[0].ramp_shape,
+        dyad_control::RampShape::Linear,
+        "a step is answered by the shortest ramp the torque-rate budget allows"
+    );
     out.commands[0].ramp_start
 }
 
@@ -305,6 +310,12 @@ fn joined_ramp(heard: f64) -> (f64, f64) {
         .map(|c| (c.ramp_start, c.ramp_start + c.ramp_duration))
         .collect();
     assert!(ramps.iter().all(|r| *r == ramps[0]), "{ramps:?}");
+    assert!(
+        out.commands
+            .iter()
+            .all(|c| c.ramp_shape == dyad_control::RampShape::Smooth),
+        "a followed ramp is a smoothstep, as the partner's own"
+    );
     ramps[0]
 }
 

@@ -65,9 +65,19 @@ fn states_and_commands_cross_the_edge_exactly() {
         kp: wire.kp.expect("kp"),
         ramp_start: 2.0,
         ramp_duration: 0.5,
+        ramp_shape: Default::default(),
         reason: "compensate right".into(),
     };
     assert_eq!(to_command(&from_command(&cmd)), cmd);
+    let linear = GainCommand {
+        ramp_shape: dyad_proto::RampShape::Linear,
+        ..cmd
+    };
+    assert_eq!(
+        from_command(&linear).ramp_shape,
+        dyad_control::RampShape::Linear
+    );
+    assert_eq!(to_command(&from_command(&linear)), linear);
 }
 
 /// The wire envelope as the agent enforces it and the planner bounds with it.

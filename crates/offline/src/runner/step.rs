@@ -48,6 +48,7 @@ impl Runner {
                 .collect(),
             ramp_start: out.commands[0].ramp_start,
             ramp_duration: out.commands[0].ramp_duration,
+            ramp_shape: dyad_decide::wire::to_ramp_shape(out.commands[0].ramp_shape),
             remaining_deficit_norm: compensation.remaining_deficit_norm,
             bound_binds: compensation.bound_binds,
             binding_bounds: compensation.binding_bounds,
