@@ -179,36 +179,24 @@ fn later_estimates_neither_postpone_nor_change_an_unhurried_plan() {
     let (r, s) = left_at(1.0);
     let reference = logic.on_state(r, s).commands;
     assert_eq!(reference.len(), 1, "the robot stiffens for the person");
-    // The estimates of 1.00–1.02 s first, the robot's state of 1.00 s after them.
-    let mut logic = robot_and_person();
-    for t in [1.0, 1.01] {
-        let (h, s) = person(estimate(t), t);
-        assert!(logic.on_state(h, s).commands.is_empty(), "waits at {t} s");
+    // The estimates of 1.00 and 1.01 s first, then the robot's state: of 1.00 s, or of
+    // 1.01 s when its state of 1.00 s never came (its agent published the newest when it
+    // fell behind). Planned from the estimate of 1.00 s either way, not the one after.
+    for robot_stamp in [1.0, 1.01] {
+        let mut logic = robot_and_person();
+        for t in [1.0, 1.01] {
+            let (h, s) = person(estimate(t), t);
+            assert!(logic.on_state(h, s).commands.is_empty(), "waits at {t} s");
+        }
+        let (r, s) = left_at(robot_stamp);
+        let out = logic.on_state(r, s).commands;
+        assert_eq!(out.len(), 1);
+        assert_eq!(
+            out[0].kp, reference[0].kp,
+            "planned from the estimate of 1.00 s (the robot's state of {robot_stamp} s)"
+        );
+        assert_eq!(out[0].ramp_start, reference[0].ramp_start);
     }
-    let (r, s) = left_at(1.0);
-    let out = logic.on_state(r, s).commands;
-    assert_eq!(out.len(), 1);
-    assert_eq!(
-        out[0].kp, reference[0].kp,
-        "planned from the estimate of 1.00 s"
-    );
-    assert_eq!(out[0].ramp_start, reference[0].ramp_start);
-    // The robot's state of 1.00 s never comes (its agent published the newest when it
-    // fell behind, and the state of 1.01 s superseded it), and the estimate of 1.01 s
-    // comes first: still planned from the estimate of 1.00 s, not from the one after.
-    let mut logic = robot_and_person();
-    for t in [1.0, 1.01] {
-        let (h, s) = person(estimate(t), t);
-        assert!(logic.on_state(h, s).commands.is_empty(), "waits at {t} s");
-    }
-    let (r, s) = left_at(1.01);
-    let out = logic.on_state(r, s).commands;
-    assert_eq!(out.len(), 1);
-    assert_eq!(
-        out[0].kp, reference[0].kp,
-        "planned from the estimate of 1.00 s, the robot's state skipped"
-    );
-    assert_eq!(out[0].ramp_start, reference[0].ramp_start);
     // The robot's state never comes: planned SNAPSHOT_WAIT after the first estimate,
     // from it, while the person's estimates keep coming every 10 ms.
     let mut logic = robot_and_person();
