@@ -424,16 +424,18 @@ impl ArmAgent {
         }
         if periodic {
             let period = 1.0 / self.timing.state_rate;
-            if self.next_state.is_finite() {
-                // Whole periods between the state due and `now`: each one's state was
-                // replaced by a later tick's before it was read.
-                self.states_skipped += ((now - self.next_state) / period + 1e-6).floor() as u64;
+            if !self.next_state.is_finite() {
+                self.next_state = now;
             }
-            self.next_state = if self.next_state + period > now {
-                self.next_state + period
-            } else {
-                now + period
-            };
+            // The next due time on the state rate's grid after `now` (so a snapshot read
+            // again is not published twice); each grid time passed on the way but the
+            // first was a state a later tick's snapshot replaced before it was read.
+            let mut passed = 0;
+            while self.next_state <= now + 1e-9 {
+                self.next_state += period;
+                passed += 1;
+            }
+            self.states_skipped += passed.max(1) - 1;
         }
         Some(self.headers.next(now))
     }
@@ -581,8 +583,23 @@ mod tests {
         // Read next at 4 periods: those of 2 and 3 periods were replaced, unpublished.
         assert!(due(&mut agent, 4.0 * period));
         assert_eq!(agent.states_skipped(), 2);
+        assert!(
+            !due(&mut agent, 4.0 * period),
+            "the same snapshot read again: not published twice"
+        );
         assert!(due(&mut agent, 5.0 * period));
         assert_eq!(agent.states_skipped(), 2, "on time again");
+        // At 100 Hz in decimal times, where 0.05 + 0.01 rounds above 0.06: the state of
+        // 0.05 s replaced by 0.06 s's is one skipped, and 0.06 s's goes out once (the
+        // next due time was once 0.060000000000000005, and the same snapshot read again
+        // went out twice).
+        let mut agent = arm().agent;
+        assert_eq!(agent.timing.state_rate, 100.0);
+        assert!(due(&mut agent, 0.04));
+        assert!(due(&mut agent, 0.06));
+        assert_eq!(agent.states_skipped(), 1);
+        assert!(!due(&mut agent, 0.06), "read again");
+        assert!(due(&mut agent, 0.07));
     }
 
     #[test]
