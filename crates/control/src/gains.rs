@@ -4,8 +4,9 @@
 //! a ramp moves K_P from its value at the ramp's start to a target, so the arm never feels
 //! a step in stiffness, along one of two [`RampShape`]s: a quintic smoothstep (C², zero
 //! slope and curvature at both ends) for the ramps partners follow, or a straight line,
-//! the shortest ramp a torque-rate budget allows, for the answer to a step. K_D follows K_P (2ζ·sqrtm of its symmetric part, critical damping of the
-//! unit-mass error dynamics of eq. (12) for ζ = 1) unless a fixed K_D was configured.
+//! the shortest ramp a torque-rate budget allows, for the answer to a step. K_D follows
+//! K_P (2ζ·sqrtm of its symmetric part, critical damping of the unit-mass error dynamics
+//! of eq. (12) for ζ = 1) unless a fixed K_D was configured.
 //!
 //! Gains are fixed-size `Matrix6` for the task-space controllers (rows `[v; ω]`, base
 //! axes: [`TaskSchedule`], [`TaskGains`]) and n×n `DMatrix` for the joint controller

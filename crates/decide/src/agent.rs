@@ -430,12 +430,12 @@ impl ArmAgent {
             // The next due time on the state rate's grid after `now` (so a snapshot read
             // again is not published twice); each grid time passed on the way but the
             // first was a state a later tick's snapshot replaced before it was read.
-            let mut passed = 0;
+            let mut passed: u64 = 0;
             while self.next_state <= now + 1e-9 {
                 self.next_state += period;
                 passed += 1;
             }
-            self.states_skipped += passed.max(1) - 1;
+            self.states_skipped += passed.saturating_sub(1);
         }
         Some(self.headers.next(now))
     }

@@ -204,11 +204,16 @@ pub fn from_command(c: &GainCommand) -> Command {
         kp: Matrix6::from_wire(&c.kp),
         ramp_start: c.ramp_start,
         ramp_duration: c.ramp_duration,
-        ramp_shape: match c.ramp_shape {
-            dyad_proto::RampShape::Smooth => RampShape::Smooth,
-            dyad_proto::RampShape::Linear => RampShape::Linear,
-        },
+        ramp_shape: from_ramp_shape(c.ramp_shape),
         reason: c.reason.clone(),
+    }
+}
+
+/// A ramp shape from the wire.
+fn from_ramp_shape(s: dyad_proto::RampShape) -> RampShape {
+    match s {
+        dyad_proto::RampShape::Smooth => RampShape::Smooth,
+        dyad_proto::RampShape::Linear => RampShape::Linear,
     }
 }
 

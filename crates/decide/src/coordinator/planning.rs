@@ -173,7 +173,8 @@ impl Coordinator {
 
     /// Plans for the team; `snapshot`: the stamp of the first state that asked for an
     /// unhurried plan (made from the team of one instant: the snapshot for a person's
-    /// estimate, [`Self::snapshot_instant`] for an announced ramp); `trigger`: of the newest that asked for any.
+    /// estimate, [`Self::snapshot_instant`] for an announced ramp); `trigger`: of the
+    /// newest that asked for any.
     pub(super) fn plan(
         &mut self,
         timing: Option<Timing>,
