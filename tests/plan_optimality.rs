@@ -11,7 +11,7 @@
 //! dyad's duality certificate must check out against the problem data (primal and dual
 //! feasibility, stationarity, gap). Some teams have a compensator whose envelope has no
 //! strictly feasible point (floor above its ceiling), or start gains outside their
-//! envelope.
+//! envelope. `PLAN_OPTIMALITY_TEAMS=35,63` plans and compares only those teams.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -308,10 +308,24 @@ fn matrix(v: &Value) -> Matrix6<f64> {
 fn plans_agree_with_an_independent_solver_and_their_certificates_check_out() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut rng = Rng(0x5eed_2027);
+    // PLAN_OPTIMALITY_TEAMS=35,63 reruns only those teams (the rest are drawn, not
+    // planned), for a failure's quick second look.
+    let only: Option<BTreeSet<usize>> = std::env::var("PLAN_OPTIMALITY_TEAMS").ok().map(|v| {
+        v.split(',')
+            .map(|id| {
+                id.trim()
+                    .parse()
+                    .expect("PLAN_OPTIMALITY_TEAMS: team numbers")
+            })
+            .collect()
+    });
     let mut cases = Vec::new();
     let mut plans = Vec::new();
     for id in 0..TEAMS {
         let t = team(&mut rng, 2 + id % 7);
+        if only.as_ref().is_some_and(|o| !o.contains(&id)) {
+            continue;
+        }
         let load = t.load.as_ref().map(|(k, w)| Load {
             team_stiffness: k,
             wrench: w,
@@ -347,7 +361,7 @@ fn plans_agree_with_an_independent_solver_and_their_certificates_check_out() {
         .lines()
         .map(|l| serde_json::from_str(l).expect("a JSON result"))
         .collect();
-    assert_eq!(results.len(), TEAMS);
+    assert_eq!(results.len(), plans.len());
     compare(&plans, &results);
 }
 
