@@ -107,6 +107,10 @@ const DIVERGED: f64 = 1e3;
 /// returned.
 const STALL: usize = 3;
 
+/// A best measure within this factor of the tolerance is returned as soon as an
+/// iteration fails to improve on it.
+const NEAR: f64 = 10.0;
+
 /// The measure below which the corrector's Newton solve is refined. Above it a solve's
 /// error is far below the residuals the next iterations remove anyway: the slacks follow
 /// from dx exactly (ds = −(r_p + G dx)), and the dual residual an inexact dx leaves is
@@ -420,6 +424,12 @@ impl Best {
         let b = self.measure;
         if b <= worst {
             if worst > DIVERGED * b && b <= settings.acceptable.sqrt() {
+                return true;
+            }
+            // Worse within a step of the tolerance: the rounding floor, where the next
+            // iterations only scatter (the plan bench's n = 2 ω_max and kp_max teams spent
+            // their last 2 of 15–17 so).
+            if b <= NEAR * settings.tolerance {
                 return true;
             }
             self.stalled += 1;
