@@ -417,9 +417,10 @@ impl Best {
     }
 
     /// Keeps `it` if it is the best so far; whether the iterations should stop: diverging
-    /// from a good point (the rest is rounding), or acceptable and no longer improving
-    /// (the Newton solves' rounding floor: the scale bench's n = 2 binding team's second
-    /// stage spent 16 of its 30 iterations between 1e-11 and 5e-11).
+    /// from a good point (the rest is rounding), worse than a best within [`NEAR`] of the
+    /// tolerance, or acceptable and no longer improving (the Newton solves' rounding
+    /// floor: the scale bench's n = 2 binding team's second stage spent 16 of its 30
+    /// iterations between 1e-11 and 5e-11).
     fn stop(&mut self, worst: f64, it: &Iterate, settings: &Settings) -> bool {
         let b = self.measure;
         if b <= worst {
